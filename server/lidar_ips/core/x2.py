@@ -36,6 +36,7 @@ Python loop runs over packets whose spans overlap (false ``AA 55`` inside data),
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -230,9 +231,7 @@ class PacketBatch:
     def empty() -> PacketBatch:
         i = np.zeros(0, np.int64)
         f = np.zeros(0, np.float64)
-        return PacketBatch(
-            i, np.zeros(0, np.uint8), i, f, f, np.zeros(0, bool), f, i, i, f, f, f
-        )
+        return PacketBatch(i, np.zeros(0, np.uint8), i, f, f, np.zeros(0, bool), f, i, i, f, f, f)
 
     def select_packets(self, start: int, stop: int) -> PacketBatch:
         """Packets ``start:stop`` with their samples (sample/packet indices re-based)."""
@@ -278,172 +277,253 @@ class PacketBatch:
         )
 
 
+# Lookup tables of the hot path: a table gather is one numpy call and no temporaries.
+_FIELD_DEG: F64 = (np.arange(65536) >> 1) / float(ANGLE_UNITS_PER_DEG)
+"""FSA/LSA field -> first-level angle in degrees (check bit dropped)."""
+_CT = np.arange(256)
+_RING_BY_CT: BOOL = (_CT & 1).astype(bool)
+_FREQ_BY_CT: F64 = np.where(_RING_BY_CT & (_CT > 1), (_CT >> 1) / 10.0, np.nan)
+"""CT -> reported scan frequency in Hz: CT>>1 / 10 on ring-start packets, NaN if 0 or none."""
+_LSN_OK: BOOL = (_CT >= 1) & (_CT <= MAX_LSN)
+_STEP_DIVISOR: F64 = np.where(_CT > 1, _CT - 1.0, np.inf)
+"""LSN -> LSN - 1; inf for LSN <= 1 so the step of a one-sample packet is 0 (its angle is FSA)."""
+_OUT_OF_RANGE_WORD: BOOL = np.zeros(65536, bool)
+_OUT_OF_RANGE_WORD[1 : round(RATED_MIN_MM * 4)] = True
+_OUT_OF_RANGE_WORD[round(RATED_MAX_MM * 4) + 1 :] = True
+"""Distance word -> a return outside the rated 120..8000 mm (kept, counted)."""
+del _CT
+
+_PAD = bytes(128)
+"""Zero bytes appended to every working buffer, more than a packet (90 bytes): the gathers a
+header candidate makes (its header and checksum words) then stay in bounds unmasked."""
+_BLOCK_BYTES = 65536
+"""Feeds are decoded in blocks of at most this many new bytes, so temporaries stay small
+(fresh multi-megabyte arrays cost a page fault per 4 KiB; measured slower above ~128 KiB)."""
+_INDEX = np.arange((_BLOCK_BYTES + len(_PAD)) // 2 + 1, dtype=np.int64)
+"""0, 1, 2, ... longer than the samples of any block (sliced, never recomputed)."""
+_BELOW_360 = math.nextafter(360.0, 0.0)
+_HEADER_WORDS = np.arange(4, dtype=np.int64)
+_NONE = np.zeros(0, np.int64)
+
+
+def _wrap_360(angle: F64) -> None:
+    """Reduce angles into [0, 360) in place, with exactly the values of ``np.mod``.
+
+    Subtracting 360 (a multiple of the ulp) from ``a >= 360`` is exact, so repeated steps
+    give ``a - 360 k`` like ``fmod``; for ``a < 0`` the additions are exact until the last,
+    which rounds as ``np.mod`` does and may round a tiny negative up to 360.0 (clamped to
+    the double below). In-spec packets give angles in [-8, 810): at most two steps, and the
+    masks cost a third of ``np.mod`` because nearly every angle is already in range.
+    """
+    while True:
+        hi = angle >= 360.0
+        if not hi.any():
+            break
+        np.subtract(angle, 360.0, out=angle, where=hi)
+    lo = angle < 0.0
+    if lo.any():
+        neg = lo
+        while neg.any():
+            np.add(angle, 360.0, out=angle, where=neg)
+            neg = angle < 0.0
+        np.minimum(angle, _BELOW_360, out=angle, where=lo)
+
+
+def _word_table(arr: U8) -> tuple[U16, int]:
+    """Every little-endian 16-bit word of ``arr``, split by parity: ``(words, half)``.
+
+    The word starting at byte ``p`` is ``words[(p >> 1) + (p & 1) * half]``; a packet's
+    words all share its start's parity, so they are consecutive entries of ``words``.
+    """
+    le16 = np.dtype("<u2")
+    even = arr[: arr.size // 2 * 2].view(le16)
+    odd = arr[1 : 1 + (arr.size - 1) // 2 * 2].view(le16)
+    words: U16 = np.concatenate((even, odd))
+    return words, int(even.size)
+
+
 @dataclass(frozen=True)
-class _Scan:
-    """Result of locating packets in a byte buffer (offsets relative to the buffer)."""
+class _Located:
+    """Packets accepted in a working buffer (buffer-relative) and how much of it is done."""
 
     starts: I64
     lsn: I64
+    word0: I64  # index into the word table of each packet's first word (its AA 55)
+    head: U16  # (n_p, 4) header words: PH, CT | LSN << 8, FSA, LSA
+    n_samples: int
     consumed: int
-    stats: DecodeStats
 
 
-def _words(buf: U8) -> U16:
-    """Little-endian 16-bit word starting at every byte offset: (n-1,)."""
-    if buf.size < 2:
-        return np.zeros(0, np.uint16)
-    return buf[:-1].astype(np.uint16) | (buf[1:].astype(np.uint16) << 8)
+def _locate(
+    arr: U8, n: int, words: U16, half: int, blob: bytes, final: bool, st: DecodeStats
+) -> _Located:
+    """Find the scan packets among the first ``n`` bytes of ``arr`` (zero padded).
 
+    Every ``AA 55`` is a candidate; it is rejected as soon as what it claims is known to be
+    wrong, in the order LSN (0 or > 40), check bits (bit 0 of bytes 4 and 6), checksum; it
+    is *pending* while the bytes a test needs have not arrived. Valid candidates are
+    accepted in stream order, each at or after the end of the previous one; a candidate
+    strictly inside an accepted packet is sample data (neither decoded nor counted). This
+    equals the sequential rule "on a rejection resume one byte after the AA".
 
-def _scan(buf: U8, words: U16, final: bool) -> _Scan:
-    """Find the scan packets in ``buf``; see the module docstring for the rules.
-
-    Every ``AA 55`` is a candidate. A candidate is rejected as soon as what it claims is
-    known to be wrong (LSN, check bits, checksum); it is *pending* while its bytes are
-    incomplete. Packets are accepted in stream order, each next one starting at or after
-    the end of the previous; a candidate inside an accepted packet is data. Decoding stops
-    at the first pending candidate not inside an accepted packet (``consumed``) unless
-    ``final``, in which case pending candidates are truncated packets.
+    Decoding stops (``consumed``) at the first pending candidate that is not data, or
+    before a final lone ``AA``/``A5`` that may start a header, unless ``final``: then
+    pending candidates are truncated packets. Counters of the decided part go into ``st``.
     """
-    n = int(buf.size)
-    stats = DecodeStats()
-    if n < 2:
-        consumed = 0 if (n == 1 and buf[0] == 0xAA and not final) else n
-        stats.bytes_skipped = consumed
-        return _Scan(np.zeros(0, np.int64), np.zeros(0, np.int64), consumed, stats)
-
-    cand = np.flatnonzero((buf[:-1] == 0xAA) & (buf[1:] == 0x55)).astype(np.int64)
-
-    has_lsn = cand + 3 < n
-    lsn = np.zeros(cand.size, np.int64)
-    lsn[has_lsn] = buf[cand[has_lsn] + 3]
-    bad_lsn = has_lsn & ((lsn == 0) | (lsn > MAX_LSN))
-
-    has_bits = cand + 6 < n
-    cb = np.ones(cand.size, bool)
-    hb = cand[has_bits]
-    cb[has_bits] = ((buf[hb + 4] & 1) == 1) & ((buf[hb + 6] & 1) == 1)
-    bad_bits = has_bits & ~cb & ~bad_lsn
-
-    length = PACKET_HEADER_BYTES + 2 * lsn
-    complete = has_lsn & (cand + length <= n) & ~bad_lsn & ~bad_bits
-    cs_ok = np.zeros(cand.size, bool)
-    ci = np.flatnonzero(complete)
-    if ci.size:
-        s = cand[ci]
-        ln = lsn[ci]
-        acc = words[s] ^ words[s + 2] ^ words[s + 4] ^ words[s + 6]
-        j = np.arange(MAX_LSN, dtype=np.int64)
-        idx = s[:, None] + PACKET_HEADER_BYTES + 2 * j[None, :]
-        mask = j[None, :] < ln[:, None]
-        sample_words = np.where(mask, words[np.where(mask, idx, 0)], 0).astype(np.uint16)
-        acc = acc ^ np.bitwise_xor.reduce(sample_words, axis=1)
-        cs_ok[ci] = acc == words[s + 8]
-    valid = complete & cs_ok
-    bad_cs = complete & ~cs_ok
-    pending = ~(valid | bad_lsn | bad_bits | bad_cs)
-
-    vs = cand[valid]
-    ve = vs + length[valid]
-    vl = lsn[valid]
-    # Sequential acceptance; the loop only runs when some valid spans overlap.
-    if vs.size > 1 and bool(np.any(vs[1:] < ve[:-1])):
-        keep = np.zeros(vs.size, bool)
-        pos = -1
-        for i in range(vs.size):
-            if vs[i] >= pos:
-                keep[i] = True
-                pos = int(ve[i])
-        vs, ve, vl = vs[keep], ve[keep], vl[keep]
-
-    def covered(points: I64) -> BOOL:
-        """Which points lie strictly inside an accepted packet (start < p < end)."""
-        if vs.size == 0 or points.size == 0:
-            return np.zeros(points.size, bool)
-        k = np.searchsorted(vs, points, side="right") - 1
-        ok = k >= 0
-        res = np.zeros(points.size, bool)
-        res[ok] = (points[ok] < ve[k[ok]]) & (points[ok] != vs[k[ok]])
-        return res
-
+    if n >= 2:
+        hits = np.flatnonzero(arr[: n - 1] == 0xAA)
+        cand = hits[arr[hits + 1] == 0x55]
+    else:
+        cand = _NONE
+    k = int(cand.size)
     stop = n
-    pend = cand[pending]
-    if pend.size and not final:
-        free = pend[~covered(pend)]
-        if free.size:
-            stop = int(free[0])
-    if stop == n and not final and buf[-1] == 0xAA and not bool(covered(np.array([n - 1]))[0]):
-        stop = n - 1  # a lone 0xAA may be the first byte of the next header
+    if k == 0:
+        vs = ve = vl = vw = _NONE
+        head = np.zeros((0, 4), np.uint16)
+    else:
+        w0 = cand >> 1
+        w0 += (cand & 1) * half
+        head = words[w0[:, None] + _HEADER_WORDS]
+        lsn = (head[:, 1] >> 8).astype(np.int64)
+        length = 2 * lsn + PACKET_HEADER_BYTES
+        fits = length <= n - cand
+        lsn_ok = _LSN_OK[lsn]
+        bits_ok = (head[:, 2] & head[:, 3] & 1).astype(bool)
+        cs_ok = _checksums_ok(words, w0, lsn)
+        valid = fits & lsn_ok & bits_ok & cs_ok
+        n_valid = int(np.count_nonzero(valid))
+        last_only = n_valid == k - 1 and not valid[-1]
+        if n_valid == k:
+            vs, vl, vw, vlen = cand, lsn, w0, length
+        elif last_only:
+            vs, vl, vw, vlen, head = cand[:-1], lsn[:-1], w0[:-1], length[:-1], head[:-1]
+        else:
+            vs, vl, vw, vlen, head = cand[valid], lsn[valid], w0[valid], length[valid], head[valid]
+        ve = vs + vlen
+        if vs.size > 1 and (vs[1:] < ve[:-1]).any():
+            # Sequential acceptance; only when a valid candidate lies inside another.
+            keep = np.zeros(vs.size, bool)
+            pos = -1
+            for i, (s_i, e_i) in enumerate(zip(vs.tolist(), ve.tolist(), strict=True)):
+                if s_i >= pos:
+                    keep[i] = True
+                    pos = e_i
+            vs, ve, vl, vw, head = vs[keep], ve[keep], vl[keep], vw[keep], head[keep]
+        if last_only:
+            # Usually the packet cut by the end of the chunk: classify it alone.
+            c, r, ln = int(cand[-1]), n - int(cand[-1]), int(lsn[-1])
+            ok_l = bool(lsn_ok[-1])
+            ok_b = bool(bits_ok[-1])
+            inside = bool(ve.size) and int(vs[-1]) < c < int(ve[-1])
+            if not inside:
+                if r > 3 and not ok_l:
+                    st.lsn_errors += 1
+                elif r > 6 and not ok_b:
+                    st.checkbit_errors += 1
+                elif r >= 2 * ln + PACKET_HEADER_BYTES:
+                    st.checksum_errors += 1
+                elif final:
+                    st.truncated_packets += 1
+                else:
+                    stop = c
+        elif n_valid != k:
+            known_lsn = n - cand > 3
+            bad_lsn = known_lsn & ~lsn_ok
+            bad_bits = (n - cand > 6) & lsn_ok & ~bits_ok
+            bad_cs = fits & lsn_ok & bits_ok & ~cs_ok
+            pending = ~(valid | bad_lsn | bad_bits | bad_cs)
+            free = ~_covered(vs, ve, cand)
+            if not final:
+                fp = np.flatnonzero(pending & free)
+                if fp.size:
+                    stop = int(cand[fp[0]])
+            decided = free & (cand < stop)
+            st.lsn_errors += int(np.count_nonzero(bad_lsn & decided))
+            st.checkbit_errors += int(np.count_nonzero(bad_bits & decided))
+            st.checksum_errors += int(np.count_nonzero(bad_cs & decided))
+            if final:
+                st.truncated_packets += int(np.count_nonzero(pending & decided))
+            if stop < n:
+                keep_acc = vs < stop
+                vs, ve, vl, vw, head = (
+                    vs[keep_acc],
+                    ve[keep_acc],
+                    vl[keep_acc],
+                    vw[keep_acc],
+                    head[keep_acc],
+                )
+    if (
+        stop == n
+        and n
+        and not final
+        and arr[n - 1] in (0xAA, 0xA5)
+        and not (ve.size and int(ve[-1]) == n)
+    ):
+        stop = n - 1  # may be the first byte of an AA 55 or A5 5A split by the chunking
+    m = int(vl.sum())
+    st.bytes_skipped += stop - PACKET_HEADER_BYTES * int(vs.size) - 2 * m
+    info = _info_positions(arr, blob, stop)
+    if info.size:
+        st.info_frames += int(np.count_nonzero(~_covered(vs, ve, info)))
+    return _Located(vs, vl, vw, head, m, stop)
 
-    keep_acc = vs < stop
-    vs, ve, vl = vs[keep_acc], ve[keep_acc], vl[keep_acc]
 
-    # Rejections before the stop point that are not data of an accepted packet.
-    def count(flag: BOOL) -> int:
-        pts = cand[flag]
-        pts = pts[pts < stop]
-        return int(np.count_nonzero(~covered(pts)))
-
-    stats.lsn_errors = count(bad_lsn)
-    stats.checkbit_errors = count(bad_bits)
-    stats.checksum_errors = count(bad_cs)
-    if final:
-        stats.truncated_packets = count(pending)
-    stats.bytes_skipped = stop - int(np.sum(ve - vs))
-    info = np.flatnonzero((buf[:-1] == 0xA5) & (buf[1:] == 0x5A)).astype(np.int64)
-    info = info[info < stop]
-    stats.info_frames = int(np.count_nonzero(~covered(info)))
-    return _Scan(vs, vl, stop, stats)
+_FIND_BELOW = 4096
+"""Buffers up to this size look for ``A5 5A`` with ``bytes.find`` (fewer calls), larger ones
+with numpy (``bytes.find`` of a two-byte needle costs ~1 ns per byte here)."""
 
 
-def _decode_packets(
-    buf: U8, words: U16, starts: I64, lsn: I64, base_offset: int
-) -> tuple[PacketBatch, int, int]:
-    """Fields, angles and distances of accepted packets (times filled in by the caller).
+def _info_positions(arr: U8, blob: bytes, stop: int, find_below: int = _FIND_BELOW) -> I64:
+    """Offsets ``i < stop`` of every ``A5 5A`` (response/info frame header) in the buffer."""
+    if stop <= find_below:
+        j = blob.find(INFO_HEADER, 0, stop + 1)
+        if j < 0:
+            return _NONE
+        found = []
+        while j >= 0:
+            found.append(j)
+            j = blob.find(INFO_HEADER, j + 2, stop + 1)
+        return np.array(found, np.int64)
+    a5 = np.flatnonzero(arr[:stop] == 0xA5)
+    res: I64 = a5[arr[a5 + 1] == 0x5A]
+    return res
 
-    Returns the batch (``t_s`` zeros), the count of wrap anomalies and of samples outside
-    the rated range.
+
+def _checksums_ok(words: U16, w0: I64, lsn: I64) -> BOOL:
+    """Whether each candidate's CS field matches (meaningful where its words are present).
+
+    CS is right iff the XOR of all the packet's words, CS included, is 0 (section 1.6 of the
+    note: CS = XOR of the other words). ``reduceat`` over (start, end) pairs of the word
+    table XORs every span in one call; spans are put in table order first so the pieces
+    reduced between spans stay short (unsorted, they could span half the table each).
     """
-    n_p = int(starts.size)
-    ct = buf[starts + 2]
-    fsa_raw = words[starts + 4].astype(np.int64)
-    lsa_raw = words[starts + 6].astype(np.int64)
-    fsa = (fsa_raw >> 1) / ANGLE_UNITS_PER_DEG
-    lsa = (lsa_raw >> 1) / ANGLE_UNITS_PER_DEG
-    diff = lsa - fsa
-    diff = np.where(diff < 0, diff + 360.0, diff)
-    first = np.zeros(n_p, np.int64)
-    if n_p:
-        np.cumsum(lsn[:-1], out=first[1:])
-    m = int(lsn.sum())
-    packet = np.repeat(np.arange(n_p, dtype=np.int64), lsn)
-    i_in = np.arange(m, dtype=np.int64) - first[packet]
-    raw = words[starts[packet] + PACKET_HEADER_BYTES + 2 * i_in]
-    distance = raw * 0.25
-    denom = np.maximum(lsn - 1, 1).astype(np.float64)
-    angle = fsa[packet] + (diff / denom)[packet] * i_in
-    angle += _CORRECTION_BY_WORD[raw]
-    np.mod(angle, 360.0, out=angle)
-    ring = (ct & 1).astype(bool)
-    fbits = (ct >> 1).astype(np.float64)
-    freq = np.where(ring & (fbits > 0), fbits / 10.0, np.nan)
-    wrap = int(np.count_nonzero((diff / denom > MAX_PLAUSIBLE_STEP_DEG) & (lsn > 1)))
-    oor = int(np.count_nonzero((raw > 0) & ((distance < RATED_MIN_MM) | (distance > RATED_MAX_MM))))
-    batch = PacketBatch(
-        offset=starts + base_offset,
-        ct=ct,
-        lsn=lsn,
-        fsa_deg=fsa,
-        lsa_deg=lsa,
-        ring_start=ring,
-        freq_hz=freq,
-        first_sample=first,
-        packet=packet,
-        angle_deg=angle,
-        distance_mm=distance,
-        t_s=np.zeros(m, np.float64),
-    )
-    return batch, wrap, oor
+    end = w0 + np.minimum(lsn, MAX_LSN)
+    end += PACKET_HEADER_BYTES // 2
+    order = None
+    starts = w0
+    if w0.size > 1 and not (w0[1:] >= w0[:-1]).all():
+        order = np.argsort(w0, kind="stable")
+        starts, end = w0[order], end[order]
+    bounds = np.empty(2 * starts.size, np.int64)
+    bounds[0::2] = starts
+    bounds[1::2] = end
+    xor = np.bitwise_xor.reduceat(words, bounds)[0::2]
+    ok: BOOL = xor == 0
+    if order is not None:
+        unsorted = np.empty_like(ok)
+        unsorted[order] = ok
+        ok = unsorted
+    return ok
+
+
+def _covered(vs: I64, ve: I64, points: I64) -> BOOL:
+    """Which points lie strictly inside an accepted packet (``vs < p < ve``)."""
+    if vs.size == 0 or points.size == 0:
+        return np.zeros(points.size, bool)
+    j = np.searchsorted(vs, points, side="right") - 1
+    jj = np.maximum(j, 0)
+    res: BOOL = (j >= 0) & (points < ve[jj]) & (points != vs[jj])
+    return res
 
 
 @dataclass
@@ -458,15 +538,18 @@ class StreamDecoder:
     """Streaming X2 decoder: feed byte chunks in order, get packets with sample times.
 
     ``feed(data, t_us)``: ``t_us`` is the record timestamp (node clock, microseconds since
-    the start of the capture) of this chunk, or ``None`` for raw bytes. Partial packets are
-    kept between calls; ``finish()`` flushes the tail (an incomplete packet there is counted
-    as truncated). Results do not depend on how the stream is cut into chunks.
+    the start of the capture) of this chunk, or ``None`` for raw bytes (a continuation of
+    the previous record, or the nominal time base when there was none). Partial packets
+    are kept between calls (at most 89 bytes); ``finish()`` flushes the tail (an
+    incomplete packet there is counted as truncated). Packets, samples, times and counters
+    do not depend on how the stream is cut into chunks, and neither does the work per byte
+    (only the short kept tail is scanned again).
     """
 
     sample_rate_hz: float = SAMPLE_RATE_HZ
     stats: DecodeStats = field(default_factory=DecodeStats)
-    _buf: bytearray = field(default_factory=bytearray)
-    _buf_offset: int = 0  # stream offset of _buf[0]
+    _tail: bytes = b""
+    _tail_offset: int = 0  # stream offset of _tail[0]
     _records: list[_Record] = field(default_factory=list)
     _k: int = 0  # ordinary samples decoded so far
     _anchor_t: float = 0.0
@@ -475,84 +558,185 @@ class StreamDecoder:
     @property
     def stream_offset(self) -> int:
         """Total bytes fed so far."""
-        return self._buf_offset + len(self._buf)
+        return self._tail_offset + len(self._tail)
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes kept for the next call (a packet or header not yet complete; < 90).
+
+        Always ``stats.bytes_in == stats.bytes_skipped + bytes of accepted packets +
+        pending_bytes``; 0 after ``finish()``.
+        """
+        return len(self._tail)
 
     def feed(self, data: bytes | bytearray | memoryview, t_us: int | None = None) -> PacketBatch:
+        """Decode a chunk; returns the packets it completed, in stream order."""
         if t_us is not None:
             self._records.append(_Record(self.stream_offset, t_us / 1e6))
-        self._buf += data
-        self.stats.bytes_in += len(data)
-        return self._process(final=False)
+        size = len(data)
+        self.stats.bytes_in += size
+        if size <= _BLOCK_BYTES:
+            return self._process(data, final=False)
+        view = memoryview(data)
+        return PacketBatch.concat(
+            [
+                self._process(view[i : i + _BLOCK_BYTES], final=False)
+                for i in range(0, size, _BLOCK_BYTES)
+            ]
+        )
+
+    def feed_many(
+        self, chunks: Iterable[tuple[bytes | bytearray | memoryview, int | None]]
+    ) -> PacketBatch:
+        """Feed ``(data, t_us)`` chunks (e.g. the records of a capture) in one call.
+
+        Same packets, times and counters as ``feed`` on each chunk in turn (the decoder does
+        not depend on chunking), but the fixed cost of a decoding pass is paid per 64 KiB
+        instead of per chunk: replaying 1 KiB records this way is several times faster.
+        """
+        out: list[PacketBatch] = []
+        parts: list[bytes | bytearray | memoryview] = []
+        pending = 0
+        for data, t_us in chunks:
+            if t_us is not None:
+                self._records.append(_Record(self.stream_offset + pending, t_us / 1e6))
+            parts.append(data)
+            pending += len(data)
+            if pending >= _BLOCK_BYTES:
+                out.append(self.feed(b"".join(parts)))
+                parts, pending = [], 0
+        if parts:
+            out.append(self.feed(b"".join(parts)))
+        return PacketBatch.concat(out)
 
     def finish(self) -> PacketBatch:
         """Decode what is left, treating an unfinished packet as truncated."""
-        return self._process(final=True)
+        return self._process(b"", final=True)
 
     # ------------------------------------------------------------------ internals
 
-    def _process(self, final: bool) -> PacketBatch:
-        buf = np.frombuffer(bytes(self._buf), dtype=np.uint8)
-        words = _words(buf)
-        scan = _scan(buf, words, final)
-        batch, wrap, oor = _decode_packets(buf, words, scan.starts, scan.lsn, self._buf_offset)
-        self._assign_times(batch)
-        st = scan.stats
-        st.packets = batch.n_packets
-        st.ring_starts = int(np.count_nonzero(batch.ring_start))
-        st.samples = batch.n_samples
-        st.valid_samples = int(np.count_nonzero(batch.distance_mm > 0))
-        st.out_of_range_samples = oor
-        st.wrap_anomalies = wrap
-        self.stats.add(st)
-        consumed_global = self._buf_offset + scan.consumed
-        del self._buf[: scan.consumed]
-        self._buf_offset = consumed_global
-        self._prune_records(consumed_global)
+    def _process(self, data: bytes | bytearray | memoryview, final: bool) -> PacketBatch:
+        blob = b"".join((self._tail, data, _PAD))
+        n = len(blob) - len(_PAD)
+        arr = np.frombuffer(blob, np.uint8)
+        words, half = _word_table(arr)
+        loc = _locate(arr, n, words, half, blob, final, self.stats)
+        base = self._tail_offset
+        batch = self._decode(words, loc, base) if loc.starts.size else PacketBatch.empty()
+        self._tail = blob[loc.consumed : n]
+        self._tail_offset = base + loc.consumed
+        if self._records:
+            self._prune_records(self._tail_offset)
         return batch
 
-    def _assign_times(self, batch: PacketBatch) -> None:
-        n_p = batch.n_packets
-        if n_p == 0:
-            return
-        ordinary = np.where(batch.ring_start, 0, batch.lsn)
-        k_before = self._k + np.concatenate(([0], np.cumsum(ordinary)[:-1]))
-        anchor_t = np.full(n_p, np.nan)
-        anchor_k = np.zeros(n_p, np.int64)
-        if self._records:
-            rec_off = np.array([r.offset for r in self._records], np.int64)
-            ri = np.searchsorted(rec_off, batch.offset, side="right") - 1
-            first_of_rec = np.ones(n_p, bool)
-            first_of_rec[1:] = ri[1:] != ri[:-1]
-            for p in np.flatnonzero(first_of_rec & (ri >= 0)):
-                rec = self._records[int(ri[p])]
+    def _decode(self, words: U16, loc: _Located, base: int) -> PacketBatch:
+        """Fields, angles, distances and times of the accepted packets; updates counters.
+
+        First level: ``A_i = FSA + i * diff / (LSN - 1)``, ``diff = LSA - FSA (+360 if < 0)``;
+        second level: ``+ AngCorrect(d_i)`` (table by raw word), then into [0, 360).
+        """
+        st = self.stats
+        lsn = loc.lsn
+        n_p, m = int(lsn.size), loc.n_samples
+        head = loc.head
+        ct = (head[:, 1] & 0xFF).astype(np.uint8)
+        fsa = _FIELD_DEG[head[:, 2]]
+        lsa = _FIELD_DEG[head[:, 3]]
+        diff = lsa - fsa
+        diff += np.where(diff < 0.0, 360.0, 0.0)  # crosses 0 deg (SDK-doc rule, once)
+        step = diff / _STEP_DIVISOR[lsn]
+        cum = np.cumsum(lsn)
+        first = cum - lsn
+        ar = _INDEX[:m] if m <= _INDEX.size else np.arange(m, dtype=np.int64)
+        i_in = ar - np.repeat(first, lsn)
+        raw = words[np.repeat(loc.word0 + (PACKET_HEADER_BYTES // 2), lsn) + i_in]
+        angle = np.repeat(step, lsn)
+        angle *= i_in
+        angle += np.repeat(fsa, lsn)
+        angle += _CORRECTION_BY_WORD[raw]
+        _wrap_360(angle)
+        ring = _RING_BY_CT[ct]
+        offsets = loc.starts + base
+        t_packet, t_step = self._packet_times(offsets, ring, lsn)
+        t_s = np.repeat(t_step, lsn)
+        t_s *= i_in
+        t_s += np.repeat(t_packet, lsn)
+
+        st.packets += n_p
+        st.ring_starts += int(np.count_nonzero(ring))
+        st.samples += m
+        st.valid_samples += int(np.count_nonzero(raw))
+        st.out_of_range_samples += int(np.count_nonzero(_OUT_OF_RANGE_WORD[raw]))
+        st.wrap_anomalies += int(np.count_nonzero(np.abs(step) > MAX_PLAUSIBLE_STEP_DEG))
+        return PacketBatch(
+            offset=offsets,
+            ct=ct,
+            lsn=lsn,
+            fsa_deg=fsa,
+            lsa_deg=lsa,
+            ring_start=ring,
+            freq_hz=_FREQ_BY_CT[ct],
+            first_sample=first,
+            packet=np.repeat(_INDEX[:n_p], lsn),
+            angle_deg=angle,
+            distance_mm=raw * 0.25,
+            t_s=t_s,
+        )
+
+    def _packet_times(self, offsets: I64, ring: BOOL, lsn: I64) -> tuple[F64, F64]:
+        """Time of each packet's first sample and the step between its samples (s).
+
+        Ordinary sample ``k`` (counted over the stream) is at ``t_a + (k - k_a) / rate``
+        where ``(t_a, k_a)`` is the latest anchor: a record's timestamp, set at the first
+        packet that starts in the record. Ring-start packets occupy no sample slot (step 0,
+        the time of the next ordinary sample).
+        """
+        n_p = int(offsets.size)
+        ordinary = np.where(ring, 0, lsn)
+        k_before = np.cumsum(ordinary)
+        k_before -= ordinary
+        k_before += self._k
+        rate = self.sample_rate_hz
+        anchors: list[tuple[int, float, int]] = []
+        recs = self._records
+        if recs:
+            rec_off = [r.offset for r in recs]
+            # First packet starting at or after each record's start.
+            first_p = np.searchsorted(offsets, rec_off, side="left").tolist()
+            for i, rec in enumerate(recs):
+                p = first_p[i]
+                if p >= n_p:
+                    break  # later records start later still
                 if rec.applied:
                     continue
-                rec.applied = True
-                anchor_t[p] = rec.t_s
-                anchor_k[p] = k_before[p]
-        # Forward-fill anchors; packets before the first new anchor keep the carried one.
-        has = ~np.isnan(anchor_t)
-        idx = np.where(has, np.arange(n_p), -1)
-        np.maximum.accumulate(idx, out=idx)
-        carried = idx < 0
-        at = np.where(carried, self._anchor_t, anchor_t[np.maximum(idx, 0)])
-        ak = np.where(carried, self._anchor_k, anchor_k[np.maximum(idx, 0)])
-        t_packet = at + (k_before - ak) / self.sample_rate_hz
-        m = batch.n_samples
-        i_in = np.arange(m, dtype=np.int64) - batch.first_sample[batch.packet]
-        step = np.where(batch.ring_start, 0.0, 1.0 / self.sample_rate_hz)[batch.packet]
-        batch.t_s[:] = t_packet[batch.packet] + i_in * step
+                if i + 1 == len(recs) or int(offsets[p]) < rec_off[i + 1]:
+                    rec.applied = True
+                    anchors.append((p, rec.t_s, int(k_before[p])))
+        at, ak = self._anchor_t, self._anchor_k
+        if not anchors:
+            t_packet = (k_before - ak) / rate
+            t_packet += at
+        else:
+            t_packet = np.empty(n_p, np.float64)
+            lo = 0
+            for p, t_a, k_a in [*anchors, (n_p, math.nan, 0)]:
+                if p > lo:
+                    seg = (k_before[lo:p] - ak) / rate
+                    seg += at
+                    t_packet[lo:p] = seg
+                at, ak, lo = t_a, k_a, p
+            self._anchor_t, self._anchor_k = anchors[-1][1], anchors[-1][2]
         self._k = int(k_before[-1] + ordinary[-1])
-        self._anchor_t = float(at[-1])
-        self._anchor_k = int(ak[-1])
+        t_step = np.where(ring, 0.0, 1.0 / rate)
+        return t_packet, t_step
 
     def _prune_records(self, consumed: int) -> None:
+        """Drop records no future packet can start in (all before ``consumed``)."""
+        recs = self._records
         kept: list[_Record] = []
-        for i, r in enumerate(self._records):
-            nxt = self._records[i + 1].offset if i + 1 < len(self._records) else None
-            if r.offset >= consumed:
-                kept.append(r)
-            elif not r.applied and (nxt is None or nxt > consumed):
+        for i, r in enumerate(recs):
+            nxt = recs[i + 1].offset if i + 1 < len(recs) else None
+            if r.offset >= consumed or (not r.applied and (nxt is None or nxt > consumed)):
                 kept.append(r)
         self._records = kept
 
@@ -595,10 +779,14 @@ def decode_packet(packet: bytes) -> DecodedPacket:
         )
     if not (packet[4] & 1 and packet[6] & 1):
         raise ProtocolError("FSA/LSA check bit not set")
-    batch, stats = decode_bytes(packet)
-    if batch.n_packets != 1:
-        cs = int.from_bytes(packet[8:10], "little")
-        raise ProtocolError(f"checksum mismatch (field 0x{cs:04x})")
+    fsa_raw = int.from_bytes(packet[4:6], "little")
+    lsa_raw = int.from_bytes(packet[6:8], "little")
+    cs = int.from_bytes(packet[8:10], "little")
+    want = checksum(packet[2], lsn, fsa_raw, lsa_raw, np.frombuffer(packet, "<u2", offset=10))
+    if cs != want:
+        raise ProtocolError(f"checksum mismatch: field 0x{cs:04x}, computed 0x{want:04x}")
+    # Decoded by the stream decoder itself; an AA 55 inside the samples is data.
+    batch, _ = decode_bytes(packet)
     freq = float(batch.freq_hz[0])
     return DecodedPacket(
         ct=int(batch.ct[0]),
@@ -607,7 +795,7 @@ def decode_packet(packet: bytes) -> DecodedPacket:
         freq_hz=None if math.isnan(freq) else freq,
         fsa_deg=float(batch.fsa_deg[0]),
         lsa_deg=float(batch.lsa_deg[0]),
-        checksum=int.from_bytes(packet[8:10], "little"),
+        checksum=cs,
         angle_deg=batch.angle_deg.copy(),
         distance_mm=batch.distance_mm.copy(),
     )
@@ -690,11 +878,7 @@ class RevolutionAssembler:
             return None
         started = self._started
         t0 = self._t_start if started else float(parts.t_s[0])
-        measured = (
-            1.0 / (closing_t - t0)
-            if started and complete and closing_t > t0
-            else math.nan
-        )
+        measured = 1.0 / (closing_t - t0) if started and complete and closing_t > t0 else math.nan
         rev = Revolution(
             index=self._index,
             complete=complete and started,

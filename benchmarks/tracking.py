@@ -1,0 +1,147 @@
+"""Cost of ``lidar_ips.core.tracking.Tracker`` and ``trilateration.solve_position`` per call.
+
+The engine's budget is <= 150 us per revolution per node for the whole pipeline; a
+revolution feeds the tracker ~3-4 range updates, as many bearing updates and one
+``predict`` for the published pose. This script builds (untimed) a walking node at 1.4 m/s
+in the paper's room (references A, B, C plus a 4th on the left wall), with ranges and
+bearings at the times the beam of a 6 Hz X2 crosses each reference, then times
+
+* ``update_range`` alone, ``update_bearing`` alone, ``predict`` alone (us per call),
+* one revolution = 4 range + 4 bearing updates + 1 predict (us per revolution),
+* ``solve_position`` (weighted Gauss-Newton, 4 references) and ``linear_trilateration_batch``
+  per fix, for comparison.
+
+Usage: ``.venv/bin/python benchmarks/tracking.py [--revolutions 3000] [--repeat 5]``
+Prints the best of ``--repeat`` runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from lidar_ips.core.tracking import Tracker
+from lidar_ips.core.trilateration import (
+    linear_trilateration_batch,
+    range_sigma_mm,
+    solve_position,
+)
+
+REFS = np.array([[0.0, 1406.0], [2536.0, 7647.0], [5970.0, 1406.0], [0.0, 4300.0]])
+REV_HZ = 6.0
+HEADING_DEG = 30.0
+
+Obs = tuple[float, int, float, float, float]  # t, ref, range, sigma, x2 angle
+
+
+def build(revolutions: int, seed: int = 1) -> list[list[Obs]]:
+    """Per revolution, the 4 observations of a node walking a 1.4 m/s back-and-forth line."""
+    rng = np.random.default_rng(seed)
+    out: list[list[Obs]] = []
+    for k in range(revolutions):
+        rev: list[Obs] = []
+        for i, ref in enumerate(REFS):
+            t = k / REV_HZ
+            for _ in range(3):
+                phase = (1400.0 * t / 3000.0) % 2.0
+                s = 3000.0 * (phase if phase < 1.0 else 2.0 - phase)
+                xy = np.array([1500.0 + s, 3700.0])
+                b = math.degrees(math.atan2(ref[1] - xy[1], ref[0] - xy[0]))
+                a = (HEADING_DEG - b) % 360.0
+                t = k / REV_HZ + a / 360.0 / REV_HZ
+            d = float(np.hypot(*(ref - xy)))
+            sig = float(range_sigma_mm(d))
+            rev.append((t, i, d + rng.normal(0.0, sig), sig, (a + rng.normal(0, 0.25)) % 360))
+        rev.sort()
+        out.append(rev)
+    return out
+
+
+def best_of(repeat: int, fn: Callable[[], None]) -> float:
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--revolutions", type=int, default=3000)
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    revs = build(args.revolutions)
+    refs = [(float(r[0]), float(r[1])) for r in REFS]
+    n_rev = len(revs)
+    n_obs = sum(len(r) for r in revs)
+
+    def fresh() -> Tracker:
+        tr = Tracker()
+        tr.initialise(0.0, [1500.0, 3700.0], np.eye(2) * 100.0, HEADING_DEG, 2.0)
+        return tr
+
+    def ranges_only() -> None:
+        tr = fresh()
+        for rev in revs:
+            for t, i, r, s, _ in rev:
+                tr.update_range(t, refs[i], r, s)
+
+    def bearings_only() -> None:
+        tr = fresh()
+        for rev in revs:
+            for t, i, _, _, a in rev:
+                tr.update_bearing(t, refs[i], a, 0.25)
+
+    tr_pred = fresh()
+    for rev in revs[:10]:
+        for t, i, r, s, _ in rev:
+            tr_pred.update_range(t, refs[i], r, s)
+
+    def predicts() -> None:
+        t_end = tr_pred.time_s
+        for k in range(n_rev):
+            tr_pred.predict(t_end + 0.001 * (k % 100))
+
+    def full() -> None:
+        tr = fresh()
+        for k, rev in enumerate(revs):
+            for t, i, r, s, a in rev:
+                tr.update_range(t, refs[i], r, s)
+                tr.update_bearing(t, refs[i], a, 0.25)
+            tr.predict((k + 1) / REV_HZ)
+
+    ranges = np.array([[o[2] for o in sorted(rev, key=lambda o: o[1])] for rev in revs])
+    sigmas = np.array([[o[3] for o in sorted(rev, key=lambda o: o[1])] for rev in revs])
+    n_gn = min(n_rev, 1000)
+
+    def gn() -> None:
+        for k in range(n_gn):
+            solve_position(REFS, ranges[k], sigmas[k])
+
+    def batch() -> None:
+        linear_trilateration_batch(REFS, ranges)
+
+    rep = args.repeat
+    t_r = best_of(rep, ranges_only) / n_obs * 1e6
+    t_b = best_of(rep, bearings_only) / n_obs * 1e6
+    t_p = best_of(rep, predicts) / n_rev * 1e6
+    t_f = best_of(rep, full) / n_rev * 1e6
+    t_gn = best_of(rep, gn) / n_gn * 1e6
+    t_lin = best_of(rep, batch) / n_rev * 1e6
+    per = len(REFS)
+    print(f"tracker, {n_rev} revolutions x {per} references, best of {rep}")
+    print(f"  update_range          {t_r:8.2f} us/update")
+    print(f"  update_bearing        {t_b:8.2f} us/update")
+    print(f"  predict               {t_p:8.2f} us/call")
+    print(f"  revolution ({per} range + {per} bearing + predict) {t_f:8.2f} us/revolution")
+    print(f"solve_position (weighted GN, {per} refs)   {t_gn:8.2f} us/fix")
+    print(f"linear_trilateration_batch              {t_lin:8.3f} us/fix")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,360 @@
+"""``lidar-ips decode``: X2 bytes from a capture or a serial port, as revolutions and counters.
+
+::
+
+    lidar-ips decode run.x2t                      one line per revolution, then the totals
+    lidar-ips decode dump.bin --csv samples.csv   raw dump, every sample to CSV
+    cat dump.bin | lidar-ips decode - --summary-only
+    lidar-ips decode --serial /dev/ttyUSB0 --seconds 10 --record run.x2t
+
+Nothing in the bytes is fatal: garbage, bad checksums, bad LSN or check bits and truncated
+packets are counted in the totals (``DecodeStats``). A ``.x2t`` file damaged part-way is
+decoded up to the damage; a warning on stderr says where it stopped and the exit code stays
+0, since everything before it is valid data. Exit 2 for a file or port that cannot be
+opened; a source that fails part-way (serial device unplugged, read error) still gets its
+totals, then the error and exit 2. Exit 130 when a file decode is interrupted; a live
+``--serial`` run stopped with Ctrl-C is a normal end (totals, exit 0).
+
+CSV (``--csv PATH``, ``-`` for stdout, which moves the report to stderr): header
+``t_s,rev,angle_deg,distance_mm,valid``, one row per sample in stream order. ``t_s``
+node-clock seconds (6 decimals), ``rev`` revolution index, ``angle_deg`` corrected X2 angle
+(clockwise, [0, 360), 4 decimals), ``distance_mm`` (2 decimals, 0 = no return), ``valid``
+1 when ``distance_mm > 0``. See ``docs/capture-format.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from itertools import repeat
+from typing import Any, TextIO
+
+import numpy as np
+
+from lidar_ips.core.x2 import BAUD_RATE, DecodeStats, Revolution, RevolutionAssembler, StreamDecoder
+from lidar_ips.errors import CaptureError, LidarIpsError
+from lidar_ips.ingest.file_source import STDIO_PATH, CaptureFormat, Chunk, FileSource
+from lidar_ips.ingest.serial_source import SerialSource
+
+CSV_HEADER = "t_s,rev,angle_deg,distance_mm,valid\n"
+_CSV_ROW = "%.6f,%d,%.4f,%.2f,%d\n"
+
+_STAT_LABELS = {
+    "bytes_in": "bytes in",
+    "packets": "packets",
+    "ring_starts": "ring starts",
+    "samples": "samples",
+    "valid_samples": "valid samples",
+    "out_of_range_samples": "out of rated range",
+    "bytes_skipped": "bytes skipped",
+    "checksum_errors": "checksum errors",
+    "lsn_errors": "LSN errors",
+    "checkbit_errors": "check-bit errors",
+    "truncated_packets": "truncated packets",
+    "info_frames": "info frames",
+    "wrap_anomalies": "wrap anomalies",
+}
+
+_REV_HEADER = (
+    f"{'rev':>6} {'t_start_s':>12} {'ct_hz':>6} {'meas_hz':>8} {'samples':>7} {'valid':>6} "
+    f"{'complete':>8} {'min_mm':>9} {'median_mm':>9} {'max_mm':>9}"
+)
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = subparsers.add_parser(
+        "decode",
+        help="decode X2 bytes from a capture file or a serial port",
+        description=(
+            "Decode YDLIDAR X2 bytes: a timed capture (.x2t), a raw dump (any other name, "
+            "or '-' for stdin) or a live X2 on a serial port. Prints one line per "
+            "revolution and the decoder's counters; bad packets are counted, never fatal."
+        ),
+        epilog=(
+            "revolution columns: index, start time (node clock), frequency the X2 reports "
+            "(CT bits, '-' if none) and the one measured between ring starts, samples, valid "
+            "samples, complete flag, min/median/max of the valid distances. "
+            "CSV columns: t_s,rev,angle_deg,distance_mm,valid (see docs/capture-format.md)."
+        ),
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("file", nargs="?", metavar="FILE", help=".x2t capture, raw dump, or -")
+    src.add_argument("--serial", metavar="PORT", help="read a live X2 on this serial port")
+    p.add_argument(
+        "--format",
+        choices=("auto", "x2t", "raw"),
+        default="auto",
+        help="force the file format (default: .x2t suffix means x2t, anything else raw)",
+    )
+    p.add_argument("--baud", type=int, default=BAUD_RATE, help="serial baud rate (115200)")
+    p.add_argument("--seconds", type=float, help="stop reading the port after this long")
+    p.add_argument("--max-bytes", type=int, help="stop reading the port after this many bytes")
+    p.add_argument("--record", metavar="PATH", help="also save the bytes read as a .x2t capture")
+    p.add_argument("--csv", metavar="PATH", help="write every sample as CSV ('-' for stdout)")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument(
+        "--summary-only", action="store_true", help="only the totals, no revolution lines"
+    )
+    out.add_argument("--json", action="store_true", help="only the totals, as one JSON object")
+    out.add_argument("-q", "--quiet", action="store_true", help="no report (warnings still)")
+    p.set_defaults(func=lambda args: run(args, p))
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    live = args.serial is not None
+    if not live:
+        for flag, value in (
+            ("--seconds", args.seconds),
+            ("--max-bytes", args.max_bytes),
+            ("--record", args.record),
+        ):
+            if value is not None:
+                parser.error(f"{flag} applies to --serial only")
+        if args.baud != BAUD_RATE:
+            parser.error("--baud applies to --serial only")
+    elif args.format != "auto":
+        parser.error("--format applies to files only")
+    if args.seconds is not None and args.seconds < 0:
+        parser.error("--seconds must be >= 0")
+    if args.max_bytes is not None and args.max_bytes < 0:
+        parser.error("--max-bytes must be >= 0")
+    if args.baud <= 0:
+        parser.error("--baud must be positive")
+    if args.record == STDIO_PATH:
+        parser.error("--record needs a file path (stdout carries the report)")
+
+    report = sys.stderr if args.csv == STDIO_PATH else sys.stdout
+    mode = next(
+        (
+            m
+            for m, on in (
+                ("quiet", args.quiet),
+                ("json", args.json),
+                ("summary", args.summary_only),
+            )
+            if on
+        ),
+        "full",
+    )
+    csv_out = _open_csv(args.csv) if args.csv is not None else None
+    try:
+        if live:
+            return _run_serial(args, report, mode, csv_out)
+        return _run_file(args, report, mode, csv_out)
+    finally:
+        if csv_out is not None and csv_out is not sys.stdout:
+            csv_out.close()
+
+
+def _run_file(args: argparse.Namespace, report: TextIO, mode: str, csv_out: TextIO | None) -> int:
+    src = FileSource(args.file, None if args.format == "auto" else args.format)
+    out = _Output(report, mode, csv_out, live=False)
+    end = decode_chunks(src, out)
+    if end.failure is not None and src.bytes_read == 0:
+        raise end.failure  # nothing was read (cannot open): no totals to show
+    out.totals(
+        source=src.name,
+        fmt=src.format.value,
+        records=src.records_read if src.format is CaptureFormat.X2T else None,
+        damage=src.damage,
+        interrupted=end.interrupted,
+    )
+    if end.failure is not None:
+        raise end.failure
+    if src.damage is not None:
+        print(
+            f"lidar-ips decode: warning: {src.damage}; the totals cover the "
+            f"{src.records_read} intact records before it",
+            file=sys.stderr,
+        )
+    return 130 if end.interrupted else 0
+
+
+def _run_serial(args: argparse.Namespace, report: TextIO, mode: str, csv_out: TextIO | None) -> int:
+    out = _Output(report, mode, csv_out, live=True)
+    with SerialSource(
+        args.serial,
+        args.baud,
+        seconds=args.seconds,
+        max_bytes=args.max_bytes,
+        record_to=args.record,
+    ) as src:
+        end = decode_chunks(src, out)
+    out.totals(
+        source=args.serial,
+        fmt="serial",
+        records=src.chunks_read,
+        damage=None,
+        interrupted=end.interrupted,
+        recorded=args.record,
+    )
+    if end.failure is not None:
+        raise end.failure  # e.g. unplugged: the totals above cover what was read
+    return 0
+
+
+@dataclass(frozen=True)
+class DecodeEnd:
+    """How :func:`decode_chunks` ended: normally, by Ctrl-C, or by a source failure."""
+
+    interrupted: bool = False
+    failure: LidarIpsError | None = None
+
+
+def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
+    """Feed every chunk through the decoder and assembler into ``out``.
+
+    Ctrl-C or a failing source (``LidarIpsError``) ends the input early, but the decoder is
+    still flushed, so the revolutions and totals cover everything that was read.
+    """
+    dec = StreamDecoder()
+    asm = RevolutionAssembler()
+    end = DecodeEnd()
+    try:
+        for t_us, data in chunks:
+            for rev in asm.push(dec.feed(data, t_us)):
+                out.revolution(rev)
+    except KeyboardInterrupt:
+        end = DecodeEnd(interrupted=True)
+    except LidarIpsError as exc:
+        end = DecodeEnd(failure=exc)
+    for rev in asm.push(dec.finish()):
+        out.revolution(rev)
+    for rev in asm.finish():
+        out.revolution(rev)
+    out.stats = dec.stats
+    return end
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _open_csv(path: str) -> TextIO:
+    if path == STDIO_PATH:
+        return sys.stdout
+    try:
+        return open(path, "w", encoding="ascii", newline="")
+    except OSError as exc:
+        raise CaptureError(f"cannot write CSV {path}: {exc.strerror or exc}") from exc
+
+
+def csv_rows(rev: Revolution) -> str:
+    """CSV rows of one revolution (see the module docstring), formatted in one C-level pass."""
+    angle = np.round(rev.angle_deg, 4)
+    angle[angle >= 360.0] -= 360.0  # 359.99996 would print as 360.0000
+    cols = zip(
+        rev.t_s.tolist(),
+        repeat(rev.index),
+        angle.tolist(),
+        rev.distance_mm.tolist(),
+        rev.valid.astype(np.int64).tolist(),
+        strict=False,
+    )
+    return "".join(map(_CSV_ROW.__mod__, cols))
+
+
+def format_revolution(rev: Revolution) -> str:
+    """One summary line, columns as in the header (``-`` where a value is unknown)."""
+    d = rev.distance_mm[rev.distance_mm > 0]
+    ct = "-" if math.isnan(rev.reported_freq_hz) else f"{rev.reported_freq_hz:.1f}"
+    meas = "-" if math.isnan(rev.measured_freq_hz) else f"{rev.measured_freq_hz:.3f}"
+    if d.size:
+        dist = f"{d.min():9.2f} {np.median(d):9.2f} {d.max():9.2f}"
+    else:
+        dist = f"{'-':>9} {'-':>9} {'-':>9}"
+    return (
+        f"{rev.index:6d} {rev.t_start_s:12.6f} {ct:>6} {meas:>8} {rev.t_s.size:7d} "
+        f"{d.size:6d} {'yes' if rev.complete else 'no':>8} {dist}"
+    )
+
+
+@dataclass
+class _Output:
+    report: TextIO
+    mode: str  # full | summary | json | quiet
+    csv: TextIO | None
+    live: bool
+    stats: DecodeStats = field(default_factory=DecodeStats)
+    revolutions: int = 0
+    complete: int = 0
+    t_first: float = math.nan
+    t_last: float = math.nan
+    _header_done: bool = False
+    _csv_started: bool = False
+
+    def revolution(self, rev: Revolution) -> None:
+        self.revolutions += 1
+        self.complete += int(rev.complete)
+        if rev.t_s.size:
+            if math.isnan(self.t_first):
+                self.t_first = float(rev.t_s[0])
+            self.t_last = float(rev.t_s[-1])
+        if self.csv is not None:
+            if not self._csv_started:
+                self.csv.write(CSV_HEADER)
+                self._csv_started = True
+            self.csv.write(csv_rows(rev))
+        if self.mode == "full":
+            if not self._header_done:
+                print(_REV_HEADER, file=self.report)
+                self._header_done = True
+            print(format_revolution(rev), file=self.report, flush=self.live)
+
+    def totals(
+        self,
+        *,
+        source: str,
+        fmt: str,
+        records: int | None,
+        damage: str | None,
+        interrupted: bool,
+        recorded: str | None = None,
+    ) -> None:
+        if self.csv is not None:
+            if not self._csv_started:
+                self.csv.write(CSV_HEADER)  # a header even when there are no samples
+                self._csv_started = True
+            self.csv.flush()
+        duration = self.t_last - self.t_first if self.revolutions else 0.0
+        if self.mode == "quiet":
+            return
+        if self.mode == "json":
+            doc: dict[str, Any] = {
+                "source": source,
+                "format": fmt,
+                "records": records,
+                "revolutions": self.revolutions,
+                "complete_revolutions": self.complete,
+                "duration_s": round(duration, 6) if math.isfinite(duration) else None,
+                "stats": self.stats.as_dict(),
+                "damage": damage,
+                "interrupted": interrupted,
+            }
+            if recorded is not None:
+                doc["recorded"] = recorded
+            print(json.dumps(doc), file=self.report, flush=True)
+            return
+        lines = ["totals:"]
+        src = f"{source} ({fmt}"
+        if records is not None:
+            src += f", {records} {'chunks' if fmt == 'serial' else 'records'}"
+        lines.append(_kv("source", src + ")"))
+        lines.append(_kv("revolutions", f"{self.revolutions} ({self.complete} complete)"))
+        lines.append(_kv("duration", f"{duration:.6f} s"))
+        for name, value in self.stats.as_dict().items():
+            lines.append(_kv(_STAT_LABELS.get(name, name.replace("_", " ")), str(value)))
+        if recorded is not None:
+            lines.append(_kv("recorded to", recorded))
+        if damage is not None:
+            lines.append(_kv("damage", damage))
+        if interrupted:
+            lines.append(_kv("interrupted", "yes (Ctrl-C)"))
+        print("\n".join(lines), file=self.report, flush=True)
+
+
+def _kv(key: str, value: str) -> str:
+    return f"  {key:<20} {value}"

@@ -1,0 +1,1088 @@
+"""The motion filter: ranges and bearings fused one at a time, each at its own sample time.
+
+Why per-sample fusion: the X2's beam passes the references at different instants of a
+revolution, and at 1.4 m/s the node moves 233 mm per revolution. Trilaterating the three
+ranges of a revolution as if simultaneous and publishing at its end lags by ~117 mm and
+skews by ~30 mm (accuracy.md section 3); a motion model fed each range at its own time does
+the de-skew for free, and the output is predicted to the time it is published.
+
+State (room frame). Translation ``[x, y, vx, vy]`` in mm and mm/s; heading ``[psi, omega]``
+with ``psi`` the room bearing of the X2's 0-degree mark (rad internally, CCW from +x, wrapped
+to (-pi, pi]; degrees at the API) and ``omega`` its rate (rad/s). Together that is the
+6-vector ``[x, y, vx, vy, psi, omega]``; its covariance is kept block-diagonal between
+translation and heading (see below).
+
+Translation: an IMM (Blom & Bar-Shalom 1988; Bar-Shalom, Li, Kirubarajan 2001, section 11.6)
+over three models, all on the same 4-vector:
+
+0. ``stationary``: velocity forced to 0 (``F = [[I, 0], [0, 0]]``, velocity reset to
+   ``N(0, sigma_v^2)`` each step) and a tiny position random walk; so a standing node averages
+   every range it sees and walking noise does not leak into its estimate.
+1. ``near_static``: constant velocity (CV), white acceleration ``q = 2e3 mm^2/s^3`` (smooth
+   motion: a cart creeping or rolling at constant speed; see TrackerConfig for why not 1e2).
+2. ``walking``: CV with ``q = 5e5 mm^2/s^3`` (gait, starts and stops; accuracy.md section 4).
+
+CV discretisation per axis: ``F = [[1, dt], [0, 1]]``,
+``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` (continuous white-noise acceleration).
+
+The IMM cycle is the mixing interval (default one revolution): at the first measurement at
+least ``mix_interval_s`` after the last mixing, the model posteriors are mixed with the
+Markov transition matrix ``Pi = expm(G T)`` over the elapsed time ``T`` (``G`` from
+``mode_switch_rates_hz``). Between mixings each model filter predicts and updates on its own
+and the mode probabilities are multiplied by the measurement likelihoods (the regime is
+assumed constant inside a cycle). Mixing every measurement would cost 3x more for no
+measurable gain at 6 Hz revolutions.
+
+Range update (per model, scalar EKF): ``h = |p - ref|``, ``H = [(p - ref)/h, 0, 0]``,
+``S = H P H' + R``, ``nu = r - h``, ``z = nu / sqrt(S)``. A measurement with ``|z| > 5`` for
+*every* model is rejected (the most lenient credible model decides, so the first ranges of
+a start from standing are not thrown away by the dominant stationary model). Otherwise each
+model applies Huber's variance inflation (Huber 1964): for ``|z| > k`` (k = 2),
+``S' = S |z| / k``, i.e. ``R' = S' - H P H'``, which caps the correction at ``k`` sigma;
+``K = P H' / S'``, ``x += K nu``, ``P -= P H' H P / S'`` (no inverse needed). Mode likelihoods
+use a contaminated Gaussian ``(1 - eps) N(nu; 0, S) + eps / L`` so that one gross outlier
+cannot flip the mode probabilities.
+
+Heading: one constant-rate filter ``[psi, omega]`` (white angular acceleration ``q_omega``)
+shared by all models, updated by bearings only. The X2 angle of a reference is
+``a = psi - atan2(ref_y - y, ref_x - x)`` (X2 angles grow clockwise: a return at X2 angle
+``a`` lies at room bearing ``psi - a``). Innovations are wrapped to (-pi, pi]. The position
+enters as a *consider* parameter: its uncertainty is added to the bearing noise,
+``R = sigma_a^2 + g' P_xy g`` with ``g = (dy, -dx) / d^2``, and bearings do not update the
+position. Deliberate: one bearing at 4 m carries ~15-20 mm cross-range information (0.2-0.3
+degree centre-of-target noise) against ~8 mm from a range, and target-centre bearings are
+bias-prone (sample spacing 0.72 degrees, angle correction); keeping them out of the position
+keeps the position estimate honest and the update cheap. The price is a covariance that
+ignores the (weak) position-heading correlation.
+
+Performance: per-update maths are unrolled plain-float code over the 10 unique entries of
+each 4x4 covariance (numpy's per-call overhead on 4x4 arrays exceeds the arithmetic), see
+``benchmarks/tracking.py``.
+
+Everything is pure Python and numpy (for the transition matrix and outputs only).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from enum import StrEnum
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from lidar_ips.errors import EstimationError
+
+F64 = npt.NDArray[np.float64]
+
+MODEL_NAMES: tuple[str, str, str] = ("stationary", "near_static", "walking")
+"""Order of the IMM models in every per-model tuple (probabilities, state export)."""
+STATE_VERSION = 1
+_TWO_PI = 2.0 * math.pi
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+_N_MODELS = 3
+_MU_FLOOR = 1e-300  # keeps every mode probability > 0 (a zero would never come back)
+
+
+def _wrap(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    a = math.fmod(a + math.pi, _TWO_PI)
+    if a <= 0.0:
+        a += _TWO_PI
+    return a - math.pi
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Every tunable of :class:`Tracker`, with its reason.
+
+    Translation models (mm, s):
+
+    * ``stationary_q_mm2_s`` (0.05): position random walk of the stationary model, mm^2/s
+      (~1.7 mm per minute). Not 0 so that a node standing for minutes does not become
+      infinitely confident (thermal drift, floor creep); with ~18 ranges/s of ~8 mm its
+      steady state is ``sqrt(q / I) ~ 0.8 mm``, below what 4-10 s of averaging reach anyway.
+    * ``stationary_velocity_sigma_mm_s`` (2.0): velocity spread the stationary model hands to
+      the others at mixing (it predicts exactly 0).
+    * ``near_static_q_mm2_s3`` (2e3): smooth motion (a cart creeping or rolling at constant
+      speed: velocity random walk ~45 mm/s per sqrt(s)). accuracy.md section 4 proposes 1e2;
+      with it a walker's gait (+-7 % speed at 1.8 Hz = +-9 mm of position, under the range
+      noise) fits this model better than the walking one, so it carries the walk with a
+      covariance 3-4x too small (the 95 % ellipse held 84 % of walking errors). At 2e3 the
+      ellipse holds ~91 %, at the same walking error; smooth-motion error rises 6 -> 8 mm.
+    * ``walking_q_mm2_s3`` (5e5): accuracy.md section 4 (covers gait +-7 % at 1.8 Hz).
+    * ``mode_switch_rates_hz``: Markov generator, ``rates[i][j]`` = rate of switching from model
+      i to j (1/s, diagonal ignored). Mean dwell times: ~330 s standing, 2.5 s creeping,
+      ~7 s walking. Standing is left rarely on purpose: the probability the prior keeps on the
+      moving models while standing, times their wide covariances, otherwise dominates the
+      combined covariance of a standing node (at 0.15/s the 95 % ellipse held 99.9 % of static
+      errors; at 0.003/s ~97-98 %). Starts are still caught within a revolution or two,
+      because the likelihoods of a moving node's ranges, not the prior, decide (the start-stop
+      test: worst error during a 1.5 m/s^2 start 80 mm, against 73 mm at 0.15/s).
+    * ``initial_mode_probabilities``: at (re)initialisation; uniform, because a fresh fix
+      says nothing about motion.
+    * ``mix_interval_s`` (1/6): one IMM cycle per revolution.
+    * ``initial_velocity_sigma_mm_s`` (1500): velocity unknown at (re)initialisation; covers
+      walking speed.
+
+    Heading (rad internally; degrees here):
+
+    * ``omega_q_rad2_s3`` (4.0): white angular acceleration. A cart starting a 90 deg/s turn on
+      the spot reaches the rate in ~0.3 s (~5 rad/s^2); ``q ~ a^2 T`` at one revolution gives
+      4, and the filter then keeps a 90 deg/s turn without gating it away.
+    * ``initial_omega_sigma_deg_s`` (90): rate unknown at (re)initialisation.
+
+    Measurement robustness (accuracy.md section 4):
+
+    * ``huber_k`` (2.0): |z| above which the variance is inflated (Huber 1964; k in 1.3-2 is
+      the classic range, 2 keeps Gaussian efficiency ~97 %).
+    * ``gate_sigma`` (5.0): hard rejection; 1 % outliers of +20..200 mm or x0.3..0.95 at 3-5 m
+      are mostly 3-50 sigma out.
+    * ``outlier_probability`` (0.01, the 1 % of accuracy.md section 1) and ``outlier_span_mm``
+      (500, the spread of occlusion and mixed-pixel errors at 3-5 m): the contaminated-Gaussian
+      mode likelihood ``(1 - eps) N + eps / L`` of a range.
+    * ``out_of_order_tolerance_s`` (1e-3): a measurement up to this much older than the filter
+      time is fused at the filter time (timestamp jitter); older ones are rejected.
+
+    Divergence guard:
+
+    * ``divergence_z`` (3.0): an update is "bad" when even the most lenient model sees
+      ``|z|`` above this (or it was rejected).
+    * ``divergence_count`` (10): consecutive bad range (or bearing) updates before
+      :attr:`Tracker.needs_reinit`: three revolutions of three to four references.
+    * ``nis_ema_alpha`` (0.05): smoothing of the recent-NIS statistic (~20 updates).
+    """
+
+    stationary_q_mm2_s: float = 0.05
+    stationary_velocity_sigma_mm_s: float = 2.0
+    near_static_q_mm2_s3: float = 2e3
+    walking_q_mm2_s3: float = 5e5
+    mode_switch_rates_hz: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.001, 0.002),
+        (0.2, 0.0, 0.2),
+        (0.1, 0.05, 0.0),
+    )
+    initial_mode_probabilities: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
+    mix_interval_s: float = 1.0 / 6.0
+    initial_velocity_sigma_mm_s: float = 1500.0
+    omega_q_rad2_s3: float = 4.0
+    initial_omega_sigma_deg_s: float = 90.0
+    huber_k: float = 2.0
+    gate_sigma: float = 5.0
+    outlier_probability: float = 0.01
+    outlier_span_mm: float = 500.0
+    out_of_order_tolerance_s: float = 1e-3
+    divergence_z: float = 3.0
+    divergence_count: int = 10
+    nis_ema_alpha: float = 0.05
+
+    def __post_init__(self) -> None:
+        positive = (
+            "stationary_q_mm2_s",
+            "stationary_velocity_sigma_mm_s",
+            "near_static_q_mm2_s3",
+            "walking_q_mm2_s3",
+            "mix_interval_s",
+            "initial_velocity_sigma_mm_s",
+            "omega_q_rad2_s3",
+            "initial_omega_sigma_deg_s",
+            "huber_k",
+            "gate_sigma",
+            "outlier_span_mm",
+            "divergence_z",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise EstimationError(f"TrackerConfig.{name} must be finite and > 0, got {v!r}")
+        if not 0.0 <= self.outlier_probability < 1.0:
+            raise EstimationError("TrackerConfig.outlier_probability must be in [0, 1)")
+        if not 0.0 < self.nis_ema_alpha <= 1.0:
+            raise EstimationError("TrackerConfig.nis_ema_alpha must be in (0, 1]")
+        if self.out_of_order_tolerance_s < 0.0:
+            raise EstimationError("TrackerConfig.out_of_order_tolerance_s must be >= 0")
+        if self.divergence_count < 1:
+            raise EstimationError("TrackerConfig.divergence_count must be >= 1")
+        rates = self.mode_switch_rates_hz
+        if len(rates) != _N_MODELS or any(len(row) != _N_MODELS for row in rates):
+            raise EstimationError("TrackerConfig.mode_switch_rates_hz must be 3 x 3")
+        for i, row in enumerate(rates):
+            for j, v in enumerate(row):
+                if i != j and not (math.isfinite(v) and v >= 0.0):
+                    raise EstimationError(
+                        f"TrackerConfig.mode_switch_rates_hz[{i}][{j}] must be >= 0, got {v!r}"
+                    )
+        mu = self.initial_mode_probabilities
+        if len(mu) != _N_MODELS or any(not v > 0.0 for v in mu) or abs(sum(mu) - 1.0) > 1e-9:
+            raise EstimationError(
+                "TrackerConfig.initial_mode_probabilities must be 3 positive numbers summing to 1"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["mode_switch_rates_hz"] = [list(row) for row in self.mode_switch_rates_hz]
+        d["initial_mode_probabilities"] = list(self.initial_mode_probabilities)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrackerConfig:
+        kw = dict(d)
+        rates = kw.get("mode_switch_rates_hz")
+        if rates is not None:
+            kw["mode_switch_rates_hz"] = tuple(
+                (float(r[0]), float(r[1]), float(r[2])) for r in rates
+            )
+        mu = kw.get("initial_mode_probabilities")
+        if mu is not None:
+            kw["initial_mode_probabilities"] = (float(mu[0]), float(mu[1]), float(mu[2]))
+        try:
+            return cls(**kw)
+        except TypeError as exc:
+            raise EstimationError(f"invalid tracker configuration: {exc}") from exc
+
+
+# --------------------------------------------------------------------------- results
+
+
+class UpdateStatus(StrEnum):
+    """What a measurement update did (counted per kind in :class:`TrackerStats`)."""
+
+    ACCEPTED = "accepted"
+    INFLATED = "inflated"  # accepted with Huber variance inflation (|z| > huber_k somewhere)
+    REJECTED_GATE = "rejected_gate"  # |z| > gate_sigma for every model
+    REJECTED_OUT_OF_ORDER = "rejected_out_of_order"  # older than the filter time
+    REJECTED_INVALID = "rejected_invalid"  # non-finite value or sigma <= 0
+    REJECTED_NOT_INITIALISED = "rejected_not_initialised"  # before initialise()
+
+
+_ACCEPTED = UpdateStatus.ACCEPTED.value
+_INFLATED = UpdateStatus.INFLATED.value
+_REJECTED_GATE = UpdateStatus.REJECTED_GATE.value
+
+
+class UpdateResult(NamedTuple):
+    """Outcome of one update (a named tuple: cheap to build at ~40 updates/s per node).
+
+    ``innovation``: measurement minus the IMM mixture's predicted measurement (mm for a range,
+    degrees for a bearing; NaN when not computed); ``nis``: its normalised square
+    ``innovation^2 / S`` with ``S`` the mixture's predicted variance
+    ``sum_j mu_j (S_j + h_j^2) - (sum_j mu_j h_j)^2`` (chi-square with 1 dof, mean 1, for a
+    consistent filter); ``weight``: the Huber weight ``min(1, k/|z|)`` applied by the most
+    probable model (0 when rejected). ``INFLATED`` also refers to the most probable model.
+    """
+
+    status: UpdateStatus
+    innovation: float = math.nan
+    nis: float = math.nan
+    weight: float = 0.0
+
+    @property
+    def accepted(self) -> bool:
+        return self.status is UpdateStatus.ACCEPTED or self.status is UpdateStatus.INFLATED
+
+
+@dataclass(frozen=True, eq=False)
+class PoseEstimate:
+    """The tracker's estimate predicted to ``t_s`` (room frame, mm, s).
+
+    ``xy`` (2,) and ``cov`` (2, 2): the IMM's combined mean and covariance (model covariances
+    plus the spread of the model means, so it stays honest while the modes disagree).
+    ``sigma_mm``: semi-major axis of the 1-sigma ellipse, ``sqrt(max eigenvalue of cov)`` (the
+    worst-direction 1-sigma error; conservative against ``sqrt(trace/2)``). ``velocity_mm_s``
+    (2,), ``velocity_cov`` (2, 2). ``heading_deg`` in [0, 360) and ``heading_sigma_deg``,
+    ``omega_deg_s`` (CCW positive): None until a heading is known. ``mode_probabilities`` in
+    :data:`MODEL_NAMES` order.
+    """
+
+    t_s: float
+    xy: F64
+    cov: F64
+    sigma_mm: float
+    velocity_mm_s: F64
+    velocity_cov: F64
+    heading_deg: float | None
+    heading_sigma_deg: float | None
+    omega_deg_s: float | None
+    mode_probabilities: tuple[float, float, float]
+
+    @property
+    def speed_mm_s(self) -> float:
+        return float(math.hypot(float(self.velocity_mm_s[0]), float(self.velocity_mm_s[1])))
+
+
+@dataclass(frozen=True)
+class TrackerStats:
+    """Counters since construction (``*_counts`` keyed by :class:`UpdateStatus` value) and
+    innovation statistics: mean NIS of accepted updates (1 for a consistent filter) overall
+    and as an exponential moving average, and the current bad-update streaks."""
+
+    range_counts: dict[str, int]
+    bearing_counts: dict[str, int]
+    range_nis_mean: float
+    range_nis_recent: float
+    bearing_nis_mean: float
+    bearing_nis_recent: float
+    consecutive_bad_ranges: int
+    consecutive_bad_bearings: int
+    initialisations: int
+
+
+# --------------------------------------------------------------------------- model maths
+#
+# A 4x4 symmetric covariance over [x, y, u=vx, v=vy] is a list of its 10 unique entries in
+# the order  xx xy xu xv yy yu yv uu uv vv.
+
+
+def _predict_cv(m: list[float], p: list[float], dt: float, q: float) -> tuple[list[float], ...]:
+    """CV prediction: ``x' = F x``, ``P' = F P F' + Q`` written out per entry."""
+    x, y, u, v = m
+    pxx, pxy, pxu, pxv, pyy, pyu, pyv, puu, puv, pvv = p
+    dt2 = dt * dt
+    q1 = q * dt
+    q2 = 0.5 * q1 * dt
+    q3 = q2 * dt * (2.0 / 3.0)
+    return (
+        [x + dt * u, y + dt * v, u, v],
+        [
+            pxx + dt * (2.0 * pxu) + dt2 * puu + q3,
+            pxy + dt * (pxv + pyu) + dt2 * puv,
+            pxu + dt * puu + q2,
+            pxv + dt * puv,
+            pyy + dt * (2.0 * pyv) + dt2 * pvv + q3,
+            pyu + dt * puv,
+            pyv + dt * pvv + q2,
+            puu + q1,
+            puv,
+            pvv + q1,
+        ],
+    )
+
+
+def _predict_stationary(
+    m: list[float], p: list[float], dt: float, q_pos: float, v_var: float
+) -> tuple[list[float], ...]:
+    """Stationary prediction: ``F = [[I, 0], [0, 0]]``, ``Q = diag(q dt, q dt, v_var, v_var)``."""
+    qd = q_pos * dt
+    return (
+        [m[0], m[1], 0.0, 0.0],
+        [p[0] + qd, p[1], 0.0, 0.0, p[4] + qd, 0.0, 0.0, v_var, 0.0, v_var],
+    )
+
+
+def _range_innovation(  # noqa: PLR0917 - positional: this runs 3x per range, 40x per second
+    m: list[float], p: list[float], rx: float, ry: float, r: float, rr: float
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """Range innovation of one model: ``(PH'_0..3, S, sqrt S, nu, |z|, h)``.
+
+    ``h = |p - ref|``, ``H = [(x - rx)/h, (y - ry)/h, 0, 0]``, ``S = H P H' + R``,
+    ``nu = r - h``, ``z = nu / sqrt(S)``. On top of the reference (h ~ 0) H is 0: no
+    information, and S = R.
+    """
+    dx = m[0] - rx
+    dy = m[1] - ry
+    h = math.hypot(dx, dy)
+    if h < 1e-6:
+        hx = hy = 0.0
+    else:
+        hx = dx / h
+        hy = dy / h
+    a0 = p[0] * hx + p[1] * hy
+    a1 = p[1] * hx + p[4] * hy
+    a2 = p[2] * hx + p[5] * hy
+    a3 = p[3] * hx + p[6] * hy
+    s = a0 * hx + a1 * hy + rr
+    sq = math.sqrt(s)
+    nu = r - h
+    return a0, a1, a2, a3, s, sq, nu, abs(nu) / sq, h
+
+
+def _scalar_apply(  # noqa: PLR0917 - positional: this runs 3x per range, 40x per second
+    m: list[float],
+    p: list[float],
+    a0: float,
+    a1: float,
+    a2: float,
+    a3: float,
+    s: float,
+    nu: float,
+) -> tuple[list[float], list[float]]:
+    """Scalar Kalman update given ``a = P H'`` and the (possibly inflated) ``S``:
+    ``K = a / S``, ``x += K nu``, ``P -= a a' / S`` (no matrix inverse)."""
+    inv = 1.0 / s
+    g = nu * inv
+    b0 = a0 * inv
+    b1 = a1 * inv
+    b2 = a2 * inv
+    b3 = a3 * inv
+    return (
+        [m[0] + a0 * g, m[1] + a1 * g, m[2] + a2 * g, m[3] + a3 * g],
+        [
+            p[0] - a0 * b0,
+            p[1] - a0 * b1,
+            p[2] - a0 * b2,
+            p[3] - a0 * b3,
+            p[4] - a1 * b1,
+            p[5] - a1 * b2,
+            p[6] - a1 * b3,
+            p[7] - a2 * b2,
+            p[8] - a2 * b3,
+            p[9] - a3 * b3,
+        ],
+    )
+
+
+def _moment_match(
+    w: list[float], ms: list[list[float]], ps: list[list[float]]
+) -> tuple[list[float], list[float]]:
+    """Moments of a 3-component Gaussian mixture (weights ``w`` summing to 1):
+    ``m = sum w_i m_i``, ``P = sum w_i (P_i + d_i d_i')`` with ``d_i = m_i - m``.
+
+    Unrolled: twice as fast as loops over the components (it runs 4 times per revolution).
+    """
+    w0, w1, w2 = w
+    (x0, y0, u0, v0), (x1, y1, u1, v1), (x2, y2, u2, v2) = ms
+    p0, p1, p2 = ps
+    x = w0 * x0 + w1 * x1 + w2 * x2
+    y = w0 * y0 + w1 * y1 + w2 * y2
+    u = w0 * u0 + w1 * u1 + w2 * u2
+    v = w0 * v0 + w1 * v1 + w2 * v2
+    ax0, ay0, au0, av0 = x0 - x, y0 - y, u0 - u, v0 - v
+    ax1, ay1, au1, av1 = x1 - x, y1 - y, u1 - u, v1 - v
+    ax2, ay2, au2, av2 = x2 - x, y2 - y, u2 - u, v2 - v
+    bx0, by0, bu0, bv0 = w0 * ax0, w0 * ay0, w0 * au0, w0 * av0
+    bx1, by1, bu1, bv1 = w1 * ax1, w1 * ay1, w1 * au1, w1 * av1
+    bx2, by2, bu2, bv2 = w2 * ax2, w2 * ay2, w2 * au2, w2 * av2
+    return [x, y, u, v], [
+        w0 * p0[0] + w1 * p1[0] + w2 * p2[0] + bx0 * ax0 + bx1 * ax1 + bx2 * ax2,
+        w0 * p0[1] + w1 * p1[1] + w2 * p2[1] + bx0 * ay0 + bx1 * ay1 + bx2 * ay2,
+        w0 * p0[2] + w1 * p1[2] + w2 * p2[2] + bx0 * au0 + bx1 * au1 + bx2 * au2,
+        w0 * p0[3] + w1 * p1[3] + w2 * p2[3] + bx0 * av0 + bx1 * av1 + bx2 * av2,
+        w0 * p0[4] + w1 * p1[4] + w2 * p2[4] + by0 * ay0 + by1 * ay1 + by2 * ay2,
+        w0 * p0[5] + w1 * p1[5] + w2 * p2[5] + by0 * au0 + by1 * au1 + by2 * au2,
+        w0 * p0[6] + w1 * p1[6] + w2 * p2[6] + by0 * av0 + by1 * av1 + by2 * av2,
+        w0 * p0[7] + w1 * p1[7] + w2 * p2[7] + bu0 * au0 + bu1 * au1 + bu2 * au2,
+        w0 * p0[8] + w1 * p1[8] + w2 * p2[8] + bu0 * av0 + bu1 * av1 + bu2 * av2,
+        w0 * p0[9] + w1 * p1[9] + w2 * p2[9] + bv0 * av0 + bv1 * av1 + bv2 * av2,
+    ]
+
+
+def _expm(a: F64) -> F64:
+    """Matrix exponential by scaling and squaring with a degree-12 Taylor series (3x3 use)."""
+    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    b = a / (2.0**s)
+    term = np.eye(a.shape[0])
+    out = term.copy()
+    for k in range(1, 13):
+        term = term @ b / k
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return np.asarray(out, dtype=np.float64)
+
+
+def _cov4_to_array(c: list[float]) -> F64:
+    xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
+    return np.array(
+        [[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]],
+        dtype=np.float64,
+    )
+
+
+# --------------------------------------------------------------------------- the tracker
+
+
+class Tracker:
+    """One node's motion filter (see the module docstring for the models and maths).
+
+    Feed it :meth:`update_range` / :meth:`update_bearing` in time order (sample times on the
+    node clock, s), read :meth:`predict` at the time an output is published. Start with
+    :meth:`initialise` (e.g. from :func:`lidar_ips.core.trilateration.solve_position`) and
+    re-initialise when :attr:`needs_reinit` turns True. :meth:`to_state` /
+    :meth:`from_state` export and import the full state (JSON-safe, exact).
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config if config is not None else TrackerConfig()
+        cfg = self.config
+        self._q = (cfg.stationary_q_mm2_s, cfg.near_static_q_mm2_s3, cfg.walking_q_mm2_s3)
+        self._v_var = cfg.stationary_velocity_sigma_mm_s**2
+        self._gen = np.array(cfg.mode_switch_rates_hz, dtype=np.float64)
+        np.fill_diagonal(self._gen, 0.0)
+        np.fill_diagonal(self._gen, -self._gen.sum(axis=1))
+        self._pi_cache: dict[int, list[list[float]]] = {}
+        # Hot-path copies of the configuration (attribute chains cost at 40 updates/s/node).
+        self._gate = cfg.gate_sigma
+        self._huber_k = cfg.huber_k
+        self._one_minus_eps = 1.0 - cfg.outlier_probability
+        self._div_z = cfg.divergence_z
+        self._nis_alpha = cfg.nis_ema_alpha
+        self._ooo_tol = cfg.out_of_order_tolerance_s
+        self._mix_interval = cfg.mix_interval_s
+        self._omega_q = cfg.omega_q_rad2_s3
+        self._lik_floor_range = cfg.outlier_probability / cfg.outlier_span_mm
+        self._initialised = False
+        self._t = 0.0
+        self._t_mix = 0.0
+        self._m: list[list[float]] = [[0.0] * 4 for _ in range(_N_MODELS)]
+        self._p: list[list[float]] = [[0.0] * 10 for _ in range(_N_MODELS)]
+        self._mu: list[float] = list(cfg.initial_mode_probabilities)
+        self._heading_known = False
+        self._t_head = 0.0
+        self._psi = 0.0
+        self._om = 0.0
+        self._hpp = 0.0
+        self._hpw = 0.0
+        self._hww = 0.0
+        self._range_counts = {s.value: 0 for s in UpdateStatus}
+        self._bearing_counts = {s.value: 0 for s in UpdateStatus}
+        self._range_nis_sum = 0.0
+        self._range_nis_n = 0
+        self._range_nis_ema = 1.0
+        self._bearing_nis_sum = 0.0
+        self._bearing_nis_n = 0
+        self._bearing_nis_ema = 1.0
+        self._bad_ranges = 0
+        self._bad_bearings = 0
+        self._initialisations = 0
+
+    # ------------------------------------------------------------------ set-up
+
+    def initialise(
+        self,
+        t_s: float,
+        xy: npt.ArrayLike,
+        cov: npt.ArrayLike,
+        heading_deg: float | None = None,
+        heading_sigma_deg: float = 5.0,
+        *,
+        velocity_mm_s: npt.ArrayLike | None = None,
+        velocity_cov: npt.ArrayLike | None = None,
+    ) -> None:
+        """(Re)start the filter at ``t_s`` from a position ``xy`` (2,) mm with ``cov`` (2, 2).
+
+        ``cov`` must be honest: a fix from one revolution while moving carries up to a
+        revolution of motion (233 mm at 1.4 m/s) on top of its noise covariance. Velocity is 0
+        with ``initial_velocity_sigma_mm_s`` unless given. ``heading_deg`` None leaves the
+        heading unknown until the first bearing, which then sets it. Mode probabilities,
+        divergence streaks and the mixing clock are reset; counters are kept.
+        """
+        x = np.asarray(xy, dtype=np.float64)
+        c = np.asarray(cov, dtype=np.float64)
+        if x.shape != (2,) or not np.all(np.isfinite(x)):
+            raise EstimationError(f"initialise: xy must be a finite (2,) point, got {x!r}")
+        if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+            raise EstimationError(f"initialise: cov must be a finite (2, 2) matrix, got {c!r}")
+        c = 0.5 * (c + c.T)
+        if float(np.linalg.eigvalsh(c)[0]) <= 0.0:
+            raise EstimationError("initialise: cov must be positive definite")
+        cfg = self.config
+        if velocity_mm_s is None:
+            v = np.zeros(2)
+        else:
+            v = np.asarray(velocity_mm_s, dtype=np.float64)
+            if v.shape != (2,) or not np.all(np.isfinite(v)):
+                raise EstimationError("initialise: velocity_mm_s must be a finite (2,) vector")
+        if velocity_cov is None:
+            vc = np.eye(2) * cfg.initial_velocity_sigma_mm_s**2
+        else:
+            vc = np.asarray(velocity_cov, dtype=np.float64)
+            if vc.shape != (2, 2) or not np.all(np.isfinite(vc)):
+                raise EstimationError("initialise: velocity_cov must be a finite (2, 2) matrix")
+            vc = 0.5 * (vc + vc.T)
+        pos = [float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise EstimationError("initialise: t_s must be finite")
+        for j in range(_N_MODELS):
+            if j == 0:
+                self._m[j] = [float(x[0]), float(x[1]), 0.0, 0.0]
+                uu, uv, vv = self._v_var, 0.0, self._v_var
+            else:
+                self._m[j] = [float(x[0]), float(x[1]), float(v[0]), float(v[1])]
+                uu, uv, vv = float(vc[0, 0]), float(vc[0, 1]), float(vc[1, 1])
+            self._p[j] = [pos[0], pos[1], 0.0, 0.0, pos[2], 0.0, 0.0, uu, uv, vv]
+        self._mu = list(cfg.initial_mode_probabilities)
+        self._t = t
+        self._t_mix = t
+        self._t_head = t
+        if heading_deg is None:
+            self._heading_known = False
+        else:
+            if not (math.isfinite(heading_deg) and heading_sigma_deg > 0.0):
+                raise EstimationError("initialise: heading must be finite, its sigma > 0")
+            self._heading_known = True
+            self._psi = _wrap(math.radians(heading_deg))
+            self._om = 0.0
+            self._hpp = math.radians(heading_sigma_deg) ** 2
+            self._hpw = 0.0
+            self._hww = math.radians(cfg.initial_omega_sigma_deg_s) ** 2
+        self._bad_ranges = 0
+        self._bad_bearings = 0
+        self._initialisations += 1
+        self._initialised = True
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def time_s(self) -> float:
+        """Filter time: the sample time of the last fused measurement (or of initialise)."""
+        return self._t
+
+    @property
+    def mode_probabilities(self) -> tuple[float, float, float]:
+        return (self._mu[0], self._mu[1], self._mu[2])
+
+    @property
+    def needs_reinit(self) -> bool:
+        """True after ``divergence_count`` consecutive bad range (or bearing) updates."""
+        n = self.config.divergence_count
+        return self._initialised and (self._bad_ranges >= n or self._bad_bearings >= n)
+
+    @property
+    def stats(self) -> TrackerStats:
+        return TrackerStats(
+            range_counts=dict(self._range_counts),
+            bearing_counts=dict(self._bearing_counts),
+            range_nis_mean=self._range_nis_sum / self._range_nis_n
+            if self._range_nis_n
+            else math.nan,
+            range_nis_recent=self._range_nis_ema,
+            bearing_nis_mean=self._bearing_nis_sum / self._bearing_nis_n
+            if self._bearing_nis_n
+            else math.nan,
+            bearing_nis_recent=self._bearing_nis_ema,
+            consecutive_bad_ranges=self._bad_ranges,
+            consecutive_bad_bearings=self._bad_bearings,
+            initialisations=self._initialisations,
+        )
+
+    # ------------------------------------------------------------------ time
+
+    def _transition(self, dt: float) -> list[list[float]]:
+        """``Pi = expm(G dt)``, ``Pi[i][j] = P(model j at the end | model i at the start)``.
+
+        Cached by whole milliseconds of ``dt`` (mixing intervals repeat; a millisecond changes
+        switching probabilities by < 0.1 % of themselves).
+        """
+        key = round(dt * 1000.0)
+        pi = self._pi_cache.get(key)
+        if pi is None:
+            if len(self._pi_cache) >= 1024:
+                self._pi_cache.clear()
+            mat = _expm(self._gen * (key / 1000.0))
+            mat = np.clip(mat, 0.0, None)
+            mat /= mat.sum(axis=1, keepdims=True)
+            pi = mat.tolist()
+            self._pi_cache[key] = pi
+        return pi
+
+    def _mix(self, dt: float) -> None:
+        """IMM interaction: ``c_j = sum_i Pi_ij mu_i``, ``w_ij = Pi_ij mu_i / c_j``, mixed
+        initial conditions by moment matching (Bar-Shalom et al. 2001, section 11.6.6)."""
+        pi = self._transition(dt)
+        mu = self._mu
+        ms, ps = self._m, self._p
+        new_m: list[list[float]] = []
+        new_p: list[list[float]] = []
+        c = [pi[0][j] * mu[0] + pi[1][j] * mu[1] + pi[2][j] * mu[2] for j in range(_N_MODELS)]
+        for j in range(_N_MODELS):
+            cj = c[j]
+            w = [pi[0][j] * mu[0] / cj, pi[1][j] * mu[1] / cj, pi[2][j] * mu[2] / cj]
+            mj, pj = _moment_match(w, ms, ps)
+            new_m.append(mj)
+            new_p.append(pj)
+        self._m, self._p = new_m, new_p
+        total = c[0] + c[1] + c[2]
+        self._mu = [c[0] / total, c[1] / total, c[2] / total]
+
+    def _advance(self, t: float) -> None:
+        """Mix if a cycle has elapsed, then predict every model to ``t`` (>= filter time)."""
+        mixed = False
+        if t - self._t_mix >= self._mix_interval:
+            self._mix(t - self._t_mix)
+            self._t_mix = t
+            mixed = True
+        dt = t - self._t
+        if dt <= 0.0 and not mixed:
+            return
+        dt = max(dt, 0.0)
+        m, p, q = self._m, self._p, self._q
+        m[0], p[0] = _predict_stationary(m[0], p[0], dt, q[0], self._v_var)
+        m[1], p[1] = _predict_cv(m[1], p[1], dt, q[1])
+        m[2], p[2] = _predict_cv(m[2], p[2], dt, q[2])
+        self._t = max(self._t, t)
+
+    def _admit(
+        self, t: float, value: float, sigma: float, ref_xy: Any, counts: dict[str, int]
+    ) -> tuple[UpdateStatus | None, float, float]:
+        """Admission checks common to both updates: (reason or None, ref x, ref y).
+
+        A rejected measurement is counted under its reason; nothing raises on bad data.
+        """
+        status: UpdateStatus | None = None
+        rx = ry = math.nan
+        if not self._initialised:
+            status = UpdateStatus.REJECTED_NOT_INITIALISED
+        else:
+            try:
+                rx = float(ref_xy[0])
+                ry = float(ref_xy[1])
+            except (TypeError, IndexError, ValueError):
+                pass
+            # One isfinite for five values: a sum of finite floats is finite (short of 1e308).
+            if not (math.isfinite(t + value + sigma + rx + ry) and sigma > 0.0):
+                status = UpdateStatus.REJECTED_INVALID
+            elif t < self._t - self._ooo_tol:
+                status = UpdateStatus.REJECTED_OUT_OF_ORDER
+        if status is not None:
+            counts[status.value] += 1
+        return status, rx, ry
+
+    # ------------------------------------------------------------------ range
+
+    def update_range(
+        self,
+        t_s: float,
+        ref_xy: npt.ArrayLike | tuple[float, float],
+        range_mm: float,
+        sigma_mm: float,
+    ) -> UpdateResult:
+        """Fuse one range ``range_mm`` (mm, X2 axis to reference) taken at ``t_s`` (s) to the
+        reference at ``ref_xy`` (2,) mm, with 1-sigma noise ``sigma_mm``."""
+        t = float(t_s)
+        r = float(range_mm)
+        sig = float(sigma_mm)
+        counts = self._range_counts
+        reason, rx, ry = self._admit(t, r, sig, ref_xy, counts)
+        if reason is not None:
+            return UpdateResult(reason)
+        self._advance(t)
+        rr = sig * sig
+        mu = self._mu
+        mu0, mu1, mu2 = mu
+        ms, ps = self._m, self._p
+        # Per model: line of sight, P H', S, innovation (all before deciding anything).
+        pre = (
+            _range_innovation(ms[0], ps[0], rx, ry, r, rr),
+            _range_innovation(ms[1], ps[1], rx, ry, r, rr),
+            _range_innovation(ms[2], ps[2], rx, ry, r, rr),
+        )
+        i0, i1, i2 = pre
+        zmin = min(i0[7], i1[7], i2[7])
+        # Moments of the mixture's predicted range: sum mu_j h_j and sum mu_j (S_j + h_j^2).
+        h_mix = mu0 * i0[8] + mu1 * i1[8] + mu2 * i2[8]
+        h2_mix = (
+            mu0 * (i0[4] + i0[8] * i0[8])
+            + mu1 * (i1[4] + i1[8] * i1[8])
+            + mu2 * (i2[4] + i2[8] * i2[8])
+        )
+        innov = r - h_mix
+        nis = innov * innov / max(h2_mix - h_mix * h_mix, 1e-300)
+        if zmin > self._gate:
+            counts[_REJECTED_GATE] += 1
+            self._bad_ranges += 1
+            return UpdateResult(UpdateStatus.REJECTED_GATE, innov, nis, 0.0)
+        k = self._huber_k
+        one_eps = self._one_minus_eps
+        floor = self._lik_floor_range
+        best = 0 if (mu0 >= mu1 and mu0 >= mu2) else (1 if mu1 >= mu2 else 2)
+        inflated = False
+        weight = 1.0
+        new_mu = [0.0, 0.0, 0.0]
+        for j in range(_N_MODELS):
+            a0, a1, a2, a3, s, sq, nu, az, _ = pre[j]
+            # Contaminated-Gaussian likelihood of this model (uses the un-inflated S).
+            new_mu[j] = mu[j] * (one_eps * math.exp(-0.5 * az * az) / (_SQRT_2PI * sq) + floor)
+            if az > k:  # Huber: S' = S |z| / k  (R' = S' - H P H')
+                s *= az / k
+                if j == best:
+                    inflated = True
+                    weight = k / az
+            ms[j], ps[j] = _scalar_apply(ms[j], ps[j], a0, a1, a2, a3, s, nu)
+        inv_total = 1.0 / (new_mu[0] + new_mu[1] + new_mu[2])
+        self._mu = [
+            max(new_mu[0] * inv_total, _MU_FLOOR),
+            max(new_mu[1] * inv_total, _MU_FLOOR),
+            max(new_mu[2] * inv_total, _MU_FLOOR),
+        ]
+        counts[_INFLATED if inflated else _ACCEPTED] += 1
+        self._range_nis_sum += nis
+        self._range_nis_n += 1
+        self._range_nis_ema += self._nis_alpha * (nis - self._range_nis_ema)
+        if zmin > self._div_z:
+            self._bad_ranges += 1
+        else:
+            self._bad_ranges = 0
+        return UpdateResult(
+            UpdateStatus.INFLATED if inflated else UpdateStatus.ACCEPTED, innov, nis, weight
+        )
+
+    # ------------------------------------------------------------------ heading
+
+    def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
+        """Constant-rate heading predicted to ``t``: (psi, omega, Ppp, Ppw, Pww)."""
+        dt = t - self._t_head
+        if dt <= 0.0:
+            return self._psi, self._om, self._hpp, self._hpw, self._hww
+        q1 = self._omega_q * dt
+        q2 = 0.5 * q1 * dt
+        q3 = q2 * dt * (2.0 / 3.0)
+        pw = self._hpw
+        ww = self._hww
+        return (
+            _wrap(self._psi + dt * self._om),
+            self._om,
+            self._hpp + dt * (2.0 * pw + dt * ww) + q3,
+            pw + dt * ww + q2,
+            ww + q1,
+        )
+
+    def _position_moments(self) -> tuple[float, float, float, float, float]:
+        """Combined position mean and covariance at the filter time: (x, y, Pxx, Pxy, Pyy)."""
+        mu = self._mu
+        ms, ps = self._m, self._p
+        x = mu[0] * ms[0][0] + mu[1] * ms[1][0] + mu[2] * ms[2][0]
+        y = mu[0] * ms[0][1] + mu[1] * ms[1][1] + mu[2] * ms[2][1]
+        cxx = cxy = cyy = 0.0
+        for j in range(_N_MODELS):
+            dx = ms[j][0] - x
+            dy = ms[j][1] - y
+            pj = ps[j]
+            cxx += mu[j] * (pj[0] + dx * dx)
+            cxy += mu[j] * (pj[1] + dx * dy)
+            cyy += mu[j] * (pj[4] + dy * dy)
+        return x, y, cxx, cxy, cyy
+
+    def update_bearing(
+        self,
+        t_s: float,
+        ref_xy: npt.ArrayLike | tuple[float, float],
+        x2_angle_deg: float,
+        sigma_deg: float,
+    ) -> UpdateResult:
+        """Fuse the X2 angle ``x2_angle_deg`` (deg, clockwise, sensor frame) at which the
+        reference at ``ref_xy`` (2,) mm was seen at ``t_s`` (s), 1-sigma ``sigma_deg``.
+
+        Model: ``a = psi - atan2(ref_y - y, ref_x - x)``; updates heading and rate only.
+        """
+        t = float(t_s)
+        a_meas = float(x2_angle_deg)
+        sig = float(sigma_deg)
+        counts = self._bearing_counts
+        reason, rx, ry = self._admit(t, a_meas, sig, ref_xy, counts)
+        if reason is not None:
+            return UpdateResult(reason)
+        self._advance(t)
+        cfg = self.config
+        x, y, cxx, cxy, cyy = self._position_moments()
+        ddx = rx - x
+        ddy = ry - y
+        d2 = ddx * ddx + ddy * ddy
+        beta = math.atan2(ddy, ddx)
+        # Consider noise: d(beta)/d(x, y) = (ddy, -ddx) / d^2.
+        gx = ddy / d2
+        gy = -ddx / d2
+        rr = math.radians(sig) ** 2 + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy
+        a_rad = math.radians(a_meas)
+        t_eff = max(t, self._t_head)
+        if not self._heading_known:
+            self._psi = _wrap(a_rad + beta)
+            self._om = 0.0
+            self._hpp = rr
+            self._hpw = 0.0
+            self._hww = math.radians(cfg.initial_omega_sigma_deg_s) ** 2
+            self._t_head = t_eff
+            self._heading_known = True
+            counts[UpdateStatus.ACCEPTED.value] += 1
+            return UpdateResult(UpdateStatus.ACCEPTED, 0.0, 0.0, 1.0)
+        psi, om, pp, pw, ww = self._predict_heading(t_eff)
+        nu = _wrap(a_rad - (psi - beta))
+        s = pp + rr
+        az = abs(nu) / math.sqrt(s)
+        nis = az * az
+        innov_deg = math.degrees(nu)
+        # Advance the heading clock even when rejecting, so the prediction stays consistent.
+        self._psi, self._om, self._hpp, self._hpw, self._hww = psi, om, pp, pw, ww
+        self._t_head = t_eff
+        if az > self._gate:
+            counts[_REJECTED_GATE] += 1
+            self._bad_bearings += 1
+            return UpdateResult(UpdateStatus.REJECTED_GATE, innov_deg, nis, 0.0)
+        k = self._huber_k
+        weight = 1.0
+        status = UpdateStatus.ACCEPTED
+        if az > k:
+            s *= az / k
+            weight = k / az
+            status = UpdateStatus.INFLATED
+        k0 = pp / s
+        k1 = pw / s
+        self._psi = _wrap(psi + k0 * nu)
+        self._om = om + k1 * nu
+        self._hpp = pp - pp * k0
+        self._hpw = pw - pp * k1
+        self._hww = ww - pw * k1
+        counts[status.value] += 1
+        self._bearing_nis_sum += nis
+        self._bearing_nis_n += 1
+        self._bearing_nis_ema += self._nis_alpha * (nis - self._bearing_nis_ema)
+        if az > self._div_z:
+            self._bad_bearings += 1
+        else:
+            self._bad_bearings = 0
+        return UpdateResult(status, innov_deg, nis, weight)
+
+    # ------------------------------------------------------------------ output
+
+    def predict(self, t_s: float) -> PoseEstimate:
+        """The combined estimate predicted to ``t_s`` (s); does not change the filter.
+
+        ``t_s`` may be up to ``out_of_order_tolerance_s`` before the filter time (then the
+        estimate at the filter time is returned); earlier raises :class:`EstimationError`.
+        """
+        if not self._initialised:
+            raise EstimationError("predict: the tracker is not initialised")
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise EstimationError("predict: t_s must be finite")
+        if t < self._t - self._ooo_tol:
+            raise EstimationError(f"predict: t_s {t:.6f} is before the filter time {self._t:.6f}")
+        dt = max(t - self._t, 0.0)
+        q = self._q
+        ms = [self._m[0][:], self._m[1][:], self._m[2][:]]
+        ps = [self._p[0][:], self._p[1][:], self._p[2][:]]
+        if dt > 0.0:
+            ms[0], ps[0] = _predict_stationary(ms[0], ps[0], dt, q[0], self._v_var)
+            ms[1], ps[1] = _predict_cv(ms[1], ps[1], dt, q[1])
+            ms[2], ps[2] = _predict_cv(ms[2], ps[2], dt, q[2])
+        m, c = _moment_match(self._mu, ms, ps)
+        cxx, cxy, cyy = c[0], c[1], c[4]
+        half_tr = 0.5 * (cxx + cyy)
+        lmax = half_tr + math.hypot(0.5 * (cxx - cyy), cxy)
+        heading_deg: float | None = None
+        heading_sigma: float | None = None
+        omega: float | None = None
+        if self._heading_known:
+            psi, om, pp, _, _ = self._predict_heading(max(t, self._t_head))
+            heading_deg = math.degrees(psi) % 360.0
+            heading_sigma = math.degrees(math.sqrt(max(pp, 0.0)))
+            omega = math.degrees(om)
+        # One array, four views: np.array calls dominate the cost of a 4-state output.
+        out = np.array([m[0], m[1], cxx, cxy, cxy, cyy, m[2], m[3], c[7], c[8], c[8], c[9]])
+        return PoseEstimate(
+            t_s=max(t, self._t),
+            xy=out[0:2],
+            cov=out[2:6].reshape(2, 2),
+            sigma_mm=math.sqrt(max(lmax, 0.0)),
+            velocity_mm_s=out[6:8],
+            velocity_cov=out[8:12].reshape(2, 2),
+            heading_deg=heading_deg,
+            heading_sigma_deg=heading_sigma,
+            omega_deg_s=omega,
+            mode_probabilities=(self._mu[0], self._mu[1], self._mu[2]),
+        )
+
+    def model_states(self) -> list[tuple[F64, F64]]:
+        """Per model (``MODEL_NAMES`` order): mean (4,) ``[x, y, vx, vy]`` and covariance (4, 4)
+        at the filter time (for diagnostics and tests)."""
+        return [
+            (np.array(m, dtype=np.float64), _cov4_to_array(p))
+            for m, p in zip(self._m, self._p, strict=True)
+        ]
+
+    # ------------------------------------------------------------------ state
+
+    def to_state(self) -> dict[str, Any]:
+        """The full filter state as JSON-safe data (dicts, lists, floats, ints, str).
+
+        Floats are exported as Python floats, whose JSON text round-trips exactly.
+        """
+        return {
+            "version": STATE_VERSION,
+            "config": self.config.to_dict(),
+            "initialised": int(self._initialised),
+            "t": self._t,
+            "t_mix": self._t_mix,
+            "models": [list(m) for m in self._m],
+            "covariances": [list(p) for p in self._p],
+            "mode_probabilities": list(self._mu),
+            "heading": {
+                "known": int(self._heading_known),
+                "t": self._t_head,
+                "psi": self._psi,
+                "omega": self._om,
+                "p": [self._hpp, self._hpw, self._hww],
+            },
+            "stats": {
+                "range_counts": dict(self._range_counts),
+                "bearing_counts": dict(self._bearing_counts),
+                "range_nis": [self._range_nis_sum, self._range_nis_n, self._range_nis_ema],
+                "bearing_nis": [
+                    self._bearing_nis_sum,
+                    self._bearing_nis_n,
+                    self._bearing_nis_ema,
+                ],
+                "bad_ranges": self._bad_ranges,
+                "bad_bearings": self._bad_bearings,
+                "initialisations": self._initialisations,
+            },
+        }
+
+    @classmethod
+    def from_state(cls, d: dict[str, Any]) -> Tracker:
+        """Rebuild a tracker from :meth:`to_state` output (exact round trip)."""
+        try:
+            if int(d["version"]) != STATE_VERSION:
+                raise EstimationError(
+                    f"tracker state version {d['version']!r} is not {STATE_VERSION}"
+                )
+            tr = cls(TrackerConfig.from_dict(d["config"]))
+            tr._initialised = bool(d["initialised"])
+            tr._t = float(d["t"])
+            tr._t_mix = float(d["t_mix"])
+            models = [[float(v) for v in m] for m in d["models"]]
+            covs = [[float(v) for v in p] for p in d["covariances"]]
+            mu = [float(v) for v in d["mode_probabilities"]]
+            if len(models) != _N_MODELS or any(len(m) != 4 for m in models):
+                raise EstimationError("tracker state: models must be 3 x 4")
+            if len(covs) != _N_MODELS or any(len(p) != 10 for p in covs):
+                raise EstimationError("tracker state: covariances must be 3 x 10")
+            if len(mu) != _N_MODELS:
+                raise EstimationError("tracker state: 3 mode probabilities expected")
+            tr._m, tr._p, tr._mu = models, covs, mu
+            hd = d["heading"]
+            tr._heading_known = bool(hd["known"])
+            tr._t_head = float(hd["t"])
+            tr._psi = float(hd["psi"])
+            tr._om = float(hd["omega"])
+            tr._hpp, tr._hpw, tr._hww = (float(v) for v in hd["p"])
+            st = d["stats"]
+            for src, dst in (
+                (st["range_counts"], tr._range_counts),
+                (st["bearing_counts"], tr._bearing_counts),
+            ):
+                for key, val in src.items():
+                    if key not in dst:
+                        raise EstimationError(f"tracker state: unknown counter {key!r}")
+                    dst[key] = int(val)
+            tr._range_nis_sum = float(st["range_nis"][0])
+            tr._range_nis_n = int(st["range_nis"][1])
+            tr._range_nis_ema = float(st["range_nis"][2])
+            tr._bearing_nis_sum = float(st["bearing_nis"][0])
+            tr._bearing_nis_n = int(st["bearing_nis"][1])
+            tr._bearing_nis_ema = float(st["bearing_nis"][2])
+            tr._bad_ranges = int(st["bad_ranges"])
+            tr._bad_bearings = int(st["bad_bearings"])
+            tr._initialisations = int(st["initialisations"])
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise EstimationError(f"invalid tracker state: {exc!r}") from exc
+        return tr

@@ -1,0 +1,109 @@
+"""The .x2t record codec (lidar_ips.core.capture), pure bytes in and out."""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from lidar_ips.core.capture import (
+    MAX_PAYLOAD_BYTES,
+    RECORD_HEADER_BYTES,
+    Record,
+    RecordParser,
+    decode_records,
+    encode_record,
+    encode_records,
+)
+from lidar_ips.errors import CaptureError, CaptureTruncatedError
+
+records_st = st.lists(
+    st.builds(Record, st.integers(0, 2**64 - 1), st.binary(max_size=300)), max_size=20
+)
+
+
+def test_record_layout_is_u64_u16_little_endian() -> None:
+    data = encode_record(0x0102030405060708, b"\xaa\x55\x01")
+    assert data == bytes.fromhex("08070605040302010300aa5501")
+    assert RECORD_HEADER_BYTES == 10
+
+
+def test_empty_and_maximal_payloads() -> None:
+    big = bytes(range(256)) * 255 + bytes(range(255))
+    assert len(big) == MAX_PAYLOAD_BYTES
+    data = encode_records([Record(0, b""), Record(2**64 - 1, big)])
+    assert list(decode_records(data)) == [Record(0, b""), Record(2**64 - 1, big)]
+
+
+@pytest.mark.parametrize("t_us", [-1, -(2**40), 2**64])
+def test_time_outside_u64_is_rejected(t_us: int) -> None:
+    with pytest.raises(CaptureError, match="outside"):
+        encode_record(t_us, b"")
+
+
+def test_oversize_payload_is_rejected() -> None:
+    with pytest.raises(CaptureError, match="65536 bytes"):
+        encode_record(0, bytes(MAX_PAYLOAD_BYTES + 1))
+
+
+def test_encode_records_accepts_tuples() -> None:
+    assert encode_records([(5, b"ab")]) == encode_records([Record(5, b"ab")])
+
+
+@given(records_st)
+def test_round_trip(records: list[Record]) -> None:
+    data = encode_records(records)
+    assert len(data) == sum(RECORD_HEADER_BYTES + len(r.payload) for r in records)
+    assert list(decode_records(data)) == records
+
+
+@given(records_st, st.lists(st.integers(1, 64), min_size=1, max_size=50))
+def test_parser_result_is_independent_of_chunking(records: list[Record], cuts: list[int]) -> None:
+    data = encode_records(records)
+    parser = RecordParser()
+    got: list[Record] = []
+    pos = 0
+    i = 0
+    while pos < len(data):
+        step = cuts[i % len(cuts)]
+        got += parser.feed(data[pos : pos + step])
+        pos += step
+        i += 1
+    parser.finish()
+    assert got == records
+    assert parser.records_read == len(records)
+    assert parser.bytes_read == len(data)
+
+
+@given(records_st.filter(bool), st.data())
+def test_truncation_keeps_intact_records_and_raises(
+    records: list[Record], data: st.DataObject
+) -> None:
+    blob = encode_records(records)
+    cut = data.draw(st.integers(0, len(blob) - 1))
+    ends = []
+    pos = 0
+    for r in records:
+        pos += RECORD_HEADER_BYTES + len(r.payload)
+        ends.append(pos)
+    intact = sum(1 for e in ends if e <= cut)
+    parser = RecordParser()
+    got = parser.feed(blob[:cut])
+    assert got == records[:intact]
+    at_boundary = cut == 0 or cut in ends
+    if at_boundary:
+        parser.finish()
+    else:
+        with pytest.raises(CaptureTruncatedError) as info:
+            parser.finish()
+        assert info.value.records_read == intact
+        assert info.value.byte_offset == (ends[intact - 1] if intact else 0)
+        assert f"{cut - info.value.byte_offset} stray bytes" in str(info.value)
+
+
+def test_header_declaring_more_than_present_is_truncation() -> None:
+    blob = struct.pack("<QH", 7, 100) + bytes(40)
+    with pytest.raises(CaptureTruncatedError, match="50 stray bytes at offset 0 after 0"):
+        list(decode_records(blob))

@@ -1,0 +1,633 @@
+"""Tests of lidar_ips.core.tracking: the IMM tracker on synthetic X2 scans (seeded).
+
+The scans are generated here: a 6 Hz X2 whose beam sweeps clockwise (X2 angle grows), so a
+reference at room bearing ``b`` is sampled at X2 angle ``a = heading - b`` at time
+``t_rev + a / 360 / 6`` (solved by fixed point for a moving, turning node), with the range
+noise law of :func:`range_sigma_mm` and 0.25 degree bearing noise. Errors are scored in real
+time: the estimate predicted to the end of each revolution against the truth at that time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import pytest
+
+from lidar_ips.core.tracking import (
+    MODEL_NAMES,
+    PoseEstimate,
+    Tracker,
+    TrackerConfig,
+    UpdateStatus,
+    _moment_match,
+    _predict_cv,
+    _range_innovation,
+    _scalar_apply,
+)
+from lidar_ips.core.trilateration import (
+    crlb_cov,
+    linear_trilateration,
+    range_sigma_mm,
+    solve_position,
+)
+from lidar_ips.errors import EstimationError
+
+REFS = np.array([[0.0, 1406.0], [2536.0, 7647.0], [5970.0, 1406.0]])  # A, B, C
+REV_HZ = 6.0
+SIGMA_DEG = 0.25
+CHI2_2_95 = 5.991  # 95 % quantile of chi-square with 2 dof
+
+Trajectory = Callable[[float], tuple[np.ndarray, float]]  # t -> (xy mm, heading deg)
+
+
+class Obs(NamedTuple):
+    t: float
+    rev: int
+    ref: int
+    range_mm: float
+    sigma_mm: float
+    x2_angle_deg: float
+
+
+class Output(NamedTuple):
+    t: float
+    pose: PoseEstimate
+    xy: np.ndarray
+    heading_deg: float
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def observe(traj: Trajectory, t_end: float, rng: np.random.Generator) -> list[Obs]:
+    """Ranges and X2 angles of every reference at the times the beam crosses it."""
+    out: list[Obs] = []
+    for k in range(round(t_end * REV_HZ)):
+        t_rev = k / REV_HZ
+        for i, ref in enumerate(REFS):
+            xy, hd = traj(t_rev)
+            a0 = (hd - math.degrees(math.atan2(ref[1] - xy[1], ref[0] - xy[0]))) % 360.0
+            a = a0
+            for _ in range(5):  # fixed point, unwrapped around a0 (no jump at 0/360)
+                xy, hd = traj(t_rev + a / 360.0 / REV_HZ)
+                b = math.degrees(math.atan2(ref[1] - xy[1], ref[0] - xy[0]))
+                a = a0 + ((hd - b - a0 + 180.0) % 360.0 - 180.0)
+            t = t_rev + a / 360.0 / REV_HZ
+            d = float(np.hypot(*(ref - xy)))
+            s = float(range_sigma_mm(d))
+            ang = (a + rng.normal(0.0, SIGMA_DEG)) % 360.0
+            out.append(Obs(t, k, i, d + rng.normal(0.0, s), s, ang))
+    out.sort()
+    return out
+
+
+def corrupt(obs: list[Obs], rng: np.random.Generator, fraction: float) -> list[Obs]:
+    """accuracy.md section 1: half mixed pixels (+20..200 mm), half occlusions (x0.3..0.95)."""
+    out = []
+    for o in obs:
+        r = o.range_mm
+        if rng.random() < fraction:
+            r = r + rng.uniform(20.0, 200.0) if rng.random() < 0.5 else r * rng.uniform(0.3, 0.95)
+        out.append(o._replace(range_mm=r))
+    return out
+
+
+def first_fix(obs: list[Obs]) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted GN fix of the first revolution (how the engine initialises)."""
+    first = sorted((o for o in obs if o.rev == 0), key=lambda o: o.ref)
+    fix = solve_position(REFS, [o.range_mm for o in first], [o.sigma_mm for o in first])
+    return fix.xy, fix.cov
+
+
+def track(
+    obs: list[Obs],
+    traj: Trajectory,
+    t_end: float,
+    *,
+    config: TrackerConfig | None = None,
+    bearings: bool = True,
+    init_motion_sigma_mm: float = 250.0,
+) -> tuple[Tracker, list[Output]]:
+    """Initialise from the first revolution, then fuse and publish at each revolution's end."""
+    tr = Tracker(config)
+    xy0, cov0 = first_fix(obs)
+    t0 = 1.0 / REV_HZ
+    # The fix is up to one revolution of motion old: inflate its covariance accordingly.
+    tr.initialise(t0, xy0, cov0 + np.eye(2) * init_motion_sigma_mm**2, traj(t0)[1], 3.0)
+    rest = [o for o in obs if o.t > t0]
+    j = 0
+    out: list[Output] = []
+    for k in range(2, round(t_end * REV_HZ) + 1):
+        te = k / REV_HZ
+        while j < len(rest) and rest[j].t <= te:
+            o = rest[j]
+            tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+            if bearings:
+                tr.update_bearing(o.t, REFS[o.ref], o.x2_angle_deg, SIGMA_DEG)
+            j += 1
+        xy, hd = traj(te)
+        out.append(Output(te, tr.predict(te), xy, hd))
+    return tr, out
+
+
+def standing(xy: np.ndarray, heading: float = 40.0) -> Trajectory:
+    return lambda t: (xy, heading)
+
+
+def walking_line(p0: np.ndarray, u: tuple[float, float], gait: bool = True) -> Trajectory:
+    """1.4 m/s along ``u``; gait: +-7 % speed at 1.8 Hz, +-10 mm sway at 0.9 Hz (section 3)."""
+    d = np.asarray(u, dtype=np.float64) / np.hypot(*u)
+    n = np.array([-d[1], d[0]])
+    w1, w2 = 2 * math.pi * 1.8, 2 * math.pi * 0.9
+    g = 1.0 if gait else 0.0
+
+    def traj(t: float) -> tuple[np.ndarray, float]:
+        s = 1400.0 * t - g * (1400.0 * 0.07 / w1) * math.cos(w1 * t)
+        return p0 + s * d + g * 10.0 * math.sin(w2 * t) * n, 75.0
+
+    return traj
+
+
+def walk_cases(n: int) -> list[tuple[np.ndarray, tuple[float, float]]]:
+    """Lateral walks (along x) and longitudinal ones (along y) across the test area."""
+    cases = []
+    for i in range(n):
+        if i % 2 == 0:
+            cases.append((np.array([700.0, (3050.0, 3720.0, 4420.0)[i // 2 % 3]]), (1.0, 0.0)))
+        else:
+            cases.append((np.array([(1750.0, 2590.0, 3390.0)[i // 2 % 3], 2200.0]), (0.0, 1.0)))
+    return cases
+
+
+def inside_95(out: Output) -> bool:
+    e = out.pose.xy - out.xy
+    return bool(e @ np.linalg.solve(out.pose.cov, e) <= CHI2_2_95)
+
+
+# --------------------------------------------------------------------------- (1) static
+
+
+def test_static_converges_below_per_scan_crlb_and_stationary_dominates() -> None:
+    errors: list[float] = []
+    crlb_rms: list[float] = []
+    p_stationary: list[float] = []
+    for seed in range(12):
+        rng = np.random.default_rng(700 + seed)
+        xy = np.array([2600.0, 3700.0]) + rng.normal(0.0, 400.0, 2)
+        traj = standing(xy)
+        _, out = track(observe(traj, 6.0, rng), traj, 6.0)
+        errors += [float(np.hypot(*(o.pose.xy - o.xy))) for o in out if o.t >= 4.0]
+        s = range_sigma_mm(np.hypot(*(xy - REFS).T))
+        crlb_rms.append(math.sqrt(np.trace(crlb_cov(REFS, xy, s))))
+        p_stationary.append(out[-1].pose.mode_probabilities[0])
+    mean, p95 = float(np.mean(errors)), float(np.percentile(errors, 95))
+    print(f"static after 4 s: mean {mean:.2f} p95 {p95:.2f} mm; CRLB RMS {np.mean(crlb_rms):.1f}")
+    # accuracy.md goal: <= 4 mm mean, <= 8 mm p95; per-scan CRLB ~10 mm RMS.
+    assert mean < 3.0 and p95 < 6.0
+    assert math.sqrt(np.mean(np.square(errors))) < 0.35 * np.mean(crlb_rms)
+    assert min(p_stationary) > 0.8
+
+
+# --------------------------------------------------------------------------- (2) walking
+
+
+def test_walking_is_deskewed_in_real_time() -> None:
+    errors: list[float] = []
+    along: list[float] = []
+    naive: list[float] = []
+    naive_along: list[float] = []
+    for seed, (p0, u) in enumerate(walk_cases(12)):
+        rng = np.random.default_rng(100 + seed)
+        traj = walking_line(p0, u)
+        obs = observe(traj, 3.1, rng)
+        _, out = track(obs, traj, 3.1)
+        d = np.asarray(u)
+        for o in out:
+            if o.t >= 1.0:  # burn-in: the velocity is unknown at initialisation
+                e = o.pose.xy - o.xy
+                errors.append(float(np.hypot(*e)))
+                along.append(float(e @ d))
+        # The paper's way: trilaterate each revolution's three ranges, publish at its end.
+        for k in range(6, round(3.1 * REV_HZ)):
+            rev = sorted((o for o in obs if o.rev == k), key=lambda o: o.ref)
+            if [o.ref for o in rev] != [0, 1, 2]:
+                continue
+            e = linear_trilateration(REFS, [o.range_mm for o in rev]) - traj((k + 1) / REV_HZ)[0]
+            naive.append(float(np.hypot(*e)))
+            naive_along.append(float(e @ d))
+    mean, p95, bias = float(np.mean(errors)), float(np.percentile(errors, 95)), np.mean(along)
+    print(
+        f"walking 1.4 m/s: mean {mean:.1f} p95 {p95:.1f} along-track bias {bias:+.2f} mm; "
+        f"naive per-revolution {np.mean(naive):.0f} mm (along {np.mean(naive_along):+.0f})"
+    )
+    # accuracy.md goals: <= 15 mm mean, <= 35 mm p95, |along-track bias| <= 3 mm.
+    assert mean < 15.0 and p95 < 35.0
+    assert abs(bias) < 3.0
+    assert np.mean(naive) > 90.0 and np.mean(naive_along) < -90.0  # lag of ~117 mm
+
+
+# --------------------------------------------------------------------------- (3) start-stop
+
+
+def start_stop(p0: np.ndarray, u: tuple[float, float]) -> Trajectory:
+    """Stand 2 s, accelerate at 1.5 m/s^2 to 1.4 m/s, cruise, brake to stand at 4.5 s."""
+    d = np.asarray(u, dtype=np.float64) / np.hypot(*u)
+    v, acc, t_a, t_b = 1400.0, 1500.0, 2.0, 4.5
+    ta = v / acc
+    s1 = 0.5 * acc * ta * ta
+
+    def s_of(t: float) -> float:
+        if t <= t_a:
+            return 0.0
+        if t <= t_a + ta:
+            return 0.5 * acc * (t - t_a) ** 2
+        if t <= t_b - ta:
+            return s1 + v * (t - t_a - ta)
+        s2 = s1 + v * (t_b - 2 * ta - t_a)
+        if t <= t_b:
+            dt = t - (t_b - ta)
+            return s2 + v * dt - 0.5 * acc * dt * dt
+        return s2 + s1
+
+    return lambda t: (p0 + s_of(t) * d, 75.0)
+
+
+def test_start_stop_settles() -> None:
+    moving, settled, p_moving, p_still = [], [], [], []
+    for seed in range(6):
+        rng = np.random.default_rng(200 + seed)
+        traj = start_stop(np.array([1200.0, 3700.0]), (1.0, 0.1))
+        tr, out = track(observe(traj, 7.0, rng), traj, 7.0, init_motion_sigma_mm=30.0)
+        for o in out:
+            e = float(np.hypot(*(o.pose.xy - o.xy)))
+            if 2.0 <= o.t < 4.5:
+                moving.append(e)
+            if 3.0 <= o.t < 3.5:
+                p_moving.append(1.0 - o.pose.mode_probabilities[0])
+            if o.t >= 6.0:
+                settled.append(e)
+                p_still.append(o.pose.mode_probabilities[0])
+        assert not tr.needs_reinit
+    print(
+        f"start-stop: moving mean {np.mean(moving):.1f} max {np.max(moving):.1f}; settled "
+        f"mean {np.mean(settled):.2f} p95 {np.percentile(settled, 95):.2f} mm"
+    )
+    assert np.mean(moving) < 25.0 and np.max(moving) < 100.0
+    assert np.mean(settled) < 4.0 and np.percentile(settled, 95) < 8.0
+    assert min(p_moving) > 0.9  # a moving model carries the cruise
+    assert np.mean(p_still) > 0.8  # and the stationary one takes over after the stop
+
+
+# --------------------------------------------------------------------------- (4) turning
+
+
+def turning(xy: np.ndarray, rate: float = 90.0) -> Trajectory:
+    """Stand, ramp to ``rate`` deg/s in 0.3 s, turn for 3.7 s, ramp down (carts turn in place)."""
+    h0, t_on, ramp, t_off = 20.0, 1.5, 0.3, 5.5
+    al = rate / ramp
+
+    def hd(t: float) -> float:
+        if t < t_on:
+            return h0
+        if t < t_on + ramp:
+            return h0 + 0.5 * al * (t - t_on) ** 2
+        h1 = h0 + 0.5 * al * ramp**2
+        if t < t_off:
+            return h1 + rate * (t - t_on - ramp)
+        h2 = h1 + rate * (t_off - t_on - ramp)
+        if t < t_off + ramp:
+            dt = t - t_off
+            return h2 + rate * dt - 0.5 * al * dt * dt
+        return h2 + 0.5 * al * ramp**2
+
+    return lambda t: (xy, hd(t))
+
+
+def test_turning_on_the_spot_tracks_heading_and_keeps_position() -> None:
+    heading_err, pos_err, omega = [], [], []
+    for seed in range(4):
+        rng = np.random.default_rng(300 + seed)
+        traj = turning(np.array([2600.0, 3700.0]) + rng.normal(0.0, 200.0, 2))
+        tr, out = track(observe(traj, 7.0, rng), traj, 7.0, init_motion_sigma_mm=30.0)
+        for o in out:
+            assert o.pose.heading_deg is not None and o.pose.omega_deg_s is not None
+            heading_err.append(abs((o.pose.heading_deg - o.heading_deg + 180.0) % 360.0 - 180.0))
+            if o.t >= 1.0:
+                pos_err.append(float(np.hypot(*(o.pose.xy - o.xy))))
+            if 2.5 <= o.t < 5.0:
+                omega.append(o.pose.omega_deg_s)
+        assert tr.stats.bearing_counts[UpdateStatus.REJECTED_GATE.value] == 0
+    print(
+        f"turning 90 deg/s: heading err mean {np.mean(heading_err):.2f} max "
+        f"{np.max(heading_err):.2f} deg; omega {np.mean(omega):.1f} deg/s; position mean "
+        f"{np.mean(pos_err):.2f} mm"
+    )
+    assert np.mean(heading_err) < 0.6 and np.max(heading_err) < 3.0
+    assert abs(np.mean(omega) - 90.0) < 3.0
+    assert np.mean(pos_err) < 5.0
+
+
+# --------------------------------------------------------------------------- (5) outliers
+
+
+@pytest.mark.parametrize("kind", ["static", "walking"])
+def test_one_percent_outliers_barely_change_p95(kind: str) -> None:
+    clean: list[float] = []
+    dirty: list[float] = []
+    n_gated = 0
+    for seed in range(30 if kind == "static" else 24):
+        rng = np.random.default_rng(500 + seed)
+        if kind == "static":
+            traj = standing(np.array([2600.0, 3700.0]) + rng.normal(0.0, 400.0, 2))
+            t_end, t_min = 8.0, 4.0
+        else:
+            p0, u = walk_cases(24)[seed]
+            traj, t_end, t_min = walking_line(p0, u), 3.1, 1.0
+        obs = observe(traj, t_end, rng)
+        bad = corrupt(obs, np.random.default_rng(900 + seed), 0.01)
+        for data, errs in ((obs, clean), (bad, dirty)):
+            tr, out = track(data, traj, t_end)
+            errs += [float(np.hypot(*(o.pose.xy - o.xy))) for o in out if o.t >= t_min]
+        n_gated += tr.stats.range_counts[UpdateStatus.REJECTED_GATE.value]
+    p95_clean, p95_dirty = np.percentile(clean, 95), np.percentile(dirty, 95)
+    print(
+        f"{kind} 1 % outliers: p95 {p95_clean:.2f} -> {p95_dirty:.2f} mm, max "
+        f"{np.max(dirty):.1f}, {n_gated} gated"
+    )
+    assert n_gated > 0
+    assert p95_dirty - p95_clean < 2.0  # accuracy.md goal
+    assert np.max(dirty) < 100.0
+
+
+# --------------------------------------------------------------------------- (6) covariance
+
+
+def test_covariance_is_honest() -> None:
+    static_in, walk_in = [], []
+    for seed in range(30):
+        rng = np.random.default_rng(1000 + seed)
+        traj = standing(np.array([2600.0, 3700.0]) + rng.normal(0.0, 400.0, 2))
+        _, out = track(observe(traj, 8.0, rng), traj, 8.0)
+        static_in += [inside_95(o) for o in out if o.t >= 1.0]
+    for seed, (p0, u) in enumerate(walk_cases(24)):
+        rng = np.random.default_rng(1100 + seed)
+        traj = walking_line(p0, u)
+        _, out = track(observe(traj, 3.1, rng), traj, 3.1)
+        walk_in += [inside_95(o) for o in out if o.t >= 1.0]
+    fs, fw = float(np.mean(static_in)), float(np.mean(walk_in))
+    print(f"inside the 95 % ellipse: static {fs:.3f} ({len(static_in)}), walking {fw:.3f}")
+    assert 0.85 <= fs <= 0.99
+    assert 0.85 <= fw <= 0.99
+
+
+# --------------------------------------------------------------------------- (7) divergence
+
+
+def test_divergence_guard_after_teleport_and_reinit() -> None:
+    rng = np.random.default_rng(5)
+    xy0 = np.array([2600.0, 3700.0])
+    jump = np.array([800.0, -300.0])
+
+    def traj(t: float) -> tuple[np.ndarray, float]:
+        return (xy0 if t < 3.0 else xy0 + jump), 40.0
+
+    obs = observe(traj, 6.0, rng)
+    tr = Tracker()
+    tr.initialise(1.0 / REV_HZ, xy0, np.eye(2) * 25.0, 40.0, 1.0)
+    t_flag = None
+    for o in obs:
+        if o.t <= 1.0 / REV_HZ:
+            continue
+        res = tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+        if o.t < 3.0:
+            assert res.accepted and not tr.needs_reinit
+        if tr.needs_reinit:
+            t_flag = o.t
+            break
+    assert t_flag is not None and 3.0 < t_flag < 3.0 + 4.0 / REV_HZ  # ~3 revolutions
+    st = tr.stats
+    assert st.consecutive_bad_ranges == TrackerConfig().divergence_count
+    assert st.range_counts[UpdateStatus.REJECTED_GATE.value] >= 1
+    assert st.range_nis_recent > 1.0
+    # The engine re-initialises from a fresh fix of the next full revolution.
+    k = math.ceil(t_flag * REV_HZ)
+    rev = sorted((o for o in obs if o.rev == k), key=lambda o: o.ref)
+    fix = solve_position(REFS, [o.range_mm for o in rev], [o.sigma_mm for o in rev])
+    tr.initialise((k + 1) / REV_HZ, fix.xy, fix.cov + np.eye(2) * 50.0**2, 40.0, 2.0)
+    assert not tr.needs_reinit and tr.stats.initialisations == 2
+    for o in obs:
+        if o.t > (k + 1) / REV_HZ:
+            tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+    assert np.hypot(*(tr.predict(6.0).xy - (xy0 + jump))) < 6.0
+
+
+# --------------------------------------------------------------------------- (8) state
+
+
+def json_safe(x: Any) -> bool:
+    if isinstance(x, dict):
+        return all(isinstance(k, str) and json_safe(v) for k, v in x.items())
+    if isinstance(x, list):
+        return all(json_safe(v) for v in x)
+    return type(x) in (float, int, str)
+
+
+def test_state_round_trip_mid_stream_is_exact() -> None:
+    rng = np.random.default_rng(42)
+    traj = walking_line(np.array([700.0, 3720.0]), (1.0, 0.0))
+    obs = observe(traj, 3.0, rng)
+    tr = Tracker()
+    xy0, cov0 = first_fix(obs)
+    tr.initialise(1.0 / REV_HZ, xy0, cov0 + np.eye(2) * 250.0**2, 75.0, 3.0)
+    rest = [o for o in obs if o.t > 1.0 / REV_HZ]
+    half = len(rest) // 2
+    for o in rest[:half]:
+        tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+        tr.update_bearing(o.t, REFS[o.ref], o.x2_angle_deg, SIGMA_DEG)
+    state = tr.to_state()
+    assert json_safe(state)
+    clone = Tracker.from_state(json.loads(json.dumps(state)))
+    assert clone.to_state() == state
+    for o in rest[half:]:
+        a = tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+        b = clone.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+        assert a == b
+        a = tr.update_bearing(o.t, REFS[o.ref], o.x2_angle_deg, SIGMA_DEG)
+        b = clone.update_bearing(o.t, REFS[o.ref], o.x2_angle_deg, SIGMA_DEG)
+        assert a == b
+    pa, pb = tr.predict(3.0), clone.predict(3.0)
+    np.testing.assert_allclose(pa.xy, pb.xy, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pa.cov, pb.cov, rtol=0, atol=1e-12)
+    assert pa.heading_deg == pytest.approx(pb.heading_deg, abs=1e-12)
+    assert pa.mode_probabilities == pb.mode_probabilities
+    assert tr.to_state() == clone.to_state()
+
+
+def test_from_state_rejects_bad_documents() -> None:
+    tr = Tracker()
+    tr.initialise(0.0, [1000.0, 2000.0], np.eye(2), 0.0)
+    state = tr.to_state()
+    with pytest.raises(EstimationError, match="version"):
+        Tracker.from_state({**state, "version": 99})
+    with pytest.raises(EstimationError, match="invalid tracker state"):
+        Tracker.from_state({k: v for k, v in state.items() if k != "models"})
+    with pytest.raises(EstimationError, match="3 x 4"):
+        Tracker.from_state({**state, "models": [[0.0] * 4] * 2})
+    with pytest.raises(EstimationError, match="configuration"):
+        Tracker.from_state({**state, "config": {"no_such_knob": 1}})
+
+
+# --------------------------------------------------------------------------- mechanics
+
+
+def test_out_of_order_invalid_and_uninitialised_are_counted_not_raised() -> None:
+    tr = Tracker()
+    ref = REFS[0]
+    assert tr.update_range(0.0, ref, 3000.0, 5.0).status is UpdateStatus.REJECTED_NOT_INITIALISED
+    with pytest.raises(EstimationError, match="not initialised"):
+        tr.predict(0.0)
+    xy = np.array([2600.0, 3700.0])
+    r = float(np.hypot(*(xy - ref)))
+    tr.initialise(1.0, xy, np.eye(2) * 4.0, 0.0)
+    assert tr.update_range(1.1, ref, r, 5.0).accepted
+    # Within the tolerance (1 ms): fused at the filter time.
+    assert tr.update_range(1.0995, ref, r, 5.0).accepted
+    assert tr.time_s == pytest.approx(1.1)
+    late = tr.update_range(1.05, ref, r, 5.0)
+    assert late.status is UpdateStatus.REJECTED_OUT_OF_ORDER and not late.accepted
+    assert tr.update_bearing(1.0, ref, 10.0, 0.3).status is UpdateStatus.REJECTED_OUT_OF_ORDER
+    assert tr.update_range(1.2, ref, math.nan, 5.0).status is UpdateStatus.REJECTED_INVALID
+    assert tr.update_range(1.2, ref, r, 0.0).status is UpdateStatus.REJECTED_INVALID
+    assert tr.update_range(1.2, (math.inf, 0.0), r, 5.0).status is UpdateStatus.REJECTED_INVALID
+    counts = tr.stats.range_counts
+    assert counts[UpdateStatus.REJECTED_OUT_OF_ORDER.value] == 1
+    assert counts[UpdateStatus.REJECTED_INVALID.value] == 3
+    assert counts[UpdateStatus.REJECTED_NOT_INITIALISED.value] == 1
+    assert counts[UpdateStatus.ACCEPTED.value] == 2
+    assert tr.stats.bearing_counts[UpdateStatus.REJECTED_OUT_OF_ORDER.value] == 1
+    assert tr.time_s == pytest.approx(1.1)  # rejected measurements do not move the clock
+    with pytest.raises(EstimationError, match="before the filter time"):
+        tr.predict(1.0)
+
+
+def test_predict_does_not_change_the_filter() -> None:
+    tr = Tracker()
+    tr.initialise(0.0, [2000.0, 3000.0], np.eye(2) * 100.0, 10.0, 2.0, velocity_mm_s=[500, 0])
+    before = tr.to_state()
+    p1 = tr.predict(0.5)
+    p2 = tr.predict(0.5)
+    assert tr.to_state() == before
+    np.testing.assert_array_equal(p1.xy, p2.xy)
+    assert p1.t_s == 0.5
+    # With velocity known, the moving models carry the position forward.
+    assert p1.xy[0] > 2000.0
+    assert p1.sigma_mm == pytest.approx(math.sqrt(np.linalg.eigvalsh(p1.cov)[-1]))
+    assert len(p1.mode_probabilities) == len(MODEL_NAMES)
+
+
+def test_heading_unknown_is_set_by_the_first_bearing() -> None:
+    tr = Tracker()
+    xy = np.array([2600.0, 3700.0])
+    tr.initialise(0.0, xy, np.eye(2) * 4.0)
+    assert tr.predict(0.0).heading_deg is None
+    heading = 123.0
+    ref = REFS[1]
+    b = math.degrees(math.atan2(ref[1] - xy[1], ref[0] - xy[0]))
+    assert tr.update_bearing(0.01, ref, (heading - b) % 360.0, 0.2).accepted
+    pose = tr.predict(0.01)
+    assert pose.heading_deg == pytest.approx(heading, abs=1e-9)
+    assert pose.heading_sigma_deg is not None and 0.19 < pose.heading_sigma_deg < 0.3
+    # Wrapped innovations: a heading near 0/360 is updated across the wrap.
+    tr2 = Tracker()
+    tr2.initialise(0.0, xy, np.eye(2) * 4.0, heading_deg=359.5, heading_sigma_deg=1.0)
+    res = tr2.update_bearing(0.01, ref, (0.5 - b) % 360.0, 0.2)
+    assert res.accepted and res.innovation == pytest.approx(1.0, abs=0.01)
+    h = tr2.predict(0.01).heading_deg
+    assert h is not None and (h < 1.0 or h > 359.0)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(EstimationError, match="walking_q_mm2_s3"):
+        TrackerConfig(walking_q_mm2_s3=0.0)
+    with pytest.raises(EstimationError, match="initial_mode_probabilities"):
+        TrackerConfig(initial_mode_probabilities=(0.5, 0.5, 0.5))
+    with pytest.raises(EstimationError, match=r"mode_switch_rates_hz\[0\]\[1\]"):
+        TrackerConfig(mode_switch_rates_hz=((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+    cfg = TrackerConfig(walking_q_mm2_s3=2e5)
+    assert TrackerConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(EstimationError, match="cov"):
+        Tracker().initialise(0.0, [0.0, 0.0], -np.eye(2))
+
+
+def test_transition_matrix_is_the_markov_exponential() -> None:
+    tr = Tracker()
+    gen = np.array(TrackerConfig().mode_switch_rates_hz)
+    np.fill_diagonal(gen, -gen.sum(axis=1))
+    pi = np.array(tr._transition(0.001))
+    np.testing.assert_allclose(pi, np.eye(3) + gen * 0.001, atol=1e-6)
+    pi_a, pi_b = np.array(tr._transition(0.5)), np.array(tr._transition(1.0))
+    np.testing.assert_allclose(pi_a @ pi_a, pi_b, atol=1e-12)  # Chapman-Kolmogorov
+    np.testing.assert_allclose(pi_b.sum(axis=1), 1.0, atol=1e-15)
+
+
+# --------------------------------------------------------------------------- numerics
+
+
+def cov4(c: list[float]) -> np.ndarray:
+    xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
+    return np.array([[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]])
+
+
+def random_state(rng: np.random.Generator) -> tuple[list[float], list[float]]:
+    a = rng.normal(size=(4, 4)) * [10.0, 10.0, 100.0, 100.0]
+    p = a @ a.T + np.eye(4)
+    m = np.array([2500.0, 3500.0, 700.0, -300.0]) + rng.normal(0.0, 50.0, 4)
+    return list(m), [p[i, j] for i, j in zip(*np.triu_indices(4), strict=True)]
+
+
+def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        m, p = random_state(rng)
+        dt, q = float(rng.uniform(0.001, 0.2)), 5e5
+        # Prediction: x' = F x, P' = F P F' + Q (continuous white-noise acceleration).
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        qb = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        qm = np.zeros((4, 4))
+        qm[np.ix_([0, 2], [0, 2])] = qb
+        qm[np.ix_([1, 3], [1, 3])] = qb
+        m2, p2 = _predict_cv(m, p, dt, q)
+        np.testing.assert_allclose(m2, f @ m, rtol=1e-14)
+        np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
+        # Scalar range update: S = H P H' + R, K = P H' / S, x += K nu, P -= K S K'.
+        ref, r, rr = (0.0, 1406.0), float(np.hypot(m2[0], m2[1] - 1406.0) + 7.0), 49.0
+        a0, a1, a2, a3, s, _, nu, az, h = _range_innovation(m2, p2, *ref, r, rr)
+        hm = np.array([[(m2[0] - ref[0]) / h, (m2[1] - ref[1]) / h, 0.0, 0.0]])
+        pm = cov4(p2)
+        s_ref = float((hm @ pm @ hm.T).item()) + rr
+        k = pm @ hm.T / s_ref
+        assert s == pytest.approx(s_ref, rel=1e-13) and nu == pytest.approx(7.0, abs=1e-9)
+        assert az == pytest.approx(abs(nu) / math.sqrt(s_ref), rel=1e-13)
+        m3, p3 = _scalar_apply(m2, p2, a0, a1, a2, a3, s, nu)
+        np.testing.assert_allclose(m3, np.asarray(m2) + k[:, 0] * nu, rtol=1e-13)
+        np.testing.assert_allclose(cov4(p3), pm - k @ k.T * s_ref, rtol=1e-10, atol=1e-8)
+
+
+def test_moment_match_equals_mixture_moments() -> None:
+    rng = np.random.default_rng(10)
+    states = [random_state(rng) for _ in range(3)]
+    w = [0.2, 0.5, 0.3]
+    mean, c = _moment_match(w, [s[0] for s in states], [s[1] for s in states])
+    ms = np.array([s[0] for s in states])
+    ref_mean = np.asarray(w) @ ms
+    ref_cov = sum(
+        wi * (cov4(s[1]) + np.outer(mi - ref_mean, mi - ref_mean))
+        for wi, mi, s in zip(w, ms, states, strict=True)
+    )
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-14)
+    np.testing.assert_allclose(cov4(c), ref_cov, rtol=1e-12)

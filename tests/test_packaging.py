@@ -1,0 +1,63 @@
+"""The project's outer contract: version, licence, the CLI entry point, the compose file."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lidar_ips import __version__
+from lidar_ips.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_version_flag_prints_package_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"lidar-ips {__version__}"
+    assert __version__[0].isdigit()
+
+
+def test_console_script_runs() -> None:
+    exe = Path(sys.executable).with_name("lidar-ips")
+    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout.startswith("lidar-ips ")
+
+
+def test_help_lists_the_foundation_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    for command in ("sim", "decode"):
+        assert command in text
+
+
+def test_licence_is_apache_2() -> None:
+    text = (ROOT / "LICENSE").read_text()
+    assert "Apache License" in text and "Version 2.0" in text
+
+
+def test_compose_file_matches_the_compose_specification() -> None:
+    exe = Path(sys.executable).with_name("check-jsonschema")
+    out = subprocess.run(
+        [str(exe), "--builtin-schema", "vendor.compose-spec", str(ROOT / "docker-compose.yml")],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_core_imports_no_io_frameworks() -> None:
+    """The pure core never imports the shell's frameworks (STYLE.md: a pure core)."""
+    banned = ("fastapi", "sqlalchemy", "serial", "pydantic", "uvicorn", "yaml", "starlette")
+    for folder in ("core", "sim"):
+        for path in sorted((ROOT / "server" / "lidar_ips" / folder).glob("*.py")):
+            for line in path.read_text().splitlines():
+                stripped = line.strip()
+                if stripped.startswith(("import ", "from ")):
+                    module = stripped.split()[1].split(".")[0]
+                    assert module not in banned, f"{path.name} imports {module}"
