@@ -7,11 +7,11 @@ in the paper's room (references A, B, C plus a 4th on the left wall), with range
 bearings at the times the beam of a 6 Hz X2 crosses each reference, then times
 
 * ``update_range`` alone, ``update_bearing`` alone, ``predict`` alone (us per call),
-* one revolution = 4 range + 4 bearing updates + 1 predict (us per revolution),
-* ``solve_position`` (weighted Gauss-Newton, 4 references) and ``linear_trilateration_batch``
+* one revolution = n range + n bearing updates + 1 predict (us per revolution),
+* ``solve_position`` (weighted Gauss-Newton, n references) and ``linear_trilateration_batch``
   per fix, for comparison.
 
-Usage: ``.venv/bin/python benchmarks/tracking.py [--revolutions 3000] [--repeat 5]``
+Usage: ``.venv/bin/python benchmarks/tracking.py [--revolutions 3000] [--repeat 5] [--refs 4]``
 Prints the best of ``--repeat`` runs.
 """
 
@@ -31,7 +31,8 @@ from lidar_ips.core.trilateration import (
     solve_position,
 )
 
-REFS = np.array([[0.0, 1406.0], [2536.0, 7647.0], [5970.0, 1406.0], [0.0, 4300.0]])
+ALL_REFS = np.array([[0.0, 1406.0], [2536.0, 7647.0], [5970.0, 1406.0], [0.0, 4300.0]])
+REFS = ALL_REFS
 REV_HZ = 6.0
 HEADING_DEG = 30.0
 
@@ -39,7 +40,7 @@ Obs = tuple[float, int, float, float, float]  # t, ref, range, sigma, x2 angle
 
 
 def build(revolutions: int, seed: int = 1) -> list[list[Obs]]:
-    """Per revolution, the 4 observations of a node walking a 1.4 m/s back-and-forth line."""
+    """Per revolution, one observation per reference of a node walking 1.4 m/s back and forth."""
     rng = np.random.default_rng(seed)
     out: list[list[Obs]] = []
     for k in range(revolutions):
@@ -74,7 +75,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--revolutions", type=int, default=3000)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--refs", type=int, choices=(3, 4), default=4, help="A, B, C (+ left wall)")
     args = ap.parse_args()
+    global REFS  # noqa: PLW0603 - the scenario's reference set, chosen once at start
+    REFS = ALL_REFS[: args.refs]
     revs = build(args.revolutions)
     refs = [(float(r[0]), float(r[1])) for r in REFS]
     n_rev = len(revs)

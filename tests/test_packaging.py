@@ -47,6 +47,7 @@ def test_compose_file_matches_the_compose_specification() -> None:
         [str(exe), "--builtin-schema", "vendor.compose-spec", str(ROOT / "docker-compose.yml")],
         capture_output=True,
         text=True,
+        check=False,
     )
     assert out.returncode == 0, out.stdout + out.stderr
 

@@ -8,6 +8,7 @@ oracle here come from ``tests/vectors/generate.py``, which shares no code with t
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import math
 import sys
@@ -559,7 +560,7 @@ cut_lists = st.lists(st.integers(0, 10_000), max_size=16)
 
 def split(data: bytes, cuts: list[int]) -> list[bytes]:
     pts = sorted({c % (len(data) + 1) for c in cuts} | {0, len(data)})
-    return [data[a:b] for a, b in zip(pts[:-1], pts[1:], strict=True)]
+    return [data[a:b] for a, b in itertools.pairwise(pts)]
 
 
 def decode_chunks(
@@ -729,13 +730,14 @@ def test_large_stream_matches_reference_and_any_chunking() -> None:
             parts.append(pkt[: int(rng.integers(1, len(pkt)))])
         else:
             parts.append(pkt)
-    data = b"".join(parts)
+    data = b"".join(parts) + V3[:15]  # ends inside a packet
     assert len(data) > 3 * 65536
     whole, stats = decode_bytes(data)
     ref = GEN.reference_decode(data)
     expect = {"packets": ref.packets, "samples": ref.samples, "counters": ref.counters}
     assert_matches(whole, stats, data, expect)
-    assert stats.info_frames > 0 and stats.checksum_errors > 0 and stats.truncated_packets > 0
+    assert stats.info_frames > 0 and stats.truncated_packets == 1
+    assert min(stats.checksum_errors, stats.lsn_errors, stats.checkbit_errors) > 0
     for size in (1000, 4097, 70000):
         batch, st2 = decode_chunks([data[i : i + size] for i in range(0, len(data), size)])
         assert_same_batches(batch, whole)

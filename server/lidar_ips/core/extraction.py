@@ -179,7 +179,8 @@ class ExtractionConfig:
     evidence_min: float = 6.0
     ambiguity_margin: float = 2.0
     select_probability: float = 0.9
-    band_penalty: float = 1.0
+    band_penalty: float = 2.0
+    single_return_inflation: float = 1.5
     background_cost: float = 4.0
     min_samples_plate: int = 1
     min_samples_pole: int = 1
@@ -221,14 +222,21 @@ def noise_sigma_mm(distance_mm: npt.ArrayLike, config: ExtractionConfig = DEFAUL
     return np.sqrt(config.noise_sigma0_mm**2 + (config.noise_k_mm_per_m2 * d_m * d_m) ** 2)
 
 
+BACKGROUND_WALL_MAX_MM = 1500.0
+"""A reference farther than this from every outline edge has no wall model behind it."""
+
+
 @dataclass(frozen=True, eq=False)
 class ReferenceMap:
-    """The site's targets and walls as arrays, built once per site (``from_site``).
+    """The site's targets and walls, prepared once per site (``from_site``).
 
     ``ref_xy``: (n, 2) reference points (plate face centre / pole axis), room frame, mm;
     ``is_pole``: (n,); ``radius_mm``: (n,) (0 for plates); ``width_mm``: (n,) (0 for poles);
     ``facing_deg``: (n,) plate facing, NaN = "faces the node"; ``walls``: (e, 2, 2) outline
-    edges (empty without an outline).
+    edges (empty without an outline); ``wall_line``: (n, 3) the line ``n . p = c`` of the
+    outline edge each target stands on (``[nx, ny, c]``, unit normal pointing out of the
+    room; NaN when no edge is within :data:`BACKGROUND_WALL_MAX_MM`); ``convex``: the
+    outline is convex, so no wall can hide a target inside it.
     """
 
     ref_xy: F64
@@ -237,6 +245,8 @@ class ReferenceMap:
     width_mm: F64
     facing_deg: F64
     walls: F64
+    wall_line: F64
+    convex: bool
 
     @property
     def n_refs(self) -> int:
@@ -255,8 +265,8 @@ class ReferenceMap:
         radius = np.array(
             [(r.radius_mm or 0.0) if r.kind == "pole" else 0.0 for r in refs], dtype=np.float64
         )
-        if np.any(is_pole & ~(radius > 0)):
-            bad = [r.id for r in refs if r.kind == "pole" and not (r.radius_mm or 0) > 0]
+        bad = [r.id for r in refs if r.kind == "pole" and not (r.radius_mm or 0) > 0]
+        if bad:
             raise ValueError(f"poles need radius_mm > 0: {bad}")
         width = np.array(
             [r.plate_width_mm if r.kind == "plate" else 0.0 for r in refs], dtype=np.float64
@@ -266,21 +276,64 @@ class ReferenceMap:
             dtype=np.float64,
         )
         outline = site.outline_array()
-        if outline is None or outline.shape[0] < 2:
-            walls = np.zeros((0, 2, 2), dtype=np.float64)
-        else:
+        walls = np.zeros((0, 2, 2), dtype=np.float64)
+        convex = True
+        if outline is not None and outline.shape[0] >= 3:
             walls = np.stack([outline, np.roll(outline, -1, axis=0)], axis=1)
+            e = walls[:, 1] - walls[:, 0]
+            turn = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+            convex = bool(np.all(turn >= 0) or np.all(turn <= 0))
         return cls(
-            xy.reshape(-1, 2).copy(), is_pole, radius, width, facing, walls.astype(np.float64)
+            xy.reshape(-1, 2).copy(),
+            is_pole,
+            radius,
+            width,
+            facing,
+            walls,
+            _wall_lines(xy.reshape(-1, 2), walls),
+            convex,
         )
 
     def with_ref_xy(self, ref_xy: npt.ArrayLike) -> ReferenceMap:
+        """The same map with the reference points moved (e.g. calibrated coordinates)."""
         xy = np.asarray(ref_xy, dtype=np.float64)
         if xy.shape != self.ref_xy.shape:
             raise ValueError(f"ref_xy must have shape {self.ref_xy.shape}, got {xy.shape}")
+        if not np.all(np.isfinite(xy)):
+            raise ValueError("ref_xy must be finite")
         return ReferenceMap(
-            xy.copy(), self.is_pole, self.radius_mm, self.width_mm, self.facing_deg, self.walls
+            xy.copy(),
+            self.is_pole,
+            self.radius_mm,
+            self.width_mm,
+            self.facing_deg,
+            self.walls,
+            _wall_lines(xy, self.walls),
+            self.convex,
         )
+
+
+def _wall_lines(xy: F64, walls: F64) -> F64:
+    """(n, 3) ``[nx, ny, c]`` of the outline edge nearest each point (outward normal)."""
+    out = np.full((xy.shape[0], 3), np.nan)
+    if walls.shape[0] == 0 or xy.shape[0] == 0:
+        return out
+    p0 = walls[:, 0]
+    e = walls[:, 1] - p0
+    ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
+    rel = xy[:, None, :] - p0[None, :, :]
+    u = np.clip(np.einsum("nej,ej->ne", rel, e) / ee, 0.0, 1.0)
+    dist = np.hypot(*np.moveaxis(rel - u[..., None] * e[None], -1, 0))
+    j = np.argmin(dist, axis=1)
+    # Outward normal: the polygon's signed area tells its orientation (shoelace formula).
+    area2 = float(np.sum(p0[:, 0] * walls[:, 1, 1] - walls[:, 1, 0] * p0[:, 1]))
+    sign = 1.0 if area2 > 0 else -1.0
+    ej = e[j]
+    n = sign * np.stack([ej[:, 1], -ej[:, 0]], axis=1) / np.sqrt(ee[j])[:, None]
+    c = np.einsum("ij,ij->i", n, p0[j])
+    near = dist[np.arange(xy.shape[0]), j] <= BACKGROUND_WALL_MAX_MM
+    out[near] = np.column_stack([n, c])[near]
+    return out
 
 
 # --------------------------------------------------------------------------- helpers
@@ -290,32 +343,25 @@ def _wrap180(x: F64) -> F64:
     return np.asarray((x + 180.0) % 360.0 - 180.0, dtype=np.float64)
 
 
-def _group_starts(sorted_ids: I64) -> tuple[I64, I64]:
-    """Start offsets of the runs of equal values in ``sorted_ids`` and each element's run."""
-    k = sorted_ids.shape[0]
-    change = np.empty(k, dtype=np.bool_)
-    change[0] = True
-    np.not_equal(sorted_ids[1:], sorted_ids[:-1], out=change[1:])
-    starts = np.flatnonzero(change)
-    run = np.cumsum(change) - 1
-    return starts, run
+def _wrap180f(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
 
 
 class _Raw(NamedTuple):
     """Per considered reference (aligned with ``refs``): what :func:`_run` found."""
 
-    refs: I64
-    used: BOOL
+    refs: list[int]
+    used: list[bool]
     reason: list[RejectReason | None]
     detail: list[str]
-    evidence: F64
-    range_mm: F64
-    x2_angle_deg: F64
-    t_s: F64
-    sigma_mm: F64
-    sigma_angle_deg: F64
-    n_samples: I64
-    fit_rms_mm: F64
+    evidence: list[float]
+    range_mm: list[float]
+    x2_angle_deg: list[float]
+    t_s: list[float]
+    sigma_mm: list[float]
+    sigma_angle_deg: list[float]
+    n_samples: list[int]
+    fit_rms_mm: list[float]
 
 
 def _as_1d(name: str, x: npt.ArrayLike) -> F64:
@@ -323,6 +369,30 @@ def _as_1d(name: str, x: npt.ArrayLike) -> F64:
     if a.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
     return a
+
+
+# Columns of the per-candidate parameter table (one row per reference searched).
+_D, _BETA, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATE, _NUR, _DCOSNU = range(11)
+_POLE, _DMR, _CURV, _PW, _NUWR, _COSA, _R, _ELO, _EHI, _WIDTH = range(11, 21)
+
+_BIN_PER_DEG = 2
+_N_BINS = 360 * _BIN_PER_DEG
+
+
+def _blocked(rmap: ReferenceMap, sx: float, sy: float, i: int, tol: float) -> bool:
+    """An outline wall crosses the line of sight to reference ``i`` (non-convex rooms)."""
+    P = rmap.walls[:, 0, :]
+    E = rmap.walls[:, 1, :] - P
+    dx, dy = rmap.ref_xy[i, 0] - sx, rmap.ref_xy[i, 1] - sy
+    D = math.hypot(dx, dy)
+    ux, uy = dx / D, dy / D
+    wx, wy = P[:, 0] - sx, P[:, 1] - sy
+    den = ux * E[:, 1] - uy * E[:, 0]  # u x e
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (wx * E[:, 1] - wy * E[:, 0]) / den  # (w x e) / (u x e)
+        mu = (wx * uy - wy * ux) / den  # (w x u) / (u x e)
+    hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0) & (lam < D - tol)
+    return bool(np.any(hit))
 
 
 # --------------------------------------------------------------------------- core
@@ -334,7 +404,7 @@ def _run(
     distance_mm: npt.ArrayLike,
     rmap: ReferenceMap,
     prior: PosePrior,
-    config: ExtractionConfig,
+    cfg: ExtractionConfig,
     search_scale: float,
     only: Iterable[int] | None,
 ) -> _Raw:
@@ -349,474 +419,573 @@ def _run(
     if not search_scale > 0:
         raise ValueError(f"search_scale must be > 0, got {search_scale}")
     if only is None:
-        refs = np.arange(rmap.n_refs, dtype=np.int64)
+        refs = list(range(rmap.n_refs))
     else:
-        refs = np.unique(np.asarray(list(only), dtype=np.int64))
-        if refs.size and (refs[0] < 0 or refs[-1] >= rmap.n_refs):
+        refs = sorted({int(i) for i in only})
+        if refs and (refs[0] < 0 or refs[-1] >= rmap.n_refs):
             raise ValueError(f"reference indices out of range 0..{rmap.n_refs - 1}: {refs}")
-    n = refs.shape[0]
-    cfg = config
-    k_sig = cfg.gate_sigmas
-    nan = np.full(n, np.nan)
-    used = np.zeros(n, dtype=np.bool_)
+    n = len(refs)
+    nan = math.nan
+    used = [False] * n
     reason: list[RejectReason | None] = [None] * n
     detail = [""] * n
-    evidence = nan.copy()
-    out_range, out_angle, out_t = nan.copy(), nan.copy(), nan.copy()
-    out_sigma, out_sigma_a, out_rms = nan.copy(), nan.copy(), nan.copy()
-    out_n = np.zeros(n, dtype=np.int64)
+    evidence = [nan] * n
+    out_range, out_angle, out_t = [nan] * n, [nan] * n, [nan] * n
+    out_sigma, out_sig_a, out_rms = [nan] * n, [nan] * n, [nan] * n
+    out_n = [0] * n
+    raw = _Raw(
+        refs, used, reason, detail, evidence, out_range, out_angle, out_t,
+        out_sigma, out_sig_a, out_n, out_rms,
+    )  # fmt: skip
+    if n == 0 or t_all.size == 0:
+        for i in range(n):
+            reason[i] = RejectReason.TOO_FEW_SAMPLES
+            detail[i] = "no returns in the search window"
+        return raw
 
-    def result() -> _Raw:
-        return _Raw(
-            refs, used, reason, detail, evidence, out_range, out_angle, out_t,
-            out_sigma, out_sigma_a, out_n, out_rms,
-        )  # fmt: skip
-
-    if n == 0:
-        return result()
-
-    # ---- 1. prediction (all considered refs at once)
+    # ---- 1. prediction, per reference (scalar maths: faster than numpy for 3-4 targets)
+    k_sig = cfg.gate_sigmas
     sx, sy, h = prior.x_mm, prior.y_mm, prior.heading_deg
     sig_xy = prior.sigma_xy_mm * search_scale
     sig_h = prior.sigma_heading_deg * search_scale
-    rxy = rmap.ref_xy[refs]
-    rel = rxy - np.array([sx, sy])
-    D = np.hypot(rel[:, 0], rel[:, 1])
-    D = np.maximum(D, 1e-6)
-    beta = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
-    pole = rmap.is_pole[refs]
-    R = rmap.radius_mm[refs]
-    width = rmap.width_mm[refs]
-    facing = rmap.facing_deg[refs]
-    facing = np.where(np.isnan(facing), beta + 180.0, facing)
-    # Plate normal relative to the line of sight; incidence alpha: cos(alpha) = -cos(nu).
-    nu = _wrap180(facing - beta)
-    nu_r = np.radians(nu)
-    cos_nu, sin_nu = np.cos(nu_r), np.sin(nu_r)
-    cos_alpha = np.where(pole, 1.0, -cos_nu)
-    f_r = np.radians(facing)
-    tx, ty = -np.sin(f_r) * width / 2, np.cos(f_r) * width / 2
-    xi_e1 = _wrap180(np.degrees(np.arctan2(rel[:, 1] + ty, rel[:, 0] + tx)) - beta)
-    xi_e2 = _wrap180(np.degrees(np.arctan2(rel[:, 1] - ty, rel[:, 0] - tx)) - beta)
-    half_pole = np.degrees(np.arcsin(np.clip(R / D, 0.0, 1.0)))
-    ext_lo = np.where(pole, -half_pole, np.minimum(xi_e1, xi_e2))
-    ext_hi = np.where(pole, half_pole, np.maximum(xi_e1, xi_e2))
-    margin = np.degrees(cfg.edge_margin_mm * np.where(pole, 1.0, np.abs(cos_alpha)) / D)
-    core_lo = ext_lo + margin
-    core_hi = ext_hi - margin
-    mid = (ext_lo + ext_hi) / 2
-    thin = core_lo > core_hi
-    core_lo = np.where(thin, mid, core_lo)
-    core_hi = np.where(thin, mid, core_hi)
-    sig_a = np.sqrt(sig_h**2 + np.degrees(sig_xy / D) ** 2)
-    U = k_sig * sig_a
-    gate = np.full(n, cfg.range_gate_mm + k_sig * sig_xy)
-
-    surface_range = D - R
-    out_of_range = (surface_range > cfg.max_range_mm) | (surface_range < cfg.min_range_mm)
-    away = ~pole & (cos_alpha < math.cos(math.radians(cfg.max_incidence_deg)))
-
-    # Outline: the wall behind each target (background model) and walls in front (hidden).
-    p_w = np.full(n, np.nan)
-    nu_w = np.zeros(n)
-    blocked = np.zeros(n, dtype=np.bool_)
-    if rmap.walls.shape[0]:
-        P = rmap.walls[:, 0, :]
-        E = rmap.walls[:, 1, :] - P
-        ux, uy = (rel[:, 0] / D)[:, None], (rel[:, 1] / D)[:, None]
-        wx, wy = (P[:, 0] - sx)[None, :], (P[:, 1] - sy)[None, :]
-        ex, ey = E[None, :, 0], E[None, :, 1]
-        den = ux * ey - uy * ex  # u x e
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = (wx * ey - wy * ex) / den  # (w x e) / (u x e)
-            mu = (wx * uy - wy * ux) / den  # (w x u) / (u x e)
-        hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0)
-        front = D[:, None] - cfg.wall_tolerance_mm
-        blocked = np.any(hit & (lam < front), axis=1)
-        behind = hit & (lam >= front)
-        lam_b = np.where(behind, lam, np.inf)
-        j = np.argmin(lam_b, axis=1)
-        has = np.isfinite(lam_b[np.arange(n), j])
-        # Normal of edge j oriented away from the sensor; p_w its distance from the sensor.
-        nx, ny = E[j, 1], -E[j, 0]
-        nl = np.hypot(nx, ny)
-        nx, ny = nx / nl, ny / nl
-        flip = (nx * ux[:, 0] + ny * uy[:, 0]) < 0
-        nx, ny = np.where(flip, -nx, nx), np.where(flip, -ny, ny)
-        pw = nx * (P[j, 0] - sx) + ny * (P[j, 1] - sy)
-        p_w = np.where(has, pw, np.nan)
-        nu_w = _wrap180(np.degrees(np.arctan2(ny, nx)) - beta)
-
-    visible = ~(out_of_range | away | blocked)
-    for i in np.flatnonzero(~visible).tolist():
-        reason[i] = RejectReason.NOT_VISIBLE
-        if out_of_range[i]:
-            detail[i] = f"predicted range {surface_range[i]:.0f} mm outside the sensor's range"
-        elif away[i]:
-            inc = math.degrees(math.acos(max(-1.0, min(1.0, float(cos_alpha[i])))))
-            detail[i] = f"plate faces away (incidence {inc:.0f} deg)"
+    gate = cfg.range_gate_mm + k_sig * sig_xy
+    cos_max = math.cos(math.radians(cfg.max_incidence_deg))
+    a_first = float(a_all[0])
+    xy = rmap.ref_xy
+    rows: list[list[float]] = []
+    cand: list[int] = []  # position in ``refs`` of each candidate row
+    split: list[int] = []  # candidate rows whose window holds the revolution boundary
+    for pos, i in enumerate(refs):
+        dx, dy = float(xy[i, 0]) - sx, float(xy[i, 1]) - sy
+        D = max(math.hypot(dx, dy), 1e-6)
+        beta = math.degrees(math.atan2(dy, dx))
+        is_pole = bool(rmap.is_pole[i])
+        if is_pole:
+            R = float(rmap.radius_mm[i])
+            half = math.degrees(math.asin(min(R / D, 1.0)))
+            e_lo, e_hi = -half, half
+            nu, cos_nu, cos_a = 180.0, -1.0, 1.0
+            m = math.degrees(cfg.edge_margin_mm / D)
+            # rho(X) ~ D - R + a X^2 near the centre: a = (D^2 / R - D) / 2 (mm / rad^2).
+            curv = (D * D / R - D) / 2.0
         else:
-            detail[i] = "an outline wall lies between the node and the target"
-    cand = np.flatnonzero(visible)
-    if cand.size == 0:
-        return result()
+            R, curv = 0.0, 0.0
+            f = float(rmap.facing_deg[i])
+            if math.isnan(f):
+                f = beta + 180.0
+            nu = _wrap180f(f - beta)  # face normal relative to the line of sight
+            cos_nu = math.cos(math.radians(nu))
+            cos_a = -cos_nu  # cos(incidence)
+            if cos_a < cos_max:
+                reason[pos] = RejectReason.NOT_VISIBLE
+                inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
+                detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
+                continue
+            hw = float(rmap.width_mm[i]) / 2.0
+            fr = math.radians(f)
+            tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
+            x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+            x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+            e_lo, e_hi = min(x1, x2), max(x1, x2)
+            m = math.degrees(cfg.edge_margin_mm * cos_a / D)
+        surface = D - R
+        if surface > cfg.max_range_mm or surface < cfg.min_range_mm:
+            reason[pos] = RejectReason.NOT_VISIBLE
+            detail[pos] = f"predicted range {surface:.0f} mm outside the sensor's range"
+            continue
+        if not rmap.convex and _blocked(rmap, sx, sy, i, cfg.wall_tolerance_mm):
+            reason[pos] = RejectReason.NOT_VISIBLE
+            detail[pos] = "an outline wall lies between the node and the target"
+            continue
+        c_lo, c_hi = e_lo + m, e_hi - m
+        if c_lo > c_hi:
+            c_lo = c_hi = (e_lo + e_hi) / 2.0
+        sig_a = math.hypot(sig_h, math.degrees(sig_xy / D))
+        U = k_sig * sig_a
+        wl = rmap.wall_line[i]
+        p_w, nu_w = nan, 0.0
+        if not math.isnan(wl[0]):
+            pw = float(wl[2] - wl[0] * sx - wl[1] * sy)  # sensor-to-wall distance along n
+            if pw > 0:
+                p_w = pw
+                nu_w = _wrap180f(math.degrees(math.atan2(wl[1], wl[0])) - beta)
+        rows.append(
+            [D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate,
+             math.radians(nu), D * cos_nu, float(is_pole), D - R, curv, p_w,
+             math.radians(nu_w), cos_a, R, e_lo, e_hi, e_hi - e_lo]
+        )  # fmt: skip
+        ctx = U + cfg.context_deg
+        if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
+            split.append(len(cand))
+        cand.append(pos)
+    nc = len(cand)
+    if nc == 0:
+        return raw
+    Pm = np.array(rows, dtype=np.float64)
 
-    # ---- 2. windows (wrap-safe masks over the whole revolution)
-    ok = (d_all > 0) & np.isfinite(d_all) & np.isfinite(a_all)
-    phi = h - a_all  # room bearing of each return at the prior heading
-    XI = _wrap180(phi[None, :] - beta[cand, None])
-    win_lo = ext_lo[cand] - U[cand] - cfg.context_deg
-    win_hi = ext_hi[cand] + U[cand] + cfg.context_deg
-    mask = (XI >= win_lo[:, None]) & (XI <= win_hi[:, None]) & ok[None, :]
-    gi, ki = np.nonzero(mask)
-    if gi.size == 0:
-        for i in cand.tolist():
-            reason[i] = RejectReason.TOO_FEW_SAMPLES
-            detail[i] = "no returns in the search window"
-        return result()
-    xi = XI[gi, ki]
-    ci = cand[gi]  # considered-ref index of each window return
-    d = d_all[ki]
-    t = t_all[ki]
+    # ---- 2. windows: a bin table over room bearing (0.5 deg bins), wrap-safe at 0/360
+    phi = (h - a_all) % 360.0  # room bearing of each return at the prior heading
+    bins = (phi * _BIN_PER_DEG).astype(np.intp)
+    tables: list[npt.NDArray[np.intp]] = []
+    spans: list[list[tuple[int, int]]] = []  # occupied bin ranges per table
+    for c in range(nc):
+        row = rows[c]
+        ctx = row[_U] + cfg.context_deg
+        b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
+        b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+        if b1 - b0 >= _N_BINS:
+            pieces = [(0, _N_BINS)]
+        else:
+            b0 %= _N_BINS
+            b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
+            pieces = [(b0, b1)] if b1 <= _N_BINS else [(b0, _N_BINS), (0, b1 - _N_BINS)]
+        for layer, occupied in enumerate(spans):
+            if all(q1 <= p0 or q0 >= p1 for p0, p1 in pieces for q0, q1 in occupied):
+                break
+        else:  # overlaps every table so far (two targets at similar bearings)
+            tables.append(np.full(_N_BINS + 1, -1, dtype=np.intp))
+            spans.append([])
+            layer = len(tables) - 1
+        for p0, p1 in pieces:
+            tables[layer][p0:p1] = c
+        spans[layer].extend(pieces)
+    for table in tables:
+        table[_N_BINS] = table[0]  # phi rounded up to exactly 360
+    ok = d_all > 0
+    if len(tables) == 1:
+        gid_all = tables[0][bins]
+        idx = np.flatnonzero((gid_all >= 0) & ok)
+        gid = gid_all[idx]
+    else:
+        parts = [(np.flatnonzero((tb[bins] >= 0) & ok), tb) for tb in tables]
+        idx = np.concatenate([p for p, _ in parts])
+        gid = np.concatenate([tb[bins[p]] for p, tb in parts])
+    xi = phi[idx] - Pm[gid, _BETA]
+    xi = (xi + 180.0) % 360.0 - 180.0  # offset from the predicted centre bearing, deg
+    key = gid * 1000.0 + xi
+    order = key.argsort(kind="stable")
+    idx, gid, xi, key = idx[order], gid[order], xi[order], key[order]
 
     # Rotation rate: X2 angles grow with time; 500 samples per revolution at 6 Hz.
-    span_t = float(t_all[-1] - t_all[0]) if t_all.size > 1 else 0.0
+    span_t = float(t_all[-1] - t_all[0])
+    rate = NOMINAL_RATE_DEG_S
     if t_all.size > 100 and span_t > 0:
-        rate = float(np.mod(a_all[-1] - a_all[0], 360.0)) / span_t
-        if not 0.3 * NOMINAL_RATE_DEG_S < rate < 3.0 * NOMINAL_RATE_DEG_S:
-            rate = NOMINAL_RATE_DEG_S
-    else:
-        rate = NOMINAL_RATE_DEG_S
-    # Time at which the beam pointed at the predicted centre, from each return.
-    t_c = t + xi / rate
-    starts, grp = _group_starts(ci)
-    absxi = np.abs(xi)
-    nearest = absxi == np.minimum.reduceat(absxi, starts)[grp]
-    t_ref = np.add.reduceat(t_c * nearest, starts) / np.add.reduceat(nearest, starts)
-    same_sweep = np.abs(t_c - t_ref[grp]) < 0.25 * 360.0 / rate
-    if not np.all(same_sweep):  # the window straddles the revolution boundary
-        xi, ci, d, t, t_c = xi[same_sweep], ci[same_sweep], d[same_sweep], t[same_sweep], t_c[same_sweep]
-        starts, grp = _group_starts(ci)
-    K = xi.shape[0]
-    gref = ci[starts]  # considered-ref index of each group
-    ng = gref.shape[0]
-    for i in np.setdiff1d(cand, gref).tolist():
-        reason[i] = RejectReason.TOO_FEW_SAMPLES
-        detail[i] = "no returns in the search window"
+        r_meas = ((float(a_all[-1]) - a_first) % 360.0) / span_t
+        if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
+            rate = r_meas
+    t = t_all[idx]
+    if split:
+        # A window holding the revolution boundary has returns from both ends of the
+        # revolution, 1/f apart: keep the sweep of the return nearest the predicted centre.
+        keep = np.ones(idx.shape[0], dtype=np.bool_)
+        tc0 = t + xi / rate
+        for c in split:
+            mine = np.flatnonzero(gid == c)
+            if mine.size:
+                ref_t = tc0[mine[np.argmin(np.abs(xi[mine]))]]
+                keep[mine] = np.abs(tc0[mine] - ref_t) < 0.25 * 360.0 / rate
+        idx, gid, xi, key, t = idx[keep], gid[keep], xi[keep], key[keep], t[keep]
+    d = d_all[idx]
+    K = idx.shape[0]
+    counts = np.bincount(gid, minlength=nc)
+    ends = np.cumsum(counts)
+    begins = ends - counts
+    counts_l = counts.tolist()
+    for c in range(nc):
+        if counts_l[c] == 0:
+            reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
+            detail[cand[c]] = "no returns in the search window"
+    if K == 0:
+        return raw
 
-    sig = np.sqrt(noise_sigma_mm(d, cfg) ** 2 + cfg.surface_sigma_mm**2)
-    gate_k = gate[ci] + k_sig * sig
-    pole_k = pole[ci]
-    D_k = D[ci]
+    # ---- 3. template posterior over the heading correction delta (deg), by prefix sums
+    Pk = Pm[gid]  # (K, _NPAR) per-return copy of its target's parameters
+    xr = xi * (math.pi / 180.0)
+    any_pole = any(r[_POLE] > 0 for r in rows)
+    # Plate face along the beam: rho = D cos(nu) / cos(xi - nu).
+    u_t = d - Pk[:, _DCOSNU] / np.cos(xr - Pk[:, _NUR])
+    if any_pole:  # pole: rho ~ D - R + a xi^2 (a shift delta enters through the prefix sums)
+        pole_k = Pk[:, _POLE] > 0
+        u_t = np.where(pole_k, d - Pk[:, _DMR] - Pk[:, _CURV] * xr * xr, u_t)
+    den_w = np.cos(xr - Pk[:, _NUWR])
+    u_w = d - Pk[:, _PW] / den_w  # NaN without a wall
+    d_m = d * 1e-3
+    var = (cfg.noise_k_mm_per_m2 * d_m * d_m) ** 2 + (
+        cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2
+    )
+    w = 1.0 / var
+    sig = np.sqrt(var)
+    gk = Pk[:, _GATE] + k_sig * sig
+    gt = np.abs(u_t) <= gk
+    gw = (np.abs(u_w) <= gk) & (den_w > 0.05)
+    u_w = np.where(gw, u_w, 0.0)
+    # Prefix sums (row 0 = 0) of: target w, w u, w u^2, out-of-gate, w x, w x^2, w u x, 1;
+    # wall w, w u, w u^2, out-of-gate.
+    M = np.zeros((K + 1, 12))
+    wt = w * gt
+    M[1:, 0] = wt
+    np.multiply(wt, u_t, out=M[1:, 1])
+    np.multiply(M[1:, 1], u_t, out=M[1:, 2])
+    M[1:, 3] = ~gt
+    if any_pole:
+        np.multiply(wt, xr, out=M[1:, 4])
+        np.multiply(M[1:, 4], xr, out=M[1:, 5])
+        np.multiply(M[1:, 4], u_t, out=M[1:, 6])
+    M[1:, 7] = 1.0
+    np.multiply(w, gw, out=M[1:, 8])
+    np.multiply(M[1:, 8], u_w, out=M[1:, 9])
+    np.multiply(M[1:, 9], u_w, out=M[1:, 10])
+    M[1:, 11] = ~gw
+    M.cumsum(axis=0, out=M)
 
-    # ---- 3. template posterior over the heading correction delta (deg)
-    Umax = float(np.max(U[gref]))
+    Umax = max(r[_U] for r in rows)
     step = cfg.grid_step_deg
-    if Umax < step / 2:
-        half = 0
-    else:
-        half = math.ceil(Umax / step)
-        if 2 * half + 1 > cfg.max_grid:
-            half = (cfg.max_grid - 1) // 2
-            step = Umax / half
+    half = 0 if Umax < step / 2 else math.ceil(Umax / step)
+    if 2 * half + 1 > cfg.max_grid:
+        half = (cfg.max_grid - 1) // 2
+        step = Umax / half
     delta = step * np.arange(-half, half + 1, dtype=np.float64)
     G = delta.shape[0]
-    delta_full = np.append(delta, 0.0)  # last column: the "no target" hypothesis
-    dr = np.radians(delta_full)
-    cd, sd = np.cos(dr), np.sin(dr)
-    X = xi[:, None] + delta_full[None, :]
-    on = (X >= core_lo[ci, None]) & (X <= core_hi[ci, None])
-    on[:, -1] = False
-    band = (X > (ext_lo - margin)[ci, None]) & (X < (ext_hi + margin)[ci, None]) & ~on
-    band[:, -1] = False
-    off = ~(on | band)
-
-    # Target range along each (shifted) beam: plate line rho = D cos(nu) / cos(X - nu),
-    # cos(X - nu) = cos(xi - nu) cos(delta) - sin(xi - nu) sin(delta).
-    a1 = np.radians(xi - nu[ci])
-    den_t = np.cos(a1)[:, None] * cd - np.sin(a1)[:, None] * sd
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho_t = (D_k * cos_nu[ci])[:, None] / den_t
-        if np.any(pole_k):
-            # Circle: rho = D cos X - sqrt(R^2 - D^2 sin^2 X); |X| is a few degrees, so the
-            # small-angle forms are exact to < 0.01 mm.
-            Xr = np.radians(X)
-            Dp = D_k[:, None]
-            rho_p = Dp * (1 - 0.5 * Xr * Xr) - np.sqrt(
-                np.maximum(R[ci, None] ** 2 - (Dp * Xr) ** 2, 0.0)
-            )
-            rho_t = np.where(pole_k[:, None], rho_p, rho_t)
-        # Background: the wall behind, rho_w = p_w / cos(X - nu_w) (only facing rays).
-        a2 = np.radians(xi - nu_w[ci])
-        den_w = np.cos(a2)[:, None] * cd - np.sin(a2)[:, None] * sd
-        rho_w = np.where(den_w > 0.05, p_w[ci, None] / den_w, np.inf)
-    e_t = d[:, None] - rho_t
-    e_w = d[:, None] - rho_w
-    gk = gate_k[:, None]
-    in_t = on & (np.abs(e_t) <= gk)
-    in_w = off & (np.abs(e_w) <= gk)
-    # Free range offsets per group and hypothesis: gated means (robust to occluders).
-    c_t = np.add.reduceat(np.where(in_t, e_t, 0.0), starts, axis=0) / np.maximum(
-        np.add.reduceat(in_t, starts, axis=0), 1
-    )
-    c_w = np.add.reduceat(np.where(in_w, e_w, 0.0), starts, axis=0) / np.maximum(
-        np.add.reduceat(in_w, starts, axis=0), 1
-    )
-    inv_sig = (1.0 / sig)[:, None]
+    # Returns are sorted by (candidate, xi): at shift delta a target's core holds the returns
+    # with xi in [c_lo - delta, c_hi - delta], a contiguous run found by binary search.
+    bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
+    I = key.searchsorted(bounds[:, :, None] - delta)  # (nc, 4, G)
+    Mi = M[I]  # (nc, 4, G, 12)
+    on = Mi[:, 1] - Mi[:, 0]  # core
+    inner = Mi[:, 3] - Mi[:, 2]  # core + band
+    tot = M[ends] - M[begins]  # (nc, 12)
+    s0, s1, s2 = on[..., 0], on[..., 1], on[..., 2]
+    if any_pole:
+        # Core residual v = u - 2 a delta x: its chi2 from the prefix sums (a = 0 for plates).
+        two_ad = Pm[:, _CURV, None] * (2.0 * math.pi / 180.0) * delta
+        s1 = s1 - two_ad * on[..., 4]
+        s2 = s2 - 2.0 * two_ad * on[..., 6] + two_ad * two_ad * on[..., 5]
     T2 = cfg.truncation_sigmas**2
-    z_t = (e_t - c_t[grp]) * inv_sig
-    zt2 = np.fmin(z_t * z_t, T2)
-    z_w = (e_w - c_w[grp]) * inv_sig
-    zw2 = np.fmin(z_w * z_w, T2)
-    nowall = np.isnan(p_w[ci])
-    if np.any(nowall):
-        zw2 = np.where(nowall[:, None], cfg.background_cost, zw2)
-    # Edge band: either explanation, plus a penalty so the template prefers the shifts that
-    # put the target's returns in its core (the band is where we are unsure).
-    cost = np.where(on, zt2, np.where(band, np.fmin(zt2, zw2) + cfg.band_penalty, zw2)) - 1.0
-    L = np.add.reduceat(cost, starts, axis=0)  # (ng, G + 1)
-    L_null = L[:, -1]
-    sa_g = sig_a[gref]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        prior_pen = np.where(sa_g[:, None] > 0, (delta[None, :] / sa_g[:, None]) ** 2, 0.0)
-    logp = -0.5 * L[:, :-1] - 0.5 * prior_pen
-    valid_cell = np.abs(delta)[None, :] <= U[gref, None] + 1e-9
-    logp = np.where(valid_cell, logp, -np.inf)
-    rows = np.arange(ng)
-    jstar = np.argmax(logp, axis=1)
-    lbest = logp[rows, jstar]
-    ev = L_null - L[rows, jstar]
-    evidence[gref] = ev
-    post = np.exp(logp - lbest[:, None])  # 0 outside the valid cells
+    # chi2 around the weighted mean (the free range offset: position error along the line
+    # of sight, surface bias); out-of-gate returns cost T^2.
+    chi_on = s2 - s1 * s1 / np.where(s0 > 0, s0, np.inf) + T2 * on[..., 3]
+    off = tot[:, None, 8:] - inner[..., 8:]
+    chi_off = off[..., 2] - off[..., 1] ** 2 / np.where(off[..., 0] > 0, off[..., 0], np.inf)
+    chi_off += T2 * off[..., 3]
+    chi_null = tot[:, 10] - tot[:, 9] ** 2 / np.where(tot[:, 8] > 0, tot[:, 8], np.inf)
+    chi_null += T2 * tot[:, 11]
+    if any(math.isnan(r[_PW]) for r in rows):
+        nowall = np.isnan(Pm[:, _PW])
+        n_off = tot[:, None, 7] - inner[..., 7]
+        chi_off = np.where(nowall[:, None], cfg.background_cost * n_off, chi_off)
+        chi_null = np.where(nowall, cfg.background_cost * tot[:, 7], chi_null)
+    L = chi_on + chi_off + cfg.band_penalty * (inner[..., 7] - on[..., 7])  # (nc, G)
+    # Gaussian prior on delta (sigma_a); cells beyond U are outside the search.
+    logp = -0.5 * (L + (delta / Pm[:, _SIGA, None]) ** 2)
+    logp[np.abs(delta) > Pm[:, _U, None] + 1e-9] = -np.inf
+    jstar = logp.argmax(axis=1)
+    rows_i = np.arange(nc)
+    lbest = logp[rows_i, jstar]
+    ev = chi_null - L[rows_i, jstar]
+    post = np.exp(logp - lbest[:, None])
     post /= post.sum(axis=1, keepdims=True)
-    d_hat = (post * delta).sum(axis=1)
-    s_hat = np.sqrt(np.maximum((post * delta * delta).sum(axis=1) - d_hat**2, 0.0))
-    s_hat = np.maximum(s_hat, step / math.sqrt(12.0))
-    # A second location as good as the best (farther than the target's own width).
-    width_g = (ext_hi - ext_lo)[gref]
-    local = np.abs(delta[None, :] - delta[jstar][:, None]) <= width_g[:, None]
-    second = np.max(np.where(local | ~valid_cell, -np.inf, logp), axis=1, initial=-np.inf)
-    amb_g = (ev >= cfg.evidence_min) & ((lbest - second) < cfg.ambiguity_margin)
-    # The returns where the target should be are explained better by the wall alone.
-    contradicted = ev <= -cfg.evidence_min
+    d_hat = post @ delta
+    s_hat = np.sqrt(np.maximum(post @ (delta * delta) - d_hat * d_hat, (step * step) / 12.0))
+    # A second location nearly as good as the best, farther than the target's own width.
+    d_star = delta[jstar]
+    far = np.abs(delta - d_star[:, None]) > Pm[:, _WIDTH, None]
+    second = np.where(far, logp, -np.inf).max(axis=1)
+    ev_l, lbest_l, second_l = ev.tolist(), lbest.tolist(), second.tolist()
 
-    # ---- 4. selection: returns on the target's core with posterior probability >= p_select.
-    # With evidence the posterior is sharp (the template found the edges); without it, it
-    # is the prior, and the selection is purely by where the target is predicted to be.
-    p_on = np.einsum("kj,kj->k", on[:, :-1], post[grp])
-    sel = p_on >= cfg.select_probability
-    # With evidence, the best shift's core and band returns that fit the target are on it too
-    # (the posterior may hesitate between equivalent shifts that move one into the band).
+    # ---- 4. selection: returns in the core with posterior probability >= select_probability
+    # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
+    # the edges); without it, it is the prior, and returns are selected purely by where the
+    # target is predicted to be.
+    F = np.zeros((nc, G + 1))
+    post.cumsum(axis=1, out=F[:, 1:])
+    hi_x = (Pk[:, _CHI] - xi) * (1.0 / step) + (half + 1 + 1e-9)
+    lo_x = (Pk[:, _CLO] - xi) * (1.0 / step) + (half - 1e-9)
+    j_hi = np.minimum(np.maximum(hi_x, 0.0), G).astype(np.intp)
+    j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
+    sel = (F[gid, j_hi] - F[gid, j_lo]) >= cfg.select_probability
     detected = ev >= cfg.evidence_min
-    kk = np.arange(K)
-    js = jstar[grp]
-    z_best = z_t[kk, js]
-    sel |= detected[grp] & (on[kk, js] | band[kk, js]) & (np.abs(z_best) <= 3.0)
-    sel &= ~(amb_g | contradicted)[grp]
-
-    Xs = np.radians(xi + d_hat[grp])  # shifted beam angle, relative to predicted centre
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho_plate = D_k * cos_nu[ci] / np.cos(Xs - nu_r[ci])
-        rho_pole = D_k * np.cos(Xs) - np.sqrt(
-            np.maximum(R[ci] ** 2 - (D_k * np.sin(Xs)) ** 2, 0.0)
+    if detected.any():
+        # With evidence, the best shift's core and band returns that fit the target are on
+        # it too (the posterior may hesitate between equivalent shifts moving one to the band).
+        ds = d_star[gid]
+        on_best = on[rows_i, jstar]  # (nc, 12)
+        c_best = on_best[:, 1] / np.where(on_best[:, 0] > 0, on_best[:, 0], np.inf)
+        v = u_t
+        if any_pole:
+            c_best -= (
+                Pm[:, _CURV] * (2.0 * math.pi / 180.0) * d_star * on_best[:, 4]
+            ) / np.where(on_best[:, 0] > 0, on_best[:, 0], np.inf)
+            v = u_t - Pk[:, _CURV] * (2.0 * math.pi / 180.0) * ds * xr
+        sel |= (
+            detected[gid]
+            & (xi >= Pk[:, _BLO] - ds)
+            & (xi <= Pk[:, _BHI] - ds)
+            & (np.abs(v - c_best[gid]) <= 3.0 * sig)
         )
-    e_s = d - np.where(pole_k, rho_pole, rho_plate)
-    ing = sel & (np.abs(e_s) <= gate_k)
-    near = sel & (e_s < -gate_k)
-    n_sel = np.bincount(grp, weights=sel, minlength=ng)
-    n_in = np.bincount(grp, weights=ing, minlength=ng)
-    n_near = np.bincount(grp, weights=near, minlength=ng)
-    min_n = np.where(pole[gref], cfg.min_samples_pole, cfg.min_samples_plate)
-    enough = n_in >= min_n
-    for g in np.flatnonzero(~enough | amb_g).tolist():
-        i = int(gref[g])
-        if amb_g[g]:
-            reason[i] = RejectReason.AMBIGUOUS
-            detail[i] = (
-                f"two candidate locations within the +-{U[i]:.2f} deg search "
-                f"(posterior gap {lbest[g] - second[g]:.1f})"
+
+    # ---- 5. per target, in plain Python (a handful of returns each): gate, seed, fit
+    si = np.flatnonzero(sel)
+    sg = gid[si].tolist()
+    Xs = xr[si] + d_hat[gid[si]] * (math.pi / 180.0)  # beam angle from the corrected centre
+    sd_l, sig_l, gk_l = d[si].tolist(), sig[si].tolist(), gk[si].tolist()
+    X_l, xi_l, t_l = Xs.tolist(), xi[si].tolist(), t[si].tolist()
+    d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
+    members: list[list[int]] = [[] for _ in range(nc)]
+    for j, g in enumerate(sg):
+        members[g].append(j)
+    sig_m2 = math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
+    rej_k, hub_k = cfg.reject_sigmas, cfg.huber_k
+    for c in range(nc):
+        if counts_l[c] == 0:
+            continue
+        pos = cand[c]
+        row = rows[c]
+        evidence[pos] = ev_l[c]
+        U = row[_U]
+        if ev_l[c] >= cfg.evidence_min and lbest_l[c] - second_l[c] < cfg.ambiguity_margin:
+            reason[pos] = RejectReason.AMBIGUOUS
+            detail[pos] = (
+                f"two candidate locations within the +-{U:.2f} deg search "
+                f"(posterior gap {lbest_l[c] - second_l[c]:.1f})"
             )
-        elif contradicted[g]:
-            reason[i] = RejectReason.TOO_FEW_SAMPLES
-            detail[i] = (
+            continue
+        if ev_l[c] <= -cfg.evidence_min:
+            reason[pos] = RejectReason.TOO_FEW_SAMPLES
+            detail[pos] = (
                 f"the returns where the target is predicted fit its wall better "
-                f"(evidence {ev[g]:.1f}): not there"
+                f"(evidence {ev_l[c]:.1f}): it is not there"
             )
-        elif n_near[g] > 0:
-            reason[i] = RejectReason.OCCLUDED
-            detail[i] = f"{int(n_near[g])} return(s) on the target's bearing are nearer than it"
-        elif n_sel[g] == 0:
-            reason[i] = RejectReason.AMBIGUOUS
-            detail[i] = (
-                f"location too uncertain to select returns (evidence {ev[g]:.1f}, "
-                f"search +-{U[i]:.2f} deg)"
-            )
+            continue
+        is_pole = row[_POLE] > 0
+        D, R = row[_D], row[_R]
+        nu = row[_NUR]
+        cnu, snu = math.cos(nu), math.sin(nu)
+        # Residual to the target at the corrected bearing; split by the gate.
+        good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
+        n_near = 0
+        psi0 = 0.0
+        for j in members[c]:
+            X = X_l[j]
+            if is_pole:
+                sX = D * math.sin(X)
+                rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
+            else:
+                rho = row[_DCOSNU] / math.cos(X - nu)
+            e = sd_l[j] - rho
+            if e < -gk_l[j]:
+                n_near += 1
+            elif e <= gk_l[j]:
+                good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
+        need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
+        if len(good) < need:
+            if n_near:
+                reason[pos] = RejectReason.OCCLUDED
+                detail[pos] = f"{n_near} return(s) on the target's bearing are nearer than it"
+            elif not members[c]:
+                reason[pos] = RejectReason.AMBIGUOUS
+                detail[pos] = (
+                    f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
+                    f"search +-{U:.2f} deg)"
+                )
+            else:
+                reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
+            continue
+        # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
+        # second surface inside the gate cannot drag the start.
+        best_j, best_s = 0, -1.0
+        for j, (e, s, _, X, _) in enumerate(good):
+            score = sum(1.0 for e2, *_ in good if abs(e - e2) <= 3.0 * s) - abs(X) * 1e-3
+            if score > best_s:
+                best_j, best_s = j, score
+        e0 = good[best_j][0]
+        wts = [1.0 if abs(e - e0) <= 3.0 * s else 0.0 for e, s, *_ in good]
+        if is_pole:
+            fit = _fit_pole(good, wts, D + e0, R, math.radians(s_hat_l[c]), rej_k, hub_k)
         else:
-            reason[i] = RejectReason.TOO_FEW_SAMPLES
-            detail[i] = f"{int(n_in[g])} return(s) on the target, {int(min_n[g])} needed"
-    fit_g = enough & ~amb_g & ~contradicted
-    if not np.any(fit_g):
-        return result()
-
-    # ---- 5. fit: mode-seeking seed, then IRLS (plates) / Gauss-Newton (poles)
-    idx = np.flatnonzero(ing & fit_g[grp])
-    fg = grp[idx]  # group of each fitted return
-    fe, fs, fd, fX = e_s[idx], sig[idx], d[idx], Xs[idx]
-    same = fg[:, None] == fg[None, :]
-    close = same & (np.abs(fe[:, None] - fe[None, :]) <= 3.0 * fs[None, :])
-    score = close.sum(axis=1) - np.abs(fX) * 1e-3  # ties: prefer the return nearest the centre
-    fstarts, fgrp = _group_starts(fg)
-    best = score == np.maximum.reduceat(score, fstarts)[fgrp]
-    seed = np.add.reduceat(fe * best, fstarts) / np.add.reduceat(best, fstarts)
-    hw = (np.abs(fe - seed[fgrp]) <= 3.0 * fs).astype(np.float64)
-    fref = gref[fg]  # considered-ref index of each fitted return
-    fpole = pole[fref]
-    nf = fstarts.shape[0]
-    fgroups = fg[fstarts]  # group id of each fitted group
-    fr = gref[fgroups]  # considered-ref of each fitted group
-    Dg = D[fr]
-    result_range = np.full(nf, np.nan)
-    result_sigma = np.full(nf, np.nan)
-    result_sang = np.full(nf, np.nan)
-    result_psi = np.zeros(nf)
-    result_rms = np.full(nf, np.nan)
-    n_used = np.zeros(nf)
-    n_rej = np.zeros(nf)
-    hk, rej = cfg.huber_k, cfg.reject_sigmas
-
-    def robust_weights(z: F64) -> F64:
-        az = np.abs(z)
-        return np.where(az > rej, 0.0, np.minimum(1.0, hk / np.maximum(az, 1e-12)))
-
-    plate_f = ~fpole
-    if np.any(plate_f):
-        # Plate frame: origin at the predicted face centre (D, 0) of the shifted sensor frame,
-        # normal n = (cos nu, sin nu), tangent (-sin nu, cos nu): o = n.(p - r), tau = t.(p - r).
-        cn, sn = cos_nu[fref], sin_nu[fref]
-        px = fd * np.cos(fX) - D[fref]
-        py = fd * np.sin(fX)
-        o = px * cn + py * sn
-        tau = -px * sn + py * cn
-        so = fs * np.abs(cos_alpha[fref])
-        so = np.maximum(so, 1e-3)
-        lam_m = 1.0 / math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
-        w_h = np.where(plate_f, hw, 0.0)
-        c = np.zeros(nf)
-        m = np.zeros(nf)
-        a11 = a12 = a22 = np.zeros(nf)
-        for it in range(cfg.irls_iterations):
-            w = w_h / (so * so)
-            a11 = np.bincount(fgrp, w, nf)
-            a12 = np.bincount(fgrp, w * tau, nf)
-            a22 = np.bincount(fgrp, w * tau * tau, nf) + lam_m
-            b1 = np.bincount(fgrp, w * o, nf)
-            b2 = np.bincount(fgrp, w * tau * o, nf)
-            det = a11 * a22 - a12 * a12
-            det = np.where(det > 0, det, np.inf)
-            c = (a22 * b1 - a12 * b2) / det
-            m = (a11 * b2 - a12 * b1) / det
-            z = (o - c[fgrp] - m[fgrp] * tau) / so
-            if it < cfg.irls_iterations - 1:
-                w_h = np.where(plate_f, robust_weights(z), 0.0) * (hw > 0)
-        r_perp = o - c[fgrp] - m[fgrp] * tau
-        neff = np.bincount(fgrp, w_h, nf)
-        chi2 = np.bincount(fgrp, w_h * (r_perp / so) ** 2, nf)
-        dof = neff - 2.0
-        infl = np.where(dof > 0.5, np.maximum(1.0, chi2 / np.maximum(dof, 1e-9)), 1.0)
-        sig_c = np.sqrt(a22 / det * infl)
-        # Line of sight (1, 0) from the sensor meets o = c + m tau at D + c / (cos nu + m sin nu).
-        den_l = cos_nu[fr] + m * sin_nu[fr]
-        rng = Dg + c / den_l
-        tan_a = np.sqrt(np.maximum(1.0 - cos_alpha[fr] ** 2, 0.0)) / np.abs(cos_alpha[fr])
-        s_lat = Dg * np.radians(s_hat[fgroups]) * tan_a
-        is_pl = ~pole[fr]
-        result_range = np.where(is_pl, rng, result_range)
-        result_sigma = np.where(is_pl, np.hypot(sig_c / np.abs(den_l), s_lat), result_sigma)
-        result_sang = np.where(is_pl, s_hat[fgroups], result_sang)
-        rms = np.sqrt(
-            np.bincount(fgrp, w_h * r_perp**2, nf) / np.maximum(neff, 1e-12)
-        ) / np.abs(cos_alpha[fr])
-        result_rms = np.where(is_pl, rms, result_rms)
-        n_used = np.where(is_pl, np.bincount(fgrp, w_h > 0, nf), n_used)
-        n_rej = np.where(is_pl, np.bincount(fgrp, (w_h == 0) & plate_f, nf), n_rej)
-
-    if np.any(fpole):
-        # Circle of known radius, centre in polar form (Dc, psi) of the shifted frame:
-        # rho = Dc cos(th) - sqrt(R^2 - Dc^2 sin^2 th), th = X - psi; prior psi ~ N(0, s_hat).
-        Rk = R[fref]
-        Dc = Dg + seed
-        psi = np.zeros(nf)
-        spsi = np.radians(np.maximum(s_hat[fgroups], 1e-3))
-        w_h = np.where(fpole, hw, 0.0)
-        H11 = H12 = H22 = np.ones(nf)
-        r = np.zeros_like(fd)
-        for it in range(cfg.irls_iterations + 1):
-            th = fX - psi[fgrp]
-            st, ct = np.sin(th), np.cos(th)
-            Dk = Dc[fgrp]
-            q = np.sqrt(np.maximum(Rk * Rk - (Dk * st) ** 2, (0.1 * Rk) ** 2))
-            r = fd - (Dk * ct - q)
-            Jd = ct + Dk * st * st / q
-            Jp = Dk * st - Dk * Dk * st * ct / q
-            if it > 0:
-                w_h = np.where(fpole, robust_weights(r / fs), 0.0) * (hw > 0)
-            w = w_h / (fs * fs)
-            H11 = np.bincount(fgrp, w * Jd * Jd, nf)
-            H12 = np.bincount(fgrp, w * Jd * Jp, nf)
-            H22 = np.bincount(fgrp, w * Jp * Jp, nf) + 1.0 / spsi**2
-            g1 = np.bincount(fgrp, w * Jd * r, nf)
-            g2 = np.bincount(fgrp, w * Jp * r, nf) - psi / spsi**2
-            det = H11 * H22 - H12 * H12
-            det = np.where(det > 0, det, np.inf)
-            if it < cfg.irls_iterations:
-                Dc = Dc + (H22 * g1 - H12 * g2) / det
-                psi = psi + (H11 * g2 - H12 * g1) / det
-        neff = np.bincount(fgrp, w_h, nf)
-        chi2 = np.bincount(fgrp, w_h * (r / fs) ** 2, nf)
-        dof = neff - 2.0
-        infl = np.where(dof > 0.5, np.maximum(1.0, chi2 / np.maximum(dof, 1e-9)), 1.0)
-        is_po = pole[fr]
-        result_range = np.where(is_po, Dc, result_range)
-        result_sigma = np.where(is_po, np.sqrt(H22 / det * infl), result_sigma)
-        result_sang = np.where(is_po, np.degrees(np.sqrt(H11 / det)), result_sang)
-        result_psi = np.where(is_po, psi, result_psi)
-        rms = np.sqrt(np.bincount(fgrp, w_h * r**2, nf) / np.maximum(neff, 1e-12))
-        result_rms = np.where(is_po, rms, result_rms)
-        n_used = np.where(is_po, np.bincount(fgrp, w_h > 0, nf), n_used)
-        n_rej = np.where(is_po, np.bincount(fgrp, (w_h == 0) & fpole, nf), n_rej)
-
-    # Timing: each used return's time moved to the centre, a_c - a_k = xi_k + delta - psi.
-    psi_deg = np.degrees(result_psi)
-    used_k = n_used[fgrp] > 0
-    fxi = xi[idx]
-    ftc = t[idx] + (fxi + d_hat[fg] - psi_deg[fgrp]) / rate
-    wt = (hw > 0) & used_k
-    t_center = np.bincount(fgrp, ftc * wt, nf) / np.maximum(np.bincount(fgrp, wt, nf), 1)
-    x2_angle = np.mod(h + d_hat[fgroups] - beta[fr] - psi_deg, 360.0)
-    min_f = min_n[fgroups]
-    for f in range(nf):
-        i = int(fr[f])
-        if n_used[f] < min_f[f] or not np.isfinite(result_range[f]):
-            reason[i] = RejectReason.OUTLIER
-            detail[i] = "returns on the target are inconsistent with its surface"
-        elif n_rej[f] >= 2 and n_rej[f] >= n_used[f]:
-            reason[i] = RejectReason.AMBIGUOUS
-            detail[i] = (
-                f"two surfaces inside the gate ({int(n_used[f])} vs {int(n_rej[f])} returns)"
-            )
-        elif abs(result_range[f] - D[i]) > gate[i] + k_sig * float(noise_sigma_mm(D[i], cfg)):
-            reason[i] = RejectReason.OUTLIER
-            detail[i] = f"range {result_range[f]:.0f} mm is outside the gate around {D[i]:.0f}"
+            fit = _fit_plate(good, wts, D, cnu, snu, row[_COSA], sig_m2, rej_k, hub_k)
+        rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc = fit
+        if n_used <= 1:
+            var_rng *= cfg.single_return_inflation**2
+        if is_pole:
+            sigma_mm = math.sqrt(var_rng)
         else:
-            used[i] = True
-            out_range[i] = result_range[f]
-            out_angle[i] = x2_angle[f]
-            out_t[i] = t_center[f]
-            out_sigma[i] = result_sigma[f]
-            out_sigma_a[i] = result_sang[f]
-            out_n[i] = int(n_used[f])
-            out_rms[i] = result_rms[f]
-    return result()
+            sig_ang = s_hat_l[c]
+            # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
+            # and the range by D e tan(alpha).
+            cos_a = row[_COSA]
+            tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
+            s_lat = D * math.radians(sig_ang) * tan_a
+            sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+        if n_used < need or not math.isfinite(rng_mm):
+            reason[pos] = RejectReason.OUTLIER
+            detail[pos] = "returns on the target are inconsistent with its surface"
+        elif n_rej >= 2 and n_rej >= n_used:
+            reason[pos] = RejectReason.AMBIGUOUS
+            detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
+        elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+            reason[pos] = RejectReason.OUTLIER
+            detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
+        else:
+            used[pos] = True
+            out_range[pos] = rng_mm
+            out_angle[pos] = (h + d_hat_l[c] - row[_BETA] - math.degrees(psi)) % 360.0
+            out_t[pos] = tc - math.degrees(psi) / rate
+            out_sigma[pos] = sigma_mm
+            out_sig_a[pos] = sig_ang
+            out_n[pos] = n_used
+            out_rms[pos] = rms
+    return raw
+
+
+_Fit = tuple[float, float, float, float, float, int, int, float]
+"""range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t."""
+
+
+def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> list[float]:
+    return [
+        0.0 if w == 0.0 or abs(zz) > rej else min(1.0, hub / max(abs(zz), 1e-12))
+        for zz, w in zip(z, wts, strict=True)
+    ]
+
+
+def _fit_plate(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    D: float,
+    cnu: float,
+    snu: float,
+    cos_a: float,
+    sig_m2: float,
+    rej: float,
+    hub: float,
+) -> _Fit:
+    """Face line ``o = c + m tau`` in the plate frame, slope prior ``m ~ N(0, sig_m2)``.
+
+    Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor frame,
+    ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted LS
+    (IRLS: Huber weights, hard rejection), then the line of sight (1, 0) meets the line at
+    ``D + c / (cos nu + m sin nu)``.
+    """
+    o_l: list[float] = []
+    tau_l: list[float] = []
+    so_l: list[float] = []
+    for _, s, dd, X, _ in good:
+        px = dd * math.cos(X) - D
+        py = dd * math.sin(X)
+        o_l.append(px * cnu + py * snu)
+        tau_l.append(py * cnu - px * snu)
+        so_l.append(max(s * cos_a, 1e-3))
+    c = m = 0.0
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    z: list[float] = []
+    for it in range(3):
+        h11 = h12 = h22 = b1 = b2 = 0.0
+        for o, tau, so, w in zip(o_l, tau_l, so_l, wts, strict=True):
+            if w:
+                ww = w / (so * so)
+                h11 += ww
+                h12 += ww * tau
+                h22 += ww * tau * tau
+                b1 += ww * o
+                b2 += ww * tau * o
+        h22 += 1.0 / sig_m2
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan)
+        c = (h22 * b1 - h12 * b2) / det
+        m = (h11 * b2 - h12 * b1) / det
+        z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
+        if it == 2 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+            break
+        wts = _irls_weights(z, wts, rej, hub)
+    den = cnu + m * snu
+    rng = D + c / den
+    return _fit_stats(good, wts, z, so_l, rng, h22 / det / (den * den), math.nan, 0.0, 1.0 / cos_a)
+
+
+def _fit_pole(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    D0: float,
+    R: float,
+    sig_psi: float,
+    rej: float,
+    hub: float,
+) -> _Fit:
+    """Circle of radius R, centre (Dc, psi) in polar form of the corrected sensor frame.
+
+    Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``, ``th = X - psi``, with
+    the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior; IRLS weights as for plates.
+    """
+    Dc, psi = D0, 0.0
+    sig_psi = max(sig_psi, 1e-6)
+    lam = 1.0 / (sig_psi * sig_psi)
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    r_l: list[float] = []
+    s_l = [s for _, s, *_ in good]
+    for it in range(4):
+        h11 = h12 = h22 = g1 = g2 = 0.0
+        r_l = []
+        for (_, s, dd, X, _), w in zip(good, wts, strict=True):
+            th = X - psi
+            sth, cth = math.sin(th), math.cos(th)
+            q = math.sqrt(max(R * R - (Dc * sth) ** 2, (0.1 * R) ** 2))
+            r = dd - (Dc * cth - q)
+            r_l.append(r)
+            if w:
+                jd = cth + Dc * sth * sth / q  # d rho / d Dc
+                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
+                ww = w / (s * s)
+                h11 += ww * jd * jd
+                h12 += ww * jd * jp
+                h22 += ww * jp * jp
+                g1 += ww * jd * r
+                g2 += ww * jp * r
+        h22 += lam
+        g2 -= lam * psi
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan)
+        d1 = (h22 * g1 - h12 * g2) / det
+        d2 = (h11 * g2 - h12 * g1) / det
+        Dc += d1
+        psi += d2
+        z = [r / s for r, s in zip(r_l, s_l, strict=True)]
+        if it < 3 and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+            wts = _irls_weights(z, wts, rej, hub)
+        elif abs(d1) < 0.05:
+            break
+    return _fit_stats(
+        good, wts, z, s_l, Dc, h22 / det, math.degrees(math.sqrt(h11 / det)), psi, 1.0
+    )
+
+
+def _fit_stats(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    z: list[float],
+    scale: list[float],
+    rng: float,
+    var: float,
+    sig_ang: float,
+    psi: float,
+    to_range: float,
+) -> _Fit:
+    """Inflate the variance by chi2/dof when the residuals exceed the noise law."""
+    neff = sum(wts)
+    n_used = sum(1 for w in wts if w > 0)
+    chi2 = sum(w * zz * zz for w, zz in zip(wts, z, strict=True))
+    dof = neff - 2.0
+    if dof > 0.5:
+        var *= max(1.0, chi2 / dof)
+    rms = to_range * math.sqrt(
+        sum(w * (zz * s) ** 2 for w, zz, s in zip(wts, z, scale, strict=True)) / max(neff, 1e-12)
+    )
+    tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
+    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc)
 
 
 def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> ReferenceMap:
@@ -828,18 +997,18 @@ def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> Referenc
 def _package(raw: _Raw) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
     obs: list[RangeObservation] = []
     status: list[ReferenceStatus] = []
-    for i, ref in enumerate(raw.refs.tolist()):
+    for i, ref in enumerate(raw.refs):
         if raw.used[i]:
             obs.append(
                 RangeObservation(
                     ref_index=ref,
-                    t_s=float(raw.t_s[i]),
-                    range_mm=float(raw.range_mm[i]),
-                    x2_angle_deg=float(raw.x2_angle_deg[i]),
-                    sigma_mm=float(raw.sigma_mm[i]),
-                    sigma_angle_deg=float(raw.sigma_angle_deg[i]),
-                    n_samples=int(raw.n_samples[i]),
-                    fit_rms_mm=float(raw.fit_rms_mm[i]),
+                    t_s=raw.t_s[i],
+                    range_mm=raw.range_mm[i],
+                    x2_angle_deg=raw.x2_angle_deg[i],
+                    sigma_mm=raw.sigma_mm[i],
+                    sigma_angle_deg=raw.sigma_angle_deg[i],
+                    n_samples=raw.n_samples[i],
+                    fit_rms_mm=raw.fit_rms_mm[i],
                 )
             )
             status.append(ReferenceStatus(ref, True))
@@ -873,7 +1042,9 @@ def extract(
     Returns the observations of the references used (in index order) and one status per
     considered reference. See the module docstring for what the fields mean.
     """
-    raw = _run(t_s, angle_deg, distance_mm, _as_map(site, ref_xy), prior, config, search_scale, only)
+    rmap = _as_map(site, ref_xy)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        raw = _run(t_s, angle_deg, distance_mm, rmap, prior, config, search_scale, only)
     return _package(raw)
 
 
@@ -950,7 +1121,8 @@ def reference_evidence(
     a = _as_1d("angle_deg", angle_deg)
     t = np.arange(a.shape[0], dtype=np.float64) / 3000.0
     rmap = _as_map(site, None)
-    raw = _run(t, a, distance_mm, rmap, prior, config, 1.0, None)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        raw = _run(t, a, distance_mm, rmap, prior, config, 1.0, None)
     out = np.full(rmap.n_refs, np.nan)
     out[raw.refs] = raw.evidence
     return out

@@ -6,7 +6,7 @@ Room frame, mm, seconds on the node clock. Pure data; no behaviour beyond conver
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -14,7 +14,7 @@ import numpy.typing as npt
 F64 = npt.NDArray[np.float64]
 
 
-class RejectReason(str, Enum):
+class RejectReason(StrEnum):
     """Why a reference was not used in a revolution (reported per pose)."""
 
     NOT_VISIBLE = "not_visible"  # outside the sensor's range or behind the target's face

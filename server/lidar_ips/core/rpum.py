@@ -91,6 +91,20 @@ STATE_VERSION = 1
 CHI2_1E6 = (23.928, 27.631, 30.665)
 
 
+def chi2_quantile(dof: int, z: float = 4.7534) -> float:
+    """Chi-square quantile for ``dof`` degrees of freedom at the normal quantile ``z``.
+
+    Exact table values for 1..3 dof at z = 4.7534 (p = 1e-6), else the Wilson-Hilferty
+    approximation ``k (1 - 2/(9k) + z sqrt(2/(9k)))^3`` (Johnson, Kotz & Balakrishnan 1994).
+    """
+    if dof < 1:
+        return math.inf
+    if dof <= 3 and z == 4.7534:
+        return CHI2_1E6[dof - 1]
+    a = 2.0 / (9.0 * dof)
+    return float(dof * (1.0 - a + z * math.sqrt(a)) ** 3)
+
+
 # --------------------------------------------------------------------------------------------
 # The paper's RPUM
 # --------------------------------------------------------------------------------------------
@@ -239,8 +253,10 @@ class UpdaterOptions:
     window: int = 60  # epochs in the detection window (10 s at 6 Hz)
     min_window: int = 30  # epochs before the first test
     chi2_threshold: tuple[float, float, float] = CHI2_1E6
-    isolation_ratio: float = 0.5  # runner-up GLR below this fraction of the best: isolated
-    clip_sigma: float = 4.0  # whitened innovations clipped for the test (outliers)
+    isolation_margin: float = 30.0  # T_best - T_j below this: j explains the data as well
+    suspect_fraction: float = 0.5  # window test above this x threshold: slow update paused
+    defer_epochs: int = 30  # an epoch updates the parameters after this many clean epochs
+    clip_sigma: float = 2.0  # whitened innovations clipped for the test (Huber psi, outliers)
     huber_k: float = 3.0  # update: noise inflated beyond k sigma (normalised innovation)
     reopen_sigma_mm: float = 30.0  # re-opened 1-sigma of a moved reference (p and b)
     settle_epochs: int = 120  # epochs after a detection before the "corrected" report
@@ -322,6 +338,9 @@ class OnlineReferenceUpdater:
         self._t_last: float | None = None
         self._win: deque[tuple[F64, F64, F64]] = deque(maxlen=options.window)
         self._settling: list[_Settling] = []
+        self._ambiguous_hold = 0
+        self._pending: deque[tuple[F64, F64, F64]] = deque()
+        self._rejects: deque[bool] = deque(maxlen=options.window)
         self.epochs = 0
 
     @staticmethod
@@ -448,16 +467,45 @@ class OnlineReferenceUpdater:
         Ls = np.linalg.cholesky(S)
         nu = np.linalg.solve(Ls, y)
         Gw = np.linalg.solve(Ls, G)
-        # Huber-inflated EKF update (Joseph form), noise f I with f = max(1, |nu|/(k_h sqrt(k)))
-        f = max(1.0, float(np.linalg.norm(nu)) / (self.options.huber_k * math.sqrt(k)))
-        Sf = G @ self._P @ G.T + f * np.eye(k)
-        K = np.linalg.solve(Sf, G @ self._P).T
-        IKG = np.eye(3 * n) - K @ G
-        self._theta = self._theta + K @ y
-        self._P = IKG @ self._P @ IKG.T + f * (K @ K.T)
-        self._P = 0.5 * (self._P + self._P.T)
         self.epochs += 1
-
+        events += self._advance_settling(te)
+        if self._ambiguous_hold > 0:
+            self._ambiguous_hold -= 1
+        # Gross outliers (occlusions, mixed pixels; accuracy.md §4: "5 sigma rejection"): the
+        # epoch is dropped. Many dropped epochs in a row are reported: a reference may have
+        # moved by far more than the window test is tuned for.
+        rejected = float(nu @ nu) > chi2_quantile(k)
+        self._rejects.append(rejected)
+        if rejected:
+            n_rej = sum(self._rejects)
+            if (
+                len(self._rejects) >= self.options.min_window
+                and n_rej > len(self._rejects) // 2
+                and self._ambiguous_hold == 0
+            ):
+                self._ambiguous_hold = self.options.settle_epochs
+                events.append(
+                    ReferenceEvent(
+                        kind="ambiguous",
+                        ref_index=int(refs[int(np.argmax(np.abs(z) / sg))]),
+                        ref_id=self.ref_ids[int(refs[int(np.argmax(np.abs(z) / sg))])],
+                        t_s=te,
+                        displacement_mm=(math.nan, math.nan),
+                        bias_change_mm=math.nan,
+                        magnitude_mm=math.nan,
+                        statistic=float(n_rej),
+                        threshold=float(len(self._rejects) // 2),
+                        candidates=tuple(range(n)),
+                        message=(
+                            f"{n_rej} of the last {len(self._rejects)} epochs were rejected as "
+                            "grossly inconsistent (largest residual on reference "
+                            f"{self.ref_ids[int(refs[int(np.argmax(np.abs(z) / sg))])]}): a "
+                            "reference may have moved by much more than the window test covers, "
+                            "or is occluded; not corrected"
+                        ),
+                    )
+                )
+            return events
         # Detection window: per-reference information and score of the clipped innovations
         nuc = np.clip(nu, -self.options.clip_sigma, self.options.clip_sigma)
         A = np.zeros((n, 3, 3))
@@ -469,13 +517,51 @@ class OnlineReferenceUpdater:
             c[i] = Gi.T @ nuc
             craw[i] = Gi.T @ nu
         self._win.append((A, c, craw))
-        events += self._advance_settling(te)
-        if len(self._win) >= self.options.min_window:
-            events += self._test(te)
+        suspect = self._ambiguous_hold > 0
+        # The gate runs from the first epoch, detection once the window holds min_window
+        # epochs: an inconsistency that is not (yet) explained must not be absorbed by the
+        # slow update, that is how a moved reference drags the good ones.
+        self._pending.append((y, G, self._theta.copy()))
+        test_events, level = self._test(te, detect=len(self._win) >= self.options.min_window)
+        events += test_events
+        suspect = suspect or level > self.options.suspect_fraction or bool(test_events)
+        if suspect:
+            return events
+        # Deferred slow update: an epoch updates the parameters only once it has been inside a
+        # consistent window for ``defer_epochs`` epochs (relinearised: y - G (theta - theta_k)).
+        while len(self._pending) > self.options.defer_epochs:
+            yk, Gk, thk = self._pending.popleft()
+            self._update(yk - Gk @ (self._theta - thk), Gk)
         return events
 
-    def _glr(self) -> tuple[F64, F64, list[F64], list[int]]:
-        """Per reference: T_i, the estimated change (3,) and the rank of A_i over the window."""
+    def _update(self, y: F64, G: F64) -> None:
+        """Huber-inflated EKF update (Joseph form) with noise ``f I``, ``f = max(1, |nu|/(k sqrt m))``.
+
+        While a detected reference settles, only its parameters are updated (the others are
+        held), so re-estimating it cannot drag the good ones.
+        """
+        n3 = 3 * self.n_refs
+        cols = (
+            np.array(sorted({j for s in self._settling for j in self._cols(s.ref_index)}))
+            if self._settling
+            else np.arange(n3)
+        )
+        Gs = G[:, cols]
+        Ps = self._P[np.ix_(cols, cols)]
+        k = y.shape[0]
+        S = Gs @ Ps @ Gs.T + np.eye(k)
+        nu = np.linalg.solve(np.linalg.cholesky(S), y)
+        f = max(1.0, float(np.linalg.norm(nu)) / (self.options.huber_k * math.sqrt(k)))
+        Sf = Gs @ Ps @ Gs.T + f * np.eye(k)
+        K = np.zeros((n3, k))
+        K[cols] = np.linalg.solve(Sf, Gs @ Ps).T  # gain of the held parameters is 0
+        IKG = np.eye(n3) - K @ G
+        self._theta = self._theta + K @ y
+        P = IKG @ self._P @ IKG.T + f * (K @ K.T)
+        self._P = 0.5 * (P + P.T)
+
+    def _glr(self) -> tuple[F64, F64, list[int]]:
+        """Per reference over the window: T_i, the change estimate (3,) and rank of A_i."""
         A = np.sum([w[0] for w in self._win], axis=0)
         c = np.sum([w[1] for w in self._win], axis=0)
         craw = np.sum([w[2] for w in self._win], axis=0)
@@ -483,84 +569,77 @@ class OnlineReferenceUpdater:
         T = np.zeros(n)
         delta = np.zeros((n, 3))
         ranks: list[int] = []
-        pinvs: list[F64] = []
         for i in range(n):
             lam, V = np.linalg.eigh(A[i])
             obs = lam > self.options.observable_eig_ratio * max(float(lam.max()), 1e-300)
-            Ap = (V[:, obs] / lam[obs][None, :]) @ V[:, obs].T
+            Ap = (V[:, obs] / lam[obs][None, :]) @ V[:, obs].T  # A_i^+ on the observed subspace
             T[i] = float(c[i] @ Ap @ c[i])
             delta[i] = Ap @ craw[i]
             ranks.append(int(np.sum(obs)))
-            pinvs.append(Ap)
-        return T, delta, pinvs, ranks
+        return T, delta, ranks
 
-    def _test(self, t: float) -> list[ReferenceEvent]:
-        T, delta, _, ranks = self._glr()
-        order = np.argsort(-T)
+    def _test(self, t: float, *, detect: bool) -> tuple[list[ReferenceEvent], float]:
+        """Run the window test; returns events and max_i T_i / threshold_i."""
+        T, delta, ranks = self._glr()
+        thr = np.array(
+            [self.options.chi2_threshold[max(0, min(rk, 3) - 1)] if rk else np.inf for rk in ranks]
+        )
+        level = float(np.max(T / thr))
+        order = np.argsort(-(T - thr))
         best = int(order[0])
-        thr = self.options.chi2_threshold[max(0, min(ranks[best], 3) - 1)]
-        if ranks[best] == 0 or T[best] <= thr:
-            return []
-        if any(s.ref_index == best for s in self._settling):
-            return []
-        runner = float(T[order[1]]) if self.n_refs > 1 else 0.0
-        cands = tuple(int(j) for j in order if T[j] >= self.options.isolation_ratio * T[best])
+        settling = any(s.ref_index == best for s in self._settling)
+        if not detect or T[best] <= thr[best] or settling:
+            if level < self.options.suspect_fraction and len(self._win) == self.options.window:
+                self._ambiguous_hold = 0  # consistent again
+            return [], level
+        # T_best - T_j is the log-likelihood ratio (x2) of "best moved" against "j moved".
+        cands = tuple(
+            int(j) for j in np.argsort(-T) if T[best] - T[j] < self.options.isolation_margin
+        )
         d = delta[best]
         mag = float(np.hypot(d[0], d[1]))
         rid = self.ref_ids[best]
-        events: list[ReferenceEvent] = []
-        if runner < self.options.isolation_ratio * T[best]:
+        if len(cands) == 1:
             msg = (
-                f"reference {rid} appears moved by ~{mag:.0f} mm (dx {d[0]:+.0f}, dy {d[1]:+.0f} mm;"
-                f" bias change {d[2]:+.0f} mm; GLR {T[best]:.0f} > {thr:.0f}); corrected in the "
-                "observed directions"
+                f"reference {rid} appears moved by ~{mag:.0f} mm (dx {d[0]:+.0f}, dy "
+                f"{d[1]:+.0f} mm; bias change {d[2]:+.0f} mm; GLR {T[best]:.0f} > "
+                f"{thr[best]:.0f}); corrected in the observed directions"
             )
             before = self._theta.copy()
             cols = self._cols(best)
             self._theta[cols] += d
             self._P[cols, :] = 0.0
             self._P[:, cols] = 0.0
-            self._P[cols, cols] = self.options.reopen_sigma_mm**2
+            self._P[np.ix_(cols, cols)] = np.eye(3) * self.options.reopen_sigma_mm**2
             self._settling.append(_Settling(best, [float(x) for x in before[cols]], 0, t))
-            events.append(
-                ReferenceEvent(
-                    "moved",
-                    best,
-                    rid,
-                    t,
-                    (float(d[0]), float(d[1])),
-                    float(d[2]),
-                    mag,
-                    float(T[best]),
-                    thr,
-                    cands,
-                    msg,
-                )
-            )
+            self._win.clear()
+            self._pending.clear()
+            kind: Literal["moved", "ambiguous"] = "moved"
         else:
+            if self._ambiguous_hold > 0:
+                return [], level
             names = ", ".join(self.ref_ids[j] for j in cands)
             msg = (
-                f"ranges inconsistent (GLR {T[best]:.0f} > {thr:.0f}): reference {rid} appears "
-                f"moved by ~{mag:.0f} mm, but {names} explain the data about as well; "
-                "not corrected (re-survey, stand on a calibration mark, or recalibrate)"
+                f"ranges inconsistent (GLR {T[best]:.0f} > {thr[best]:.0f}): reference {rid} "
+                f"appears moved by ~{mag:.0f} mm, but {names} explain the data about as well; "
+                "not corrected (stand on a calibration mark, re-survey or recalibrate)"
             )
-            events.append(
-                ReferenceEvent(
-                    "ambiguous",
-                    best,
-                    rid,
-                    t,
-                    (float(d[0]), float(d[1])),
-                    float(d[2]),
-                    mag,
-                    float(T[best]),
-                    thr,
-                    cands,
-                    msg,
-                )
-            )
-        self._win.clear()
-        return events
+            self._ambiguous_hold = self.options.settle_epochs
+            kind = "ambiguous"
+        event = ReferenceEvent(
+            kind=kind,
+            ref_index=best,
+            ref_id=rid,
+            t_s=t,
+            displacement_mm=(float(d[0]), float(d[1])),
+            bias_change_mm=float(d[2]),
+            magnitude_mm=mag,
+            statistic=float(T[best]),
+            threshold=float(thr[best]),
+            candidates=cands,
+            message=msg,
+        )
+        return [event], level
 
     def _advance_settling(self, t: float) -> list[ReferenceEvent]:
         events: list[ReferenceEvent] = []
@@ -612,6 +691,9 @@ class OnlineReferenceUpdater:
             "epochs": self.epochs,
             "window": [[w[0].tolist(), w[1].tolist(), w[2].tolist()] for w in self._win],
             "settling": [asdict(s) for s in self._settling],
+            "ambiguous_hold": self._ambiguous_hold,
+            "rejects": list(self._rejects),
+            "pending": [[y.tolist(), g.tolist(), th.tolist()] for y, g, th in self._pending],
         }
 
     @staticmethod
@@ -650,6 +732,16 @@ class OnlineReferenceUpdater:
                         np.array(cr, dtype=np.float64),
                     )
                 )
+            up._ambiguous_hold = int(state.get("ambiguous_hold", 0))
+            up._rejects.extend(bool(x) for x in state.get("rejects", []))
+            for y, g, th in state.get("pending", []):
+                up._pending.append(
+                    (
+                        np.array(y, dtype=np.float64),
+                        np.array(g, dtype=np.float64).reshape(len(y), -1),
+                        np.array(th, dtype=np.float64),
+                    )
+                )
             up._settling = [
                 _Settling(
                     int(s["ref_index"]),
@@ -666,6 +758,7 @@ class OnlineReferenceUpdater:
 
 __all__ = [
     "CHI2_1E6",
+    "chi2_quantile",
     "OnlineReferenceUpdater",
     "PaperRPUM",
     "ReferenceEvent",

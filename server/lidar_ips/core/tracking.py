@@ -30,8 +30,10 @@ least ``mix_interval_s`` after the last mixing, the model posteriors are mixed w
 Markov transition matrix ``Pi = expm(G T)`` over the elapsed time ``T`` (``G`` from
 ``mode_switch_rates_hz``). Between mixings each model filter predicts and updates on its own
 and the mode probabilities are multiplied by the measurement likelihoods (the regime is
-assumed constant inside a cycle). Mixing every measurement would cost 3x more for no
-measurable gain at 6 Hz revolutions.
+assumed constant inside a cycle). Mixing at every measurement (``mix_interval_s`` ~ 0) was
+measured on the test scenarios: walking p95 30.1 -> 28.9 mm and 95 % ellipse coverage
+91 -> 94 %, for ~20 us more per revolution; one mixing per revolution is the default for
+the engine's budget.
 
 Range update (per model, scalar EKF): ``h = |p - ref|``, ``H = [(p - ref)/h, 0, 0]``,
 ``S = H P H' + R``, ``nu = r - h``, ``z = nu / sqrt(S)``. A measurement with ``|z| > 5`` for
@@ -119,8 +121,8 @@ class TrackerConfig:
       i to j (1/s, diagonal ignored). Mean dwell times: ~330 s standing, 2.5 s creeping,
       ~7 s walking. Standing is left rarely on purpose: the probability the prior keeps on the
       moving models while standing, times their wide covariances, otherwise dominates the
-      combined covariance of a standing node (at 0.15/s the 95 % ellipse held 99.9 % of static
-      errors; at 0.003/s ~97-98 %). Starts are still caught within a revolution or two,
+      combined covariance of a standing node (at 0.15/s the 95 % ellipse held ~100 % of static
+      errors; at 0.003/s 97-98 %). Starts are still caught within a revolution or two,
       because the likelihoods of a moving node's ranges, not the prior, decide (the start-stop
       test: worst error during a 1.5 m/s^2 start 80 mm, against 73 mm at 0.15/s).
     * ``initial_mode_probabilities``: at (re)initialisation; uniform, because a fresh fix
@@ -138,8 +140,9 @@ class TrackerConfig:
 
     Measurement robustness (accuracy.md section 4):
 
-    * ``huber_k`` (2.0): |z| above which the variance is inflated (Huber 1964; k in 1.3-2 is
-      the classic range, 2 keeps Gaussian efficiency ~97 %).
+    * ``huber_k`` (2.0): |z| above which the variance is inflated (Huber 1964; the classic
+      k = 1.345 gives 95 % efficiency on Gaussian data, 2 is gentler: only ~5 % of clean
+      ranges are touched).
     * ``gate_sigma`` (5.0): hard rejection; 1 % outliers of +20..200 mm or x0.3..0.95 at 3-5 m
       are mostly 3-50 sigma out.
     * ``outlier_probability`` (0.01, the 1 % of accuracy.md section 1) and ``outlier_span_mm``
@@ -643,7 +646,12 @@ class Tracker:
 
     @property
     def needs_reinit(self) -> bool:
-        """True after ``divergence_count`` consecutive bad range (or bearing) updates."""
+        """True after ``divergence_count`` consecutive bad range (or bearing) updates.
+
+        The engine then re-initialises from a fresh fix (:func:`solve_position` on the next
+        revolution); ``heading_deg=None`` lets the first bearing set the heading again when the
+        bearings were the ones that diverged (``stats.consecutive_bad_bearings``).
+        """
         n = self.config.divergence_count
         return self._initialised and (self._bad_ranges >= n or self._bad_bearings >= n)
 
@@ -887,6 +895,9 @@ class Tracker:
         ddx = rx - x
         ddy = ry - y
         d2 = ddx * ddx + ddy * ddy
+        if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
+            counts[UpdateStatus.REJECTED_INVALID.value] += 1
+            return UpdateResult(UpdateStatus.REJECTED_INVALID)
         beta = math.atan2(ddy, ddx)
         # Consider noise: d(beta)/d(x, y) = (ddy, -ddx) / d^2.
         gx = ddy / d2
@@ -978,6 +989,7 @@ class Tracker:
             omega = math.degrees(om)
         # One array, four views: np.array calls dominate the cost of a 4-state output.
         out = np.array([m[0], m[1], cxx, cxy, cxy, cyy, m[2], m[3], c[7], c[8], c[8], c[9]])
+        out.flags.writeable = False  # the views below share it; a PoseEstimate is a value
         return PoseEstimate(
             t_s=max(t, self._t),
             xy=out[0:2],

@@ -28,9 +28,12 @@ where the anchor is re-set by each timed record (``.x2t``): the record's timesta
 acquisition time of the first sample of the first packet that starts in it. A ring-start
 packet's single sample is given the time of the next ordinary sample (it occupies no slot).
 
-The decoder is vectorised over whole buffers: header candidates, validation, checksums,
-angles and distances are numpy operations over every packet of a buffer at once; the only
-Python loop runs over packets whose spans overlap (false ``AA 55`` inside data), which is rare.
+The decoder is vectorised over whole buffers (blocks of up to 64 KiB): header candidates,
+validation, checksums (one ``reduceat`` over a parity-split word table), angles (lookup
+tables for the field angle and the correction) and distances are numpy operations over
+every packet of a block at once; Python loops run only over packets whose spans overlap
+(a false ``AA 55`` inside data), which is rare. Results are bit-for-bit independent of how
+the stream is cut into chunks. ``benchmarks/decode.py`` measures the throughput.
 """
 
 from __future__ import annotations
@@ -163,21 +166,26 @@ def ring_start_packet(angle_deg: float, freq_hz: float | None = None) -> bytes:
 
 @dataclass
 class DecodeStats:
-    """Counters of everything the decoder saw; never reset implicitly."""
+    """Counters of everything the decoder saw; never reset implicitly.
 
-    bytes_in: int = 0
-    packets: int = 0
-    ring_starts: int = 0
-    samples: int = 0
-    valid_samples: int = 0
-    out_of_range_samples: int = 0
-    bytes_skipped: int = 0
-    checksum_errors: int = 0
-    lsn_errors: int = 0
-    checkbit_errors: int = 0
-    truncated_packets: int = 0
-    info_frames: int = 0
-    wrap_anomalies: int = 0
+    A rejected or truncated candidate is counted once, and only when it is not sample data
+    of an accepted packet. ``bytes_in == bytes_skipped + bytes of accepted packets +
+    StreamDecoder.pending_bytes`` at all times (docs/protocol-x2.md, "Counters").
+    """
+
+    bytes_in: int = 0  # bytes fed
+    packets: int = 0  # accepted packets (ring starts included)
+    ring_starts: int = 0  # accepted packets with CT bit 0 set (= revolutions begun)
+    samples: int = 0  # samples of accepted packets
+    valid_samples: int = 0  # of which Si != 0 (a return)
+    out_of_range_samples: int = 0  # returns outside the rated 120..8000 mm (kept)
+    bytes_skipped: int = 0  # bytes not in any accepted packet (garbage, A5 5A frames, rejects)
+    checksum_errors: int = 0  # complete candidates whose CS does not match
+    lsn_errors: int = 0  # candidates with LSN 0 or > 40
+    checkbit_errors: int = 0  # candidates with bit 0 of FSA or LSA clear
+    truncated_packets: int = 0  # candidates cut off by finish() (end of stream)
+    info_frames: int = 0  # A5 5A response / device-info headers outside packets
+    wrap_anomalies: int = 0  # packets whose angle step exceeds 1.5 deg (lost ring, bad wrap)
 
     @property
     def rejected_packets(self) -> int:
@@ -354,10 +362,26 @@ class _Located:
     consumed: int
 
 
-def _locate(
-    arr: U8, n: int, words: U16, half: int, blob: bytes, final: bool, st: DecodeStats
-) -> _Located:
-    """Find the scan packets among the first ``n`` bytes of ``arr`` (zero padded).
+@dataclass(frozen=True)
+class _Buffer:
+    """One working buffer: the kept tail plus new bytes, then ``_PAD`` zero bytes."""
+
+    blob: bytes
+    n: int  # bytes of data (without the padding)
+    arr: U8  # the same bytes as uint8, read-only view
+    words: U16  # word table, see _word_table
+    half: int
+
+    @staticmethod
+    def of(tail: bytes, data: bytes | bytearray | memoryview) -> _Buffer:
+        blob = b"".join((tail, data, _PAD))
+        arr = np.frombuffer(blob, np.uint8)
+        words, half = _word_table(arr)
+        return _Buffer(blob, len(blob) - len(_PAD), arr, words, half)
+
+
+def _locate(buf: _Buffer, final: bool, st: DecodeStats) -> _Located:
+    """Find the scan packets among the first ``buf.n`` bytes of the buffer.
 
     Every ``AA 55`` is a candidate; it is rejected as soon as what it claims is known to be
     wrong, in the order LSN (0 or > 40), check bits (bit 0 of bytes 4 and 6), checksum; it
@@ -370,6 +394,7 @@ def _locate(
     before a final lone ``AA``/``A5`` that may start a header, unless ``final``: then
     pending candidates are truncated packets. Counters of the decided part go into ``st``.
     """
+    arr, n, words, half = buf.arr, buf.n, buf.words, buf.half
     if n >= 2:
         hits = np.flatnonzero(arr[: n - 1] == 0xAA)
         cand = hits[arr[hits + 1] == 0x55]
@@ -462,7 +487,7 @@ def _locate(
         stop = n - 1  # may be the first byte of an AA 55 or A5 5A split by the chunking
     m = int(vl.sum())
     st.bytes_skipped += stop - PACKET_HEADER_BYTES * int(vs.size) - 2 * m
-    info = _info_positions(arr, blob, stop)
+    info = _info_positions(buf, stop)
     if info.size:
         st.info_frames += int(np.count_nonzero(~_covered(vs, ve, info)))
     return _Located(vs, vl, vw, head, m, stop)
@@ -473,9 +498,10 @@ _FIND_BELOW = 4096
 with numpy (``bytes.find`` of a two-byte needle costs ~1 ns per byte here)."""
 
 
-def _info_positions(arr: U8, blob: bytes, stop: int, find_below: int = _FIND_BELOW) -> I64:
+def _info_positions(buf: _Buffer, stop: int) -> I64:
     """Offsets ``i < stop`` of every ``A5 5A`` (response/info frame header) in the buffer."""
-    if stop <= find_below:
+    blob, arr = buf.blob, buf.arr
+    if stop <= _FIND_BELOW:
         j = blob.find(INFO_HEADER, 0, stop + 1)
         if j < 0:
             return _NONE
@@ -616,14 +642,11 @@ class StreamDecoder:
     # ------------------------------------------------------------------ internals
 
     def _process(self, data: bytes | bytearray | memoryview, final: bool) -> PacketBatch:
-        blob = b"".join((self._tail, data, _PAD))
-        n = len(blob) - len(_PAD)
-        arr = np.frombuffer(blob, np.uint8)
-        words, half = _word_table(arr)
-        loc = _locate(arr, n, words, half, blob, final, self.stats)
+        buf = _Buffer.of(self._tail, data)
+        loc = _locate(buf, final, self.stats)
         base = self._tail_offset
-        batch = self._decode(words, loc, base) if loc.starts.size else PacketBatch.empty()
-        self._tail = blob[loc.consumed : n]
+        batch = self._decode(buf.words, loc, base) if loc.starts.size else PacketBatch.empty()
+        self._tail = buf.blob[loc.consumed : buf.n]
         self._tail_offset = base + loc.consumed
         if self._records:
             self._prune_records(self._tail_offset)
@@ -848,10 +871,8 @@ class RevolutionAssembler:
 
     def push(self, batch: PacketBatch) -> list[Revolution]:
         out: list[Revolution] = []
-        rings = np.flatnonzero(batch.ring_start)
         prev = 0
-        for r in rings:
-            r = int(r)
+        for r in np.flatnonzero(batch.ring_start).tolist():
             if r > prev:
                 self._parts.append(batch.select_packets(prev, r))
             t_ring = float(batch.t_s[batch.first_sample[r]])

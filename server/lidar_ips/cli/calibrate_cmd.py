@@ -1,0 +1,205 @@
+"""``lidar-ips calibrate``: the installer's procedure (surveyed points, optional walk)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from lidar_ips.core.calibration import (
+    Calibration,
+    PointCapture,
+    WalkCapture,
+    WalkEpoch,
+    calibrate,
+)
+from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.site import Site
+from lidar_ips.errors import CalibrationError, LidarIpsError
+from lidar_ips.ingest.replay import Replay
+from lidar_ips.site_document import load_site
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate the reference points from captures on surveyed points (and a walk)",
+        description=(
+            "Estimate the reference points' true coordinates, range biases and the unit's "
+            "range scale from captures taken while the node stood on surveyed calibration "
+            "points of the site, plus optional walks with no ground truth."
+        ),
+    )
+    p.add_argument("--site", required=True, help="site document (JSON or YAML)")
+    p.add_argument(
+        "--point",
+        nargs=2,
+        action="append",
+        metavar=("ID", "FILE"),
+        default=[],
+        help="a capture taken standing on calibration point ID (repeat)",
+    )
+    p.add_argument("--walk", action="append", default=[], metavar="FILE", help="a walk capture")
+    p.add_argument("--node", help="node id in the site (its heading)")
+    p.add_argument(
+        "--method",
+        choices=("joint", "paper"),
+        default="joint",
+        help="'joint' (ours, default) or the paper's EC (offsets per region)",
+    )
+    p.add_argument("-o", "--output", required=True, help="calibration document (JSON) to write")
+    p.set_defaults(func=run)
+
+
+def _node_id(site: Site, requested: str | None) -> str | None:
+    if requested is not None:
+        return requested
+    return site.nodes[0].id if len(site.nodes) == 1 else None
+
+
+def _heading(site: Site, node: str | None) -> float | None:
+    if node is None:
+        return None
+    try:
+        return site.node(node).heading_deg
+    except KeyError as exc:
+        raise LidarIpsError(str(exc)) from exc
+
+
+def _track(
+    site: Site,
+    *,
+    path: str,
+    node: str | None,
+    xy: tuple[float, float] | None,
+    heading: float | None,
+    bar: tqdm[Any],
+) -> tuple[list[PoseRecord], Replay]:
+    """Run the uncalibrated engine over a capture; the observations it fused per revolution."""
+    engine = PositioningEngine(
+        site,
+        node,
+        None,
+        EngineConfig(use_ec=False, use_rpum=False),
+        initial_xy=xy,
+        heading_deg=heading,
+    )
+    replay = Replay(path)
+    records: list[PoseRecord] = []
+    for batch in replay.batches():
+        got = engine.feed(batch)
+        records += got
+        bar.update(len(got))
+    records += engine.finish()
+    if replay.damage:
+        bar.write(f"warning: {path}: {replay.damage}")
+    return records, replay
+
+
+def collect(
+    site: Site,
+    points: list[tuple[str, str]],
+    walks: list[str],
+    node: str | None,
+) -> tuple[list[PointCapture], list[WalkCapture]]:
+    heading = _heading(site, node)
+    captures: dict[str, list[tuple[str, list[RangeObservation]]]] = {}
+    with tqdm(desc="revolutions", unit="rev", file=sys.stderr, disable=None) as bar:
+        for point_id, path in points:
+            try:
+                cp = site.calibration_point(point_id)
+            except KeyError as exc:
+                raise CalibrationError(
+                    f"--point {point_id}: {exc.args[0]}; the site's calibration points are "
+                    + (", ".join(p.id for p in site.calibration_points) or "none")
+                ) from exc
+            bar.set_postfix_str(f"point {point_id}")
+            records, _ = _track(
+                site, path=path, node=node, xy=(cp.x, cp.y), heading=heading, bar=bar
+            )
+            obs = [o for r in records for o in r.observations]
+            captures.setdefault(point_id, []).append((path, obs))
+        walk_caps: list[WalkCapture] = []
+        for path in walks:
+            bar.set_postfix_str(f"walk {Path(path).name}")
+            records, _ = _track(site, path=path, node=node, xy=None, heading=heading, bar=bar)
+            epochs = tuple(
+                WalkEpoch(r.observations, (r.x_mm, r.y_mm))
+                for r in records
+                if r.has_fix and r.observations
+            )
+            walk_caps.append(WalkCapture(epochs, source=path))
+    point_caps = []
+    for point_id, items in captures.items():
+        cp = site.calibration_point(point_id)
+        all_obs = tuple(o for _, ob in items for o in ob)
+        point_caps.append(
+            PointCapture(point_id, cp.x, cp.y, all_obs, sources=tuple(p for p, _ in items))
+        )
+    return point_caps, walk_caps
+
+
+def _fmt(v: float | None, nd: int = 1) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.{nd}f}"
+
+
+def report(cal: Calibration) -> str:
+    lines = [f"calibration ({cal.method}) of site {cal.site_name}", "", "references:"]
+    lines.append(
+        f"  {'id':<6}{'surveyed x,y':>18}{'estimated x,y':>18}{'+-':>8}"
+        f"{'bias':>8}{'+-':>6}{'resid rms':>11}{'samples':>9}"
+    )
+    for r in cal.references:
+        sig = None if r.xy_sigma_mm is None else max(r.xy_sigma_mm)
+        lines.append(
+            f"  {r.ref_id:<6}{r.surveyed_xy[0]:>9.1f},{r.surveyed_xy[1]:<8.1f}"
+            f"{r.xy[0]:>9.1f},{r.xy[1]:<8.1f}{_fmt(sig):>8}{r.bias_mm:>8.1f}"
+            f"{_fmt(r.bias_sigma_mm):>6}{_fmt(r.residual_rms_mm, 2):>11}{r.samples_used:>9}"
+        )
+    if cal.scale_sigma is not None:
+        lines.append(
+            f"  range scale: {cal.scale * 1e6:+.0f} ppm +- {cal.scale_sigma * 1e6:.0f} ppm"
+        )
+    lines += ["", "calibration points (static fix error of the averaged ranges):"]
+    lines.append(f"  {'id':<6}{'revs':>6}{'seconds':>9}{'before mm':>11}{'after mm':>10}")
+    for p in cal.points:
+        lines.append(
+            f"  {p.point_id:<6}{p.n_revolutions:>6}{p.duration_s:>9.1f}"
+            f"{_fmt(p.error_before_mm):>11}{_fmt(p.error_after_mm):>10}"
+        )
+    for w in cal.walks:
+        lines.append(
+            f"  walk {w.source}: {w.n_epochs_used}/{w.n_epochs} revolutions used, "
+            f"{w.duration_s:.1f} s"
+        )
+    if cal.range_sigma_rms_mm is not None:
+        lines.append(
+            f"\npredicted-range uncertainty over the area: {cal.range_sigma_rms_mm:.2f} mm RMS"
+        )
+    for msg in cal.not_determined:
+        lines.append(f"not determined by the data: {msg}")
+    for msg in cal.warnings:
+        lines.append(f"warning: {msg}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.point:
+        raise CalibrationError("no --point ID FILE given: calibration needs surveyed points")
+    site = load_site(args.site)
+    node = _node_id(site, args.node)
+    points, walks = collect(site, [tuple(p) for p in args.point], args.walk, node)
+    cal = calibrate(site, points, walks if args.method == "joint" else (), method=args.method)
+    out = Path(args.output)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(cal.to_document(), indent=2, allow_nan=False) + "\n")
+    tmp.replace(out)
+    print(report(cal))
+    print(f"\nwrote {out}")
+    return 0

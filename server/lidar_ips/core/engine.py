@@ -1,0 +1,580 @@
+"""One node's positioning engine: packets in, poses out (pure; the gateway runs it live).
+
+The engine is causal: every pose it returns is the estimate at ``t_s`` (node clock) from the
+data acquired up to ``t_s``; it emits at least one pose per revolution, at the time of the
+revolution's last sample (the earliest moment the revolution is complete).
+
+Pipelines (``EngineConfig.method``):
+
+``ours`` (default)
+    extraction of every reference at the pose predicted *for the instant the beam passes it*
+    (at 1.4 m/s the node moves 233 mm per revolution, so one pose per revolution would steer
+    the line of sight wrongly) -> calibrated range model (joint EC: coordinates, biases, scale,
+    smooth residual field) -> the IMM tracker fed each range and bearing at its own sample
+    time -> the output predicted to the publication time. RPUM (ours) keeps the reference
+    coordinates and biases as slowly varying parameters, updated only where the redundancy
+    observes them; it needs a joint calibration (its posterior is the prior).
+
+``paper``
+    as published: per revolution, the range to each reference -> EMA -> EC offsets of the
+    nearest region -> linear trilateration -> position calibration -> RPUM reference
+    correction (paper sections 2.3, 3.1, 3.2); the fix is published at the end of the
+    revolution. Extraction is ours for both (the paper does not say how it picked its
+    beams), with the pose prior taken from the previous fix.
+
+Acquisition: with a node ``initial`` pose in the site (or a pose given to the constructor),
+the first revolutions are searched around it with wide windows and the tracker starts from a
+weighted Gauss-Newton fix; without one, the pose is found from the scan alone by
+``lidar_ips.core.localisation`` over about two seconds of revolutions. The divergence guard
+of the tracker sends the engine back to acquisition around its last estimate.
+
+State: :meth:`PositioningEngine.to_state` / :meth:`from_state` carry everything needed to
+continue on another process (JSON-safe). A revolution in flight when exporting is dropped
+(at most 1/6 s of data); export at :meth:`feed` boundaries.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from lidar_ips.core.calibration import Calibration
+from lidar_ips.core.extraction import (
+    DEFAULT_CONFIG as DEFAULT_EXTRACTION,
+)
+from lidar_ips.core.extraction import (
+    RETRY_REASONS,
+    ExtractionConfig,
+    PosePrior,
+    ReferenceMap,
+    extract,
+    extract_widening,
+)
+from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
+from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
+from lidar_ips.core.site import Site
+from lidar_ips.core.tracking import Tracker, TrackerConfig
+from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm, solve_position
+from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
+from lidar_ips.errors import EstimationError
+
+F64 = npt.NDArray[np.float64]
+
+Method = Literal["ours", "paper"]
+STATE_VERSION = 1
+
+Quality = Literal["ok", "degraded", "coasting", "acquiring", "reinit"]
+"""``ok``: >= 3 references fused this revolution; ``degraded``: 1-2 (the track carries the
+rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN);
+``reinit``: this revolution (re)started the track."""
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """What the engine runs. ``use_ec``: apply the calibration (paper: region offsets and
+    position calibration; ours: the joint range model); ``use_rpum``: the paper's RPUM (EMA
+    and reference correction) or our online reference updater."""
+
+    method: Method = "ours"
+    use_ec: bool = True
+    use_rpum: bool = True
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    extraction: ExtractionConfig = DEFAULT_EXTRACTION
+    acquire_sigma_xy_mm: float = 300.0
+    """Search uncertainty around a node's ``initial`` pose (it marks where a cart starts)."""
+    acquire_sigma_heading_deg: float = 5.0
+    motion_margin_mm: float = 30.0
+    """Added to the tracker's sigma in the extraction windows: a walker's gait between the
+    prediction and the beam's instant."""
+    bearing_sigma_max_deg: float = 1.0
+    """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
+    localisation_seconds: float = 2.0
+    paper_alpha: float = 0.5
+    """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """One published pose. ``cov`` (2, 2) mm^2; ``sigma_mm`` the 1-sigma semi-major axis;
+    ``refs_used`` reference ids fused this revolution; ``residual_rms_mm`` RMS of the range
+    innovations (ours) or trilateration residuals (paper); ``statuses`` why other references
+    were not used."""
+
+    t_s: float
+    x_mm: float
+    y_mm: float
+    heading_deg: float
+    sigma_mm: float
+    cov: F64
+    refs_used: tuple[str, ...]
+    residual_rms_mm: float
+    quality: Quality
+    revolution: int
+    statuses: tuple[ReferenceStatus, ...] = ()
+    observations: tuple[RangeObservation, ...] = ()
+    """The raw (uncorrected) observations fused this revolution (calibration uses them)."""
+
+    @property
+    def has_fix(self) -> bool:
+        return math.isfinite(self.x_mm) and math.isfinite(self.y_mm)
+
+
+def _nan_cov() -> F64:
+    return np.full((2, 2), np.nan)
+
+
+class PositioningEngine:
+    """One node: feed :class:`PacketBatch` es (or revolutions) in time order, get poses."""
+
+    def __init__(
+        self,
+        site: Site,
+        node_id: str | None = None,
+        calibration: Calibration | None = None,
+        config: EngineConfig | None = None,
+        *,
+        initial_xy: tuple[float, float] | None = None,
+        heading_deg: float | None = None,
+    ) -> None:
+        self.site = site
+        self.config = config if config is not None else EngineConfig()
+        if len(site.reference_points) < 2:
+            raise EstimationError(f"site {site.name!r} needs at least 2 reference points")
+        node = None
+        if node_id is not None:
+            try:
+                node = site.node(node_id)
+            except KeyError as exc:
+                raise EstimationError(str(exc)) from exc
+        self.node_id = node_id
+        if initial_xy is None and node is not None and node.initial is not None:
+            initial_xy = (node.initial.x, node.initial.y)
+        if heading_deg is None and node is not None:
+            heading_deg = node.heading_deg
+        self._initial_xy = initial_xy
+        self._initial_heading = heading_deg
+        cal = calibration if calibration is not None else Calibration.uncalibrated(site)
+        if cal.n_refs != len(site.reference_points):
+            raise EstimationError(
+                f"calibration has {cal.n_refs} references, site {site.name!r} has "
+                f"{len(site.reference_points)}"
+            )
+        self.calibration = cal
+        self._ids = tuple(r.id for r in site.reference_points)
+        cfg = self.config
+        if cfg.method == "paper" and cfg.use_ec and cal.method == "joint":
+            raise EstimationError(
+                "--method paper needs a paper calibration (lidar-ips calibrate --method paper)"
+            )
+        self._updater: OnlineReferenceUpdater | None = None
+        if cfg.method == "ours" and cfg.use_rpum and cfg.use_ec and cal.covariance is not None:
+            self._updater = OnlineReferenceUpdater.from_calibration(cal)
+        self._paper: PaperRPUM | None = None
+        if cfg.method == "paper":
+            self._paper = PaperRPUM(
+                site.ref_xy(),
+                cal.paper_ec if cfg.use_ec else None,
+                alpha=cfg.paper_alpha if cfg.use_rpum else 1.0,
+                update_references=cfg.use_rpum,
+                position_calibration=cfg.use_ec,
+            )
+        self._rmap = ReferenceMap.from_site(site, self._ref_xy())
+        self._assembler = RevolutionAssembler()
+        self._tracker = Tracker(cfg.tracker)
+        self._tracking = False
+        self._last_fix: F64 | None = None
+        self._last_heading: float | None = heading_deg
+        self._pending_revs: list[Revolution] = []
+        self.events: list[str] = []
+        self.revolutions = 0
+
+    # ------------------------------------------------------------------ model
+
+    def _ref_xy(self) -> F64:
+        """(n_refs, 2) reference coordinates the ranges are trilaterated against."""
+        if self._updater is not None:
+            return self._updater.current_ref_xy()
+        if self.config.method == "paper":
+            return self._paper.ref_xy() if self._paper is not None else self.site.ref_xy()
+        if self.config.use_ec:
+            return self.calibration.ref_xy()
+        return self.site.ref_xy()
+
+    def _correct(self, obs: RangeObservation, xy: F64) -> float:
+        """Measured range -> range to the reference point under the calibrated model (ours)."""
+        if not self.config.use_ec:
+            return obs.range_mm
+        if self._updater is None:
+            return self.calibration.correct_range(obs.ref_index, obs.range_mm, xy)
+        b = float(self._updater.current_bias()[obs.ref_index])
+        off = 0.0
+        if self.calibration.residual_field is not None:
+            off = self.calibration.residual_field.offset(obs.ref_index, xy)
+        return (obs.range_mm - b - off) / (1.0 + self.calibration.scale)
+
+    # ------------------------------------------------------------------ input
+
+    def feed(self, batch: PacketBatch) -> list[PoseRecord]:
+        """Decoded packets in stream order -> the poses of the revolutions they complete."""
+        out: list[PoseRecord] = []
+        for rev in self._assembler.push(batch):
+            rec = self.process_revolution(rev)
+            if rec is not None:
+                out.append(rec)
+        return out
+
+    def finish(self) -> list[PoseRecord]:
+        """Flush the revolution in flight (end of a capture)."""
+        out: list[PoseRecord] = []
+        for rev in self._assembler.finish():
+            rec = self.process_revolution(rev)
+            if rec is not None:
+                out.append(rec)
+        return out
+
+    def process_revolution(self, rev: Revolution) -> PoseRecord | None:
+        """One revolution -> its pose (None for an empty revolution)."""
+        if rev.t_s.size == 0:
+            return None
+        self.revolutions += 1
+        if self.config.method == "paper":
+            return self._paper_revolution(rev)
+        if not self._tracking:
+            return self._acquire(rev)
+        return self._track(rev)
+
+    # ------------------------------------------------------------------ ours
+
+    def _acquire(self, rev: Revolution) -> PoseRecord:
+        cfg = self.config
+        t_end = float(rev.t_s[-1])
+        prior = self._acquisition_prior(rev)
+        if prior is None:
+            return self._no_fix(rev, t_end, ())
+        obs, statuses = extract_widening(
+            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, None, cfg.extraction
+        )
+        if len(obs) < 3:
+            return self._no_fix(rev, t_end, tuple(statuses))
+        xy0 = np.array([prior.x_mm, prior.y_mm])
+        ref = self._ref_xy()
+        idx = [o.ref_index for o in obs]
+        ranges = np.array([self._correct(o, xy0) for o in obs])
+        sig = np.array([o.sigma_mm for o in obs])
+        try:
+            fix = solve_position(ref[idx], ranges, sig, x0=xy0)
+        except EstimationError:
+            return self._no_fix(rev, t_end, tuple(statuses))
+        if not fix.converged or not np.all(np.isfinite(fix.xy)):
+            return self._no_fix(rev, t_end, tuple(statuses))
+        heading = self._heading_from_bearings(fix.xy, obs, prior.heading_deg)
+        t_fix = float(np.mean([o.t_s for o in obs]))
+        # A one-revolution fix of a node that may be moving carries up to half a
+        # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
+        cov = fix.cov + np.eye(2) * 60.0**2
+        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0)
+        self._tracking = True
+        self._last_fix = fix.xy.copy()
+        self._last_heading = heading
+        est = self._tracker.predict(t_end)
+        return self._record(rev, est, obs, statuses, "reinit", fix.residuals_mm)
+
+    def _acquisition_prior(self, rev: Revolution) -> PosePrior | None:
+        cfg = self.config
+        if self._last_fix is not None:
+            heading = self._last_heading if self._last_heading is not None else 0.0
+            return PosePrior(
+                float(self._last_fix[0]),
+                float(self._last_fix[1]),
+                heading,
+                cfg.acquire_sigma_xy_mm,
+                cfg.acquire_sigma_heading_deg * 3.0,
+            )
+        if self._initial_xy is not None and self._initial_heading is not None:
+            return PosePrior(
+                self._initial_xy[0],
+                self._initial_xy[1],
+                self._initial_heading,
+                cfg.acquire_sigma_xy_mm,
+                cfg.acquire_sigma_heading_deg,
+            )
+        # No usable prior: localise from the scan over ~localisation_seconds of revolutions.
+        self._pending_revs.append(rev)
+        span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
+        if span < cfg.localisation_seconds:
+            return None
+        revs = self._pending_revs
+        self._pending_revs = []
+        from lidar_ips.core import localisation
+
+        try:
+            pose = localisation.localise_revolutions(
+                self.site,
+                revs,
+                heading_deg=self._initial_heading,
+                initial_xy=self._initial_xy,
+            )
+        except EstimationError as exc:
+            self.events.append(f"localisation failed: {exc}")
+            return None
+        self.events.append(
+            f"localised at ({pose.x_mm:.0f}, {pose.y_mm:.0f}) mm, heading {pose.heading_deg:.1f}"
+        )
+        self._last_fix = np.array([pose.x_mm, pose.y_mm])
+        self._last_heading = pose.heading_deg
+        return PosePrior(
+            pose.x_mm,
+            pose.y_mm,
+            pose.heading_deg,
+            max(pose.sigma_xy_mm * 3.0, 100.0),
+            max(pose.sigma_heading_deg * 3.0, 3.0),
+        )
+
+    def _heading_from_bearings(
+        self, xy: F64, obs: Sequence[RangeObservation], fallback: float
+    ) -> float:
+        """Heading (deg) from measured X2 angles: psi = a_i + room bearing of ref i."""
+        ref = self._ref_xy()
+        vals = []
+        for o in obs:
+            if o.sigma_angle_deg <= self.config.bearing_sigma_max_deg:
+                d = ref[o.ref_index] - xy
+                vals.append(math.radians(o.x2_angle_deg) + math.atan2(d[1], d[0]))
+        if not vals:
+            return fallback
+        return math.degrees(math.atan2(np.mean(np.sin(vals)), np.mean(np.cos(vals)))) % 360.0
+
+    def _track(self, rev: Revolution) -> PoseRecord:
+        cfg = self.config
+        tr = self._tracker
+        t_end = float(rev.t_s[-1])
+        ref = self._ref_xy()
+        est0 = tr.predict(float(rev.t_s[0]))
+        heading0 = est0.heading_deg if est0.heading_deg is not None else (self._last_heading or 0.0)
+        # Extract each reference at the pose predicted for the instant the beam passes it.
+        obs: list[RangeObservation] = []
+        statuses: list[ReferenceStatus] = []
+        d = ref - est0.xy[None, :]
+        bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+        a_pred = np.mod(heading0 - bearing, 360.0)
+        diff = np.abs((rev.angle_deg[None, :] - a_pred[:, None] + 180.0) % 360.0 - 180.0)
+        k = np.argmin(diff, axis=1)
+        t_pass = rev.t_s[k]
+        for i in range(len(self._ids)):
+            e = tr.predict(float(t_pass[i]))
+            h = e.heading_deg if e.heading_deg is not None else heading0
+            sig_h = e.heading_sigma_deg if e.heading_sigma_deg is not None else 5.0
+            prior = PosePrior(
+                float(e.xy[0]),
+                float(e.xy[1]),
+                h,
+                e.sigma_mm + cfg.motion_margin_mm,
+                sig_h + 0.2,
+            )
+            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i)
+            obs += o_i
+            statuses += s_i
+        obs.sort(key=lambda o: o.t_s)
+        innovations: list[float] = []
+        used: list[RangeObservation] = []
+        for o in obs:
+            e = tr.predict(o.t_s)
+            rng = self._correct(o, e.xy)
+            sigma = o.sigma_mm
+            res = tr.update_range(o.t_s, ref[o.ref_index], rng, sigma)
+            if res.accepted:
+                used.append(o)
+                innovations.append(res.innovation)
+                if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg:
+                    tr.update_bearing(o.t_s, ref[o.ref_index], o.x2_angle_deg, o.sigma_angle_deg)
+            else:
+                statuses = [
+                    s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
+                    for s in statuses
+                ]
+        if tr.needs_reinit:
+            self.events.append(f"revolution {rev.index}: track diverged, re-acquiring")
+            est = tr.predict(t_end)
+            self._last_fix = est.xy.copy()
+            self._last_heading = est.heading_deg
+            self._tracking = False
+            return self._acquire(rev)
+        if self._updater is not None and len(used) >= 3:
+            e_mid = tr.predict(float(np.mean([o.t_s for o in used])))
+            self._updater.observe(
+                e_mid.xy,
+                None,
+                [o.ref_index for o in used],
+                np.array([o.range_mm for o in used]),
+                np.array([o.sigma_mm for o in used]),
+                np.array([o.t_s for o in used]),
+                epoch_t_s=e_mid.t_s,
+                velocity_mm_s=e_mid.velocity_mm_s,
+            )
+            new_ref = self._updater.current_ref_xy()
+            if float(np.max(np.abs(new_ref - self._rmap.ref_xy))) > 0.5:
+                self._rmap = self._rmap.with_ref_xy(new_ref)
+        est = tr.predict(t_end)
+        self._last_fix = est.xy.copy()
+        self._last_heading = est.heading_deg
+        quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
+        return self._record(rev, est, used, statuses, quality, np.array(innovations))
+
+    # ------------------------------------------------------------------ paper
+
+    def _paper_revolution(self, rev: Revolution) -> PoseRecord:
+        assert self._paper is not None
+        cfg = self.config
+        t_end = float(rev.t_s[-1])
+        prior = self._acquisition_prior(rev)
+        if prior is None:
+            return self._no_fix(rev, t_end, ())
+        if self._last_fix is not None:
+            prior = replace(prior, sigma_xy_mm=150.0, sigma_heading_deg=2.0)
+        obs, statuses = extract_widening(
+            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, None, cfg.extraction
+        )
+        ranges = np.full(len(self._ids), np.nan)
+        for o in obs:
+            ranges[o.ref_index] = o.range_mm
+        xy, info = self._paper.step(ranges, t_end)
+        if not info.ok or not np.all(np.isfinite(xy)):
+            return self._no_fix(rev, t_end, tuple(statuses))
+        self._last_fix = np.asarray(xy, np.float64).copy()
+        if cfg.use_rpum:
+            self._rmap = self._rmap.with_ref_xy(self._paper.ref_xy())
+        used = [o for o in obs if o.ref_index in info.used]
+        ref = self._paper.ref_xy()
+        idx = [o.ref_index for o in used]
+        sig = range_sigma_mm(np.hypot(*(ref[idx] - xy[None, :]).T))
+        cov = crlb_cov(ref[idx], xy, sig)
+        heading = self._heading_from_bearings(xy, used, prior.heading_deg)
+        self._last_heading = heading
+        res = info.residuals_mm[np.isfinite(info.residuals_mm)]
+        rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
+        return PoseRecord(
+            t_s=t_end,
+            x_mm=float(xy[0]),
+            y_mm=float(xy[1]),
+            heading_deg=heading,
+            sigma_mm=float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))),
+            cov=cov,
+            refs_used=tuple(self._ids[i] for i in idx),
+            residual_rms_mm=rms,
+            quality="ok" if len(used) >= 3 else "degraded",
+            revolution=rev.index,
+            statuses=tuple(statuses),
+            observations=tuple(used),
+        )
+
+    # ------------------------------------------------------------------ output
+
+    def _no_fix(
+        self, rev: Revolution, t_end: float, statuses: tuple[ReferenceStatus, ...]
+    ) -> PoseRecord:
+        return PoseRecord(
+            t_s=t_end,
+            x_mm=math.nan,
+            y_mm=math.nan,
+            heading_deg=math.nan,
+            sigma_mm=math.nan,
+            cov=_nan_cov(),
+            refs_used=(),
+            residual_rms_mm=math.nan,
+            quality="acquiring",
+            revolution=rev.index,
+            statuses=statuses,
+        )
+
+    def _record(
+        self,
+        rev: Revolution,
+        est: Any,
+        used: Sequence[RangeObservation],
+        statuses: Sequence[ReferenceStatus],
+        quality: Quality,
+        residuals: F64,
+    ) -> PoseRecord:
+        res = residuals[np.isfinite(residuals)] if residuals.size else residuals
+        rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
+        heading = est.heading_deg if est.heading_deg is not None else math.nan
+        return PoseRecord(
+            t_s=float(est.t_s),
+            x_mm=float(est.xy[0]),
+            y_mm=float(est.xy[1]),
+            heading_deg=float(heading),
+            sigma_mm=float(est.sigma_mm),
+            cov=np.asarray(est.cov, np.float64),
+            refs_used=tuple(self._ids[o.ref_index] for o in used),
+            residual_rms_mm=rms,
+            quality=quality,
+            revolution=rev.index,
+            statuses=tuple(statuses),
+            observations=tuple(used),
+        )
+
+    # ------------------------------------------------------------------ state
+
+    def to_state(self) -> dict[str, Any]:
+        """JSON-safe state (the site, calibration and config are not included)."""
+        if self.config.method == "paper":
+            raise EstimationError("state export is supported for method 'ours' only")
+        return {
+            "version": STATE_VERSION,
+            "node_id": self.node_id,
+            "tracking": self._tracking,
+            "tracker": self._tracker.to_state(),
+            "last_fix": None if self._last_fix is None else [float(v) for v in self._last_fix],
+            "last_heading": self._last_heading,
+            "revolutions": self.revolutions,
+            "updater": None if self._updater is None else self._updater.to_state(),
+        }
+
+    @classmethod
+    def from_state(
+        cls,
+        state: dict[str, Any],
+        site: Site,
+        calibration: Calibration | None = None,
+        config: EngineConfig | None = None,
+    ) -> PositioningEngine:
+        if state.get("version") != STATE_VERSION:
+            raise EstimationError(f"unsupported engine state version {state.get('version')!r}")
+        eng = cls(site, state.get("node_id"), calibration, config)
+        eng._tracker = Tracker.from_state(state["tracker"])
+        eng._tracking = bool(state["tracking"])
+        lf = state.get("last_fix")
+        eng._last_fix = None if lf is None else np.array(lf, np.float64)
+        lh = state.get("last_heading")
+        eng._last_heading = None if lh is None else float(lh)
+        eng.revolutions = int(state.get("revolutions", 0))
+        if state.get("updater") is not None:
+            eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
+            eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
+        return eng
+
+
+def _extract_one(
+    rev: Revolution, rmap: ReferenceMap, prior: PosePrior, config: ExtractionConfig, i: int
+) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
+    """Reference ``i`` in ``rev``; after a pass that finds nothing (occlusion, a fast turn)
+    the search is widened rather than given up."""
+    obs: list[RangeObservation] = []
+    st: list[ReferenceStatus] = []
+    for scale in (1.0, 3.0, 9.0):
+        obs, st = extract(
+            rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior, None, config,
+            search_scale=scale, only=[i],
+        )  # fmt: skip
+        if obs or not st or st[0].reason not in RETRY_REASONS:
+            break
+    return obs, st
+
+
+def _outlier(ref_index: int, why: str) -> ReferenceStatus:
+    return ReferenceStatus(ref_index, False, RejectReason.OUTLIER, why)

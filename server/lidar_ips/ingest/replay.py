@@ -1,0 +1,53 @@
+"""Replay a capture file through the decoder: packet batches or revolutions, in order."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from lidar_ips.core.x2 import (
+    DecodeStats,
+    PacketBatch,
+    Revolution,
+    RevolutionAssembler,
+    StreamDecoder,
+)
+from lidar_ips.ingest.file_source import FileSource
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Replay:
+    """Decode one capture file; iterate :meth:`batches` or :meth:`revolutions` once.
+
+    After iterating, ``stats`` holds the decoder's counters and ``damage`` the file's damage
+    message (None when intact).
+    """
+
+    path: str | os.PathLike[str]
+    stats: DecodeStats = field(default_factory=DecodeStats)
+    damage: str | None = None
+
+    def batches(self) -> Iterator[PacketBatch]:
+        source = FileSource(self.path)
+        dec = StreamDecoder()
+        for t_us, data in source:
+            batch = dec.feed(data, t_us)
+            if batch.n_packets:
+                yield batch
+        tail = dec.finish()
+        if tail.n_packets:
+            yield tail
+        self.stats = dec.stats
+        self.damage = source.damage
+        if self.damage:
+            logger.warning("%s: %s", source.name, self.damage)
+
+    def revolutions(self) -> Iterator[Revolution]:
+        asm = RevolutionAssembler()
+        for batch in self.batches():
+            yield from asm.push(batch)
+        yield from asm.finish()
