@@ -91,6 +91,7 @@ class Scene:
         name: str,
         centre: tuple[float, float],
         facing_deg: float,
+        *,
         width_mm: float = 160.0,
         thickness_mm: float = 6.0,
         bias_mm: float = 0.0,
@@ -269,7 +270,7 @@ def paper_scene(
             cx, cy = ax + nx * off, ay + ny * off
             if facing == "aim":  # re-aim from the actual centre (a small change)
                 f = _aim_facing((cx, cy), AIM)
-            scene.add_plate(name, (cx, cy), f, width_mm, bias_mm=b)
+            scene.add_plate(name, (cx, cy), f, width_mm=width_mm, bias_mm=b)
             refs.append(ReferencePoint(name, cx, cy, "plate", facing_deg=f, width_mm=width_mm))
     site = Site(
         name="paper-room",

@@ -80,6 +80,11 @@ def make_truth(site: Site, rng: np.random.Generator) -> Truth:
 BiasFn = Callable[[int, F], float]
 
 
+def standing(xy: F) -> Callable[[float], F]:
+    """The trajectory of a node standing still at ``xy``."""
+    return lambda t: xy
+
+
 def measure(
     truth: Truth,
     pos: Callable[[float], F],
@@ -124,7 +129,7 @@ def point_captures(
     caps, true_xy = [], {}
     for j, (pid, mk) in enumerate(marks.items()):
         xy = np.array(mk) + (rng.normal(0.0, 3.0, 2) if noise else 0.0)
-        revs = measure(truth, lambda t, xy=xy: xy, 10.0 * j, n_rev, rng, noise=noise, bias_fn=bias_fn)
+        revs = measure(truth, standing(xy), 10.0 * j, n_rev, rng, noise=noise, bias_fn=bias_fn)
         obs = tuple(o for r in revs for o in r)
         caps.append(PointCapture(pid, mk[0], mk[1], obs, 3.0, (f"{pid}.x2t",)))
         true_xy[pid] = xy
@@ -168,7 +173,13 @@ def walk_capture(
 ) -> WalkCapture:
     pos, period = loop_path()
     revs = measure(
-        truth, lambda t: pos(t - 100.0), 100.0, int(period / REV_S), rng, noise=noise, bias_fn=bias_fn
+        truth,
+        lambda t: pos(t - 100.0),
+        100.0,
+        int(period / REV_S),
+        rng,
+        noise=noise,
+        bias_fn=bias_fn,
     )
     return WalkCapture(tuple(WalkEpoch(tuple(r)) for r in revs), "walk.x2t")
 
@@ -179,7 +190,9 @@ def static_error(
     """Error of the fix from 120 averaged revolutions (20 s standing still) at ``xy``."""
     revs = measure(truth, lambda t: xy, 0.0, 120, rng, bias_fn=bias_fn)
     n = truth.ref_xy.shape[0]
-    mean = np.array([np.mean([o.range_mm for r in revs for o in r if o.ref_index == i]) for i in range(n)])
+    mean = np.array(
+        [np.mean([o.range_mm for r in revs for o in r if o.ref_index == i]) for i in range(n)]
+    )
     return float(np.hypot(*(cal.locate_static(mean) - xy)))
 
 
@@ -194,7 +207,9 @@ def range_model_error_rms(cal: Calibration, truth: Truth) -> float:
     errs = []
     for i in range(truth.ref_xy.shape[0]):
         true_r = (1 + truth.scale) * np.hypot(*(g - truth.ref_xy[i]).T) + truth.bias[i]
-        model = np.array([cal.range_model(i, float(np.hypot(*(x - cal.ref_xy()[i]))), x) for x in g])
+        model = np.array(
+            [cal.range_model(i, float(np.hypot(*(x - cal.ref_xy()[i]))), x) for x in g]
+        )
         errs.append(model - true_r)
     return float(np.sqrt(np.mean(np.square(errs))))
 
@@ -260,9 +275,12 @@ def test_paper_ec_works_at_its_training_points_and_less_well_between_them() -> N
         assert paper.method == "paper" and paper.paper_ec is not None
         for pid, mk in MARKS.items():
             # the node put back where it was trained; EC maps that placement onto its mark
-            revs = measure(truth, lambda t, xy=true_xy[pid]: xy, 0.0, 120, rng)
+            revs = measure(truth, standing(true_xy[pid]), 0.0, 120, rng)
             mean = np.array(
-                [np.mean([o.range_mm for r in revs for o in r if o.ref_index == i]) for i in range(3)]
+                [
+                    np.mean([o.range_mm for r in revs for o in r if o.ref_index == i])
+                    for i in range(3)
+                ]
             )
             train.append(float(np.hypot(*(paper.locate_static(mean) - np.array(mk)))))
         caps18, _ = point_captures(truth, rng)
@@ -307,7 +325,10 @@ def test_noise_free_data_recover_the_truth_exactly() -> None:
 
     walks = [
         WalkCapture(tuple(WalkEpoch(tuple(r)) for r in measure(truth, f, t0, 12, rng, noise=False)))
-        for f, t0 in ((line(1500, 3300, 1000, 0, 100), 100.0), (line(3700, 2900, 0, 800, 200), 200.0))
+        for f, t0 in (
+            (line(1500, 3300, 1000, 0, 100), 100.0),
+            (line(3700, 2900, 0, 800, 200), 200.0),
+        )
     ]
     weak = JointOptions(survey_sigma_mm=1e6, bias_sigma_mm=1e6, scale_sigma=1.0)
     for w in ([], walks):
@@ -392,7 +413,7 @@ def test_unseen_reference_is_reported_and_left_at_its_survey() -> None:
     truth = make_truth(site, rng)
     caps = []
     for j, (pid, mk) in enumerate(MARKS.items()):
-        revs = measure(truth, lambda t, mk=mk: np.array(mk), 10.0 * j, 18, rng, visible=(0, 1, 2))
+        revs = measure(truth, standing(np.array(mk)), 10.0 * j, 18, rng, visible=(0, 1, 2))
         caps.append(PointCapture(pid, mk[0], mk[1], tuple(o for r in revs for o in r)))
     cal = calibrate(site, caps)
     assert {"E.x", "E.y", "E.bias"} <= set(cal.not_determined)
@@ -411,13 +432,15 @@ def test_parameters_the_data_cannot_reduce_are_reported_not_guessed() -> None:
     caps = []
     for j, (pid, mk) in enumerate(MARKS.items()):
         vis = (0, 1, 2, 3) if pid == "H" else (0, 1, 2)
-        revs = measure(truth, lambda t, mk=mk: np.array(mk), 10.0 * j, 18, rng, visible=vis)
+        revs = measure(truth, standing(np.array(mk)), 10.0 * j, 18, rng, visible=vis)
         caps.append(PointCapture(pid, mk[0], mk[1], tuple(o for r in revs for o in r)))
     cal = calibrate(site, caps)
     flagged = [p for p in cal.not_determined if p.startswith("E.")]
     assert flagged, cal.not_determined
     assert all(p.startswith("E.") for p in cal.not_determined)
-    assert any("not determined by the data" in w and "left at survey value" in w for w in cal.warnings)
+    assert any(
+        "not determined by the data" in w and "left at survey value" in w for w in cal.warnings
+    )
     names = {"E.x": 0, "E.y": 1}
     for p in flagged:
         if p in names:
@@ -492,8 +515,10 @@ def test_document_round_trip_is_json_safe_and_lossless() -> None:
     truth = make_truth(site, rng)
     caps = []
     for j, (pid, mk) in enumerate(MARKS.items()):
-        revs = measure(truth, lambda t, mk=mk: np.array(mk), 10.0 * j, 18, rng, visible=(0, 1, 2))
-        caps.append(PointCapture(pid, mk[0], mk[1], tuple(o for r in revs for o in r), 3.0, ("a.x2t",)))
+        revs = measure(truth, standing(np.array(mk)), 10.0 * j, 18, rng, visible=(0, 1, 2))
+        caps.append(
+            PointCapture(pid, mk[0], mk[1], tuple(o for r in revs for o in r), 3.0, ("a.x2t",))
+        )
     for cal in (calibrate(site, caps), calibrate(site, caps, method="paper")):
         doc = cal.to_document()
         text = json.dumps(doc, allow_nan=False)

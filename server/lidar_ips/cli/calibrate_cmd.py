@@ -6,23 +6,18 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from lidar_ips.core.calibration import (
-    Calibration,
-    PointCapture,
-    WalkCapture,
-    WalkEpoch,
-    calibrate,
-)
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
-from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.calibration import Calibration, PointCapture, WalkCapture, calibrate
 from lidar_ips.core.site import Site
+from lidar_ips.core.x2 import PacketBatch
 from lidar_ips.errors import CalibrationError, LidarIpsError
 from lidar_ips.ingest.replay import Replay
+from lidar_ips.procedures import point_capture, walk_capture
 from lidar_ips.site_document import load_site
 
 
@@ -72,76 +67,60 @@ def _heading(site: Site, node: str | None) -> float | None:
         raise LidarIpsError(str(exc)) from exc
 
 
-def _track(
-    site: Site,
-    *,
-    path: str,
-    node: str | None,
-    xy: tuple[float, float] | None,
-    heading: float | None,
-    bar: tqdm[Any],
-) -> tuple[list[PoseRecord], Replay]:
-    """Run the uncalibrated engine over a capture; the observations it fused per revolution."""
-    engine = PositioningEngine(
-        site,
-        node,
-        None,
-        EngineConfig(use_ec=False, use_rpum=False),
-        initial_xy=xy,
-        heading_deg=heading,
-    )
-    replay = Replay(path)
-    records: list[PoseRecord] = []
-    for batch in replay.batches():
-        got = engine.feed(batch)
-        records += got
-        bar.update(len(got))
-    records += engine.finish()
-    if replay.damage:
-        bar.write(f"warning: {path}: {replay.damage}")
-    return records, replay
-
-
 def collect(
     site: Site,
     points: list[tuple[str, str]],
     walks: list[str],
     node: str | None,
 ) -> tuple[list[PointCapture], list[WalkCapture]]:
+    """Read every capture once (with a progress bar) into calibration data."""
     heading = _heading(site, node)
-    captures: dict[str, list[tuple[str, list[RangeObservation]]]] = {}
+    initial = None
+    if node is not None and site.node(node).initial is not None:
+        init = site.node(node).initial
+        assert init is not None
+        initial = (init.x, init.y)
+    by_point: dict[str, list[str]] = {}
+    for point_id, path in points:
+        by_point.setdefault(point_id, []).append(path)
+    replays: list[Replay] = []
+
+    def batches(path: str) -> Iterable[PacketBatch]:
+        replay = Replay(path)
+        replays.append(replay)
+        return replay.batches()
+
     with tqdm(desc="revolutions", unit="rev", file=sys.stderr, disable=None) as bar:
-        for point_id, path in points:
-            try:
-                cp = site.calibration_point(point_id)
-            except KeyError as exc:
-                raise CalibrationError(
-                    f"--point {point_id}: {exc.args[0]}; the site's calibration points are "
-                    + (", ".join(p.id for p in site.calibration_points) or "none")
-                ) from exc
+        point_caps = []
+        for point_id, paths in by_point.items():
             bar.set_postfix_str(f"point {point_id}")
-            records, _ = _track(
-                site, path=path, node=node, xy=(cp.x, cp.y), heading=heading, bar=bar
+            point_caps.append(
+                point_capture(
+                    site,
+                    point_id,
+                    [(p, batches(p)) for p in paths],
+                    node_id=node,
+                    heading_deg=heading,
+                    progress=bar.update,
+                )
             )
-            obs = [o for r in records for o in r.observations]
-            captures.setdefault(point_id, []).append((path, obs))
-        walk_caps: list[WalkCapture] = []
+        walk_caps = []
         for path in walks:
             bar.set_postfix_str(f"walk {Path(path).name}")
-            records, _ = _track(site, path=path, node=node, xy=None, heading=heading, bar=bar)
-            epochs = tuple(
-                WalkEpoch(r.observations, (r.x_mm, r.y_mm))
-                for r in records
-                if r.has_fix and r.observations
+            walk_caps.append(
+                walk_capture(
+                    site,
+                    path,
+                    batches(path),
+                    node_id=node,
+                    initial_xy=initial,
+                    heading_deg=heading,
+                    progress=bar.update,
+                )
             )
-            walk_caps.append(WalkCapture(epochs, source=path))
-    point_caps = []
-    for point_id, items in captures.items():
-        cp = site.calibration_point(point_id)
-        all_obs = tuple(o for _, ob in items for o in ob)
-        point_caps.append(
-            PointCapture(point_id, cp.x, cp.y, all_obs, sources=tuple(p for p, _ in items))
-        )
+    for replay in replays:
+        if replay.damage:
+            print(f"warning: {replay.path}: {replay.damage}", file=sys.stderr)
     return point_caps, walk_caps
 
 

@@ -51,10 +51,19 @@ Two methods produce one :class:`Calibration`:
     iteratively reweighted least squares; a step is only accepted when the robust cost does
     not increase, so the cost history is monotone.
 
-    Gauge: ranges are invariant to a rigid motion of map plus trajectory (accuracy.md §4); the
-    calibration points' +-3 mm marks and the survey prior fix it. Parameters whose posterior
-    sigma is not below ``determined_ratio`` x prior sigma are reported as "not determined by
-    the data" and fixed at their prior (survey) value; references never observed likewise.
+    Gauge: ranges are invariant to a rigid motion of map plus trajectory (accuracy.md §4),
+    and with the scale error in the model also to a common dilation ``(p, X, 1+s) ->
+    (k p, k X, (1+s)/k)``: so s is fixed only by the spread of the known marks and by the
+    survey prior, not by ranges alone. The +-3 mm marks and the survey prior fix these four
+    directions; noise-free data therefore give the truth exactly only when the priors are
+    uninformative (tests), otherwise the MAP estimate. Parameters whose posterior sigma is not
+    below ``determined_ratio`` x prior sigma are reported as "not determined by the data" and
+    fixed at their prior (survey) value; references never observed likewise.
+
+    Facing angles of the plates are not parameters: the range model has no incidence term, so
+    ranges carry no information on them; they are reported from the site unchanged
+    (``facing_estimated = False``). An incidence-dependent remainder ends up in the residual
+    field.
 
     After the fit, a :class:`ResidualField` interpolates each reference's remaining mean
     residual between the calibration points smoothly (regularised Gaussian RBF / simple
@@ -301,6 +310,11 @@ def _inv_spd(S: F64) -> F64:
     inv = np.linalg.pinv(Ss, hermitian=True)
     out = inv / dg[:, None] / dg[None, :]
     return np.asarray(0.5 * (out + out.T), dtype=np.float64)
+
+
+def _sd(variance: float) -> float:
+    """Standard deviation from a variance that rounding may have pushed slightly below 0."""
+    return math.sqrt(max(variance, 0.0))
 
 
 def _huber_weights(z: F64, k: float) -> F64:
@@ -625,6 +639,8 @@ class PointReport:
 
 @dataclass(frozen=True)
 class WalkReport:
+    """One walk: epochs given, epochs used (>= 3 references and an initial fix)."""
+
     source: str
     n_epochs: int
     n_epochs_used: int
@@ -634,8 +650,10 @@ class WalkReport:
 
 @dataclass(frozen=True)
 class SolverReport:
+    """LM diagnostics: total iterations, phases (1: least squares, 2: then Huber)."""
+
     iterations: int
-    outer_iterations: int
+    phases: int
     converged: bool
     final_cost: float
     cost_history: tuple[float, ...]  # robust cost after each accepted step of the final solve
@@ -837,7 +855,7 @@ class Calibration:
             if self.solver is None
             else {
                 "iterations": self.solver.iterations,
-                "outer_iterations": self.solver.outer_iterations,
+                "phases": self.solver.phases,
                 "converged": self.solver.converged,
                 "final_cost": _jf(self.solver.final_cost),
                 "cost_history": [_jf(c) for c in self.solver.cost_history],
@@ -909,7 +927,7 @@ class Calibration:
                 if sv is None
                 else SolverReport(
                     iterations=int(_req(sv, "iterations")),
-                    outer_iterations=int(_req(sv, "outer_iterations")),
+                    phases=int(_req(sv, "phases")),
                     converged=bool(_req(sv, "converged")),
                     final_cost=_fnan(sv.get("final_cost")),
                     cost_history=tuple(_fnan(c) for c in sv.get("cost_history", [])),
@@ -1716,7 +1734,7 @@ def fit_joint(
     names = parameter_names(site)
     solve = _solve_joint(data, _Prior(pr.mean, pr.sigma, free), theta0, X0, options)
     # Parameters the data do not determine: report them, fix them at the prior, solve again.
-    post_sigma = np.sqrt(np.diag(solve.cov))
+    post_sigma = np.sqrt(np.maximum(np.diag(solve.cov), 0.0))
     ratio = np.where(free, post_sigma / pr.sigma, 0.0)
     undetermined = np.flatnonzero(free & (ratio > options.determined_ratio))
     if undetermined.size:
@@ -1770,11 +1788,11 @@ def fit_joint(
                 surveyed_xy=(r.x, r.y),
                 xy=(float(params.ref_xy[i, 0]), float(params.ref_xy[i, 1])),
                 xy_sigma_mm=(
-                    math.sqrt(float(cov[2 * i, 2 * i])),
-                    math.sqrt(float(cov[2 * i + 1, 2 * i + 1])),
+                    _sd(float(cov[2 * i, 2 * i])),
+                    _sd(float(cov[2 * i + 1, 2 * i + 1])),
                 ),
                 bias_mm=float(params.bias_mm[i]),
-                bias_sigma_mm=math.sqrt(float(cov[2 * n + i, 2 * n + i])),
+                bias_sigma_mm=_sd(float(cov[2 * n + i, 2 * n + i])),
                 facing_deg=r.facing_deg,
                 facing_estimated=False,
                 residual_rms_mm=rms[i],
@@ -1786,7 +1804,7 @@ def fit_joint(
         site_name=site.name,
         references=tuple(refs),
         scale=params.scale,
-        scale_sigma=math.sqrt(float(cov[3 * n, 3 * n])),
+        scale_sigma=_sd(float(cov[3 * n, 3 * n])),
         walks=tuple(walk_reports),
         warnings=tuple(warnings),
         not_determined=tuple(not_det),
@@ -1796,7 +1814,7 @@ def fit_joint(
         area_mm=area,
         solver=SolverReport(
             iterations=solve.iterations,
-            outer_iterations=solve.phases,
+            phases=solve.phases,
             converged=solve.converged,
             final_cost=solve.cost,
             cost_history=tuple(solve.history),

@@ -257,7 +257,7 @@ class PositioningEngine:
         if prior is None:
             return self._no_fix(rev, t_end, ())
         obs, statuses = extract_widening(
-            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, None, cfg.extraction
+            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
         )
         if len(obs) < 3:
             return self._no_fix(rev, t_end, tuple(statuses))
@@ -281,7 +281,7 @@ class PositioningEngine:
         self._tracking = True
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
-        est = self._tracker.predict(t_end)
+        est = self._tracker.predict(max(t_end, t_fix))
         return self._record(rev, est, obs, statuses, "reinit", fix.residuals_mm)
 
     def _acquisition_prior(self, rev: Revolution) -> PosePrior | None:
@@ -354,7 +354,7 @@ class PositioningEngine:
         tr = self._tracker
         t_end = float(rev.t_s[-1])
         ref = self._ref_xy()
-        est0 = tr.predict(float(rev.t_s[0]))
+        est0 = tr.predict(max(float(rev.t_s[0]), tr.time_s))
         heading0 = est0.heading_deg if est0.heading_deg is not None else (self._last_heading or 0.0)
         # Extract each reference at the pose predicted for the instant the beam passes it.
         obs: list[RangeObservation] = []
@@ -366,7 +366,7 @@ class PositioningEngine:
         k = np.argmin(diff, axis=1)
         t_pass = rev.t_s[k]
         for i in range(len(self._ids)):
-            e = tr.predict(float(t_pass[i]))
+            e = tr.predict(max(float(t_pass[i]), tr.time_s))
             h = e.heading_deg if e.heading_deg is not None else heading0
             sig_h = e.heading_sigma_deg if e.heading_sigma_deg is not None else 5.0
             prior = PosePrior(
@@ -383,7 +383,7 @@ class PositioningEngine:
         innovations: list[float] = []
         used: list[RangeObservation] = []
         for o in obs:
-            e = tr.predict(o.t_s)
+            e = tr.predict(max(o.t_s, tr.time_s))
             rng = self._correct(o, e.xy)
             sigma = o.sigma_mm
             res = tr.update_range(o.t_s, ref[o.ref_index], rng, sigma)
@@ -399,13 +399,14 @@ class PositioningEngine:
                 ]
         if tr.needs_reinit:
             self.events.append(f"revolution {rev.index}: track diverged, re-acquiring")
-            est = tr.predict(t_end)
+            est = tr.predict(max(t_end, tr.time_s))
             self._last_fix = est.xy.copy()
             self._last_heading = est.heading_deg
             self._tracking = False
             return self._acquire(rev)
         if self._updater is not None and len(used) >= 3:
-            e_mid = tr.predict(float(np.mean([o.t_s for o in used])))
+            # Linearise at the filter time (the last fused range), de-skewed by the velocity.
+            e_mid = tr.predict(tr.time_s)
             self._updater.observe(
                 e_mid.xy,
                 None,
@@ -419,7 +420,7 @@ class PositioningEngine:
             new_ref = self._updater.current_ref_xy()
             if float(np.max(np.abs(new_ref - self._rmap.ref_xy))) > 0.5:
                 self._rmap = self._rmap.with_ref_xy(new_ref)
-        est = tr.predict(t_end)
+        est = tr.predict(max(t_end, tr.time_s))
         self._last_fix = est.xy.copy()
         self._last_heading = est.heading_deg
         quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
@@ -437,7 +438,7 @@ class PositioningEngine:
         if self._last_fix is not None:
             prior = replace(prior, sigma_xy_mm=150.0, sigma_heading_deg=2.0)
         obs, statuses = extract_widening(
-            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, None, cfg.extraction
+            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
         )
         ranges = np.full(len(self._ids), np.nan)
         for o in obs:
@@ -568,8 +569,8 @@ def _extract_one(
     st: list[ReferenceStatus] = []
     for scale in (1.0, 3.0, 9.0):
         obs, st = extract(
-            rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior, None, config,
-            search_scale=scale, only=[i],
+            rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior,
+            config=config, search_scale=scale, only=[i],
         )  # fmt: skip
         if obs or not st or st[0].reason not in RETRY_REASONS:
             break

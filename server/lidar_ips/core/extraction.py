@@ -9,42 +9,61 @@ from a node with heading ``h`` lies at room bearing ``h - a``. Times are node-cl
 
 Per reference, per revolution (:func:`extract`):
 
-1. **Prediction.** From the prior pose ``s`` and the reference point ``r``: range
-   ``D = |r - s|``, room bearing ``beta``, and the target's angular extent seen from ``s``
-   (plate: the bearings of its two edges; pole: ``+-asin(R / D)``). A plate whose face
-   looks away (incidence above ``max_incidence_deg``), a target out of the sensor's range,
-   or one behind an outline wall is ``not_visible``.
+1. **Prediction** (plain Python per reference). From the prior pose ``s`` and the
+   reference point ``r``: range ``D = |r - s|``, room bearing ``beta``, the target's angular
+   extent seen from ``s`` (plate: the bearings of its two edges; pole: ``+-asin(R / D)``),
+   and the outline wall it stands on. A plate whose face looks away (incidence above
+   ``max_incidence_deg``), a target out of the sensor's range, or one behind an outline
+   wall (non-convex rooms) is ``not_visible``.
 2. **Window.** Returns whose room bearing (at the prior heading) lies within the extent
-   widened by ``U = k * sigma_angle`` (the prior's angular uncertainty at range ``D``,
-   ``sigma_angle^2 = sigma_heading^2 + (sigma_xy / D)^2``) plus ``context_deg`` of
-   background on each side. Boolean masks over the whole revolution, wrap-safe at 0/360.
+   widened by ``U = k sigma_a`` (``sigma_a^2 = sigma_heading^2 + (sigma_xy / D)^2``, the
+   prior's angular uncertainty at range ``D``) plus ``context_deg`` of background each side,
+   found through a 0.5-degree bin table (wrap-safe at 0/360).
 3. **Template posterior.** For each heading correction ``delta`` on a grid over
-   ``[-U, U]`` (one correction per target: it absorbs heading error and the lateral part
-   of the position error) each window return is assigned to the target's *core* (its
-   extent shrunk by ``edge_margin_mm`` against mixed pixels), the edge band (ignored), or
-   the background. Core returns are compared with the target surface (plate line, pole
-   circle), background returns with the outline wall behind the target; each group gets a
-   free range offset (position error along the line of sight, a surface's bias), and the
-   cost is a truncated quadratic ``sum min(z^2, T^2) - 1``. With a Gaussian prior on
-   ``delta`` this gives a posterior over where the target is (a likelihood-field template
-   match, cf. Olson, "Real-time correlative scan matching", ICRA 2009, in one dimension).
-   The *evidence* is the cost of "everything is background" minus the best cost.
-4. **Selection.** With evidence (the target is distinguishable from its wall) the
-   returns are the core at the best ``delta``; the measured centre bearing is the local
-   posterior mean. Without evidence (a plate whose rough-surface bias puts its returns
-   level with its wall, or a person in front) returns are selected purely by *where the
-   target is predicted to be*: the core shrunk by ``U`` at ``delta = 0``, i.e. returns that
-   hit the target whatever the true pose inside the prior's ``k``-sigma region. A
-   candidate surface is never required to *look* like a target, so a bias that places the
-   returns level with or behind the wall line does not lose the target.
-5. **Fit** (all references at once, vectorised). Plate: the line of the face, fitted by
-   IRLS (Huber, hard rejection) in the plate's own frame with its orientation held near
-   the surveyed ``facing_deg`` (a Gaussian prior on the slope), so a single return already
-   gives the face line (perpendicular offset along the known normal). Pole: the circle of
-   known radius, by Gauss-Newton over its centre in polar form ``(D, psi)`` with the
-   template posterior as prior on ``psi``. Both start from a mode-seeking seed (the return
-   with most neighbours within 3 sigma), so a second surface inside the gate cannot drag
-   the start; a second surface as large as the first is reported ``ambiguous``.
+   ``[-U, U]`` (one per target: it absorbs the heading error and the lateral part of the
+   position error) the window's returns split into the target's *core* (its extent shrunk
+   by ``edge_margin_mm`` against mixed pixels), an edge band, and the background. Core
+   returns are compared with the target's surface (plate line, pole circle), background
+   returns with the wall behind it; a shift changes each residual to first order by
+   ``-g delta`` (``g = d rho / d xi``). Each side has a free range offset with a Gaussian
+   prior (position error along the line of sight plus surface bias / outline survey
+   error), solved in closed form; returns out of the gate and in the band cost ``T^2``.
+   With the returns sorted by bearing every core is a contiguous run, so all shifts of all
+   targets are scored at once from prefix sums (binary search for the run ends), and a
+   second pass re-scores with the returns beyond ``T`` sigma of the best hypothesis as
+   outliers (a truncated quadratic). With a Gaussian prior on ``delta`` this is a
+   posterior over where the target is: a one-dimensional correlative match (Olson,
+   "Real-time correlative scan matching", ICRA 2009). The *evidence* is the chi-square of
+   "no target" (every return on the wall, offset and rotation free) minus the best one.
+4. **Selection** by the posterior probability of each return being on the core
+   (``>= select_probability``), plus, when there is evidence, the best shift's edge-band
+   returns that fit the target better than the wall. Without evidence (a plate whose
+   rough-surface bias puts its returns level with its wall) the posterior is the prior,
+   and returns are selected purely by *where the target is predicted to be*, never by
+   whether they look like a target: a bias that puts the returns level with or behind the
+   wall line does not lose the target.
+5. **Checks.** ``occluded``: returns where the target must be are nearer than it beyond
+   the gate. A wrong prior rotates the whole scene: the wall then lies off its predicted
+   offset, fits few background returns, or its residual trend implies a rotation outside
+   the search; such a target is not found ("the prior is off"), and when one target says
+   so, no other target is taken by its predicted location alone that revolution. Strong
+   evidence at two distinct shifts is ``ambiguous``; evidence below ``-evidence_min`` says
+   the target is not there.
+6. **Fit** (plain Python, a handful of returns per target). Plate: the face line
+   ``o = c + m tau`` in the plate's frame by weighted least squares with a Gaussian prior
+   on the slope (orientation near the surveyed ``facing_deg``), so one return already gives
+   the line (perpendicular offset along the known normal); IRLS (Huber, hard rejection at
+   ``reject_sigmas``) when a residual is large. Pole: Gauss-Newton for the centre in polar
+   form ``(D, psi)`` on the circle of known radius, prior on ``psi`` from the template.
+   Both start from a mode-seeking seed (the return with most others within 3 sigma), so a
+   second surface in the gate cannot drag the fit; one as large as the first is
+   ``ambiguous``.
+
+**Wide searches.** The first-order shift model holds for a couple of degrees. When ``U``
+exceeds ``search_chunk_deg`` (a loose prior, ``search_scale``) the template runs around
+trial headings ``search_chunk_deg`` apart; per target the detection with the best
+``evidence / 2 - (delta / sigma_a)^2 / 2`` inside its trial's central part wins.
+:func:`extract_widening` retries the references not found at growing ``search_scale``.
 
 **Observation semantics** (``RangeObservation``):
 
@@ -54,9 +73,11 @@ Per reference, per revolution (:func:`extract`):
   corrected by the template's ``delta``. An error ``e`` in that bearing moves the point
   along the face and changes the range by ``D * e * tan(incidence)`` (small for plates
   facing the node), which is included in ``sigma_mm``.
-* ``x2_angle_deg``: X2 angle of the centre, ``h + delta - beta`` (pole: ``- psi`` too);
-  ``sigma_angle_deg`` is the posterior std. When the edges were not resolved it is the
-  prior's ``sigma_angle``: the bearing was then *not* measured.
+* ``x2_angle_deg``: X2 angle of the centre, ``h + delta - beta`` (pole: ``- psi`` too, from
+  the circle fit). ``sigma_angle_deg``: the posterior std, floored at ``b / sqrt(24)``
+  (``b`` the beam spacing: each edge is located only within a beam interval) and capped
+  at the prior's ``sigma_a``: when the edges were not resolved the bearing was *not*
+  measured and that is what it says.
 * ``t_s``: the time at which the beam pointed at the centre: each used return's time
   moved by its angular distance to the centre over the rotation rate, averaged. The
   returns of one target span 1-3 beams (0.3-1 ms at 3 kHz); at 1.4 m/s that is <= 1.4 mm
@@ -64,8 +85,10 @@ Per reference, per revolution (:func:`extract`):
   targets are seen up to a revolution (1/6 s, 233 mm) apart, hence a time per observation.
 * ``sigma_mm``: ``sqrt(max(1, chi2/dof) * sigma_fit^2 + sigma_lateral^2)``, where
   ``sigma_fit`` is the fit's covariance with per-return noise
-  ``sigma(d) = sqrt(sigma0^2 + (k d_m^2)^2)`` (so ``~ sigma(d) / sqrt(n_eff)``, ``n_eff`` the
-  sum of robust weights) and ``chi2/dof`` inflates it when the residuals exceed the law.
+  ``sigma(d) = sqrt(sigma0^2 + (k d_m^2)^2 + surface^2)`` (so ``~ sigma(d) / sqrt(n_eff)``,
+  ``n_eff`` the sum of robust weights), ``chi2/dof`` inflates it when the residuals exceed
+  the law (times ``single_return_inflation`` for one return, which cannot check itself),
+  and ``sigma_lateral = D sigma_angle tan(incidence)`` for plates (zero for poles).
 * ``fit_rms_mm``: weighted RMS of the used returns' residuals to the fitted surface,
   along the beam. ``n_samples``: returns with non-zero robust weight.
 
@@ -90,6 +113,9 @@ from lidar_ips.core.site import Site
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 BOOL = npt.NDArray[np.bool_]
+
+X2_SAMPLE_RATE_HZ = 3000.0
+"""Returns per second of the X2 (one every 0.72 deg at 6 Hz)."""
 
 NOMINAL_RATE_DEG_S = 6.0 * 360.0
 """X2 rotation rate at its typical 6 Hz, used when a revolution is too short to measure it."""
@@ -142,25 +168,32 @@ class ExtractionConfig:
     ``max_range_mm``: the X2's specified 0.12-8 m. ``max_incidence_deg``: a plate seen more
     obliquely than this is not used (few returns, spot-smear bias).
 
-    Windows and gates: ``gate_sigmas`` (k) scales the prior's uncertainty into the
-    angular search half-width and into the range gate ``range_gate_mm + k sigma_xy +
-    k sigma(d)``; ``range_gate_mm`` covers survey error and surface bias (the study's C
-    bias is up to 60 mm). ``context_deg``: background kept either side of the target (two
-    beams at 6 Hz). ``edge_margin_mm``: the target's extent is shrunk by this much at each
-    edge before returns count as "on target" (beam footprint, mixed pixels).
-    ``grid_step_deg``/``max_grid``: resolution and size of the heading-correction grid.
+    Windows and gates: ``gate_sigmas`` (k) scales the prior's uncertainty into the angular
+    search half-width ``U`` and the range gate ``k sqrt(sigma_xy^2 + bias_sigma^2) +
+    k sigma(d)`` (+-150 mm at sigma_xy = 30 mm). ``bias_sigma_mm``: prior std of a target's
+    surface bias (the study's rough C: 20-60 mm); ``outline_sigma_mm``: of the outline's
+    survey. ``context_deg``: background kept either side of the target (two beams at 6 Hz).
+    ``edge_margin_mm``: the target's extent is shrunk by this much at each edge before
+    returns count as its core (beam footprint, mixed pixels). ``grid_step_deg`` /
+    ``max_grid``: the heading-correction grid. ``search_chunk_deg``: half-width of one
+    template pass; wider searches run several.
 
-    Decision: ``truncation_sigmas`` (T) caps a return's cost; ``evidence_min`` is the cost
-    drop (in chi-square units) that counts as "target distinguishable from background";
-    ``ambiguity_margin`` the log-posterior gap below which a second location makes the
-    target ambiguous; ``background_cost`` is a background return's cost when the site has
-    no outline to predict the wall.
+    Decision: ``truncation_sigmas`` (T): a return more than T sigma off costs ``T^2``;
+    ``band_penalty``: the cost of a return in the edge band (``T^2``: it explains
+    nothing). ``evidence_min``: the chi-square drop that counts as "target distinguishable
+    from its wall" (a bare wall reaches ~9 at the 99th percentile in the tests' room).
+    ``ambiguity_margin``: log-posterior gap below which a second location is ambiguous.
+    ``select_probability``: posterior probability of being on the core for a return to be
+    used. ``background_cost``: a background return's cost when the site has no outline.
+    ``min_wall_fit``: share of background returns that must fit the wall, else the scene
+    does not match the map.
 
-    Fit: ``min_samples_plate``/``min_samples_pole`` used returns (1 is enough with the
-    known facing / known radius: the fit is regularised); ``facing_sigma_deg`` is the prior
-    std of a plate's orientation around ``facing_deg``; ``huber_k`` and ``reject_sigmas``
-    are the IRLS weights (Huber threshold, hard rejection); ``wall_tolerance_mm``: an
-    outline wall this much nearer than the target hides it.
+    Fit: ``min_samples_plate`` / ``min_samples_pole`` used returns (1 is enough with the
+    known facing / radius: the fits are regularised); ``facing_sigma_deg``: prior std of a
+    plate's orientation around ``facing_deg``; ``huber_k`` and ``reject_sigmas``: IRLS
+    (Huber threshold, hard rejection); ``single_return_inflation``: sigma factor for a
+    one-return observation; ``wall_tolerance_mm``: an outline wall this much nearer than
+    the target hides it; ``irls_iterations``: at most this many reweighting passes.
     """
 
     noise_sigma0_mm: float = 2.0
@@ -170,17 +203,20 @@ class ExtractionConfig:
     max_range_mm: float = 8000.0
     max_incidence_deg: float = 75.0
     gate_sigmas: float = 3.0
-    range_gate_mm: float = 150.0
     context_deg: float = 1.5
     edge_margin_mm: float = 12.0
     grid_step_deg: float = 0.05
     max_grid: int = 401
     truncation_sigmas: float = 3.0
-    evidence_min: float = 6.0
+    evidence_min: float = 10.0
     ambiguity_margin: float = 2.0
     select_probability: float = 0.9
-    band_penalty: float = 2.0
+    band_penalty: float = 9.0
+    bias_sigma_mm: float = 40.0
+    outline_sigma_mm: float = 30.0
     single_return_inflation: float = 1.5
+    search_chunk_deg: float = 2.0
+    min_wall_fit: float = 0.4
     background_cost: float = 4.0
     min_samples_plate: int = 1
     min_samples_pole: int = 1
@@ -247,6 +283,24 @@ class ReferenceMap:
     walls: F64
     wall_line: F64
     convex: bool
+
+    @property
+    def rows(self) -> list[tuple[float, float, bool, float, float, float, float, float, float]]:
+        """Per reference, as Python floats: x, y, is_pole, radius, half width, facing (NaN
+        = faces the node), wall normal x, y and offset (NaN without a wall)."""
+        cached: list[tuple[float, float, bool, float, float, float, float, float, float]] | None
+        cached = self.__dict__.get("_rows")
+        if cached is None:
+            cached = [
+                (float(x), float(y), bool(p), float(r), float(w) / 2.0, float(f),
+                 float(wl[0]), float(wl[1]), float(wl[2]))
+                for (x, y), p, r, w, f, wl in zip(
+                    self.ref_xy, self.is_pole, self.radius_mm, self.width_mm, self.facing_deg,
+                    self.wall_line, strict=True,
+                )
+            ]  # fmt: skip
+            object.__setattr__(self, "_rows", cached)
+        return cached
 
     @property
     def n_refs(self) -> int:
@@ -362,6 +416,8 @@ class _Raw(NamedTuple):
     sigma_angle_deg: list[float]
     n_samples: list[int]
     fit_rms_mm: list[float]
+    score: list[float]  # 0.5 evidence - 0.5 (delta / sigma_angle)^2, comparable across chunks
+    delta_deg: list[float]  # heading correction found (incl. the chunk's offset)
 
 
 def _as_1d(name: str, x: npt.ArrayLike) -> F64:
@@ -374,6 +430,7 @@ def _as_1d(name: str, x: npt.ArrayLike) -> F64:
 # Columns of the per-candidate parameter table (one row per reference searched).
 _D, _BETA, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATE, _NUR, _DCOSNU = range(11)
 _POLE, _DMR, _CURV, _PW, _NUWR, _COSA, _R, _ELO, _EHI, _WIDTH = range(11, 21)
+_SIGT, _WT, _GATEK, _LAMT, _LAMW = range(21, 26)
 
 _BIN_PER_DEG = 2
 _N_BINS = 360 * _BIN_PER_DEG
@@ -404,10 +461,15 @@ def _run(
     distance_mm: npt.ArrayLike,
     rmap: ReferenceMap,
     prior: PosePrior,
+    *,
     cfg: ExtractionConfig,
-    search_scale: float,
-    only: Iterable[int] | None,
+    search_scale: float = 1.0,
+    only: Iterable[int] | None = None,
+    chunk: tuple[float, float] | None = None,
 ) -> _Raw:
+    """The extraction proper. ``chunk = (offset_deg, half_width_deg)``: search only
+    ``half_width`` around the prior heading (which the caller has moved by ``offset``),
+    keeping the prior on the total correction ``offset + delta``."""
     t_all = _as_1d("t_s", t_s)
     a_all = _as_1d("angle_deg", angle_deg)
     d_all = _as_1d("distance_mm", distance_mm)
@@ -433,10 +495,12 @@ def _run(
     out_range, out_angle, out_t = [nan] * n, [nan] * n, [nan] * n
     out_sigma, out_sig_a, out_rms = [nan] * n, [nan] * n, [nan] * n
     out_n = [0] * n
+    out_score, out_delta = [-math.inf] * n, [nan] * n
     raw = _Raw(
         refs, used, reason, detail, evidence, out_range, out_angle, out_t,
-        out_sigma, out_sig_a, out_n, out_rms,
+        out_sigma, out_sig_a, out_n, out_rms, out_score, out_delta,
     )  # fmt: skip
+    d_off = chunk[0] if chunk is not None else 0.0
     if n == 0 or t_all.size == 0:
         for i in range(n):
             reason[i] = RejectReason.TOO_FEW_SAMPLES
@@ -448,20 +512,26 @@ def _run(
     sx, sy, h = prior.x_mm, prior.y_mm, prior.heading_deg
     sig_xy = prior.sigma_xy_mm * search_scale
     sig_h = prior.sigma_heading_deg * search_scale
-    gate = cfg.range_gate_mm + k_sig * sig_xy
+    # Range gate about the predicted range: k sigma of (position along the line of sight,
+    # surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy = 30 mm).
+    gate = k_sig * math.hypot(sig_xy, cfg.bias_sigma_mm)
     cos_max = math.cos(math.radians(cfg.max_incidence_deg))
+    # Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 / sigma^2):
+    # position error along the line of sight plus the target's surface bias / the outline's
+    # survey error.
+    lam_t = 1.0 / (sig_xy**2 + cfg.bias_sigma_mm**2)
+    lam_w = 1.0 / (sig_xy**2 + cfg.outline_sigma_mm**2)
     a_first = float(a_all[0])
-    xy = rmap.ref_xy
+    ref_rows = rmap.rows
     rows: list[list[float]] = []
     cand: list[int] = []  # position in ``refs`` of each candidate row
     split: list[int] = []  # candidate rows whose window holds the revolution boundary
     for pos, i in enumerate(refs):
-        dx, dy = float(xy[i, 0]) - sx, float(xy[i, 1]) - sy
+        rx, ry, is_pole, R, hw, f, wnx, wny, wc = ref_rows[i]
+        dx, dy = rx - sx, ry - sy
         D = max(math.hypot(dx, dy), 1e-6)
         beta = math.degrees(math.atan2(dy, dx))
-        is_pole = bool(rmap.is_pole[i])
         if is_pole:
-            R = float(rmap.radius_mm[i])
             half = math.degrees(math.asin(min(R / D, 1.0)))
             e_lo, e_hi = -half, half
             nu, cos_nu, cos_a = 180.0, -1.0, 1.0
@@ -469,8 +539,7 @@ def _run(
             # rho(X) ~ D - R + a X^2 near the centre: a = (D^2 / R - D) / 2 (mm / rad^2).
             curv = (D * D / R - D) / 2.0
         else:
-            R, curv = 0.0, 0.0
-            f = float(rmap.facing_deg[i])
+            curv = 0.0
             if math.isnan(f):
                 f = beta + 180.0
             nu = _wrap180f(f - beta)  # face normal relative to the line of sight
@@ -481,7 +550,6 @@ def _run(
                 inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
                 detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
                 continue
-            hw = float(rmap.width_mm[i]) / 2.0
             fr = math.radians(f)
             tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
             x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
@@ -500,19 +568,21 @@ def _run(
         c_lo, c_hi = e_lo + m, e_hi - m
         if c_lo > c_hi:
             c_lo = c_hi = (e_lo + e_hi) / 2.0
-        sig_a = math.hypot(sig_h, math.degrees(sig_xy / D))
-        U = k_sig * sig_a
-        wl = rmap.wall_line[i]
+        sig_a = max(math.hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
+        U = k_sig * sig_a if chunk is None else chunk[1]
         p_w, nu_w = nan, 0.0
-        if not math.isnan(wl[0]):
-            pw = float(wl[2] - wl[0] * sx - wl[1] * sy)  # sensor-to-wall distance along n
+        if not math.isnan(wnx):  # the target stands on an outline wall
+            pw = wc - wnx * sx - wny * sy  # sensor-to-wall distance along the outward normal
             if pw > 0:
                 p_w = pw
-                nu_w = _wrap180f(math.degrees(math.atan2(wl[1], wl[0])) - beta)
+                nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
+        s_t = math.hypot(cfg.noise_sigma0_mm, cfg.noise_k_mm_per_m2 * (D * 1e-3) ** 2)
+        s_t = math.hypot(s_t, cfg.surface_sigma_mm)
         rows.append(
             [D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate,
              math.radians(nu), D * cos_nu, float(is_pole), D - R, curv, p_w,
-             math.radians(nu_w), cos_a, R, e_lo, e_hi, e_hi - e_lo]
+             math.radians(nu_w), cos_a, R, e_lo, e_hi, e_hi - e_lo, s_t, 1.0 / (s_t * s_t),
+             gate + k_sig * s_t, lam_t, lam_w]
         )  # fmt: skip
         ctx = U + cfg.context_deg
         if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
@@ -539,13 +609,15 @@ def _run(
             b0 %= _N_BINS
             b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
             pieces = [(b0, b1)] if b1 <= _N_BINS else [(b0, _N_BINS), (0, b1 - _N_BINS)]
-        for layer, occupied in enumerate(spans):
-            if all(q1 <= p0 or q0 >= p1 for p0, p1 in pieces for q0, q1 in occupied):
-                break
-        else:  # overlaps every table so far (two targets at similar bearings)
+        free = (
+            k
+            for k, occupied in enumerate(spans)
+            if all(q1 <= p0 or q0 >= p1 for p0, p1 in pieces for q0, q1 in occupied)
+        )
+        layer = next(free, len(tables))
+        if layer == len(tables):  # overlaps every table so far (two targets at similar bearings)
             tables.append(np.full(_N_BINS + 1, -1, dtype=np.intp))
             spans.append([])
-            layer = len(tables) - 1
         for p0, p1 in pieces:
             tables[layer][p0:p1] = c
         spans[layer].extend(pieces)
@@ -602,41 +674,32 @@ def _run(
     Pk = Pm[gid]  # (K, _NPAR) per-return copy of its target's parameters
     xr = xi * (math.pi / 180.0)
     any_pole = any(r[_POLE] > 0 for r in rows)
-    # Plate face along the beam: rho = D cos(nu) / cos(xi - nu).
-    u_t = d - Pk[:, _DCOSNU] / np.cos(xr - Pk[:, _NUR])
-    if any_pole:  # pole: rho ~ D - R + a xi^2 (a shift delta enters through the prefix sums)
+    # Target range along each beam and its slope g = d rho / d xi (mm / rad), so that a
+    # shift delta changes the residual to first order by -g delta (plate: rho = D cos(nu) /
+    # cos(xi - nu), g = rho tan(xi - nu); pole: rho ~ D - R + a xi^2, g = 2 a xi, exact up
+    # to the constant a delta^2, handled as the mean of the offset's prior).
+    a_t = xr - Pk[:, _NUR]
+    rho_t = Pk[:, _DCOSNU] / np.cos(a_t)
+    u_t = d - rho_t
+    g_t = rho_t * np.tan(a_t)
+    if any_pole:
         pole_k = Pk[:, _POLE] > 0
         u_t = np.where(pole_k, d - Pk[:, _DMR] - Pk[:, _CURV] * xr * xr, u_t)
-    den_w = np.cos(xr - Pk[:, _NUWR])
-    u_w = d - Pk[:, _PW] / den_w  # NaN without a wall
-    d_m = d * 1e-3
-    var = (cfg.noise_k_mm_per_m2 * d_m * d_m) ** 2 + (
-        cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2
-    )
-    w = 1.0 / var
-    sig = np.sqrt(var)
-    gk = Pk[:, _GATE] + k_sig * sig
-    gt = np.abs(u_t) <= gk
-    gw = (np.abs(u_w) <= gk) & (den_w > 0.05)
+        g_t = np.where(pole_k, 2.0 * Pk[:, _CURV] * xr, g_t)
+    # Background: the wall behind, rho_w = p_w / cos(xi - nu_w) (NaN without a wall).
+    a_w = xr - Pk[:, _NUWR]
+    rho_w = Pk[:, _PW] / np.cos(a_w)
+    u_w = d - rho_w
+    g_w = rho_w * np.tan(a_w)
+    # Noise of the template: the target's sigma(D) (returns in one window differ by a few %).
+    # Gates allow for the largest shift searched (|g| U, and a U^2 for poles).
+    w = Pk[:, _WT]
+    gk = Pk[:, _GATEK]
+    Ur = Pk[:, _U] * (math.pi / 180.0)
+    gt = np.abs(u_t) <= gk + np.abs(g_t) * Ur + Pk[:, _CURV] * Ur * Ur
+    gw = np.abs(u_w) <= gk + np.abs(g_w) * Ur  # NaN (no wall) and grazing rays fail
     u_w = np.where(gw, u_w, 0.0)
-    # Prefix sums (row 0 = 0) of: target w, w u, w u^2, out-of-gate, w x, w x^2, w u x, 1;
-    # wall w, w u, w u^2, out-of-gate.
-    M = np.zeros((K + 1, 12))
-    wt = w * gt
-    M[1:, 0] = wt
-    np.multiply(wt, u_t, out=M[1:, 1])
-    np.multiply(M[1:, 1], u_t, out=M[1:, 2])
-    M[1:, 3] = ~gt
-    if any_pole:
-        np.multiply(wt, xr, out=M[1:, 4])
-        np.multiply(M[1:, 4], xr, out=M[1:, 5])
-        np.multiply(M[1:, 4], u_t, out=M[1:, 6])
-    M[1:, 7] = 1.0
-    np.multiply(w, gw, out=M[1:, 8])
-    np.multiply(M[1:, 8], u_w, out=M[1:, 9])
-    np.multiply(M[1:, 9], u_w, out=M[1:, 10])
-    M[1:, 11] = ~gw
-    M.cumsum(axis=0, out=M)
+    g_w = np.where(gw, g_w, 0.0)
 
     Umax = max(r[_U] for r in rows)
     step = cfg.grid_step_deg
@@ -646,51 +709,158 @@ def _run(
         step = Umax / half
     delta = step * np.arange(-half, half + 1, dtype=np.float64)
     G = delta.shape[0]
+    dr = delta * (math.pi / 180.0)
+    dr2 = dr * dr
     # Returns are sorted by (candidate, xi): at shift delta a target's core holds the returns
     # with xi in [c_lo - delta, c_hi - delta], a contiguous run found by binary search.
     bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
-    I = key.searchsorted(bounds[:, :, None] - delta)  # (nc, 4, G)
-    Mi = M[I]  # (nc, 4, G, 12)
-    on = Mi[:, 1] - Mi[:, 0]  # core
-    inner = Mi[:, 3] - Mi[:, 2]  # core + band
-    tot = M[ends] - M[begins]  # (nc, 12)
-    s0, s1, s2 = on[..., 0], on[..., 1], on[..., 2]
-    if any_pole:
-        # Core residual v = u - 2 a delta x: its chi2 from the prefix sums (a = 0 for plates).
-        two_ad = Pm[:, _CURV, None] * (2.0 * math.pi / 180.0) * delta
-        s1 = s1 - two_ad * on[..., 4]
-        s2 = s2 - 2.0 * two_ad * on[..., 6] + two_ad * two_ad * on[..., 5]
+    run_at = key.searchsorted(bounds[:, :, None] - delta)  # (nc, 4, G) run boundaries
     T2 = cfg.truncation_sigmas**2
-    # chi2 around the weighted mean (the free range offset: position error along the line
-    # of sight, surface bias); out-of-gate returns cost T^2.
-    chi_on = s2 - s1 * s1 / np.where(s0 > 0, s0, np.inf) + T2 * on[..., 3]
-    off = tot[:, None, 8:] - inner[..., 8:]
-    chi_off = off[..., 2] - off[..., 1] ** 2 / np.where(off[..., 0] > 0, off[..., 0], np.inf)
-    chi_off += T2 * off[..., 3]
-    chi_null = tot[:, 10] - tot[:, 9] ** 2 / np.where(tot[:, 8] > 0, tot[:, 8], np.inf)
-    chi_null += T2 * tot[:, 11]
-    if any(math.isnan(r[_PW]) for r in rows):
-        nowall = np.isnan(Pm[:, _PW])
-        n_off = tot[:, None, 7] - inner[..., 7]
-        chi_off = np.where(nowall[:, None], cfg.background_cost * n_off, chi_off)
-        chi_null = np.where(nowall, cfg.background_cost * tot[:, 7], chi_null)
-    L = chi_on + chi_off + cfg.band_penalty * (inner[..., 7] - on[..., 7])  # (nc, G)
-    # Gaussian prior on delta (sigma_a); cells beyond U are outside the search.
-    logp = -0.5 * (L + (delta / Pm[:, _SIGA, None]) ** 2)
-    logp[np.abs(delta) > Pm[:, _U, None] + 1e-9] = -np.inf
-    jstar = logp.argmax(axis=1)
+    lam_tc = Pm[:, _LAMT, None]
+    lam_wc = Pm[:, _LAMW, None]
+    mu_t = Pm[:, _CURV, None] * dr2  # pole: the offset's prior mean a delta^2 (0 for plates)
+    nowall = np.isnan(Pm[:, _PW])
+    any_nowall = bool(nowall.any())
+
+    def template(gt: BOOL, gw: BOOL) -> tuple[F64, F64, F64, F64]:
+        """L (nc, G), chi2 of "no target" (nc,), core sums and background sums (nc, G, 15)."""
+        # Prefix sums (row 0 = 0), target block: w, w u, w u^2, out-of-gate, w g, w g^2,
+        # w g u, 1; wall block: w, w u, w u^2, out-of-gate, w g, w g^2, w g u.
+        M = np.zeros((K + 1, 15))
+        wt = w * gt
+        M[1:, 0] = wt
+        np.multiply(wt, u_t, out=M[1:, 1])
+        np.multiply(M[1:, 1], u_t, out=M[1:, 2])
+        M[1:, 3] = ~gt
+        np.multiply(wt, g_t, out=M[1:, 4])
+        np.multiply(M[1:, 4], g_t, out=M[1:, 5])
+        np.multiply(M[1:, 4], u_t, out=M[1:, 6])
+        M[1:, 7] = 1.0
+        np.multiply(w, gw, out=M[1:, 8])
+        np.multiply(M[1:, 8], u_w, out=M[1:, 9])
+        np.multiply(M[1:, 9], u_w, out=M[1:, 10])
+        M[1:, 11] = ~gw
+        np.multiply(M[1:, 8], g_w, out=M[1:, 12])
+        np.multiply(M[1:, 12], g_w, out=M[1:, 13])
+        np.multiply(M[1:, 12], u_w, out=M[1:, 14])
+        M.cumsum(axis=0, out=M)
+        Mi = M[run_at]  # (nc, 4, G, 15)
+        on = Mi[:, 1] - Mi[:, 0]  # core
+        inner = Mi[:, 3] - Mi[:, 2]  # core + band
+        tot = M[ends] - M[begins]  # (nc, 15)
+        off = tot[:, None, :] - inner
+        # chi2 of v = u - g delta about the best offset c, which has a Gaussian prior
+        # N(mu, 1 / lambda) (ridge): min_c sum w (v - c)^2 + lambda (c - mu)^2 = S_vv +
+        # lambda mu^2 - (S_v + lambda mu)^2 / (S_w + lambda). The offset is the position
+        # error along the line of sight plus the surface bias (target) or the outline's
+        # survey error (wall): an offset far from the prediction pays for itself.
+        # Out-of-gate returns and returns in the edge band cost T^2.
+        sv = on[..., 1] - dr * on[..., 4] + lam_tc * mu_t
+        svv = on[..., 2] - 2.0 * dr * on[..., 6] + dr2 * on[..., 5] + lam_tc * mu_t * mu_t
+        chi_on = svv - sv * sv / (on[..., 0] + lam_tc) + T2 * on[..., 3]
+        sv = off[..., 9] - dr * off[..., 12]
+        svv = off[..., 10] - 2.0 * dr * off[..., 14] + dr2 * off[..., 13]
+        chi_off = svv - sv * sv / (off[..., 8] + lam_wc) + T2 * off[..., 11]
+        # "No target": every return on the wall, whose offset *and rotation* are free (the
+        # rotation unbounded, so a scene turned by a wrong prior is explained by the wall
+        # alone and gives no spurious evidence): minimise sum w (u - c - g r)^2 + lambda c^2.
+        a11 = tot[:, 8] + Pm[:, _LAMW]
+        a12, a22 = tot[:, 12], tot[:, 13]
+        b1, b2 = tot[:, 9], tot[:, 14]
+        det = a11 * a22 - a12 * a12
+        good = det > 1e-9 * a11 * a22
+        det = np.where(good, det, 1.0)
+        quad = np.where(
+            good, (a22 * b1 * b1 - 2.0 * a12 * b1 * b2 + a11 * b2 * b2) / det, b1 * b1 / a11
+        )
+        chi_null = tot[:, 10] - quad + T2 * tot[:, 11]
+        if any_nowall:
+            chi_off = np.where(nowall[:, None], cfg.background_cost * off[..., 7], chi_off)
+            chi_null = np.where(nowall, cfg.background_cost * tot[:, 7], chi_null)
+        L = chi_on + chi_off + cfg.band_penalty * (inner[..., 7] - on[..., 7])
+        return L, chi_null, on, off
+
     rows_i = np.arange(nc)
+    beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9
+    prior_pen = ((delta + d_off) / Pm[:, _SIGA, None]) ** 2
+    L, chi_null, on, off = template(gt, gw)
+    # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
+    # pixel, a person): re-score with them at the constant cost T^2 (a truncated quadratic,
+    # which plain prefix sums cannot express in one pass).
+    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
+    jstar = logp.argmax(axis=1)
+    drs = dr[jstar]
+    ds = (delta[jstar])[gid]
+    on_j = on[rows_i, jstar]
+    off_j = off[rows_i, jstar]
+    c_t = (on_j[:, 1] - drs * on_j[:, 4] + Pm[:, _LAMT] * Pm[:, _CURV] * drs * drs) / (
+        on_j[:, 0] + Pm[:, _LAMT]
+    )
+    c_w = (off_j[:, 9] - drs * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
+    in_core = (xi >= Pk[:, _CLO] - ds) & (xi < Pk[:, _CHI] - ds)
+    in_band = ~in_core & (xi >= Pk[:, _BLO] - ds) & (xi < Pk[:, _BHI] - ds)
+    drk = drs[gid]
+    lim = cfg.truncation_sigmas * Pk[:, _SIGT]
+    bad_t = in_core & gt & (np.abs(u_t - g_t * drk - c_t[gid]) > lim)
+    bad_w = ~in_core & ~in_band & gw & (np.abs(u_w - g_w * drk - c_w[gid]) > lim)
+    bad = bad_t | bad_w
+    if bad.any():
+        gt = gt & ~bad
+        gw = gw & ~bad
+        L, chi_null, on, off = template(gt, gw)
+    # Gaussian prior on delta (sigma_a); cells beyond U are outside the search.
+    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
+    jstar = logp.argmax(axis=1)
     lbest = logp[rows_i, jstar]
     ev = chi_null - L[rows_i, jstar]
     post = np.exp(logp - lbest[:, None])
     post /= post.sum(axis=1, keepdims=True)
     d_hat = post @ delta
     s_hat = np.sqrt(np.maximum(post @ (delta * delta) - d_hat * d_hat, (step * step) / 12.0))
+    # The template locates each edge only within a beam interval (uniform over the beam
+    # spacing b): the centre, the mean of two edges, is good to b / sqrt(24) at best (0.15 deg
+    # at 6 Hz), however sharp the posterior; never claim more than the prior either.
+    beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+    s_hat = np.minimum(np.maximum(s_hat, beam_floor), Pm[:, _SIGA])
     # A second location nearly as good as the best, farther than the target's own width.
     d_star = delta[jstar]
     far = np.abs(delta - d_star[:, None]) > Pm[:, _WIDTH, None]
     second = np.where(far, logp, -np.inf).max(axis=1)
+    # Does the background match the map? The share of background returns (at the best shift)
+    # that fit the wall behind the target; a wrong prior rotates the whole scene away.
+    # A wrong prior rotates the whole scene away: the wall is then far from where the prior
+    # puts it (its offset beyond k sigma) or fits few of the background returns.
+    off_j = off[rows_i, jstar]
+    wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
+    drj = dr[jstar]
+    c_wall = (off_j[:, 9] - drj * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
+    # The wall's residual trend across the window measures the rotation itself:
+    # v = u - g delta_w - c by least squares over the background returns (2 x 2 normal
+    # equations from the same sums). A rotation well outside the search means a wrong prior.
+    a11 = off_j[:, 8] + Pm[:, _LAMW]
+    det_w = a11 * off_j[:, 13] - off_j[:, 12] ** 2
+    ok_w = det_w > 1e-12 * a11 * np.maximum(off_j[:, 13], 1e-300)
+    det_w = np.where(ok_w, det_w, 1.0)
+    d_wall = np.where(ok_w, (a11 * off_j[:, 14] - off_j[:, 12] * off_j[:, 9]) / det_w, 0.0)
+    sd_wall = np.where(ok_w, np.sqrt(np.maximum(a11 / det_w, 0.0)), np.inf)
+    rotated = np.abs(d_wall) > Pm[:, _U] * (math.pi / 180.0) + k_sig * sd_wall
+    mismatch = ~nowall & (off_j[:, 7] >= 3)
+    mismatch &= (
+        (wall_fit < cfg.min_wall_fit) | (np.abs(c_wall) * np.sqrt(Pm[:, _LAMW]) > k_sig) | rotated
+    )
+    # Occlusion: returns where the target must be (its core whatever the shift) that are
+    # nearer than it beyond the gate, with no detection: something stands in front. Not a
+    # sign of a wrong prior, so it does not make the others suspect.
+    sure = (xi >= Pk[:, _CLO] + Pk[:, _U]) & (xi <= Pk[:, _CHI] - Pk[:, _U])
+    near_k = (xi >= Pk[:, _CLO] - Pk[:, _U]) & (xi <= Pk[:, _CHI] + Pk[:, _U]) & (u_t < -gk)
+    n_near = np.bincount(gid, weights=near_k, minlength=nc)
+    occluded = (ev < cfg.evidence_min) & (
+        n_near >= np.maximum(1.0, 0.5 * np.bincount(gid, weights=sure | near_k, minlength=nc))
+    )
+    mismatch &= ~occluded
     ev_l, lbest_l, second_l = ev.tolist(), lbest.tolist(), second.tolist()
+    mismatch_l, wall_fit_l, c_wall_l = mismatch.tolist(), wall_fit.tolist(), c_wall.tolist()
+    occluded_l, n_near_l = occluded.tolist(), n_near.tolist()
 
     # ---- 4. selection: returns in the core with posterior probability >= select_probability
     # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
@@ -704,37 +874,52 @@ def _run(
     j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
     sel = (F[gid, j_hi] - F[gid, j_lo]) >= cfg.select_probability
     detected = ev >= cfg.evidence_min
+    # A heading error moves every target: when one target's scene does not match the map,
+    # the prior is suspect for all, and none is selected by its predicted location alone.
+    suspect = bool(mismatch.any())
+    if suspect:
+        sel &= detected[gid]
     if detected.any():
-        # With evidence, the best shift's core and band returns that fit the target are on
-        # it too (the posterior may hesitate between equivalent shifts moving one to the band).
-        ds = d_star[gid]
-        on_best = on[rows_i, jstar]  # (nc, 12)
-        c_best = on_best[:, 1] / np.where(on_best[:, 0] > 0, on_best[:, 0], np.inf)
-        v = u_t
-        if any_pole:
-            c_best -= (
-                Pm[:, _CURV] * (2.0 * math.pi / 180.0) * d_star * on_best[:, 4]
-            ) / np.where(on_best[:, 0] > 0, on_best[:, 0], np.inf)
-            v = u_t - Pk[:, _CURV] * (2.0 * math.pi / 180.0) * ds * xr
+        # With evidence, the best shift's core and band returns that fit the target (within
+        # 3 sigma, and better than the wall) are on it too: the posterior may hesitate between
+        # equivalent shifts that move an edge return into the band.
+        ds = d_star[gid] * (math.pi / 180.0)
+        on_best = on[rows_i, jstar]  # (nc, 15)
+        drs = d_star * (math.pi / 180.0)
+        lam = Pm[:, _LAMT]
+        c_best = (on_best[:, 1] - drs * on_best[:, 4] + lam * Pm[:, _CURV] * drs * drs) / (
+            on_best[:, 0] + lam
+        )
+        z_t = np.abs(u_t - g_t * ds - c_best[gid])
+        z_w = np.abs(u_w - g_w * ds - c_wall[gid])
+        ds_deg = d_star[gid]
         sel |= (
             detected[gid]
-            & (xi >= Pk[:, _BLO] - ds)
-            & (xi <= Pk[:, _BHI] - ds)
-            & (np.abs(v - c_best[gid]) <= 3.0 * sig)
+            & (xi >= Pk[:, _BLO] - ds_deg)
+            & (xi <= Pk[:, _BHI] - ds_deg)
+            & (z_t <= 3.0 * Pk[:, _SIGT])
+            & (~gw | (z_t < z_w))
         )
 
     # ---- 5. per target, in plain Python (a handful of returns each): gate, seed, fit
     si = np.flatnonzero(sel)
     sg = gid[si].tolist()
     Xs = xr[si] + d_hat[gid[si]] * (math.pi / 180.0)  # beam angle from the corrected centre
-    sd_l, sig_l, gk_l = d[si].tolist(), sig[si].tolist(), gk[si].tolist()
+    sd = d[si]
+    sd_m = sd * 1e-3
+    s_sig = np.sqrt(
+        (cfg.noise_k_mm_per_m2 * sd_m * sd_m) ** 2
+        + (cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2)
+    )
+    sd_l, sig_l = sd.tolist(), s_sig.tolist()
+    gk_l = (Pk[si, _GATE] + k_sig * s_sig).tolist()
     X_l, xi_l, t_l = Xs.tolist(), xi[si].tolist(), t[si].tolist()
     d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
     members: list[list[int]] = [[] for _ in range(nc)]
     for j, g in enumerate(sg):
         members[g].append(j)
     sig_m2 = math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
-    rej_k, hub_k = cfg.reject_sigmas, cfg.huber_k
+    rej_k, hub_k, n_it = cfg.reject_sigmas, cfg.huber_k, cfg.irls_iterations
     for c in range(nc):
         if counts_l[c] == 0:
             continue
@@ -756,14 +941,34 @@ def _run(
                 f"(evidence {ev_l[c]:.1f}): it is not there"
             )
             continue
+        if occluded_l[c]:
+            reason[pos] = RejectReason.OCCLUDED
+            detail[pos] = (
+                f"{int(n_near_l[c])} return(s) where the target must be are nearer than it"
+            )
+            continue
+        if suspect and not mismatch_l[c] and ev_l[c] < cfg.evidence_min:
+            reason[pos] = RejectReason.TOO_FEW_SAMPLES
+            detail[pos] = (
+                f"not distinguishable from its wall (evidence {ev_l[c]:.1f}) and the prior is "
+                f"suspect (another target's scene does not match the map)"
+            )
+            continue
+        if mismatch_l[c]:
+            reason[pos] = RejectReason.TOO_FEW_SAMPLES
+            detail[pos] = (
+                f"the scene around the target does not match the map ({wall_fit_l[c]:.0%} of "
+                f"the background returns fit its wall, {c_wall_l[c]:+.0f} mm off): the prior "
+                f"is off"
+            )
+            continue
         is_pole = row[_POLE] > 0
         D, R = row[_D], row[_R]
         nu = row[_NUR]
         cnu, snu = math.cos(nu), math.sin(nu)
         # Residual to the target at the corrected bearing; split by the gate.
         good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
-        n_near = 0
-        psi0 = 0.0
+        n_near_c = 0
         for j in members[c]:
             X = X_l[j]
             if is_pole:
@@ -773,14 +978,14 @@ def _run(
                 rho = row[_DCOSNU] / math.cos(X - nu)
             e = sd_l[j] - rho
             if e < -gk_l[j]:
-                n_near += 1
+                n_near_c += 1
             elif e <= gk_l[j]:
                 good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
         need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
         if len(good) < need:
-            if n_near:
+            if n_near_c:
                 reason[pos] = RejectReason.OCCLUDED
-                detail[pos] = f"{n_near} return(s) on the target's bearing are nearer than it"
+                detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
             elif not members[c]:
                 reason[pos] = RejectReason.AMBIGUOUS
                 detail[pos] = (
@@ -792,23 +997,38 @@ def _run(
                 detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
             continue
         # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
-        # second surface inside the gate cannot drag the start.
-        best_j, best_s = 0, -1.0
-        for j, (e, s, _, X, _) in enumerate(good):
-            score = sum(1.0 for e2, *_ in good if abs(e - e2) <= 3.0 * s) - abs(X) * 1e-3
-            if score > best_s:
-                best_j, best_s = j, score
-        e0 = good[best_j][0]
-        wts = [1.0 if abs(e - e0) <= 3.0 * s else 0.0 for e, s, *_ in good]
-        if is_pole:
-            fit = _fit_pole(good, wts, D + e0, R, math.radians(s_hat_l[c]), rej_k, hub_k)
+        # second surface inside the gate cannot drag the start. Usually all agree.
+        es = [g[0] for g in good]
+        s_min = min(g[1] for g in good)
+        if max(es) - min(es) <= 3.0 * s_min:
+            wts = [1.0] * len(good)
         else:
-            fit = _fit_plate(good, wts, D, cnu, snu, row[_COSA], sig_m2, rej_k, hub_k)
+            best_j, best_s = 0, -1.0
+            for j, (e, s_, _, X, _) in enumerate(good):
+                score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
+                if score > best_s:
+                    best_j, best_s = j, score
+            e0, s0_ = good[best_j][0], good[best_j][1]
+            wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
+        if is_pole:
+            e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
+            # The template saw the same returns: a looser prior on the bearing, so the arc
+            # decides where it can (double counting would pull the fit off the returns).
+            sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
+            fit = _fit_pole(
+                good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
+            )
+        else:
+            fit = _fit_plate(
+                good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
+                rej=rej_k, hub=hub_k, iters=n_it,
+            )  # fmt: skip
         rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc = fit
         if n_used <= 1:
             var_rng *= cfg.single_return_inflation**2
         if is_pole:
             sigma_mm = math.sqrt(var_rng)
+            sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
         else:
             sig_ang = s_hat_l[c]
             # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
@@ -833,6 +1053,9 @@ def _run(
             out_t[pos] = tc - math.degrees(psi) / rate
             out_sigma[pos] = sigma_mm
             out_sig_a[pos] = sig_ang
+            dtot = d_off + d_hat_l[c]
+            out_delta[pos] = dtot
+            out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
             out_n[pos] = n_used
             out_rms[pos] = rms
     return raw
@@ -852,6 +1075,7 @@ def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> l
 def _fit_plate(
     good: list[tuple[float, float, float, float, float]],
     wts: list[float],
+    *,
     D: float,
     cnu: float,
     snu: float,
@@ -859,6 +1083,7 @@ def _fit_plate(
     sig_m2: float,
     rej: float,
     hub: float,
+    iters: int,
 ) -> _Fit:
     """Face line ``o = c + m tau`` in the plate frame, slope prior ``m ~ N(0, sig_m2)``.
 
@@ -875,12 +1100,12 @@ def _fit_plate(
         py = dd * math.sin(X)
         o_l.append(px * cnu + py * snu)
         tau_l.append(py * cnu - px * snu)
-        so_l.append(max(s * cos_a, 1e-3))
+        so_l.append(s * cos_a if s * cos_a > 1e-3 else 1e-3)
     c = m = 0.0
     h11 = h12 = h22 = 0.0
     det = math.inf
     z: list[float] = []
-    for it in range(3):
+    for it in range(iters):
         h11 = h12 = h22 = b1 = b2 = 0.0
         for o, tau, so, w in zip(o_l, tau_l, so_l, wts, strict=True):
             if w:
@@ -897,22 +1122,27 @@ def _fit_plate(
         c = (h22 * b1 - h12 * b2) / det
         m = (h11 * b2 - h12 * b1) / det
         z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
-        if it == 2 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+        if it == iters - 1 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
             break
         wts = _irls_weights(z, wts, rej, hub)
     den = cnu + m * snu
     rng = D + c / den
-    return _fit_stats(good, wts, z, so_l, rng, h22 / det / (den * den), math.nan, 0.0, 1.0 / cos_a)
+    return _fit_stats(
+        good, wts, z, so_l, rng=rng, var=h22 / det / (den * den), sig_ang=math.nan, psi=0.0,
+        to_range=1.0 / cos_a,
+    )  # fmt: skip
 
 
 def _fit_pole(
     good: list[tuple[float, float, float, float, float]],
     wts: list[float],
+    *,
     D0: float,
     R: float,
     sig_psi: float,
     rej: float,
     hub: float,
+    iters: int,
 ) -> _Fit:
     """Circle of radius R, centre (Dc, psi) in polar form of the corrected sensor frame.
 
@@ -926,7 +1156,7 @@ def _fit_pole(
     det = math.inf
     r_l: list[float] = []
     s_l = [s for _, s, *_ in good]
-    for it in range(4):
+    for it in range(iters + 1):
         h11 = h12 = h22 = g1 = g2 = 0.0
         r_l = []
         for (_, s, dd, X, _), w in zip(good, wts, strict=True):
@@ -954,13 +1184,14 @@ def _fit_pole(
         Dc += d1
         psi += d2
         z = [r / s for r, s in zip(r_l, s_l, strict=True)]
-        if it < 3 and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+        if it < iters and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
             wts = _irls_weights(z, wts, rej, hub)
         elif abs(d1) < 0.05:
             break
     return _fit_stats(
-        good, wts, z, s_l, Dc, h22 / det, math.degrees(math.sqrt(h11 / det)), psi, 1.0
-    )
+        good, wts, z, s_l, rng=Dc, var=h22 / det, sig_ang=math.degrees(math.sqrt(h11 / det)),
+        psi=psi, to_range=1.0,
+    )  # fmt: skip
 
 
 def _fit_stats(
@@ -968,6 +1199,7 @@ def _fit_stats(
     wts: list[float],
     z: list[float],
     scale: list[float],
+    *,
     rng: float,
     var: float,
     sig_ang: float,
@@ -986,6 +1218,87 @@ def _fit_stats(
     )
     tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
     return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc)
+
+
+def _search(
+    t_s: npt.ArrayLike,
+    angle_deg: npt.ArrayLike,
+    distance_mm: npt.ArrayLike,
+    rmap: ReferenceMap,
+    prior: PosePrior,
+    *,
+    cfg: ExtractionConfig,
+    search_scale: float,
+    only: Iterable[int] | None,
+) -> _Raw:
+    """:func:`_run`, split into chunks of +-``search_chunk_deg`` when the search is wider.
+
+    The template's first-order model of a heading shift holds for a few degrees; a wider
+    search (a poor prior, ``search_scale``) runs the template around several trial headings
+    and keeps, per reference, the detection with the best evidence under the prior.
+    """
+    if not search_scale > 0:
+        raise ValueError(f"search_scale must be > 0, got {search_scale}")
+    half = cfg.search_chunk_deg
+    k = cfg.gate_sigmas
+    sig_xy = prior.sigma_xy_mm * search_scale
+    sig_h = prior.sigma_heading_deg * search_scale
+    # The widest search over the references (the nearest has the widest angular window).
+    d_min = min(
+        (max(math.hypot(r[0] - prior.x_mm, r[1] - prior.y_mm), 1.0) for r in rmap.rows),
+        default=math.inf,
+    )
+    if k * math.hypot(sig_h, math.degrees(sig_xy / d_min)) <= half:
+        return _run(
+            t_s, angle_deg, distance_mm, rmap, prior, cfg=cfg, search_scale=search_scale, only=only
+        )
+    rel = rmap.ref_xy - np.array([prior.x_mm, prior.y_mm])
+    D = np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1.0)
+    U = k * np.hypot(sig_h, np.degrees(sig_xy / D))
+    wide = PosePrior(prior.x_mm, prior.y_mm, prior.heading_deg, sig_xy, sig_h)
+    m = math.ceil(float(U.max()) / half)
+    offsets = [j * half for j in range(-m, m + 1)]
+    runs = []
+    for off in offsets:
+        trial = PosePrior(wide.x_mm, wide.y_mm, wide.heading_deg + off, sig_xy, sig_h)
+        runs.append(
+            _run(t_s, angle_deg, distance_mm, rmap, trial, cfg=cfg, only=only, chunk=(off, half))
+        )
+    centre = runs[m]
+    width = np.degrees(2.0 * np.maximum(rmap.width_mm / 2.0, rmap.radius_mm) / D)
+    out = _Raw._make(list(f) for f in centre)  # copies: the chunks' lists stay as they are
+    for pos, i in enumerate(centre.refs):
+        # Keep a detection only from the chunk whose central half holds it: near a chunk's
+        # edge the target may be seen partly (part of it beyond the window).
+        cands = [
+            (r.score[pos], r.delta_deg[pos], j)
+            for j, (r, off) in enumerate(zip(runs, offsets, strict=True))
+            if r.used[pos]
+            and abs(r.delta_deg[pos] - off) <= 0.75 * half
+            and abs(r.delta_deg[pos]) <= U[i]
+        ]
+        if not cands:
+            if centre.used[pos]:  # only a detection off the centre chunk's central half
+                out.used[pos] = False
+                out.reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                out.detail[pos] = "no complete view of the target"
+            if out.reason[pos] is not RejectReason.NOT_VISIBLE:
+                out.detail[pos] = f"{out.detail[pos]} (searched +-{U[i]:.1f} deg)"
+            continue
+        best = max(cands)
+        rival = max((c for c in cands if abs(c[1] - best[1]) > width[i]), default=None)
+        r = runs[best[2]]
+        if rival is not None and best[0] - rival[0] < cfg.ambiguity_margin:
+            out.used[pos] = False
+            out.reason[pos] = RejectReason.AMBIGUOUS
+            out.detail[pos] = (
+                f"two candidate locations {best[1]:+.1f} and {rival[1]:+.1f} deg off the "
+                f"prior (scores {best[0]:.1f}, {rival[0]:.1f})"
+            )
+            continue
+        for field in _Raw._fields[1:]:
+            getattr(out, field)[pos] = getattr(r, field)[pos]
+    return out
 
 
 def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> ReferenceMap:
@@ -1023,9 +1336,9 @@ def extract(
     distance_mm: npt.ArrayLike,
     site: Site | ReferenceMap,
     prior: PosePrior,
+    *,
     ref_xy: npt.ArrayLike | None = None,
     config: ExtractionConfig = DEFAULT_CONFIG,
-    *,
     search_scale: float = 1.0,
     only: Iterable[int] | None = None,
 ) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
@@ -1044,7 +1357,10 @@ def extract(
     """
     rmap = _as_map(site, ref_xy)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        raw = _run(t_s, angle_deg, distance_mm, rmap, prior, config, search_scale, only)
+        raw = _search(
+            t_s, angle_deg, distance_mm, rmap, prior, cfg=config, search_scale=search_scale,
+            only=only,
+        )  # fmt: skip
     return _package(raw)
 
 
@@ -1065,9 +1381,9 @@ def extract_widening(
     distance_mm: npt.ArrayLike,
     site: Site | ReferenceMap,
     prior: PosePrior,
+    *,
     ref_xy: npt.ArrayLike | None = None,
     config: ExtractionConfig = DEFAULT_CONFIG,
-    *,
     scales: Sequence[float] = (1.0, 3.0, 9.0),
 ) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
     """:func:`extract`, re-searching the references not found with wider windows.
@@ -1081,7 +1397,7 @@ def extract_widening(
         raise ValueError("scales must not be empty")
     rmap = _as_map(site, ref_xy)
     obs, status = extract(
-        t_s, angle_deg, distance_mm, rmap, prior, None, config, search_scale=scales[0]
+        t_s, angle_deg, distance_mm, rmap, prior, config=config, search_scale=scales[0]
     )
     by_ref = {s.ref_index: s for s in status}
     found = {o.ref_index: o for o in obs}
@@ -1090,7 +1406,7 @@ def extract_widening(
         if not pending:
             break
         o2, s2 = extract(
-            t_s, angle_deg, distance_mm, rmap, prior, None, config,
+            t_s, angle_deg, distance_mm, rmap, prior, config=config,
             search_scale=scale, only=pending,
         )  # fmt: skip
         for o in o2:
@@ -1110,6 +1426,7 @@ def reference_evidence(
     distance_mm: npt.ArrayLike,
     site: Site | ReferenceMap,
     prior: PosePrior,
+    *,
     config: ExtractionConfig = DEFAULT_CONFIG,
 ) -> F64:
     """(n_refs,) how clearly each reference stands out from its background at ``prior``.
@@ -1122,7 +1439,7 @@ def reference_evidence(
     t = np.arange(a.shape[0], dtype=np.float64) / 3000.0
     rmap = _as_map(site, None)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        raw = _run(t, a, distance_mm, rmap, prior, config, 1.0, None)
+        raw = _run(t, a, distance_mm, rmap, prior, cfg=config)
     out = np.full(rmap.n_refs, np.nan)
     out[raw.refs] = raw.evidence
     return out

@@ -17,13 +17,15 @@ Room frame, millimetres, seconds on the node clock. Pure numpy.
     re-evaluating the window's residuals against the current ``p_i`` each time (adding the
     moving average of *stored* residuals every revolution counts each residual N times and
     diverges). What the paper's text (§3.2, §4.2) shows is that the large dynamic improvement
-    came from adding region points (N1..N6 around each region centre), i.e. denser EC, which
-    :class:`PaperRPUM` gets from a :class:`~lidar_ips.core.calibration.PaperEC` fitted on more
-    points. Note (tests/core/test_rpum.py): with 3 references the linear solution makes the
-    three circles consistent up to a common term in r^2, so moving each p_i onto its circle
-    leaves the next fix unchanged to first order; the update changes coordinates but cannot
-    observe a reference error, and it lets the good references drift along the gauge
-    (accuracy.md §5, reading 4).
+    came from adding region points (N1..N6 around each region centre) where C's uneven surface
+    made the offsets position dependent, i.e. denser EC, which :class:`PaperRPUM` gets from a
+    :class:`~lidar_ips.core.calibration.PaperEC` fitted on more points (reproduced in
+    tests/core/test_rpum.py). The moving-average correction itself cannot observe a reference
+    error: with 3 references the linear solution satisfies the three circles up to a common
+    term in r^2, so moving every p_i onto its circle around the current fix leaves that fix
+    unchanged; over time the coordinates random-walk along the unobservable (gauge) directions
+    and drag the good references (accuracy.md §5, reading 4). It is kept for fidelity, with
+    ``update_references=False`` to switch it off.
 
 :class:`OnlineReferenceUpdater` (ours)
     Reference coordinates and biases ``theta = [p_0x, p_0y, ..., b_0, ...]`` as slowly varying
@@ -43,27 +45,41 @@ Room frame, millimetres, seconds on the node clock. Pure numpy.
 
     Detection (a windowed generalised likelihood ratio, the sliding-window form of a CUSUM
     test): over the last ``window`` epochs, for each reference i the whitened innovations
-    ``nu = S^-1/2 y`` (clipped at ``clip_sigma`` so that single outliers cannot trigger) are
+    ``nu = S^-1/2 y`` (Huber-clipped at ``clip_sigma`` so that outliers cannot trigger it) are
     regressed on the columns of reference i (``[p_ix, p_iy, b_i]``)::
 
         A_i = sum Gw_i^T Gw_i,  c_i = sum Gw_i^T nu,  T_i = c_i^T A_i^+ c_i  ~ chi2(rank A_i)
 
     ``A_i^+`` keeps only the directions the window observes (the rest of a move is not
-    estimable from these data). If the largest ``T_i`` passes the chi-square threshold and no
-    other reference explains the data almost as well (``T_j < isolation_ratio * T_i``), the
-    move is isolated: reported ("reference B appears moved by ~48 mm"), applied in the observed
-    subspace (``delta = A_i^+ c_i``), and only that reference's covariance is re-opened so the
-    filter refines it without dragging the others. With 4 references (two redundant ranges per
-    epoch) a single moved reference is isolated from a walk. With exactly 3 the single redundant
-    range per epoch is shared by all three references: the data reveal that the triangle is
-    inconsistent, but a move of A, of B or of C (after the rigid-motion gauge) fits about as
-    well, so the updater reports an "ambiguous" event naming the candidates and corrects
-    nothing beyond the slow filter; standing on a known point (a calibration mark, pose
-    prior) makes every range informative and isolates the move.
+    estimable from these data; a far reference seen from a narrow sector has rank 2: its bias
+    and line-of-sight coordinate are one number). ``T_best - T_j`` is twice the log-likelihood
+    ratio of "best moved" against "j moved"; if the best passes the chi-square threshold (false
+    alarm 1e-6 per test) and beats every other by ``isolation_margin``, the move is isolated:
+    reported ("reference B appears moved by ~48 mm"), applied in the observed subspace
+    (``delta = A_i^+ c_i``), its covariance re-opened, and for ``settle_epochs`` only that
+    reference is updated (the others are held), then a "corrected" event gives the total
+    change. Otherwise the event is "ambiguous": reported, nothing corrected.
+
+    Not dragging good references: the slow update is *deferred*: an epoch updates the
+    parameters only after it has spent ``defer_epochs`` in a window that tests consistent
+    (relinearised, ``y - G (theta - theta_k)``), and the update pauses while the window test
+    exceeds ``suspect_fraction`` of its threshold, so a move is never absorbed before it is
+    detected. Epochs whose innovation exceeds the 1e-6 chi-square quantile are rejected as
+    gross outliers (accuracy.md §4); when most of a window is rejected that is reported too.
+
+    Observability. With 4 references (two redundant ranges per epoch) a single moved reference
+    is isolated from a walk within about one window. With exactly 3 the single redundant range
+    per epoch is shared by all three: the data show that the triangle is inconsistent, but a
+    move of A, of B or of C (after the rigid-motion gauge of range-only maps) explains it
+    nearly as well, so the usual outcome is an "ambiguous" event naming the candidates and no
+    correction; only the observable component could be corrected and it is not attributable.
+    Standing on a known point (``epoch_cov`` = the mark's covariance) makes every range
+    informative and isolates the move with 3 references too.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -91,18 +107,43 @@ STATE_VERSION = 1
 CHI2_1E6 = (23.928, 27.631, 30.665)
 
 
-def chi2_quantile(dof: int, z: float = 4.7534) -> float:
-    """Chi-square quantile for ``dof`` degrees of freedom at the normal quantile ``z``.
+def chi2_sf(x: float, dof: int) -> float:
+    """Chi-square survival function P(X > x) for integer ``dof`` (closed forms).
 
-    Exact table values for 1..3 dof at z = 4.7534 (p = 1e-6), else the Wilson-Hilferty
-    approximation ``k (1 - 2/(9k) + z sqrt(2/(9k)))^3`` (Johnson, Kotz & Balakrishnan 1994).
+    Even k: ``exp(-x/2) sum_{j<k/2} (x/2)^j / j!``; odd k: ``erfc(sqrt(x/2)) +
+    sqrt(2x/pi) exp(-x/2) sum_{j=1}^{(k-1)/2} x^(j-1) / (1 3 5 ... (2j-1))``
+    (Abramowitz & Stegun 26.4.4-26.4.5).
     """
+    if x <= 0.0:
+        return 1.0
+    if dof % 2 == 0:
+        term, total = 1.0, 1.0
+        for j in range(1, dof // 2):
+            term *= (x / 2.0) / j
+            total += term
+        return math.exp(-x / 2.0) * total
+    term, total = 1.0, 0.0
+    for j in range(1, (dof - 1) // 2 + 1):
+        total += term
+        term *= x / (2 * j + 1)
+    return math.erfc(math.sqrt(x / 2.0)) + math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0) * total
+
+
+@functools.lru_cache(maxsize=64)
+def chi2_quantile(dof: int, p: float = 1e-6) -> float:
+    """The x with ``chi2_sf(x, dof) = p`` (bisection; exact to 1e-9 relative)."""
     if dof < 1:
         return math.inf
-    if dof <= 3 and z == 4.7534:
-        return CHI2_1E6[dof - 1]
-    a = 2.0 / (9.0 * dof)
-    return float(dof * (1.0 - a + z * math.sqrt(a)) ** 3)
+    lo, hi = 0.0, 10.0 * dof + 200.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_sf(mid, dof) > p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-9 * hi:
+            break
+    return 0.5 * (lo + hi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -383,7 +424,7 @@ class OnlineReferenceUpdater:
 
     # ---- update ------------------------------------------------------------------------
 
-    def observe(
+    def observe(  # noqa: PLR0917 - the engine's call signature
         self,
         epoch_xy: F64,
         epoch_cov: F64 | None,
@@ -535,7 +576,7 @@ class OnlineReferenceUpdater:
         return events
 
     def _update(self, y: F64, G: F64) -> None:
-        """Huber-inflated EKF update (Joseph form) with noise ``f I``, ``f = max(1, |nu|/(k sqrt m))``.
+        """Huber-inflated EKF update (Joseph form), noise ``f I``, ``f = max(1, |nu|/(k sqrt m))``.
 
         While a detected reference settles, only its parameters are updated (the others are
         held), so re-estimating it cannot drag the good ones.
@@ -758,10 +799,11 @@ class OnlineReferenceUpdater:
 
 __all__ = [
     "CHI2_1E6",
-    "chi2_quantile",
     "OnlineReferenceUpdater",
     "PaperRPUM",
     "ReferenceEvent",
     "RpumInfo",
     "UpdaterOptions",
+    "chi2_quantile",
+    "chi2_sf",
 ]

@@ -18,6 +18,8 @@ from lidar_ips.ingest.file_source import FileSource
 
 logger = logging.getLogger(__name__)
 
+GROUP_BYTES = 1 << 16
+
 
 @dataclass
 class Replay:
@@ -34,8 +36,20 @@ class Replay:
     def batches(self) -> Iterator[PacketBatch]:
         source = FileSource(self.path)
         dec = StreamDecoder()
+        group: list[tuple[bytes, int | None]] = []
+        size = 0
+        # Records are fed in groups: a decoding pass has a fixed cost (~90 us), so one pass
+        # per ~64 KiB instead of per record makes replay several times faster.
         for t_us, data in source:
-            batch = dec.feed(data, t_us)
+            group.append((data, t_us))
+            size += len(data)
+            if size >= GROUP_BYTES:
+                batch = dec.feed_many(group)
+                group, size = [], 0
+                if batch.n_packets:
+                    yield batch
+        if group:
+            batch = dec.feed_many(group)
             if batch.n_packets:
                 yield batch
         tail = dec.finish()

@@ -1,0 +1,756 @@
+"""Initial localisation and heading from the scan alone (no prior pose).
+
+Frames and units as everywhere (``lidar_ips.core.x2``): room frame mm, bearings CCW from
++x in degrees, X2 angles clockwise; a return at X2 angle ``a`` and distance ``d`` from a
+node at ``(x, y)`` with heading ``h`` lies at ``(x, y) + d (cos(h - a), sin(h - a))``.
+
+The map is the site's outline (walls) and its reference targets.
+
+:func:`localise` (pose from about two seconds of revolutions, standing still or moving
+slowly):
+
+1. **Coarse search**, correlative scan matching (Olson, "Real-time correlative scan
+   matching", ICRA 2009): a likelihood field over the room, ``C(p) = min(dist(p, walls),
+   tau)^2 / tau^2``, scores a subsample of returns (~90) at every position of a 100 mm grid
+   inside the outline and every heading of a 2 degree grid (or a few degrees around a
+   known heading). Each return adds a shifted slice of the field to the score map, so one
+   heading costs ~90 array additions.
+2. **Refinement** of the best distinct candidates by robust Gauss-Newton on point-to-wall
+   distances (ICP with point-to-line residuals, Censi, "An ICP variant using a
+   point-to-line metric", ICRA 2008), annealing the rejection distance 300 -> 60 mm.
+3. **Disambiguation.** A rectangular room matches itself rotated by 180 degrees (a square:
+   by 90). Walls cannot tell such poses apart; the reference targets can: each candidate is
+   scored by the extraction template's evidence that the targets stand where that pose
+   predicts (:func:`lidar_ips.core.extraction.reference_evidence`, summed over references
+   and revolutions). The score of a candidate is ``-0.5 * wall_chi2 + 0.5 * evidence``
+   (log-likelihood units). When the best two candidates differ by less than
+   ``min_margin`` the pose is ambiguous and :class:`EstimationError` says so, rather than
+   guessing.
+4. **Covariance** from the Gauss-Newton normal matrix, inflated by the residual variance and
+   by ``cov_inflation`` (returns along one wall share its unevenness: they are not
+   independent), or the scatter of per-revolution poses if that is larger.
+
+If the node moved between the first and the last revolution by more than
+``motion_threshold_mm`` the result is the pose at the last revolution (refined on it alone)
+and ``moving`` is set.
+
+:func:`estimate_heading` (position known, e.g. a node's ``initial`` pose): each reference's
+predicted bearing and range from that position; every return at about the predicted range
+votes for the heading that would put it on the reference's bearing. Headings voted for by
+most references are verified with the extraction evidence (and the walls, if there is an
+outline) and refined.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from lidar_ips.core.extraction import (
+    ExtractionConfig,
+    PosePrior,
+    ReferenceMap,
+    extract,
+    reference_evidence,
+)
+from lidar_ips.core.site import Site, distance_outside_polygon
+from lidar_ips.errors import EstimationError
+
+F64 = npt.NDArray[np.float64]
+
+
+class Scan(Protocol):
+    """One revolution: what :class:`lidar_ips.core.x2.Revolution` provides."""
+
+    @property
+    def t_s(self) -> F64: ...
+
+    @property
+    def angle_deg(self) -> F64: ...
+
+    @property
+    def distance_mm(self) -> F64: ...
+
+
+@dataclass(frozen=True)
+class LocalisationConfig:
+    """Tunables of :func:`localise` and :func:`estimate_heading`.
+
+    Coarse search: ``position_step_mm`` / ``heading_step_deg`` grid (``field_cell_mm`` is the
+    likelihood field's resolution, a divisor of the position step), ``coarse_points`` returns
+    scored, ``coarse_tau_mm`` the field's truncation (about the coarse grid's half-diagonal
+    plus noise), ``wall_margin_mm`` keeps candidate positions this far inside the outline.
+    ``known_heading_window_deg`` / ``known_heading_step_deg``: the search around a known
+    heading (a mount or a start heading is rarely better than a few degrees).
+    Refinement: ``refine_points`` returns, ``wall_sigma_mm`` the std of a return about its
+    wall (sensor noise plus wall unevenness, the unit of ``wall_chi2``), ``fine_tau_mm`` the
+    Decision: ``min_points`` valid returns needed, ``min_margin`` log-likelihood gap between
+    the best and the runner-up candidate (a pose farther than ``distinct_mm`` or
+    ``distinct_deg`` from the best), ``evidence_revolutions`` revolutions scored for
+    reference evidence, ``motion_threshold_mm`` first-to-last displacement that counts as
+    moving, ``cov_inflation`` factor on the Gauss-Newton covariance.
+    """
+
+    position_step_mm: float = 100.0
+    heading_step_deg: float = 2.0
+    field_cell_mm: float = 50.0
+    coarse_points: int = 90
+    coarse_tau_mm: float = 150.0
+    wall_margin_mm: float = 100.0
+    known_heading_window_deg: float = 5.0
+    known_heading_step_deg: float = 1.0
+    refine_points: int = 600
+    wall_sigma_mm: float = 15.0
+    fine_tau_mm: float = 60.0
+    n_candidates: int = 8
+    search_revolutions: int = 3
+    distinct_mm: float = 250.0
+    distinct_deg: float = 5.0
+    min_points: int = 60
+    min_margin: float = 8.0
+    evidence_revolutions: int = 6
+    motion_threshold_mm: float = 40.0
+    cov_inflation: float = 10.0
+    min_range_mm: float = 120.0
+    max_range_mm: float = 8000.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "position_step_mm", "heading_step_deg", "field_cell_mm", "coarse_tau_mm",
+            "known_heading_step_deg", "wall_sigma_mm", "fine_tau_mm", "cov_inflation",
+        ):  # fmt: skip
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LocalisationConfig.{name} must be > 0")
+        if self.coarse_points < 10 or self.refine_points < 10 or self.n_candidates < 1:
+            raise ValueError("LocalisationConfig point/candidate counts are too small")
+
+
+DEFAULT_LOCALISATION = LocalisationConfig()
+
+EVIDENCE_CAP = 25.0
+"""Per reference and revolution, the template evidence counted (chi-square units) is
+clipped to +-this, so one reference cannot outweigh the walls."""
+
+
+@dataclass(frozen=True)
+class PoseCandidate:
+    """A refined pose hypothesis. ``score = -0.5 wall_chi2 + 0.5 ref_evidence``."""
+
+    x_mm: float
+    y_mm: float
+    heading_deg: float
+    wall_chi2: float
+    wall_rms_mm: float
+    inlier_fraction: float
+    ref_evidence: float
+    refs_seen: int
+    score: float
+
+
+@dataclass(frozen=True)
+class LocalisationResult:
+    """The pose found from the scan alone.
+
+    ``x_mm, y_mm, heading_deg``: the pose at ``t_s`` (the middle of the last revolution
+    used). ``cov``: (3, 3) covariance of ``(x_mm, y_mm, heading_deg)`` (mm^2, mm deg,
+    deg^2). ``score``/``runner_up_score``: log-likelihood scores of the best and second
+    distinct candidate (``-inf`` when there was none), ``margin`` their difference.
+    ``candidates``: all refined candidates, best first.
+    """
+
+    x_mm: float
+    y_mm: float
+    heading_deg: float
+    t_s: float
+    cov: F64
+    score: float
+    runner_up_score: float
+    margin: float
+    n_points: int
+    n_revolutions: int
+    moving: bool
+    candidates: tuple[PoseCandidate, ...]
+
+    @property
+    def sigma_xy_mm(self) -> float:
+        return math.sqrt(max(float(self.cov[0, 0] + self.cov[1, 1]) / 2.0, 0.0))
+
+    @property
+    def sigma_heading_deg(self) -> float:
+        return math.sqrt(max(float(self.cov[2, 2]), 0.0))
+
+    def prior(self, floor_xy_mm: float = 20.0, floor_heading_deg: float = 0.5) -> PosePrior:
+        """A :class:`PosePrior` to start tracking from (sigmas floored)."""
+        return PosePrior(
+            self.x_mm,
+            self.y_mm,
+            self.heading_deg,
+            max(self.sigma_xy_mm, floor_xy_mm),
+            max(self.sigma_heading_deg, floor_heading_deg),
+        )
+
+
+@dataclass(frozen=True)
+class HeadingEstimate:
+    """Heading from a known position: ``heading_deg`` +- ``sigma_deg``; ``score`` and
+    ``margin`` as for :class:`LocalisationResult`; ``refs_matched`` references that agree."""
+
+    heading_deg: float
+    sigma_deg: float
+    score: float
+    runner_up_score: float
+    margin: float
+    refs_matched: int
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _walls(site: Site) -> F64:
+    outline = site.outline_array()
+    if outline is None or outline.shape[0] < 3:
+        raise EstimationError(
+            f"site {site.name!r} has no outline: localisation from the scan needs the walls"
+        )
+    return np.stack([outline, np.roll(outline, -1, axis=0)], axis=1)
+
+
+def _distance_to_walls(points: F64, walls: F64, chunk: int = 65536) -> F64:
+    """(m,) Euclidean distance of each point (m, 2) to the nearest wall segment."""
+    a = walls[:, 0]
+    e = walls[:, 1] - a
+    ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
+    out = np.empty(points.shape[0])
+    for s in range(0, points.shape[0], chunk):
+        p = points[s : s + chunk]
+        rel = p[:, None, :] - a[None]
+        t = np.clip(np.einsum("mej,ej->me", rel, e) / ee, 0.0, 1.0)
+        diff = rel - t[..., None] * e[None]
+        out[s : s + chunk] = np.sqrt(np.min(np.einsum("mej,mej->me", diff, diff), axis=1))
+    return out
+
+
+def _sensor_points(angle_deg: F64, distance_mm: F64) -> F64:
+    """(m, 2) returns in the sensor frame (x at the X2's 0 mark, y 90 degrees CCW)."""
+    a = np.radians(angle_deg)
+    return np.stack([distance_mm * np.cos(a), -distance_mm * np.sin(a)], axis=1)
+
+
+def _room_points(q: F64, x: float, y: float, heading_deg: float) -> F64:
+    c, s = math.cos(math.radians(heading_deg)), math.sin(math.radians(heading_deg))
+    return np.stack([x + c * q[:, 0] - s * q[:, 1], y + s * q[:, 0] + c * q[:, 1]], axis=1)
+
+
+def _valid(scan: Scan, cfg: LocalisationConfig) -> tuple[F64, F64]:
+    a = np.asarray(scan.angle_deg, dtype=np.float64)
+    d = np.asarray(scan.distance_mm, dtype=np.float64)
+    ok = np.isfinite(a) & np.isfinite(d) & (d >= cfg.min_range_mm) & (d <= cfg.max_range_mm)
+    return a[ok], d[ok]
+
+
+def _even_subsample(n: int, k: int) -> npt.NDArray[np.intp]:
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.intp))
+
+
+@dataclass(frozen=True, eq=False)
+class _Field:
+    """Truncated squared wall distance on a grid: ``cost[i, j]`` at ``origin + cell (i, j)``."""
+
+    cost: npt.NDArray[np.float32]
+    origin: tuple[float, float]
+    cell: float
+
+
+def _likelihood_field(walls: F64, pad: float, cell: float, tau: float) -> _Field:
+    lo = walls.reshape(-1, 2).min(axis=0) - pad
+    hi = walls.reshape(-1, 2).max(axis=0) + pad
+    nx = math.ceil((hi[0] - lo[0]) / cell) + 1
+    ny = math.ceil((hi[1] - lo[1]) / cell) + 1
+    gx = lo[0] + cell * np.arange(nx)
+    gy = lo[1] + cell * np.arange(ny)
+    pts = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+    dist = _distance_to_walls(pts, walls)
+    cost = (np.minimum(dist, tau) / tau) ** 2
+    return _Field(cost.reshape(nx, ny).astype(np.float32), (float(lo[0]), float(lo[1])), cell)
+
+
+# --------------------------------------------------------------------------- coarse search
+
+
+def _coarse(
+    q: F64,
+    headings: F64,
+    walls: F64,
+    cfg: LocalisationConfig,
+) -> list[tuple[float, float, float, float]]:
+    """Best distinct (cost, x, y, heading) of the grid search, lowest mean cost first."""
+    step_cells = max(1, round(cfg.position_step_mm / cfg.field_cell_mm))
+    cell = cfg.position_step_mm / step_cells
+    reach = float(np.max(np.hypot(q[:, 0], q[:, 1]))) + 2 * cell
+    field = _likelihood_field(walls, reach, cell, cfg.coarse_tau_mm)
+    C = field.cost
+    nx, ny = C.shape
+    ox, oy = field.origin
+    vlo = walls.reshape(-1, 2).min(axis=0)
+    vhi = walls.reshape(-1, 2).max(axis=0)
+    i0 = math.floor((vlo[0] - ox) / cell)
+    i1 = math.ceil((vhi[0] - ox) / cell) + 1
+    j0 = math.floor((vlo[1] - oy) / cell)
+    j1 = math.ceil((vhi[1] - oy) / cell) + 1
+    pi = np.arange(i0, i1, step_cells)
+    pj = np.arange(j0, j1, step_cells)
+    px, py = ox + cell * pi, oy + cell * pj
+    grid = np.stack(np.meshgrid(px, py, indexing="ij"), axis=-1).reshape(-1, 2)
+    inside = distance_outside_polygon(grid, walls[:, 0]) == 0
+    inside &= _distance_to_walls(grid, walls) >= cfg.wall_margin_mm
+    if not np.any(inside):
+        raise EstimationError("no candidate position inside the outline")
+    inside_m = inside.reshape(pi.size, pj.size)
+    n_pts = q.shape[0]
+    scores = np.empty((headings.size, pi.size, pj.size), dtype=np.float32)
+    i_stop = i0 + step_cells * (pi.size - 1) + 1
+    j_stop = j0 + step_cells * (pj.size - 1) + 1
+    for hk, hdg in enumerate(headings.tolist()):
+        c, s = math.cos(math.radians(hdg)), math.sin(math.radians(hdg))
+        dx = np.rint((c * q[:, 0] - s * q[:, 1]) / cell).astype(np.intp).tolist()
+        dy = np.rint((s * q[:, 0] + c * q[:, 1]) / cell).astype(np.intp).tolist()
+        acc = np.zeros((pi.size, pj.size), dtype=np.float32)
+        for a, b in zip(dx, dy, strict=True):
+            if i0 + a >= 0 and i_stop + a <= nx and j0 + b >= 0 and j_stop + b <= ny:
+                acc += C[i0 + a : i_stop + a : step_cells, j0 + b : j_stop + b : step_cells]
+            else:  # the return falls off the field: maximal cost
+                acc += 1.0
+        scores[hk] = acc / n_pts
+    scores[:, ~inside_m] = np.inf
+    flat = scores.ravel()
+    k = min(flat.size, 4000)
+    best = np.argpartition(flat, k - 1)[:k]
+    best = best[np.argsort(flat[best])]
+    h_idx, i_idx, j_idx = np.unravel_index(best, scores.shape)
+    out: list[tuple[float, float, float, float]] = []
+    for h_i, i_i, j_i, f_i in zip(
+        h_idx.tolist(), i_idx.tolist(), j_idx.tolist(), best.tolist(), strict=True
+    ):
+        cost = float(flat[f_i])
+        if not math.isfinite(cost):
+            break
+        x, y, hdg = float(px[i_i]), float(py[j_i]), float(headings[h_i])
+        if all(
+            math.hypot(x - o[1], y - o[2]) > 300.0 or abs(_wrap180(hdg - o[3])) > 10.0 for o in out
+        ):
+            out.append((cost, x, y, hdg))
+            if len(out) >= cfg.n_candidates:
+                break
+    return out
+
+
+def _wrap180(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
+
+
+# --------------------------------------------------------------------------- refinement
+
+
+@dataclass(frozen=True)
+class _Refined:
+    x: float
+    y: float
+    heading_deg: float
+    chi2: float
+    rms: float
+    inliers: float
+    cov: F64
+
+
+def _refine(
+    q: F64,
+    walls: F64,
+    x: float,
+    y: float,
+    heading_deg: float,
+    *,
+    cfg: LocalisationConfig,
+    fixed_xy: bool = False,
+) -> _Refined:
+    """Robust point-to-wall Gauss-Newton over (x, y, heading) (or heading only)."""
+    a = walls[:, 0]
+    e = walls[:, 1] - a
+    ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
+    th = math.radians(heading_deg)
+    sw = cfg.wall_sigma_mm
+    taus = [300.0, 200.0, 120.0, cfg.fine_tau_mm, cfg.fine_tau_mm, cfg.fine_tau_mm]
+    H = np.eye(3)
+    r = np.zeros(q.shape[0])
+    w = np.zeros(q.shape[0])
+    for it in range(14):
+        tau = taus[min(it, len(taus) - 1)]
+        c, s = math.cos(th), math.sin(th)
+        rx = c * q[:, 0] - s * q[:, 1]
+        ry = s * q[:, 0] + c * q[:, 1]
+        p = np.stack([x + rx, y + ry], axis=1)
+        rel = p[:, None, :] - a[None]
+        t = np.clip(np.einsum("mej,ej->me", rel, e) / ee, 0.0, 1.0)
+        diff = rel - t[..., None] * e[None]
+        d2 = np.einsum("mej,mej->me", diff, diff)
+        j = np.argmin(d2, axis=1)
+        vec = diff[np.arange(q.shape[0]), j]
+        r = np.sqrt(d2[np.arange(q.shape[0]), j])
+        # Gradient of the distance: along vec; on the wall itself, the wall's normal.
+        ej = e[j]
+        nrm = np.stack([-ej[:, 1], ej[:, 0]], axis=1) / np.sqrt(ee[j])[:, None]
+        nrm *= np.sign(np.einsum("ij,ij->i", nrm, vec) + 1e-300)[:, None]
+        g = np.where((r > 1e-9)[:, None], vec / np.maximum(r, 1e-12)[:, None], nrm)
+        J = np.stack([g[:, 0], g[:, 1], (-ry * g[:, 0] + rx * g[:, 1])], axis=1)
+        # Huber weights (k = 1.5 sigma), returns beyond tau rejected (targets, clutter).
+        w = np.where(r > tau, 0.0, np.minimum(1.0, 1.5 * sw / np.maximum(r, 1e-9)))
+        Jw = J * w[:, None]
+        H = Jw.T @ J + np.diag([1e-9, 1e-9, 1e-3])
+        grad = Jw.T @ r
+        step = np.array([0.0, 0.0, -grad[2] / H[2, 2]]) if fixed_xy else -np.linalg.solve(H, grad)
+        x += float(step[0])
+        y += float(step[1])
+        th += float(step[2])
+        if it >= len(taus) and abs(step[0]) < 0.05 and abs(step[1]) < 0.05 and abs(step[2]) < 1e-6:
+            break
+    used = w > 0
+    n_used = max(int(np.count_nonzero(used)), 1)
+    chi2 = float(np.sum(np.minimum(r / sw, cfg.fine_tau_mm / sw) ** 2))
+    rms = float(np.sqrt(np.sum(w * r * r) / max(float(np.sum(w)), 1e-9)))
+    s2 = max(1.0, rms * rms / (sw * sw))
+    cov = np.linalg.inv(H / (sw * sw)) * s2 * cfg.cov_inflation
+    if fixed_xy:
+        cov[:2, :] = 0.0
+        cov[:, :2] = 0.0
+        cov[2, 2] = s2 * cfg.cov_inflation * sw * sw / H[2, 2]
+    # Heading covariance in degrees.
+    to_deg = np.diag([1.0, 1.0, 180.0 / math.pi])
+    cov = to_deg @ cov @ to_deg
+    return _Refined(x, y, math.degrees(th) % 360.0, chi2, rms, n_used / q.shape[0], cov)
+
+
+def _evidence(
+    scans: Sequence[tuple[F64, F64]],
+    rmap: ReferenceMap,
+    x: float,
+    y: float,
+    heading_deg: float,
+    *,
+    xcfg: ExtractionConfig,
+) -> tuple[float, int]:
+    """Summed template evidence of the references at this pose and how many stood out."""
+    if rmap.n_refs == 0:
+        return 0.0, 0
+    prior = PosePrior(x, y, heading_deg, 30.0, 1.0)
+    total = np.zeros(rmap.n_refs)
+    for a, d in scans:
+        ev = reference_evidence(a, d, rmap, prior, config=xcfg)
+        # Saturate: a reference counts as "there" or "not there", it must not outvote walls.
+        total += np.clip(np.nan_to_num(ev, nan=0.0), -EVIDENCE_CAP, EVIDENCE_CAP)
+    seen = int(np.count_nonzero(total >= xcfg.evidence_min * len(scans) / 2))
+    return float(np.sum(total)), seen
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def localise(
+    scans: Sequence[Scan],
+    site: Site,
+    heading_deg: float | None = None,
+    *,
+    config: LocalisationConfig = DEFAULT_LOCALISATION,
+    extraction_config: ExtractionConfig | None = None,
+) -> LocalisationResult:
+    """The node's pose from a few revolutions alone (no prior pose).
+
+    ``scans``: consecutive revolutions (oldest first), e.g. ``Revolution`` objects, about
+    two seconds' worth. ``heading_deg``: the node's heading when known (a fixed mount, the
+    heading it starts at); then only position is searched, within
+    ``known_heading_window_deg`` of it. Raises :class:`EstimationError` naming why when the
+    data cannot determine the pose: no outline, too few returns, or an ambiguity (a
+    symmetric room whose references do not tell the candidates apart).
+    """
+    cfg = config
+    xcfg = extraction_config or ExtractionConfig()
+    walls = _walls(site)
+    if not scans:
+        raise EstimationError("no revolutions to localise from")
+    per_rev = [_valid(s, cfg) for s in scans]
+    n_pts = sum(a.size for a, _ in per_rev)
+    if n_pts < cfg.min_points:
+        raise EstimationError(
+            f"too few returns to localise: {n_pts} valid, {cfg.min_points} needed"
+        )
+    rmap = ReferenceMap.from_site(site)
+    # Candidates from the last few revolutions only (a slowly moving node blurs the rest).
+    recent = per_rev[-cfg.search_revolutions :]
+    a_rec = np.concatenate([a for a, _ in recent])
+    q_rec = _sensor_points(a_rec, np.concatenate([d for _, d in recent]))
+    order = np.argsort(a_rec, kind="stable")
+    q_coarse = q_rec[order[_even_subsample(order.size, cfg.coarse_points)]]
+    q_fine = q_rec[order[_even_subsample(order.size, cfg.refine_points)]]
+    a_all = np.concatenate([a for a, _ in per_rev])
+    q_all = _sensor_points(a_all, np.concatenate([d for _, d in per_rev]))
+    q_all = q_all[np.argsort(a_all, kind="stable")]
+
+    if heading_deg is None:
+        headings = np.arange(0.0, 360.0, cfg.heading_step_deg)
+    else:
+        hw = cfg.known_heading_window_deg
+        n = math.floor(hw / cfg.known_heading_step_deg)
+        headings = (heading_deg + cfg.known_heading_step_deg * np.arange(-n, n + 1)) % 360.0
+    coarse = _coarse(q_coarse, headings, walls, cfg)
+    ev_scans = per_rev[-cfg.evidence_revolutions :]
+    cands: list[tuple[PoseCandidate, _Refined]] = []
+    for _, x0, y0, h0 in coarse:
+        ref = _refine(q_fine, walls, x0, y0, h0, cfg=cfg)
+        if heading_deg is not None and abs(_wrap180(ref.heading_deg - heading_deg)) > 2 * (
+            cfg.known_heading_window_deg
+        ):
+            continue
+        # Duplicates converge to the same pose: keep the first (best coarse) one.
+        if any(
+            math.hypot(ref.x - c.x_mm, ref.y - c.y_mm) < 50.0
+            and abs(_wrap180(ref.heading_deg - c.heading_deg)) < 3.0
+            for c, _ in cands
+        ):
+            continue
+        ev, seen = _evidence(ev_scans, rmap, ref.x, ref.y, ref.heading_deg, xcfg=xcfg)
+        score = -0.5 * ref.chi2 + 0.5 * ev
+        cand = PoseCandidate(
+            ref.x, ref.y, ref.heading_deg, ref.chi2, ref.rms, ref.inliers, ev, seen, score
+        )
+        cands.append((cand, ref))
+    if not cands:
+        raise EstimationError("no pose candidate survived refinement")
+    cands.sort(key=lambda cr: -cr[0].score)
+    best = cands[0][0]
+    # The runner-up is the best *distinct* pose (near-duplicates are the same mode).
+    rivals = [
+        c
+        for c, _ in cands[1:]
+        if math.hypot(c.x_mm - best.x_mm, c.y_mm - best.y_mm) > cfg.distinct_mm
+        or abs(_wrap180(c.heading_deg - best.heading_deg)) > cfg.distinct_deg
+    ]
+    runner = rivals[0].score if rivals else -math.inf
+    margin = best.score - runner
+    if best.inlier_fraction < 0.3:
+        raise EstimationError(
+            f"the scan does not match the outline (only {best.inlier_fraction:.0%} of the "
+            f"returns lie on a wall at the best pose)"
+        )
+    if margin < cfg.min_margin:
+        second = rivals[0]
+        raise EstimationError(
+            f"ambiguous pose: ({best.x_mm:.0f}, {best.y_mm:.0f}, {best.heading_deg:.1f} deg) "
+            f"and ({second.x_mm:.0f}, {second.y_mm:.0f}, {second.heading_deg:.1f} deg) score "
+            f"{best.score:.1f} vs {second.score:.1f} (margin {margin:.1f} < {cfg.min_margin}); "
+            f"the references do not tell them apart"
+        )
+
+    # Static or moving: refine the first and the last revolution alone from the best pose.
+    n_rev = len(per_rev)
+    moving = False
+    q_final = q_all[_even_subsample(q_all.shape[0], 2 * cfg.refine_points)]
+    final = _refine(q_final, walls, best.x_mm, best.y_mm, best.heading_deg, cfg=cfg)
+    t_mid = float(np.median(np.asarray(scans[-1].t_s, dtype=np.float64)))
+    if n_rev >= 2:
+        singles = []
+        for a, d in (per_rev[0], per_rev[-1]):
+            q = _sensor_points(a, d)
+            q = q[_even_subsample(q.shape[0], cfg.refine_points)]
+            if q.shape[0] >= cfg.min_points // 2:
+                singles.append(_refine(q, walls, final.x, final.y, final.heading_deg, cfg=cfg))
+        if len(singles) == 2:
+            shift = math.hypot(singles[1].x - singles[0].x, singles[1].y - singles[0].y)
+            if shift > cfg.motion_threshold_mm:
+                moving = True
+                final = singles[1]
+        if not moving and n_rev >= 3:
+            # Scatter of per-revolution poses: the covariance of their mean.
+            poses = []
+            for a, d in per_rev:
+                q = _sensor_points(a, d)
+                q = q[_even_subsample(q.shape[0], cfg.refine_points // 2)]
+                if q.shape[0] >= cfg.min_points // 2:
+                    rr = _refine(q, walls, final.x, final.y, final.heading_deg, cfg=cfg)
+                    poses.append([rr.x, rr.y, _wrap180(rr.heading_deg - final.heading_deg)])
+            if len(poses) >= 3:
+                scatter = np.cov(np.array(poses).T) / len(poses)
+                if np.trace(scatter) > np.trace(final.cov):
+                    final = _Refined(
+                        final.x, final.y, final.heading_deg, final.chi2, final.rms,
+                        final.inliers, scatter,
+                    )  # fmt: skip
+    return LocalisationResult(
+        x_mm=final.x,
+        y_mm=final.y,
+        heading_deg=final.heading_deg,
+        t_s=t_mid,
+        cov=final.cov,
+        score=best.score,
+        runner_up_score=runner,
+        margin=margin,
+        n_points=n_pts,
+        n_revolutions=n_rev,
+        moving=moving,
+        candidates=tuple(c for c, _ in cands),
+    )
+
+
+def estimate_heading(
+    scans: Sequence[Scan],
+    site: Site,
+    x_mm: float,
+    y_mm: float,
+    *,
+    config: LocalisationConfig = DEFAULT_LOCALISATION,
+    extraction_config: ExtractionConfig | None = None,
+) -> HeadingEstimate:
+    """The heading of a node standing at a known ``(x_mm, y_mm)``, from the references.
+
+    For each reference, returns within the range gate of its predicted surface range vote
+    for the heading that puts them on its predicted bearing (0.5 degree bins, widened by the
+    target's angular extent). Headings that most references agree on are verified by the
+    extraction evidence (plus the walls when the site has an outline), refined from the
+    extracted reference bearings (and the walls), and compared. Raises
+    :class:`EstimationError` when no heading is supported by two references (or one, if
+    the site has only one), or when two headings score alike.
+    """
+    cfg = config
+    xcfg = extraction_config or ExtractionConfig()
+    if not scans:
+        raise EstimationError("no revolutions to estimate the heading from")
+    rmap = ReferenceMap.from_site(site)
+    if rmap.n_refs == 0:
+        raise EstimationError(f"site {site.name!r} has no reference points to take bearings on")
+    per_rev = [_valid(s, cfg) for s in scans]
+    a_all = np.concatenate([a for a, _ in per_rev])
+    d_all = np.concatenate([d for _, d in per_rev])
+    if a_all.size < cfg.min_points:
+        raise EstimationError(f"too few returns: {a_all.size} valid, {cfg.min_points} needed")
+    rel = rmap.ref_xy - np.array([x_mm, y_mm])
+    D = np.hypot(rel[:, 0], rel[:, 1])
+    beta = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))
+    surface = D - rmap.radius_mm
+    half = np.where(
+        rmap.is_pole,
+        np.degrees(np.arcsin(np.clip(rmap.radius_mm / np.maximum(D, 1.0), 0.0, 1.0))),
+        np.degrees(rmap.width_mm / 2.0 / np.maximum(D, 1.0)),
+    )
+    sigma = np.sqrt(xcfg.noise_sigma0_mm**2 + (xcfg.noise_k_mm_per_m2 * (surface / 1e3) ** 2) ** 2)
+    gate = xcfg.gate_sigmas * (math.hypot(30.0, xcfg.bias_sigma_mm) + sigma)
+    in_range = (surface >= cfg.min_range_mm) & (surface <= cfg.max_range_mm)
+    n_bins = 720
+    votes = np.zeros((rmap.n_refs, n_bins), dtype=np.bool_)
+    for i in np.flatnonzero(in_range).tolist():
+        match = np.abs(d_all - surface[i]) <= gate[i]
+        if not np.any(match):
+            continue
+        b = np.floor(np.mod(a_all[match] + beta[i], 360.0) * 2).astype(np.intp) % n_bins
+        v = np.zeros(n_bins, dtype=np.bool_)
+        v[b] = True
+        # A return anywhere on the target's face, not only at its centre: widen.
+        widen = math.ceil(half[i] * 2) + 1
+        wide = np.zeros(n_bins, dtype=np.bool_)
+        for k in range(-widen, widen + 1):
+            wide |= np.roll(v, k)
+        votes[i] = wide
+    score = votes.sum(axis=0)
+    n_vis = int(np.count_nonzero(in_range))
+    need = min(2, max(n_vis, 1))
+    top = int(score.max()) if score.size else 0
+    if top < need:
+        raise EstimationError(
+            f"no heading is supported by {need} references (best: {top} of {n_vis} in range)"
+        )
+    # Candidate headings: centres of the runs of bins with the top (or next) score.
+    cand_h: list[float] = []
+    for level in sorted({top, max(top - 1, need)}, reverse=True):
+        good = score >= level
+        if good.all():
+            continue
+        start = int(np.flatnonzero(~good)[0])
+        rolled = np.roll(good, -start)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], rolled.astype(np.int8), [0]])))
+        for s, e in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+            centre = ((start + (s + e - 1) / 2.0) % n_bins) / 2.0 + 0.25
+            if all(abs(_wrap180(centre - c)) > 3.0 for c in cand_h):
+                cand_h.append(centre)
+    walls = None
+    outline = site.outline_array()
+    if outline is not None and outline.shape[0] >= 3:
+        walls = np.stack([outline, np.roll(outline, -1, axis=0)], axis=1)
+    q_all = _sensor_points(a_all, d_all)
+    q_fine = q_all[_even_subsample(q_all.shape[0], cfg.refine_points)]
+    ev_scans = per_rev[-cfg.evidence_revolutions :]
+    scored: list[tuple[float, float, float, int]] = []  # score, heading, sigma, refs
+    for h0 in cand_h[: 3 * cfg.n_candidates]:
+        h, sig_h, n_match = _heading_from_refs(scans, rmap, x_mm, y_mm, h0, xcfg=xcfg)
+        wall_term = 0.0
+        if walls is not None:
+            ref = _refine(q_fine, walls, x_mm, y_mm, h, cfg=cfg, fixed_xy=True)
+            h = ref.heading_deg if n_match == 0 else h
+            sig_h = math.sqrt(ref.cov[2, 2]) if n_match == 0 else sig_h
+            wall_term = -0.5 * ref.chi2
+        ev, seen = _evidence(ev_scans, rmap, x_mm, y_mm, h, xcfg=xcfg)
+        scored.append((wall_term + 0.5 * ev, h, sig_h, max(seen, n_match)))
+    if not scored:
+        raise EstimationError("no heading candidate")
+    scored.sort(key=lambda s: -s[0])
+    best = scored[0]
+    runner = next((s[0] for s in scored[1:] if abs(_wrap180(s[1] - best[1])) > 5.0), -math.inf)
+    margin = best[0] - runner
+    if margin < cfg.min_margin:
+        raise EstimationError(
+            f"ambiguous heading: {best[1]:.1f} deg scores {best[0]:.1f}, another heading "
+            f"{runner:.1f} (margin {margin:.1f} < {cfg.min_margin})"
+        )
+    return HeadingEstimate(best[1], best[2], best[0], runner, margin, best[3])
+
+
+def _heading_from_refs(
+    scans: Sequence[Scan],
+    rmap: ReferenceMap,
+    x: float,
+    y: float,
+    h0: float,
+    *,
+    xcfg: ExtractionConfig,
+) -> tuple[float, float, int]:
+    """Heading from the extracted reference bearings near ``h0``: (deg, sigma deg, n refs).
+
+    Each used observation gives ``heading = x2_angle + beta`` (the X2 angle of the target
+    plus its predicted room bearing); their inverse-variance circular mean over references
+    and revolutions, iterated twice with a tighter prior.
+    """
+    h, sig = h0, 1.5
+    n_refs = 0
+    for sig_prior in (1.5, 0.5):
+        prior = PosePrior(x, y, h, 10.0, sig_prior)
+        num = np.zeros(2)
+        wsum = 0.0
+        refs: set[int] = set()
+        for s in scans:
+            obs, _ = extract(s.t_s, s.angle_deg, s.distance_mm, rmap, prior, config=xcfg)
+            for o in obs:
+                r = rmap.ref_xy[o.ref_index]
+                b = math.degrees(math.atan2(r[1] - y, r[0] - x))
+                hh = math.radians(o.x2_angle_deg + b)
+                w = 1.0 / max(o.sigma_angle_deg, 0.02) ** 2
+                num += w * np.array([math.cos(hh), math.sin(hh)])
+                wsum += w
+                refs.add(o.ref_index)
+        if wsum == 0:
+            return h0, 1.5, 0
+        h = math.degrees(math.atan2(num[1], num[0])) % 360.0
+        sig = math.sqrt(1.0 / wsum)
+        n_refs = len(refs)
+    return h, sig, n_refs

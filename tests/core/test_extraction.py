@@ -1,0 +1,369 @@
+"""Tests for lidar_ips.core.extraction: reference ranges from synthetic X2 revolutions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _scan_synth import (
+    ROOM_OUTLINE,
+    SAMPLE_RATE_HZ,
+    TEST_POINTS,
+    Scene,
+    noise_sigma,
+    paper_scene,
+    synth_revolution,
+    true_range,
+    true_x2_angle,
+)
+
+from lidar_ips.core.extraction import (
+    ExtractionConfig,
+    PosePrior,
+    ReferenceMap,
+    extract,
+    extract_widening,
+    noise_sigma_mm,
+    reference_evidence,
+)
+from lidar_ips.core.observations import RangeObservation, RejectReason
+from lidar_ips.core.site import ReferencePoint, Site
+
+POINTS = list(TEST_POINTS)
+
+
+def _wrap(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _run_point(
+    kind: str, name: str, seed: int, n_revs: int = 12, **scene_kw: object
+) -> tuple[Site, list[tuple[RangeObservation, float, float]], int]:
+    """Observations at a test point over ``n_revs`` revolutions (random headings, a prior
+    perturbed by its own sigma): (observation, true range, true X2 angle) and #attempts."""
+    site, scene = paper_scene(kind, **scene_kw)  # type: ignore[arg-type]
+    rmap = ReferenceMap.from_site(site)
+    rng = np.random.default_rng(seed)
+    x, y = TEST_POINTS[name]
+    out = []
+    for r in range(n_revs):
+        h = float(rng.uniform(0.0, 360.0))
+        rev = synth_revolution(scene, (x, y, h), rng, t0=r / 6.0, index=r)
+        prior = PosePrior(
+            x + rng.normal(0, 10), y + rng.normal(0, 10), h + rng.normal(0, 0.2), 10.0, 0.2
+        )
+        obs, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior)
+        assert [s.ref_index for s in status] == [0, 1, 2]
+        for o in obs:
+            out.append(
+                (
+                    o,
+                    true_range(site, o.ref_index, (x, y)),
+                    true_x2_angle(site, o.ref_index, (x, y, h)),
+                )
+            )
+    return site, out, n_revs * len(site.reference_points)
+
+
+@pytest.mark.parametrize("kind", ["plate", "pole"])
+@pytest.mark.parametrize("name", POINTS)
+def test_ranges_within_noise_at_paper_points(kind: str, name: str) -> None:
+    _, rows, attempts = _run_point(
+        kind, name, seed=POINTS.index(name) + (100 if kind == "pole" else 0)
+    )
+    assert len(rows) >= 0.9 * attempts
+    err = np.array([o.range_mm - d for o, d, _ in rows])
+    sig = np.array([o.sigma_mm for o, _, _ in rows])
+    law = np.array(
+        [float(noise_sigma(np.array([d]))[0]) / math.sqrt(o.n_samples) for o, d, _ in rows]
+    )
+    # Each range is about as good as the noise law allows for its returns ...
+    assert np.mean(np.abs(err)) < 1.5 * np.mean(law)
+    # ... its sigma is honest (E|e| = 0.8 sigma for a Gaussian) ...
+    assert 0.5 < np.sqrt(np.mean((err / sig) ** 2)) < 1.6
+    # ... and there is no bias beyond what the sample size allows.
+    assert abs(np.mean(err)) < 4.0 * np.std(err) / math.sqrt(err.size) + 1.0
+    # Bearings: within their stated sigma.
+    ang = np.array([_wrap(o.x2_angle_deg - a) for o, _, a in rows])
+    sig_a = np.array([o.sigma_angle_deg for o, _, _ in rows])
+    assert np.sqrt(np.mean((ang / sig_a) ** 2)) < 2.0
+    assert all(o.n_samples >= 1 and o.fit_rms_mm >= 0 for o, _, _ in rows)
+
+
+@pytest.mark.parametrize("kind", ["plate", "pole"])
+def test_noise_free_ranges_are_exact(kind: str) -> None:
+    site, scene = paper_scene(kind)
+    for name in ("D", "N", "L"):
+        x, y = TEST_POINTS[name]
+        for h in (10.0, 137.0, 250.0):
+            rev = synth_revolution(scene, (x, y, h), None)
+            obs, _ = extract(
+                rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, h, 5.0, 0.1)
+            )
+            assert len(obs) == 3
+            for o in obs:
+                # No model error: quantisation (0.25 mm) and, for a plate seen obliquely, the
+                # centre bearing's uncertainty (D e tan(incidence), part of sigma_mm) remain.
+                err = abs(o.range_mm - true_range(site, o.ref_index, (x, y)))
+                assert err < (1.5 if kind == "pole" else max(1.0, 0.5 * o.sigma_mm))
+                assert abs(_wrap(o.x2_angle_deg - true_x2_angle(site, o.ref_index, (x, y, h)))) < (
+                    3 * o.sigma_angle_deg + 0.05
+                )
+
+
+def test_sample_time_is_when_the_beam_points_at_the_centre() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    h = 77.0
+    angle0 = 0.31
+    t0 = 12.5
+    rev = synth_revolution(scene, (x, y, h), np.random.default_rng(3), t0=t0, angle0_deg=angle0)
+    obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, h, 10, 0.2))
+    assert len(obs) == 3
+    step_per_s = 0.72 * SAMPLE_RATE_HZ
+    for o in obs:
+        a = true_x2_angle(site, o.ref_index, (x, y, h))
+        expected = t0 + ((a - angle0) % 360.0) / step_per_s
+        assert abs(o.t_s - expected) < 0.4e-3  # a fraction of one sample period (0.33 ms)
+    assert len({round(o.t_s, 3) for o in obs}) == 3  # each target at its own time
+
+
+def test_rough_surface_behind_the_wall_is_still_extracted() -> None:
+    # B stands 20 mm proud of its wall; a +45 mm bias puts its returns 25 mm *behind* the
+    # wall line, and +20 mm exactly level with it. C (tilted) gets +60 mm.
+    for bias_b in (20.0, 45.0):
+        site, scene = paper_scene(bias_mm={"B": bias_b, "C": 60.0})
+        rng = np.random.default_rng(int(bias_b))
+        errs: dict[int, list[float]] = {1: [], 2: []}
+        for name in ("J", "M", "I"):
+            x, y = TEST_POINTS[name]
+            for r in range(8):
+                h = float(rng.uniform(0, 360))
+                rev = synth_revolution(scene, (x, y, h), rng, t0=r / 6)
+                prior = PosePrior(x + rng.normal(0, 5), y + rng.normal(0, 5), h, 5.0, 0.1)
+                obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
+                for o in obs:
+                    if o.ref_index in errs:
+                        errs[o.ref_index].append(o.range_mm - true_range(site, o.ref_index, (x, y)))
+        assert len(errs[1]) >= 20 and len(errs[2]) >= 20
+        # The bias is measured (calibration removes it later), not lost or half-mixed with
+        # the wall.
+        assert abs(np.mean(errs[1]) - bias_b) < 6.0
+        assert abs(np.mean(errs[2]) - 60.0) < 6.0
+
+
+def test_occluded_by_a_person_in_front() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    a = site.reference("A")
+    u = np.array([a.x - x, a.y - y]) / math.hypot(a.x - x, a.y - y)
+    scene.add_circle("person", x + 900 * u[0], y + 900 * u[1], 180.0)
+    rev = synth_revolution(scene, (x, y, 40.0), np.random.default_rng(1))
+    obs, status = extract(
+        rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 40.0, 10, 0.2)
+    )
+    assert status[0].reason is RejectReason.OCCLUDED and not status[0].used
+    assert {o.ref_index for o in obs} == {1, 2}
+
+
+def test_not_visible_out_of_range_facing_away_and_behind_a_wall() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["M"]
+    rev = synth_revolution(scene, (x, y, 0.0), np.random.default_rng(2))
+    prior = PosePrior(x, y, 0.0, 10, 0.2)
+    # Out of range: a sensor limited to 3.5 m sees only A (3.1 m from M).
+    _, status = extract(
+        rev.t_s,
+        rev.angle_deg,
+        rev.distance_mm,
+        site,
+        prior,
+        config=ExtractionConfig(max_range_mm=3500),
+    )
+    assert [s.used for s in status] == [True, False, False]
+    assert all(s.reason is RejectReason.NOT_VISIBLE and "range" in s.detail for s in status[1:])
+    # Facing away: A's plate turned to face the wall.
+    a = site.reference("A")
+    turned = Site(
+        "turned",
+        (ReferencePoint("A", a.x, a.y, "plate", facing_deg=180.0), *site.reference_points[1:]),
+        outline=site.outline,
+    )
+    _, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, turned, prior)
+    assert status[0].reason is RejectReason.NOT_VISIBLE and "faces away" in status[0].detail
+    # Behind a wall: an L-shaped room, the target round the corner.
+    room = (
+        (0.0, 0.0),
+        (6000.0, 0.0),
+        (6000.0, 3000.0),
+        (3000.0, 3000.0),
+        (3000.0, 7000.0),
+        (0.0, 7000.0),
+    )
+    l_site = Site("L", (ReferencePoint("Z", 5900.0, 1500.0, "pole", radius_mm=60.0),), outline=room)
+    l_scene = Scene()
+    l_scene.add_polygon("walls", room)
+    l_scene.add_circle("Z", 5900.0, 1500.0, 60.0)
+    rev = synth_revolution(l_scene, (1500.0, 6000.0, 0.0), np.random.default_rng(3))
+    _, status = extract(
+        rev.t_s, rev.angle_deg, rev.distance_mm, l_site, PosePrior(1500, 6000, 0, 10, 0.2)
+    )
+    assert status[0].reason is RejectReason.NOT_VISIBLE and "wall" in status[0].detail
+
+
+@pytest.mark.parametrize("dh", [-5.0, 4.0, 8.0])
+def test_wrong_prior_is_rejected_then_widening_recovers(dh: float) -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    rev = synth_revolution(scene, (x, y, 50.0), np.random.default_rng(int(dh * 10) + 70))
+    # A prior 4-8 degrees off that claims 0.3 degrees.
+    prior = PosePrior(x, y, 50.0 + dh, 10.0, 0.3)
+    obs, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
+    # Nothing is reported at a wrong place: a wrong prior shows as a scene that does not
+    # match the map, and then no target is taken by its predicted location alone.
+    for o in obs:
+        assert abs(o.range_mm - true_range(site, o.ref_index, (x, y))) < 4 * o.sigma_mm + 3.0
+    assert len(obs) < 3
+    obs, status = extract_widening(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
+    assert len(obs) >= 2
+    for o in obs:
+        assert abs(o.range_mm - true_range(site, o.ref_index, (x, y))) < 4 * o.sigma_mm + 3.0
+        truth = true_x2_angle(site, o.ref_index, (x, y, 50.0))
+        assert abs(_wrap(o.x2_angle_deg - truth)) < 4 * o.sigma_angle_deg + 0.1
+    assert any("search x" in s.detail for s in status if s.used)
+
+
+def test_caller_widened_prior_finds_the_targets() -> None:
+    site, scene = paper_scene("pole")
+    x, y = TEST_POINTS["K"]
+    rev = synth_revolution(scene, (x, y, 200.0), np.random.default_rng(5))
+    prior = PosePrior(x + 150, y - 100, 206.0, 200.0, 4.0)  # a generous prior after a gap
+    obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
+    assert len(obs) == 3
+    for o in obs:
+        assert abs(o.range_mm - true_range(site, o.ref_index, (x, y))) < 4 * o.sigma_mm + 3.0
+
+
+@pytest.mark.parametrize("x2_at_target", [0.0, 0.2, 359.8, 359.5])
+def test_target_across_the_revolution_boundary(x2_at_target: float) -> None:
+    """A target at X2 angle ~0 is split between the start and the end of the revolution."""
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["L"]
+    a = site.reference("A")
+    beta = math.degrees(math.atan2(a.y - y, a.x - x))
+    h = (beta + x2_at_target) % 360.0
+    rev = synth_revolution(scene, (x, y, h), np.random.default_rng(9), angle0_deg=0.05, t0=1.0)
+    obs, status = extract(
+        rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, h, 10, 0.2)
+    )
+    assert status[0].used, status[0]
+    o = obs[0]
+    assert abs(o.range_mm - true_range(site, 0, (x, y))) < 4 * o.sigma_mm + 2
+    assert abs(_wrap(o.x2_angle_deg - x2_at_target)) < 4 * o.sigma_angle_deg + 0.1
+    # The time is that of one sweep: near the start or near the end of the revolution.
+    period = 500 / SAMPLE_RATE_HZ
+    assert min(abs(o.t_s - 1.0), abs(o.t_s - (1.0 + period))) < 2e-3
+
+
+def test_two_surfaces_in_the_gate_are_not_averaged() -> None:
+    """An object 60 mm in front of half of plate B: either ambiguous, or one surface."""
+    site, scene = paper_scene(facing="wall")
+    x, y = TEST_POINTS["J"]
+    b = site.reference("B")
+    # A thin board in front of the plate's left half, 60 mm proud of it.
+    scene.add_segments("board", np.array([[[b.x - 100.0, b.y - 60.0], [b.x + 2.0, b.y - 60.0]]]))
+    outcomes = set()
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        h = float(rng.uniform(0, 360))
+        rev = synth_revolution(scene, (x, y, h), rng)
+        obs, status = extract(
+            rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, h, 5, 0.1)
+        )
+        s = status[1]
+        if s.used:
+            o = next(o for o in obs if o.ref_index == 1)
+            d = true_range(site, 1, (x, y))
+            # One of the two surfaces, never a blend of both.
+            assert min(abs(o.range_mm - d), abs(o.range_mm - (d - 60.0))) < 4 * o.sigma_mm + 3
+            outcomes.add("one surface")
+        else:
+            assert s.reason in (RejectReason.AMBIGUOUS, RejectReason.OUTLIER, RejectReason.OCCLUDED)
+            outcomes.add(s.reason.value)
+    assert outcomes
+
+
+def test_calibrated_coordinates_override_the_survey() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    rev = synth_revolution(scene, (x, y, 123.0), np.random.default_rng(4))
+    prior = PosePrior(x, y, 123.0, 10, 0.2)
+    # A survey 30 mm off along x for every reference, corrected by calibration.
+    wrong = Site(
+        "off",
+        tuple(
+            ReferencePoint(r.id, r.x + 30.0, r.y, r.kind, r.facing_deg, r.width_mm)
+            for r in site.reference_points
+        ),
+        outline=ROOM_OUTLINE,
+    )
+    good, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, wrong, prior, ref_xy=site.ref_xy())
+    ref, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
+    assert [o.range_mm for o in good] == pytest.approx([o.range_mm for o in ref])
+    with pytest.raises(ValueError, match="ref_xy"):
+        extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior, ref_xy=np.zeros((2, 2)))
+
+
+def test_only_and_no_outline() -> None:
+    site, scene = paper_scene(outline=False)
+    x, y = TEST_POINTS["I"]
+    rev = synth_revolution(scene, (x, y, 300.0), np.random.default_rng(8))
+    prior = PosePrior(x, y, 300.0, 10, 0.2)
+    obs, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior, only=[2, 0])
+    assert [s.ref_index for s in status] == [0, 2]
+    assert {o.ref_index for o in obs} == {0, 2}
+    for o in obs:
+        assert abs(o.range_mm - true_range(site, o.ref_index, (x, y))) < 4 * o.sigma_mm + 2
+    with pytest.raises(ValueError, match="out of range"):
+        extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior, only=[5])
+
+
+def test_bad_input_is_rejected() -> None:
+    site, _ = paper_scene()
+    prior = PosePrior(1000, 1000, 0, 10, 0.2)
+    with pytest.raises(ValueError, match="equal shapes"):
+        extract(np.zeros(3), np.zeros(4), np.zeros(3), site, prior)
+    with pytest.raises(ValueError, match="1-D"):
+        extract(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), site, prior)
+    with pytest.raises(ValueError, match="search_scale"):
+        extract(np.zeros(3), np.zeros(3), np.zeros(3), site, prior, search_scale=0.0)
+    with pytest.raises(ValueError, match="sigmas"):
+        PosePrior(0, 0, 0, -1.0, 0.1)
+    with pytest.raises(ValueError, match="finite"):
+        PosePrior(math.nan, 0, 0, 1.0, 0.1)
+    with pytest.raises(ValueError, match="gate_sigmas"):
+        ExtractionConfig(gate_sigmas=0.0)
+    with pytest.raises(ValueError, match="radius"):
+        ReferenceMap.from_site(Site("p", (ReferencePoint("P", 1.0, 1.0, "pole"),)))
+    # An empty revolution: every reference "too few samples", nothing raised.
+    obs, status = extract(np.zeros(0), np.zeros(0), np.zeros(0), site, prior)
+    assert obs == [] and all(s.reason is RejectReason.TOO_FEW_SAMPLES for s in status)
+
+
+def test_reference_evidence_separates_targets_from_bare_wall() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["D"]
+    rev = synth_revolution(scene, (x, y, 30.0), np.random.default_rng(6))
+    here = reference_evidence(rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 30.0, 30, 1))
+    # The same scan, the map turned by 180 degrees about the room centre: bare walls.
+    turned = reference_evidence(
+        rev.angle_deg, rev.distance_mm, site, PosePrior(5970 - x, 7647 - y, 210.0, 30, 1)
+    )
+    assert np.nansum(here) > 100
+    assert np.nansum(np.clip(turned, -25, 25)) < 0.25 * np.nansum(np.clip(here, -25, 25))
+
+
+def test_noise_law() -> None:
+    assert noise_sigma_mm(4000.0) == pytest.approx(math.sqrt(4 + 64))
+    assert noise_sigma_mm([0.0])[0] == pytest.approx(2.0)

@@ -1,0 +1,131 @@
+"""Tests for lidar_ips.core.localisation: the pose from the scan alone."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _scan_synth import TEST_POINTS, paper_scene, synth_revolutions
+
+from lidar_ips.core.extraction import PosePrior
+from lidar_ips.core.localisation import (
+    LocalisationConfig,
+    estimate_heading,
+    localise,
+)
+from lidar_ips.core.site import Site
+from lidar_ips.core.x2 import Revolution
+from lidar_ips.errors import EstimationError
+
+
+def _wrap(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+@pytest.mark.parametrize(
+    ("name", "heading"), [("D", 12.0), ("N", 101.0), ("L", 222.0), ("H", 300.0), ("J", 181.0)]
+)
+def test_localise_from_two_seconds_of_static_scans(name: str, heading: float) -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS[name]
+    revs = synth_revolutions(
+        scene, (x, y, heading), np.random.default_rng(len(name) + int(heading)), 12
+    )
+    res = localise(revs, site)
+    assert math.hypot(res.x_mm - x, res.y_mm - y) < 15.0
+    assert abs(_wrap(res.heading_deg - heading)) < 0.5
+    assert not res.moving and res.n_revolutions == 12
+    # The rectangle's 180-degree twin is among the candidates, told apart by the plates.
+    twin = [c for c in res.candidates if abs(_wrap(c.heading_deg - heading - 180.0)) < 5.0]
+    assert twin and twin[0].score < res.score - res.margin + 1e-9
+    assert res.margin > LocalisationConfig().min_margin
+    # An honest covariance: the errors are well inside 3 sigma, and it is not absurdly large.
+    assert math.hypot(res.x_mm - x, res.y_mm - y) < 3 * math.sqrt(2) * res.sigma_xy_mm + 2.0
+    assert 0.0 < res.sigma_xy_mm < 20.0 and 0.0 < res.sigma_heading_deg < 1.0
+    prior = res.prior()
+    assert isinstance(prior, PosePrior) and prior.sigma_xy_mm >= 20.0
+
+
+def test_known_heading_searches_position_only() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["K"]
+    revs = synth_revolutions(scene, (x, y, 75.0), np.random.default_rng(3), 6)
+    res = localise(revs, site, heading_deg=77.0)  # a start heading 2 degrees off
+    assert math.hypot(res.x_mm - x, res.y_mm - y) < 15.0
+    assert abs(_wrap(res.heading_deg - 75.0)) < 0.5
+    assert all(abs(_wrap(c.heading_deg - 77.0)) <= 10.0 for c in res.candidates)
+
+
+def test_symmetric_room_without_references_is_ambiguous() -> None:
+    site, scene = paper_scene(with_refs=False)
+    x, y = TEST_POINTS["J"]
+    revs = synth_revolutions(scene, (x, y, 100.0), np.random.default_rng(4), 12)
+    with pytest.raises(EstimationError, match="ambiguous"):
+        localise(revs, site)
+    # A known heading removes the 180-degree twin.
+    res = localise(revs, site, heading_deg=100.0)
+    assert math.hypot(res.x_mm - x, res.y_mm - y) < 15.0
+
+
+def test_moving_slowly_reports_the_last_revolution() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["M"]
+    v = (150.0, 50.0)
+    revs = synth_revolutions(scene, (x, y, 30.0), np.random.default_rng(5), 12, velocity_mm_s=v)
+    res = localise(revs, site)
+    assert res.moving
+    t = float(np.median(revs[-1].t_s))
+    assert res.t_s == pytest.approx(t)
+    assert math.hypot(res.x_mm - (x + v[0] * t), res.y_mm - (y + v[1] * t)) < 30.0
+    assert abs(_wrap(res.heading_deg - 30.0)) < 1.0
+
+
+def test_localise_refuses_what_it_cannot_determine() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    revs = synth_revolutions(scene, (x, y, 0.0), np.random.default_rng(6), 2)
+    with pytest.raises(EstimationError, match="outline"):
+        localise(revs, Site("no outline", site.reference_points))
+    with pytest.raises(EstimationError, match="no revolutions"):
+        localise([], site)
+    empty = Revolution(0, True, 0.0, revs[0].t_s, revs[0].angle_deg, revs[0].distance_mm * 0, 6, 6)
+    with pytest.raises(EstimationError, match="too few returns"):
+        localise([empty], site)
+    # Returns at random ranges (a scan of nothing like this room) match no pose.
+    rng = np.random.default_rng(7)
+    junk = [
+        Revolution(
+            i, True, r.t_start_s, r.t_s, r.angle_deg, rng.uniform(300, 7000, r.t_s.size), 6, 6
+        )
+        for i, r in enumerate(synth_revolutions(scene, (x, y, 0.0), None, 3))
+    ]
+    with pytest.raises(EstimationError, match="does not match the outline"):
+        localise(junk, site)
+
+
+@pytest.mark.parametrize("with_outline", [True, False])
+@pytest.mark.parametrize(("name", "heading"), [("D", 47.0), ("N", 333.0), ("I", 190.0)])
+def test_heading_from_reference_bearings(name: str, heading: float, with_outline: bool) -> None:
+    site, scene = paper_scene(outline=with_outline)
+    x, y = TEST_POINTS[name]
+    revs = synth_revolutions(scene, (x, y, heading), np.random.default_rng(int(heading)), 6)
+    est = estimate_heading(revs, site, x, y)
+    assert abs(_wrap(est.heading_deg - heading)) < 0.3
+    assert est.refs_matched == 3
+    assert 0 < est.sigma_deg < 0.5
+    assert est.margin > LocalisationConfig().min_margin
+
+
+def test_heading_needs_references() -> None:
+    site, scene = paper_scene(with_refs=False)
+    revs = synth_revolutions(scene, (2000.0, 3000.0, 0.0), np.random.default_rng(8), 2)
+    with pytest.raises(EstimationError, match="no reference points"):
+        estimate_heading(revs, site, 2000.0, 3000.0)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="position_step_mm"):
+        LocalisationConfig(position_step_mm=0.0)
+    with pytest.raises(ValueError, match="counts"):
+        LocalisationConfig(coarse_points=3)
