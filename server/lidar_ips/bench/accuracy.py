@@ -262,14 +262,24 @@ def _walk_tests() -> list[tuple[str, str]]:
     m = 300.0  # start/stop outside the scored box so the cruise phase covers it
     out = []
     for y in LATERAL_Y:
-        out.append(("lateral", f"line:{x0 - m:.0f},{y:.0f},{x1 + m:.0f},{y:.0f};wait=1.5;gait"))
-        out.append(("lateral", f"line:{x1 + m:.0f},{y:.0f},{x0 - m:.0f},{y:.0f};wait=1.5;gait"))
-    for x in LONGITUDINAL_X:
         out.append(
-            ("longitudinal", f"line:{x:.0f},{y0 - m:.0f},{x:.0f},{y1 + m:.0f};wait=1.5;gait")
+            ("lateral", f"line:{x0 - m:.0f},{y:.0f},{x1 + m:.0f},{y:.0f};wait=1.5;accel=1500;gait")
         )
         out.append(
-            ("longitudinal", f"line:{x:.0f},{y1 + m:.0f},{x:.0f},{y0 - m:.0f};wait=1.5;gait")
+            ("lateral", f"line:{x1 + m:.0f},{y:.0f},{x0 - m:.0f},{y:.0f};wait=1.5;accel=1500;gait")
+        )
+    for x in LONGITUDINAL_X:
+        out.append(
+            (
+                "longitudinal",
+                f"line:{x:.0f},{y0 - m:.0f},{x:.0f},{y1 + m:.0f};wait=1.5;accel=1500;gait",
+            )
+        )
+        out.append(
+            (
+                "longitudinal",
+                f"line:{x:.0f},{y1 + m:.0f},{x:.0f},{y0 - m:.0f};wait=1.5;accel=1500;gait",
+            )
         )
     return out
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -55,11 +55,12 @@ from lidar_ips.core.extraction import (
     extract,
     extract_widening,
 )
+from lidar_ips.core.localisation import localise
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site
 from lidar_ips.core.tracking import Tracker, TrackerConfig
-from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm, solve_position
+from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
 from lidar_ips.errors import EstimationError
 
@@ -88,12 +89,22 @@ class EngineConfig:
     acquire_sigma_xy_mm: float = 300.0
     """Search uncertainty around a node's ``initial`` pose (it marks where a cart starts)."""
     acquire_sigma_heading_deg: float = 5.0
-    motion_margin_mm: float = 30.0
+    motion_margin_mm: float = 10.0
     """Added to the tracker's sigma in the extraction windows: a walker's gait between the
     prediction and the beam's instant."""
+    window_sigma_xy_cap_mm: float = 25.0
+    window_sigma_heading_cap_deg: float = 0.5
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
     localisation_seconds: float = 2.0
+    """Data gathered before localising from the scan when the heading is unknown."""
+    localisation_revolutions: int = 12
+    localisation_interval_s: float = 1.0
+    acquire_agreement_mm: float = 100.0
+    acquire_residual_mm: float = 80.0
+    """A first fix is accepted when its refit from a tight prior lands within
+    ``acquire_agreement_mm`` and no range misses by more than ``acquire_residual_mm`` (a
+    moving start skews one revolution's ranges by up to ~100 mm, a wrong surface by more)."""
     paper_alpha: float = 0.5
     """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
 
@@ -190,6 +201,10 @@ class PositioningEngine:
         self._last_fix: F64 | None = None
         self._last_heading: float | None = heading_deg
         self._pending_revs: list[Revolution] = []
+        self._reacquire: PosePrior | None = None
+        self._misses = [0] * len(site.reference_points)
+        self._next_localise_t = -math.inf
+        self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
         self.revolutions = 0
 
@@ -251,16 +266,94 @@ class PositioningEngine:
     # ------------------------------------------------------------------ ours
 
     def _acquire(self, rev: Revolution) -> PoseRecord:
-        cfg = self.config
         t_end = float(rev.t_s[-1])
-        prior = self._acquisition_prior(rev)
-        if prior is None:
-            return self._no_fix(rev, t_end, ())
-        obs, statuses = extract_widening(
-            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
+        found = self._acquisition(rev)
+        if found is None:
+            return self._no_fix(rev, t_end, self._last_statuses)
+        fix, obs, statuses, heading = found
+        t_fix = float(np.mean([o.t_s for o in obs]))
+        # A one-revolution fix of a node that may be moving carries up to half a
+        # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
+        cov = fix.cov + np.eye(2) * 60.0**2
+        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0)
+        self._tracking = True
+        self._pending_revs = []
+        self._reacquire = None
+        self._last_fix = fix.xy.copy()
+        self._last_heading = heading
+        est = self._tracker.predict(max(t_end, t_fix))
+        return self._record(rev, est, obs, statuses, "reinit", fix.residuals_mm)
+
+    def _acquisition(
+        self, rev: Revolution
+    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+        """A verified first fix, or None (keep acquiring).
+
+        Order: a re-acquisition around the last estimate (after divergence); then the scan
+        matched against the map (``localisation.localise``: walls and targets, heading known
+        or not), which does not depend on how good a node's ``initial`` pose is; then, when
+        the map cannot localise (no outline, ambiguity), the ``initial`` pose itself. Every
+        candidate goes through :meth:`_verified_fix`.
+        """
+        cfg = self.config
+        self._pending_revs.append(rev)
+        del self._pending_revs[: -cfg.localisation_revolutions]
+        self._last_statuses = ()
+        if self._reacquire is not None:
+            got = self._verified_fix(rev, self._reacquire)
+            if got is not None:
+                return got
+        span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
+        heading_hint = self._initial_heading if self._reacquire is None else self._last_heading
+        ready = span >= cfg.localisation_seconds or (
+            heading_hint is not None and len(self._pending_revs) >= 2
         )
+        t_now = float(rev.t_s[-1])
+        if ready and self.site.outline is not None and t_now >= self._next_localise_t:
+            # One scan match per localisation interval at most: it costs ~0.2 s.
+            self._next_localise_t = t_now + cfg.localisation_interval_s
+            try:
+                loc = localise(self._pending_revs, self.site, heading_deg=heading_hint)
+            except EstimationError as exc:
+                self.events.append(f"revolution {rev.index}: localisation failed: {exc}")
+            else:
+                got = self._verified_fix(rev, loc.prior().scaled(2.0))
+                if got is not None:
+                    self.events.append(
+                        f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
+                        f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg"
+                    )
+                    return got
+        if (
+            self._initial_xy is not None
+            and self._initial_heading is not None
+            and (self.site.outline is None or span >= cfg.localisation_seconds)
+        ):
+            prior = PosePrior(
+                self._initial_xy[0],
+                self._initial_xy[1],
+                self._initial_heading,
+                cfg.acquire_sigma_xy_mm,
+                cfg.acquire_sigma_heading_deg,
+            )
+            return self._verified_fix(rev, prior)
+        return None
+
+    def _solve(
+        self, rev: Revolution, prior: PosePrior, *, widen: bool
+    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus]] | None:
+        cfg = self.config
+        if widen:
+            obs, statuses = extract_widening(
+                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
+            )
+        else:
+            obs, statuses = extract(
+                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
+            )
+        self._last_statuses = tuple(statuses)
         if len(obs) < 3:
-            return self._no_fix(rev, t_end, tuple(statuses))
+            return None
         xy0 = np.array([prior.x_mm, prior.y_mm])
         ref = self._ref_xy()
         idx = [o.ref_index for o in obs]
@@ -269,71 +362,44 @@ class PositioningEngine:
         try:
             fix = solve_position(ref[idx], ranges, sig, x0=xy0)
         except EstimationError:
-            return self._no_fix(rev, t_end, tuple(statuses))
+            return None
         if not fix.converged or not np.all(np.isfinite(fix.xy)):
-            return self._no_fix(rev, t_end, tuple(statuses))
-        heading = self._heading_from_bearings(fix.xy, obs, prior.heading_deg)
-        t_fix = float(np.mean([o.t_s for o in obs]))
-        # A one-revolution fix of a node that may be moving carries up to half a
-        # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
-        cov = fix.cov + np.eye(2) * 60.0**2
-        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0)
-        self._tracking = True
-        self._last_fix = fix.xy.copy()
-        self._last_heading = heading
-        est = self._tracker.predict(max(t_end, t_fix))
-        return self._record(rev, est, obs, statuses, "reinit", fix.residuals_mm)
+            return None
+        return fix, obs, statuses
 
-    def _acquisition_prior(self, rev: Revolution) -> PosePrior | None:
+    def _verified_fix(
+        self, rev: Revolution, prior: PosePrior
+    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+        """Fix from ``prior``, then again from a tight prior at that fix; accepted only when
+        the two agree and the ranges fit (a wrong surface picked under a loose prior moves the
+        second search away or leaves a residual)."""
         cfg = self.config
-        if self._last_fix is not None:
-            heading = self._last_heading if self._last_heading is not None else 0.0
-            return PosePrior(
-                float(self._last_fix[0]),
-                float(self._last_fix[1]),
-                heading,
-                cfg.acquire_sigma_xy_mm,
-                cfg.acquire_sigma_heading_deg * 3.0,
-            )
-        if self._initial_xy is not None and self._initial_heading is not None:
-            return PosePrior(
-                self._initial_xy[0],
-                self._initial_xy[1],
-                self._initial_heading,
-                cfg.acquire_sigma_xy_mm,
-                cfg.acquire_sigma_heading_deg,
-            )
-        # No usable prior: localise from the scan over ~localisation_seconds of revolutions.
-        self._pending_revs.append(rev)
-        span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
-        if span < cfg.localisation_seconds:
+        first = self._solve(rev, prior, widen=True)
+        if first is None:
             return None
-        revs = self._pending_revs
-        self._pending_revs = []
-        from lidar_ips.core import localisation
-
-        try:
-            pose = localisation.localise_revolutions(
-                self.site,
-                revs,
-                heading_deg=self._initial_heading,
-                initial_xy=self._initial_xy,
-            )
-        except EstimationError as exc:
-            self.events.append(f"localisation failed: {exc}")
+        fix1, obs1, _ = first
+        heading1 = self._heading_from_bearings(fix1.xy, obs1, prior.heading_deg)
+        tight = PosePrior(
+            float(fix1.xy[0]),
+            float(fix1.xy[1]),
+            heading1,
+            max(2.0 * fix1.sigma_mm, cfg.motion_margin_mm),
+            1.0,
+        )
+        second = self._solve(rev, tight, widen=False)
+        if second is None:
             return None
-        self.events.append(
-            f"localised at ({pose.x_mm:.0f}, {pose.y_mm:.0f}) mm, heading {pose.heading_deg:.1f}"
-        )
-        self._last_fix = np.array([pose.x_mm, pose.y_mm])
-        self._last_heading = pose.heading_deg
-        return PosePrior(
-            pose.x_mm,
-            pose.y_mm,
-            pose.heading_deg,
-            max(pose.sigma_xy_mm * 3.0, 100.0),
-            max(pose.sigma_heading_deg * 3.0, 3.0),
-        )
+        fix2, obs2, statuses2 = second
+        moved = float(np.hypot(*(fix2.xy - fix1.xy)))
+        worst = float(np.max(np.abs(fix2.residuals_mm)))
+        if moved > cfg.acquire_agreement_mm or worst > cfg.acquire_residual_mm:
+            self.events.append(
+                f"revolution {rev.index}: candidate fix rejected (refits {moved:.0f} mm away, "
+                f"worst residual {worst:.0f} mm)"
+            )
+            return None
+        heading2 = self._heading_from_bearings(fix2.xy, obs2, heading1)
+        return fix2, obs2, statuses2, heading2
 
     def _heading_from_bearings(
         self, xy: F64, obs: Sequence[RangeObservation], fallback: float
@@ -365,20 +431,44 @@ class PositioningEngine:
         diff = np.abs((rev.angle_deg[None, :] - a_pred[:, None] + 180.0) % 360.0 - 180.0)
         k = np.argmin(diff, axis=1)
         t_pass = rev.t_s[k]
+        priors: list[PosePrior] = []
         for i in range(len(self._ids)):
             e = tr.predict(max(float(t_pass[i]), tr.time_s))
             h = e.heading_deg if e.heading_deg is not None else heading0
             sig_h = e.heading_sigma_deg if e.heading_sigma_deg is not None else 5.0
+            # The windows follow the tracker, capped: the template absorbs a heading error
+            # inside the window, and a target missed after a fast turn or an abrupt start is
+            # searched again wider (_extract_one) instead of every search being wide.
             prior = PosePrior(
                 float(e.xy[0]),
                 float(e.xy[1]),
                 h,
-                e.sigma_mm + cfg.motion_margin_mm,
-                sig_h + 0.2,
+                min(e.sigma_mm, cfg.window_sigma_xy_cap_mm) + cfg.motion_margin_mm,
+                min(sig_h, cfg.window_sigma_heading_cap_deg),
             )
-            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i)
+            priors.append(prior)
+            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i, (1.0,))
             obs += o_i
             statuses += s_i
+        # Widen the search only where it pays: a reference missed twice in a row, or a
+        # revolution left with fewer than two (a fast turn, an abrupt start). A single miss
+        # is common (a 160 mm plate at 4.5 m is two or three beams) and the track carries it.
+        found = {o.ref_index for o in obs}
+        for i in range(len(self._ids)):
+            self._misses[i] = 0 if i in found else self._misses[i] + 1
+        retry = [
+            s.ref_index
+            for s in statuses
+            if not s.used
+            and s.reason in RETRY_REASONS
+            and (self._misses[s.ref_index] >= 2 or len(found) < 2)
+        ]
+        for i in retry:
+            o_i, s_i = _extract_one(rev, self._rmap, priors[i], cfg.extraction, i, (3.0, 9.0))
+            if o_i:
+                obs += o_i
+                self._misses[i] = 0
+                statuses = [s_i[0] if s.ref_index == i else s for s in statuses]
         obs.sort(key=lambda o: o.t_s)
         innovations: list[float] = []
         used: list[RangeObservation] = []
@@ -403,6 +493,13 @@ class PositioningEngine:
             self._last_fix = est.xy.copy()
             self._last_heading = est.heading_deg
             self._tracking = False
+            self._reacquire = PosePrior(
+                float(est.xy[0]),
+                float(est.xy[1]),
+                est.heading_deg if est.heading_deg is not None else 0.0,
+                cfg.acquire_sigma_xy_mm,
+                cfg.acquire_sigma_heading_deg * 3.0,
+            )
             return self._acquire(rev)
         if self._updater is not None and len(used) >= 3:
             # Linearise at the filter time (the last fused range), de-skewed by the velocity.
@@ -432,11 +529,16 @@ class PositioningEngine:
         assert self._paper is not None
         cfg = self.config
         t_end = float(rev.t_s[-1])
-        prior = self._acquisition_prior(rev)
-        if prior is None:
-            return self._no_fix(rev, t_end, ())
-        if self._last_fix is not None:
-            prior = replace(prior, sigma_xy_mm=150.0, sigma_heading_deg=2.0)
+        if self._last_fix is None:
+            found = self._acquisition(rev)
+            if found is None:
+                return self._no_fix(rev, t_end, self._last_statuses)
+            self._last_fix = found[0].xy.copy()
+            self._last_heading = found[3]
+        heading = self._last_heading if self._last_heading is not None else 0.0
+        # The paper has no motion model: the previous fix with a window for a walk's
+        # revolution of motion is the prior.
+        prior = PosePrior(float(self._last_fix[0]), float(self._last_fix[1]), heading, 150.0, 2.0)
         obs, statuses = extract_widening(
             rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
         )
@@ -561,13 +663,17 @@ class PositioningEngine:
 
 
 def _extract_one(
-    rev: Revolution, rmap: ReferenceMap, prior: PosePrior, config: ExtractionConfig, i: int
+    rev: Revolution,
+    rmap: ReferenceMap,
+    prior: PosePrior,
+    config: ExtractionConfig,
+    i: int,
+    scales: tuple[float, ...],
 ) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
-    """Reference ``i`` in ``rev``; after a pass that finds nothing (occlusion, a fast turn)
-    the search is widened rather than given up."""
+    """Reference ``i`` in ``rev`` at the first of ``scales`` (search widths) that finds it."""
     obs: list[RangeObservation] = []
     st: list[ReferenceStatus] = []
-    for scale in (1.0, 3.0, 9.0):
+    for scale in scales:
         obs, st = extract(
             rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior,
             config=config, search_scale=scale, only=[i],
