@@ -1,0 +1,166 @@
+"""The engine end to end on the simulator: bytes in, poses out (lidar_ips.core.engine)."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+
+import numpy as np
+import pytest
+
+from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.site import Site
+from lidar_ips.core.x2 import PacketBatch, StreamDecoder
+from lidar_ips.errors import EstimationError
+from lidar_ips.sim.error_model import ErrorModel
+from lidar_ips.sim.scene import Scene
+from lidar_ips.sim.scenes import build_scene
+from lidar_ips.sim.trajectories import parse_path
+from lidar_ips.sim.x2_emulator import Capture, render
+
+
+@cache
+def _scene(variant: str = "nominal", seed: int = 3) -> Scene:
+    return build_scene("paper-room", seed=seed, variant=variant)
+
+
+def _capture(scene: Scene, path: str, seconds: float, seed: int = 1) -> Capture:
+    traj = parse_path(path, scene.site, node_id="cart-1")
+    return render(scene, "cart-1", traj, seconds, seed=seed)
+
+
+def _batch(cap: Capture) -> PacketBatch:
+    dec = StreamDecoder()
+    a = dec.feed_many([(p, t) for t, p in cap.records])
+    return PacketBatch.concat([a, dec.finish()])
+
+
+def _run(engine: PositioningEngine, cap: Capture) -> list[PoseRecord]:
+    return engine.feed(_batch(cap)) + engine.finish()
+
+
+def _errors(recs: list[PoseRecord], cap: Capture, t_min: float = 0.0) -> np.ndarray:
+    fixes = [r for r in recs if r.has_fix and r.t_s >= t_min]
+    t = np.array([r.t_s for r in fixes])
+    x, y, _ = cap.truth_at(t)
+    return np.hypot(np.array([r.x_mm for r in fixes]) - x, np.array([r.y_mm for r in fixes]) - y)
+
+
+def _ideal_truth_site() -> tuple[Scene, Site]:
+    """An error-free installation and its true site: the engine must be exact up to noise."""
+    scene = build_scene("paper-room", seed=3, variant="ideal")
+    return scene, scene.true_site()
+
+
+def test_static_node_with_a_perfect_map_is_located_to_a_millimetre() -> None:
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 6.0)
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, use_rpum=False))
+    recs = _run(eng, cap)
+    err = _errors(recs, cap, t_min=4.0)
+    assert err.size > 10
+    assert float(np.mean(err)) < 1.0
+
+
+def test_one_pose_per_revolution_in_time_order_and_causal() -> None:
+    scene = _scene()
+    cap = _capture(scene, "static:M", 4.0)
+    eng = PositioningEngine(scene.site, "cart-1", config=EngineConfig(use_ec=False))
+    recs = _run(eng, cap)
+    n_rev = len(cap.ring_starts.t_s) if hasattr(cap.ring_starts, "t_s") else None
+    t = np.array([r.t_s for r in recs])
+    assert np.all(np.diff(t) >= 0)
+    assert t[-1] <= cap.truth.t_s[-1] + 1e-9  # never later than the data it used
+    if n_rev is not None:
+        assert len(recs) >= n_rev
+    assert {r.quality for r in recs} <= {"ok", "degraded", "coasting", "acquiring", "reinit"}
+    assert recs[-1].quality == "ok" and set(recs[-1].refs_used) == {"A", "B", "C"}
+
+
+def test_uncalibrated_static_error_is_the_survey_error() -> None:
+    scene = _scene()
+    cap = _capture(scene, "static:M", 5.0)
+    eng = PositioningEngine(scene.site, "cart-1", config=EngineConfig(use_ec=False))
+    err = _errors(_run(eng, cap), cap, t_min=3.0)
+    # 30 mm survey errors of the references do not average away (accuracy.md section 2)
+    assert 1.0 < float(np.median(err)) < 120.0
+
+
+def test_pose_is_found_from_the_scan_alone_without_initial_pose_or_heading() -> None:
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:K", 5.0)
+    eng = PositioningEngine(site, None, config=EngineConfig(use_ec=False))
+    recs = _run(eng, cap)
+    fixes = [r for r in recs if r.has_fix]
+    assert fixes, eng.events
+    assert fixes[0].t_s < 2.6  # within about two seconds of data
+    assert float(np.mean(_errors(recs, cap, t_min=4.0))) < 2.0
+    assert abs((fixes[-1].heading_deg - 90.0 + 180.0) % 360.0 - 180.0) < 0.5
+
+
+def test_walking_node_is_tracked_in_real_time() -> None:
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "line:1300,3720,3840,3720;wait=1.5;accel=1500", 5.5)
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False))
+    recs = _run(eng, cap)
+    fixes = [r for r in recs if r.has_fix and 2.5 < r.t_s < 3.3]  # cruising at 1.4 m/s
+    err = _errors(fixes, cap)
+    assert err.size >= 4
+    # a per-revolution solution would lag ~117 mm behind (accuracy.md section 3)
+    assert float(np.median(err)) < 40.0
+
+
+def test_state_round_trip_continues_identically() -> None:
+    scene = _scene()
+    cap = _capture(scene, "static:M", 4.0)
+    batch = _batch(cap)
+    rings = np.flatnonzero(batch.ring_start)
+    split = int(rings[len(rings) // 2]) + 1  # just after a ring start: no revolution in flight
+    cfg = EngineConfig(use_ec=False)
+    whole = PositioningEngine(scene.site, "cart-1", config=cfg)
+    ref = whole.feed(batch) + whole.finish()
+    first = PositioningEngine(scene.site, "cart-1", config=cfg)
+    a = first.feed(batch.select_packets(0, split))
+    state = json.loads(json.dumps(first.to_state()))
+    second = PositioningEngine.from_state(state, scene.site, config=cfg)
+    b = second.feed(batch.select_packets(split, batch.n_packets)) + second.finish()
+    got = a + b
+    assert len(got) == len(ref)
+    for r1, r2 in zip(ref, got, strict=True):
+        assert r1.t_s == pytest.approx(r2.t_s, abs=1e-9)
+        if r1.has_fix:
+            assert r1.x_mm == pytest.approx(r2.x_mm, abs=1e-6)
+            assert r1.y_mm == pytest.approx(r2.y_mm, abs=1e-6)
+
+
+def test_paper_method_runs_as_published_without_calibration() -> None:
+    scene = _scene()
+    cap = _capture(scene, "static:M", 4.0)
+    eng = PositioningEngine(
+        scene.site, "cart-1", config=EngineConfig(method="paper", use_ec=False, use_rpum=False)
+    )
+    recs = _run(eng, cap)
+    err = _errors(recs, cap, t_min=1.0)
+    assert err.size > 10
+    assert float(np.median(err)) < 200.0
+
+
+def test_bad_configuration_is_refused_with_a_clear_message() -> None:
+    scene = _scene()
+    with pytest.raises(EstimationError, match="no node"):
+        PositioningEngine(scene.site, "no-such-node")
+    with pytest.raises(EstimationError, match="state version"):
+        PositioningEngine.from_state({"version": 99}, scene.site)
+
+
+def test_outliers_do_not_throw_a_static_fix() -> None:
+    em = ErrorModel.nominal()
+    assert em.outlier_rate > 0  # the nominal model carries 1 % bad ranges
+    scene = _scene()
+    cap = _capture(scene, "static:L", 6.0, seed=7)
+    eng = PositioningEngine(scene.site, "cart-1", config=EngineConfig(use_ec=False))
+    recs = _run(eng, cap)
+    fixes = [r for r in recs if r.has_fix and r.t_s > 2.0]
+    xy = np.array([[r.x_mm, r.y_mm] for r in fixes])
+    spread = np.hypot(*(xy - np.median(xy, axis=0)).T)
+    assert float(np.max(spread)) < 30.0
