@@ -52,8 +52,8 @@ def scan_figure(out: Path) -> Path:
     for r in site.reference_points:
         ax.plot(r.x, r.y, "^", color="tab:red", ms=9)
         ax.annotate(r.id, (r.x, r.y), textcoords="offset points", xytext=(6, 6), color="tab:red")
-    for r in pose.refs_used:
-        ref = site.reference(r)
+    for ref_id in pose.refs_used:
+        ref = site.reference(ref_id)
         ax.plot([pose.x_mm, ref.x], [pose.y_mm, ref.y], color="tab:red", lw=0.6, alpha=0.6)
     ax.plot(pose.x_mm, pose.y_mm, "o", color="k", ms=6, label="engine pose")
     for p in site.calibration_points:

@@ -865,6 +865,16 @@ class Calibration:
     @staticmethod
     def from_document(doc: Mapping[str, Any]) -> Calibration:
         """Inverse of :meth:`to_document`; ``CalibrationError`` names what is wrong."""
+        try:
+            return Calibration._from_document(doc)
+        except CalibrationError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            # A field of the wrong shape deep inside (a list where an object belongs, ...).
+            raise CalibrationError(f"malformed calibration document: {exc!r}") from exc
+
+    @staticmethod
+    def _from_document(doc: Mapping[str, Any]) -> Calibration:
         if not isinstance(doc, Mapping):
             raise CalibrationError("calibration document must be a mapping")
         if doc.get("kind") != DOCUMENT_KIND:
