@@ -293,7 +293,10 @@ def run(
     static_seconds: float = 8.0,
     paper_seconds: float = 200 / 6.0,
     progress: Callable[[str], None] | None = None,
+    max_static: int | None = None,
+    max_walks: int | None = None,
 ) -> Results:
+    """Run the benchmark; ``max_static``/``max_walks`` keep only the first tests (smoke runs)."""
     res = Results(variant=variant, installations=installations)
     clocks = {m.name: [0.0, 0] for m in methods}
     crlb: list[float] = []
@@ -306,7 +309,7 @@ def run(
         heading = node.heading_deg if node.heading_deg is not None else 90.0
         cals = _calibrations(scene, heading, seed, res, paper_seconds)
         true_ref = np.array([(r.x, r.y) for r in scene.references])
-        for kind, _label, xy in _static_tests(site):
+        for kind, _label, xy in _static_tests(site)[:max_static]:
             traj = parse_path(f"static:{xy[0]},{xy[1]}", site, node_id=node.id)
             cap = render(scene, node.id, traj, static_seconds, seed=seed * 1000 + len(crlb))
             d = np.hypot(*(true_ref - np.array(xy)).T)
@@ -330,7 +333,7 @@ def run(
                 t4 = t >= 4.0
                 res.score(m.name, kind + " (after 4 s)").add(errors_mm(est[t4], true[t4]))
         walks = _walk_tests()
-        for kind, path in walks:
+        for kind, path in walks[:max_walks]:
             traj = parse_path(path, site, node_id=node.id)
             seconds = min(traj.motion_end_s + 0.5, 30.0)
             cap = render(scene, node.id, traj, seconds, seed=seed * 1000 + 500 + len(path))
@@ -452,7 +455,8 @@ def plot(res: Results, out_dir: Path, methods: Sequence[Method] = METHODS) -> li
         ax.set_ylabel("CDF")
         ax.set_title(f"{label}, variant {res.variant}")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
         path = out_dir / f"cdf-{key.replace(' ', '-')}-{res.variant}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=110)
@@ -475,7 +479,8 @@ def plot(res: Results, out_dir: Path, methods: Sequence[Method] = METHODS) -> li
         ax.set_ylabel("y (mm)")
         ax.set_title(f"{kind} walk at 1.4 m/s (installation 0), variant {res.variant}")
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
         path = out_dir / f"trajectory-{kind}-{res.variant}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=110)

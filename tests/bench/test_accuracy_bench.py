@@ -1,0 +1,31 @@
+"""A smoke run of the accuracy benchmark's code path (the figures come from the full run)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from lidar_ips.bench.accuracy import METHODS, plot, report_markdown, run
+
+
+def test_benchmark_runs_end_to_end_and_reports(tmp_path: Path) -> None:
+    methods = [m for m in METHODS if m.name in ("paper EC+RPUM", "ours EC")]
+    res = run(
+        1,
+        methods=methods,
+        static_seconds=5.0,
+        paper_seconds=2.0,
+        max_static=1,
+        max_walks=1,
+    )
+    ours = res.score("ours EC", "static in-sample").summary()
+    assert ours.n > 10 and math.isfinite(ours.mean)
+    assert ours.mean < 20.0  # calibrated, standing still: millimetres, not centimetres
+    walk = res.score("ours EC", "dynamic").summary()
+    assert walk.n > 3
+    text = report_markdown(res, methods)
+    assert "| test | paper EC+RPUM | ours EC |" in text
+    assert "208.71" in text  # the paper's numbers are printed beside ours
+    assert res.crlb_mean_mm > 0
+    written = plot(res, tmp_path, methods)
+    assert all(p.stat().st_size > 1000 for p in written)
