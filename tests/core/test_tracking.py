@@ -529,6 +529,29 @@ def test_predict_does_not_change_the_filter() -> None:
     assert len(p1.mode_probabilities) == len(MODEL_NAMES)
 
 
+def test_predict_model_is_each_models_own_prediction() -> None:
+    tr = Tracker()
+    tr.initialise(0.0, [2000.0, 3000.0], np.eye(2) * 100.0, 10.0, 2.0, velocity_mm_s=[500, 0])
+    before = tr.to_state()
+    m0, p0 = tr.predict_model(0.2, 0)
+    m2, p2 = tr.predict_model(0.2, 2)
+    assert tr.to_state() == before
+    np.testing.assert_allclose(m0, [2000.0, 3000.0, 0.0, 0.0])  # stationary: does not move
+    np.testing.assert_allclose(m2, [2100.0, 3000.0, 500.0, 0.0])  # CV: x + v dt
+    q = tr.config.walking_q_mm2_s3
+    v_var = tr.config.initial_velocity_sigma_mm_s**2
+    # P' = F P F' + Q per axis: 100 + dt^2 v_var + q dt^3 / 3.
+    assert p2[0, 0] == pytest.approx(100.0 + 0.04 * v_var + q * 0.2**3 / 3.0)
+    assert p2[0, 0] > p0[0, 0]
+    # The mixture's mean is the mu-weighted mean of the models' means.
+    mix = tr.predict(0.2)
+    m1, _ = tr.predict_model(0.2, 1)
+    mu = tr.mode_probabilities
+    np.testing.assert_allclose(mix.xy, mu[0] * m0[:2] + mu[1] * m1[:2] + mu[2] * m2[:2])
+    with pytest.raises(EstimationError):
+        tr.predict_model(0.2, 3)
+
+
 def test_heading_unknown_is_set_by_the_first_bearing() -> None:
     tr = Tracker()
     xy = np.array([2600.0, 3700.0])

@@ -105,6 +105,17 @@ class EngineConfig:
     """A first fix is accepted when its refit from a tight prior lands within
     ``acquire_agreement_mm`` and no range misses by more than ``acquire_residual_mm`` (a
     moving start skews one revolution's ranges by up to ~100 mm, a wrong surface by more)."""
+    consistency_z: float = 2.5
+    """A revolution's range whose leave-one-out residual (against the track's prediction and
+    the revolution's other ranges, :meth:`PositioningEngine._inconsistent`) exceeds this
+    many sigma is not fused: a wrong surface picked beside a target (the wall behind a
+    plate, +60..150 mm) under a prior that is off during a start."""
+    consistency_prior_scale: float = 2.0
+    """The track's position sigma is multiplied by this in that test (it lags in a start)."""
+    survey_sigma_mm: float = 30.0
+    """Survey error of uncalibrated reference points, added to that test's range noise."""
+    widen_max_mm: float = 400.0
+    """Acquisition searches widen the prior's position sigma up to this (mm)."""
     paper_alpha: float = 0.5
     """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
 
@@ -344,9 +355,16 @@ class PositioningEngine:
     ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus]] | None:
         cfg = self.config
         if widen:
-            obs, statuses = extract_widening(
-                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
+            # Widen only up to widen_max_mm of position sigma: a 9x search of a 300 mm prior
+            # (2.7 m) spans the whole revolution in hundreds of chunks, for a prior that
+            # says nothing in a room a few metres across.
+            scales = tuple(
+                s for s in (1.0, 3.0, 9.0) if s == 1.0 or s * prior.sigma_xy_mm <= cfg.widen_max_mm
             )
+            obs, statuses = extract_widening(
+                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
+                config=cfg.extraction, scales=scales,
+            )  # fmt: skip
         else:
             obs, statuses = extract(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
@@ -470,6 +488,15 @@ class PositioningEngine:
                 self._misses[i] = 0
                 statuses = [s_i[0] if s.ref_index == i else s for s in statuses]
         obs.sort(key=lambda o: o.t_s)
+        bad = self._inconsistent(obs, ref)
+        if bad is not None:
+            statuses = [
+                s
+                if s.ref_index != obs[bad].ref_index
+                else _outlier(obs[bad].ref_index, "inconsistent with the revolution's others")
+                for s in statuses
+            ]
+            del obs[bad]
         innovations: list[float] = []
         used: list[RangeObservation] = []
         for o in obs:
@@ -522,6 +549,64 @@ class PositioningEngine:
         self._last_heading = est.heading_deg
         quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
         return self._record(rev, est, used, statuses, quality, np.array(innovations))
+
+    def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
+        """Index in ``obs`` of the one range to drop, or None (all consistent).
+
+        Linearised at the walking model's prediction ``x0`` (cov ``P0``, scaled by
+        ``consistency_prior_scale``^2) at the mean observation time
+        ``t0``, each range de-skewed by the predicted velocity ``v``: ``r_i ~ h_i(x0 + v dt_i)
+        + H_i (x - x0)``, noise ``R_i = sigma_i^2 + dt_i^2 H_i V H_i'`` (``V`` the velocity
+        covariance). Leave-one-out: the fix from the prior and the other ranges,
+        ``A_i = P0^-1 + sum_{j != i} H_j' H_j / R_j``, ``dx_i = A_i^-1 sum_{j != i} H_j' nu_j /
+        R_j``, predicts range ``i`` with residual ``e_i = nu_i - H_i dx_i`` and variance
+        ``R_i + H_i A_i^-1 H_i'``; ``z_i^2`` is the chi-square drop from removing ``i``
+        (Kay 1993, ch. 8). With three ranges and the prior there are three redundant
+        equations, so one wrong surface is singled out even when the prior is loose.
+        """
+        n = len(obs)
+        if n < 3:
+            return None
+        tr = self._tracker
+        t0 = max(sum(o.t_s for o in obs) / n, tr.time_s)
+        # The walking model: the stationary one dominates the mixture until a start is seen.
+        m4, p4 = tr.predict_model(t0, 2)
+        xy0 = m4[:2]
+        v = m4[2:]
+        p0 = p4[:2, :2]
+        vc = p4[2:, 2:]
+        dt = np.array([o.t_s - t0 for o in obs])
+        idx = [o.ref_index for o in obs]
+        pos = xy0[None, :] + dt[:, None] * v[None, :]
+        d = pos - ref[idx]
+        h = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)
+        H = d / h[:, None]
+        rng = np.array([self._correct(o, pos[k]) for k, o in enumerate(obs)])
+        nu = rng - h
+        sig = np.array([o.sigma_mm for o in obs])
+        # Without the calibration the surveyed points are off by ~30 mm: ranges disagree by
+        # that much with every revolution, which is the map, not a wrong surface.
+        map_var = 0.0 if self.config.use_ec else self.config.survey_sigma_mm**2
+        R = sig**2 + map_var + dt**2 * np.einsum("ni,ij,nj->n", H, vc, H)
+        try:
+            info0 = np.linalg.inv(p0 * self.config.consistency_prior_scale**2)
+        except np.linalg.LinAlgError:
+            return None
+        w = H / R[:, None]
+        info_all = info0 + H.T @ w
+        b_all = w.T @ nu
+        z = np.zeros(n)
+        for i in range(n):
+            a = info_all - np.outer(H[i], w[i])
+            b = b_all - w[i] * nu[i]
+            try:
+                ainv = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                return None
+            res = nu[i] - H[i] @ (ainv @ b)
+            z[i] = abs(res) / math.sqrt(R[i] + H[i] @ ainv @ H[i])
+        worst = int(np.argmax(z))
+        return worst if z[worst] > self.config.consistency_z else None
 
     # ------------------------------------------------------------------ paper
 

@@ -1003,6 +1003,24 @@ class Tracker:
             mode_probabilities=(self._mu[0], self._mu[1], self._mu[2]),
         )
 
+    def predict_model(self, t_s: float, model: int) -> tuple[F64, F64]:
+        """One model's (``MODEL_NAMES`` index) mean (4,) ``[x, y, vx, vy]`` and covariance
+        (4, 4) predicted to ``t_s`` (>= the filter time; earlier gives the filter time's);
+        does not change the filter. The walking model is the honest prior of a start, when
+        the stationary model still dominates the mixture."""
+        if not self._initialised:
+            raise EstimationError("predict_model: the tracker is not initialised")
+        if not 0 <= model < _N_MODELS:
+            raise EstimationError(f"predict_model: model must be 0..2, got {model}")
+        dt = max(float(t_s) - self._t, 0.0)
+        m, p = self._m[model][:], self._p[model][:]
+        if dt > 0.0:
+            if model == 0:
+                m, p = _predict_stationary(m, p, dt, self._q[0], self._v_var)
+            else:
+                m, p = _predict_cv(m, p, dt, self._q[model])
+        return np.array(m, dtype=np.float64), _cov4_to_array(p)
+
     def model_states(self) -> list[tuple[F64, F64]]:
         """Per model (``MODEL_NAMES`` order): mean (4,) ``[x, y, vx, vy]`` and covariance (4, 4)
         at the filter time (for diagnostics and tests)."""
