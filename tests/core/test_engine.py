@@ -74,7 +74,8 @@ def test_one_pose_per_revolution_in_time_order_and_causal() -> None:
     if n_rev is not None:
         assert len(recs) >= n_rev
     assert {r.quality for r in recs} <= {"ok", "degraded", "coasting", "acquiring", "reinit"}
-    assert recs[-1].quality == "ok" and set(recs[-1].refs_used) == {"A", "B", "C"}
+    # the last complete revolution (the flushed tail of the capture is a partial one)
+    assert recs[-2].quality == "ok" and set(recs[-2].refs_used) == {"A", "B", "C"}
 
 
 def test_uncalibrated_static_error_is_the_survey_error() -> None:
@@ -110,12 +111,14 @@ def test_walking_node_is_tracked_in_real_time() -> None:
     assert float(np.median(err)) < 40.0
 
 
-def test_state_round_trip_continues_identically() -> None:
+def test_state_round_trip_continues_the_track() -> None:
+    """Export mid-stream (mid-revolution), import into a fresh engine, continue: the same
+    poses to the last bit."""
     scene = _scene()
     cap = _capture(scene, "static:M", 4.0)
     batch = _batch(cap)
     rings = np.flatnonzero(batch.ring_start)
-    split = int(rings[len(rings) // 2]) + 1  # just after a ring start: no revolution in flight
+    split = int(rings[len(rings) // 2]) + 7  # inside a revolution: its packets travel along
     cfg = EngineConfig(use_ec=False)
     whole = PositioningEngine(scene.site, "cart-1", config=cfg)
     ref = whole.feed(batch) + whole.finish()
@@ -129,8 +132,9 @@ def test_state_round_trip_continues_identically() -> None:
     for r1, r2 in zip(ref, got, strict=True):
         assert r1.t_s == pytest.approx(r2.t_s, abs=1e-9)
         if r1.has_fix:
-            assert r1.x_mm == pytest.approx(r2.x_mm, abs=1e-6)
-            assert r1.y_mm == pytest.approx(r2.y_mm, abs=1e-6)
+            assert r1.x_mm == pytest.approx(r2.x_mm, abs=1e-9)
+            assert r1.y_mm == pytest.approx(r2.y_mm, abs=1e-9)
+            assert r1.refs_used == r2.refs_used
 
 
 def test_paper_method_runs_as_published_without_calibration() -> None:

@@ -67,6 +67,9 @@ OURS_POINTS = ("N", "L", "G", "H")
 """The four surveyed marks of our calibration (accuracy.md section 6: corners of the area)."""
 TEST_BOX = (1600.0, 3540.0, 2885.0, 4580.0)
 """x0, x1, y0, y1: the measurement area +-150 mm, where walks are scored."""
+CRUISE_MM_S = 1250.0
+"""Walks are scored while the true speed exceeds this: the cruise phase at 1.4 m/s (the
+gait swings it 1302-1498 mm/s), not the 1.5 m/s^2 start and stop ramps."""
 LATERAL_Y = (3050.0, 3720.0, 4420.0)
 LONGITUDINAL_X = (1750.0, 2590.0, 3390.0)
 
@@ -250,7 +253,7 @@ def _cruise(t: F64, p: F64, v: F64) -> npt.NDArray[np.bool_]:
     """Scored part of a walk: inside the test area and at cruise speed."""
     x0, x1, y0, y1 = TEST_BOX
     inside = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
-    return np.asarray(inside & (np.hypot(v[:, 0], v[:, 1]) > 1000.0))
+    return np.asarray(inside & (np.hypot(v[:, 0], v[:, 1]) > CRUISE_MM_S))
 
 
 def _static_keep(t: F64, p: F64, v: F64) -> npt.NDArray[np.bool_]:

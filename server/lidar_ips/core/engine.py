@@ -29,8 +29,7 @@ weighted Gauss-Newton fix; without one, the pose is found from the scan alone by
 of the tracker sends the engine back to acquisition around its last estimate.
 
 State: :meth:`PositioningEngine.to_state` / :meth:`from_state` carry everything needed to
-continue on another process (JSON-safe). A revolution in flight when exporting is dropped
-(at most 1/6 s of data); export at :meth:`feed` boundaries.
+continue on another process (JSON-safe), including the packets of the revolution in flight.
 """
 
 from __future__ import annotations
@@ -115,6 +114,9 @@ class EngineConfig:
     survey_sigma_mm: float = 30.0
     """Survey error of uncalibrated reference points, added to that test's range noise."""
     widen_max_mm: float = 400.0
+    widen_max_heading_deg: float = 10.0
+    """Acquisition widens a search only while its heading window stays this narrow: the
+    template search runs one pass per 3 degrees, so a 45 degree window costs 30 passes."""
     """Acquisition searches widen the prior's position sigma up to this (mm)."""
     paper_alpha: float = 0.5
     """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
@@ -214,6 +216,7 @@ class PositioningEngine:
         self._pending_revs: list[Revolution] = []
         self._reacquire: PosePrior | None = None
         self._misses = [0] * len(site.reference_points)
+        self._paper_step = np.zeros(2)
         self._next_localise_t = -math.inf
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
@@ -316,6 +319,9 @@ class PositioningEngine:
                 return got
         span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
         heading_hint = self._initial_heading if self._reacquire is None else self._last_heading
+        # ``span`` runs from the first to the last sample: 12 revolutions are ~1/6 s short of
+        # 12/6 s, so compare with one revolution of slack.
+        span += 1.0 / 6.0
         ready = span >= cfg.localisation_seconds or (
             heading_hint is not None and len(self._pending_revs) >= 2
         )
@@ -359,7 +365,13 @@ class PositioningEngine:
             # (2.7 m) spans the whole revolution in hundreds of chunks, for a prior that
             # says nothing in a room a few metres across.
             scales = tuple(
-                s for s in (1.0, 3.0, 9.0) if s == 1.0 or s * prior.sigma_xy_mm <= cfg.widen_max_mm
+                s
+                for s in (1.0, 3.0, 9.0)
+                if s == 1.0
+                or (
+                    s * prior.sigma_xy_mm <= cfg.widen_max_mm
+                    and s * prior.sigma_heading_deg <= cfg.widen_max_heading_deg
+                )
             )
             obs, statuses = extract_widening(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
@@ -446,9 +458,12 @@ class PositioningEngine:
         d = ref - est0.xy[None, :]
         bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
         a_pred = np.mod(heading0 - bearing, 360.0)
-        diff = np.abs((rev.angle_deg[None, :] - a_pred[:, None] + 180.0) % 360.0 - 180.0)
-        k = np.argmin(diff, axis=1)
-        t_pass = rev.t_s[k]
+        # The instant the beam passes each reference, from the returns only (a ring-start
+        # packet's zero sample is no measurement: its angle must not steer the prediction).
+        ret = rev.distance_mm > 0
+        ang, ts = (rev.angle_deg[ret], rev.t_s[ret]) if np.any(ret) else (rev.angle_deg, rev.t_s)
+        diff = np.abs((ang[None, :] - a_pred[:, None] + 180.0) % 360.0 - 180.0)
+        t_pass = ts[np.argmin(diff, axis=1)]
         priors: list[PosePrior] = []
         for i in range(len(self._ids)):
             e = tr.predict(max(float(t_pass[i]), tr.time_s))
@@ -503,6 +518,12 @@ class PositioningEngine:
             e = tr.predict(max(o.t_s, tr.time_s))
             rng = self._correct(o, e.xy)
             sigma = o.sigma_mm
+            if not cfg.use_ec:
+                # Uncalibrated, the survey error (~30 mm) dominates every range; weighting by
+                # the extraction noise alone makes the track jump between the references'
+                # inconsistent pulls. It is systematic, so it also enters the published
+                # covariance (_record), not only the weights.
+                sigma = math.hypot(sigma, cfg.survey_sigma_mm)
             res = tr.update_range(o.t_s, ref[o.ref_index], rng, sigma)
             if res.accepted:
                 used.append(o)
@@ -621,19 +642,29 @@ class PositioningEngine:
             self._last_fix = found[0].xy.copy()
             self._last_heading = found[3]
         heading = self._last_heading if self._last_heading is not None else 0.0
-        # The paper has no motion model: the previous fix with a window for a walk's
-        # revolution of motion is the prior.
-        prior = PosePrior(float(self._last_fix[0]), float(self._last_fix[1]), heading, 150.0, 2.0)
-        obs, statuses = extract_widening(
+        # The paper has no motion model; for *finding* the targets (not for the fix) the
+        # previous fix moved on by the last fix-to-fix step is the prior, with a window for a
+        # walk's change of pace; wider only when that misses.
+        guess = self._last_fix + self._paper_step
+        prior = PosePrior(float(guess[0]), float(guess[1]), heading, 60.0, 1.0)
+        obs, statuses = extract(
             rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
         )
+        if len(obs) < 3:
+            obs, statuses = extract_widening(
+                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
+                config=cfg.extraction, scales=(1.0, 3.0),
+            )  # fmt: skip
         ranges = np.full(len(self._ids), np.nan)
         for o in obs:
             ranges[o.ref_index] = o.range_mm
         xy, info = self._paper.step(ranges, t_end)
         if not info.ok or not np.all(np.isfinite(xy)):
             return self._no_fix(rev, t_end, tuple(statuses))
-        self._last_fix = np.asarray(xy, np.float64).copy()
+        new_fix = np.asarray(xy, np.float64).copy()
+        step = new_fix - self._last_fix
+        self._paper_step = step if float(np.hypot(*step)) < 500.0 else np.zeros(2)
+        self._last_fix = new_fix
         if cfg.use_rpum:
             self._rmap = self._rmap.with_ref_xy(self._paper.ref_xy())
         used = [o for o in obs if o.ref_index in info.used]
@@ -691,13 +722,14 @@ class PositioningEngine:
         res = residuals[np.isfinite(residuals)] if residuals.size else residuals
         rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
         heading = est.heading_deg if est.heading_deg is not None else math.nan
+        cov = np.asarray(est.cov, np.float64) + self._model_cov(np.asarray(est.xy, np.float64))
         return PoseRecord(
             t_s=float(est.t_s),
             x_mm=float(est.xy[0]),
             y_mm=float(est.xy[1]),
             heading_deg=float(heading),
-            sigma_mm=float(est.sigma_mm),
-            cov=np.asarray(est.cov, np.float64),
+            sigma_mm=float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))),
+            cov=cov,
             refs_used=tuple(self._ids[o.ref_index] for o in used),
             residual_rms_mm=rms,
             quality=quality,
@@ -705,6 +737,30 @@ class PositioningEngine:
             statuses=tuple(statuses),
             observations=tuple(used),
         )
+
+    def _model_cov(self, xy: F64) -> F64:
+        """(2, 2) position covariance caused by the range model's own error at ``xy``.
+
+        The tracker averages ranges over time, which shrinks white noise but not an error of
+        the model (a reference's coordinates, its bias): that is the same in every
+        revolution. Its effect on a fix is ``(H' W H)^-1`` with ``W = diag(1 / s_i^2)`` and
+        ``s_i`` the predicted-range uncertainty of reference i: the calibration posterior
+        (joint), or the survey's 30 mm without calibration.
+        """
+        ref = self._ref_xy()
+        d = xy[None, :] - ref
+        dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)
+        u = d / dist[:, None]
+        if not self.config.use_ec:
+            s2 = np.full(len(ref), self.config.survey_sigma_mm**2)
+        elif self.calibration.covariance is not None:
+            s2 = np.asarray(self.calibration.range_sigma_at(xy)[0], np.float64) ** 2
+        else:
+            return np.zeros((2, 2))
+        info = (u.T / np.maximum(s2, 1e-6)) @ u
+        if abs(float(np.linalg.det(info))) < 1e-12:
+            return np.zeros((2, 2))
+        return np.asarray(np.linalg.inv(info), np.float64)
 
     # ------------------------------------------------------------------ state
 
@@ -720,11 +776,31 @@ class PositioningEngine:
             "last_fix": None if self._last_fix is None else [float(v) for v in self._last_fix],
             "last_heading": self._last_heading,
             "revolutions": self.revolutions,
+            "misses": list(self._misses),
+            "assembler": self._assembler.to_state(),
             "updater": None if self._updater is None else self._updater.to_state(),
         }
 
     @classmethod
     def from_state(
+        cls,
+        state: dict[str, Any],
+        site: Site,
+        calibration: Calibration | None = None,
+        config: EngineConfig | None = None,
+    ) -> PositioningEngine:
+        """Inverse of :meth:`to_state`; ``EstimationError`` for a state it cannot use."""
+        if not isinstance(state, dict):
+            raise EstimationError("engine state must be a JSON object")
+        try:
+            return cls._from_state(state, site, calibration, config)
+        except EstimationError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            raise EstimationError(f"malformed engine state: {exc!r}") from exc
+
+    @classmethod
+    def _from_state(
         cls,
         state: dict[str, Any],
         site: Site,
@@ -741,6 +817,13 @@ class PositioningEngine:
         lh = state.get("last_heading")
         eng._last_heading = None if lh is None else float(lh)
         eng.revolutions = int(state.get("revolutions", 0))
+        if state.get("assembler") is not None:
+            eng._assembler = RevolutionAssembler.from_state(state["assembler"])
+        misses = state.get("misses")
+        if misses is not None:
+            if len(misses) != len(eng._misses):
+                raise EstimationError("engine state does not match the site's references")
+            eng._misses = [int(m) for m in misses]
         if state.get("updater") is not None:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())

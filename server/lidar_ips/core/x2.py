@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -868,6 +869,31 @@ class RevolutionAssembler:
     _started: bool = False  # the open revolution began with a ring start
     _t_start: float = math.nan
     _index: int = 0
+
+    def to_state(self) -> dict[str, Any]:
+        """JSON-safe state: the revolution in flight (its packets) and the counters."""
+        open_rev = PacketBatch.concat(self._parts)
+        return {
+            "started": self._started,
+            "t_start": None if math.isnan(self._t_start) else self._t_start,
+            "index": self._index,
+            "open": {
+                name: getattr(open_rev, name).tolist() for name in PacketBatch.__dataclass_fields__
+            },
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> RevolutionAssembler:
+        fields = PacketBatch.__dataclass_fields__
+        dtypes = {n: getattr(PacketBatch.empty(), n).dtype for n in fields}
+        open_rev = PacketBatch(**{n: np.asarray(state["open"][n], dtype=dtypes[n]) for n in fields})
+        asm = cls()
+        asm._parts = [open_rev] if open_rev.n_packets else []
+        asm._started = bool(state["started"])
+        t = state["t_start"]
+        asm._t_start = math.nan if t is None else float(t)
+        asm._index = int(state["index"])
+        return asm
 
     def push(self, batch: PacketBatch) -> list[Revolution]:
         out: list[Revolution] = []
