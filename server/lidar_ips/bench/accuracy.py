@@ -25,7 +25,7 @@ import argparse
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,7 @@ from lidar_ips.core.site import Site
 from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
 from lidar_ips.procedures import point_capture, walk_capture
+from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.sim.trajectories import parse_path
@@ -298,6 +299,7 @@ def run(
     progress: Callable[[str], None] | None = None,
     max_static: int | None = None,
     max_walks: int | None = None,
+    error_model: ErrorModel | None = None,
 ) -> Results:
     """Run the benchmark; ``max_static``/``max_walks`` keep only the first tests (smoke runs)."""
     res = Results(variant=variant, installations=installations)
@@ -306,7 +308,7 @@ def run(
     rng = np.random.default_rng(seed0 + 12345)
     for inst in range(installations):
         seed = seed0 + inst
-        scene = build_scene("paper-room", seed=seed, variant=variant)
+        scene = build_scene("paper-room", seed=seed, variant=variant, error_model=error_model)
         site = scene.site
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
@@ -507,6 +509,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--quick", action="store_true", help="2 installations, shorter captures")
     ap.add_argument("--plots", type=Path, help="write PNG plots into this folder")
     ap.add_argument(
+        "--no-outliers",
+        action="store_true",
+        help="nominal error model without its 1 %% bad ranges (the robustness comparison)",
+    )
+    ap.add_argument(
         "--methods", help="comma-separated subset of: " + ", ".join(m.name for m in METHODS)
     )
 
@@ -527,7 +534,12 @@ def run_from_args(args: argparse.Namespace) -> int:
             static_seconds=6.0 if args.quick else 8.0,
             paper_seconds=10.0 if args.quick else 200 / 6.0,
             progress=lambda s: print(f"  {s}", flush=True),
+            error_model=replace(ErrorModel.nominal(), outlier_rate=0.0)
+            if args.no_outliers
+            else None,
         )
+        if args.no_outliers:
+            res.variant = f"{variant}, no outliers"
         print(report_markdown(res, methods))
         print(f"\n({time.perf_counter() - t0:.0f} s)\n", flush=True)
         if args.plots:

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -74,6 +74,13 @@ rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN
 ``reinit``: this revolution (re)started the track."""
 
 
+ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
+"""The engine's extraction settings: template passes 3 degrees wide instead of 2. Tracking
+windows are capped well inside one pass, so only the rarer wide searches (acquisition,
+re-search after misses) run several passes; 3 degrees halves them (measured: engine cost
+~9 -> ~4 ms per revolution) at a small loss of sensitivity in those wide searches."""
+
+
 @dataclass(frozen=True)
 class EngineConfig:
     """What the engine runs. ``use_ec``: apply the calibration (paper: region offsets and
@@ -84,7 +91,7 @@ class EngineConfig:
     use_ec: bool = True
     use_rpum: bool = True
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    extraction: ExtractionConfig = DEFAULT_EXTRACTION
+    extraction: ExtractionConfig = ENGINE_EXTRACTION
     acquire_sigma_xy_mm: float = 300.0
     """Search uncertainty around a node's ``initial`` pose (it marks where a cart starts)."""
     acquire_sigma_heading_deg: float = 5.0
@@ -296,7 +303,7 @@ class PositioningEngine:
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
         est = self._tracker.predict(max(t_end, t_fix))
-        return self._record(rev, est, obs, statuses, "reinit", fix.residuals_mm)
+        return self._record(rev, est, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
 
     def _acquisition(
         self, rev: Revolution
@@ -480,7 +487,7 @@ class PositioningEngine:
                 min(sig_h, cfg.window_sigma_heading_cap_deg),
             )
             priors.append(prior)
-            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i, (1.0,))
+            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i, scales=(1.0,))
             obs += o_i
             statuses += s_i
         # Widen the search only where it pays: a reference missed twice in a row, or a
@@ -497,7 +504,9 @@ class PositioningEngine:
             and (self._misses[s.ref_index] >= 2 or len(found) < 2)
         ]
         for i in retry:
-            o_i, s_i = _extract_one(rev, self._rmap, priors[i], cfg.extraction, i, (3.0, 9.0))
+            o_i, s_i = _extract_one(
+                rev, self._rmap, priors[i], cfg.extraction, i, scales=(3.0, 9.0)
+            )
             if o_i:
                 obs += o_i
                 self._misses[i] = 0
@@ -569,7 +578,9 @@ class PositioningEngine:
         self._last_fix = est.xy.copy()
         self._last_heading = est.heading_deg
         quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
-        return self._record(rev, est, used, statuses, quality, np.array(innovations))
+        return self._record(
+            rev, est, used, statuses, quality=quality, residuals=np.array(innovations)
+        )
 
     def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one range to drop, or None (all consistent).
@@ -716,6 +727,7 @@ class PositioningEngine:
         est: Any,
         used: Sequence[RangeObservation],
         statuses: Sequence[ReferenceStatus],
+        *,
         quality: Quality,
         residuals: F64,
     ) -> PoseRecord:
@@ -836,6 +848,7 @@ def _extract_one(
     prior: PosePrior,
     config: ExtractionConfig,
     i: int,
+    *,
     scales: tuple[float, ...],
 ) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
     """Reference ``i`` in ``rev`` at the first of ``scales`` (search widths) that finds it."""

@@ -215,7 +215,7 @@ class ExtractionConfig:
     bias_sigma_mm: float = 40.0
     outline_sigma_mm: float = 30.0
     single_return_inflation: float = 1.5
-    search_chunk_deg: float = 3.0
+    search_chunk_deg: float = 2.0
     min_wall_fit: float = 0.4
     background_cost: float = 4.0
     min_samples_plate: int = 1
