@@ -192,7 +192,13 @@ ScoredArrays = tuple[F64, F64, F64, F64, F64]
 def _score(records: Sequence[PoseRecord], capture: Capture, keep: Keep) -> ScoredArrays:
     rec = [r for r in records if r.has_fix]
     if not rec:
-        return np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0)
+        return (
+            np.zeros(0),
+            np.zeros((0, 2)),
+            np.zeros((0, 2)),
+            np.zeros((0, 2, 2)),
+            np.zeros((0, 2)),
+        )
     t = np.array([r.t_s for r in rec])
     est = np.array([[r.x_mm, r.y_mm] for r in rec])
     cov = np.array([r.cov for r in rec])
@@ -202,7 +208,12 @@ def _score(records: Sequence[PoseRecord], capture: Capture, keep: Keep) -> Score
 
 
 def _calibrations(
-    scene: Scene, heading: float, seed: int, res: Results, paper_seconds: float
+    scene: Scene,
+    heading: float,
+    seed: int,
+    res: Results,
+    paper_seconds: float,
+    needed: set[str],
 ) -> dict[str, Calibration | None]:
     site = scene.site
     node = scene.site.nodes[0].id if scene.site.nodes else None
@@ -231,6 +242,8 @@ def _calibrations(
         )
     ]
     joint = calibrate(site, points, walks, method="joint")
+    if "paper" not in needed:
+        return {"none": None, "joint": joint, "paper": None}
     paper_points = []
     for k, pid in enumerate(MEASUREMENT_POINTS):
         traj = parse_path(f"static:{marks[pid][0]},{marks[pid][1]}", site, node_id=node)
@@ -312,7 +325,9 @@ def run(
         site = scene.site
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
-        cals = _calibrations(scene, heading, seed, res, paper_seconds)
+        cals = _calibrations(
+            scene, heading, seed, res, paper_seconds, {m.calibration for m in methods}
+        )
         true_ref = np.array([(r.x, r.y) for r in scene.references])
         for kind, _label, xy in _static_tests(site)[:max_static]:
             traj = parse_path(f"static:{xy[0]},{xy[1]}", site, node_id=node.id)

@@ -38,6 +38,7 @@ from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scenes import build_scene, scene_names
 from lidar_ips.sim.trajectories import DEFAULT_SPEED_MM_S, Trajectory, parse_path
 from lidar_ips.sim.x2_emulator import X2Config, X2Emulator
+from lidar_ips.site_document import site_to_document
 
 logger = logging.getLogger(__name__)
 
@@ -137,38 +138,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def site_document(site: Site) -> dict[str, Any]:
-    """The site as the JSON mapping of a site document (``docs/site.schema.json``)."""
-
-    def num(v: float) -> float | int:
-        return int(v) if float(v).is_integer() and abs(v) < 2**53 else float(v)
-
-    refs: list[dict[str, Any]] = []
-    for r in site.reference_points:
-        ref: dict[str, Any] = {"id": r.id, "x": num(r.x), "y": num(r.y), "kind": r.kind}
-        if r.kind == "plate":
-            if r.facing_deg is not None:
-                ref["facing_deg"] = num(r.facing_deg)
-            ref["width_mm"] = num(r.plate_width_mm)
-        elif r.radius_mm is not None:
-            ref["radius_mm"] = num(r.radius_mm)
-        refs.append(ref)
-    nodes: list[dict[str, Any]] = []
-    for n in site.nodes:
-        node: dict[str, Any] = {"id": n.id}
-        if n.heading_deg is not None:
-            node["heading_deg"] = num(n.heading_deg)
-        if n.initial is not None:
-            node["initial"] = {"x": num(n.initial.x), "y": num(n.initial.y)}
-        nodes.append(node)
-    doc: dict[str, Any] = {"name": site.name}
-    if site.outline is not None:
-        doc["outline"] = [[num(x), num(y)] for x, y in site.outline]
-    doc["reference_points"] = refs
-    doc["nodes"] = nodes
-    doc["calibration_points"] = [
-        {"id": c.id, "x": num(c.x), "y": num(c.y)} for c in site.calibration_points
-    ]
-    return doc
+    """The site as the JSON mapping of a site document (``docs/site.schema.json``),
+    validated on the way out (``lidar_ips.site_document.site_to_document``)."""
+    return site_to_document(site)
 
 
 def write_truth_csv(path: Path, trajectory: Trajectory, seconds: float, rate_hz: float) -> int:
