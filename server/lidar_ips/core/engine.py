@@ -122,6 +122,9 @@ class EngineConfig:
     """Survey error of uncalibrated reference points, added to that test's range noise."""
     widen_max_mm: float = 400.0
     widen_max_heading_deg: float = 10.0
+    reacquire_after_weak_revolutions: int = 6
+    """Re-acquire (verified fix, scan matching) after this many revolutions in a row with
+    fewer than three references fused: one second at 6 Hz."""
     """Acquisition widens a search only while its heading window stays this narrow: the
     template search runs one pass per 3 degrees, so a 45 degree window costs 30 passes."""
     """Acquisition searches widen the prior's position sigma up to this (mm)."""
@@ -224,6 +227,7 @@ class PositioningEngine:
         self._reacquire: PosePrior | None = None
         self._misses = [0] * len(site.reference_points)
         self._paper_step = np.zeros(2)
+        self._weak_revs = 0
         self._next_localise_t = -math.inf
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
@@ -544,8 +548,15 @@ class PositioningEngine:
                     s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
                     for s in statuses
                 ]
-        if tr.needs_reinit:
-            self.events.append(f"revolution {rev.index}: track diverged, re-acquiring")
+        # Divergence: the tracker's own guard (consecutive gated ranges), or too many
+        # revolutions in a row without three references fused, which is how a track that has
+        # latched onto wrong surfaces looks from outside (it still "finds" one or two).
+        self._weak_revs = 0 if len(used) >= 3 else self._weak_revs + 1
+        lost = self._weak_revs >= cfg.reacquire_after_weak_revolutions
+        if tr.needs_reinit or lost:
+            why = "track diverged" if tr.needs_reinit else f"{self._weak_revs} weak revolutions"
+            self.events.append(f"revolution {rev.index}: {why}, re-acquiring")
+            self._weak_revs = 0
             est = tr.predict(max(t_end, tr.time_s))
             self._last_fix = est.xy.copy()
             self._last_heading = est.heading_deg
@@ -789,6 +800,7 @@ class PositioningEngine:
             "last_heading": self._last_heading,
             "revolutions": self.revolutions,
             "misses": list(self._misses),
+            "weak_revolutions": self._weak_revs,
             "assembler": self._assembler.to_state(),
             "updater": None if self._updater is None else self._updater.to_state(),
         }
@@ -831,6 +843,7 @@ class PositioningEngine:
         eng.revolutions = int(state.get("revolutions", 0))
         if state.get("assembler") is not None:
             eng._assembler = RevolutionAssembler.from_state(state["assembler"])
+        eng._weak_revs = int(state.get("weak_revolutions", 0))
         misses = state.get("misses")
         if misses is not None:
             if len(misses) != len(eng._misses):
