@@ -487,14 +487,20 @@ def plot(res: Results, out_dir: Path, methods: Sequence[Method] = METHODS) -> li
         truth_drawn = False
         for m in methods:
             tr = res.trajectories.get(f"{m.name}|{kind}")
-            if tr is None:
+            if tr is None or tr[0].shape[0] == 0:
                 continue
             est, true = tr
             if not truth_drawn:
-                ax.plot(true[:, 0], true[:, 1], "k-", lw=2, label="RP (truth)")
+                ax.plot(true[:, 0], true[:, 1], "k-", lw=1, zorder=5, label="RP (truth)")
                 truth_drawn = True
-            ax.plot(est[:, 0], est[:, 1], ".", ms=4, label=f"EP {m.name}")
-        ax.set_aspect("equal")
+            ax.plot(est[:, 0], est[:, 1], "o-", ms=3, lw=0.6, label=f"EP {m.name}")
+        if truth_drawn:
+            # Like the paper's Figures 16-19: the track across the area, the spread magnified.
+            tr_all = np.vstack([v[1] for k, v in res.trajectories.items() if k.endswith(kind)])
+            across = 1 if kind == "lateral" else 0
+            mid = float(np.median(tr_all[:, across]))
+            lim = (mid - 250.0, mid + 250.0)
+            (ax.set_ylim if across == 1 else ax.set_xlim)(*lim)
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
         ax.set_title(f"{kind} walk at 1.4 m/s (installation 0), variant {res.variant}")
