@@ -212,6 +212,7 @@ def _calibrations(
     heading: float,
     seed: int,
     res: Results,
+    *,
     paper_seconds: float,
     needed: set[str],
 ) -> dict[str, Calibration | None]:
@@ -326,7 +327,12 @@ def run(
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
         cals = _calibrations(
-            scene, heading, seed, res, paper_seconds, {m.calibration for m in methods}
+            scene,
+            heading,
+            seed,
+            res,
+            paper_seconds=paper_seconds,
+            needed={m.calibration for m in methods},
         )
         true_ref = np.array([(r.x, r.y) for r in scene.references])
         for kind, _label, xy in _static_tests(site)[:max_static]:
