@@ -74,8 +74,12 @@ def test_one_pose_per_revolution_in_time_order_and_causal() -> None:
     if n_rev is not None:
         assert len(recs) >= n_rev
     assert {r.quality for r in recs} <= {"ok", "degraded", "coasting", "acquiring", "reinit"}
-    # the last complete revolution (the flushed tail of the capture is a partial one)
-    assert recs[-2].quality == "ok" and set(recs[-2].refs_used) == {"A", "B", "C"}
+    # once tracking, most revolutions fuse all three references (a 160 mm plate at 4.5 m is
+    # two or three beams: an occasional miss is carried by the track)
+    settled = [r for r in recs if r.t_s > 1.0]
+    ok = [r for r in settled if r.quality == "ok"]
+    assert len(ok) >= 0.8 * len(settled)
+    assert all(set(r.refs_used) == {"A", "B", "C"} for r in ok)
 
 
 def test_uncalibrated_static_error_is_the_survey_error() -> None:
