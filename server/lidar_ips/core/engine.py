@@ -81,17 +81,6 @@ re-search after misses) run several passes; 3 degrees halves them (measured: eng
 ~9 -> ~4 ms per revolution) at a small loss of sensitivity in those wide searches."""
 
 
-ENGINE_TRACKER = TrackerConfig(
-    mode_switch_rates_hz=((0.0, 0.05, 0.1), (0.2, 0.0, 0.2), (0.1, 0.05, 0.0))
-)
-"""The engine's tracker: it leaves the stationary model 50x more readily than the tracker's
-default (0.15 instead of 0.003 per second). Measured on the accuracy benchmark (2
-installations, walks): walking mean 43 -> 24 mm, p95 186 -> 62 mm (with the 60 mm window cap
-below: 21 mm / 39 mm), at the price of static held-out 3.6 -> 4.0 mm mean, while the 95 %
-ellipse coverage of static fixes rises from 84 to 91 %. A start is then caught by the
-walking model within a revolution instead of being fought by the stationary one."""
-
-
 @dataclass(frozen=True)
 class EngineConfig:
     """What the engine runs. ``use_ec``: apply the calibration (paper: region offsets and
@@ -101,7 +90,7 @@ class EngineConfig:
     method: Method = "ours"
     use_ec: bool = True
     use_rpum: bool = True
-    tracker: TrackerConfig = field(default_factory=lambda: ENGINE_TRACKER)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
     extraction: ExtractionConfig = ENGINE_EXTRACTION
     acquire_sigma_xy_mm: float = 300.0
     """Search uncertainty around a node's ``initial`` pose (it marks where a cart starts)."""
@@ -109,11 +98,8 @@ class EngineConfig:
     motion_margin_mm: float = 10.0
     """Added to the tracker's sigma in the extraction windows: a walker's gait between the
     prediction and the beam's instant."""
-    window_sigma_xy_cap_mm: float = 60.0
+    window_sigma_xy_cap_mm: float = 25.0
     window_sigma_heading_cap_deg: float = 0.5
-    """Caps on the extraction windows while tracking: wider than the tracker's sigma when it
-    is tiny would only cost template passes; 60 mm (not 25) because a walk's start or stop
-    moves the target out of a narrower window (walking p95 62 -> 39 mm on the benchmark)."""
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
     localisation_seconds: float = 2.0
@@ -696,16 +682,7 @@ class PositioningEngine:
             ranges[o.ref_index] = o.range_mm
         xy, info = self._paper.step(ranges, t_end)
         if not info.ok or not np.all(np.isfinite(xy)):
-            # The paper's pipeline has no track to carry a miss; after a second of misses the
-            # fix it searches around is stale: acquire again (scan matching), as ours does.
-            self._weak_revs += 1
-            if self._weak_revs >= cfg.reacquire_after_weak_revolutions:
-                self.events.append(f"revolution {rev.index}: no fix for a second, re-acquiring")
-                self._weak_revs = 0
-                self._last_fix = None
-                self._paper_step = np.zeros(2)
             return self._no_fix(rev, t_end, tuple(statuses))
-        self._weak_revs = 0
         new_fix = np.asarray(xy, np.float64).copy()
         step = new_fix - self._last_fix
         self._paper_step = step if float(np.hypot(*step)) < 500.0 else np.zeros(2)
