@@ -335,6 +335,26 @@ def run(
             needed={m.calibration for m in methods},
         )
         true_ref = np.array([(r.x, r.y) for r in scene.references])
+
+        def engine_run(
+            m: Method,
+            cap: Capture,
+            start: tuple[float, float],
+            *,
+            site: Site = site,
+            heading: float = heading,
+            cals: dict[str, Calibration | None] = cals,
+        ) -> list[PoseRecord]:
+            return _run_engine(
+                site,
+                calibration=cals[m.calibration],
+                config=m.config,
+                capture=cap,
+                start_xy=start,
+                heading=heading,
+                clock=clocks[m.name],
+            )
+
         for kind, _label, xy in _static_tests(site)[:max_static]:
             traj = parse_path(f"static:{xy[0]},{xy[1]}", site, node_id=node.id)
             cap = render(scene, node.id, traj, static_seconds, seed=seed * 1000 + len(crlb))
@@ -343,15 +363,7 @@ def run(
             crlb.append(float(np.sqrt(np.trace(c))))
             start = (xy[0] + rng.normal(0, 50), xy[1] + rng.normal(0, 50))
             for m in methods:
-                recs = _run_engine(
-                    site,
-                    calibration=cals[m.calibration],
-                    config=m.config,
-                    capture=cap,
-                    start_xy=start,
-                    heading=heading,
-                    clock=clocks[m.name],
-                )
+                recs = engine_run(m, cap, start)
                 t, est, true, cov, _ = _score(recs, cap, _static_keep)
                 res.score(m.name, kind).add(
                     errors_mm(est, true), inside=ellipse_coverage(est, true, cov)
@@ -367,15 +379,7 @@ def run(
             start = (float(p0[0][0]) + rng.normal(0, 50), float(p0[1][0]) + rng.normal(0, 50))
 
             for m in methods:
-                recs = _run_engine(
-                    site,
-                    calibration=cals[m.calibration],
-                    config=m.config,
-                    capture=cap,
-                    start_xy=start,
-                    heading=heading,
-                    clock=clocks[m.name],
-                )
+                recs = engine_run(m, cap, start)
                 t, est, true, cov, vel = _score(recs, cap, _cruise)
                 ac = along_cross_track(est, true, vel)
                 err = errors_mm(est, true)
