@@ -367,3 +367,35 @@ def test_reference_evidence_separates_targets_from_bare_wall() -> None:
 def test_noise_law() -> None:
     assert noise_sigma_mm(4000.0) == pytest.approx(math.sqrt(4 + 64))
     assert noise_sigma_mm([0.0])[0] == pytest.approx(2.0)
+
+
+def test_per_reference_priors_match_one_prior_and_follow_each_pose() -> None:
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["K"]
+    h = 140.0
+    rev = synth_revolution(scene, (x, y, h), np.random.default_rng(21))
+    rmap = ReferenceMap.from_site(site)
+    prior = PosePrior(x, y, h, 10.0, 0.2)
+    one = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior)
+    each = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, dict.fromkeys(range(3), prior))
+    assert one == each  # the same prior for every reference: the same search
+    # Priors that differ per reference (heading +-0.3 deg, a few mm): every target is still
+    # found at its true range, and the bearing is measured, not copied from the prior.
+    rng = np.random.default_rng(5)
+    priors = {
+        i: PosePrior(x + rng.normal(0, 5), y + rng.normal(0, 5), h + dh, 10.0, 0.3)
+        for i, dh in enumerate((-0.3, 0.0, 0.3))
+    }
+    obs, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, priors)
+    assert [s.used for s in status] == [True, True, True]
+    for o in obs:
+        assert abs(o.range_mm - true_range(site, o.ref_index, (x, y))) < 4 * o.sigma_mm + 2
+        true_a = true_x2_angle(site, o.ref_index, (x, y, h))
+        assert abs(_wrap(o.x2_angle_deg - true_a)) < 3 * o.sigma_angle_deg + 0.05
+    # A wide prior for one reference only: it is searched on its own, the others together.
+    priors[1] = PosePrior(x, y, h + 4.0, 40.0, 3.0)
+    obs, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, priors)
+    assert [s.ref_index for s in status] == [0, 1, 2]
+    assert {o.ref_index for o in obs} == {0, 1, 2}
+    with pytest.raises(ValueError, match="no prior given"):
+        extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, {0: prior, 2: prior})

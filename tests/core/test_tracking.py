@@ -331,6 +331,39 @@ def test_turning_on_the_spot_tracks_heading_and_keeps_position() -> None:
     assert np.mean(pos_err) < 5.0
 
 
+def test_standing_heading_is_steady_and_a_turn_switches_model() -> None:
+    """The heading IMM: a standing node's heading is steadier than with one agile model (the
+    engine saw ~1 deg sigma with it); the turn of the test above still tracks (a constant
+    rate is steady; the turning model carries the ramps)."""
+    traj = standing(np.array([2400.0, 3500.0]), heading=40.0)
+    obs = observe(traj, 6.0, np.random.default_rng(77))
+    sig: dict[str, float] = {}
+    err: dict[str, float] = {}
+    agile = TrackerConfig(omega_q_steady_rad2_s3=TrackerConfig().omega_q_rad2_s3)
+    for name, cfg in (("imm", None), ("agile", agile)):
+        _, out = track(obs, traj, 6.0, config=cfg, init_motion_sigma_mm=30.0)
+        late = [o for o in out if o.t >= 3.0]
+        sig[name] = float(np.mean([o.pose.heading_sigma_deg or np.nan for o in late]))
+        err[name] = float(
+            np.sqrt(np.mean([((o.pose.heading_deg or np.nan) - 40.0) ** 2 for o in late]))
+        )
+    print(f"standing heading sigma / rms error: IMM {sig['imm']:.3f} / {err['imm']:.3f}, "
+          f"one agile model {sig['agile']:.3f} / {err['agile']:.3f} deg")  # fmt: skip
+    assert sig["imm"] < 0.65 * sig["agile"] and err["imm"] < 0.75 * err["agile"]
+    assert err["imm"] < 2.0 * sig["imm"]  # honest
+
+
+def test_heading_state_is_checked() -> None:
+    tr = Tracker()
+    tr.initialise(0.0, [1000.0, 2000.0], np.eye(2), 10.0)
+    state = tr.to_state()
+    bad = {**state, "heading": {**state["heading"], "models": [[0.0] * 5]}}
+    with pytest.raises(EstimationError, match="2 models"):
+        Tracker.from_state(bad)
+    with pytest.raises(EstimationError, match="heading_switch_rates_hz"):
+        TrackerConfig(heading_switch_rates_hz=(0.0, 1.0))
+
+
 # --------------------------------------------------------------------------- (5) outliers
 
 

@@ -345,7 +345,12 @@ class PositioningEngine:
             except EstimationError as exc:
                 self.events.append(f"revolution {rev.index}: localisation failed: {exc}")
             else:
-                got = self._verified_fix(rev, loc.prior().scaled(2.0))
+                # The scan match's own prior first: a plate nearly flush with its wall (no
+                # evidence against the wall) is taken by its predicted location only, which
+                # a doubled heading sigma (1 degree: 87 mm at 5 m) makes ambiguous.
+                got = self._verified_fix(rev, loc.prior())
+                if got is None:
+                    got = self._verified_fix(rev, loc.prior().scaled(2.0))
                 if got is not None:
                     self.events.append(
                         f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
@@ -464,8 +469,6 @@ class PositioningEngine:
         est0 = tr.predict(max(float(rev.t_s[0]), tr.time_s))
         heading0 = est0.heading_deg if est0.heading_deg is not None else (self._last_heading or 0.0)
         # Extract each reference at the pose predicted for the instant the beam passes it.
-        obs: list[RangeObservation] = []
-        statuses: list[ReferenceStatus] = []
         d = ref - est0.xy[None, :]
         bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
         a_pred = np.mod(heading0 - bearing, 360.0)
@@ -482,7 +485,7 @@ class PositioningEngine:
             sig_h = e.heading_sigma_deg if e.heading_sigma_deg is not None else 5.0
             # The windows follow the tracker, capped: the template absorbs a heading error
             # inside the window, and a target missed after a fast turn or an abrupt start is
-            # searched again wider (_extract_one) instead of every search being wide.
+            # searched again wider (below) instead of every search being wide.
             prior = PosePrior(
                 float(e.xy[0]),
                 float(e.xy[1]),
@@ -491,9 +494,12 @@ class PositioningEngine:
                 min(sig_h, cfg.window_sigma_heading_cap_deg),
             )
             priors.append(prior)
-            o_i, s_i = _extract_one(rev, self._rmap, prior, cfg.extraction, i, scales=(1.0,))
-            obs += o_i
-            statuses += s_i
+        # One search for all references (each at its own prior): the per-call cost of the
+        # template dominates a tracking revolution.
+        obs, statuses = extract(
+            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, dict(enumerate(priors)),
+            config=cfg.extraction,
+        )  # fmt: skip
         # Widen the search only where it pays: a reference missed twice in a row, or a
         # revolution left with fewer than two (a fast turn, an abrupt start). A single miss
         # is common (a 160 mm plate at 4.5 m is two or three beams) and the track carries it.
@@ -507,14 +513,24 @@ class PositioningEngine:
             and s.reason in RETRY_REASONS
             and (self._misses[s.ref_index] >= 2 or len(found) < 2)
         ]
-        for i in retry:
-            o_i, s_i = _extract_one(
-                rev, self._rmap, priors[i], cfg.extraction, i, scales=(3.0, 9.0)
-            )
-            if o_i:
-                obs += o_i
-                self._misses[i] = 0
-                statuses = [s_i[0] if s.ref_index == i else s for s in statuses]
+        for scale in (3.0, 9.0):
+            if not retry:
+                break
+            o_r, s_r = extract(
+                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap,
+                {i: priors[i] for i in retry}, config=cfg.extraction, search_scale=scale,
+                only=retry,
+            )  # fmt: skip
+            for o in o_r:
+                obs.append(o)
+                self._misses[o.ref_index] = 0
+                statuses = [
+                    ReferenceStatus(o.ref_index, True, None, f"search x{scale:g}")
+                    if s.ref_index == o.ref_index
+                    else s
+                    for s in statuses
+                ]
+            retry = [s.ref_index for s in s_r if not s.used and s.reason in RETRY_REASONS]
         obs.sort(key=lambda o: o.t_s)
         bad = self._inconsistent(obs, ref)
         if bad is not None:
@@ -853,28 +869,6 @@ class PositioningEngine:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
         return eng
-
-
-def _extract_one(
-    rev: Revolution,
-    rmap: ReferenceMap,
-    prior: PosePrior,
-    config: ExtractionConfig,
-    i: int,
-    *,
-    scales: tuple[float, ...],
-) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
-    """Reference ``i`` in ``rev`` at the first of ``scales`` (search widths) that finds it."""
-    obs: list[RangeObservation] = []
-    st: list[ReferenceStatus] = []
-    for scale in scales:
-        obs, st = extract(
-            rev.t_s, rev.angle_deg, rev.distance_mm, rmap, prior,
-            config=config, search_scale=scale, only=[i],
-        )  # fmt: skip
-        if obs or not st or st[0].reason not in RETRY_REASONS:
-            break
-    return obs, st
 
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:

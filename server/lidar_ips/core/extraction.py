@@ -100,7 +100,7 @@ centre is kept. Input must be at most one revolution.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -460,7 +460,7 @@ def _run(
     angle_deg: npt.ArrayLike,
     distance_mm: npt.ArrayLike,
     rmap: ReferenceMap,
-    prior: PosePrior,
+    prior: PosePrior | Mapping[int, PosePrior],
     *,
     cfg: ExtractionConfig,
     search_scale: float = 1.0,
@@ -469,7 +469,13 @@ def _run(
 ) -> _Raw:
     """The extraction proper. ``chunk = (offset_deg, half_width_deg)``: search only
     ``half_width`` around the prior heading (which the caller has moved by ``offset``),
-    keeping the prior on the total correction ``offset + delta``."""
+    keeping the prior on the total correction ``offset + delta``.
+
+    ``prior`` may map each reference to its own prior (a moving node's pose at the instant
+    the beam passes that reference): each target's window, gates and offset priors then
+    follow its own prior. Returns are binned at the first reference's heading ``h0``; a
+    reference predicted at heading ``h_i`` has its centre bearing moved by ``h_i - h0``,
+    which is the same window in X2 angles (``xi = h_i - a - beta_i``)."""
     t_all = _as_1d("t_s", t_s)
     a_all = _as_1d("angle_deg", angle_deg)
     d_all = _as_1d("distance_mm", distance_mm)
@@ -480,12 +486,9 @@ def _run(
         )
     if not search_scale > 0:
         raise ValueError(f"search_scale must be > 0, got {search_scale}")
-    if only is None:
-        refs = list(range(rmap.n_refs))
-    else:
-        refs = sorted({int(i) for i in only})
-        if refs and (refs[0] < 0 or refs[-1] >= rmap.n_refs):
-            raise ValueError(f"reference indices out of range 0..{rmap.n_refs - 1}: {refs}")
+    refs = _refs(rmap, only)
+    pri = _priors(prior, refs)
+    coupled = isinstance(prior, PosePrior)
     n = len(refs)
     nan = math.nan
     used = [False] * n
@@ -509,24 +512,31 @@ def _run(
 
     # ---- 1. prediction, per reference (scalar maths: faster than numpy for 3-4 targets)
     k_sig = cfg.gate_sigmas
-    sx, sy, h = prior.x_mm, prior.y_mm, prior.heading_deg
-    sig_xy = prior.sigma_xy_mm * search_scale
-    sig_h = prior.sigma_heading_deg * search_scale
-    # Range gate about the predicted range: k sigma of (position along the line of sight,
-    # surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy = 30 mm).
-    gate = k_sig * math.hypot(sig_xy, cfg.bias_sigma_mm)
+    h = pri[0].heading_deg
     cos_max = math.cos(math.radians(cfg.max_incidence_deg))
-    # Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 / sigma^2):
-    # position error along the line of sight plus the target's surface bias / the outline's
-    # survey error.
-    lam_t = 1.0 / (sig_xy**2 + cfg.bias_sigma_mm**2)
-    lam_w = 1.0 / (sig_xy**2 + cfg.outline_sigma_mm**2)
     a_first = float(a_all[0])
+    last: PosePrior | None = None
     ref_rows = rmap.rows
     rows: list[list[float]] = []
     cand: list[int] = []  # position in ``refs`` of each candidate row
     split: list[int] = []  # candidate rows whose window holds the revolution boundary
     for pos, i in enumerate(refs):
+        p = pri[pos]
+        if p is not last:
+            last = p
+            sx, sy = p.x_mm, p.y_mm
+            sig_xy = p.sigma_xy_mm * search_scale
+            sig_h = p.sigma_heading_deg * search_scale
+            # Range gate about the predicted range: k sigma of (position along the line of
+            # sight, surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy =
+            # 30 mm).
+            gate = k_sig * math.hypot(sig_xy, cfg.bias_sigma_mm)
+            # Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 /
+            # sigma^2): position error along the line of sight plus the target's surface bias
+            # / the outline's survey error.
+            lam_t = 1.0 / (sig_xy**2 + cfg.bias_sigma_mm**2)
+            lam_w = 1.0 / (sig_xy**2 + cfg.outline_sigma_mm**2)
+            h_shift = p.heading_deg - h
         rx, ry, is_pole, R, hw, f, wnx, wny, wc = ref_rows[i]
         dx, dy = rx - sx, ry - sy
         D = max(math.hypot(dx, dy), 1e-6)
@@ -578,6 +588,7 @@ def _run(
                 nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
         s_t = math.hypot(cfg.noise_sigma0_mm, cfg.noise_k_mm_per_m2 * (D * 1e-3) ** 2)
         s_t = math.hypot(s_t, cfg.surface_sigma_mm)
+        beta -= h_shift  # the bins are at heading h (see the docstring)
         rows.append(
             [D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate,
              math.radians(nu), D * cos_nu, float(is_pole), D - R, curv, p_w,
@@ -876,7 +887,9 @@ def _run(
     detected = ev >= cfg.evidence_min
     # A heading error moves every target: when one target's scene does not match the map,
     # the prior is suspect for all, and none is selected by its predicted location alone.
-    suspect = bool(mismatch.any())
+    # Per-reference priors are judged one by one (as if searched separately): measured on
+    # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
+    suspect = coupled and bool(mismatch.any())
     if suspect:
         sel &= detected[gid]
     if detected.any():
@@ -1225,7 +1238,7 @@ def _search(
     angle_deg: npt.ArrayLike,
     distance_mm: npt.ArrayLike,
     rmap: ReferenceMap,
-    prior: PosePrior,
+    prior: PosePrior | Mapping[int, PosePrior],
     *,
     cfg: ExtractionConfig,
     search_scale: float,
@@ -1235,10 +1248,49 @@ def _search(
 
     The template's first-order model of a heading shift holds for a few degrees; a wider
     search (a poor prior, ``search_scale``) runs the template around several trial headings
-    and keeps, per reference, the detection with the best evidence under the prior.
+    and keeps, per reference, the detection with the best evidence under the prior. With one
+    prior per reference, the references whose windows fit one pass share it (one call: the
+    per-call cost dominates a tracking revolution); the others are searched one by one.
     """
     if not search_scale > 0:
         raise ValueError(f"search_scale must be > 0, got {search_scale}")
+    if not isinstance(prior, PosePrior):
+        refs = _refs(rmap, only)
+        pri = _priors(prior, refs)
+        narrow = [
+            i
+            for i, p in zip(refs, pri, strict=True)
+            if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
+        ]
+        parts = []
+        if narrow:
+            parts.append(
+                _run(
+                    t_s,
+                    angle_deg,
+                    distance_mm,
+                    rmap,
+                    prior,
+                    cfg=cfg,
+                    search_scale=search_scale,
+                    only=narrow,
+                )
+            )
+        parts += [
+            _search(
+                t_s,
+                angle_deg,
+                distance_mm,
+                rmap,
+                p,
+                cfg=cfg,
+                search_scale=search_scale,
+                only=[i],
+            )
+            for i, p in zip(refs, pri, strict=True)
+            if i not in narrow
+        ]
+        return _merge(parts)
     half = cfg.search_chunk_deg
     k = cfg.gate_sigmas
     sig_xy = prior.sigma_xy_mm * search_scale
@@ -1301,6 +1353,49 @@ def _search(
     return out
 
 
+def _refs(rmap: ReferenceMap, only: Iterable[int] | None) -> list[int]:
+    if only is None:
+        return list(range(rmap.n_refs))
+    refs = sorted({int(i) for i in only})
+    if refs and (refs[0] < 0 or refs[-1] >= rmap.n_refs):
+        raise ValueError(f"reference indices out of range 0..{rmap.n_refs - 1}: {refs}")
+    return refs
+
+
+def _priors(prior: PosePrior | Mapping[int, PosePrior], refs: Sequence[int]) -> list[PosePrior]:
+    """One prior per reference in ``refs`` (the same object when ``prior`` is one)."""
+    if isinstance(prior, PosePrior):
+        return [prior] * max(len(refs), 1)
+    missing = [i for i in refs if i not in prior]
+    if missing:
+        raise ValueError(f"no prior given for reference(s) {missing}")
+    if not refs:
+        raise ValueError("per-reference priors need at least one reference")
+    return [prior[i] for i in refs]
+
+
+def _window_deg(
+    rmap: ReferenceMap, p: PosePrior, i: int, cfg: ExtractionConfig, search_scale: float
+) -> float:
+    """Half-width (deg) of reference ``i``'s template search under prior ``p``."""
+    r = rmap.rows[i]
+    d = max(math.hypot(r[0] - p.x_mm, r[1] - p.y_mm), 1.0)
+    sig_xy = p.sigma_xy_mm * search_scale
+    return cfg.gate_sigmas * math.hypot(
+        p.sigma_heading_deg * search_scale, math.degrees(sig_xy / d)
+    )
+
+
+def _merge(parts: Sequence[_Raw]) -> _Raw:
+    """Raws of disjoint reference sets -> one, in reference order."""
+    if len(parts) == 1:
+        return parts[0]
+    order = sorted(((ref, k, pos) for k, r in enumerate(parts) for pos, ref in enumerate(r.refs)))
+    return _Raw._make(
+        [list(getattr(parts[k], f)[pos] for _, k, pos in order) for f in _Raw._fields]
+    )
+
+
 def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> ReferenceMap:
     if isinstance(site, ReferenceMap):
         return site if ref_xy is None else site.with_ref_xy(ref_xy)
@@ -1335,7 +1430,7 @@ def extract(
     angle_deg: npt.ArrayLike,
     distance_mm: npt.ArrayLike,
     site: Site | ReferenceMap,
-    prior: PosePrior,
+    prior: PosePrior | Mapping[int, PosePrior],
     *,
     ref_xy: npt.ArrayLike | None = None,
     config: ExtractionConfig = DEFAULT_CONFIG,
@@ -1348,7 +1443,10 @@ def extract(
     samples: node-clock seconds, corrected X2 angle (clockwise, deg), distance (mm; 0 = no
     return), e.g. a ``Revolution``'s arrays. ``site``: the site, or its ``ReferenceMap``
     (build it once when calling per revolution). ``prior``: the pose expected at this
-    revolution. ``ref_xy``: (n_refs, 2) calibrated reference coordinates replacing the
+    revolution, or a mapping from reference index to the prior of that reference (a moving
+    node's pose when the beam passes it; every considered reference needs one; references
+    whose windows fit one template pass are searched together). ``ref_xy``: (n_refs, 2)
+    calibrated reference coordinates replacing the
     survey. ``search_scale`` multiplies the prior's uncertainties (wider windows and
     gates). ``only``: indices of the references to consider (default all).
 

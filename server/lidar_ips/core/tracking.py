@@ -45,8 +45,15 @@ model applies Huber's variance inflation (Huber 1964): for ``|z| > k`` (k = 2),
 use a contaminated Gaussian ``(1 - eps) N(nu; 0, S) + eps / L`` so that one gross outlier
 cannot flip the mode probabilities.
 
-Heading: one constant-rate filter ``[psi, omega]`` (white angular acceleration ``q_omega``)
-shared by all models, updated by bearings only. The X2 angle of a reference is
+Heading: a two-model IMM on ``[psi, omega]`` shared by all translation models, updated by
+bearings only: ``steady`` (white angular acceleration ``omega_q_steady``, a node standing or
+going straight) and ``turning`` (``omega_q``, a cart starting a turn on the spot), mixed at
+every bearing with the two-state Markov chain of ``heading_switch_rates_hz``. One agile
+model alone (q = 4) left a standing node's heading sigma at ~1 degree and let the lagging
+position of a walking start pull the heading 2-6 degrees off within a revolution, which
+moved the extraction windows off the plates (walking mean 30.8 -> 17.7 mm on 8
+installations with q = 0.05; the IMM keeps the 90 deg/s turn of the tests). The X2 angle of
+a reference is
 ``a = psi - atan2(ref_y - y, ref_x - x)`` (X2 angles grow clockwise: a return at X2 angle
 ``a`` lies at room bearing ``psi - a``). Innovations are wrapped to (-pi, pi]. The position
 enters as a *consider* parameter: its uncertainty is added to the bearing noise,
@@ -67,6 +74,7 @@ Everything is pure Python and numpy (for the transition matrix and outputs only)
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from enum import StrEnum
 from typing import Any, NamedTuple
@@ -80,7 +88,7 @@ F64 = npt.NDArray[np.float64]
 
 MODEL_NAMES: tuple[str, str, str] = ("stationary", "near_static", "walking")
 """Order of the IMM models in every per-model tuple (probabilities, state export)."""
-STATE_VERSION = 1
+STATE_VERSION = 2
 _TWO_PI = 2.0 * math.pi
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 _N_MODELS = 3
@@ -133,9 +141,16 @@ class TrackerConfig:
 
     Heading (rad internally; degrees here):
 
-    * ``omega_q_rad2_s3`` (4.0): white angular acceleration. A cart starting a 90 deg/s turn on
-      the spot reaches the rate in ~0.3 s (~5 rad/s^2); ``q ~ a^2 T`` at one revolution gives
-      4, and the filter then keeps a 90 deg/s turn without gating it away.
+    * ``omega_q_rad2_s3`` (2.0): white angular acceleration of the *turning* heading model. A
+      cart starting a 90 deg/s turn on the spot reaches the rate in ~0.3 s (~5 rad/s^2);
+      ``q ~ a^2 T`` at one revolution gives ~4; with the IMM, 2 keeps the tests' 90 deg/s
+      turn (heading error mean 0.24, max 1.9 deg) and is less eager to explain a walking
+      start's position lag as a turn.
+    * ``omega_q_steady_rad2_s3`` (0.05): the *steady* heading model (standing, going
+      straight: a walker's trolley yaws slowly).
+    * ``heading_switch_rates_hz`` ((0.02, 1.0)): steady -> turning and turning -> steady
+      rates (1/s). Turning is entered rarely (the likelihood of a real turn's bearings
+      decides within a few bearings) and left within a second.
     * ``initial_omega_sigma_deg_s`` (90): rate unknown at (re)initialisation.
 
     Measurement robustness (accuracy.md section 4):
@@ -172,7 +187,9 @@ class TrackerConfig:
     initial_mode_probabilities: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
     mix_interval_s: float = 1.0 / 6.0
     initial_velocity_sigma_mm_s: float = 1500.0
-    omega_q_rad2_s3: float = 4.0
+    omega_q_rad2_s3: float = 2.0
+    omega_q_steady_rad2_s3: float = 0.05
+    heading_switch_rates_hz: tuple[float, float] = (0.02, 1.0)
     initial_omega_sigma_deg_s: float = 90.0
     huber_k: float = 2.0
     gate_sigma: float = 5.0
@@ -192,6 +209,7 @@ class TrackerConfig:
             "mix_interval_s",
             "initial_velocity_sigma_mm_s",
             "omega_q_rad2_s3",
+            "omega_q_steady_rad2_s3",
             "initial_omega_sigma_deg_s",
             "huber_k",
             "gate_sigma",
@@ -219,6 +237,9 @@ class TrackerConfig:
                     raise EstimationError(
                         f"TrackerConfig.mode_switch_rates_hz[{i}][{j}] must be >= 0, got {v!r}"
                     )
+        hs = self.heading_switch_rates_hz
+        if len(hs) != 2 or not all(math.isfinite(v) and v > 0.0 for v in hs):
+            raise EstimationError("TrackerConfig.heading_switch_rates_hz must be 2 rates > 0 (1/s)")
         mu = self.initial_mode_probabilities
         if len(mu) != _N_MODELS or any(not v > 0.0 for v in mu) or abs(sum(mu) - 1.0) > 1e-9:
             raise EstimationError(
@@ -229,6 +250,7 @@ class TrackerConfig:
         d = asdict(self)
         d["mode_switch_rates_hz"] = [list(row) for row in self.mode_switch_rates_hz]
         d["initial_mode_probabilities"] = list(self.initial_mode_probabilities)
+        d["heading_switch_rates_hz"] = list(self.heading_switch_rates_hz)
         return d
 
     @classmethod
@@ -242,6 +264,9 @@ class TrackerConfig:
         mu = kw.get("initial_mode_probabilities")
         if mu is not None:
             kw["initial_mode_probabilities"] = (float(mu[0]), float(mu[1]), float(mu[2]))
+        hs = kw.get("heading_switch_rates_hz")
+        if hs is not None:
+            kw["heading_switch_rates_hz"] = (float(hs[0]), float(hs[1]))
         try:
             return cls(**kw)
         except TypeError as exc:
@@ -526,7 +551,8 @@ class Tracker:
         self._nis_alpha = cfg.nis_ema_alpha
         self._ooo_tol = cfg.out_of_order_tolerance_s
         self._mix_interval = cfg.mix_interval_s
-        self._omega_q = cfg.omega_q_rad2_s3
+        self._omega_q = (cfg.omega_q_steady_rad2_s3, cfg.omega_q_rad2_s3)
+        self._h_rates = cfg.heading_switch_rates_hz
         self._lik_floor_range = cfg.outlier_probability / cfg.outlier_span_mm
         self._initialised = False
         self._t = 0.0
@@ -536,11 +562,10 @@ class Tracker:
         self._mu: list[float] = list(cfg.initial_mode_probabilities)
         self._heading_known = False
         self._t_head = 0.0
-        self._psi = 0.0
-        self._om = 0.0
-        self._hpp = 0.0
-        self._hpw = 0.0
-        self._hww = 0.0
+        # Heading models (steady, turning), each [psi, omega, Ppp, Ppw, Pww], and their
+        # probabilities.
+        self._h: list[list[float]] = [[0.0] * 5 for _ in range(2)]
+        self._hmu: list[float] = [0.5, 0.5]
         self._range_counts = {s.value: 0 for s in UpdateStatus}
         self._bearing_counts = {s.value: 0 for s in UpdateStatus}
         self._range_nis_sum = 0.0
@@ -619,11 +644,9 @@ class Tracker:
             if not (math.isfinite(heading_deg) and heading_sigma_deg > 0.0):
                 raise EstimationError("initialise: heading must be finite, its sigma > 0")
             self._heading_known = True
-            self._psi = _wrap(math.radians(heading_deg))
-            self._om = 0.0
-            self._hpp = math.radians(heading_sigma_deg) ** 2
-            self._hpw = 0.0
-            self._hww = math.radians(cfg.initial_omega_sigma_deg_s) ** 2
+            self._set_heading(
+                _wrap(math.radians(heading_deg)), math.radians(heading_sigma_deg) ** 2
+            )
         self._bad_ranges = 0
         self._bad_bearings = 0
         self._initialisations += 1
@@ -836,23 +859,72 @@ class Tracker:
 
     # ------------------------------------------------------------------ heading
 
-    def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
-        """Constant-rate heading predicted to ``t``: (psi, omega, Ppp, Ppw, Pww)."""
-        dt = t - self._t_head
+    def _set_heading(self, psi: float, var: float) -> None:
+        """Both heading models at ``psi`` (rad) with variance ``var``, rate 0 +- the
+        configured initial rate sigma; equal model probabilities (a new heading says
+        nothing about turning)."""
+        ww = math.radians(self.config.initial_omega_sigma_deg_s) ** 2
+        self._h = [[psi, 0.0, var, 0.0, ww], [psi, 0.0, var, 0.0, ww]]
+        self._hmu = [0.5, 0.5]
+
+    def _heading_pi(self, dt: float) -> tuple[float, float, float, float]:
+        """Two-state Markov transition probabilities over ``dt``: (P00, P01, P10, P11).
+
+        Generator ``[[-a, a], [b, -b]]`` (a: steady -> turning, b: back), closed form
+        ``P = (1 / s) [[b + a e, a (1 - e)], [b (1 - e), a + b e]]``, ``e = exp(-s dt)``.
+        """
+        a, b = self._h_rates
+        sab = a + b
+        e = math.exp(-sab * dt) if dt > 0.0 else 1.0
+        return (b + a * e) / sab, a * (1.0 - e) / sab, b * (1.0 - e) / sab, (a + b * e) / sab
+
+    @staticmethod
+    def _predict_heading_model(h: list[float], dt: float, q: float) -> list[float]:
+        """Constant-rate prediction of one heading model by ``dt`` with white angular
+        acceleration ``q``: ``F = [[1, dt], [0, 1]]``, ``Q = q [[dt^3/3, dt^2/2], [dt^2/2,
+        dt]]``."""
+        psi, om, pp, pw, ww = h
         if dt <= 0.0:
-            return self._psi, self._om, self._hpp, self._hpw, self._hww
-        q1 = self._omega_q * dt
+            return [psi, om, pp, pw, ww]
+        q1 = q * dt
         q2 = 0.5 * q1 * dt
         q3 = q2 * dt * (2.0 / 3.0)
-        pw = self._hpw
-        ww = self._hww
-        return (
-            _wrap(self._psi + dt * self._om),
-            self._om,
-            self._hpp + dt * (2.0 * pw + dt * ww) + q3,
+        return [
+            _wrap(psi + dt * om),
+            om,
+            pp + dt * (2.0 * pw + dt * ww) + q3,
             pw + dt * ww + q2,
             ww + q1,
-        )
+        ]
+
+    @staticmethod
+    def _mix_heading(w: tuple[float, float], hs: Sequence[list[float]]) -> list[float]:
+        """Moments of a two-component heading mixture (angles relative to the first)."""
+        w0, w1 = w
+        h0, h1 = hs
+        d = _wrap(h1[0] - h0[0])
+        dpsi = w1 * d
+        psi = _wrap(h0[0] + dpsi)
+        om = w0 * h0[1] + w1 * h1[1]
+        a0, b0 = -dpsi, h0[1] - om
+        a1, b1 = d - dpsi, h1[1] - om
+        return [
+            psi,
+            om,
+            w0 * (h0[2] + a0 * a0) + w1 * (h1[2] + a1 * a1),
+            w0 * (h0[3] + a0 * b0) + w1 * (h1[3] + a1 * b1),
+            w0 * (h0[4] + b0 * b0) + w1 * (h1[4] + b1 * b1),
+        ]
+
+    def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
+        """The heading mixture predicted to ``t``: (psi, omega, Ppp, Ppw, Pww)."""
+        dt = t - self._t_head
+        p00, _, p10, _ = self._heading_pi(dt)
+        mu0, mu1 = self._hmu
+        c0 = mu0 * p00 + mu1 * p10
+        preds = [self._predict_heading_model(self._h[j], dt, self._omega_q[j]) for j in range(2)]
+        psi, om, pp, pw, ww = self._mix_heading((c0, 1.0 - c0), preds)
+        return psi, om, pp, pw, ww
 
     def _position_moments(self) -> tuple[float, float, float, float, float]:
         """Combined position mean and covariance at the filter time: (x, y, Pxx, Pxy, Pyy)."""
@@ -890,7 +962,6 @@ class Tracker:
         if reason is not None:
             return UpdateResult(reason)
         self._advance(t)
-        cfg = self.config
         x, y, cxx, cxy, cyy = self._position_moments()
         ddx = rx - x
         ddy = ry - y
@@ -906,47 +977,72 @@ class Tracker:
         a_rad = math.radians(a_meas)
         t_eff = max(t, self._t_head)
         if not self._heading_known:
-            self._psi = _wrap(a_rad + beta)
-            self._om = 0.0
-            self._hpp = rr
-            self._hpw = 0.0
-            self._hww = math.radians(cfg.initial_omega_sigma_deg_s) ** 2
+            self._set_heading(_wrap(a_rad + beta), rr)
             self._t_head = t_eff
             self._heading_known = True
             counts[UpdateStatus.ACCEPTED.value] += 1
             return UpdateResult(UpdateStatus.ACCEPTED, 0.0, 0.0, 1.0)
-        psi, om, pp, pw, ww = self._predict_heading(t_eff)
-        nu = _wrap(a_rad - (psi - beta))
-        s = pp + rr
-        az = abs(nu) / math.sqrt(s)
-        nis = az * az
-        innov_deg = math.degrees(nu)
-        # Advance the heading clock even when rejecting, so the prediction stays consistent.
-        self._psi, self._om, self._hpp, self._hpw, self._hww = psi, om, pp, pw, ww
+        # Two-model IMM on the heading (steady / turning): mix, predict, update, reweight.
+        dt = t_eff - self._t_head
+        p00, p01, p10, p11 = self._heading_pi(dt)
+        mu0, mu1 = self._hmu
+        c0 = mu0 * p00 + mu1 * p10
+        c1 = mu0 * p01 + mu1 * p11
+        hs = self._h
+        mixed = (
+            self._mix_heading((mu0 * p00 / c0, mu1 * p10 / c0), hs) if c0 > 0.0 else hs[0],
+            self._mix_heading((mu0 * p01 / c1, mu1 * p11 / c1), hs) if c1 > 0.0 else hs[1],
+        )
+        preds = [self._predict_heading_model(mixed[j], dt, self._omega_q[j]) for j in range(2)]
         self._t_head = t_eff
-        if az > self._gate:
+        nus = [_wrap(a_rad - (h[0] - beta)) for h in preds]
+        ss = [h[2] + rr for h in preds]
+        azs = [abs(nu) / math.sqrt(sj) for nu, sj in zip(nus, ss, strict=True)]
+        # Mixture innovation and its variance (for the statistics and the result).
+        hm = self._mix_heading((c0, c1), preds)
+        nu_mix = _wrap(a_rad - (hm[0] - beta))
+        d1 = _wrap(preds[1][0] - preds[0][0])
+        s_mix = c0 * ss[0] + c1 * ss[1] + c0 * c1 * d1 * d1
+        nis = nu_mix * nu_mix / s_mix
+        innov_deg = math.degrees(nu_mix)
+        if min(azs) > self._gate:
+            # Keep the prediction (clock advanced, so later predictions stay consistent).
+            self._h = preds
+            self._hmu = [c0, c1]
             counts[_REJECTED_GATE] += 1
             self._bad_bearings += 1
             return UpdateResult(UpdateStatus.REJECTED_GATE, innov_deg, nis, 0.0)
         k = self._huber_k
-        weight = 1.0
-        status = UpdateStatus.ACCEPTED
-        if az > k:
-            s *= az / k
-            weight = k / az
-            status = UpdateStatus.INFLATED
-        k0 = pp / s
-        k1 = pw / s
-        self._psi = _wrap(psi + k0 * nu)
-        self._om = om + k1 * nu
-        self._hpp = pp - pp * k0
-        self._hpw = pw - pp * k1
-        self._hww = ww - pw * k1
+        lik = [0.0, 0.0]
+        weights = [1.0, 1.0]
+        new: list[list[float]] = []
+        for j in range(2):
+            psi, om, pp, pw, ww = preds[j]
+            nu, sj, az = nus[j], ss[j], azs[j]
+            lik[j] = math.exp(-0.5 * az * az) / (_SQRT_2PI * math.sqrt(sj))
+            if az > k:
+                sj *= az / k
+                weights[j] = k / az
+            k0 = pp / sj
+            k1 = pw / sj
+            new.append(
+                [_wrap(psi + k0 * nu), om + k1 * nu, pp - pp * k0, pw - pp * k1, ww - pw * k1]
+            )
+        w0, w1 = c0 * lik[0], c1 * lik[1]
+        tot = w0 + w1
+        if tot > 0.0 and math.isfinite(tot):
+            self._hmu = [max(w0 / tot, _MU_FLOOR), max(w1 / tot, _MU_FLOOR)]
+        else:
+            self._hmu = [c0, c1]
+        self._h = new
+        best = 0 if self._hmu[0] >= self._hmu[1] else 1
+        weight = weights[best]
+        status = UpdateStatus.INFLATED if weight < 1.0 else UpdateStatus.ACCEPTED
         counts[status.value] += 1
         self._bearing_nis_sum += nis
         self._bearing_nis_n += 1
         self._bearing_nis_ema += self._nis_alpha * (nis - self._bearing_nis_ema)
-        if az > self._div_z:
+        if min(azs) > self._div_z:
             self._bad_bearings += 1
         else:
             self._bad_bearings = 0
@@ -1048,9 +1144,8 @@ class Tracker:
             "heading": {
                 "known": int(self._heading_known),
                 "t": self._t_head,
-                "psi": self._psi,
-                "omega": self._om,
-                "p": [self._hpp, self._hpw, self._hww],
+                "models": [list(h) for h in self._h],
+                "mode_probabilities": list(self._hmu),
             },
             "stats": {
                 "range_counts": dict(self._range_counts),
@@ -1092,9 +1187,11 @@ class Tracker:
             hd = d["heading"]
             tr._heading_known = bool(hd["known"])
             tr._t_head = float(hd["t"])
-            tr._psi = float(hd["psi"])
-            tr._om = float(hd["omega"])
-            tr._hpp, tr._hpw, tr._hww = (float(v) for v in hd["p"])
+            hms = [[float(v) for v in h] for h in hd["models"]]
+            hmu = [float(v) for v in hd["mode_probabilities"]]
+            if len(hms) != 2 or any(len(h) != 5 for h in hms) or len(hmu) != 2:
+                raise EstimationError("tracker state: heading needs 2 models of 5 and 2 weights")
+            tr._h, tr._hmu = hms, hmu
             st = d["stats"]
             for src, dst in (
                 (st["range_counts"], tr._range_counts),
