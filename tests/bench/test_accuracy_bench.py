@@ -23,9 +23,13 @@ def test_benchmark_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert ours.mean < 20.0  # calibrated, standing still: millimetres, not centimetres
     walk = res.score("ours EC", "dynamic").summary()
     assert walk.n > 3
+    # Availability counts every scored revolution, fixed or not.
+    sc = res.score("ours EC", "dynamic")
+    assert sc.expected >= walk.n and 0.0 < sc.availability <= 1.0
     text = report_markdown(res, methods)
     assert "| test | paper EC+RPUM | ours EC |" in text
-    assert "208.71" in text  # the paper's numbers are printed beside ours
+    assert "208.71" in text
+    assert "revolutions with a fix, walking" in text  # the paper's numbers are printed beside ours
     assert res.crlb_mean_mm > 0
     written = plot(res, tmp_path, methods)
     assert all(p.stat().st_size > 1000 for p in written)

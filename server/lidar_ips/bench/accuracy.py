@@ -111,8 +111,17 @@ class Scored:
     along: list[float] = field(default_factory=list)
     inside95: list[float] = field(default_factory=list)
     worst: float = 0.0
+    expected: int = 0
+    """Revolutions that should have carried a fix (scored part of the test), fixed or not."""
 
-    def add(self, err: F64, along: F64 | None = None, inside: float | None = None) -> None:
+    def add(
+        self,
+        err: F64,
+        along: F64 | None = None,
+        inside: float | None = None,
+        expected: int | None = None,
+    ) -> None:
+        self.expected += err.size if expected is None else expected
         self.errors += [float(e) for e in err]
         if along is not None:
             self.along += [float(a) for a in along if math.isfinite(a)]
@@ -123,6 +132,12 @@ class Scored:
 
     def summary(self) -> ErrorSummary:
         return summarise(np.array(self.errors))
+
+    @property
+    def availability(self) -> float:
+        """Share of the scored revolutions that published a fix (a lost track scores no
+        error, so the error columns alone flatter a method that loses it)."""
+        return len(self.errors) / self.expected if self.expected else math.nan
 
 
 @dataclass
@@ -187,6 +202,15 @@ def _truth(capture: Capture, t: F64) -> tuple[F64, F64]:
 
 Keep = Callable[[F64, F64, F64], npt.NDArray[np.bool_]]
 ScoredArrays = tuple[F64, F64, F64, F64, F64]
+
+
+def _expected(records: Sequence[PoseRecord], capture: Capture, keep: Keep) -> int:
+    """Revolutions, fixed or not, in the scored part of a test."""
+    if not records:
+        return 0
+    t = np.array([r.t_s for r in records])
+    true, vel = _truth(capture, t)
+    return int(np.count_nonzero(keep(t, true, vel)))
 
 
 def _score(records: Sequence[PoseRecord], capture: Capture, keep: Keep) -> ScoredArrays:
@@ -366,10 +390,15 @@ def run(
                 recs = engine_run(m, cap, start)
                 t, est, true, cov, _ = _score(recs, cap, _static_keep)
                 res.score(m.name, kind).add(
-                    errors_mm(est, true), inside=ellipse_coverage(est, true, cov)
+                    errors_mm(est, true),
+                    inside=ellipse_coverage(est, true, cov),
+                    expected=_expected(recs, cap, _static_keep),
                 )
                 t4 = t >= 4.0
-                res.score(m.name, kind + " (after 4 s)").add(errors_mm(est[t4], true[t4]))
+                res.score(m.name, kind + " (after 4 s)").add(
+                    errors_mm(est[t4], true[t4]),
+                    expected=_expected(recs, cap, lambda t, p, v: np.asarray(t >= 4.0)),
+                )
         walks = _walk_tests()
         for kind, path in walks[:max_walks]:
             traj = parse_path(path, site, node_id=node.id)
@@ -384,8 +413,9 @@ def run(
                 ac = along_cross_track(est, true, vel)
                 err = errors_mm(est, true)
                 inside = ellipse_coverage(est, true, cov) if err.size else math.nan
-                res.score(m.name, kind).add(err, along=ac[:, 0], inside=inside)
-                res.score(m.name, "dynamic").add(err, along=ac[:, 0], inside=inside)
+                n_exp = _expected(recs, cap, _cruise)
+                res.score(m.name, kind).add(err, along=ac[:, 0], inside=inside, expected=n_exp)
+                res.score(m.name, "dynamic").add(err, along=ac[:, 0], inside=inside, expected=n_exp)
                 if inst == 0 and path in (walks[0][1], walks[6][1]):
                     res.trajectories[f"{m.name}|{kind}"] = (est, true)
         if progress is not None:
@@ -442,6 +472,10 @@ def report_markdown(res: Results, methods: Sequence[Method] = METHODS) -> str:
     lines.append("| along-track bias while walking (mm) | " + " | ".join(along) + " |")
     lines.append("| fixes inside their own 95 % ellipse | " + " | ".join(cover) + " |")
     lines.append("| worst walking fix (mm) | " + " | ".join(worst) + " |")
+    for key, label in (("static held-out", "static held-out"), ("dynamic", "walking")):
+        av = [res.score(n, key).availability for n in names]
+        cells = [f"{100 * a:.1f} %" if math.isfinite(a) else "-" for a in av]
+        lines.append(f"| revolutions with a fix, {label} | " + " | ".join(cells) + " |")
     cost = [f"{res.engine_us_per_rev.get(n, math.nan):.0f}" for n in names]
     lines.append("| engine cost (us per revolution) | " + " | ".join(cost) + " |")
     lines += [
