@@ -544,8 +544,10 @@ class PositioningEngine:
         innovations: list[float] = []
         used: list[RangeObservation] = []
         for o in obs:
-            e = tr.predict(max(o.t_s, tr.time_s))
-            rng = self._correct(o, e.xy)
+            # The range model is linearised at the pose predicted for the beam's instant
+            # (the prior of this reference's search; the residual field varies over metres).
+            p_o = priors[o.ref_index]
+            rng = self._correct(o, np.array([p_o.x_mm, p_o.y_mm]))
             sigma = o.sigma_mm
             if not cfg.use_ec:
                 # Uncalibrated, the survey error (~30 mm) dominates every range; weighting by
@@ -654,16 +656,23 @@ class PositioningEngine:
         w = H / R[:, None]
         info_all = info0 + H.T @ w
         b_all = w.T @ nu
+        # Leave-one-out with closed-form 2 x 2 inverses (numpy's inv costs ~10 us a call).
+        a11, a12, a22 = float(info_all[0, 0]), float(info_all[0, 1]), float(info_all[1, 1])
+        b1, b2 = float(b_all[0]), float(b_all[1])
         z = np.zeros(n)
         for i in range(n):
-            a = info_all - np.outer(H[i], w[i])
-            b = b_all - w[i] * nu[i]
-            try:
-                ainv = np.linalg.inv(a)
-            except np.linalg.LinAlgError:
+            hx, hy = float(H[i, 0]), float(H[i, 1])
+            wx, wy = float(w[i, 0]), float(w[i, 1])
+            c11, c12, c22 = a11 - hx * wx, a12 - hx * wy, a22 - hy * wy
+            det = c11 * c22 - c12 * c12
+            if not det > 0.0:
                 return None
-            res = nu[i] - H[i] @ (ainv @ b)
-            z[i] = abs(res) / math.sqrt(R[i] + H[i] @ ainv @ H[i])
+            e1, e2 = b1 - wx * float(nu[i]), b2 - wy * float(nu[i])
+            dx = (c22 * e1 - c12 * e2) / det
+            dy = (c11 * e2 - c12 * e1) / det
+            res = float(nu[i]) - (hx * dx + hy * dy)
+            var = float(R[i]) + (c22 * hx * hx - 2.0 * c12 * hx * hy + c11 * hy * hy) / det
+            z[i] = abs(res) / math.sqrt(var)
         worst = int(np.argmax(z))
         return worst if z[worst] > self.config.consistency_z else None
 
