@@ -100,6 +100,12 @@ class EngineConfig:
     prediction and the beam's instant."""
     window_sigma_xy_cap_mm: float = 25.0
     window_sigma_heading_cap_deg: float = 0.5
+    bearing_sigma_scale: float = 1.5
+    """Bearings are fused with their extraction sigma times this: the extraction's floor
+    (a beam spacing / sqrt(24)) is optimistic for plates of two or three returns (the tests
+    allow 2x), and over-confident bearings let a standing node's heading wobble by +-0.4 deg
+    until a window slips off a plate (measured: static held-out after 4 s 4.9 -> 3.5 mm on 4
+    installations, one lost track gone; walking unchanged)."""
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
     localisation_seconds: float = 2.0
@@ -560,7 +566,12 @@ class PositioningEngine:
                 used.append(o)
                 innovations.append(res.innovation)
                 if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg:
-                    tr.update_bearing(o.t_s, ref[o.ref_index], o.x2_angle_deg, o.sigma_angle_deg)
+                    tr.update_bearing(
+                        o.t_s,
+                        ref[o.ref_index],
+                        o.x2_angle_deg,
+                        o.sigma_angle_deg * cfg.bearing_sigma_scale,
+                    )
             else:
                 statuses = [
                     s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
