@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -173,3 +174,49 @@ def test_outliers_do_not_throw_a_static_fix() -> None:
     xy = np.array([[r.x_mm, r.y_mm] for r in fixes])
     spread = np.hypot(*(xy - np.median(xy, axis=0)).T)
     assert float(np.max(spread)) < 30.0
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        pytest.param(
+            "line:3390,2585,3390,4880;wait=1.5;accel=1500;gait",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known limitation: acquisition needs three references, and at (3390, "
+                "2585) plate B (nearly flush, 5 m) is not selectable under the scan match's "
+                "uncertainty; the first fix comes during the walk (accepting two references "
+                "was measured worse on the benchmark, docs/accuracy.md)",
+            ),
+        ),
+        "line:3840,3720,1300,3720;wait=1.5;accel=1500;gait",
+    ],
+)
+def test_walking_start_keeps_the_track_and_the_heading(path: str) -> None:
+    """A 1.5 m/s^2 start from standing: the heading must not follow the position's lag
+    (with one agile heading model it swung 2-6 degrees and the windows slid off the plates)."""
+    # Nominal noise, outliers, gait and timing; biases, scale and survey error removed so the
+    # true site is the calibrated model (the calibration is tested on its own).
+    model = replace(
+        ErrorModel.nominal(),
+        range_scale_sigma=0.0,
+        reference_bias_mm=(0.0, 0.0),
+        rough_bias_mm=(0.0, 0.0),
+        wall_bias_mm=(0.0, 0.0),
+        incidence_bias_mm=0.0,
+    )
+    scene = build_scene("paper-room", seed=4, error_model=model)
+    site = scene.true_site()
+    traj = parse_path(path, site, node_id="cart-1")
+    cap = render(scene, "cart-1", traj, traj.motion_end_s + 0.5, seed=11)
+    x0, y0, h0 = (float(v[0]) for v in traj.pose(np.array([0.0])))
+    # The map is exact here: no survey error to allow for.
+    cfg = EngineConfig(use_ec=False, survey_sigma_mm=1.0)
+    eng = PositioningEngine(site, None, config=cfg, initial_xy=(x0, y0), heading_deg=h0)
+    recs = [r for r in _run(eng, cap) if r.has_fix and r.quality != "reinit"]
+    err = _errors(recs, cap)
+    head = np.array([abs((r.heading_deg - h0 + 180.0) % 360.0 - 180.0) for r in recs])
+    print(f"start: worst fix {err.max():.0f} mm, worst heading {head.max():.2f} deg")
+    assert len(recs) >= 0.9 * (traj.motion_end_s + 0.5) * 6.0 - 3
+    assert float(np.max(err)) < 100.0
+    assert float(np.max(head)) < 1.5
