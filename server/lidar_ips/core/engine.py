@@ -105,7 +105,8 @@ class EngineConfig:
     (a beam spacing / sqrt(24)) is optimistic for plates of two or three returns (the tests
     allow 2x), and over-confident bearings let a standing node's heading wobble by +-0.4 deg
     until a window slips off a plate (measured: static held-out after 4 s 4.9 -> 3.5 mm on 4
-    installations, one lost track gone; walking unchanged)."""
+    installations, one lost track gone; walking 20.9 -> 24.1 mm mean on the walks of 8,
+    about the weight of one lost walk: docs/accuracy.md)."""
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
     localisation_seconds: float = 2.0
