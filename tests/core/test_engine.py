@@ -220,3 +220,33 @@ def test_walking_start_keeps_the_track_and_the_heading(path: str) -> None:
     assert len(recs) >= 0.9 * (traj.motion_end_s + 0.5) * 6.0 - 3
     assert float(np.max(err)) < 100.0
     assert float(np.max(head)) < 1.5
+
+
+def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() -> None:
+    """A revolution with fewer than three references fused is checked by its own verified
+    fix: a track 200 mm off (as after wrong-surface picks) restarts there; a good one is
+    left alone."""
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 6.0)
+    m = site.calibration_point("M")
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, survey_sigma_mm=1.0))
+    revs = eng._assembler.push(_batch(cap))
+    for rev in revs[:12]:
+        eng.process_revolution(rev)
+    assert eng._check_track(revs[12]) is None  # the track agrees with the revolution's fix
+    tr = eng._tracker
+    est = tr.predict(tr.time_s)
+    # A confident track standing 200 mm off the truth.
+    tr.initialise(
+        tr.time_s,
+        est.xy + np.array([200.0, 0.0]),
+        np.eye(2) * 5.0**2,
+        90.0,
+        0.3,
+        velocity_mm_s=[0.0, 0.0],
+        velocity_cov=np.eye(2) * 5.0**2,
+    )
+    rec = eng._check_track(revs[13])
+    assert rec is not None and rec.quality == "reinit"
+    assert any("restarting there" in e for e in eng.events)
+    assert float(np.hypot(rec.x_mm - m.x, rec.y_mm - m.y)) < 20.0

@@ -129,6 +129,15 @@ class EngineConfig:
     """Survey error of uncalibrated reference points, added to that test's range noise."""
     widen_max_mm: float = 400.0
     widen_max_heading_deg: float = 10.0
+    check_weak_revolutions: bool = True
+    check_sigma_xy_mm: float = 60.0
+    check_disagreement_mm: float = 150.0
+    """After a revolution with fewer than three references fused, a verified fix of that
+    revolution is searched around the track (prior sigma at least ``check_sigma_xy_mm``); the
+    track restarts there when they disagree by more than ``check_disagreement_mm`` (a
+    one-revolution fix of a walking node is skewed by up to ~120 mm, so less is no evidence).
+    Measured on the walks of 8 installations: mean 24.1 -> 20.2 mm, worst fix 1233 -> 341 mm
+    (docs/accuracy.md)."""
     reacquire_after_weak_revolutions: int = 6
     """Re-acquire (verified fix, scan matching) after this many revolutions in a row with
     fewer than three references fused: one second at 6 Hz."""
@@ -599,6 +608,10 @@ class PositioningEngine:
                 cfg.acquire_sigma_heading_deg * 3.0,
             )
             return self._acquire(rev)
+        if len(used) < 3 and cfg.check_weak_revolutions:
+            jumped = self._check_track(rev)
+            if jumped is not None:
+                return jumped
         if self._updater is not None and len(used) >= 3:
             # Linearise at the filter time (the last fused range), de-skewed by the velocity.
             e_mid = tr.predict(tr.time_s)
@@ -622,6 +635,45 @@ class PositioningEngine:
         return self._record(
             rev, est, used, statuses, quality=quality, residuals=np.array(innovations)
         )
+
+    def _check_track(self, rev: Revolution) -> PoseRecord | None:
+        """After a revolution with fewer than three references fused: an independent fix of
+        this revolution (verified, as in acquisition) around the track's estimate; when it
+        disagrees with the track beyond ``check_disagreement_mm`` (and 3 sigma), the track
+        has latched onto wrong surfaces and restarts at the fix. Catches a divergence in one
+        revolution instead of ``reacquire_after_weak_revolutions``."""
+        cfg = self.config
+        tr = self._tracker
+        est = tr.predict(max(float(rev.t_s[-1]), tr.time_s))
+        heading = est.heading_deg if est.heading_deg is not None else 0.0
+        prior = PosePrior(
+            float(est.xy[0]),
+            float(est.xy[1]),
+            heading,
+            max(est.sigma_mm, cfg.check_sigma_xy_mm),
+            cfg.acquire_sigma_heading_deg,
+        )
+        got = self._verified_fix(rev, prior)
+        if got is None:
+            return None
+        fix, obs, statuses, heading2 = got
+        t_fix = float(np.mean([o.t_s for o in obs]))
+        e_fix = tr.predict(max(t_fix, tr.time_s))
+        gap = float(np.hypot(*(fix.xy - e_fix.xy)))
+        limit = max(cfg.check_disagreement_mm, 3.0 * math.hypot(e_fix.sigma_mm, fix.sigma_mm))
+        if gap <= limit:
+            return None
+        self.events.append(
+            f"revolution {rev.index}: track {gap:.0f} mm from this revolution's verified fix, "
+            f"restarting there"
+        )
+        cov = fix.cov + np.eye(2) * 60.0**2
+        tr.initialise(t_fix, fix.xy, cov, heading2, 2.0)
+        self._weak_revs = 0
+        self._last_fix = fix.xy.copy()
+        self._last_heading = heading2
+        est2 = tr.predict(max(float(rev.t_s[-1]), t_fix))
+        return self._record(rev, est2, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
 
     def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one range to drop, or None (all consistent).
