@@ -311,7 +311,17 @@ class PositioningEngine:
         found = self._acquisition(rev)
         if found is None:
             return self._no_fix(rev, t_end, self._last_statuses)
-        fix, obs, statuses, heading = found
+        return self._start_track(rev, *found)
+
+    def _start_track(
+        self,
+        rev: Revolution,
+        fix: Fix,
+        obs: list[RangeObservation],
+        statuses: list[ReferenceStatus],
+        heading: float,
+    ) -> PoseRecord:
+        """(Re)start the tracker at a verified one-revolution fix; its ``reinit`` pose."""
         t_fix = float(np.mean([o.t_s for o in obs]))
         # A one-revolution fix of a node that may be moving carries up to half a
         # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
@@ -320,9 +330,10 @@ class PositioningEngine:
         self._tracking = True
         self._pending_revs = []
         self._reacquire = None
+        self._weak_revs = 0
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
-        est = self._tracker.predict(max(t_end, t_fix))
+        est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
         return self._record(rev, est, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
 
     def _acquisition(
@@ -656,7 +667,7 @@ class PositioningEngine:
         got = self._verified_fix(rev, prior)
         if got is None:
             return None
-        fix, obs, statuses, heading2 = got
+        fix, obs, _, _ = got
         t_fix = float(np.mean([o.t_s for o in obs]))
         e_fix = tr.predict(max(t_fix, tr.time_s))
         gap = float(np.hypot(*(fix.xy - e_fix.xy)))
@@ -667,13 +678,7 @@ class PositioningEngine:
             f"revolution {rev.index}: track {gap:.0f} mm from this revolution's verified fix, "
             f"restarting there"
         )
-        cov = fix.cov + np.eye(2) * 60.0**2
-        tr.initialise(t_fix, fix.xy, cov, heading2, 2.0)
-        self._weak_revs = 0
-        self._last_fix = fix.xy.copy()
-        self._last_heading = heading2
-        est2 = tr.predict(max(float(rev.t_s[-1]), t_fix))
-        return self._record(rev, est2, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
+        return self._start_track(rev, *got)
 
     def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one range to drop, or None (all consistent).
