@@ -224,8 +224,9 @@ def test_walking_start_keeps_the_track_and_the_heading(path: str) -> None:
 
 def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() -> None:
     """A revolution with fewer than three references fused is checked by its own verified
-    fix: a track 200 mm off (as after wrong-surface picks) restarts there; a good one is
-    left alone."""
+    fix: a track 200 mm off (as after wrong-surface picks) restarts there once two
+    revolutions in a row disagree with it (one can hold a bad range); a good one is left
+    alone."""
     scene, site = _ideal_truth_site()
     cap = _capture(scene, "static:M", 6.0)
     m = site.calibration_point("M")
@@ -235,18 +236,20 @@ def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() 
         eng.process_revolution(rev)
     assert eng._check_track(revs[12]) is None  # the track agrees with the revolution's fix
     tr = eng._tracker
-    est = tr.predict(tr.time_s)
-    # A confident track standing 200 mm off the truth.
-    tr.initialise(
-        tr.time_s,
-        est.xy + np.array([200.0, 0.0]),
-        np.eye(2) * 5.0**2,
-        90.0,
-        0.3,
-        velocity_mm_s=[0.0, 0.0],
-        velocity_cov=np.eye(2) * 5.0**2,
-    )
-    rec = eng._check_track(revs[13])
+    off = tr.predict(tr.time_s).xy + np.array([200.0, 0.0])
+
+    def latch(t_s: float) -> None:
+        """A confident track standing 200 mm off the truth (as after wrong-surface picks)."""
+        tr.initialise(
+            t_s, off, np.eye(2) * 5.0**2, 90.0, 0.3,
+            velocity_mm_s=[0.0, 0.0], velocity_cov=np.eye(2) * 5.0**2,
+        )  # fmt: skip
+
+    latch(float(revs[13].t_s[0]))
+    assert eng._check_track(revs[13]) is None  # one disagreeing revolution is no evidence
+    assert not any("restarting there" in e for e in eng.events)
+    latch(float(revs[14].t_s[0]))
+    rec = eng._check_track(revs[14])
     assert rec is not None and rec.quality == "reinit"
     assert any("restarting there" in e for e in eng.events)
     assert float(np.hypot(rec.x_mm - m.x, rec.y_mm - m.y)) < 20.0

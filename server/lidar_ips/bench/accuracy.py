@@ -43,7 +43,7 @@ from lidar_ips.core.metrics import (
 from lidar_ips.core.site import Site
 from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
-from lidar_ips.procedures import point_capture, walk_capture
+from lidar_ips.procedures import point_capture, points_calibration, walk_capture
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
 from lidar_ips.sim.scenes import build_scene
@@ -264,6 +264,7 @@ def _calibrations(
             node_id=None,
             initial_xy=(float(start[0][0]), float(start[1][0])),
             heading_deg=heading,
+            calibration=points_calibration(site, points),
         )
     ]
     joint = calibrate(site, points, walks, method="joint")

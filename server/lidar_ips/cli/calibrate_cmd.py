@@ -17,7 +17,7 @@ from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import PacketBatch
 from lidar_ips.errors import CalibrationError, LidarIpsError
 from lidar_ips.ingest.replay import Replay
-from lidar_ips.procedures import point_capture, walk_capture
+from lidar_ips.procedures import point_capture, points_calibration, walk_capture
 from lidar_ips.site_document import load_site
 
 
@@ -105,6 +105,7 @@ def collect(
                 )
             )
         walk_caps = []
+        first = points_calibration(site, point_caps) if walks else None
         for path in walks:
             bar.set_postfix_str(f"walk {Path(path).name}")
             walk_caps.append(
@@ -116,6 +117,7 @@ def collect(
                     initial_xy=initial,
                     heading_deg=heading,
                     progress=bar.update,
+                    calibration=first,
                 )
             )
     for replay in replays:

@@ -138,6 +138,11 @@ class EngineConfig:
     one-revolution fix of a walking node is skewed by up to ~120 mm, so less is no evidence).
     Measured on the walks of 8 installations: mean 24.1 -> 20.2 mm, worst fix 1233 -> 341 mm
     (docs/accuracy.md)."""
+    check_confirmations: int = 2
+    """The track restarts only when this many revolutions in a row disagree with it: one
+    revolution's verified fix can hold a bad range (a 1 % mixed pixel 200 mm long passes the
+    acquisition's residual test with three ranges, whose leave-one-out leverage hides a
+    third of it), and restarting there put a track 240 mm off (benchmark installation 110)."""
     reacquire_after_weak_revolutions: int = 6
     """Re-acquire (verified fix, scan matching) after this many revolutions in a row with
     fewer than three references fused: one second at 6 Hz."""
@@ -244,6 +249,7 @@ class PositioningEngine:
         self._misses = [0] * len(site.reference_points)
         self._paper_step = np.zeros(2)
         self._weak_revs = 0
+        self._check_strikes = 0
         self._next_localise_t = -math.inf
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
@@ -331,6 +337,7 @@ class PositioningEngine:
         self._pending_revs = []
         self._reacquire = None
         self._weak_revs = 0
+        self._check_strikes = 0
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
@@ -623,6 +630,8 @@ class PositioningEngine:
             jumped = self._check_track(rev)
             if jumped is not None:
                 return jumped
+        else:
+            self._check_strikes = 0
         if self._updater is not None and len(used) >= 3:
             # Linearise at the filter time (the last fused range), de-skewed by the velocity.
             e_mid = tr.predict(tr.time_s)
@@ -666,6 +675,7 @@ class PositioningEngine:
         )
         got = self._verified_fix(rev, prior)
         if got is None:
+            self._check_strikes = 0
             return None
         fix, obs, _, _ = got
         t_fix = float(np.mean([o.t_s for o in obs]))
@@ -673,6 +683,10 @@ class PositioningEngine:
         gap = float(np.hypot(*(fix.xy - e_fix.xy)))
         limit = max(cfg.check_disagreement_mm, 3.0 * math.hypot(e_fix.sigma_mm, fix.sigma_mm))
         if gap <= limit:
+            self._check_strikes = 0
+            return None
+        self._check_strikes += 1
+        if self._check_strikes < cfg.check_confirmations:
             return None
         self.events.append(
             f"revolution {rev.index}: track {gap:.0f} mm from this revolution's verified fix, "
@@ -895,6 +909,7 @@ class PositioningEngine:
             "revolutions": self.revolutions,
             "misses": list(self._misses),
             "weak_revolutions": self._weak_revs,
+            "check_strikes": self._check_strikes,
             "assembler": self._assembler.to_state(),
             "updater": None if self._updater is None else self._updater.to_state(),
         }
@@ -938,6 +953,7 @@ class PositioningEngine:
         if state.get("assembler") is not None:
             eng._assembler = RevolutionAssembler.from_state(state["assembler"])
         eng._weak_revs = int(state.get("weak_revolutions", 0))
+        eng._check_strikes = int(state.get("check_strikes", 0))
         misses = state.get("misses")
         if misses is not None:
             if len(misses) != len(eng._misses):
