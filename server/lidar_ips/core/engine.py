@@ -128,7 +128,10 @@ class EngineConfig:
     survey_sigma_mm: float = 30.0
     """Survey error of uncalibrated reference points, added to that test's range noise."""
     widen_max_mm: float = 400.0
+    """Acquisition searches widen the prior's position sigma up to this (mm)."""
     widen_max_heading_deg: float = 10.0
+    """Acquisition widens a search only while its heading window stays this narrow: the
+    template search runs one pass per 3 degrees, so a 45 degree window costs 30 passes."""
     check_weak_revolutions: bool = True
     check_sigma_xy_mm: float = 60.0
     check_disagreement_mm: float = 150.0
@@ -146,9 +149,6 @@ class EngineConfig:
     reacquire_after_weak_revolutions: int = 6
     """Re-acquire (verified fix, scan matching) after this many revolutions in a row with
     fewer than three references fused: one second at 6 Hz."""
-    """Acquisition widens a search only while its heading window stays this narrow: the
-    template search runs one pass per 3 degrees, so a 45 degree window costs 30 passes."""
-    """Acquisition searches widen the prior's position sigma up to this (mm)."""
     paper_alpha: float = 0.5
     """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
 
