@@ -420,7 +420,40 @@ def test_covariance_is_honest() -> None:
 # --------------------------------------------------------------------------- (7) divergence
 
 
-def test_divergence_guard_after_teleport_and_reinit() -> None:
+def test_a_teleport_is_followed_by_the_manoeuvring_model() -> None:
+    """850 mm in one revolution (a node carried off): the high-q manoeuvring model takes the
+    ranges that every other model gates out, and the track is at the new place within a
+    second, without a re-initialisation."""
+    rng = np.random.default_rng(5)
+    xy0 = np.array([2600.0, 3700.0])
+    jump = np.array([800.0, -300.0])
+
+    def traj(t: float) -> tuple[np.ndarray, float]:
+        return (xy0 if t < 3.0 else xy0 + jump), 40.0
+
+    tr = Tracker()
+    tr.initialise(1.0 / REV_HZ, xy0, np.eye(2) * 25.0, 40.0, 1.0)
+    peak = 0.0
+    for o in observe(traj, 6.0, rng):
+        if o.t <= 1.0 / REV_HZ:
+            continue
+        res = tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+        if o.t < 3.0:
+            assert res.accepted and not tr.needs_reinit
+        else:
+            peak = max(peak, tr.mode_probabilities[MODEL_NAMES.index("manoeuvring")])
+    assert peak > 0.3
+    assert tr.stats.range_counts[UpdateStatus.REJECTED_GATE.value] >= 1
+    assert np.hypot(*(tr.predict(6.0).xy - (xy0 + jump))) < 6.0
+    assert tr.mode_probabilities[0] > 0.9  # standing again
+    assert tr.stats.initialisations == 1
+
+
+def test_divergence_guard_after_a_teleport_it_cannot_follow_and_reinit() -> None:
+    """With no model agile enough to follow (the manoeuvring model as slow as the walking
+    one), the 850 mm teleport is gated out update after update: the guard trips within a
+    few revolutions and a fresh fix restarts the track. (In the engine, a track holding
+    wrong surfaces is caught by its weak-revolution count and the revolution check.)"""
     rng = np.random.default_rng(5)
     xy0 = np.array([2600.0, 3700.0])
     jump = np.array([800.0, -300.0])
@@ -429,7 +462,8 @@ def test_divergence_guard_after_teleport_and_reinit() -> None:
         return (xy0 if t < 3.0 else xy0 + jump), 40.0
 
     obs = observe(traj, 6.0, rng)
-    tr = Tracker()
+    cfg = TrackerConfig(manoeuvre_q_mm2_s3=TrackerConfig().walking_q_mm2_s3)
+    tr = Tracker(cfg)
     tr.initialise(1.0 / REV_HZ, xy0, np.eye(2) * 25.0, 40.0, 1.0)
     t_flag = None
     for o in obs:
@@ -443,7 +477,7 @@ def test_divergence_guard_after_teleport_and_reinit() -> None:
             break
     assert t_flag is not None and 3.0 < t_flag < 3.0 + 4.0 / REV_HZ  # ~3 revolutions
     st = tr.stats
-    assert st.consecutive_bad_ranges == TrackerConfig().divergence_count
+    assert st.consecutive_bad_ranges == cfg.divergence_count
     assert st.range_counts[UpdateStatus.REJECTED_GATE.value] >= 1
     assert st.range_nis_recent > 1.0
     # The engine re-initialises from a fresh fix of the next full revolution.
@@ -508,7 +542,7 @@ def test_from_state_rejects_bad_documents() -> None:
         Tracker.from_state({**state, "version": 99})
     with pytest.raises(EstimationError, match="invalid tracker state"):
         Tracker.from_state({k: v for k, v in state.items() if k != "models"})
-    with pytest.raises(EstimationError, match="3 x 4"):
+    with pytest.raises(EstimationError, match="4 x 4"):
         Tracker.from_state({**state, "models": [[0.0] * 4] * 2})
     with pytest.raises(EstimationError, match="configuration"):
         Tracker.from_state({**state, "config": {"no_such_knob": 1}})
@@ -580,9 +614,13 @@ def test_predict_model_is_each_models_own_prediction() -> None:
     mix = tr.predict(0.2)
     m1, _ = tr.predict_model(0.2, 1)
     mu = tr.mode_probabilities
-    np.testing.assert_allclose(mix.xy, mu[0] * m0[:2] + mu[1] * m1[:2] + mu[2] * m2[:2])
+    m3, _ = tr.predict_model(0.2, 3)
+    np.testing.assert_allclose(m3, m2)  # the manoeuvring model: the same CV mean, more noise
+    np.testing.assert_allclose(
+        mix.xy, mu[0] * m0[:2] + mu[1] * m1[:2] + mu[2] * m2[:2] + mu[3] * m3[:2]
+    )
     with pytest.raises(EstimationError):
-        tr.predict_model(0.2, 3)
+        tr.predict_model(0.2, len(MODEL_NAMES))
 
 
 def test_heading_unknown_is_set_by_the_first_bearing() -> None:
@@ -612,7 +650,9 @@ def test_config_validation() -> None:
     with pytest.raises(EstimationError, match="initial_mode_probabilities"):
         TrackerConfig(initial_mode_probabilities=(0.5, 0.5, 0.5))
     with pytest.raises(EstimationError, match=r"mode_switch_rates_hz\[0\]\[1\]"):
-        TrackerConfig(mode_switch_rates_hz=((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        TrackerConfig(mode_switch_rates_hz=((0.0, -1.0, 0.0, 0.0),) + ((0.0,) * 4,) * 3)
+    with pytest.raises(EstimationError, match="mode_switch_rates_hz must be 4 x 4"):
+        TrackerConfig(mode_switch_rates_hz=((0.0, 1.0, 1.0),) * 3)
     cfg = TrackerConfig(walking_q_mm2_s3=2e5)
     assert TrackerConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(EstimationError, match="cov"):
@@ -624,7 +664,7 @@ def test_transition_matrix_is_the_markov_exponential() -> None:
     gen = np.array(TrackerConfig().mode_switch_rates_hz)
     np.fill_diagonal(gen, -gen.sum(axis=1))
     pi = np.array(tr._transition(0.001))
-    np.testing.assert_allclose(pi, np.eye(3) + gen * 0.001, atol=1e-6)
+    np.testing.assert_allclose(pi, np.eye(len(MODEL_NAMES)) + gen * 0.001, atol=1e-5)
     pi_a, pi_b = np.array(tr._transition(0.5)), np.array(tr._transition(1.0))
     np.testing.assert_allclose(pi_a @ pi_a, pi_b, atol=1e-12)  # Chapman-Kolmogorov
     np.testing.assert_allclose(pi_b.sum(axis=1), 1.0, atol=1e-15)

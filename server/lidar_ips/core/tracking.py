@@ -13,14 +13,22 @@ to (-pi, pi]; degrees at the API) and ``omega`` its rate (rad/s). Together that 
 translation and heading (see below).
 
 Translation: an IMM (Blom & Bar-Shalom 1988; Bar-Shalom, Li, Kirubarajan 2001, section 11.6)
-over three models, all on the same 4-vector:
+over four models, all on the same 4-vector:
 
 0. ``stationary``: velocity forced to 0 (``F = [[I, 0], [0, 0]]``, velocity reset to
    ``N(0, sigma_v^2)`` each step) and a tiny position random walk; so a standing node averages
    every range it sees and walking noise does not leak into its estimate.
 1. ``near_static``: constant velocity (CV), white acceleration ``q = 2e3 mm^2/s^3`` (smooth
    motion: a cart creeping or rolling at constant speed; see TrackerConfig for why not 1e2).
-2. ``walking``: CV with ``q = 5e5 mm^2/s^3`` (gait, starts and stops; accuracy.md section 4).
+2. ``walking``: CV with ``q = 5e5 mm^2/s^3`` (gait at cruise; accuracy.md section 4).
+3. ``manoeuvring``: CV with ``q = 3e6 mm^2/s^3``, entered on starts, stops and sharp speed
+   changes and left within a second. A 1.5 m/s^2 start from standing is a ramp no CV model
+   follows: with only the walking model the velocity trailed the ramp by 250-300 mm/s for a
+   revolution after the IMM left the stationary model, the position lagged 30-50 mm, and a
+   plate was then read on its wall; raising the walking model's q instead loosens every
+   cruise revolution (measured worse). Walks of 40 benchmark installations: mean 17.5 ->
+   17.0 mm, walks with a mean above 50 mm 10 -> 6 of 479, fixes more than 100 mm off in 18
+   -> 12 walks; static unchanged (docs/accuracy.md).
 
 CV discretisation per axis: ``F = [[1, dt], [0, 1]]``,
 ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` (continuous white-noise acceleration).
@@ -86,12 +94,12 @@ from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
 
-MODEL_NAMES: tuple[str, str, str] = ("stationary", "near_static", "walking")
+MODEL_NAMES: tuple[str, ...] = ("stationary", "near_static", "walking", "manoeuvring")
 """Order of the IMM models in every per-model tuple (probabilities, state export)."""
-STATE_VERSION = 2
+STATE_VERSION = 3
 _TWO_PI = 2.0 * math.pi
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
-_N_MODELS = 3
+_N_MODELS = 4
 _MU_FLOOR = 1e-300  # keeps every mode probability > 0 (a zero would never come back)
 
 
@@ -125,14 +133,19 @@ class TrackerConfig:
       covariance 3-4x too small (the 95 % ellipse held 84 % of walking errors). At 2e3 the
       ellipse holds ~91 %, at the same walking error; smooth-motion error rises 6 -> 8 mm.
     * ``walking_q_mm2_s3`` (5e5): accuracy.md section 4 (covers gait +-7 % at 1.8 Hz).
+    * ``manoeuvre_q_mm2_s3`` (3e6): the manoeuvring model, ``q ~ a^2 T`` for a 1.5 m/s^2
+      start over ~1 s. 1.5e6 and 1e7 were measured no better (docs/accuracy.md).
     * ``mode_switch_rates_hz``: Markov generator, ``rates[i][j]`` = rate of switching from model
-      i to j (1/s, diagonal ignored). Mean dwell times: ~330 s standing, 2.5 s creeping,
-      ~7 s walking. Standing is left rarely on purpose: the probability the prior keeps on the
-      moving models while standing, times their wide covariances, otherwise dominates the
-      combined covariance of a standing node (at 0.15/s the 95 % ellipse held ~100 % of static
-      errors; at 0.003/s 97-98 %). Starts are still caught within a revolution or two,
-      because the likelihoods of a moving node's ranges, not the prior, decide (the start-stop
-      test: worst error during a 1.5 m/s^2 start 80 mm, against 73 mm at 0.15/s).
+      i to j (1/s, diagonal ignored), in :data:`MODEL_NAMES` order. Mean dwell times: ~125 s
+      standing, 2.2 s creeping, ~4 s walking, 0.6 s manoeuvring (a start or stop). Standing
+      is left for the manoeuvring model at 0.005/s: 0.01/s walked slightly better but
+      widened a standing node's ellipse past 99 % coverage. Standing is left rarely on
+      purpose: the probability the prior keeps on the moving models while standing, times
+      their wide covariances, otherwise dominates the combined covariance of a standing
+      node (at 0.15/s the 95 % ellipse held ~100 % of static errors; at 0.003/s 97-98 %).
+      Starts are still caught within a revolution or two, because the likelihoods of a
+      moving node's ranges, not the prior, decide (the start-stop test: worst error during
+      a 1.5 m/s^2 start 80 mm, against 73 mm at 0.15/s).
     * ``initial_mode_probabilities``: at (re)initialisation; uniform, because a fresh fix
       says nothing about motion.
     * ``mix_interval_s`` (1/6): one IMM cycle per revolution.
@@ -179,12 +192,14 @@ class TrackerConfig:
     stationary_velocity_sigma_mm_s: float = 2.0
     near_static_q_mm2_s3: float = 2e3
     walking_q_mm2_s3: float = 5e5
-    mode_switch_rates_hz: tuple[tuple[float, float, float], ...] = (
-        (0.0, 0.001, 0.002),
-        (0.2, 0.0, 0.2),
-        (0.1, 0.05, 0.0),
+    manoeuvre_q_mm2_s3: float = 3e6
+    mode_switch_rates_hz: tuple[tuple[float, ...], ...] = (
+        (0.0, 0.001, 0.002, 0.005),
+        (0.2, 0.0, 0.2, 0.05),
+        (0.1, 0.05, 0.0, 0.1),
+        (0.5, 0.1, 1.0, 0.0),
     )
-    initial_mode_probabilities: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
+    initial_mode_probabilities: tuple[float, ...] = (0.25, 0.25, 0.25, 0.25)
     mix_interval_s: float = 1.0 / 6.0
     initial_velocity_sigma_mm_s: float = 1500.0
     omega_q_rad2_s3: float = 2.0
@@ -206,6 +221,7 @@ class TrackerConfig:
             "stationary_velocity_sigma_mm_s",
             "near_static_q_mm2_s3",
             "walking_q_mm2_s3",
+            "manoeuvre_q_mm2_s3",
             "mix_interval_s",
             "initial_velocity_sigma_mm_s",
             "omega_q_rad2_s3",
@@ -230,7 +246,9 @@ class TrackerConfig:
             raise EstimationError("TrackerConfig.divergence_count must be >= 1")
         rates = self.mode_switch_rates_hz
         if len(rates) != _N_MODELS or any(len(row) != _N_MODELS for row in rates):
-            raise EstimationError("TrackerConfig.mode_switch_rates_hz must be 3 x 3")
+            raise EstimationError(
+                f"TrackerConfig.mode_switch_rates_hz must be {_N_MODELS} x {_N_MODELS}"
+            )
         for i, row in enumerate(rates):
             for j, v in enumerate(row):
                 if i != j and not (math.isfinite(v) and v >= 0.0):
@@ -243,7 +261,8 @@ class TrackerConfig:
         mu = self.initial_mode_probabilities
         if len(mu) != _N_MODELS or any(not v > 0.0 for v in mu) or abs(sum(mu) - 1.0) > 1e-9:
             raise EstimationError(
-                "TrackerConfig.initial_mode_probabilities must be 3 positive numbers summing to 1"
+                f"TrackerConfig.initial_mode_probabilities must be {_N_MODELS} positive numbers "
+                "summing to 1"
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -258,12 +277,10 @@ class TrackerConfig:
         kw = dict(d)
         rates = kw.get("mode_switch_rates_hz")
         if rates is not None:
-            kw["mode_switch_rates_hz"] = tuple(
-                (float(r[0]), float(r[1]), float(r[2])) for r in rates
-            )
+            kw["mode_switch_rates_hz"] = tuple(tuple(float(v) for v in r) for r in rates)
         mu = kw.get("initial_mode_probabilities")
         if mu is not None:
-            kw["initial_mode_probabilities"] = (float(mu[0]), float(mu[1]), float(mu[2]))
+            kw["initial_mode_probabilities"] = tuple(float(v) for v in mu)
         hs = kw.get("heading_switch_rates_hz")
         if hs is not None:
             kw["heading_switch_rates_hz"] = (float(hs[0]), float(hs[1]))
@@ -335,7 +352,7 @@ class PoseEstimate:
     heading_deg: float | None
     heading_sigma_deg: float | None
     omega_deg_s: float | None
-    mode_probabilities: tuple[float, float, float]
+    mode_probabilities: tuple[float, ...]
 
     @property
     def speed_mm_s(self) -> float:
@@ -466,36 +483,29 @@ def _scalar_apply(  # noqa: PLR0917 - positional: this runs 3x per range, 40x pe
 def _moment_match(
     w: list[float], ms: list[list[float]], ps: list[list[float]]
 ) -> tuple[list[float], list[float]]:
-    """Moments of a 3-component Gaussian mixture (weights ``w`` summing to 1):
-    ``m = sum w_i m_i``, ``P = sum w_i (P_i + d_i d_i')`` with ``d_i = m_i - m``.
-
-    Unrolled: twice as fast as loops over the components (it runs 4 times per revolution).
-    """
-    w0, w1, w2 = w
-    (x0, y0, u0, v0), (x1, y1, u1, v1), (x2, y2, u2, v2) = ms
-    p0, p1, p2 = ps
-    x = w0 * x0 + w1 * x1 + w2 * x2
-    y = w0 * y0 + w1 * y1 + w2 * y2
-    u = w0 * u0 + w1 * u1 + w2 * u2
-    v = w0 * v0 + w1 * v1 + w2 * v2
-    ax0, ay0, au0, av0 = x0 - x, y0 - y, u0 - u, v0 - v
-    ax1, ay1, au1, av1 = x1 - x, y1 - y, u1 - u, v1 - v
-    ax2, ay2, au2, av2 = x2 - x, y2 - y, u2 - u, v2 - v
-    bx0, by0, bu0, bv0 = w0 * ax0, w0 * ay0, w0 * au0, w0 * av0
-    bx1, by1, bu1, bv1 = w1 * ax1, w1 * ay1, w1 * au1, w1 * av1
-    bx2, by2, bu2, bv2 = w2 * ax2, w2 * ay2, w2 * au2, w2 * av2
-    return [x, y, u, v], [
-        w0 * p0[0] + w1 * p1[0] + w2 * p2[0] + bx0 * ax0 + bx1 * ax1 + bx2 * ax2,
-        w0 * p0[1] + w1 * p1[1] + w2 * p2[1] + bx0 * ay0 + bx1 * ay1 + bx2 * ay2,
-        w0 * p0[2] + w1 * p1[2] + w2 * p2[2] + bx0 * au0 + bx1 * au1 + bx2 * au2,
-        w0 * p0[3] + w1 * p1[3] + w2 * p2[3] + bx0 * av0 + bx1 * av1 + bx2 * av2,
-        w0 * p0[4] + w1 * p1[4] + w2 * p2[4] + by0 * ay0 + by1 * ay1 + by2 * ay2,
-        w0 * p0[5] + w1 * p1[5] + w2 * p2[5] + by0 * au0 + by1 * au1 + by2 * au2,
-        w0 * p0[6] + w1 * p1[6] + w2 * p2[6] + by0 * av0 + by1 * av1 + by2 * av2,
-        w0 * p0[7] + w1 * p1[7] + w2 * p2[7] + bu0 * au0 + bu1 * au1 + bu2 * au2,
-        w0 * p0[8] + w1 * p1[8] + w2 * p2[8] + bu0 * av0 + bu1 * av1 + bu2 * av2,
-        w0 * p0[9] + w1 * p1[9] + w2 * p2[9] + bv0 * av0 + bv1 * av1 + bv2 * av2,
-    ]
+    """Moments of a Gaussian mixture (weights ``w`` summing to 1):
+    ``m = sum w_i m_i``, ``P = sum w_i (P_i + d_i d_i')`` with ``d_i = m_i - m``."""
+    x = y = u = v = 0.0
+    for wi, mi in zip(w, ms, strict=True):
+        x += wi * mi[0]
+        y += wi * mi[1]
+        u += wi * mi[2]
+        v += wi * mi[3]
+    out = [0.0] * 10
+    for wi, mi, pi in zip(w, ms, ps, strict=True):
+        ax, ay, au, av = mi[0] - x, mi[1] - y, mi[2] - u, mi[3] - v
+        bx, by, bu, bv = wi * ax, wi * ay, wi * au, wi * av
+        out[0] += wi * pi[0] + bx * ax
+        out[1] += wi * pi[1] + bx * ay
+        out[2] += wi * pi[2] + bx * au
+        out[3] += wi * pi[3] + bx * av
+        out[4] += wi * pi[4] + by * ay
+        out[5] += wi * pi[5] + by * au
+        out[6] += wi * pi[6] + by * av
+        out[7] += wi * pi[7] + bu * au
+        out[8] += wi * pi[8] + bu * av
+        out[9] += wi * pi[9] + bv * av
+    return [x, y, u, v], out
 
 
 def _expm(a: F64) -> F64:
@@ -537,7 +547,12 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config if config is not None else TrackerConfig()
         cfg = self.config
-        self._q = (cfg.stationary_q_mm2_s, cfg.near_static_q_mm2_s3, cfg.walking_q_mm2_s3)
+        self._q = (
+            cfg.stationary_q_mm2_s,
+            cfg.near_static_q_mm2_s3,
+            cfg.walking_q_mm2_s3,
+            cfg.manoeuvre_q_mm2_s3,
+        )
         self._v_var = cfg.stationary_velocity_sigma_mm_s**2
         self._gen = np.array(cfg.mode_switch_rates_hz, dtype=np.float64)
         np.fill_diagonal(self._gen, 0.0)
@@ -664,8 +679,8 @@ class Tracker:
         return self._t
 
     @property
-    def mode_probabilities(self) -> tuple[float, float, float]:
-        return (self._mu[0], self._mu[1], self._mu[2])
+    def mode_probabilities(self) -> tuple[float, ...]:
+        return tuple(self._mu)
 
     @property
     def needs_reinit(self) -> bool:
@@ -724,16 +739,17 @@ class Tracker:
         ms, ps = self._m, self._p
         new_m: list[list[float]] = []
         new_p: list[list[float]] = []
-        c = [pi[0][j] * mu[0] + pi[1][j] * mu[1] + pi[2][j] * mu[2] for j in range(_N_MODELS)]
-        for j in range(_N_MODELS):
+        n = _N_MODELS
+        c = [sum(pi[i][j] * mu[i] for i in range(n)) for j in range(n)]
+        for j in range(n):
             cj = c[j]
-            w = [pi[0][j] * mu[0] / cj, pi[1][j] * mu[1] / cj, pi[2][j] * mu[2] / cj]
+            w = [pi[i][j] * mu[i] / cj for i in range(n)]
             mj, pj = _moment_match(w, ms, ps)
             new_m.append(mj)
             new_p.append(pj)
         self._m, self._p = new_m, new_p
-        total = c[0] + c[1] + c[2]
-        self._mu = [c[0] / total, c[1] / total, c[2] / total]
+        total = sum(c)
+        self._mu = [cj / total for cj in c]
 
     def _advance(self, t: float) -> None:
         """Mix if a cycle has elapsed, then predict every model to ``t`` (>= filter time)."""
@@ -748,8 +764,8 @@ class Tracker:
         dt = max(dt, 0.0)
         m, p, q = self._m, self._p, self._q
         m[0], p[0] = _predict_stationary(m[0], p[0], dt, q[0], self._v_var)
-        m[1], p[1] = _predict_cv(m[1], p[1], dt, q[1])
-        m[2], p[2] = _predict_cv(m[2], p[2], dt, q[2])
+        for j in range(1, _N_MODELS):
+            m[j], p[j] = _predict_cv(m[j], p[j], dt, q[j])
         self._t = max(self._t, t)
 
     def _admit(
@@ -799,23 +815,13 @@ class Tracker:
         self._advance(t)
         rr = sig * sig
         mu = self._mu
-        mu0, mu1, mu2 = mu
         ms, ps = self._m, self._p
         # Per model: line of sight, P H', S, innovation (all before deciding anything).
-        pre = (
-            _range_innovation(ms[0], ps[0], rx, ry, r, rr),
-            _range_innovation(ms[1], ps[1], rx, ry, r, rr),
-            _range_innovation(ms[2], ps[2], rx, ry, r, rr),
-        )
-        i0, i1, i2 = pre
-        zmin = min(i0[7], i1[7], i2[7])
+        pre = [_range_innovation(ms[j], ps[j], rx, ry, r, rr) for j in range(_N_MODELS)]
+        zmin = min(i[7] for i in pre)
         # Moments of the mixture's predicted range: sum mu_j h_j and sum mu_j (S_j + h_j^2).
-        h_mix = mu0 * i0[8] + mu1 * i1[8] + mu2 * i2[8]
-        h2_mix = (
-            mu0 * (i0[4] + i0[8] * i0[8])
-            + mu1 * (i1[4] + i1[8] * i1[8])
-            + mu2 * (i2[4] + i2[8] * i2[8])
-        )
+        h_mix = sum(mu[j] * pre[j][8] for j in range(_N_MODELS))
+        h2_mix = sum(mu[j] * (pre[j][4] + pre[j][8] * pre[j][8]) for j in range(_N_MODELS))
         innov = r - h_mix
         nis = innov * innov / max(h2_mix - h_mix * h_mix, 1e-300)
         if zmin > self._gate:
@@ -825,10 +831,10 @@ class Tracker:
         k = self._huber_k
         one_eps = self._one_minus_eps
         floor = self._lik_floor_range
-        best = 0 if (mu0 >= mu1 and mu0 >= mu2) else (1 if mu1 >= mu2 else 2)
+        best = max(range(_N_MODELS), key=mu.__getitem__)
         inflated = False
         weight = 1.0
-        new_mu = [0.0, 0.0, 0.0]
+        new_mu = [0.0] * _N_MODELS
         for j in range(_N_MODELS):
             a0, a1, a2, a3, s, sq, nu, az, _ = pre[j]
             # Contaminated-Gaussian likelihood of this model (uses the un-inflated S).
@@ -839,12 +845,8 @@ class Tracker:
                     inflated = True
                     weight = k / az
             ms[j], ps[j] = _scalar_apply(ms[j], ps[j], a0, a1, a2, a3, s, nu)
-        inv_total = 1.0 / (new_mu[0] + new_mu[1] + new_mu[2])
-        self._mu = [
-            max(new_mu[0] * inv_total, _MU_FLOOR),
-            max(new_mu[1] * inv_total, _MU_FLOOR),
-            max(new_mu[2] * inv_total, _MU_FLOOR),
-        ]
+        inv_total = 1.0 / sum(new_mu)
+        self._mu = [max(v * inv_total, _MU_FLOOR) for v in new_mu]
         counts[_INFLATED if inflated else _ACCEPTED] += 1
         self._range_nis_sum += nis
         self._range_nis_n += 1
@@ -930,8 +932,8 @@ class Tracker:
         """Combined position mean and covariance at the filter time: (x, y, Pxx, Pxy, Pyy)."""
         mu = self._mu
         ms, ps = self._m, self._p
-        x = mu[0] * ms[0][0] + mu[1] * ms[1][0] + mu[2] * ms[2][0]
-        y = mu[0] * ms[0][1] + mu[1] * ms[1][1] + mu[2] * ms[2][1]
+        x = sum(mu[j] * ms[j][0] for j in range(_N_MODELS))
+        y = sum(mu[j] * ms[j][1] for j in range(_N_MODELS))
         cxx = cxy = cyy = 0.0
         for j in range(_N_MODELS):
             dx = ms[j][0] - x
@@ -1065,12 +1067,12 @@ class Tracker:
             raise EstimationError(f"predict: t_s {t:.6f} is before the filter time {self._t:.6f}")
         dt = max(t - self._t, 0.0)
         q = self._q
-        ms = [self._m[0][:], self._m[1][:], self._m[2][:]]
-        ps = [self._p[0][:], self._p[1][:], self._p[2][:]]
+        ms = [m[:] for m in self._m]
+        ps = [p[:] for p in self._p]
         if dt > 0.0:
             ms[0], ps[0] = _predict_stationary(ms[0], ps[0], dt, q[0], self._v_var)
-            ms[1], ps[1] = _predict_cv(ms[1], ps[1], dt, q[1])
-            ms[2], ps[2] = _predict_cv(ms[2], ps[2], dt, q[2])
+            for j in range(1, _N_MODELS):
+                ms[j], ps[j] = _predict_cv(ms[j], ps[j], dt, q[j])
         m, c = _moment_match(self._mu, ms, ps)
         cxx, cxy, cyy = c[0], c[1], c[4]
         half_tr = 0.5 * (cxx + cyy)
@@ -1096,7 +1098,7 @@ class Tracker:
             heading_deg=heading_deg,
             heading_sigma_deg=heading_sigma,
             omega_deg_s=omega,
-            mode_probabilities=(self._mu[0], self._mu[1], self._mu[2]),
+            mode_probabilities=tuple(self._mu),
         )
 
     def predict_model(self, t_s: float, model: int) -> tuple[F64, F64]:
@@ -1107,7 +1109,7 @@ class Tracker:
         if not self._initialised:
             raise EstimationError("predict_model: the tracker is not initialised")
         if not 0 <= model < _N_MODELS:
-            raise EstimationError(f"predict_model: model must be 0..2, got {model}")
+            raise EstimationError(f"predict_model: model must be 0..{_N_MODELS - 1}, got {model}")
         dt = max(float(t_s) - self._t, 0.0)
         m, p = self._m[model][:], self._p[model][:]
         if dt > 0.0:
@@ -1178,11 +1180,11 @@ class Tracker:
             covs = [[float(v) for v in p] for p in d["covariances"]]
             mu = [float(v) for v in d["mode_probabilities"]]
             if len(models) != _N_MODELS or any(len(m) != 4 for m in models):
-                raise EstimationError("tracker state: models must be 3 x 4")
+                raise EstimationError(f"tracker state: models must be {_N_MODELS} x 4")
             if len(covs) != _N_MODELS or any(len(p) != 10 for p in covs):
-                raise EstimationError("tracker state: covariances must be 3 x 10")
+                raise EstimationError(f"tracker state: covariances must be {_N_MODELS} x 10")
             if len(mu) != _N_MODELS:
-                raise EstimationError("tracker state: 3 mode probabilities expected")
+                raise EstimationError(f"tracker state: {_N_MODELS} mode probabilities expected")
             tr._m, tr._p, tr._mu = models, covs, mu
             hd = d["heading"]
             tr._heading_known = bool(hd["known"])
