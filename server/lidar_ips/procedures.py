@@ -129,9 +129,10 @@ def pinned_observations(
             heads.append(_wrap180(beta + o.x2_angle_deg - h))
         out += obs
         if heads:
-            # offsets from the current h, so the median is wrap-safe
-            h = _wrap180(h + float(np.median(heads)))
-            heads = [_wrap180(x - float(np.median(heads))) for x in heads]
+            # kept as offsets from the current h, so the median is wrap-safe
+            med = float(np.median(heads))
+            h = _wrap180(h + med)
+            heads = [_wrap180(x - med) for x in heads]
     return out
 
 
