@@ -179,16 +179,11 @@ def test_outliers_do_not_throw_a_static_fix() -> None:
 @pytest.mark.parametrize(
     "path",
     [
-        pytest.param(
-            "line:3390,2585,3390,4880;wait=1.5;accel=1500;gait",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known limitation: acquisition needs three references, and at (3390, "
-                "2585) plate B (nearly flush, 5 m) is not selectable under the scan match's "
-                "uncertainty; the first fix comes during the walk (accepting two references "
-                "was measured worse on the benchmark, docs/accuracy.md)",
-            ),
-        ),
+        # At (3390, 2585) plate B (nearly flush, 5 m) is missed in some revolutions: the
+        # first scan match's fix failed verification there, and acquisition used to idle
+        # until the next match, so the first fix came during the walk (a strict xfail up to
+        # 0.3.0). The last match's pose is now retried on every revolution.
+        "line:3390,2585,3390,4880;wait=1.5;accel=1500;gait",
         "line:3840,3720,1300,3720;wait=1.5;accel=1500;gait",
     ],
 )

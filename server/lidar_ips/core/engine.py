@@ -250,6 +250,7 @@ class PositioningEngine:
         self._paper_step = np.zeros(2)
         self._weak_revs = 0
         self._check_strikes = 0
+        self._scan_prior: PosePrior | None = None
         self._next_localise_t = -math.inf
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
@@ -338,6 +339,7 @@ class PositioningEngine:
         self._reacquire = None
         self._weak_revs = 0
         self._check_strikes = 0
+        self._scan_prior = None
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
@@ -378,19 +380,29 @@ class PositioningEngine:
                 loc = localise(self._pending_revs, self.site, heading_deg=heading_hint)
             except EstimationError as exc:
                 self.events.append(f"revolution {rev.index}: localisation failed: {exc}")
+                self._scan_prior = None
             else:
-                # The scan match's own prior first: a plate nearly flush with its wall (no
-                # evidence against the wall) is taken by its predicted location only, which
-                # a doubled heading sigma (1 degree: 87 mm at 5 m) makes ambiguous.
-                got = self._verified_fix(rev, loc.prior())
-                if got is None:
-                    got = self._verified_fix(rev, loc.prior().scaled(2.0))
+                self._scan_prior = loc.prior()
+                got = self._from_scan_prior(rev)
                 if got is not None:
                     self.events.append(
                         f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
                         f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg"
                     )
                     return got
+        elif self._scan_prior is not None:
+            # Between scan matches, the last one's pose is tried again on every revolution:
+            # its verification failed on one revolution (a plate of two or three returns
+            # missed, a wrong surface refit away), not the match; a verified fix costs a
+            # few milliseconds, the match ~0.2 s. Before, acquisition then idled for the
+            # rest of the interval (a second at 6 Hz).
+            got = self._from_scan_prior(rev)
+            if got is not None:
+                self.events.append(
+                    f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
+                    f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg (last scan match)"
+                )
+                return got
         if (
             self._initial_xy is not None
             and self._initial_heading is not None
@@ -405,6 +417,20 @@ class PositioningEngine:
             )
             return self._verified_fix(rev, prior)
         return None
+
+    def _from_scan_prior(
+        self, rev: Revolution
+    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+        """A verified fix around the last scan match. Its own prior first: a plate nearly
+        flush with its wall (no evidence against the wall) is taken by its predicted location
+        only, which a doubled heading sigma (1 degree: 87 mm at 5 m) makes ambiguous."""
+        prior = self._scan_prior
+        if prior is None:
+            return None
+        got = self._verified_fix(rev, prior)
+        if got is None:
+            got = self._verified_fix(rev, prior.scaled(2.0))
+        return got
 
     def _solve(
         self, rev: Revolution, prior: PosePrior, *, widen: bool
