@@ -58,7 +58,7 @@ from lidar_ips.core.localisation import localise
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site
-from lidar_ips.core.tracking import Tracker, TrackerConfig
+from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
 from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
 from lidar_ips.errors import EstimationError
@@ -75,6 +75,9 @@ rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN
 
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
+_WALKING = MODEL_NAMES.index("walking")
+"""The tracker model whose prediction is the consistency test's prior (measured best: the
+mixture and the manoeuvring model were worse, docs/accuracy.md)."""
 """The engine's extraction settings: template passes 3 degrees wide instead of 2. Tracking
 windows are capped well inside one pass, so only the rarer wide searches (acquisition,
 re-search after misses) run several passes; 3 degrees halves them (measured: engine cost
@@ -383,12 +386,8 @@ class PositioningEngine:
                 self._scan_prior = None
             else:
                 self._scan_prior = loc.prior()
-                got = self._from_scan_prior(rev)
+                got = self._from_scan_prior(rev, "")
                 if got is not None:
-                    self.events.append(
-                        f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
-                        f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg"
-                    )
                     return got
         elif self._scan_prior is not None:
             # Between scan matches, the last one's pose is tried again on every revolution:
@@ -396,12 +395,8 @@ class PositioningEngine:
             # missed, a wrong surface refit away), not the match; a verified fix costs a
             # few milliseconds, the match ~0.2 s. Before, acquisition then idled for the
             # rest of the interval (a second at 6 Hz).
-            got = self._from_scan_prior(rev)
+            got = self._from_scan_prior(rev, " (last scan match)")
             if got is not None:
-                self.events.append(
-                    f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
-                    f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg (last scan match)"
-                )
                 return got
         if (
             self._initial_xy is not None
@@ -419,17 +414,23 @@ class PositioningEngine:
         return None
 
     def _from_scan_prior(
-        self, rev: Revolution
+        self, rev: Revolution, note: str
     ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
-        """A verified fix around the last scan match. Its own prior first: a plate nearly
-        flush with its wall (no evidence against the wall) is taken by its predicted location
-        only, which a doubled heading sigma (1 degree: 87 mm at 5 m) makes ambiguous."""
+        """A verified fix around the last scan match, logged as an event (``note`` appended)
+        when found. Its own prior first: a plate nearly flush with its wall (no evidence
+        against the wall) is taken by its predicted location only, which a doubled heading
+        sigma (1 degree: 87 mm at 5 m) makes ambiguous."""
         prior = self._scan_prior
         if prior is None:
             return None
         got = self._verified_fix(rev, prior)
         if got is None:
             got = self._verified_fix(rev, prior.scaled(2.0))
+        if got is not None:
+            self.events.append(
+                f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
+                f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg{note}"
+            )
         return got
 
     def _solve(
@@ -685,8 +686,9 @@ class PositioningEngine:
     def _check_track(self, rev: Revolution) -> PoseRecord | None:
         """After a revolution with fewer than three references fused: an independent fix of
         this revolution (verified, as in acquisition) around the track's estimate; when it
-        disagrees with the track beyond ``check_disagreement_mm`` (and 3 sigma), the track
-        has latched onto wrong surfaces and restarts at the fix. Catches a divergence in one
+        disagrees with the track beyond ``check_disagreement_mm`` (and 3 sigma) in
+        ``check_confirmations`` revolutions in a row, the track has latched onto wrong
+        surfaces and restarts at the fix. Catches a divergence in one
         revolution instead of ``reacquire_after_weak_revolutions``."""
         cfg = self.config
         tr = self._tracker
@@ -740,7 +742,7 @@ class PositioningEngine:
         tr = self._tracker
         t0 = max(sum(o.t_s for o in obs) / n, tr.time_s)
         # The walking model: the stationary one dominates the mixture until a start is seen.
-        m4, p4 = tr.predict_model(t0, 2)
+        m4, p4 = tr.predict_model(t0, _WALKING)
         xy0 = m4[:2]
         v = m4[2:]
         p0 = p4[:2, :2]
