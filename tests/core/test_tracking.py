@@ -282,6 +282,27 @@ def test_start_stop_settles() -> None:
     assert np.mean(p_still) > 0.8  # and the stationary one takes over after the stop
 
 
+def test_cross_track_noise_ratio_keeps_a_start_on_its_line() -> None:
+    """The walking model's cross-track noise is a tenth of its along-track noise (gait sway
+    ~0.3 m/s^2 against ~1.1 m/s^2 of speed swing): isotropic noise lets the sideways velocity
+    wander ~290 mm/s per revolution, which shows as sideways error after a start. Here, with
+    ideal extraction, the gain is ~7 %; in the engine it is larger, because a sideways error
+    moves the extraction windows off the plates (docs/accuracy.md)."""
+    cross: dict[str, list[float]] = {"isotropic": [], "default": []}
+    for seed in range(6):
+        traj = start_stop(np.array([1200.0, 3700.0]), (1.0, 0.1))
+        obs = observe(traj, 4.5, np.random.default_rng(200 + seed))
+        d = np.array([1.0, 0.1]) / math.hypot(1.0, 0.1)
+        n = np.array([-d[1], d[0]])
+        iso_cfg = TrackerConfig(walking_cross_q_ratio=1.0)
+        for name, cfg in (("isotropic", iso_cfg), ("default", None)):
+            _, out = track(obs, traj, 4.5, config=cfg, init_motion_sigma_mm=30.0)
+            cross[name] += [abs(float((o.pose.xy - o.xy) @ n)) for o in out if 2.0 <= o.t < 4.5]
+    iso, dflt = float(np.mean(cross["isotropic"])), float(np.mean(cross["default"]))
+    print(f"start and cruise, cross-track mean: isotropic {iso:.2f} mm, default {dflt:.2f} mm")
+    assert dflt < 0.95 * iso
+
+
 # --------------------------------------------------------------------------- (4) turning
 
 
@@ -653,6 +674,10 @@ def test_config_validation() -> None:
         TrackerConfig(mode_switch_rates_hz=((0.0, -1.0, 0.0, 0.0),) + ((0.0,) * 4,) * 3)
     with pytest.raises(EstimationError, match="mode_switch_rates_hz must be 4 x 4"):
         TrackerConfig(mode_switch_rates_hz=((0.0, 1.0, 1.0),) * 3)
+    with pytest.raises(EstimationError, match=r"walking_cross_q_ratio must be in \(0, 1\]"):
+        TrackerConfig(walking_cross_q_ratio=1.5)
+    with pytest.raises(EstimationError, match="manoeuvre_cross_q_ratio"):
+        TrackerConfig(manoeuvre_cross_q_ratio=0.0)
     cfg = TrackerConfig(walking_q_mm2_s3=2e5)
     assert TrackerConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(EstimationError, match="cov"):
@@ -712,6 +737,42 @@ def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
         m3, p3 = _scalar_apply(m2, p2, a0, a1, a2, a3, s, nu)
         np.testing.assert_allclose(m3, np.asarray(m2) + k[:, 0] * nu, rtol=1e-13)
         np.testing.assert_allclose(cov4(p3), pm - k @ k.T * s_ref, rtol=1e-10, atol=1e-8)
+
+
+def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
+    """Q = Qt (x) Qs, Qs = q (c I + (1 - c) u u'), c = 1 - w (1 - ratio), w = s^2/(s^2+v0^2):
+    along the velocity the density is q, across it q c; standing still it is isotropic."""
+    rng = np.random.default_rng(11)
+    q, ratio, v0 = 5e5, 0.1, 300.0
+    for k in range(20):
+        m, p = random_state(rng)
+        if k == 0:
+            m[2] = m[3] = 0.0
+        dt = float(rng.uniform(0.001, 0.2))
+        u = np.array(m[2:])
+        s2 = float(u @ u)
+        c = 1.0 - s2 / (s2 + v0 * v0) * (1.0 - ratio)
+        uu = np.outer(u, u) / s2 if s2 > 0 else np.zeros((2, 2))
+        qs = q * (c * np.eye(2) + (1.0 - c) * uu)
+        qt = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        # State order [x, y, vx, vy]: Q[i, j] = Qt[ti, tj] Qs[si, sj] with t = (0, 0, 1, 1),
+        # s = (0, 1, 0, 1).
+        ti, si = [0, 0, 1, 1], [0, 1, 0, 1]
+        qm = np.array([[qt[ti[i], ti[j]] * qs[si[i], si[j]] for j in range(4)] for i in range(4)])
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        _, p2 = _predict_cv(m, p, dt, q, ratio, v0 * v0)
+        np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
+        dq = cov4(p2) - f @ cov4(p) @ f.T
+        vel_block = dq[2:, 2:] / dt
+        if s2 > 0:
+            along = u / math.sqrt(s2)
+            across = np.array([-along[1], along[0]])
+            assert along @ vel_block @ along == pytest.approx(q, rel=1e-9)
+            assert across @ vel_block @ across == pytest.approx(q * c, rel=1e-9)
+            assert c < 0.5  # random_state gives speeds of several hundred mm/s, above v0
+        else:
+            np.testing.assert_allclose(vel_block, q * np.eye(2), rtol=1e-9)
 
 
 def test_moment_match_equals_mixture_moments() -> None:

@@ -193,6 +193,9 @@ class TrackerConfig:
     near_static_q_mm2_s3: float = 2e3
     walking_q_mm2_s3: float = 5e5
     manoeuvre_q_mm2_s3: float = 3e6
+    walking_cross_q_ratio: float = 0.1
+    manoeuvre_cross_q_ratio: float = 1.0
+    anisotropy_speed_mm_s: float = 300.0
     mode_switch_rates_hz: tuple[tuple[float, ...], ...] = (
         (0.0, 0.001, 0.002, 0.005),
         (0.2, 0.0, 0.2, 0.05),
@@ -222,6 +225,9 @@ class TrackerConfig:
             "near_static_q_mm2_s3",
             "walking_q_mm2_s3",
             "manoeuvre_q_mm2_s3",
+            "walking_cross_q_ratio",
+            "manoeuvre_cross_q_ratio",
+            "anisotropy_speed_mm_s",
             "mix_interval_s",
             "initial_velocity_sigma_mm_s",
             "omega_q_rad2_s3",
@@ -236,6 +242,12 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise EstimationError(f"TrackerConfig.{name} must be finite and > 0, got {v!r}")
+        for name in ("walking_cross_q_ratio", "manoeuvre_cross_q_ratio"):
+            if getattr(self, name) > 1.0:
+                raise EstimationError(
+                    f"TrackerConfig.{name} must be in (0, 1] (cross-track noise at most the "
+                    f"along-track noise), got {getattr(self, name)!r}"
+                )
         if not 0.0 <= self.outlier_probability < 1.0:
             raise EstimationError("TrackerConfig.outlier_probability must be in [0, 1)")
         if not 0.0 < self.nis_ema_alpha <= 1.0:
@@ -382,27 +394,46 @@ class TrackerStats:
 # the order  xx xy xu xv yy yu yv uu uv vv.
 
 
-def _predict_cv(m: list[float], p: list[float], dt: float, q: float) -> tuple[list[float], ...]:
-    """CV prediction: ``x' = F x``, ``P' = F P F' + Q`` written out per entry."""
+def _predict_cv(  # noqa: PLR0917 - positional: runs 4x per range, 40x per second
+    m: list[float], p: list[float], dt: float, q: float, cross: float = 1.0, v0_2: float = 1.0
+) -> tuple[list[float], ...]:
+    """CV prediction: ``x' = F x``, ``P' = F P F' + Q`` written out per entry.
+
+    ``Q = Qt (x) Qs`` with ``Qt = [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` and the spatial spectral
+    density ``Qs = q (u u' + c (I - u u'))``: ``u`` the unit vector of the model's velocity,
+    ``c = 1 - w (1 - cross)`` with ``w = s^2 / (s^2 + v0^2)`` at speed ``s``, so the
+    cross-track density is ``cross`` times the along-track one when moving and the noise is
+    isotropic when standing (``cross = 1``: isotropic always)."""
     x, y, u, v = m
     pxx, pxy, pxu, pxv, pyy, pyu, pyv, puu, puv, pvv = p
     dt2 = dt * dt
-    q1 = q * dt
-    q2 = 0.5 * q1 * dt
-    q3 = q2 * dt * (2.0 / 3.0)
+    if cross == 1.0:
+        sxx = syy = q
+        sxy = 0.0
+    else:
+        s2 = u * u + v * v
+        # c - 1 = -w (1 - cross); Qs = q (c I + (1 - c) u u') with u u' = (u, v)(u, v)' / s^2.
+        c = 1.0 - s2 / (s2 + v0_2) * (1.0 - cross)
+        k = q * (1.0 - c) / s2 if s2 > 0.0 else 0.0
+        sxx = q * c + k * u * u
+        syy = q * c + k * v * v
+        sxy = k * u * v
+    h1 = dt
+    h2 = 0.5 * dt2
+    h3 = dt2 * dt / 3.0
     return (
         [x + dt * u, y + dt * v, u, v],
         [
-            pxx + dt * (2.0 * pxu) + dt2 * puu + q3,
-            pxy + dt * (pxv + pyu) + dt2 * puv,
-            pxu + dt * puu + q2,
-            pxv + dt * puv,
-            pyy + dt * (2.0 * pyv) + dt2 * pvv + q3,
-            pyu + dt * puv,
-            pyv + dt * pvv + q2,
-            puu + q1,
-            puv,
-            pvv + q1,
+            pxx + dt * (2.0 * pxu) + dt2 * puu + sxx * h3,
+            pxy + dt * (pxv + pyu) + dt2 * puv + sxy * h3,
+            pxu + dt * puu + sxx * h2,
+            pxv + dt * puv + sxy * h2,
+            pyy + dt * (2.0 * pyv) + dt2 * pvv + syy * h3,
+            pyu + dt * puv + sxy * h2,
+            pyv + dt * pvv + syy * h2,
+            puu + sxx * h1,
+            puv + sxy * h1,
+            pvv + syy * h1,
         ],
     )
 
@@ -554,6 +585,8 @@ class Tracker:
             cfg.manoeuvre_q_mm2_s3,
         )
         self._v_var = cfg.stationary_velocity_sigma_mm_s**2
+        self._cross = (1.0, 1.0, cfg.walking_cross_q_ratio, cfg.manoeuvre_cross_q_ratio)
+        self._v0_2 = cfg.anisotropy_speed_mm_s**2
         self._gen = np.array(cfg.mode_switch_rates_hz, dtype=np.float64)
         np.fill_diagonal(self._gen, 0.0)
         np.fill_diagonal(self._gen, -self._gen.sum(axis=1))
@@ -765,7 +798,7 @@ class Tracker:
         m, p, q = self._m, self._p, self._q
         m[0], p[0] = _predict_stationary(m[0], p[0], dt, q[0], self._v_var)
         for j in range(1, _N_MODELS):
-            m[j], p[j] = _predict_cv(m[j], p[j], dt, q[j])
+            m[j], p[j] = _predict_cv(m[j], p[j], dt, q[j], self._cross[j], self._v0_2)
         self._t = max(self._t, t)
 
     def _admit(
@@ -1072,7 +1105,7 @@ class Tracker:
         if dt > 0.0:
             ms[0], ps[0] = _predict_stationary(ms[0], ps[0], dt, q[0], self._v_var)
             for j in range(1, _N_MODELS):
-                ms[j], ps[j] = _predict_cv(ms[j], ps[j], dt, q[j])
+                ms[j], ps[j] = _predict_cv(ms[j], ps[j], dt, q[j], self._cross[j], self._v0_2)
         m, c = _moment_match(self._mu, ms, ps)
         cxx, cxy, cyy = c[0], c[1], c[4]
         half_tr = 0.5 * (cxx + cyy)
@@ -1116,7 +1149,7 @@ class Tracker:
             if model == 0:
                 m, p = _predict_stationary(m, p, dt, self._q[0], self._v_var)
             else:
-                m, p = _predict_cv(m, p, dt, self._q[model])
+                m, p = _predict_cv(m, p, dt, self._q[model], self._cross[model], self._v0_2)
         return np.array(m, dtype=np.float64), _cov4_to_array(p)
 
     def model_states(self) -> list[tuple[F64, F64]]:
