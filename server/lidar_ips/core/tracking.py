@@ -31,7 +31,18 @@ over four models, all on the same 4-vector:
    -> 12 walks; static unchanged (docs/accuracy.md).
 
 CV discretisation per axis: ``F = [[1, dt], [0, 1]]``,
-``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` (continuous white-noise acceleration).
+``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` (continuous white-noise acceleration). The
+walking model's noise is direction dependent: the spatial density is ``q`` along its own
+velocity and ``c q`` across it, ``Qs = q (c I + (1 - c) u u')`` with ``u`` the unit velocity
+and ``c`` falling from 1 (standing, direction unknown) to ``walking_cross_q_ratio`` (0.1) as
+the speed passes ``anisotropy_speed_mm_s``; ``Q = Qt (x) Qs``. The gait of accuracy.md section
+3 swings the speed by +-7 % at 1.8 Hz (+-1.1 m/s^2) but sways only +-10 mm at 0.9 Hz
+(+-0.3 m/s^2): acceleration variance across the walk is ~(0.3 / 1.1)^2 = 0.08 of that along
+it. With isotropic noise the cross-track velocity could wander ~290 mm/s per revolution;
+after a start it did, the position swung 50 mm sideways, and a plate was read on its wall
+(walks of 20 + 40 benchmark installations: mean 16.5 -> 13.9 and 17.3 -> 15.7 mm, p95 35.4
+-> 30.4 and 39.1 -> 34.9 mm; docs/accuracy.md). Turns are left to the manoeuvring model,
+which stays isotropic.
 
 The IMM cycle is the mixing interval (default one revolution): at the first measurement at
 least ``mix_interval_s`` after the last mixing, the model posteriors are mixed with the
@@ -135,6 +146,14 @@ class TrackerConfig:
     * ``walking_q_mm2_s3`` (5e5): accuracy.md section 4 (covers gait +-7 % at 1.8 Hz).
     * ``manoeuvre_q_mm2_s3`` (3e6): the manoeuvring model, ``q ~ a^2 T`` for a 1.5 m/s^2
       start over ~1 s. 1.5e6 and 1e7 were measured no better (docs/accuracy.md).
+    * ``walking_cross_q_ratio`` (0.1): the walking model's cross-track noise density over its
+      along-track one, at speed (module docstring: gait sway against speed swing, ~0.08).
+      0.05 measured the same, 0.2 worse.
+    * ``manoeuvre_cross_q_ratio`` (1.0): the same for the manoeuvring model; isotropic,
+      because it also carries turns (0.3 and 0.5 measured no better).
+    * ``anisotropy_speed_mm_s`` (300): the speed at which the noise is halfway between
+      isotropic and the ratio (``w = s^2 / (s^2 + v0^2)``): below it the velocity's direction
+      is too uncertain to lean on. 150 and 600 measured the same.
     * ``mode_switch_rates_hz``: Markov generator, ``rates[i][j]`` = rate of switching from model
       i to j (1/s, diagonal ignored), in :data:`MODEL_NAMES` order. Mean dwell times: ~125 s
       standing, 2.2 s creeping, ~4 s walking, 0.6 s manoeuvring (a start or stop). Standing
