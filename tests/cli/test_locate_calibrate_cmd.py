@@ -122,3 +122,24 @@ def test_calibrate_reports_bad_input(
     rc = main(["locate", "--site", site, str(tmp_path / "missing.x2t")])
     assert rc == 2
     assert "missing.x2t" in capsys.readouterr().err
+
+
+def test_locate_smooth_labels_every_row_and_keeps_the_times(
+    installation: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["locate", "--site", str(installation["site"]), str(installation["walk"]), "--no-ec"]
+    causal, smoothed = tmp_path / "causal.csv", tmp_path / "smoothed.csv"
+    assert main([*base, "-o", str(causal)]) == 0
+    assert main([*base, "--smooth", "-o", str(smoothed)]) == 0
+    assert "smoothed offline" in capsys.readouterr().err
+    header, rows_c = _read_poses(causal)
+    header_s, rows_s = _read_poses(smoothed)
+    assert tuple(header_s) == tuple(header) == CSV_HEADER
+    assert [r["t_s"] for r in rows_s] == [r["t_s"] for r in rows_c]
+    pairs = list(zip(rows_s, rows_c, strict=True))
+    assert all(r["quality"] == c["quality"] + "+smoothed" for r, c in pairs)
+    moved = [abs(float(r["x_mm"]) - float(c["x_mm"])) for r, c in pairs if r["x_mm"] and c["x_mm"]]
+    assert moved and max(moved) > 0.1  # the smoother changed the walk's poses
+    rc = main([*base, "--method", "paper", "--smooth", "-o", str(tmp_path / "p.csv")])
+    assert rc == 2
+    assert "--smooth needs --method ours" in capsys.readouterr().err

@@ -177,7 +177,7 @@ def _run_engine(
     start_xy: tuple[float, float],
     heading: float,
     clock: list[float],
-) -> list[PoseRecord]:
+) -> tuple[list[PoseRecord], PositioningEngine]:
     engine = PositioningEngine(
         site, None, calibration, config, initial_xy=start_xy, heading_deg=heading
     )
@@ -188,7 +188,7 @@ def _run_engine(
     out += engine.finish()
     clock[0] += time.perf_counter() - t0
     clock[1] += len(out)
-    return out
+    return out, engine
 
 
 def _truth(capture: Capture, t: F64) -> tuple[F64, F64]:
@@ -369,7 +369,7 @@ def run(
             site: Site = site,
             heading: float = heading,
             cals: dict[str, Calibration | None] = cals,
-        ) -> list[PoseRecord]:
+        ) -> tuple[list[PoseRecord], PositioningEngine]:
             return _run_engine(
                 site,
                 calibration=cals[m.calibration],
@@ -388,7 +388,7 @@ def run(
             crlb.append(float(np.sqrt(np.trace(c))))
             start = (xy[0] + rng.normal(0, 50), xy[1] + rng.normal(0, 50))
             for m in methods:
-                recs = engine_run(m, cap, start)
+                recs, eng = engine_run(m, cap, start)
                 t, est, true, cov, _ = _score(recs, cap, _static_keep)
                 res.score(m.name, kind).add(
                     errors_mm(est, true),
@@ -400,6 +400,12 @@ def run(
                     errors_mm(est[t4], true[t4]),
                     expected=_expected(recs, cap, lambda t, p, v: np.asarray(t >= 4.0)),
                 )
+                if m.config.method == "ours":
+                    t, est, true, _, _ = _score(eng.smooth(recs), cap, _static_keep)
+                    t4 = t >= 4.0
+                    res.score(m.name, kind + " (after 4 s), smoothed").add(
+                        errors_mm(est[t4], true[t4])
+                    )
         walks = _walk_tests()
         for kind, path in walks[:max_walks]:
             traj = parse_path(path, site, node_id=node.id)
@@ -409,7 +415,7 @@ def run(
             start = (float(p0[0][0]) + rng.normal(0, 50), float(p0[1][0]) + rng.normal(0, 50))
 
             for m in methods:
-                recs = engine_run(m, cap, start)
+                recs, eng = engine_run(m, cap, start)
                 t, est, true, cov, vel = _score(recs, cap, _cruise)
                 ac = along_cross_track(est, true, vel)
                 err = errors_mm(est, true)
@@ -417,6 +423,12 @@ def run(
                 n_exp = _expected(recs, cap, _cruise)
                 res.score(m.name, kind).add(err, along=ac[:, 0], inside=inside, expected=n_exp)
                 res.score(m.name, "dynamic").add(err, along=ac[:, 0], inside=inside, expected=n_exp)
+                if m.config.method == "ours":
+                    _, est_s, true_s, _, vel_s = _score(eng.smooth(recs), cap, _cruise)
+                    along_s = along_cross_track(est_s, true_s, vel_s)[:, 0]
+                    res.score(m.name, "dynamic, smoothed").add(
+                        errors_mm(est_s, true_s), along=along_s
+                    )
                 if inst == 0 and path in (walks[0][1], walks[6][1]):
                     res.trajectories[f"{m.name}|{kind}"] = (est, true)
         if progress is not None:
@@ -436,6 +448,8 @@ TESTS = (
     ("lateral", "walking 1.4 m/s, lateral"),
     ("longitudinal", "walking 1.4 m/s, longitudinal"),
     ("dynamic", "walking 1.4 m/s, pooled"),
+    ("static held-out (after 4 s), smoothed", "static, held-out, after 4 s, offline smoother"),
+    ("dynamic, smoothed", "walking 1.4 m/s, pooled, offline smoother"),
 )
 
 
@@ -471,6 +485,10 @@ def report_markdown(res: Results, methods: Sequence[Method] = METHODS) -> str:
         cover.append(f"{100 * np.mean(cov):.0f} %" if cov else "-")
         worst.append(f"{res.score(n, 'dynamic').worst:.0f}")
     lines.append("| along-track bias while walking (mm) | " + " | ".join(along) + " |")
+    along_s = [res.score(n, "dynamic, smoothed").along for n in names]
+    if any(along_s):
+        cells = [f"{np.mean(a):+.1f}" if a else "-" for a in along_s]
+        lines.append("| along-track bias, offline smoother (mm) | " + " | ".join(cells) + " |")
     lines.append("| fixes inside their own 95 % ellipse | " + " | ".join(cover) + " |")
     lines.append("| worst walking fix (mm) | " + " | ".join(worst) + " |")
     for key, label in (("static held-out", "static held-out"), ("dynamic", "walking")):

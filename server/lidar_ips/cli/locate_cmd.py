@@ -17,6 +17,8 @@ from lidar_ips.ingest.replay import Replay
 from lidar_ips.site_document import load_site
 
 CSV_HEADER = ("t_s", "x_mm", "y_mm", "heading_deg", "sigma_mm", "refs_used", "quality")
+SMOOTHED_SUFFIX = "+smoothed"
+"""Appended to the quality of every row of ``--smooth``: such a pose used data after t_s."""
 
 
 def register(sub: Any) -> None:
@@ -40,6 +42,14 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--no-ec", action="store_true", help="do not apply the calibration")
     p.add_argument("--no-rpum", action="store_true", help="no reference point updates")
+    p.add_argument(
+        "--smooth",
+        action="store_true",
+        help=(
+            "offline smoother: each pose also uses the data after it (not causal; every row's "
+            "quality then ends in '+smoothed')"
+        ),
+    )
     p.add_argument("-o", "--output", default="-", help="CSV output path (default stdout)")
     p.set_defaults(func=run)
 
@@ -65,7 +75,7 @@ def format_row(r: PoseRecord) -> list[str]:
         f(r.heading_deg, 3),
         f(r.sigma_mm, 2),
         ";".join(r.refs_used),
-        r.quality,
+        f"{r.quality}{SMOOTHED_SUFFIX}" if r.smoothed else r.quality,
     ]
 
 
@@ -81,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
             "--method paper with EC needs a paper calibration "
             "(lidar-ips calibrate --method paper ...), or pass --no-ec"
         )
+    if args.smooth and args.method != "ours":
+        raise LidarIpsError("--smooth needs --method ours (the paper's pipeline has no track)")
     node = args.node or (site.nodes[0].id if len(site.nodes) == 1 else None)
     config = EngineConfig(method=args.method, use_ec=not args.no_ec, use_rpum=not args.no_rpum)
     engine = PositioningEngine(site, node, calibration if not args.no_ec else None, config)
@@ -96,19 +108,32 @@ def run(args: argparse.Namespace) -> int:
     try:
         w = csv.writer(out, lineterminator="\n")
         w.writerow(CSV_HEADER)
+        # Causal rows are written as they come; the smoother needs the whole track first.
+        held: list[PoseRecord] = []
         for batch in replay.batches():
             for rec in engine.feed(batch):
-                w.writerow(format_row(rec))
+                if args.smooth:
+                    held.append(rec)
+                else:
+                    w.writerow(format_row(rec))
                 n += 1
                 fixes += rec.has_fix
         for rec in engine.finish():
-            w.writerow(format_row(rec))
+            if args.smooth:
+                held.append(rec)
+            else:
+                w.writerow(format_row(rec))
             n += 1
             fixes += rec.has_fix
+        if args.smooth:
+            for rec in engine.smooth(held):
+                w.writerow(format_row(rec))
     finally:
         if close:
             out.close()
     msg = f"lidar-ips locate: {n} poses ({fixes} with a fix) from {replay.stats.packets} packets"
+    if args.smooth:
+        msg += "; smoothed offline (each pose also used later data: not causal)"
     if replay.damage:
         msg += f"; capture damaged: {replay.damage}"
     for event in engine.events:

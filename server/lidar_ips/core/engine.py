@@ -58,6 +58,7 @@ from lidar_ips.core.localisation import localise
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site
+from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
 from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
@@ -176,6 +177,9 @@ class PoseRecord:
     statuses: tuple[ReferenceStatus, ...] = ()
     observations: tuple[RangeObservation, ...] = ()
     """The raw (uncorrected) observations fused this revolution (calibration uses them)."""
+    smoothed: bool = False
+    """True for a pose of the offline smoother (:meth:`PositioningEngine.smooth`), which used
+    data after ``t_s`` too: not what a live engine could have published at ``t_s``."""
 
     @property
     def has_fix(self) -> bool:
@@ -282,6 +286,26 @@ class PositioningEngine:
         if self.calibration.residual_field is not None:
             off = self.calibration.residual_field.offset(obs.ref_index, xy)
         return (obs.range_mm - b - off) / (1.0 + self.calibration.scale)
+
+    def range_model(self) -> RangeModel:
+        """How this engine turns a fused observation into a range update, now (its current
+        reference map and calibration): for the offline smoother."""
+        ref = self._ref_xy().copy()
+        cfg = self.config
+
+        def sigma(o: RangeObservation) -> float:
+            # As in _track: without the calibration the survey error enters every range.
+            return o.sigma_mm if cfg.use_ec else math.hypot(o.sigma_mm, cfg.survey_sigma_mm)
+
+        return RangeModel(ref_xy=ref, correct=self._correct, sigma=sigma, model_cov=self._model_cov)
+
+    def smooth(self, records: Sequence[PoseRecord]) -> list[PoseRecord]:
+        """The offline two-filter smoother (``lidar_ips.core.smoothing``) over ``records``
+        this engine published (method ``ours``): each pose from the data before *and after*
+        it. Not causal: for analysis after the fact, never for a live map."""
+        if self.config.method != "ours":
+            raise EstimationError("smoothing needs method 'ours' (the paper's has no track)")
+        return smoothed_records(records, self.range_model(), self.config.tracker)
 
     # ------------------------------------------------------------------ input
 

@@ -1,0 +1,144 @@
+"""Offline smoothing of a finished track: the causal engine's poses, improved by the future.
+
+The engine is causal: the pose at ``t`` uses data up to ``t`` only, as a live map needs. An
+offline analysis (a survey of a route, a replay after the fact) can also use what came
+after. This module is the two-filter smoother (Fraser & Potter 1969; Bar-Shalom, Li,
+Kirubarajan 2001, section 8.6): the forward filter is the engine's own track, the backward
+filter is a fresh :class:`~lidar_ips.core.tracking.Tracker` fed the same fused ranges in
+reverse time order (every motion model of the tracker is time-symmetric: run backwards,
+a constant velocity is a constant velocity), and at each published time ``t_k``:
+
+    P_s^-1 = P_f^-1 + P_b^-1,   x_s = P_s (P_f^-1 x_f + P_b^-1 x_b)
+
+where ``(x_f, P_f)`` is the engine's estimate from the ranges up to ``t_k`` and ``(x_b,
+P_b)`` the backward filter's from the ranges after ``t_k``: disjoint data, so nothing is
+counted twice. The backward filter starts with no information (a loose prior around the
+forward track's last pose). A lagging start of the forward track is met by the backward
+filter's lead, so the motion lag of a causal filter cancels.
+
+Frames and units: room frame, mm, seconds (node clock); positions only (the heading is the
+forward track's). The range model's own uncertainty (``PoseRecord.cov`` carries it on top
+of the tracker's, the same error in every revolution) does not average between the two
+filters: it is taken out before the fusion and added back after.
+
+Segments: the backward filter runs separately over each stretch of the track between
+re-initialisations and gaps without a fix; a record without a fix stays as it is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.tracking import Tracker, TrackerConfig
+
+if TYPE_CHECKING:  # the engine imports this module (PositioningEngine.range_model)
+    from lidar_ips.core.engine import PoseRecord
+
+F64 = npt.NDArray[np.float64]
+
+LOOSE_PRIOR_SIGMA_MM = 1000.0
+"""The backward filter's starting uncertainty: no information beyond the linearisation point."""
+
+
+@dataclass(frozen=True)
+class RangeModel:
+    """How the engine turned each fused observation into a range update, so the backward
+    filter fuses exactly the same: ``ref_xy`` (n_refs, 2) mm; ``correct(obs, xy)`` the
+    corrected range (mm) near ``xy``; ``sigma(obs)`` its 1-sigma noise (mm); ``model_cov(xy)``
+    the (2, 2) covariance of the range model's own error at ``xy`` (kept out of the fusion)."""
+
+    ref_xy: F64
+    correct: Callable[[RangeObservation, F64], float]
+    sigma: Callable[[RangeObservation], float]
+    model_cov: Callable[[F64], F64]
+
+
+def _segments(records: Sequence[PoseRecord]) -> list[tuple[int, int]]:
+    """Index ranges ``[a, b)`` of consecutive records with a fix, split at re-initialisations."""
+    out: list[tuple[int, int]] = []
+    a: int | None = None
+    for k, r in enumerate(records):
+        fixed = math.isfinite(r.x_mm) and math.isfinite(r.y_mm)
+        if not fixed or r.quality == "reinit":
+            if a is not None:
+                out.append((a, k))
+            a = k if fixed else None
+        elif a is None:
+            a = k
+    if a is not None:
+        out.append((a, len(records)))
+    return out
+
+
+def _fuse(xf: F64, pf: F64, xb: F64, pb: F64) -> tuple[F64, F64]:
+    """Information-weighted combination of two independent Gaussian estimates."""
+    inf_f = np.linalg.inv(pf)
+    inf_b = np.linalg.inv(pb)
+    ps = np.linalg.inv(inf_f + inf_b)
+    ps = 0.5 * (ps + ps.T)
+    return ps @ (inf_f @ xf + inf_b @ xb), ps
+
+
+def smooth_track(
+    records: Sequence[PoseRecord], model: RangeModel, config: TrackerConfig | None = None
+) -> list[tuple[PoseRecord, F64, F64]]:
+    """Per record: ``(record, x_s (2,), cov_s (2, 2))``, the smoothed position and its
+    covariance (the range model's covariance included, like ``PoseRecord.cov``). Records
+    without a fix are returned with their own (NaN) position and covariance."""
+    out: list[tuple[PoseRecord, F64, F64]] = [
+        (r, np.array([r.x_mm, r.y_mm]), np.asarray(r.cov, np.float64)) for r in records
+    ]
+    for a, b in _segments(records):
+        seg = records[a:b]
+        last = seg[-1]
+        tr = Tracker(config)
+        xy_last = np.array([last.x_mm, last.y_mm])
+        tr.initialise(-last.t_s, xy_last, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
+        fused = 0
+        for k in range(len(seg) - 1, -1, -1):
+            rec = seg[k]
+            xf = np.array([rec.x_mm, rec.y_mm])
+            m_cov = model.model_cov(xf)
+            if fused:
+                est = tr.predict(max(-rec.t_s, tr.time_s))
+                pf = np.asarray(rec.cov, np.float64) - m_cov
+                xs, ps = _fuse(xf, pf, np.asarray(est.xy, np.float64), np.asarray(est.cov))
+                out[a + k] = (rec, xs, ps + m_cov)
+            # This revolution's ranges, latest first: the backward filter's time is -t.
+            for o in sorted(rec.observations, key=lambda o: o.t_s, reverse=True):
+                rng = model.correct(o, xf)
+                res = tr.update_range(-o.t_s, model.ref_xy[o.ref_index], rng, model.sigma(o))
+                fused += res.accepted
+    return out
+
+
+def smoothed_records(
+    records: Sequence[PoseRecord], model: RangeModel, config: TrackerConfig | None = None
+) -> list[PoseRecord]:
+    """:func:`smooth_track` written back into the records (``x_mm``, ``y_mm``, ``cov``,
+    ``sigma_mm`` the covariance's semi-major axis; everything else as it was), every record
+    with ``smoothed`` True (those without a fix too: they are part of a smoothed track)."""
+    out: list[PoseRecord] = []
+    for rec, xs, ps in smooth_track(records, model, config):
+        if not (math.isfinite(rec.x_mm) and math.isfinite(rec.y_mm)):
+            out.append(replace(rec, smoothed=True))  # no fix: nothing to smooth, same label
+            continue
+        lmax = float(np.linalg.eigvalsh(ps)[-1])
+        out.append(
+            replace(
+                rec,
+                x_mm=float(xs[0]),
+                y_mm=float(xs[1]),
+                cov=ps,
+                sigma_mm=math.sqrt(max(lmax, 0.0)),
+                smoothed=True,
+            )
+        )
+    return out
