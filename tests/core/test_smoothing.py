@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import cache
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import pytest
 from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
 from lidar_ips.core.metrics import along_cross_track
 from lidar_ips.core.smoothing import _fuse, _segments, smooth_track
+from lidar_ips.core.tracking import Tracker
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
 from lidar_ips.errors import EstimationError
 from lidar_ips.sim.scene import Scene
@@ -143,3 +146,58 @@ def test_records_without_a_fix_are_kept_and_the_paper_method_is_refused() -> Non
     )
     with pytest.raises(EstimationError, match="method 'ours'"):
         paper.smooth(recs)
+
+
+def test_a_backward_filter_that_diverges_restarts_instead_of_dragging_the_track(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The last second's ranges are those of a node a metre away (a swapped log): the
+    backward filter starts on them and must not drag the poses before them. Its manoeuvring
+    model follows the jump by itself here; when its divergence guard does trip (forced below
+    once), it restarts from nothing at that pose."""
+    scene = _ideal()
+    site = scene.true_site()
+    cap = _capture(scene, "static:M", 5.0, seed=4)
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False))
+    recs = _run(eng, cap)
+    other = _run(
+        PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False)),
+        _capture(scene, "static:K", 5.0, seed=5),
+    )
+    by_rev = {r.revolution: r for r in other}
+    spliced = [
+        replace(r, observations=by_rev[r.revolution].observations)
+        if r.t_s > 4.0 and r.revolution in by_rev
+        else r
+        for r in recs
+    ]
+
+    def early_error(smooth: list[PoseRecord]) -> float:
+        early = [s for r, s in zip(recs, smooth, strict=True) if r.has_fix and 1.5 < r.t_s < 3.0]
+        x, y, _ = cap.truth_at(np.array([s.t_s for s in early]))
+        ex = np.array([s.x_mm for s in early]) - x
+        return float(np.max(np.hypot(ex, np.array([s.y_mm for s in early]) - y)))
+
+    assert early_error(eng.smooth(spliced)) < 5.0
+    starts: list[float] = []
+    real_init = Tracker.initialise
+
+    def spy(self: Tracker, t_s: float, *args: Any, **kwargs: Any) -> None:
+        starts.append(t_s)
+        real_init(self, t_s, *args, **kwargs)
+
+    tripped = [False]
+
+    def trip_once(self: Tracker) -> bool:
+        if not tripped[0] and self.time_s < -3.9:  # not before the backward pass reaches 3.9 s
+            return False
+        if not tripped[0]:
+            tripped[0] = True
+            return True
+        return False
+
+    monkeypatch.setattr(Tracker, "initialise", spy)
+    monkeypatch.setattr(Tracker, "needs_reinit", property(trip_once))
+    smooth = eng.smooth(spliced)
+    assert len(starts) == 2 and -4.1 < starts[1] < -3.6  # the segment end, then the restart
+    assert early_error(smooth) < 5.0

@@ -22,7 +22,9 @@ of the tracker's, the same error in every revolution) does not average between t
 filters: it is taken out before the fusion and added back after.
 
 Segments: the backward filter runs separately over each stretch of the track between
-re-initialisations and gaps without a fix; a record without a fix stays as it is.
+re-initialisations and gaps without a fix; a record without a fix stays as it is. When the
+backward filter's own divergence guard trips, it restarts from nothing at that pose (the
+poses before it are then smoothed by the ranges between them and the restart).
 """
 
 from __future__ import annotations
@@ -116,6 +118,11 @@ def smooth_track(
                 rng = model.correct(o, xf)
                 res = tr.update_range(-o.t_s, model.ref_xy[o.ref_index], rng, model.sigma(o))
                 fused += res.accepted
+            if tr.needs_reinit:
+                # The backward filter lost the ranges (its own divergence guard): start it
+                # again from nothing at this pose, as at the segment's end.
+                tr.initialise(-rec.t_s, xf, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
+                fused = 0
     return out
 
 
