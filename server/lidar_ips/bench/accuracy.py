@@ -400,7 +400,7 @@ def run(
                     errors_mm(est[t4], true[t4]),
                     expected=_expected(recs, cap, lambda t, p, v: np.asarray(t >= 4.0)),
                 )
-                if m.config.method == "ours":
+                if m.config.method == "ours" and kind == "static held-out":  # the row printed
                     t, est, true, _, _ = _score(eng.smooth(recs), cap, _static_keep)
                     t4 = t >= 4.0
                     res.score(m.name, kind + " (after 4 s), smoothed").add(

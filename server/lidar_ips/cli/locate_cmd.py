@@ -7,6 +7,7 @@ import csv
 import json
 import math
 import sys
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -79,6 +80,12 @@ def format_row(r: PoseRecord) -> list[str]:
     ]
 
 
+def _records(engine: PositioningEngine, replay: Replay) -> Iterator[PoseRecord]:
+    for batch in replay.batches():
+        yield from engine.feed(batch)
+    yield from engine.finish()
+
+
 def run(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     calibration = load_calibration(args.calibration) if args.calibration else None
@@ -108,26 +115,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         w = csv.writer(out, lineterminator="\n")
         w.writerow(CSV_HEADER)
-        # Causal rows are written as they come; the smoother needs the whole track first.
-        held: list[PoseRecord] = []
-        for batch in replay.batches():
-            for rec in engine.feed(batch):
-                if args.smooth:
-                    held.append(rec)
-                else:
-                    w.writerow(format_row(rec))
-                n += 1
-                fixes += rec.has_fix
-        for rec in engine.finish():
-            if args.smooth:
-                held.append(rec)
-            else:
-                w.writerow(format_row(rec))
+        records: Iterable[PoseRecord] = _records(engine, replay)
+        if args.smooth:  # causal rows stream as they come; the smoother needs the whole track
+            records = engine.smooth(list(records))
+        for rec in records:
+            w.writerow(format_row(rec))
             n += 1
             fixes += rec.has_fix
-        if args.smooth:
-            for rec in engine.smooth(held):
-                w.writerow(format_row(rec))
     finally:
         if close:
             out.close()

@@ -290,14 +290,23 @@ class PositioningEngine:
     def range_model(self) -> RangeModel:
         """How this engine turns a fused observation into a range update, now (its current
         reference map and calibration): for the offline smoother."""
-        ref = self._ref_xy().copy()
-        cfg = self.config
+        return RangeModel(
+            ref_xy=self._ref_xy().copy(),
+            correct=self._correct,
+            sigma=self._fusion_sigma,
+            model_cov=self._model_cov,
+        )
 
-        def sigma(o: RangeObservation) -> float:
-            # As in _track: without the calibration the survey error enters every range.
-            return o.sigma_mm if cfg.use_ec else math.hypot(o.sigma_mm, cfg.survey_sigma_mm)
+    def _fusion_sigma(self, obs: RangeObservation) -> float:
+        """The 1-sigma noise a range is fused with (mm).
 
-        return RangeModel(ref_xy=ref, correct=self._correct, sigma=sigma, model_cov=self._model_cov)
+        Uncalibrated, the survey error (~30 mm) dominates every range; weighting by the
+        extraction noise alone makes the track jump between the references' inconsistent
+        pulls. It is systematic, so it also enters the published covariance (_record), not
+        only the weights."""
+        if self.config.use_ec:
+            return obs.sigma_mm
+        return math.hypot(obs.sigma_mm, self.config.survey_sigma_mm)
 
     def smooth(self, records: Sequence[PoseRecord]) -> list[PoseRecord]:
         """The offline two-filter smoother (``lidar_ips.core.smoothing``) over ``records``
@@ -633,14 +642,7 @@ class PositioningEngine:
             # (the prior of this reference's search; the residual field varies over metres).
             p_o = priors[o.ref_index]
             rng = self._correct(o, np.array([p_o.x_mm, p_o.y_mm]))
-            sigma = o.sigma_mm
-            if not cfg.use_ec:
-                # Uncalibrated, the survey error (~30 mm) dominates every range; weighting by
-                # the extraction noise alone makes the track jump between the references'
-                # inconsistent pulls. It is systematic, so it also enters the published
-                # covariance (_record), not only the weights.
-                sigma = math.hypot(sigma, cfg.survey_sigma_mm)
-            res = tr.update_range(o.t_s, ref[o.ref_index], rng, sigma)
+            res = tr.update_range(o.t_s, ref[o.ref_index], rng, self._fusion_sigma(o))
             if res.accepted:
                 used.append(o)
                 innovations.append(res.innovation)

@@ -67,11 +67,10 @@ def _segments(records: Sequence[PoseRecord]) -> list[tuple[int, int]]:
     out: list[tuple[int, int]] = []
     a: int | None = None
     for k, r in enumerate(records):
-        fixed = math.isfinite(r.x_mm) and math.isfinite(r.y_mm)
-        if not fixed or r.quality == "reinit":
+        if not r.has_fix or r.quality == "reinit":
             if a is not None:
                 out.append((a, k))
-            a = k if fixed else None
+            a = k if r.has_fix else None
         elif a is None:
             a = k
     if a is not None:
@@ -134,7 +133,7 @@ def smoothed_records(
     with ``smoothed`` True (those without a fix too: they are part of a smoothed track)."""
     out: list[PoseRecord] = []
     for rec, xs, ps in smooth_track(records, model, config):
-        if not (math.isfinite(rec.x_mm) and math.isfinite(rec.y_mm)):
+        if not rec.has_fix:
             out.append(replace(rec, smoothed=True))  # no fix: nothing to smooth, same label
             continue
         lmax = float(np.linalg.eigvalsh(ps)[-1])

@@ -437,7 +437,6 @@ def _predict_cv(  # noqa: PLR0917 - positional: runs 4x per range, 40x per secon
         sxx = q * c + k * u * u
         syy = q * c + k * v * v
         sxy = k * u * v
-    h1 = dt
     h2 = 0.5 * dt2
     h3 = dt2 * dt / 3.0
     return (
@@ -450,9 +449,9 @@ def _predict_cv(  # noqa: PLR0917 - positional: runs 4x per range, 40x per secon
             pyy + dt * (2.0 * pyv) + dt2 * pvv + syy * h3,
             pyu + dt * puv + sxy * h2,
             pyv + dt * pvv + syy * h2,
-            puu + sxx * h1,
-            puv + sxy * h1,
-            pvv + syy * h1,
+            puu + sxx * dt,
+            puv + sxy * dt,
+            pvv + syy * dt,
         ],
     )
 
