@@ -9,9 +9,15 @@ from functools import cache
 import numpy as np
 import pytest
 
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import (
+    EngineBatchError,
+    EngineConfig,
+    PoseRecord,
+    PositioningEngine,
+    process_revolutions,
+)
 from lidar_ips.core.site import Site
-from lidar_ips.core.x2 import PacketBatch, StreamDecoder
+from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler, StreamDecoder
 from lidar_ips.errors import EstimationError
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
@@ -248,3 +254,76 @@ def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() 
     assert rec is not None and rec.quality == "reinit"
     assert any("restarting there" in e for e in eng.events)
     assert float(np.hypot(rec.x_mm - m.x, rec.y_mm - m.y)) < 20.0
+
+
+def _same(a: PoseRecord | None, b: PoseRecord | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return json.dumps(
+        [a.t_s, a.x_mm, a.y_mm, a.heading_deg, a.sigma_mm, a.cov.tolist()]
+    ) == json.dumps([b.t_s, b.x_mm, b.y_mm, b.heading_deg, b.sigma_mm, b.cov.tolist()]) and (
+        a.quality,
+        a.refs_used,
+        a.statuses,
+    ) == (b.quality, b.refs_used, b.statuses)
+
+
+def test_a_batch_of_engines_gives_each_exactly_its_own_poses_and_state() -> None:
+    """process_revolutions batches the reference searches of many nodes; every node must
+    get bit for bit what its own process_revolution gives (poses and final state), in
+    every phase: acquiring, tracking, walking with wider retries, the paper's method."""
+    scene = _scene()
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    runs = [
+        ("static:M", cfg, 1),
+        ("static:K", cfg, 2),
+        ("line:1300,3720,3840,3720,1300,3720;wait=1;accel=1500;gait", cfg, 3),
+        ("line:1300,3720,3840,3720;wait=0.5;accel=1500;gait", cfg, 4),
+        ("static:M", replace(cfg, method="paper"), 5),
+    ]
+    revs: list[list[Revolution]] = []
+    for path, _, seed in runs:
+        revs.append(RevolutionAssembler().push(_batch(_capture(scene, path, 6.0, seed=seed))))
+    alone = [PositioningEngine(scene.site, "cart-1", config=c) for _, c, _ in runs]
+    batch = [PositioningEngine(scene.site, "cart-1", config=c) for _, c, _ in runs]
+    n = min(len(r) for r in revs)
+    want = [
+        [e.process_revolution(r[k]) for k in range(n)] for e, r in zip(alone, revs, strict=True)
+    ]
+    got: list[list[PoseRecord | None]] = [[] for _ in runs]
+    for k in range(n):
+        # node 1 joins late and skips a revolution: batches need not be complete or aligned
+        items = [
+            (e, r[k]) for j, (e, r) in enumerate(zip(batch, revs, strict=True)) if j != 1 or k >= 3
+        ]
+        for (e, _), rec in zip(items, process_revolutions(items), strict=True):
+            got[batch.index(e)].append(rec)
+    assert all(_same(a, b) for a, b in zip(want[0], got[0], strict=True))
+    for j in (0, 2, 3, 4):
+        assert len(got[j]) == n
+        assert all(_same(a, b) for a, b in zip(want[j], got[j], strict=True)), j
+        if runs[j][1].method == "ours":  # (the paper's has no exportable state)
+            assert json.dumps(alone[j].to_state()) == json.dumps(batch[j].to_state())
+    assert sum(r is not None and r.quality == "ok" for r in got[2]) > n // 2  # it tracked
+    with pytest.raises(ValueError, match="at most once"):
+        process_revolutions([(batch[0], revs[0][n - 1]), (batch[0], revs[0][n - 1])])
+    assert process_revolutions([]) == []
+
+
+def test_a_failing_engine_in_a_batch_does_not_cost_the_others_their_poses() -> None:
+    scene = _scene()
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    cap = _capture(scene, "static:M", 3.0)
+    revs = RevolutionAssembler().push(_batch(cap))
+    good = PositioningEngine(scene.site, "cart-1", config=cfg)
+    bad = PositioningEngine(scene.site, "cart-1", config=cfg)
+    for r in revs[:-1]:
+        process_revolutions([(good, r), (bad, r)])
+    assert good._tracking and bad._tracking
+    broken = replace(revs[-1], angle_deg=revs[-1].angle_deg[:-1])  # a corrupt revolution
+    with pytest.raises(EngineBatchError, match="1 of 2 engines failed") as info:
+        process_revolutions([(bad, broken), (good, revs[-1])])
+    assert set(info.value.errors) == {0}
+    assert info.value.results[0] is None
+    rec = info.value.results[1]
+    assert rec is not None and rec.has_fix

@@ -20,9 +20,11 @@ from _scan_synth import (
 
 from lidar_ips.core.extraction import (
     ExtractionConfig,
+    ExtractionRequest,
     PosePrior,
     ReferenceMap,
     extract,
+    extract_many,
     extract_widening,
     noise_sigma_mm,
     reference_evidence,
@@ -399,3 +401,65 @@ def test_per_reference_priors_match_one_prior_and_follow_each_pose() -> None:
     assert {o.ref_index for o in obs} == {0, 1, 2}
     with pytest.raises(ValueError, match="no prior given"):
         extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, {0: prior, 2: prior})
+
+
+@pytest.mark.parametrize("kind", ["plate", "pole"])
+def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
+    """extract_many scores all requests in one pass; each result must be bit-identical to
+    extract alone (a node's fix must not depend on which nodes share its batch): tight and
+    wide searches (chunked), one prior and per-reference priors, other revolutions and
+    maps, and a request left without candidates."""
+    site, scene = paper_scene(kind)
+    rmap = ReferenceMap.from_site(site)
+    moved = rmap.with_ref_xy(rmap.ref_xy + 40.0)
+    rng = np.random.default_rng(8)
+    reqs = []
+    for k, name in enumerate(POINTS[:5]):
+        x, y = TEST_POINTS[name]
+        h = float(rng.uniform(0.0, 360.0))
+        rev = synth_revolution(scene, (x, y, h), rng, t0=k / 6.0, index=k)
+        one = PosePrior(
+            x + rng.normal(0, 15), y + rng.normal(0, 15), h + rng.normal(0, 1), 20.0, 1.0
+        )
+        each = {
+            i: PosePrior(one.x_mm + rng.normal(0, 10), one.y_mm, one.heading_deg, 20.0 + i, 1.0 + i)
+            for i in range(3)
+        }
+        for prior in (one, each):
+            for scale in (1.0, 4.0):
+                reqs.append(
+                    ExtractionRequest(
+                        rev.t_s,
+                        rev.angle_deg,
+                        rev.distance_mm,
+                        moved if k == 2 else rmap,
+                        prior,
+                        search_scale=scale,
+                    )
+                )
+        reqs.append(
+            ExtractionRequest(rev.t_s[:0], rev.angle_deg[:0], rev.distance_mm[:0], rmap, one)
+        )
+        reqs.append(ExtractionRequest(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, one, only=[1]))
+    alone = [
+        extract(
+            r.t_s,
+            r.angle_deg,
+            r.distance_mm,
+            r.site,
+            r.prior,
+            search_scale=r.search_scale,
+            only=r.only,
+        )
+        for r in reqs
+    ]
+    together = extract_many(reqs)
+    assert together == alone
+    assert any(obs for obs, _ in together)
+    # and in another order (a batch's order does not matter either)
+    assert extract_many(reqs[::-1]) == alone[::-1]
+    # bad input in one request is named
+    bad = ExtractionRequest(rev.t_s, rev.angle_deg[:-1], rev.distance_mm, rmap, one)
+    with pytest.raises(ValueError, match="equal shapes"):
+        extract_many([reqs[0], bad])
+    assert extract_many([]) == []

@@ -35,7 +35,7 @@ continue on another process (JSON-safe), including the packets of the revolution
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -49,9 +49,11 @@ from lidar_ips.core.extraction import (
 from lidar_ips.core.extraction import (
     RETRY_REASONS,
     ExtractionConfig,
+    ExtractionRequest,
     PosePrior,
     ReferenceMap,
     extract,
+    extract_many,
     extract_widening,
 )
 from lidar_ips.core.localisation import localise
@@ -76,6 +78,9 @@ rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN
 
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
+_Extracted = tuple[list[RangeObservation], list[ReferenceStatus]]
+_Steps = Generator[ExtractionRequest, _Extracted, "PoseRecord | None"]
+"""A revolution's processing: yields its extraction requests, is sent their results."""
 _WALKING = MODEL_NAMES.index("walking")
 """The tracker model whose prediction is the consistency test's prior (measured best: the
 mixture and the manoeuvring model were worse, docs/accuracy.md)."""
@@ -308,6 +313,12 @@ class PositioningEngine:
             return obs.sigma_mm
         return math.hypot(obs.sigma_mm, self.config.survey_sigma_mm)
 
+    @property
+    def tracking(self) -> bool:
+        """True while the track runs; False while acquiring (no verified fix yet, or after a
+        divergence)."""
+        return self._tracking
+
     def smooth(self, records: Sequence[PoseRecord]) -> list[PoseRecord]:
         """The offline two-filter smoother (``lidar_ips.core.smoothing``) over ``records``
         this engine published (method ``ours``): each pose from the data before *and after*
@@ -338,6 +349,12 @@ class PositioningEngine:
 
     def process_revolution(self, rev: Revolution) -> PoseRecord | None:
         """One revolution -> its pose (None for an empty revolution)."""
+        return _drive([self._steps(rev)])[0]
+
+    def _steps(self, rev: Revolution) -> _Steps:
+        """:meth:`process_revolution` as a generator that yields its extraction requests
+        (a tracking revolution's one search, and its rare wider retries) and is sent their
+        results, so that :func:`process_revolutions` can batch them across engines."""
         if rev.t_s.size == 0:
             return None
         self.revolutions += 1
@@ -345,7 +362,7 @@ class PositioningEngine:
             return self._paper_revolution(rev)
         if not self._tracking:
             return self._acquire(rev)
-        return self._track(rev)
+        return (yield from self._track(rev))
 
     # ------------------------------------------------------------------ ours
 
@@ -555,7 +572,7 @@ class PositioningEngine:
             return fallback
         return math.degrees(math.atan2(np.mean(np.sin(vals)), np.mean(np.cos(vals)))) % 360.0
 
-    def _track(self, rev: Revolution) -> PoseRecord:
+    def _track(self, rev: Revolution) -> _Steps:
         cfg = self.config
         tr = self._tracker
         t_end = float(rev.t_s[-1])
@@ -590,7 +607,7 @@ class PositioningEngine:
             priors.append(prior)
         # One search for all references (each at its own prior): the per-call cost of the
         # template dominates a tracking revolution.
-        obs, statuses = extract(
+        obs, statuses = yield ExtractionRequest(
             rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, dict(enumerate(priors)),
             config=cfg.extraction,
         )  # fmt: skip
@@ -610,7 +627,7 @@ class PositioningEngine:
         for scale in (3.0, 9.0):
             if not retry:
                 break
-            o_r, s_r = extract(
+            o_r, s_r = yield ExtractionRequest(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap,
                 {i: priors[i] for i in retry}, config=cfg.extraction, search_scale=scale,
                 only=retry,
@@ -1021,3 +1038,71 @@ class PositioningEngine:
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:
     return ReferenceStatus(ref_index, False, RejectReason.OUTLIER, why)
+
+
+class EngineBatchError(EstimationError):
+    """Raised by :func:`process_revolutions` when some engines raised: ``errors`` maps the
+    item's index to its exception; ``results`` holds every other item's pose (None for the
+    failed ones), so none is lost. The first error is the ``__cause__``."""
+
+    def __init__(self, results: list[PoseRecord | None], errors: dict[int, Exception]) -> None:
+        super().__init__(
+            f"{len(errors)} of {len(results)} engines failed: "
+            + "; ".join(f"item {k}: {e!r}" for k, e in errors.items())
+        )
+        self.results = results
+        self.errors = errors
+
+
+def process_revolutions(
+    items: Sequence[tuple[PositioningEngine, Revolution]],
+) -> list[PoseRecord | None]:
+    """:meth:`PositioningEngine.process_revolution` of each (engine, revolution) pair, for a
+    gateway serving many nodes: the tracking revolutions' reference searches run as one
+    batch (:func:`lidar_ips.core.extraction.extract_many`), whose cost is mostly per call,
+    not per node. Each engine ends in exactly the state, and returns exactly the pose, that
+    its own ``process_revolution`` would give. An engine may appear once per call (its
+    revolutions are sequential); an engine that raises does not stop the others (see
+    :class:`EngineBatchError`)."""
+    seen: set[int] = set()
+    for eng, _ in items:
+        if id(eng) in seen:
+            raise ValueError("an engine may appear at most once per process_revolutions call")
+        seen.add(id(eng))
+    results: list[PoseRecord | None] = [None] * len(items)
+    errors: dict[int, Exception] = {}
+    _drive([eng._steps(rev) for eng, rev in items], results, errors)
+    if errors:
+        raise EngineBatchError(results, errors) from next(iter(errors.values()))
+    return results
+
+
+def _drive(
+    steps: list[_Steps],
+    results: list[PoseRecord | None] | None = None,
+    errors: dict[int, Exception] | None = None,
+) -> list[PoseRecord | None]:
+    """Run revolution generators to their end, serving each round of their extraction
+    requests with one :func:`extract_many` call. Without ``errors`` an exception propagates
+    (one generator); with it, a failing generator is recorded and the others go on."""
+    out: list[PoseRecord | None] = results if results is not None else [None] * len(steps)
+    pending: dict[int, ExtractionRequest] = {}
+
+    def advance(k: int, answer: _Extracted | None) -> None:
+        try:
+            pending[k] = next(steps[k]) if answer is None else steps[k].send(answer)
+        except StopIteration as stop:
+            out[k] = stop.value
+        except Exception as exc:
+            if errors is None:
+                raise
+            errors[k] = exc
+
+    for k in range(len(steps)):
+        advance(k, None)
+    while pending:
+        ks = list(pending)
+        answers = extract_many([pending.pop(k) for k in ks])
+        for k, ans in zip(ks, answers, strict=True):
+            advance(k, ans)
+    return out

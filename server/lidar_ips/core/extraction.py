@@ -100,8 +100,9 @@ centre is kept. Input must be at most one revolution.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from itertools import accumulate
 from typing import NamedTuple
 
 import numpy as np
@@ -431,6 +432,7 @@ def _as_1d(name: str, x: npt.ArrayLike) -> F64:
 _D, _BETA, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATE, _NUR, _DCOSNU = range(11)
 _POLE, _DMR, _CURV, _PW, _NUWR, _COSA, _R, _ELO, _EHI, _WIDTH = range(11, 21)
 _SIGT, _WT, _GATEK, _LAMT, _LAMW = range(21, 26)
+_STEP, _HALF, _DOFF, _RATE, _JOB = range(26, 31)  # the job's grid, chunk offset, rate, index
 
 _BIN_PER_DEG = 2
 _N_BINS = 360 * _BIN_PER_DEG
@@ -455,6 +457,43 @@ def _blocked(rmap: ReferenceMap, sx: float, sy: float, i: int, tol: float) -> bo
 # --------------------------------------------------------------------------- core
 
 
+class _Job(NamedTuple):
+    """One template pass (see :func:`_run`): a revolution's returns under one prior."""
+
+    t: F64
+    a: F64
+    d: F64
+    rmap: ReferenceMap
+    prior: PosePrior | Mapping[int, PosePrior]
+    search_scale: float
+    only: Iterable[int] | None
+    chunk: tuple[float, float] | None
+
+
+def _job(
+    t_s: npt.ArrayLike,
+    angle_deg: npt.ArrayLike,
+    distance_mm: npt.ArrayLike,
+    rmap: ReferenceMap,
+    prior: PosePrior | Mapping[int, PosePrior],
+    *,
+    search_scale: float = 1.0,
+    only: Iterable[int] | None = None,
+    chunk: tuple[float, float] | None = None,
+) -> _Job:
+    t_all = _as_1d("t_s", t_s)
+    a_all = _as_1d("angle_deg", angle_deg)
+    d_all = _as_1d("distance_mm", distance_mm)
+    if not (t_all.shape == a_all.shape == d_all.shape):
+        raise ValueError(
+            f"t_s, angle_deg and distance_mm must have equal shapes, got "
+            f"{t_all.shape}, {a_all.shape}, {d_all.shape}"
+        )
+    if not search_scale > 0:
+        raise ValueError(f"search_scale must be > 0, got {search_scale}")
+    return _Job(t_all, a_all, d_all, rmap, prior, search_scale, only, chunk)
+
+
 def _run(
     t_s: npt.ArrayLike,
     angle_deg: npt.ArrayLike,
@@ -476,16 +515,51 @@ def _run(
     follow its own prior. Returns are binned at the first reference's heading ``h0``; a
     reference predicted at heading ``h_i`` has its centre bearing moved by ``h_i - h0``,
     which is the same window in X2 angles (``xi = h_i - a - beta_i``)."""
-    t_all = _as_1d("t_s", t_s)
-    a_all = _as_1d("angle_deg", angle_deg)
-    d_all = _as_1d("distance_mm", distance_mm)
-    if not (t_all.shape == a_all.shape == d_all.shape):
-        raise ValueError(
-            f"t_s, angle_deg and distance_mm must have equal shapes, got "
-            f"{t_all.shape}, {a_all.shape}, {d_all.shape}"
-        )
-    if not search_scale > 0:
-        raise ValueError(f"search_scale must be > 0, got {search_scale}")
+    job = _job(
+        t_s, angle_deg, distance_mm, rmap, prior, search_scale=search_scale, only=only,
+        chunk=chunk,
+    )  # fmt: skip
+    return _run_many([job], cfg)[0]
+
+
+class _Prep(NamedTuple):
+    """A job after prediction and windowing (stages 1-2), ready to be scored with others."""
+
+    raw: _Raw
+    rows: list[list[float]]
+    cand: list[int]
+    coupled: bool
+    h: float  # heading the returns are binned at (deg)
+    d_off: float  # the chunk's offset (deg)
+    rate: float  # rotation rate (deg/s)
+    step: float  # grid step of the heading correction (deg)
+    half: int  # grid cells each side of 0
+    gid: npt.NDArray[np.intp]  # (K,) candidate of each windowed return, sorted by (gid, xi)
+    xi: F64
+    t: F64
+    d: F64
+
+
+def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
+    """:func:`_run` for several jobs at once (chunks of a wide search, references with their
+    own priors, other nodes' revolutions): the template's numpy work is done once over all
+    their candidates, since its per-call cost, not the returns, dominates a revolution.
+    Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
+    raws: list[_Raw] = []
+    preps: list[_Prep] = []
+    for job in jobs:
+        raw, prep = _prepare(job, cfg)
+        raws.append(raw)
+        if prep is not None:
+            preps.append(prep)
+    if preps:
+        _score(preps, cfg)
+    return raws
+
+
+def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
+    """Stages 1-2 of one job; ``None`` when nothing is left to score (the raw says why)."""
+    t_all, a_all, d_all, rmap, prior, search_scale, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
     coupled = isinstance(prior, PosePrior)
@@ -508,7 +582,7 @@ def _run(
         for i in range(n):
             reason[i] = RejectReason.TOO_FEW_SAMPLES
             detail[i] = "no returns in the search window"
-        return raw
+        return raw, None
 
     # ---- 1. prediction, per reference (scalar maths: faster than numpy for 3-4 targets)
     k_sig = cfg.gate_sigmas
@@ -601,7 +675,7 @@ def _run(
         cand.append(pos)
     nc = len(cand)
     if nc == 0:
-        return raw
+        return raw, None
     Pm = np.array(rows, dtype=np.float64)
 
     # ---- 2. windows: a bin table over room bearing (0.5 deg bins), wrap-safe at 0/360
@@ -669,22 +743,84 @@ def _run(
                 keep[mine] = np.abs(tc0[mine] - ref_t) < 0.25 * 360.0 / rate
         idx, gid, xi, key, t = idx[keep], gid[keep], xi[keep], key[keep], t[keep]
     d = d_all[idx]
-    K = idx.shape[0]
-    counts = np.bincount(gid, minlength=nc)
-    ends = np.cumsum(counts)
-    begins = ends - counts
-    counts_l = counts.tolist()
+    counts_l = np.bincount(gid, minlength=nc).tolist()
     for c in range(nc):
         if counts_l[c] == 0:
             reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
             detail[cand[c]] = "no returns in the search window"
-    if K == 0:
-        return raw
+    if idx.shape[0] == 0:
+        return raw, None
+    # The grid of heading corrections: over the widest window of the job.
+    Umax = max(r[_U] for r in rows)
+    step = cfg.grid_step_deg
+    half = 0 if Umax < step / 2 else math.ceil(Umax / step)
+    if 2 * half + 1 > cfg.max_grid:
+        half = (cfg.max_grid - 1) // 2
+        step = Umax / half
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, half, gid, xi, t, d)
+
+
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
+    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
+    k_sig = cfg.gate_sigmas
+    # Candidates of all jobs in one table (job j's candidate c is row first[j] + c), with
+    # the job's own figures in extra columns; each job keeps its own grid, padded to the
+    # longest one with cells outside the search.
+    n_jobs = len(preps)
+    n_of = [len(p.cand) for p in preps]
+    k_of = [p.gid.shape[0] for p in preps]
+    first = list(accumulate(n_of, initial=0))
+    nc = first[-1]
+    rows = [r for p in preps for r in p.rows]
+    Pm = np.array(
+        [
+            [*r, p.step, float(p.half), p.d_off, p.rate, float(j)]
+            for j, p in enumerate(preps)
+            for r in p.rows
+        ],
+        dtype=np.float64,
+    )
+    if n_jobs == 1:
+        p0 = preps[0]
+        gid, xi, t, d = p0.gid, p0.xi, p0.t, p0.d
+    else:
+        gid = np.concatenate([p.gid + f for p, f in zip(preps, first, strict=False)])
+        xi = np.concatenate([p.xi for p in preps])
+        t = np.concatenate([p.t for p in preps])
+        d = np.concatenate([p.d for p in preps])
+    K = gid.shape[0]
+    key = gid * 1000.0 + xi  # sorted: each job's returns are sorted by (gid, xi)
+    counts = np.bincount(gid, minlength=nc)
+    ends = np.cumsum(counts)
+    begins = ends - counts
+    counts_l = counts.tolist()
+    step_c, half_c, d_off_c, rate_c = Pm[:, _STEP], Pm[:, _HALF], Pm[:, _DOFF], Pm[:, _RATE]
+    grids = {(p.step, p.half) for p in preps}
+    cells: BOOL | None = None  # cells of each job's own grid (None: one grid for all)
+    if len(grids) == 1:
+        step, half = next(iter(grids))
+        grid = step * np.arange(-half, half + 1, dtype=np.float64)
+        delta = np.broadcast_to(grid, (nc, 2 * half + 1))
+    else:
+        G = 2 * max(p.half for p in preps) + 1
+        delta = np.empty((nc, G))
+        cells = np.zeros((nc, G), dtype=np.bool_)
+        for p, f, n in zip(preps, first, n_of, strict=False):
+            g = 2 * p.half + 1
+            delta[f : f + n, :g] = p.step * np.arange(-p.half, p.half + 1, dtype=np.float64)
+            delta[f : f + n, g:] = p.step * p.half
+            cells[f : f + n, :g] = True
+    G = delta.shape[1]
+    jc = Pm[:, _JOB].astype(np.intp)  # job of each candidate
+    # Prefix sums: one block per job, a zero row then its returns (see template()).
+    row_k = np.arange(1, K + 1) if n_jobs == 1 else np.arange(1, K + 1) + jc[gid]
+    starts = list(accumulate(k_of, initial=0))
+    blocks = [(s + j, s + j + k + 1) for j, (s, k) in enumerate(zip(starts, k_of, strict=False))]
 
     # ---- 3. template posterior over the heading correction delta (deg), by prefix sums
     Pk = Pm[gid]  # (K, _NPAR) per-return copy of its target's parameters
     xr = xi * (math.pi / 180.0)
-    any_pole = any(r[_POLE] > 0 for r in rows)
+    any_pole = bool((Pm[:, _POLE] > 0).any())
     # Target range along each beam and its slope g = d rho / d xi (mm / rad), so that a
     # shift delta changes the residual to first order by -g delta (plate: rho = D cos(nu) /
     # cos(xi - nu), g = rho tan(xi - nu); pole: rho ~ D - R + a xi^2, g = 2 a xi, exact up
@@ -712,20 +848,12 @@ def _run(
     u_w = np.where(gw, u_w, 0.0)
     g_w = np.where(gw, g_w, 0.0)
 
-    Umax = max(r[_U] for r in rows)
-    step = cfg.grid_step_deg
-    half = 0 if Umax < step / 2 else math.ceil(Umax / step)
-    if 2 * half + 1 > cfg.max_grid:
-        half = (cfg.max_grid - 1) // 2
-        step = Umax / half
-    delta = step * np.arange(-half, half + 1, dtype=np.float64)
-    G = delta.shape[0]
     dr = delta * (math.pi / 180.0)
     dr2 = dr * dr
     # Returns are sorted by (candidate, xi): at shift delta a target's core holds the returns
     # with xi in [c_lo - delta, c_hi - delta], a contiguous run found by binary search.
     bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
-    run_at = key.searchsorted(bounds[:, :, None] - delta)  # (nc, 4, G) run boundaries
+    run_at = key.searchsorted(bounds[:, :, None] - delta[:, None, :])  # (nc, 4, G) run ends
     T2 = cfg.truncation_sigmas**2
     lam_tc = Pm[:, _LAMT, None]
     lam_wc = Pm[:, _LAMW, None]
@@ -737,28 +865,33 @@ def _run(
         """L (nc, G), chi2 of "no target" (nc,), core sums and background sums (nc, G, 15)."""
         # Prefix sums (row 0 = 0), target block: w, w u, w u^2, out-of-gate, w g, w g^2,
         # w g u, 1; wall block: w, w u, w u^2, out-of-gate, w g, w g^2, w g u.
-        M = np.zeros((K + 1, 15))
+        B = np.empty((K, 15))
         wt = w * gt
-        M[1:, 0] = wt
-        np.multiply(wt, u_t, out=M[1:, 1])
-        np.multiply(M[1:, 1], u_t, out=M[1:, 2])
-        M[1:, 3] = ~gt
-        np.multiply(wt, g_t, out=M[1:, 4])
-        np.multiply(M[1:, 4], g_t, out=M[1:, 5])
-        np.multiply(M[1:, 4], u_t, out=M[1:, 6])
-        M[1:, 7] = 1.0
-        np.multiply(w, gw, out=M[1:, 8])
-        np.multiply(M[1:, 8], u_w, out=M[1:, 9])
-        np.multiply(M[1:, 9], u_w, out=M[1:, 10])
-        M[1:, 11] = ~gw
-        np.multiply(M[1:, 8], g_w, out=M[1:, 12])
-        np.multiply(M[1:, 12], g_w, out=M[1:, 13])
-        np.multiply(M[1:, 12], u_w, out=M[1:, 14])
-        M.cumsum(axis=0, out=M)
-        Mi = M[run_at]  # (nc, 4, G, 15)
+        B[:, 0] = wt
+        np.multiply(wt, u_t, out=B[:, 1])
+        np.multiply(B[:, 1], u_t, out=B[:, 2])
+        B[:, 3] = ~gt
+        np.multiply(wt, g_t, out=B[:, 4])
+        np.multiply(B[:, 4], g_t, out=B[:, 5])
+        np.multiply(B[:, 4], u_t, out=B[:, 6])
+        B[:, 7] = 1.0
+        np.multiply(w, gw, out=B[:, 8])
+        np.multiply(B[:, 8], u_w, out=B[:, 9])
+        np.multiply(B[:, 9], u_w, out=B[:, 10])
+        B[:, 11] = ~gw
+        np.multiply(B[:, 8], g_w, out=B[:, 12])
+        np.multiply(B[:, 12], g_w, out=B[:, 13])
+        np.multiply(B[:, 12], u_w, out=B[:, 14])
+        # One block of prefix sums per job (a zero row, then its returns), each summed on its
+        # own: a job's sums, and so its result, do not depend on the jobs scored with it.
+        M = np.zeros((K + n_jobs, 15))
+        M[row_k] = B
+        for lo, hi in blocks:
+            np.cumsum(M[lo:hi], axis=0, out=M[lo:hi])
+        Mi = M[run_at + jc[:, None, None]]  # (nc, 4, G, 15)
         on = Mi[:, 1] - Mi[:, 0]  # core
         inner = Mi[:, 3] - Mi[:, 2]  # core + band
-        tot = M[ends] - M[begins]  # (nc, 15)
+        tot = M[ends + jc] - M[begins + jc]  # (nc, 15)
         off = tot[:, None, :] - inner
         # chi2 of v = u - g delta about the best offset c, which has a Gaussian prior
         # N(mu, 1 / lambda) (ridge): min_c sum w (v - c)^2 + lambda (c - mu)^2 = S_vv +
@@ -793,15 +926,17 @@ def _run(
 
     rows_i = np.arange(nc)
     beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9
-    prior_pen = ((delta + d_off) / Pm[:, _SIGA, None]) ** 2
+    if cells is not None:
+        beyond |= ~cells
+    prior_pen = ((delta + d_off_c[:, None]) / Pm[:, _SIGA, None]) ** 2
     L, chi_null, on, off = template(gt, gw)
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-score with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass).
     logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
     jstar = logp.argmax(axis=1)
-    drs = dr[jstar]
-    ds = (delta[jstar])[gid]
+    drs = dr[rows_i, jstar]
+    ds = delta[rows_i, jstar][gid]
     on_j = on[rows_i, jstar]
     off_j = off[rows_i, jstar]
     c_t = (on_j[:, 1] - drs * on_j[:, 4] + Pm[:, _LAMT] * Pm[:, _CURV] * drs * drs) / (
@@ -825,16 +960,19 @@ def _run(
     lbest = logp[rows_i, jstar]
     ev = chi_null - L[rows_i, jstar]
     post = np.exp(logp - lbest[:, None])
-    post /= post.sum(axis=1, keepdims=True)
-    d_hat = post @ delta
-    s_hat = np.sqrt(np.maximum(post @ (delta * delta) - d_hat * d_hat, (step * step) / 12.0))
+    # Sums over the grid as running sums (sequential): the padding cells (0) then leave a
+    # job's figures exactly as they are alone.
+    post /= post.cumsum(axis=1)[:, -1:]
+    d_hat = (post * delta).cumsum(axis=1)[:, -1]
+    m2 = (post * (delta * delta)).cumsum(axis=1)[:, -1]
+    s_hat = np.sqrt(np.maximum(m2 - d_hat * d_hat, (step_c * step_c) / 12.0))
     # The template locates each edge only within a beam interval (uniform over the beam
     # spacing b): the centre, the mean of two edges, is good to b / sqrt(24) at best (0.15 deg
     # at 6 Hz), however sharp the posterior; never claim more than the prior either.
-    beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
-    s_hat = np.minimum(np.maximum(s_hat, beam_floor), Pm[:, _SIGA])
+    beam_floor_c = rate_c / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+    s_hat = np.minimum(np.maximum(s_hat, beam_floor_c), Pm[:, _SIGA])
     # A second location nearly as good as the best, farther than the target's own width.
-    d_star = delta[jstar]
+    d_star = delta[rows_i, jstar]
     far = np.abs(delta - d_star[:, None]) > Pm[:, _WIDTH, None]
     second = np.where(far, logp, -np.inf).max(axis=1)
     # Does the background match the map? The share of background returns (at the best shift)
@@ -843,7 +981,7 @@ def _run(
     # puts it (its offset beyond k sigma) or fits few of the background returns.
     off_j = off[rows_i, jstar]
     wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
-    drj = dr[jstar]
+    drj = dr[rows_i, jstar]
     c_wall = (off_j[:, 9] - drj * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
     # The wall's residual trend across the window measures the rotation itself:
     # v = u - g delta_w - c by least squares over the background returns (2 x 2 normal
@@ -879,8 +1017,10 @@ def _run(
     # target is predicted to be.
     F = np.zeros((nc, G + 1))
     post.cumsum(axis=1, out=F[:, 1:])
-    hi_x = (Pk[:, _CHI] - xi) * (1.0 / step) + (half + 1 + 1e-9)
-    lo_x = (Pk[:, _CLO] - xi) * (1.0 / step) + (half - 1e-9)
+    inv_step_k = (1.0 / step_c)[gid]
+    half_k = half_c[gid]
+    hi_x = (Pk[:, _CHI] - xi) * inv_step_k + (half_k + 1 + 1e-9)
+    lo_x = (Pk[:, _CLO] - xi) * inv_step_k + (half_k - 1e-9)
     j_hi = np.minimum(np.maximum(hi_x, 0.0), G).astype(np.intp)
     j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
     sel = (F[gid, j_hi] - F[gid, j_lo]) >= cfg.select_probability
@@ -889,9 +1029,12 @@ def _run(
     # the prior is suspect for all, and none is selected by its predicted location alone.
     # Per-reference priors are judged one by one (as if searched separately): measured on
     # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
-    suspect = coupled and bool(mismatch.any())
-    if suspect:
-        sel &= detected[gid]
+    suspect_l = [
+        p.coupled and bool(mismatch[f : f + n].any())
+        for p, f, n in zip(preps, first, n_of, strict=False)
+    ]
+    if any(suspect_l):
+        sel &= detected[gid] | ~np.repeat(suspect_l, n_of)[gid]
     if detected.any():
         # With evidence, the best shift's core and band returns that fit the target (within
         # 3 sigma, and better than the wall) are on it too: the posterior may hesitate between
@@ -933,145 +1076,149 @@ def _run(
         members[g].append(j)
     sig_m2 = math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
     rej_k, hub_k, n_it = cfg.reject_sigmas, cfg.huber_k, cfg.irls_iterations
-    for c in range(nc):
-        if counts_l[c] == 0:
-            continue
-        pos = cand[c]
-        row = rows[c]
-        evidence[pos] = ev_l[c]
-        U = row[_U]
-        if ev_l[c] >= cfg.evidence_min and lbest_l[c] - second_l[c] < cfg.ambiguity_margin:
-            reason[pos] = RejectReason.AMBIGUOUS
-            detail[pos] = (
-                f"two candidate locations within the +-{U:.2f} deg search "
-                f"(posterior gap {lbest_l[c] - second_l[c]:.1f})"
-            )
-            continue
-        if ev_l[c] <= -cfg.evidence_min:
-            reason[pos] = RejectReason.TOO_FEW_SAMPLES
-            detail[pos] = (
-                f"the returns where the target is predicted fit its wall better "
-                f"(evidence {ev_l[c]:.1f}): it is not there"
-            )
-            continue
-        if occluded_l[c]:
-            reason[pos] = RejectReason.OCCLUDED
-            detail[pos] = (
-                f"{int(n_near_l[c])} return(s) where the target must be are nearer than it"
-            )
-            continue
-        if suspect and not mismatch_l[c] and ev_l[c] < cfg.evidence_min:
-            reason[pos] = RejectReason.TOO_FEW_SAMPLES
-            detail[pos] = (
-                f"not distinguishable from its wall (evidence {ev_l[c]:.1f}) and the prior is "
-                f"suspect (another target's scene does not match the map)"
-            )
-            continue
-        if mismatch_l[c]:
-            reason[pos] = RejectReason.TOO_FEW_SAMPLES
-            detail[pos] = (
-                f"the scene around the target does not match the map ({wall_fit_l[c]:.0%} of "
-                f"the background returns fit its wall, {c_wall_l[c]:+.0f} mm off): the prior "
-                f"is off"
-            )
-            continue
-        is_pole = row[_POLE] > 0
-        D, R = row[_D], row[_R]
-        nu = row[_NUR]
-        cnu, snu = math.cos(nu), math.sin(nu)
-        # Residual to the target at the corrected bearing; split by the gate.
-        good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
-        n_near_c = 0
-        for j in members[c]:
-            X = X_l[j]
-            if is_pole:
-                sX = D * math.sin(X)
-                rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
-            else:
-                rho = row[_DCOSNU] / math.cos(X - nu)
-            e = sd_l[j] - rho
-            if e < -gk_l[j]:
-                n_near_c += 1
-            elif e <= gk_l[j]:
-                good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
-        need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-        if len(good) < need:
-            if n_near_c:
-                reason[pos] = RejectReason.OCCLUDED
-                detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-            elif not members[c]:
+    for jb, (p, f) in enumerate(zip(preps, first, strict=False)):
+        (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
+         out_n, out_rms, out_score, out_delta) = p.raw  # fmt: skip
+        h, rate, d_off, suspect = p.h, p.rate, p.d_off, suspect_l[jb]
+        beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+        for c in range(f, f + len(p.cand)):
+            if counts_l[c] == 0:
+                continue
+            pos = p.cand[c - f]
+            row = rows[c]
+            evidence[pos] = ev_l[c]
+            U = row[_U]
+            if ev_l[c] >= cfg.evidence_min and lbest_l[c] - second_l[c] < cfg.ambiguity_margin:
                 reason[pos] = RejectReason.AMBIGUOUS
                 detail[pos] = (
-                    f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
-                    f"search +-{U:.2f} deg)"
+                    f"two candidate locations within the +-{U:.2f} deg search "
+                    f"(posterior gap {lbest_l[c] - second_l[c]:.1f})"
+                )
+                continue
+            if ev_l[c] <= -cfg.evidence_min:
+                reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                detail[pos] = (
+                    f"the returns where the target is predicted fit its wall better "
+                    f"(evidence {ev_l[c]:.1f}): it is not there"
+                )
+                continue
+            if occluded_l[c]:
+                reason[pos] = RejectReason.OCCLUDED
+                detail[pos] = (
+                    f"{int(n_near_l[c])} return(s) where the target must be are nearer than it"
+                )
+                continue
+            if suspect and not mismatch_l[c] and ev_l[c] < cfg.evidence_min:
+                reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                detail[pos] = (
+                    f"not distinguishable from its wall (evidence {ev_l[c]:.1f}) and the prior is "
+                    f"suspect (another target's scene does not match the map)"
+                )
+                continue
+            if mismatch_l[c]:
+                reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                detail[pos] = (
+                    f"the scene around the target does not match the map ({wall_fit_l[c]:.0%} of "
+                    f"the background returns fit its wall, {c_wall_l[c]:+.0f} mm off): the prior "
+                    f"is off"
+                )
+                continue
+            is_pole = row[_POLE] > 0
+            D, R = row[_D], row[_R]
+            nu = row[_NUR]
+            cnu, snu = math.cos(nu), math.sin(nu)
+            # Residual to the target at the corrected bearing; split by the gate.
+            good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
+            n_near_c = 0
+            for j in members[c]:
+                X = X_l[j]
+                if is_pole:
+                    sX = D * math.sin(X)
+                    rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
+                else:
+                    rho = row[_DCOSNU] / math.cos(X - nu)
+                e = sd_l[j] - rho
+                if e < -gk_l[j]:
+                    n_near_c += 1
+                elif e <= gk_l[j]:
+                    good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
+            need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
+            if len(good) < need:
+                if n_near_c:
+                    reason[pos] = RejectReason.OCCLUDED
+                    detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
+                elif not members[c]:
+                    reason[pos] = RejectReason.AMBIGUOUS
+                    detail[pos] = (
+                        f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
+                        f"search +-{U:.2f} deg)"
+                    )
+                else:
+                    reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                    detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
+                continue
+            # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
+            # second surface inside the gate cannot drag the start. Usually all agree.
+            es = [g[0] for g in good]
+            s_min = min(g[1] for g in good)
+            if max(es) - min(es) <= 3.0 * s_min:
+                wts = [1.0] * len(good)
+            else:
+                best_j, best_s = 0, -1.0
+                for j, (e, s_, _, X, _) in enumerate(good):
+                    score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
+                    if score > best_s:
+                        best_j, best_s = j, score
+                e0, s0_ = good[best_j][0], good[best_j][1]
+                wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
+            if is_pole:
+                e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
+                # The template saw the same returns: a looser prior on the bearing, so the arc
+                # decides where it can (double counting would pull the fit off the returns).
+                sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
+                fit = _fit_pole(
+                    good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
                 )
             else:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
-            continue
-        # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
-        # second surface inside the gate cannot drag the start. Usually all agree.
-        es = [g[0] for g in good]
-        s_min = min(g[1] for g in good)
-        if max(es) - min(es) <= 3.0 * s_min:
-            wts = [1.0] * len(good)
-        else:
-            best_j, best_s = 0, -1.0
-            for j, (e, s_, _, X, _) in enumerate(good):
-                score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
-                if score > best_s:
-                    best_j, best_s = j, score
-            e0, s0_ = good[best_j][0], good[best_j][1]
-            wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
-        if is_pole:
-            e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
-            # The template saw the same returns: a looser prior on the bearing, so the arc
-            # decides where it can (double counting would pull the fit off the returns).
-            sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
-            fit = _fit_pole(
-                good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
-            )
-        else:
-            fit = _fit_plate(
-                good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
-                rej=rej_k, hub=hub_k, iters=n_it,
-            )  # fmt: skip
-        rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc = fit
-        if n_used <= 1:
-            var_rng *= cfg.single_return_inflation**2
-        if is_pole:
-            sigma_mm = math.sqrt(var_rng)
-            sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
-        else:
-            sig_ang = s_hat_l[c]
-            # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
-            # and the range by D e tan(alpha).
-            cos_a = row[_COSA]
-            tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
-            s_lat = D * math.radians(sig_ang) * tan_a
-            sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
-        if n_used < need or not math.isfinite(rng_mm):
-            reason[pos] = RejectReason.OUTLIER
-            detail[pos] = "returns on the target are inconsistent with its surface"
-        elif n_rej >= 2 and n_rej >= n_used:
-            reason[pos] = RejectReason.AMBIGUOUS
-            detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
-        elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
-            reason[pos] = RejectReason.OUTLIER
-            detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
-        else:
-            used[pos] = True
-            out_range[pos] = rng_mm
-            out_angle[pos] = (h + d_hat_l[c] - row[_BETA] - math.degrees(psi)) % 360.0
-            out_t[pos] = tc - math.degrees(psi) / rate
-            out_sigma[pos] = sigma_mm
-            out_sig_a[pos] = sig_ang
-            dtot = d_off + d_hat_l[c]
-            out_delta[pos] = dtot
-            out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
-            out_n[pos] = n_used
-            out_rms[pos] = rms
-    return raw
+                fit = _fit_plate(
+                    good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
+                    rej=rej_k, hub=hub_k, iters=n_it,
+                )  # fmt: skip
+            rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc = fit
+            if n_used <= 1:
+                var_rng *= cfg.single_return_inflation**2
+            if is_pole:
+                sigma_mm = math.sqrt(var_rng)
+                sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
+            else:
+                sig_ang = s_hat_l[c]
+                # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
+                # and the range by D e tan(alpha).
+                cos_a = row[_COSA]
+                tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
+                s_lat = D * math.radians(sig_ang) * tan_a
+                sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+            if n_used < need or not math.isfinite(rng_mm):
+                reason[pos] = RejectReason.OUTLIER
+                detail[pos] = "returns on the target are inconsistent with its surface"
+            elif n_rej >= 2 and n_rej >= n_used:
+                reason[pos] = RejectReason.AMBIGUOUS
+                detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
+            elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+                reason[pos] = RejectReason.OUTLIER
+                detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
+            else:
+                used[pos] = True
+                out_range[pos] = rng_mm
+                out_angle[pos] = (h + d_hat_l[c] - row[_BETA] - math.degrees(psi)) % 360.0
+                out_t[pos] = tc - math.degrees(psi) / rate
+                out_sigma[pos] = sigma_mm
+                out_sig_a[pos] = sig_ang
+                dtot = d_off + d_hat_l[c]
+                out_delta[pos] = dtot
+                out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
+                out_n[pos] = n_used
+                out_rms[pos] = rms
 
 
 _Fit = tuple[float, float, float, float, float, int, int, float]
@@ -1233,6 +1380,9 @@ def _fit_stats(
     return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc)
 
 
+_Combine = Callable[[Sequence[_Raw]], _Raw]
+
+
 def _search(
     t_s: npt.ArrayLike,
     angle_deg: npt.ArrayLike,
@@ -1249,11 +1399,28 @@ def _search(
     The template's first-order model of a heading shift holds for a few degrees; a wider
     search (a poor prior, ``search_scale``) runs the template around several trial headings
     and keeps, per reference, the detection with the best evidence under the prior. With one
-    prior per reference, the references whose windows fit one pass share it (one call: the
-    per-call cost dominates a tracking revolution); the others are searched one by one.
+    prior per reference, the references whose windows fit one pass share it; the others are
+    searched one by one. All these passes are scored in one :func:`_run_many` call.
     """
-    if not search_scale > 0:
-        raise ValueError(f"search_scale must be > 0, got {search_scale}")
+    job = _job(t_s, angle_deg, distance_mm, rmap, prior, search_scale=search_scale, only=only)
+    return _search_many([job], cfg)[0]
+
+
+def _search_many(requests: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
+    """:func:`_search` of each request (a job without ``chunk``), all passes in one call."""
+    plans = [_plan(r, cfg) for r in requests]
+    raws = _run_many([j for jobs, _ in plans for j in jobs], cfg)
+    out: list[_Raw] = []
+    k = 0
+    for jobs, combine in plans:
+        out.append(combine(raws[k : k + len(jobs)]))
+        k += len(jobs)
+    return out
+
+
+def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
+    """The template passes :func:`_search` needs for ``req``, and how their raws combine."""
+    t, a, d, rmap, prior, search_scale, only, _ = req
     if not isinstance(prior, PosePrior):
         refs = _refs(rmap, only)
         pri = _priors(prior, refs)
@@ -1262,35 +1429,21 @@ def _search(
             for i, p in zip(refs, pri, strict=True)
             if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
         ]
-        parts = []
+        jobs: list[_Job] = []
+        parts: list[tuple[int, int, _Combine]] = []
         if narrow:
-            parts.append(
-                _run(
-                    t_s,
-                    angle_deg,
-                    distance_mm,
-                    rmap,
-                    prior,
-                    cfg=cfg,
-                    search_scale=search_scale,
-                    only=narrow,
-                )
-            )
-        parts += [
-            _search(
-                t_s,
-                angle_deg,
-                distance_mm,
-                rmap,
-                p,
-                cfg=cfg,
-                search_scale=search_scale,
-                only=[i],
-            )
-            for i, p in zip(refs, pri, strict=True)
-            if i not in narrow
-        ]
-        return _merge(parts)
+            jobs.append(req._replace(only=narrow))
+            parts.append((0, 1, _first))
+        for i, p in zip(refs, pri, strict=True):
+            if i not in narrow:
+                sub, combine = _plan(req._replace(prior=p, only=[i]), cfg)
+                parts.append((len(jobs), len(jobs) + len(sub), combine))
+                jobs += sub
+
+        def merged(raws: Sequence[_Raw]) -> _Raw:
+            return _merge([combine(raws[lo:hi]) for lo, hi, combine in parts])
+
+        return jobs, merged
     half = cfg.search_chunk_deg
     k = cfg.gate_sigmas
     sig_xy = prior.sigma_xy_mm * search_scale
@@ -1301,23 +1454,34 @@ def _search(
         default=math.inf,
     )
     if k * math.hypot(sig_h, math.degrees(sig_xy / d_min)) <= half:
-        return _run(
-            t_s, angle_deg, distance_mm, rmap, prior, cfg=cfg, search_scale=search_scale, only=only
-        )
+        return [req], _first
     rel = rmap.ref_xy - np.array([prior.x_mm, prior.y_mm])
     D = np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1.0)
     U = k * np.hypot(sig_h, np.degrees(sig_xy / D))
-    wide = PosePrior(prior.x_mm, prior.y_mm, prior.heading_deg, sig_xy, sig_h)
     m = math.ceil(float(U.max()) / half)
     offsets = [j * half for j in range(-m, m + 1)]
-    runs = []
+    jobs = []
     for off in offsets:
-        trial = PosePrior(wide.x_mm, wide.y_mm, wide.heading_deg + off, sig_xy, sig_h)
-        runs.append(
-            _run(t_s, angle_deg, distance_mm, rmap, trial, cfg=cfg, only=only, chunk=(off, half))
-        )
-    centre = runs[m]
+        trial = PosePrior(prior.x_mm, prior.y_mm, prior.heading_deg + off, sig_xy, sig_h)
+        jobs.append(_Job(t, a, d, rmap, trial, 1.0, only, (off, half)))
     width = np.degrees(2.0 * np.maximum(rmap.width_mm / 2.0, rmap.radius_mm) / D)
+
+    def best_chunk(runs: Sequence[_Raw]) -> _Raw:
+        return _best_chunk(runs, offsets, U, width, cfg)
+
+    return jobs, best_chunk
+
+
+def _first(raws: Sequence[_Raw]) -> _Raw:
+    return raws[0]
+
+
+def _best_chunk(
+    runs: Sequence[_Raw], offsets: Sequence[float], U: F64, width: F64, cfg: ExtractionConfig
+) -> _Raw:
+    """Per reference, the detection of the chunk with the best score (wide searches)."""
+    half = cfg.search_chunk_deg
+    centre = runs[len(runs) // 2]
     out = _Raw._make(list(f) for f in centre)  # copies: the chunks' lists stay as they are
     for pos, i in enumerate(centre.refs):
         # Keep a detection only from the chunk whose central half holds it: near a chunk's
@@ -1453,13 +1617,60 @@ def extract(
     Returns the observations of the references used (in index order) and one status per
     considered reference. See the module docstring for what the fields mean.
     """
-    rmap = _as_map(site, ref_xy)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        raw = _search(
-            t_s, angle_deg, distance_mm, rmap, prior, cfg=config, search_scale=search_scale,
-            only=only,
-        )  # fmt: skip
-    return _package(raw)
+    req = ExtractionRequest(
+        t_s, angle_deg, distance_mm, site, prior, ref_xy=ref_xy, config=config,
+        search_scale=search_scale, only=only,
+    )  # fmt: skip
+    return extract_many([req])[0]
+
+
+@dataclass(frozen=True, eq=False)
+class ExtractionRequest:
+    """The arguments of one :func:`extract` call, for :func:`extract_many`."""
+
+    t_s: npt.ArrayLike
+    angle_deg: npt.ArrayLike
+    distance_mm: npt.ArrayLike
+    site: Site | ReferenceMap
+    prior: PosePrior | Mapping[int, PosePrior]
+    ref_xy: npt.ArrayLike | None = None
+    config: ExtractionConfig = DEFAULT_CONFIG
+    search_scale: float = 1.0
+    only: Iterable[int] | None = None
+
+
+def extract_many(
+    requests: Sequence[ExtractionRequest],
+) -> list[tuple[list[RangeObservation], list[ReferenceStatus]]]:
+    """:func:`extract` of every request (the revolutions of many nodes, say), in order.
+
+    The template's numpy work runs once over the candidates of all requests that share a
+    config: its per-call cost, not the number of returns, dominates a revolution, so a
+    gateway serving many nodes pays it once per batch. Each result is exactly the one
+    :func:`extract` gives for that request alone (every job's sums are kept apart).
+    """
+    out: list[tuple[list[RangeObservation], list[ReferenceStatus]] | None] = [None] * len(requests)
+    groups: dict[ExtractionConfig, list[int]] = {}
+    for k, r in enumerate(requests):
+        groups.setdefault(r.config, []).append(k)
+    for cfg, ks in groups.items():
+        jobs = [
+            _job(
+                r.t_s,
+                r.angle_deg,
+                r.distance_mm,
+                _as_map(r.site, r.ref_xy),
+                r.prior,
+                search_scale=r.search_scale,
+                only=r.only,
+            )
+            for r in (requests[k] for k in ks)
+        ]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            raws = _search_many(jobs, cfg)
+        for k, raw in zip(ks, raws, strict=True):
+            out[k] = _package(raw)
+    return [o for o in out if o is not None]
 
 
 RETRY_REASONS = frozenset(
