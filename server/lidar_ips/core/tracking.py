@@ -92,6 +92,7 @@ Everything is pure Python and numpy (for the transition matrix and outputs only)
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -572,6 +573,20 @@ def _expm(a: F64) -> F64:
     return np.asarray(out, dtype=np.float64)
 
 
+@functools.lru_cache(maxsize=4096)
+def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> list[list[float]]:
+    """``expm(G dt)`` of the mode-switch generator ``G`` (``rates`` off the diagonal, rows
+    summing to 0) over ``dt_ms`` milliseconds, rows renormalised. Read-only: shared."""
+    gen = np.array(rates, dtype=np.float64)
+    np.fill_diagonal(gen, 0.0)
+    np.fill_diagonal(gen, -gen.sum(axis=1))
+    mat = _expm(gen * (dt_ms / 1000.0))
+    mat = np.clip(mat, 0.0, None)
+    mat /= mat.sum(axis=1, keepdims=True)
+    out: list[list[float]] = mat.tolist()
+    return out
+
+
 def _cov4_to_array(c: list[float]) -> F64:
     xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
     return np.array(
@@ -605,10 +620,7 @@ class Tracker:
         self._v_var = cfg.stationary_velocity_sigma_mm_s**2
         self._cross = (1.0, 1.0, cfg.walking_cross_q_ratio, cfg.manoeuvre_cross_q_ratio)
         self._v0_2 = cfg.anisotropy_speed_mm_s**2
-        self._gen = np.array(cfg.mode_switch_rates_hz, dtype=np.float64)
-        np.fill_diagonal(self._gen, 0.0)
-        np.fill_diagonal(self._gen, -self._gen.sum(axis=1))
-        self._pi_cache: dict[int, list[list[float]]] = {}
+        self._rates = tuple(tuple(float(v) for v in row) for row in cfg.mode_switch_rates_hz)
         # Hot-path copies of the configuration (attribute chains cost at 40 updates/s/node).
         self._gate = cfg.gate_sigma
         self._huber_k = cfg.huber_k
@@ -768,19 +780,10 @@ class Tracker:
         """``Pi = expm(G dt)``, ``Pi[i][j] = P(model j at the end | model i at the start)``.
 
         Cached by whole milliseconds of ``dt`` (mixing intervals repeat; a millisecond changes
-        switching probabilities by < 0.1 % of themselves).
+        switching probabilities by < 0.1 % of themselves), across trackers: every node of a
+        gateway shares the few hundred intervals that occur.
         """
-        key = round(dt * 1000.0)
-        pi = self._pi_cache.get(key)
-        if pi is None:
-            if len(self._pi_cache) >= 1024:
-                self._pi_cache.clear()
-            mat = _expm(self._gen * (key / 1000.0))
-            mat = np.clip(mat, 0.0, None)
-            mat /= mat.sum(axis=1, keepdims=True)
-            pi = mat.tolist()
-            self._pi_cache[key] = pi
-        return pi
+        return _transition_matrix(self._rates, round(dt * 1000.0))
 
     def _mix(self, dt: float) -> None:
         """IMM interaction: ``c_j = sum_i Pi_ij mu_i``, ``w_ij = Pi_ij mu_i / c_j``, mixed
