@@ -16,6 +16,7 @@ from lidar_ips.core.engine import (
     PositioningEngine,
     process_revolutions,
 )
+from lidar_ips.core.extraction import serve
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler, StreamDecoder
 from lidar_ips.errors import EstimationError
@@ -235,7 +236,9 @@ def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() 
     revs = eng._assembler.push(_batch(cap))
     for rev in revs[:12]:
         eng.process_revolution(rev)
-    assert eng._check_track(revs[12]) is None  # the track agrees with the revolution's fix
+    assert (
+        serve([eng._check_track(revs[12])])[0] is None
+    )  # the track agrees with the revolution's fix
     tr = eng._tracker
     off = tr.predict(tr.time_s).xy + np.array([200.0, 0.0])
 
@@ -247,10 +250,12 @@ def test_a_track_latched_off_the_targets_is_restarted_by_the_revolution_check() 
         )  # fmt: skip
 
     latch(float(revs[13].t_s[0]))
-    assert eng._check_track(revs[13]) is None  # one disagreeing revolution is no evidence
+    assert (
+        serve([eng._check_track(revs[13])])[0] is None
+    )  # one disagreeing revolution is no evidence
     assert not any("restarting there" in e for e in eng.events)
     latch(float(revs[14].t_s[0]))
-    rec = eng._check_track(revs[14])
+    rec = serve([eng._check_track(revs[14])])[0]
     assert rec is not None and rec.quality == "reinit"
     assert any("restarting there" in e for e in eng.events)
     assert float(np.hypot(rec.x_mm - m.x, rec.y_mm - m.y)) < 20.0

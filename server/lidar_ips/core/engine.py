@@ -35,7 +35,7 @@ continue on another process (JSON-safe), including the packets of the revolution
 from __future__ import annotations
 
 import math
-from collections.abc import Generator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -50,11 +50,11 @@ from lidar_ips.core.extraction import (
     RETRY_REASONS,
     ExtractionConfig,
     ExtractionRequest,
+    ExtractionSteps,
     PosePrior,
     ReferenceMap,
-    extract,
-    extract_many,
-    extract_widening,
+    serve,
+    widening_steps,
 )
 from lidar_ips.core.localisation import localise
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
@@ -78,9 +78,8 @@ rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN
 
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
-_Extracted = tuple[list[RangeObservation], list[ReferenceStatus]]
-_Steps = Generator[ExtractionRequest, _Extracted, "PoseRecord | None"]
-"""A revolution's processing: yields its extraction requests, is sent their results."""
+_Found = tuple[Fix, list[RangeObservation], list[ReferenceStatus], float]
+"""A verified fix: the fix, its observations and statuses, the heading (deg)."""
 _WALKING = MODEL_NAMES.index("walking")
 """The tracker model whose prediction is the consistency test's prior (measured best: the
 mixture and the manoeuvring model were worse, docs/accuracy.md)."""
@@ -349,9 +348,9 @@ class PositioningEngine:
 
     def process_revolution(self, rev: Revolution) -> PoseRecord | None:
         """One revolution -> its pose (None for an empty revolution)."""
-        return _drive([self._steps(rev)])[0]
+        return serve([self._steps(rev)])[0]
 
-    def _steps(self, rev: Revolution) -> _Steps:
+    def _steps(self, rev: Revolution) -> ExtractionSteps[PoseRecord | None]:
         """:meth:`process_revolution` as a generator that yields its extraction requests
         (a tracking revolution's one search, and its rare wider retries) and is sent their
         results, so that :func:`process_revolutions` can batch them across engines."""
@@ -359,16 +358,16 @@ class PositioningEngine:
             return None
         self.revolutions += 1
         if self.config.method == "paper":
-            return self._paper_revolution(rev)
+            return (yield from self._paper_revolution(rev))
         if not self._tracking:
-            return self._acquire(rev)
+            return (yield from self._acquire(rev))
         return (yield from self._track(rev))
 
     # ------------------------------------------------------------------ ours
 
-    def _acquire(self, rev: Revolution) -> PoseRecord:
+    def _acquire(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         t_end = float(rev.t_s[-1])
-        found = self._acquisition(rev)
+        found = yield from self._acquisition(rev)
         if found is None:
             return self._no_fix(rev, t_end, self._last_statuses)
         return self._start_track(rev, *found)
@@ -398,9 +397,7 @@ class PositioningEngine:
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
         return self._record(rev, est, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
 
-    def _acquisition(
-        self, rev: Revolution
-    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+    def _acquisition(self, rev: Revolution) -> ExtractionSteps[_Found | None]:
         """A verified first fix, or None (keep acquiring).
 
         Order: a re-acquisition around the last estimate (after divergence); then the scan
@@ -414,7 +411,7 @@ class PositioningEngine:
         del self._pending_revs[: -cfg.localisation_revolutions]
         self._last_statuses = ()
         if self._reacquire is not None:
-            got = self._verified_fix(rev, self._reacquire)
+            got = yield from self._verified_fix(rev, self._reacquire)
             if got is not None:
                 return got
         span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
@@ -436,7 +433,7 @@ class PositioningEngine:
                 self._scan_prior = None
             else:
                 self._scan_prior = loc.prior()
-                got = self._from_scan_prior(rev, "")
+                got = yield from self._from_scan_prior(rev, "")
                 if got is not None:
                     return got
         elif self._scan_prior is not None:
@@ -445,7 +442,7 @@ class PositioningEngine:
             # missed, a wrong surface refit away), not the match; a verified fix costs a
             # few milliseconds, the match ~0.2 s. Before, acquisition then idled for the
             # rest of the interval (a second at 6 Hz).
-            got = self._from_scan_prior(rev, " (last scan match)")
+            got = yield from self._from_scan_prior(rev, " (last scan match)")
             if got is not None:
                 return got
         if (
@@ -460,12 +457,10 @@ class PositioningEngine:
                 cfg.acquire_sigma_xy_mm,
                 cfg.acquire_sigma_heading_deg,
             )
-            return self._verified_fix(rev, prior)
+            return (yield from self._verified_fix(rev, prior))
         return None
 
-    def _from_scan_prior(
-        self, rev: Revolution, note: str
-    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+    def _from_scan_prior(self, rev: Revolution, note: str) -> ExtractionSteps[_Found | None]:
         """A verified fix around the last scan match, logged as an event (``note`` appended)
         when found. Its own prior first: a plate nearly flush with its wall (no evidence
         against the wall) is taken by its predicted location only, which a doubled heading
@@ -473,9 +468,9 @@ class PositioningEngine:
         prior = self._scan_prior
         if prior is None:
             return None
-        got = self._verified_fix(rev, prior)
+        got = yield from self._verified_fix(rev, prior)
         if got is None:
-            got = self._verified_fix(rev, prior.scaled(2.0))
+            got = yield from self._verified_fix(rev, prior.scaled(2.0))
         if got is not None:
             self.events.append(
                 f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
@@ -485,7 +480,7 @@ class PositioningEngine:
 
     def _solve(
         self, rev: Revolution, prior: PosePrior, *, widen: bool
-    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus]] | None:
+    ) -> ExtractionSteps[tuple[Fix, list[RangeObservation], list[ReferenceStatus]] | None]:
         cfg = self.config
         if widen:
             # Widen only up to widen_max_mm of position sigma: a 9x search of a 300 mm prior
@@ -500,12 +495,12 @@ class PositioningEngine:
                     and s * prior.sigma_heading_deg <= cfg.widen_max_heading_deg
                 )
             )
-            obs, statuses = extract_widening(
+            obs, statuses = yield from widening_steps(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
                 config=cfg.extraction, scales=scales,
             )  # fmt: skip
         else:
-            obs, statuses = extract(
+            obs, statuses = yield ExtractionRequest(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
             )
         self._last_statuses = tuple(statuses)
@@ -524,14 +519,12 @@ class PositioningEngine:
             return None
         return fix, obs, statuses
 
-    def _verified_fix(
-        self, rev: Revolution, prior: PosePrior
-    ) -> tuple[Fix, list[RangeObservation], list[ReferenceStatus], float] | None:
+    def _verified_fix(self, rev: Revolution, prior: PosePrior) -> ExtractionSteps[_Found | None]:
         """Fix from ``prior``, then again from a tight prior at that fix; accepted only when
         the two agree and the ranges fit (a wrong surface picked under a loose prior moves the
         second search away or leaves a residual)."""
         cfg = self.config
-        first = self._solve(rev, prior, widen=True)
+        first = yield from self._solve(rev, prior, widen=True)
         if first is None:
             return None
         fix1, obs1, _ = first
@@ -543,7 +536,7 @@ class PositioningEngine:
             max(2.0 * fix1.sigma_mm, cfg.motion_margin_mm),
             1.0,
         )
-        second = self._solve(rev, tight, widen=False)
+        second = yield from self._solve(rev, tight, widen=False)
         if second is None:
             return None
         fix2, obs2, statuses2 = second
@@ -572,7 +565,7 @@ class PositioningEngine:
             return fallback
         return math.degrees(math.atan2(np.mean(np.sin(vals)), np.mean(np.cos(vals)))) % 360.0
 
-    def _track(self, rev: Revolution) -> _Steps:
+    def _track(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         cfg = self.config
         tr = self._tracker
         t_end = float(rev.t_s[-1])
@@ -695,9 +688,9 @@ class PositioningEngine:
                 cfg.acquire_sigma_xy_mm,
                 cfg.acquire_sigma_heading_deg * 3.0,
             )
-            return self._acquire(rev)
+            return (yield from self._acquire(rev))
         if len(used) < 3 and cfg.check_weak_revolutions:
-            jumped = self._check_track(rev)
+            jumped = yield from self._check_track(rev)
             if jumped is not None:
                 return jumped
         else:
@@ -726,7 +719,7 @@ class PositioningEngine:
             rev, est, used, statuses, quality=quality, residuals=np.array(innovations)
         )
 
-    def _check_track(self, rev: Revolution) -> PoseRecord | None:
+    def _check_track(self, rev: Revolution) -> ExtractionSteps[PoseRecord | None]:
         """After a revolution with fewer than three references fused: an independent fix of
         this revolution (verified, as in acquisition) around the track's estimate; when it
         disagrees with the track beyond ``check_disagreement_mm`` (and 3 sigma) in
@@ -744,7 +737,7 @@ class PositioningEngine:
             max(est.sigma_mm, cfg.check_sigma_xy_mm),
             cfg.acquire_sigma_heading_deg,
         )
-        got = self._verified_fix(rev, prior)
+        got = yield from self._verified_fix(rev, prior)
         if got is None:
             self._check_strikes = 0
             return None
@@ -832,12 +825,12 @@ class PositioningEngine:
 
     # ------------------------------------------------------------------ paper
 
-    def _paper_revolution(self, rev: Revolution) -> PoseRecord:
+    def _paper_revolution(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         assert self._paper is not None
         cfg = self.config
         t_end = float(rev.t_s[-1])
         if self._last_fix is None:
-            found = self._acquisition(rev)
+            found = yield from self._acquisition(rev)
             if found is None:
                 return self._no_fix(rev, t_end, self._last_statuses)
             self._last_fix = found[0].xy.copy()
@@ -848,11 +841,11 @@ class PositioningEngine:
         # walk's change of pace; wider only when that misses.
         guess = self._last_fix + self._paper_step
         prior = PosePrior(float(guess[0]), float(guess[1]), heading, 60.0, 1.0)
-        obs, statuses = extract(
+        obs, statuses = yield ExtractionRequest(
             rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
         )
         if len(obs) < 3:
-            obs, statuses = extract_widening(
+            obs, statuses = yield from widening_steps(
                 rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
                 config=cfg.extraction, scales=(1.0, 3.0),
             )  # fmt: skip
@@ -1058,51 +1051,20 @@ def process_revolutions(
     items: Sequence[tuple[PositioningEngine, Revolution]],
 ) -> list[PoseRecord | None]:
     """:meth:`PositioningEngine.process_revolution` of each (engine, revolution) pair, for a
-    gateway serving many nodes: the tracking revolutions' reference searches run as one
-    batch (:func:`lidar_ips.core.extraction.extract_many`), whose cost is mostly per call,
-    not per node. Each engine ends in exactly the state, and returns exactly the pose, that
-    its own ``process_revolution`` would give. An engine may appear once per call (its
-    revolutions are sequential); an engine that raises does not stop the others (see
-    :class:`EngineBatchError`)."""
+    gateway serving many nodes: every reference search of the engines (a tracking
+    revolution's, its wider retries, the revolution check's and acquisition's fixes) runs in
+    rounds, each one :func:`lidar_ips.core.extraction.extract_many` batch, whose cost is
+    mostly per call, not per node. Each engine ends in exactly the state, and returns
+    exactly the pose, that its own ``process_revolution`` would give. An engine may appear
+    once per call (its revolutions are sequential); an engine that raises does not stop the
+    others (see :class:`EngineBatchError`)."""
     seen: set[int] = set()
     for eng, _ in items:
         if id(eng) in seen:
             raise ValueError("an engine may appear at most once per process_revolutions call")
         seen.add(id(eng))
-    results: list[PoseRecord | None] = [None] * len(items)
     errors: dict[int, Exception] = {}
-    _drive([eng._steps(rev) for eng, rev in items], results, errors)
+    results = serve([eng._steps(rev) for eng, rev in items], errors)
     if errors:
         raise EngineBatchError(results, errors) from next(iter(errors.values()))
     return results
-
-
-def _drive(
-    steps: list[_Steps],
-    results: list[PoseRecord | None] | None = None,
-    errors: dict[int, Exception] | None = None,
-) -> list[PoseRecord | None]:
-    """Run revolution generators to their end, serving each round of their extraction
-    requests with one :func:`extract_many` call. Without ``errors`` an exception propagates
-    (one generator); with it, a failing generator is recorded and the others go on."""
-    out: list[PoseRecord | None] = results if results is not None else [None] * len(steps)
-    pending: dict[int, ExtractionRequest] = {}
-
-    def advance(k: int, answer: _Extracted | None) -> None:
-        try:
-            pending[k] = next(steps[k]) if answer is None else steps[k].send(answer)
-        except StopIteration as stop:
-            out[k] = stop.value
-        except Exception as exc:
-            if errors is None:
-                raise
-            errors[k] = exc
-
-    for k in range(len(steps)):
-        advance(k, None)
-    while pending:
-        ks = list(pending)
-        answers = extract_many([pending.pop(k) for k in ks])
-        for k, ans in zip(ks, answers, strict=True):
-            advance(k, ans)
-    return out

@@ -100,10 +100,10 @@ centre is kept. Input must be at most one revolution.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import accumulate
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -1684,6 +1684,48 @@ RETRY_REASONS = frozenset(
 """Failures that a wider search can cure (a target outside the window, a wrong prior)."""
 
 
+Extracted = tuple[list[RangeObservation], list[ReferenceStatus]]
+"""What :func:`extract` returns: the observations and one status per reference considered."""
+
+_T = TypeVar("_T")
+
+ExtractionSteps = Generator[ExtractionRequest, Extracted, _T]
+"""A computation that needs extractions: it yields each request and is sent its result
+(run by :func:`serve`, which batches the requests of many such computations)."""
+
+
+def serve(
+    steps: Sequence[ExtractionSteps[_T]], errors: dict[int, Exception] | None = None
+) -> list[_T | None]:
+    """Run extraction-step generators to their ends; each round of their requests is served
+    by one :func:`extract_many` call (so many nodes' searches share one template pass).
+
+    Returns each generator's return value. Without ``errors`` an exception propagates; with
+    it, a generator that raises is recorded under its index (its value None) and the others
+    go on."""
+    out: list[_T | None] = [None] * len(steps)
+    pending: dict[int, ExtractionRequest] = {}
+
+    def advance(k: int, answer: Extracted | None) -> None:
+        try:
+            pending[k] = next(steps[k]) if answer is None else steps[k].send(answer)
+        except StopIteration as stop:
+            out[k] = stop.value
+        except Exception as exc:
+            if errors is None:
+                raise
+            errors[k] = exc
+
+    for k in range(len(steps)):
+        advance(k, None)
+    while pending:
+        ks = list(pending)
+        answers = extract_many([pending.pop(k) for k in ks])
+        for k, ans in zip(ks, answers, strict=True):
+            advance(k, ans)
+    return out
+
+
 def extract_widening(
     t_s: npt.ArrayLike,
     angle_deg: npt.ArrayLike,
@@ -1694,7 +1736,7 @@ def extract_widening(
     ref_xy: npt.ArrayLike | None = None,
     config: ExtractionConfig = DEFAULT_CONFIG,
     scales: Sequence[float] = (1.0, 3.0, 9.0),
-) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
+) -> Extracted:
     """:func:`extract`, re-searching the references not found with wider windows.
 
     Each reference rejected for a reason in :data:`RETRY_REASONS` at ``scales[i]`` is tried
@@ -1702,10 +1744,30 @@ def extract_widening(
     reference found on a retry is reported used; one never found keeps the reason of the
     first pass, with the widest scale tried named in ``detail``.
     """
+    steps = widening_steps(
+        t_s, angle_deg, distance_mm, site, prior, ref_xy=ref_xy, config=config, scales=scales
+    )
+    got = serve([steps])[0]
+    assert got is not None  # serve without ``errors`` raises instead
+    return got
+
+
+def widening_steps(
+    t_s: npt.ArrayLike,
+    angle_deg: npt.ArrayLike,
+    distance_mm: npt.ArrayLike,
+    site: Site | ReferenceMap,
+    prior: PosePrior,
+    *,
+    ref_xy: npt.ArrayLike | None = None,
+    config: ExtractionConfig = DEFAULT_CONFIG,
+    scales: Sequence[float] = (1.0, 3.0, 9.0),
+) -> ExtractionSteps[Extracted]:
+    """:func:`extract_widening` as extraction steps (one request per scale tried)."""
     if not scales:
         raise ValueError("scales must not be empty")
     rmap = _as_map(site, ref_xy)
-    obs, status = extract(
+    obs, status = yield ExtractionRequest(
         t_s, angle_deg, distance_mm, rmap, prior, config=config, search_scale=scales[0]
     )
     by_ref = {s.ref_index: s for s in status}
@@ -1714,9 +1776,9 @@ def extract_widening(
     for scale in scales[1:]:
         if not pending:
             break
-        o2, s2 = extract(
-            t_s, angle_deg, distance_mm, rmap, prior, config=config,
-            search_scale=scale, only=pending,
+        o2, s2 = yield ExtractionRequest(
+            t_s, angle_deg, distance_mm, rmap, prior, config=config, search_scale=scale,
+            only=pending,
         )  # fmt: skip
         for o in o2:
             found[o.ref_index] = o
