@@ -351,9 +351,10 @@ class PositioningEngine:
         return serve([self._steps(rev)])[0]
 
     def _steps(self, rev: Revolution) -> ExtractionSteps[PoseRecord | None]:
-        """:meth:`process_revolution` as a generator that yields its extraction requests
-        (a tracking revolution's one search, and its rare wider retries) and is sent their
-        results, so that :func:`process_revolutions` can batch them across engines."""
+        """:meth:`process_revolution` as a generator that yields each of its extraction
+        requests (a tracking revolution's search and wider retries, the revolution check's
+        and acquisition's verified fixes) and is sent their results, so that
+        :func:`process_revolutions` can batch them across engines."""
         if rev.t_s.size == 0:
             return None
         self.revolutions += 1

@@ -65,6 +65,14 @@ trial headings ``search_chunk_deg`` apart; per target the detection with the bes
 ``evidence / 2 - (delta / sigma_a)^2 / 2`` inside its trial's central part wins.
 :func:`extract_widening` retries the references not found at growing ``search_scale``.
 
+**Batches.** :func:`extract_many` scores many extractions at once (a wide search's chunks,
+references searched with their own priors, other nodes' revolutions): their candidates share
+one template pass, since the pass's ~150 numpy operations, not the returns, dominate a
+revolution's cost. Each job keeps its own prefix sums and its own grid of shifts (padded, the
+padding outside the search), so every result is bit for bit what the job gives alone.
+:func:`serve` runs computations that yield extraction requests (the engine's revolutions) and
+serves each round of their requests with one :func:`extract_many` call.
+
 **Observation semantics** (``RangeObservation``):
 
 * ``range_mm``: distance from the X2's rotation axis to the reference point. Pole: the
