@@ -412,6 +412,7 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
     site, scene = paper_scene(kind)
     rmap = ReferenceMap.from_site(site)
     moved = rmap.with_ref_xy(rmap.ref_xy + 40.0)
+    coarse = ExtractionConfig(search_chunk_deg=3.0, grid_step_deg=0.2)
     rng = np.random.default_rng(8)
     reqs = []
     for k, name in enumerate(POINTS[:5]):
@@ -441,6 +442,10 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
             ExtractionRequest(rev.t_s[:0], rev.angle_deg[:0], rev.distance_mm[:0], rmap, one)
         )
         reqs.append(ExtractionRequest(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, one, only=[1]))
+        # another config in the same batch (served in its own pass)
+        reqs.append(
+            ExtractionRequest(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, one, config=coarse)
+        )
     alone = [
         extract(
             r.t_s,
@@ -448,6 +453,7 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
             r.distance_mm,
             r.site,
             r.prior,
+            config=r.config,
             search_scale=r.search_scale,
             only=r.only,
         )
