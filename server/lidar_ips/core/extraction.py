@@ -761,11 +761,11 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
     # The grid of heading corrections: over the widest window of the job.
     Umax = max(r[_U] for r in rows)
     step = cfg.grid_step_deg
-    half = 0 if Umax < step / 2 else math.ceil(Umax / step)
-    if 2 * half + 1 > cfg.max_grid:
-        half = (cfg.max_grid - 1) // 2
-        step = Umax / half
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, half, gid, xi, t, d)
+    n_half = 0 if Umax < step / 2 else math.ceil(Umax / step)
+    if 2 * n_half + 1 > cfg.max_grid:
+        n_half = (cfg.max_grid - 1) // 2
+        step = Umax / n_half
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
 
 
 def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
