@@ -33,3 +33,19 @@ def test_benchmark_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert res.crlb_mean_mm > 0
     written = plot(res, tmp_path, methods)
     assert all(p.stat().st_size > 1000 for p in written)
+
+
+def test_walks_only_scores_exactly_the_walks_of_the_full_run() -> None:
+    """The quick harness (``--walks-only``) must not be a different experiment: it skips the
+    static tests but draws the same numbers, so its walks are the full run's, error for
+    error; and the walks over 100 mm are counted."""
+    methods = [m for m in METHODS if m.name == "ours EC"]
+    full = run(1, methods=methods, static_seconds=5.0, max_static=2, max_walks=2)
+    quick = run(1, methods=methods, max_static=2, max_walks=2, walks_only=True)
+    a, b = full.score("ours EC", "dynamic"), quick.score("ours EC", "dynamic")
+    assert a.errors and a.errors == b.errors and a.along == b.along
+    assert quick.score("ours EC", "static held-out").errors == []
+    assert b.tests == 2 and b.tests_over_100 == 0  # both walks hold their fixes within 100 mm
+    text = report_markdown(quick, methods)
+    assert "| walks with a fix over 100 mm off | 0 of 2 |" in text
+    assert "Static tests skipped" in text

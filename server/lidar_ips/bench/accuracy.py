@@ -113,6 +113,9 @@ class Scored:
     worst: float = 0.0
     expected: int = 0
     """Revolutions that should have carried a fix (scored part of the test), fixed or not."""
+    tests: int = 0
+    tests_over_100: int = 0
+    """Tests (captures) added, and those with a fix more than 100 mm off (issue 3's bound)."""
 
     def add(
         self,
@@ -127,8 +130,10 @@ class Scored:
             self.along += [float(a) for a in along if math.isfinite(a)]
         if inside is not None and math.isfinite(inside):
             self.inside95.append(inside)
+        self.tests += 1
         if err.size:
             self.worst = max(self.worst, float(np.max(err)))
+            self.tests_over_100 += int(float(np.max(err)) > 100.0)
 
     def summary(self) -> ErrorSummary:
         return summarise(np.array(self.errors))
@@ -339,8 +344,13 @@ def run(
     max_static: int | None = None,
     max_walks: int | None = None,
     error_model: ErrorModel | None = None,
+    walks_only: bool = False,
 ) -> Results:
-    """Run the benchmark; ``max_static``/``max_walks`` keep only the first tests (smoke runs)."""
+    """Run the benchmark; ``max_static``/``max_walks`` keep only the first tests (smoke runs).
+
+    ``walks_only`` skips the static tests (and the paper's 300 s calibration unless a paper
+    method is asked for) but draws the same random numbers, so every walk is exactly the one
+    the full run scores: a quick harness over many installations (``--walks-only``)."""
     res = Results(variant=variant, installations=installations)
     clocks = {m.name: [0.0, 0] for m in methods}
     crlb: list[float] = []
@@ -381,6 +391,10 @@ def run(
             )
 
         for kind, _label, xy in _static_tests(site)[:max_static]:
+            if walks_only:
+                rng.normal(0, 50)  # the start's two draws below: keep the walks' in step
+                rng.normal(0, 50)
+                continue
             traj = parse_path(f"static:{xy[0]},{xy[1]}", site, node_id=node.id)
             cap = render(scene, node.id, traj, static_seconds, seed=seed * 1000 + len(crlb))
             d = np.hypot(*(true_ref - np.array(xy)).T)
@@ -491,6 +505,11 @@ def report_markdown(res: Results, methods: Sequence[Method] = METHODS) -> str:
         lines.append("| along-track bias, offline smoother (mm) | " + " | ".join(cells) + " |")
     lines.append("| fixes inside their own 95 % ellipse | " + " | ".join(cover) + " |")
     lines.append("| worst walking fix (mm) | " + " | ".join(worst) + " |")
+    over = [
+        f"{res.score(n, 'dynamic').tests_over_100} of {res.score(n, 'dynamic').tests}"
+        for n in names
+    ]
+    lines.append("| walks with a fix over 100 mm off | " + " | ".join(over) + " |")
     for key, label in (("static held-out", "static held-out"), ("dynamic", "walking")):
         av = [res.score(n, key).availability for n in names]
         cells = [f"{100 * a:.1f} %" if math.isfinite(a) else "-" for a in av]
@@ -500,7 +519,9 @@ def report_markdown(res: Results, methods: Sequence[Method] = METHODS) -> str:
     lines += [
         "",
         f"Per-scan Cramér-Rao bound at the static points (RMS over the points, true geometry, "
-        f"nominal noise): {res.crlb_mean_mm:.1f} mm.",
+        f"nominal noise): {res.crlb_mean_mm:.1f} mm."
+        if math.isfinite(res.crlb_mean_mm)
+        else "Static tests skipped (--walks-only).",
         f"Calibration captures: ours {res.calibration_seconds_ours:.0f} s "
         f"(4 points x 3 s + a 15 s walk); the paper's EC {res.calibration_seconds_paper:.0f} s "
         "(9 points x 200 scans).",
@@ -600,6 +621,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument(
         "--methods", help="comma-separated subset of: " + ", ".join(m.name for m in METHODS)
     )
+    ap.add_argument(
+        "--walks-only",
+        action="store_true",
+        help="only the walks (the same ones the full run scores): a quick harness",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -621,6 +647,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             error_model=replace(ErrorModel.nominal(), outlier_rate=0.0)
             if args.no_outliers
             else None,
+            walks_only=args.walks_only,
         )
         if args.no_outliers:
             res.variant = f"{variant}, no outliers"
