@@ -523,8 +523,12 @@ def report_markdown(res: Results, methods: Sequence[Method] = METHODS) -> str:
         if math.isfinite(res.crlb_mean_mm)
         else "Static tests skipped (--walks-only).",
         f"Calibration captures: ours {res.calibration_seconds_ours:.0f} s "
-        f"(4 points x 3 s + a 15 s walk); the paper's EC {res.calibration_seconds_paper:.0f} s "
-        "(9 points x 200 scans).",
+        "(4 points x 3 s + a 15 s walk); the paper's EC "
+        + (
+            f"{res.calibration_seconds_paper:.0f} s (9 points x 200 scans)."
+            if res.calibration_seconds_paper > 0
+            else "not run (no paper method asked for)."
+        ),
         "",
         "The paper (room 209, real X2): static 7.4 mm; walking with EC 21.8 mm; RPUM "
         "208.71 -> 20.34 mm (longitudinal 320.7 -> 22.3, lateral 96.7 -> 18.38).",
