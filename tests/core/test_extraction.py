@@ -462,8 +462,16 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
     together = extract_many(reqs)
     assert together == alone
     assert any(obs for obs, _ in together)
-    # and in another order (a batch's order does not matter either)
+    # and in another order, or split into other batches: neither matters
     assert extract_many(reqs[::-1]) == alone[::-1]
+    for _ in range(3):
+        perm = rng.permutation(len(reqs))
+        cuts = sorted(rng.choice(np.arange(1, len(reqs)), size=3, replace=False).tolist())
+        got: dict[int, object] = {}
+        for part in np.split(perm, cuts):
+            for k, res in zip(part, extract_many([reqs[k] for k in part]), strict=True):
+                got[int(k)] = res
+        assert [got[k] for k in range(len(reqs))] == alone
     # bad input in one request is named
     bad = ExtractionRequest(rev.t_s, rev.angle_deg[:-1], rev.distance_mm, rmap, one)
     with pytest.raises(ValueError, match="equal shapes"):
