@@ -1391,31 +1391,9 @@ def _fit_stats(
 _Combine = Callable[[Sequence[_Raw]], _Raw]
 
 
-def _search(
-    t_s: npt.ArrayLike,
-    angle_deg: npt.ArrayLike,
-    distance_mm: npt.ArrayLike,
-    rmap: ReferenceMap,
-    prior: PosePrior | Mapping[int, PosePrior],
-    *,
-    cfg: ExtractionConfig,
-    search_scale: float,
-    only: Iterable[int] | None,
-) -> _Raw:
-    """:func:`_run`, split into chunks of +-``search_chunk_deg`` when the search is wider.
-
-    The template's first-order model of a heading shift holds for a few degrees; a wider
-    search (a poor prior, ``search_scale``) runs the template around several trial headings
-    and keeps, per reference, the detection with the best evidence under the prior. With one
-    prior per reference, the references whose windows fit one pass share it; the others are
-    searched one by one. All these passes are scored in one :func:`_run_many` call.
-    """
-    job = _job(t_s, angle_deg, distance_mm, rmap, prior, search_scale=search_scale, only=only)
-    return _search_many([job], cfg)[0]
-
-
 def _search_many(requests: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
-    """:func:`_search` of each request (a job without ``chunk``), all passes in one call."""
+    """Each request (a job without ``chunk``) searched as :func:`_plan` splits it, all the
+    passes of all requests scored in one :func:`_run_many` call."""
     plans = [_plan(r, cfg) for r in requests]
     raws = _run_many([j for jobs, _ in plans for j in jobs], cfg)
     out: list[_Raw] = []
@@ -1427,7 +1405,14 @@ def _search_many(requests: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
 
 
 def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
-    """The template passes :func:`_search` needs for ``req``, and how their raws combine."""
+    """The template passes ``req`` needs, and how their raws combine.
+
+    The template's first-order model of a heading shift holds for a few degrees; a wider
+    search (a poor prior, ``search_scale``) runs the template around several trial headings
+    and keeps, per reference, the detection with the best evidence under the prior. With one
+    prior per reference, the references whose windows fit one pass share it; the others are
+    planned one by one.
+    """
     t, a, d, rmap, prior, search_scale, only, _ = req
     if not isinstance(prior, PosePrior):
         refs = _refs(rmap, only)
