@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+import math
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from lidar_ips.core.engine import (
@@ -18,12 +20,13 @@ from lidar_ips.core.engine import (
 )
 from lidar_ips.core.extraction import serve
 from lidar_ips.core.site import Site
+from lidar_ips.core.wall_motion import WallMotionConfig
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler, StreamDecoder
 from lidar_ips.errors import EstimationError
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
 from lidar_ips.sim.scenes import build_scene
-from lidar_ips.sim.trajectories import parse_path
+from lidar_ips.sim.trajectories import Trajectory, parse_path
 from lidar_ips.sim.x2_emulator import Capture, render
 
 
@@ -122,6 +125,93 @@ def test_walking_node_is_tracked_in_real_time() -> None:
     assert err.size >= 4
     # a per-revolution solution would lag ~117 mm behind (accuracy.md section 3)
     assert float(np.median(err)) < 40.0
+
+
+def test_wall_velocity_takes_the_lag_out_of_a_start() -> None:
+    """A 1.5 m/s^2 start on an error-free installation: the velocity measured from the walls
+    each revolution (core/wall_motion.py) takes the track out of the stationary model and
+    onto the node's speed within a revolution or two; ranges alone leave it lagging."""
+    scene, site = _ideal_truth_site()
+    errs: dict[bool, list[float]] = {True: [], False: []}
+    for seed, y in enumerate((3050, 3720, 4420)):
+        cap = _capture(scene, f"line:1300,{y},3840,{y};wait=1.5;accel=1500;gait", 4.0, seed)
+        for on in (True, False):
+            cfg = EngineConfig(use_ec=False)
+            if not on:
+                cfg = replace(cfg, wall_motion=None)
+            eng = PositioningEngine(site, "cart-1", config=cfg)
+            recs = _run(eng, cap)
+            fixes = [r for r in recs if r.has_fix and 2.0 < r.t_s < 3.3]  # ramp end, cruise
+            errs[on] += _errors(fixes, cap).tolist()
+            fused = [r.velocity for r in fixes if r.velocity is not None]
+            if on:
+                assert len(fused) >= len(fixes) - 1
+                assert all(v.n_walls >= 3 for v in fused)
+            else:
+                assert not fused
+    with_walls, without = float(np.mean(errs[True])), float(np.mean(errs[False]))
+    print(f"start and cruise: {with_walls:.1f} mm with wall velocities, {without:.1f} without")
+    assert with_walls < 0.5 * without
+    assert with_walls < 15.0
+
+
+@dataclass(frozen=True)
+class _StandThenTurn(Trajectory):
+    """Stands ``wait_s``, then turns on the spot, reaching ``rate`` at 360 deg/s^2."""
+
+    x: float
+    y: float
+    heading_deg: float
+    rate_deg_s: float
+    wait_s: float = 2.0
+    accel_deg_s2: float = 360.0
+
+    def pose(self, t_s: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        tau = np.maximum(t - self.wait_s, 0.0)
+        sgn, a = math.copysign(1.0, self.rate_deg_s), self.accel_deg_s2
+        ta = abs(self.rate_deg_s) / a
+        ramp = 0.5 * sgn * a * np.minimum(tau, ta) ** 2
+        turn = ramp + self.rate_deg_s * np.maximum(tau - ta, 0.0)
+        return (
+            np.full(t.size, self.x),
+            np.full(t.size, self.y),
+            np.mod(self.heading_deg + turn, 360.0),
+        )
+
+    @property
+    def motion_end_s(self) -> float:
+        return math.inf
+
+
+@pytest.mark.parametrize(("xy", "rate"), [((1750.0, 3720.0), -120.0), ((3390.0, 4420.0), 180.0)])
+def test_a_cart_turning_on_the_spot_keeps_its_fix(xy: tuple[float, float], rate: float) -> None:
+    """Stands, then turns (the issue: "a cart turning on the spot keeps its fix"), on an
+    uncalibrated installation (its survey errors: some 20 mm). The wall velocity must not
+    read the turn as motion: core/wall_motion.py leaves turns alone (measured without that:
+    fixes 100-160 mm off in these turns)."""
+    scene = _scene()
+    cap = render(scene, "cart-1", _StandThenTurn(xy[0], xy[1], 90.0, rate), 7.0, seed=2)
+    worst: dict[bool, float] = {}
+    for on in (True, False):
+        cfg = EngineConfig(
+            use_ec=False, use_rpum=False, wall_motion=WallMotionConfig() if on else None
+        )
+        eng = PositioningEngine(scene.site, "cart-1", config=cfg, initial_xy=xy, heading_deg=90.0)
+        recs = _run(eng, cap)
+        turning = [r for r in recs if r.t_s > 2.0]
+        err = _errors(turning, cap)
+        assert err.size == len(turning)  # a fix in every revolution of the turn
+        assert not any(r.quality == "reinit" for r in turning)
+        _, _, h = cap.truth_at(np.array([r.t_s for r in turning[-5:]]))
+        dh = (np.array([r.heading_deg for r in turning[-5:]]) - h + 180.0) % 360.0 - 180.0
+        assert float(np.max(np.abs(dh))) < 3.0  # at 120-180 deg/s, 10 ms is 1.2-1.8 deg
+        worst[on] = float(np.max(err))
+    print(
+        f"worst fix turning: {worst[True]:.0f} mm with wall velocities, {worst[False]:.0f} without"
+    )
+    assert worst[True] < 60.0
+    assert worst[True] < worst[False] + 10.0
 
 
 def test_state_round_trip_continues_the_track() -> None:

@@ -90,10 +90,12 @@ def test_segments_split_at_reinitialisations_and_gaps() -> None:
     assert _segments([]) == []
 
 
-def test_smoothing_removes_the_walking_lag_and_halves_the_error() -> None:
+def test_smoothing_removes_the_walking_lag_and_lowers_the_error() -> None:
     """1.4 m/s walks with the gait and a 1.5 m/s^2 start on an error-free installation (its
     true site; range quantisation only): the causal track lags through the ramp, the
-    smoother uses the ranges after each pose too, so the lag cancels."""
+    smoother uses the ranges (and wall velocities) after each pose too, so the lag cancels.
+    Measured: causal 7.7 mm (along -6.5), smoothed 4.7 (along -3.6); without the wall
+    velocities 35.1 (-27.3) and 15.6 (-9.8)."""
     scene = _ideal()
     site = scene.true_site()
     errs: dict[str, list[float]] = {"causal": [], "smoothed": []}
@@ -113,8 +115,8 @@ def test_smoothing_removes_the_walking_lag_and_halves_the_error() -> None:
     c, s = float(np.mean(errs["causal"])), float(np.mean(errs["smoothed"]))
     ca, sa = float(np.mean(along["causal"])), float(np.mean(along["smoothed"]))
     print(f"walking: causal {c:.1f} mm (along {ca:+.1f}), smoothed {s:.1f} mm (along {sa:+.1f})")
-    assert s < 0.6 * c
-    assert abs(sa) < abs(ca)
+    assert s < 0.7 * c
+    assert abs(sa) < 0.7 * abs(ca)
 
 
 def test_smoothing_a_standing_node_keeps_it_where_it_is() -> None:
@@ -152,9 +154,10 @@ def test_a_backward_filter_that_diverges_restarts_instead_of_dragging_the_track(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The last second's ranges are those of a node a metre away (a swapped log): the
-    backward filter starts on them and must not drag the poses before them. Its manoeuvring
-    model follows the jump by itself here; when its divergence guard does trip (forced below
-    once), it restarts from nothing at that pose."""
+    backward filter starts on them and must not drag the poses before them. The wall
+    velocities (zero, the node stands) deny the jump, so the backward estimate and the
+    forward one disagree and the backward filter restarts at each such pose; when its
+    divergence guard trips (forced below once, on the clean log), it restarts too."""
     scene = _ideal()
     site = scene.true_site()
     cap = _capture(scene, "static:M", 5.0, seed=4)
@@ -197,7 +200,10 @@ def test_a_backward_filter_that_diverges_restarts_instead_of_dragging_the_track(
         return False
 
     monkeypatch.setattr(Tracker, "initialise", spy)
+    eng.smooth(spliced)
+    assert len(starts) >= 2 and all(t < -3.9 for t in starts)  # restarts in the swapped second
+    starts.clear()
     monkeypatch.setattr(Tracker, "needs_reinit", property(trip_once))
-    smooth = eng.smooth(spliced)
+    smooth = eng.smooth(recs)
     assert len(starts) == 2 and -4.1 < starts[1] < -3.6  # the segment end, then the restart
     assert early_error(smooth) < 5.0

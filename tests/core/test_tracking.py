@@ -27,6 +27,8 @@ from lidar_ips.core.tracking import (
     _predict_cv,
     _range_innovation,
     _scalar_apply,
+    _velocity_apply,
+    _velocity_innovation,
 )
 from lidar_ips.core.trilateration import (
     crlb_cov,
@@ -788,3 +790,84 @@ def test_moment_match_equals_mixture_moments() -> None:
     )
     np.testing.assert_allclose(mean, ref_mean, rtol=1e-14)
     np.testing.assert_allclose(cov4(c), ref_cov, rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- velocity
+
+
+def test_velocity_update_equals_matrix_kalman_filter() -> None:
+    rng = np.random.default_rng(21)
+    h = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    for _ in range(20):
+        m, p = random_state(rng)
+        a = rng.normal(size=(2, 2)) * 40.0
+        r = a @ a.T + np.eye(2) * 25.0
+        z = np.array(m[2:]) + rng.normal(0.0, 60.0, 2)
+        s11, s12, s22, det, nx, ny, d2 = _velocity_innovation(
+            m, p, float(z[0]), float(z[1]), r[0, 0], r[0, 1], r[1, 1]
+        )
+        pm = cov4(p)
+        s_ref = h @ pm @ h.T + r
+        nu = z - h @ np.array(m)
+        np.testing.assert_allclose([[s11, s12], [s12, s22]], s_ref, rtol=1e-13)
+        assert det == pytest.approx(np.linalg.det(s_ref), rel=1e-10)
+        assert d2 == pytest.approx(float(nu @ np.linalg.solve(s_ref, nu)), rel=1e-10)
+        m2, p2 = _velocity_apply(m, p, s11, s12, s22, det, nx, ny)
+        k = pm @ h.T @ np.linalg.inv(s_ref)
+        np.testing.assert_allclose(m2, np.array(m) + k @ nu, rtol=1e-12)
+        np.testing.assert_allclose(cov4(p2), pm - k @ h @ pm, rtol=1e-9, atol=1e-7)
+
+
+def test_a_measured_velocity_takes_a_standing_track_out_of_the_stationary_model() -> None:
+    # A node that has stood for a second starts walking: the ranges of one revolution cannot
+    # tell (it moved by 7-20 mm), two wall velocities can (one is not enough: the outlier
+    # floor of the likelihood keeps a single odd measurement from switching the model).
+    xy = np.array([2600.0, 3700.0])
+    tr = Tracker()
+    tr.initialise(0.0, xy, np.eye(2) * 4.0, 40.0, 1.0)
+    for k in range(6):
+        t = (k + 1) / REV_HZ
+        for i, ref in enumerate(REFS):
+            tr.update_range(t + 0.05 * i, ref, float(np.hypot(*(xy - ref))), 3.0)
+    assert tr.mode_probabilities[0] > 0.8
+    res = tr.update_velocity(1.1, [450.0, 0.0], np.eye(2) * 40.0**2)
+    assert res.accepted
+    p1 = tr.mode_probabilities[0]
+    assert tr.update_velocity(1.27, [700.0, 0.0], np.eye(2) * 40.0**2).accepted
+    print("stationary probability after one and two measurements:", p1, tr.mode_probabilities)
+    assert p1 < 0.95 and tr.mode_probabilities[0] < 0.05
+    est = tr.predict(1.27)
+    assert est.velocity_mm_s[0] > 400.0
+    assert tr.stats.range_counts  # ranges and velocities are counted apart
+    vc = tr.to_state()["stats"]["velocity_counts"]
+    assert vc["accepted"] + vc["inflated"] == 2
+
+
+def test_velocity_update_rejects_bad_input_and_gates_outliers() -> None:
+    tr = Tracker()
+    res = tr.update_velocity(0.0, [0.0, 0.0], np.eye(2))
+    assert res.status is UpdateStatus.REJECTED_NOT_INITIALISED
+    tr.initialise(1.0, [1000.0, 2000.0], np.eye(2) * 4.0, 0.0)
+    before = tr.to_state()
+    for v, c in (
+        ([0.0, 0.0], [[-1.0, 0.0], [0.0, 1.0]]),  # not positive definite
+        ([math.nan, 0.0], np.eye(2)),
+        ([0.0, 0.0], [[1.0, 2.0], [2.0, 1.0]]),
+        ([0.0, 0.0, 0.0], np.eye(2)),  # wrong shape
+    ):
+        assert tr.update_velocity(1.1, v, c).status is UpdateStatus.REJECTED_INVALID
+    assert tr.update_velocity(0.5, [0.0, 0.0], np.eye(2)).status is (
+        UpdateStatus.REJECTED_OUT_OF_ORDER
+    )
+    # 20 m/s with a 10 mm/s sigma: beyond every model's gate.
+    assert tr.update_velocity(1.1, [20000.0, 0.0], np.eye(2) * 100.0).status is (
+        UpdateStatus.REJECTED_GATE
+    )
+    after = tr.to_state()
+    counts = after["stats"].pop("velocity_counts")
+    before["stats"].pop("velocity_counts")
+    assert counts["rejected_invalid"] == 4 and counts["rejected_gate"] == 1
+    # Nothing rejected moved the models (the gated one advanced the clock only).
+    np.testing.assert_allclose(
+        np.array(after["models"])[:, :2], np.array(before["models"])[:, :2], atol=1e-9
+    )

@@ -63,6 +63,7 @@ from lidar_ips.core.site import Site
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
 from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
+from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
 from lidar_ips.errors import EstimationError
 
@@ -159,6 +160,9 @@ class EngineConfig:
     fewer than three references fused: one second at 6 Hz."""
     paper_alpha: float = 0.5
     """The paper's EMA weight of the newest range (accuracy.md section 5(c))."""
+    wall_motion: WallMotionConfig | None = field(default_factory=WallMotionConfig)
+    """Fuse each tracking revolution's velocity measured from the outline walls
+    (:mod:`lidar_ips.core.wall_motion`); None: ranges and bearings only."""
 
 
 @dataclass(frozen=True)
@@ -181,6 +185,9 @@ class PoseRecord:
     statuses: tuple[ReferenceStatus, ...] = ()
     observations: tuple[RangeObservation, ...] = ()
     """The raw (uncorrected) observations fused this revolution (calibration uses them)."""
+    velocity: WallVelocity | None = None
+    """The velocity measured from the walls and fused this revolution (the smoother fuses it
+    too), or None."""
     smoothed: bool = False
     """True for a pose of the offline smoother (:meth:`PositioningEngine.smooth`), which used
     data after ``t_s`` too: not what a live engine could have published at ``t_s``."""
@@ -648,7 +655,14 @@ class PositioningEngine:
             del obs[bad]
         innovations: list[float] = []
         used: list[RangeObservation] = []
+        wv = self._wall_velocity(rev, ref)
+        wv_fused: WallVelocity | None = None
         for o in obs:
+            if wv is not None and o.t_s > wv.t_s:
+                wv_fused = (
+                    wv if tr.update_velocity(wv.t_s, wv.velocity_mm_s, wv.cov).accepted else None
+                )
+                wv = None
             # The range model is linearised at the pose predicted for the beam's instant
             # (the prior of this reference's search; the residual field varies over metres).
             p_o = priors[o.ref_index]
@@ -669,6 +683,8 @@ class PositioningEngine:
                     s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
                     for s in statuses
                 ]
+        if wv is not None and tr.update_velocity(wv.t_s, wv.velocity_mm_s, wv.cov).accepted:
+            wv_fused = wv
         # Divergence: the tracker's own guard (consecutive gated ranges), or too many
         # revolutions in a row without three references fused, which is how a track that has
         # latched onto wrong surfaces looks from outside (it still "finds" one or two).
@@ -717,8 +733,29 @@ class PositioningEngine:
         self._last_heading = est.heading_deg
         quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
         return self._record(
-            rev, est, used, statuses, quality=quality, residuals=np.array(innovations)
-        )
+            rev, est, used, statuses, quality=quality, residuals=np.array(innovations),
+            velocity=wv_fused,
+        )  # fmt: skip
+
+    def _wall_velocity(self, rev: Revolution, ref: F64) -> WallVelocity | None:
+        """This revolution's velocity from the walls, around the track's prediction at the
+        revolution's middle (None: disabled, no outline, or not determined)."""
+        wcfg = self.config.wall_motion
+        rmap = self._rmap
+        if wcfg is None or rmap.walls.shape[0] < 2 or rev.t_s.size == 0:
+            return None
+        tr = self._tracker
+        t_mid = max(0.5 * float(rev.t_s[0] + rev.t_s[-1]), tr.time_s)
+        e = tr.predict(t_mid)
+        if e.heading_deg is None:
+            return None
+        half = np.where(rmap.is_pole, rmap.radius_mm, 0.5 * rmap.width_mm)
+        return wall_velocity(
+            rev.t_s, rev.angle_deg, rev.distance_mm, t0=t_mid, xy0=e.xy,
+            v0=e.velocity_mm_s, heading_deg=e.heading_deg, omega_deg_s=e.omega_deg_s or 0.0,
+            walls=rmap.walls, target_xy=ref, target_half_mm=half, position_sigma_mm=e.sigma_mm,
+            config=wcfg,
+        )  # fmt: skip
 
     def _check_track(self, rev: Revolution) -> ExtractionSteps[PoseRecord | None]:
         """After a revolution with fewer than three references fused: an independent fix of
@@ -914,6 +951,7 @@ class PositioningEngine:
         *,
         quality: Quality,
         residuals: F64,
+        velocity: WallVelocity | None = None,
     ) -> PoseRecord:
         res = residuals[np.isfinite(residuals)] if residuals.size else residuals
         rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
@@ -932,6 +970,7 @@ class PositioningEngine:
             revolution=rev.index,
             statuses=tuple(statuses),
             observations=tuple(used),
+            velocity=velocity,
         )
 
     def _model_cov(self, xy: F64) -> F64:

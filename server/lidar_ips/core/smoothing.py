@@ -4,9 +4,10 @@ The engine is causal: the pose at ``t`` uses data up to ``t`` only, as a live ma
 offline analysis (a survey of a route, a replay after the fact) can also use what came
 after. This module is the two-filter smoother (Fraser & Potter 1969; Bar-Shalom, Li,
 Kirubarajan 2001, section 8.6): the forward filter is the engine's own track, the backward
-filter is a fresh :class:`~lidar_ips.core.tracking.Tracker` fed the same fused ranges in
-reverse time order (every motion model of the tracker is time-symmetric: run backwards,
-a constant velocity is a constant velocity), and at each published time ``t_k``:
+filter is a fresh :class:`~lidar_ips.core.tracking.Tracker` fed the same fused ranges (and
+wall velocities, negated) in reverse time order (every motion model of the tracker is
+time-symmetric: run backwards, a constant velocity is a constant velocity), and at each
+published time ``t_k``:
 
     P_s^-1 = P_f^-1 + P_b^-1,   x_s = P_s (P_f^-1 x_f + P_b^-1 x_b)
 
@@ -23,8 +24,9 @@ filters: it is taken out before the fusion and added back after.
 
 Segments: the backward filter runs separately over each stretch of the track between
 re-initialisations and gaps without a fix; a record without a fix stays as it is. When the
-backward filter's own divergence guard trips, it restarts from nothing at that pose (the
-poses before it are then smoothed by the ranges between them and the restart).
+backward filter's own divergence guard trips, or its estimate and the forward one differ by
+more than ``DISAGREEMENT_CHI2`` (they cannot both be right), it restarts from nothing at that
+pose (the poses before it are then smoothed by the ranges between them and the restart).
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ F64 = npt.NDArray[np.float64]
 
 LOOSE_PRIOR_SIGMA_MM = 1000.0
 """The backward filter's starting uncertainty: no information beyond the linearisation point."""
+DISAGREEMENT_CHI2 = 50.0
+"""Above this chi-square (2 dof, about 7 sigma) of the forward and backward estimates'
+difference they are not fused, and the backward filter restarts at the forward pose."""
 
 
 @dataclass(frozen=True)
@@ -110,13 +115,29 @@ def smooth_track(
             if fused:
                 est = tr.predict(max(-rec.t_s, tr.time_s))
                 pf = np.asarray(rec.cov, np.float64) - m_cov
-                xs, ps = _fuse(xf, pf, np.asarray(est.xy, np.float64), np.asarray(est.cov))
-                out[a + k] = (rec, xs, ps + m_cov)
-            # This revolution's ranges, latest first: the backward filter's time is -t.
+                xb, pb = np.asarray(est.xy, np.float64), np.asarray(est.cov, np.float64)
+                d = xf - xb
+                if float(d @ np.linalg.solve(pf + pb, d)) > DISAGREEMENT_CHI2:
+                    # The two filters do not describe the same track (the backward one
+                    # followed data the forward one did not, or held on through a jump
+                    # that its measured velocities deny): start it again here.
+                    tr.initialise(-rec.t_s, xf, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
+                    fused = 0
+                else:
+                    xs, ps = _fuse(xf, pf, xb, pb)
+                    out[a + k] = (rec, xs, ps + m_cov)
+            # This revolution's ranges (and wall velocity), latest first: the backward
+            # filter's time is -t, so its velocity is -v.
+            wv = rec.velocity
             for o in sorted(rec.observations, key=lambda o: o.t_s, reverse=True):
+                if wv is not None and wv.t_s > o.t_s:
+                    tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
+                    wv = None
                 rng = model.correct(o, xf)
                 res = tr.update_range(-o.t_s, model.ref_xy[o.ref_index], rng, model.sigma(o))
                 fused += res.accepted
+            if wv is not None:
+                tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
             if tr.needs_reinit:
                 # The backward filter lost the ranges (its own divergence guard): start it
                 # again from nothing at this pose, as at the segment's end.

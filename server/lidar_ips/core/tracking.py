@@ -233,6 +233,7 @@ class TrackerConfig:
     gate_sigma: float = 5.0
     outlier_probability: float = 0.01
     outlier_span_mm: float = 500.0
+    outlier_span_mm_s: float = 3000.0
     out_of_order_tolerance_s: float = 1e-3
     divergence_z: float = 3.0
     divergence_count: int = 10
@@ -256,6 +257,7 @@ class TrackerConfig:
             "huber_k",
             "gate_sigma",
             "outlier_span_mm",
+            "outlier_span_mm_s",
             "divergence_z",
         )
         for name in positive:
@@ -530,6 +532,41 @@ def _scalar_apply(  # noqa: PLR0917 - positional: this runs 3x per range, 40x pe
     )
 
 
+def _velocity_innovation(  # noqa: PLR0917 - positional, like the range's
+    m: list[float], p: list[float], zx: float, zy: float, r11: float, r12: float, r22: float
+) -> tuple[float, float, float, float, float, float, float]:
+    """Velocity innovation of one model: ``(S11, S12, S22, det S, nu_x, nu_y, d^2)`` with
+    ``H = [0 I]``, ``S = P_vv + R``, ``nu = z - v``, ``d^2 = nu' S^-1 nu``."""
+    s11, s12, s22 = p[7] + r11, p[8] + r12, p[9] + r22
+    det = s11 * s22 - s12 * s12
+    nu_x, nu_y = zx - m[2], zy - m[3]
+    d2 = (s22 * nu_x * nu_x - 2.0 * s12 * nu_x * nu_y + s11 * nu_y * nu_y) / det
+    return s11, s12, s22, det, nu_x, nu_y, d2
+
+
+def _velocity_apply(  # noqa: PLR0917 - positional, like _scalar_apply
+    m: list[float],
+    p: list[float],
+    s11: float,
+    s12: float,
+    s22: float,
+    det: float,
+    nu_x: float,
+    nu_y: float,
+) -> tuple[list[float], list[float]]:
+    """Kalman update on the velocity given the (possibly inflated) ``S``: ``C = P H'`` (the
+    u and v columns of ``P``), ``K = C S^-1``, ``x += K nu``, ``P -= K C'``."""
+    i11, i12, i22 = s22 / det, -s12 / det, s11 / det
+    cu = (p[2], p[5], p[7], p[8])  # P[:, u] over rows x, y, u, v
+    cv = (p[3], p[6], p[8], p[9])  # P[:, v]
+    ka = [cu[i] * i11 + cv[i] * i12 for i in range(4)]
+    kb = [cu[i] * i12 + cv[i] * i22 for i in range(4)]
+    mn = [m[i] + ka[i] * nu_x + kb[i] * nu_y for i in range(4)]
+    pairs = ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3))
+    pn = [p[n] - (ka[a] * cu[b] + kb[a] * cv[b]) for n, (a, b) in enumerate(pairs)]
+    return mn, pn
+
+
 def _moment_match(
     w: list[float], ms: list[list[float]], ps: list[list[float]]
 ) -> tuple[list[float], list[float]]:
@@ -646,6 +683,10 @@ class Tracker:
         self._hmu: list[float] = [0.5, 0.5]
         self._range_counts = {s.value: 0 for s in UpdateStatus}
         self._bearing_counts = {s.value: 0 for s in UpdateStatus}
+        self._velocity_counts = {s.value: 0 for s in UpdateStatus}
+        # 2-dof chi-square at the range gate's two-sided tail probability: exp(-x / 2) = p.
+        self._velocity_gate2 = -2.0 * math.log(math.erfc(cfg.gate_sigma / math.sqrt(2.0)))
+        self._lik_floor_velocity = cfg.outlier_probability / cfg.outlier_span_mm_s**2
         self._range_nis_sum = 0.0
         self._range_nis_n = 0
         self._range_nis_ema = 1.0
@@ -911,6 +952,70 @@ class Tracker:
             self._bad_ranges = 0
         return UpdateResult(
             UpdateStatus.INFLATED if inflated else UpdateStatus.ACCEPTED, innov, nis, weight
+        )
+
+    def update_velocity(
+        self, t_s: float, velocity_mm_s: npt.ArrayLike, cov: npt.ArrayLike
+    ) -> UpdateResult:
+        """Fuse a measured velocity ``velocity_mm_s`` (2,) mm/s with covariance ``cov``
+        (2, 2) at ``t_s`` (:func:`lidar_ips.core.wall_motion.wall_velocity`).
+
+        Linear in every model: ``H = [0 I]``, ``S = P_vv + R``, ``K = P H' S^-1``. The
+        stationary model's velocity is 0 +- ``stationary_velocity_sigma_mm_s``, so a moving
+        node's measurement takes the mode probabilities out of it at once, which its range
+        likelihoods cannot: a start's first revolutions move the node by less than the range
+        noise. Gated on the smallest Mahalanobis distance over the models (chi-square with
+        2 degrees of freedom at the range gate's tail probability), Huber-inflated above
+        ``huber_k``; the result's ``innovation`` is that distance, ``nis`` its square."""
+        t = float(t_s)
+        counts = self._velocity_counts
+        try:
+            z = np.asarray(velocity_mm_s, dtype=np.float64).reshape(2)
+            r = np.asarray(cov, dtype=np.float64).reshape(2, 2)
+        except ValueError:
+            counts[UpdateStatus.REJECTED_INVALID.value] += 1
+            return UpdateResult(UpdateStatus.REJECTED_INVALID)
+        zx, zy = float(z[0]), float(z[1])
+        r11, r12, r22 = float(r[0, 0]), 0.5 * float(r[0, 1] + r[1, 0]), float(r[1, 1])
+        # A valid covariance is finite and positive definite (sigma < 0 marks it invalid).
+        valid = r11 > 0.0 and r11 * r22 - r12 * r12 > 0.0 and math.isfinite(r11 + r12 + r22)
+        reason, _, _ = self._admit(t, zx + zy, 1.0 if valid else -1.0, (0.0, 0.0), counts)
+        if reason is not None:
+            return UpdateResult(reason)
+        self._advance(t)
+        mu = self._mu
+        ms, ps = self._m, self._p
+        pre = [_velocity_innovation(ms[j], ps[j], zx, zy, r11, r12, r22) for j in range(_N_MODELS)]
+        d2min = min(i[6] for i in pre)
+        d_min = math.sqrt(max(d2min, 0.0))
+        if d2min > self._velocity_gate2:
+            counts[_REJECTED_GATE] += 1
+            return UpdateResult(UpdateStatus.REJECTED_GATE, d_min, d2min, 0.0)
+        k = self._huber_k
+        one_eps = self._one_minus_eps
+        floor = self._lik_floor_velocity
+        best = max(range(_N_MODELS), key=mu.__getitem__)
+        inflated = False
+        weight = 1.0
+        new_mu = [0.0] * _N_MODELS
+        for j in range(_N_MODELS):
+            s11, s12, s22, det, nu_x, nu_y, d2 = pre[j]
+            # Contaminated-Gaussian likelihood of this model (uses the un-inflated S).
+            lik = math.exp(-0.5 * d2) / (_TWO_PI * math.sqrt(det))
+            new_mu[j] = mu[j] * (one_eps * lik + floor)
+            dj = math.sqrt(max(d2, 0.0))
+            if dj > k:  # Huber on the Mahalanobis distance: S' = S d / k
+                f = dj / k
+                s11, s12, s22, det = s11 * f, s12 * f, s22 * f, det * f * f
+                if j == best:
+                    inflated = True
+                    weight = k / dj
+            ms[j], ps[j] = _velocity_apply(ms[j], ps[j], s11, s12, s22, det, nu_x, nu_y)
+        inv_total = 1.0 / sum(new_mu)
+        self._mu = [max(v * inv_total, _MU_FLOOR) for v in new_mu]
+        counts[_INFLATED if inflated else _ACCEPTED] += 1
+        return UpdateResult(
+            UpdateStatus.INFLATED if inflated else UpdateStatus.ACCEPTED, d_min, d2min, weight
         )
 
     # ------------------------------------------------------------------ heading
@@ -1206,6 +1311,7 @@ class Tracker:
             "stats": {
                 "range_counts": dict(self._range_counts),
                 "bearing_counts": dict(self._bearing_counts),
+                "velocity_counts": dict(self._velocity_counts),
                 "range_nis": [self._range_nis_sum, self._range_nis_n, self._range_nis_ema],
                 "bearing_nis": [
                     self._bearing_nis_sum,
@@ -1252,6 +1358,7 @@ class Tracker:
             for src, dst in (
                 (st["range_counts"], tr._range_counts),
                 (st["bearing_counts"], tr._bearing_counts),
+                (st.get("velocity_counts", {}), tr._velocity_counts),
             ):
                 for key, val in src.items():
                     if key not in dst:

@@ -1,0 +1,277 @@
+"""Wall motion: the node's velocity from how its range to the walls changes during a sweep.
+
+At 1.4 m/s a node moves 23 cm during one revolution of the X2, and every return carries its
+own sample time. The references give one range each per revolution, so a tracker sees the
+velocity only through successive fixes: at the start of a walk its velocity lags the truth by
+hundreds of mm/s for a revolution or more (accuracy.md section 3; docs/accuracy.md). The
+outline walls give hundreds of returns per revolution, each at its own time: how their
+distance from the node changes across the sweep measures the velocity directly, as lidar
+odometry does when it de-skews a scan (Zhang and Singh, LOAM, RSS 2014).
+
+Model (room frame, mm, s, angles CCW). The prediction puts the sensor at ``p(t) = p0 +
+v0 (t - t0)`` with heading ``psi(t) = psi0 + omega (t - t0)``; return ``i`` (range ``d_i``,
+X2 angle ``a_i`` clockwise, time ``t_i``) then lies at ``q_i = p(t_i) + d_i u(phi_i)``,
+``phi_i = psi(t_i) - a_i``. Its signed distance from wall ``k``'s line ``n_k . x = c_k`` is,
+to first order in the prediction's errors (position ``dp``, velocity ``dv``, heading
+``dpsi``; truth = prediction - error)::
+
+    e_i = b_k + (t_i - t0) n_k . dv + g_i dpsi + g_i (t_i - t0) domega,
+    g_i = d_i n_k . u_perp(phi_i),   u_perp = (-sin phi, cos phi)
+
+with ``b_k = n_k . dp + (the wall's survey offset)`` free per wall, so neither the position
+nor the outline's survey error enters: only the *change* of the wall distance over the sweep
+is used. The heading-rate error ``domega`` must be solved too, with a prior
+(``omega_sigma_deg_s``): it tilts the walls across the sweep as a velocity error does. A
+node that turns faster than ``max_rate_deg_s`` gets no measurement (see the config). The
+walls' ``b_k``, ``dv``, ``dpsi`` and ``domega`` are solved by weighted least squares (range
+noise law of the extraction), robustly (IRLS, Huber at 2 robust sigma, returns beyond 5
+rejected: clutter, people, doorways), and the velocity ``v0 - dv`` is reported with its
+covariance (marginal of the normal equations, times the residuals' variance factor and
+``cov_scale``). Returns near a target (within its half-width plus ``target_clearance_mm``)
+and near the walls' ends are not used; two walls at least ``min_wall_angle_deg`` apart must
+be seen, or nothing is reported.
+
+Pure numpy and the standard library.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from lidar_ips.errors import EstimationError
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class WallMotionConfig:
+    """Settings of :func:`wall_velocity` (units in the names)."""
+
+    gate_mm: float = 80.0
+    """A return is a wall's when it lies this close to the wall's line at the prediction
+    (plus 3 sigma of the prediction's position)."""
+    end_margin_mm: float = 150.0
+    """Returns this close to a wall's ends (corners, door frames) are not used."""
+    target_clearance_mm: float = 150.0
+    """Returns within a target's half-width (radius) plus this are not used."""
+    min_returns_per_wall: int = 10
+    min_wall_angle_deg: float = 30.0
+    irls_iterations: int = 3
+    cov_scale: float = 1.5
+    """Variance inflation of the reported covariance: against the simulator's truth the
+    errors' chi-square averaged ~3 for 2 degrees of freedom (a walker's speed swings +-7 %
+    within a revolution, which one velocity per sweep cannot follow)."""
+    omega_sigma_deg_s: float = 2.0
+    """Prior sigma of the prediction's heading-rate error, which the fit estimates too: a
+    rate error of 1 deg/s turns the scan by 0.17 deg over a revolution, which moves the
+    returns of a wall 3 m away by 9 mm across the sweep, as a velocity error of ~50 mm/s
+    would (measured against the simulator's truth: the tracker's rate wanders by 1-2 deg/s
+    rms walking straight, and taking it as exact put the velocities 100-200 mm/s off)."""
+    turn_omega_sigma_deg_s: float = 60.0
+    rate_test_sigmas: float = 3.0
+    max_rate_deg_s: float = 15.0
+    max_heading_error_deg: float = 1.0
+    """The fit is first made with a loose rate prior (``turn_omega_sigma_deg_s``); when the
+    rate error it finds is within ``rate_test_sigmas`` of zero, the velocity is refitted
+    with the tight prior (``omega_sigma_deg_s``), else the walls' rate is kept (measured on
+    the benchmark's walks: 28 % of the revolutions; always the tight prior: 8.7 mm mean,
+    this: 8.8). Turns are left to the ranges and bearings: nothing is reported when the
+    predicted rate is beyond ``max_rate_deg_s`` or the heading error found beyond
+    ``max_heading_error_deg``. A turn's heading errors of degrees put the walls' returns
+    100 mm and more off their lines at 5 m, beyond the linearised model (measured on turns
+    on the spot at 120-180 deg/s: velocities 0.5-8 m/s off, the position 100-160 mm)."""
+    noise_sigma0_mm: float = 2.0
+    noise_k_mm_per_m2: float = 0.5
+
+    def __post_init__(self) -> None:
+        positive = (
+            "gate_mm", "cov_scale", "noise_sigma0_mm", "omega_sigma_deg_s",
+            "turn_omega_sigma_deg_s", "rate_test_sigmas", "max_rate_deg_s",
+            "max_heading_error_deg",
+        )  # fmt: skip
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise EstimationError(f"WallMotionConfig.{name} must be > 0")
+        if self.end_margin_mm < 0.0 or self.target_clearance_mm < 0.0:
+            raise EstimationError("WallMotionConfig margins must be >= 0")
+        if self.min_returns_per_wall < 3 or self.irls_iterations < 1:
+            raise EstimationError(
+                "WallMotionConfig: min_returns_per_wall >= 3 and irls_iterations >= 1 needed"
+            )
+        if not 0.0 < self.min_wall_angle_deg <= 90.0:
+            raise EstimationError("WallMotionConfig.min_wall_angle_deg must be in (0, 90]")
+
+
+@dataclass(frozen=True)
+class WallVelocity:
+    """The velocity measured from the walls in one revolution.
+
+    ``t_s``: the weighted mean time of the returns used; ``velocity_mm_s`` (2,) and ``cov``
+    (2, 2) mm^2/s^2; ``heading_error_deg`` the prediction's heading error the fit absorbed
+    (prediction - truth); ``n_returns`` / ``n_walls`` used; ``rms_mm`` of their residuals.
+    """
+
+    t_s: float
+    velocity_mm_s: F64
+    cov: F64
+    heading_error_deg: float
+    n_returns: int
+    n_walls: int
+    rms_mm: float
+
+
+def _irls(
+    A: F64, y: F64, sig: F64, *, w0: F64, prior: F64, iterations: int
+) -> tuple[F64, F64 | None, F64, F64]:
+    """Weighted least squares with a diagonal prior, reweighted (Huber at 2 robust sigma,
+    zero beyond 5): ``(normal matrix, solution or None if singular, weights, z)``."""
+    w = w0.copy()
+    info = np.eye(A.shape[1])
+    sol: F64 | None = None
+    z = np.zeros(y.shape[0])
+    for _ in range(iterations):
+        Aw = A * w[:, None]
+        info = Aw.T @ A + np.diag(prior)
+        try:
+            x: F64 = np.asarray(np.linalg.solve(info, Aw.T @ y), dtype=np.float64)
+        except np.linalg.LinAlgError:
+            return info, None, w, z
+        sol = x
+        z = (y - A @ x) / sig
+        az = np.abs(z)
+        half = az.size // 2  # the median by partition (np.median's own overhead is 10x)
+        scale = max(1.4826 * float(np.partition(az, half)[half]), 1.0)
+        za = az / scale
+        w = w0 * np.where(za <= 2.0, 1.0, np.where(za <= 5.0, 2.0 / np.maximum(za, 1e-12), 0.0))
+    return info, sol, w, z
+
+
+def wall_velocity(
+    t_s: F64,
+    angle_deg: F64,
+    distance_mm: F64,
+    *,
+    t0: float,
+    xy0: F64,
+    v0: F64,
+    heading_deg: float,
+    omega_deg_s: float,
+    walls: F64,
+    target_xy: F64,
+    target_half_mm: F64,
+    position_sigma_mm: float = 0.0,
+    config: WallMotionConfig | None = None,
+) -> WallVelocity | None:
+    """Fit one revolution's wall returns (see the module docstring); None when the walls
+    seen cannot determine the velocity. ``walls`` (e, 2, 2) segments; ``target_xy`` (n, 2)
+    and ``target_half_mm`` (n,) the targets' centres and half-widths (radii);
+    ``position_sigma_mm`` the prediction's position uncertainty, which widens the gate by
+    3 sigma (a track 100 mm off must still find its walls' returns)."""
+    cfg = config if config is not None else WallMotionConfig()
+    if walls.shape[0] < 2 or abs(omega_deg_s) > cfg.max_rate_deg_s:
+        return None
+    ok = distance_mm > 0
+    t, a, d = t_s[ok], angle_deg[ok], distance_mm[ok]
+    if t.size < 2 * cfg.min_returns_per_wall:
+        return None
+    dt = t - t0
+    phi = np.radians(heading_deg + omega_deg_s * dt - a)
+    ux, uy = np.cos(phi), np.sin(phi)
+    px = xy0[0] + v0[0] * dt + d * ux
+    py = xy0[1] + v0[1] * dt + d * uy
+    p0 = walls[:, 0]
+    seg = walls[:, 1] - p0
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    tx, ty = seg[:, 0] / length, seg[:, 1] / length
+    nx, ny = -ty, tx
+    c = nx * p0[:, 0] + ny * p0[:, 1]
+    e = px[:, None] * nx + py[:, None] * ny - c  # (n, e) signed distance to each line
+    s = (px[:, None] - p0[:, 0]) * tx + (py[:, None] - p0[:, 1]) * ty
+    inside = (s > cfg.end_margin_mm) & (s < length - cfg.end_margin_mm)
+    ae = np.where(inside, np.abs(e), np.inf)
+    k_of = np.argmin(ae, axis=1)  # the nearest wall line of each return
+    rows = np.arange(t.size)
+    keep = ae[rows, k_of] < cfg.gate_mm + 3.0 * max(position_sigma_mm, 0.0)
+    if target_xy.shape[0]:
+        gap = np.hypot(px[:, None] - target_xy[:, 0], py[:, None] - target_xy[:, 1])
+        keep &= np.all(gap > target_half_mm + cfg.target_clearance_mm, axis=1)
+    idx = np.flatnonzero(keep)
+    k = k_of[idx]
+    counts = np.bincount(k, minlength=walls.shape[0])
+    seen = np.flatnonzero(counts >= cfg.min_returns_per_wall)
+    # Two walls at a useful angle, or one velocity component is not observed.
+    nseen = np.stack([nx[seen], ny[seen]], axis=1)
+    if seen.size < 2:
+        return None
+    cross = np.abs(nseen[:, None, 0] * nseen[None, :, 1] - nseen[:, None, 1] * nseen[None, :, 0])
+    if float(cross.max()) < math.sin(math.radians(cfg.min_wall_angle_deg)):
+        return None
+    sel = (counts >= cfg.min_returns_per_wall)[k]
+    idx, k = idx[sel], k[sel]
+    col = np.searchsorted(seen, k)  # wall column of each return
+    nw = seen.size
+    m = idx.size
+    dti = dt[idx]
+    nk = np.stack([nx[k], ny[k]], axis=1)
+    g = d[idx] * (nk[:, 1] * ux[idx] - nk[:, 0] * uy[idx])  # n . (-sin, cos) * d
+    npar = nw + 4
+    A = np.zeros((m, npar))
+    A[np.arange(m), col] = 1.0
+    A[:, nw] = dti * nk[:, 0]
+    A[:, nw + 1] = dti * nk[:, 1]
+    A[:, nw + 2] = g
+    A[:, nw + 3] = g * dti
+    y = e[idx, k]
+    dm = d[idx] * 1e-3
+    sig = np.sqrt(cfg.noise_sigma0_mm**2 + (cfg.noise_k_mm_per_m2 * dm * dm) ** 2)
+    w0 = 1.0 / (sig * sig)
+    # Robust weights from the fit with a loose rate prior (a turn must not look like
+    # clutter), then the rate test: is the prediction's rate off (a turn starting or
+    # stopping)? Only then is the rate taken from the walls; otherwise its tight prior keeps
+    # the velocity precise (the rate and the velocity are strongly correlated in one sweep).
+    prior = np.zeros(npar)
+    prior[nw + 3] = 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2
+    info, sol, w, z = _irls(A, y, sig, w0=w0, prior=prior, iterations=cfg.irls_iterations)
+    if sol is None:
+        return None
+    used = w > 0
+    n_used = int(used.sum())
+    if n_used <= npar:
+        return None
+    chi2 = float(np.sum(w / w0 * z * z))
+    vf = max(chi2 / (n_used - npar), 1.0)
+    cov_all = np.linalg.inv(info)
+    sd_rate = math.sqrt(max(float(cov_all[nw + 3, nw + 3]) * vf, 0.0))
+    if abs(math.degrees(float(sol[nw + 2]))) > cfg.max_heading_error_deg:
+        return None  # too far for the linearised heading (and the walls' assignment)
+    if abs(float(sol[nw + 3])) <= cfg.rate_test_sigmas * sd_rate:
+        # The prediction's rate is right within the walls' resolution: refit with its
+        # tight prior (otherwise, a turn starting or stopping, keep the rate from the walls).
+        prior[nw + 3] = 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2
+        Aw = A * w[:, None]
+        info = Aw.T @ A + np.diag(prior)
+        try:
+            sol = np.linalg.solve(info, Aw.T @ y)
+            cov_all = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return None
+        z = (y - A @ sol) / sig
+        chi2 = float(np.sum(w / w0 * z * z))
+        vf = max(chi2 / (n_used - npar), 1.0)
+    cov = cov_all[nw : nw + 2, nw : nw + 2] * (vf * cfg.cov_scale)
+    if not np.all(np.isfinite(cov)) or float(np.linalg.det(cov)) <= 0.0:
+        return None
+    res = (y - A @ sol)[used]
+    return WallVelocity(
+        t_s=float(np.sum(w * t[idx]) / np.sum(w)),
+        velocity_mm_s=np.array([v0[0] - sol[nw], v0[1] - sol[nw + 1]]),
+        cov=0.5 * (cov + cov.T),
+        heading_error_deg=math.degrees(float(sol[nw + 2])),
+        n_returns=n_used,
+        n_walls=int(np.count_nonzero(np.bincount(col[used], minlength=nw))),
+        rms_mm=float(np.sqrt(np.mean(res * res))),
+    )
