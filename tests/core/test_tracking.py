@@ -871,3 +871,26 @@ def test_velocity_update_rejects_bad_input_and_gates_outliers() -> None:
     np.testing.assert_allclose(
         np.array(after["models"])[:, :2], np.array(before["models"])[:, :2], atol=1e-9
     )
+
+
+def test_a_heading_measurement_is_a_bearing_without_the_position_term() -> None:
+    # A bearing a to a reference at direction beta, with the position's uncertainty
+    # negligible at the reference's distance (1000 km here), is the heading beta + a;
+    # update_heading must do what update_bearing does then.
+    def fresh() -> Tracker:
+        tr = Tracker()
+        tr.initialise(0.0, [1000.0, 2000.0], np.eye(2) * 1e-9, 30.0, 2.0)
+        return tr
+
+    ref = np.array([1000.0 + 6e8, 2000.0 + 8e8])
+    beta = math.degrees(math.atan2(ref[1] - 2000.0, ref[0] - 1000.0))
+    a, b = fresh(), fresh()
+    ra = a.update_bearing(0.1, ref, (31.0 - beta) % 360.0, 0.5)
+    rb = b.update_heading(0.1, 31.0, 0.5)
+    assert ra.status is rb.status is UpdateStatus.ACCEPTED
+    ea, eb = a.predict(0.1), b.predict(0.1)
+    assert ea.heading_deg == pytest.approx(eb.heading_deg, abs=1e-6)
+    assert ea.heading_sigma_deg == pytest.approx(eb.heading_sigma_deg, rel=1e-6)
+    assert 30.5 < float(eb.heading_deg or 0.0) <= 31.0  # pulled most of the way to 31
+    assert b.to_state()["stats"]["heading_counts"]["accepted"] == 1
+    assert b.update_heading(0.3, math.nan, 0.5).status is UpdateStatus.REJECTED_INVALID

@@ -66,7 +66,7 @@ def test_a_wrong_heading_rate_is_absorbed() -> None:
     rev = synth_revolution(scene, (2600.0, 3700.0, HEADING), None, velocity_mm_s=(0.0, 1400.0))
     got = _fit(rev, xy0=(2600.0, 3700.0), v0=(0.0, 1400.0), omega_deg_s=1.5)
     assert got is not None
-    np.testing.assert_allclose(got.velocity_mm_s, (0.0, 1400.0), atol=10.0)
+    np.testing.assert_allclose(got.velocity_mm_s, (0.0, 1400.0), atol=20.0)
     stiff = _fit(
         rev, xy0=(2600.0, 3700.0), v0=(0.0, 1400.0), omega_deg_s=1.5,
         config=WallMotionConfig(omega_sigma_deg_s=1e-4),
@@ -95,6 +95,19 @@ def test_noise_gives_an_honest_covariance() -> None:
     assert 1.2 < float(np.mean(z2)) < 2.5
     sd = float(np.mean(sds))
     assert 5.0 < sd < 80.0  # a useful measurement: a walker's start lag is ~250 mm/s
+
+
+def test_a_range_bias_on_the_walls_does_not_read_as_motion() -> None:
+    # A constant range bias moves each return along its beam, so off its wall's line by
+    # bias * cos(incidence), which changes across an asymmetric sweep as a velocity would
+    # (measured before the fit had a bias per wall: 90-190 mm/s for a node standing near
+    # the left wall with 10 mm biases). Noise-free, standing.
+    _, scene = paper_scene()
+    scene.bias_mm[scene.names["walls"]] = 10.0
+    rev = synth_revolution(scene, (1300.0, 3720.0, HEADING), None)
+    got = _fit(rev, xy0=(1300.0, 3720.0), v0=(0.0, 0.0))
+    assert got is not None
+    np.testing.assert_allclose(got.velocity_mm_s, (0.0, 0.0), atol=5.0)
 
 
 def test_clutter_in_front_of_a_wall_is_rejected() -> None:

@@ -659,9 +659,7 @@ class PositioningEngine:
         wv_fused: WallVelocity | None = None
         for o in obs:
             if wv is not None and o.t_s > wv.t_s:
-                wv_fused = (
-                    wv if tr.update_velocity(wv.t_s, wv.velocity_mm_s, wv.cov).accepted else None
-                )
+                wv_fused = self._fuse_walls(wv)
                 wv = None
             # The range model is linearised at the pose predicted for the beam's instant
             # (the prior of this reference's search; the residual field varies over metres).
@@ -683,8 +681,8 @@ class PositioningEngine:
                     s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
                     for s in statuses
                 ]
-        if wv is not None and tr.update_velocity(wv.t_s, wv.velocity_mm_s, wv.cov).accepted:
-            wv_fused = wv
+        if wv is not None:
+            wv_fused = self._fuse_walls(wv)
         # Divergence: the tracker's own guard (consecutive gated ranges), or too many
         # revolutions in a row without three references fused, which is how a track that has
         # latched onto wrong surfaces looks from outside (it still "finds" one or two).
@@ -736,6 +734,17 @@ class PositioningEngine:
             rev, est, used, statuses, quality=quality, residuals=np.array(innovations),
             velocity=wv_fused,
         )  # fmt: skip
+
+    def _fuse_walls(self, wv: WallVelocity) -> WallVelocity | None:
+        """Fuse the walls' velocity (and heading); the measurement when its velocity was
+        accepted, else None."""
+        tr = self._tracker
+        if not tr.update_velocity(wv.t_s, wv.velocity_mm_s, wv.cov).accepted:
+            return None
+        wcfg = self.config.wall_motion
+        if wcfg is not None and wcfg.fuse_heading:
+            tr.update_heading(wv.t_s, wv.heading_deg, wv.heading_sigma_deg)
+        return wv
 
     def _wall_velocity(self, rev: Revolution, ref: F64) -> WallVelocity | None:
         """This revolution's velocity from the walls, around the track's prediction at the

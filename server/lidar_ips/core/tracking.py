@@ -684,6 +684,7 @@ class Tracker:
         self._range_counts = {s.value: 0 for s in UpdateStatus}
         self._bearing_counts = {s.value: 0 for s in UpdateStatus}
         self._velocity_counts = {s.value: 0 for s in UpdateStatus}
+        self._heading_counts = {s.value: 0 for s in UpdateStatus}
         # 2-dof chi-square at the range gate's two-sided tail probability: exp(-x / 2) = p.
         self._velocity_gate2 = -2.0 * math.log(math.erfc(cfg.gate_sigma / math.sqrt(2.0)))
         self._lik_floor_velocity = cfg.outlier_probability / cfg.outlier_span_mm_s**2
@@ -1135,10 +1136,33 @@ class Tracker:
         gx = ddy / d2
         gy = -ddx / d2
         rr = math.radians(sig) ** 2 + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy
-        a_rad = math.radians(a_meas)
+        return self._fuse_heading(t, _wrap(math.radians(a_meas) + beta), rr, counts)
+
+    def update_heading(self, t_s: float, heading_deg: float, sigma_deg: float) -> UpdateResult:
+        """Fuse a measured heading ``heading_deg`` (deg, room frame, CCW) with 1-sigma
+        ``sigma_deg`` at ``t_s`` (s): the walls' fit of
+        :func:`lidar_ips.core.wall_motion.wall_velocity`, whose heading is free of the
+        position's uncertainty, unlike a reference's bearing. It keeps the heading rate
+        honest, which the walls' velocity needs (a rate error of 1 deg/s reads as ~50 mm/s)."""
+        t = float(t_s)
+        psi = float(heading_deg)
+        sig = float(sigma_deg)
+        counts = self._heading_counts
+        reason, _, _ = self._admit(t, psi, sig, (0.0, 0.0), counts)
+        if reason is not None:
+            return UpdateResult(reason)
+        self._advance(t)
+        return self._fuse_heading(t, _wrap(math.radians(psi)), math.radians(sig) ** 2, counts)
+
+    def _fuse_heading(
+        self, t: float, psi_meas: float, rr: float, counts: dict[str, int]
+    ) -> UpdateResult:
+        """The heading IMM's update with a heading measurement ``psi_meas`` (rad) of
+        variance ``rr`` (rad^2) at ``t``: a reference's bearing plus its direction, or the
+        walls' heading."""
         t_eff = max(t, self._t_head)
         if not self._heading_known:
-            self._set_heading(_wrap(a_rad + beta), rr)
+            self._set_heading(psi_meas, rr)
             self._t_head = t_eff
             self._heading_known = True
             counts[UpdateStatus.ACCEPTED.value] += 1
@@ -1156,12 +1180,12 @@ class Tracker:
         )
         preds = [self._predict_heading_model(mixed[j], dt, self._omega_q[j]) for j in range(2)]
         self._t_head = t_eff
-        nus = [_wrap(a_rad - (h[0] - beta)) for h in preds]
+        nus = [_wrap(psi_meas - h[0]) for h in preds]
         ss = [h[2] + rr for h in preds]
         azs = [abs(nu) / math.sqrt(sj) for nu, sj in zip(nus, ss, strict=True)]
         # Mixture innovation and its variance (for the statistics and the result).
         hm = self._mix_heading((c0, c1), preds)
-        nu_mix = _wrap(a_rad - (hm[0] - beta))
+        nu_mix = _wrap(psi_meas - hm[0])
         d1 = _wrap(preds[1][0] - preds[0][0])
         s_mix = c0 * ss[0] + c1 * ss[1] + c0 * c1 * d1 * d1
         nis = nu_mix * nu_mix / s_mix
@@ -1312,6 +1336,7 @@ class Tracker:
                 "range_counts": dict(self._range_counts),
                 "bearing_counts": dict(self._bearing_counts),
                 "velocity_counts": dict(self._velocity_counts),
+                "heading_counts": dict(self._heading_counts),
                 "range_nis": [self._range_nis_sum, self._range_nis_n, self._range_nis_ema],
                 "bearing_nis": [
                     self._bearing_nis_sum,
@@ -1359,6 +1384,7 @@ class Tracker:
                 (st["range_counts"], tr._range_counts),
                 (st["bearing_counts"], tr._bearing_counts),
                 (st.get("velocity_counts", {}), tr._velocity_counts),
+                (st.get("heading_counts", {}), tr._heading_counts),
             ):
                 for key, val in src.items():
                     if key not in dst:

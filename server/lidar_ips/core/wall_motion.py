@@ -13,23 +13,27 @@ v0 (t - t0)`` with heading ``psi(t) = psi0 + omega (t - t0)``; return ``i`` (ran
 X2 angle ``a_i`` clockwise, time ``t_i``) then lies at ``q_i = p(t_i) + d_i u(phi_i)``,
 ``phi_i = psi(t_i) - a_i``. Its signed distance from wall ``k``'s line ``n_k . x = c_k`` is,
 to first order in the prediction's errors (position ``dp``, velocity ``dv``, heading
-``dpsi``; truth = prediction - error)::
+``dpsi``, rate ``domega``; truth = prediction - error)::
 
-    e_i = b_k + (t_i - t0) n_k . dv + g_i dpsi + g_i (t_i - t0) domega,
+    e_i = b_k + beta_k (n_k . u_i) + (t_i - t0) n_k . dv + g_i dpsi + g_i (t_i - t0) domega,
     g_i = d_i n_k . u_perp(phi_i),   u_perp = (-sin phi, cos phi)
 
-with ``b_k = n_k . dp + (the wall's survey offset)`` free per wall, so neither the position
-nor the outline's survey error enters: only the *change* of the wall distance over the sweep
-is used. The heading-rate error ``domega`` must be solved too, with a prior
-(``omega_sigma_deg_s``): it tilts the walls across the sweep as a velocity error does. A
-node that turns faster than ``max_rate_deg_s`` gets no measurement (see the config). The
-walls' ``b_k``, ``dv``, ``dpsi`` and ``domega`` are solved by weighted least squares (range
-noise law of the extraction), robustly (IRLS, Huber at 2 robust sigma, returns beyond 5
-rejected: clutter, people, doorways), and the velocity ``v0 - dv`` is reported with its
-covariance (marginal of the normal equations, times the residuals' variance factor and
-``cov_scale``). Returns near a target (within its half-width plus ``target_clearance_mm``)
-and near the walls' ends are not used; two walls at least ``min_wall_angle_deg`` apart must
-be seen, or nothing is reported.
+with ``b_k = n_k . dp + (the wall's survey offset)`` and ``beta_k`` the wall's range bias (a
+surface's constant range error moves its returns along the beams, so off the line by
+``beta cos(incidence)``, which changes across an asymmetric sweep as a velocity would) free
+per wall, so neither the position, nor the outline's survey error, nor a surface's bias
+enters: only the *change* of the wall distance over the sweep is used. Both are eliminated
+per wall before the solve (Frisch-Waugh), so the system is 4 x 4. The heading-rate error
+must be solved too, with a prior (``omega_sigma_deg_s``): it tilts the walls across the
+sweep as a velocity error does. A node that turns faster than ``max_rate_deg_s`` gets no
+measurement (see the config). The fit is weighted by the range noise law of the
+extraction and robust: it starts from each return's distance to its own wall's median (a
+cabinet against a wall is clutter from the start), then reweights (IRLS, Huber at 2
+robust sigma, returns beyond 5 rejected: clutter, people, doorways). The velocity ``v0 -
+dv`` and the walls' heading are reported with their variances (the normal equations'
+inverse, times the residuals' variance factor and ``cov_scale``). Returns near a target
+(within its half-width plus ``target_clearance_mm``) and near the walls' ends are not used;
+two walls at least ``min_wall_angle_deg`` apart must be seen, or nothing is reported.
 
 Pure numpy and the standard library.
 """
@@ -62,9 +66,12 @@ class WallMotionConfig:
     min_wall_angle_deg: float = 30.0
     irls_iterations: int = 3
     cov_scale: float = 1.5
-    """Variance inflation of the reported covariance: against the simulator's truth the
-    errors' chi-square averaged ~3 for 2 degrees of freedom (a walker's speed swings +-7 %
-    within a revolution, which one velocity per sweep cannot follow)."""
+    """Variance inflation of the reported covariance (a walker's speed swings +-7 % within
+    a revolution, which one velocity per sweep cannot follow). Measured against the
+    simulator's truth on walks of four installations (uncalibrated engine): the velocity is
+    unbiased within 30 mm/s, its errors 25-100 mm/s rms per revolution depending on the
+    direction and the walls seen, and their chi-square 1.1-1.6 for 2 degrees of freedom with
+    this scale: conservative."""
     omega_sigma_deg_s: float = 2.0
     """Prior sigma of the prediction's heading-rate error, which the fit estimates too: a
     rate error of 1 deg/s turns the scan by 0.17 deg over a revolution, which moves the
@@ -77,13 +84,17 @@ class WallMotionConfig:
     max_heading_error_deg: float = 1.0
     """The fit is first made with a loose rate prior (``turn_omega_sigma_deg_s``); when the
     rate error it finds is within ``rate_test_sigmas`` of zero, the velocity is refitted
-    with the tight prior (``omega_sigma_deg_s``), else the walls' rate is kept (measured on
-    the benchmark's walks: 28 % of the revolutions; always the tight prior: 8.7 mm mean,
-    this: 8.8). Turns are left to the ranges and bearings: nothing is reported when the
-    predicted rate is beyond ``max_rate_deg_s`` or the heading error found beyond
+    with the tight prior (``omega_sigma_deg_s``), else the walls' rate is kept (about a
+    quarter of the benchmark's walking revolutions, measured while building this, before the
+    walls' heading was fused). Turns are left to the ranges and bearings: nothing is reported
+    when the predicted rate is beyond ``max_rate_deg_s`` or the heading error found beyond
     ``max_heading_error_deg``. A turn's heading errors of degrees put the walls' returns
     100 mm and more off their lines at 5 m, beyond the linearised model (measured on turns
     on the spot at 120-180 deg/s: velocities 0.5-8 m/s off, the position 100-160 mm)."""
+    fuse_heading: bool = True
+    """Fuse the walls' heading as well (:meth:`~lidar_ips.core.tracking.Tracker.update_heading`):
+    it keeps the tracker's heading rate honest, on which the next revolution's tight rate
+    prior is centred."""
     noise_sigma0_mm: float = 2.0
     noise_k_mm_per_m2: float = 0.5
 
@@ -111,43 +122,63 @@ class WallVelocity:
     """The velocity measured from the walls in one revolution.
 
     ``t_s``: the weighted mean time of the returns used; ``velocity_mm_s`` (2,) and ``cov``
-    (2, 2) mm^2/s^2; ``heading_error_deg`` the prediction's heading error the fit absorbed
-    (prediction - truth); ``n_returns`` / ``n_walls`` used; ``rms_mm`` of their residuals.
+    (2, 2) mm^2/s^2; ``heading_error_deg`` the prediction's heading error at ``t0`` the fit
+    absorbed (prediction - truth); ``heading_deg`` the walls' heading at ``t_s`` (room frame,
+    deg, [0, 360)) and ``heading_sigma_deg`` its 1-sigma; ``n_returns`` / ``n_walls`` used;
+    ``rms_mm`` of their residuals.
     """
 
     t_s: float
     velocity_mm_s: F64
     cov: F64
     heading_error_deg: float
+    heading_deg: float
+    heading_sigma_deg: float
     n_returns: int
     n_walls: int
     rms_mm: float
 
 
-def _irls(
-    A: F64, y: F64, sig: F64, *, w0: F64, prior: F64, iterations: int
-) -> tuple[F64, F64 | None, F64, F64]:
-    """Weighted least squares with a diagonal prior, reweighted (Huber at 2 robust sigma,
-    zero beyond 5): ``(normal matrix, solution or None if singular, weights, z)``."""
-    w = w0.copy()
-    info = np.eye(A.shape[1])
-    sol: F64 | None = None
-    z = np.zeros(y.shape[0])
-    for _ in range(iterations):
-        Aw = A * w[:, None]
-        info = Aw.T @ A + np.diag(prior)
-        try:
-            x: F64 = np.asarray(np.linalg.solve(info, Aw.T @ y), dtype=np.float64)
-        except np.linalg.LinAlgError:
-            return info, None, w, z
-        sol = x
-        z = (y - A @ x) / sig
-        az = np.abs(z)
-        half = az.size // 2  # the median by partition (np.median's own overhead is 10x)
-        scale = max(1.4826 * float(np.partition(az, half)[half]), 1.0)
-        za = az / scale
-        w = w0 * np.where(za <= 2.0, 1.0, np.where(za <= 5.0, 2.0 / np.maximum(za, 1e-12), 0.0))
-    return info, sol, w, z
+def _reduced(
+    Z: F64, col: npt.NDArray[np.intp], nw: int, c: F64, w: F64
+) -> tuple[F64, F64, F64, F64]:
+    """The weighted normal equations of ``y = b[wall] + beta[wall] c + X x`` with each wall's
+    offset ``b`` and range bias ``beta`` eliminated (Frisch-Waugh: per wall, ``X`` and ``y``
+    regressed on ``[1, c]`` and replaced by the residuals), so the system stays 4 x 4
+    whatever the number of walls. ``Z`` (m, 5) holds ``[X | y]``, ``c`` (m,) each return's
+    ``n . u`` (a range bias moves a return off its wall's line by ``beta n . u``, which
+    changes across the sweep with the incidence). Returns ``(N (4, 4), X' W y (4,),
+    residual X (m, 4), residual y (m,))``."""
+
+    onehot = (col[:, None] == np.arange(nw)[None, :]).astype(np.float64)  # (m, walls)
+    wc = w * c
+    s0, s1, s2 = (onehot.T @ np.stack([w, wc, wc * c], axis=1)).T
+    det = s0 * s2 - s1 * s1
+    # A wall seen at one incidence only (or with no weight left) cannot separate its bias
+    # from its offset: its bias is then taken as 0.
+    ok = det > 1e-9 * np.maximum(s0 * s2, 1e-300)
+    safe = np.where(ok, det, 1.0)[:, None]
+    t0 = onehot.T @ (Z * w[:, None])  # (walls, 5)
+    t1 = onehot.T @ (Z * wc[:, None])
+    a = np.where(
+        ok[:, None],
+        (s2[:, None] * t0 - s1[:, None] * t1) / safe,
+        t0 / np.where(s0 > 0.0, s0, 1.0)[:, None],
+    )
+    b = np.where(ok[:, None], (s0[:, None] * t1 - s1[:, None] * t0) / safe, 0.0)
+    zc = Z - onehot @ a - (onehot @ b) * c[:, None]
+    xc, yc = zc[:, :4], zc[:, 4]
+    xw = xc * w[:, None]
+    return xw.T @ xc, xw.T @ yc, xc, yc
+
+
+def _huber(z: F64, w0: F64) -> F64:
+    """IRLS weights: Huber at 2 robust sigma (the median absolute z, at least 1), zero
+    beyond 5."""
+    az = np.abs(z)
+    half = az.size // 2  # the median by partition (np.median's own overhead is 10x)
+    za = az / max(1.4826 * float(np.partition(az, half)[half]), 1.0)
+    return w0 * np.where(za <= 2.0, 1.0, np.where(za <= 5.0, 2.0 / np.maximum(za, 1e-12), 0.0))
 
 
 def wall_velocity(
@@ -214,63 +245,77 @@ def wall_velocity(
     idx, k = idx[sel], k[sel]
     col = np.searchsorted(seen, k)  # wall column of each return
     nw = seen.size
-    m = idx.size
     dti = dt[idx]
     nk = np.stack([nx[k], ny[k]], axis=1)
     g = d[idx] * (nk[:, 1] * ux[idx] - nk[:, 0] * uy[idx])  # n . (-sin, cos) * d
-    npar = nw + 4
-    A = np.zeros((m, npar))
-    A[np.arange(m), col] = 1.0
-    A[:, nw] = dti * nk[:, 0]
-    A[:, nw + 1] = dti * nk[:, 1]
-    A[:, nw + 2] = g
-    A[:, nw + 3] = g * dti
+    npar = 2 * nw + 4  # the walls' offsets and biases, the velocity, heading and rate errors
     y = e[idx, k]
+    Z = np.stack([dti * nk[:, 0], dti * nk[:, 1], g, g * dti, y], axis=1)
+    cinc = nk[:, 0] * ux[idx] + nk[:, 1] * uy[idx]  # n . u: the range bias's lever
     dm = d[idx] * 1e-3
     sig = np.sqrt(cfg.noise_sigma0_mm**2 + (cfg.noise_k_mm_per_m2 * dm * dm) ** 2)
     w0 = 1.0 / (sig * sig)
-    # Robust weights from the fit with a loose rate prior (a turn must not look like
-    # clutter), then the rate test: is the prediction's rate off (a turn starting or
-    # stopping)? Only then is the rate taken from the walls; otherwise its tight prior keeps
-    # the velocity precise (the rate and the velocity are strongly correlated in one sweep).
-    prior = np.zeros(npar)
-    prior[nw + 3] = 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2
-    info, sol, w, z = _irls(A, y, sig, w0=w0, prior=prior, iterations=cfg.irls_iterations)
-    if sol is None:
-        return None
+    # Robust weights from fits with a loose rate prior (a turn must not look like clutter),
+    # then the rate test: is the prediction's rate off (a turn starting or stopping)? Only
+    # then is the rate taken from the walls; otherwise its tight prior keeps the velocity
+    # precise (the rate and the velocity are strongly correlated in one sweep).
+    loose = np.diag([0.0, 0.0, 0.0, 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2])
+    tight = np.diag([0.0, 0.0, 0.0, 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2])
+    # Starting weights: each return against its own wall's median distance (the prediction's
+    # errors move a wall's returns by tens of mm at most across one sweep, clutter in front
+    # of it by its depth), so the first fit is not pulled by a cabinet against a wall.
+    med = np.zeros(nw)
+    for kk in range(nw):
+        mine = y[col == kk]
+        med[kk] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
+    w = _huber((y - med[col]) / sig, w0)
+    for it in range(cfg.irls_iterations):
+        N, b, xc, yc = _reduced(Z, col, nw, cinc, w)
+        try:
+            sol = np.linalg.solve(N + loose, b)
+        except np.linalg.LinAlgError:
+            return None
+        if it < cfg.irls_iterations - 1:
+            w = _huber((yc - xc @ sol) / sig, w0)
     used = w > 0
     n_used = int(used.sum())
     if n_used <= npar:
         return None
-    chi2 = float(np.sum(w / w0 * z * z))
-    vf = max(chi2 / (n_used - npar), 1.0)
-    cov_all = np.linalg.inv(info)
-    sd_rate = math.sqrt(max(float(cov_all[nw + 3, nw + 3]) * vf, 0.0))
-    if abs(math.degrees(float(sol[nw + 2]))) > cfg.max_heading_error_deg:
+
+    def variance_factor(res: F64) -> float:
+        return max(float(np.sum(w * res * res)) / (n_used - npar), 1.0)
+
+    r = yc - xc @ sol
+    vf = variance_factor(r)
+    cov_all = np.linalg.inv(N + loose)
+    sd_rate = math.sqrt(max(float(cov_all[3, 3]) * vf, 0.0))
+    if abs(math.degrees(float(sol[2]))) > cfg.max_heading_error_deg:
         return None  # too far for the linearised heading (and the walls' assignment)
-    if abs(float(sol[nw + 3])) <= cfg.rate_test_sigmas * sd_rate:
-        # The prediction's rate is right within the walls' resolution: refit with its
-        # tight prior (otherwise, a turn starting or stopping, keep the rate from the walls).
-        prior[nw + 3] = 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2
-        Aw = A * w[:, None]
-        info = Aw.T @ A + np.diag(prior)
+    if abs(float(sol[3])) <= cfg.rate_test_sigmas * sd_rate:
+        # The prediction's rate is right within the walls' resolution: its tight prior
+        # (otherwise, a turn starting or stopping, the rate from the walls is kept).
         try:
-            sol = np.linalg.solve(info, Aw.T @ y)
-            cov_all = np.linalg.inv(info)
+            cov_all = np.linalg.inv(N + tight)
         except np.linalg.LinAlgError:
             return None
-        z = (y - A @ sol) / sig
-        chi2 = float(np.sum(w / w0 * z * z))
-        vf = max(chi2 / (n_used - npar), 1.0)
-    cov = cov_all[nw : nw + 2, nw : nw + 2] * (vf * cfg.cov_scale)
+        sol = cov_all @ b
+        r = yc - xc @ sol
+        vf = variance_factor(r)
+    cov = cov_all[0:2, 0:2] * (vf * cfg.cov_scale)
+    var_psi = float(cov_all[2, 2]) * vf * cfg.cov_scale
     if not np.all(np.isfinite(cov)) or float(np.linalg.det(cov)) <= 0.0:
         return None
-    res = (y - A @ sol)[used]
+    res = r[used]
+    t_c = float(np.sum(w * t[idx]) / np.sum(w))
+    dt_c = t_c - t0
+    heading_c = heading_deg + omega_deg_s * dt_c - math.degrees(float(sol[2] + sol[3] * dt_c))
     return WallVelocity(
-        t_s=float(np.sum(w * t[idx]) / np.sum(w)),
-        velocity_mm_s=np.array([v0[0] - sol[nw], v0[1] - sol[nw + 1]]),
+        t_s=t_c,
+        velocity_mm_s=np.array([v0[0] - sol[0], v0[1] - sol[1]]),
         cov=0.5 * (cov + cov.T),
-        heading_error_deg=math.degrees(float(sol[nw + 2])),
+        heading_error_deg=math.degrees(float(sol[2])),
+        heading_deg=heading_c % 360.0,
+        heading_sigma_deg=math.degrees(math.sqrt(max(var_psi, 0.0))),
         n_returns=n_used,
         n_walls=int(np.count_nonzero(np.bincount(col[used], minlength=nw))),
         rms_mm=float(np.sqrt(np.mean(res * res))),
