@@ -232,16 +232,16 @@ def wall_velocity(
         keep &= np.all(gap > target_half_mm + cfg.target_clearance_mm, axis=1)
     idx = np.flatnonzero(keep)
     k = k_of[idx]
-    counts = np.bincount(k, minlength=walls.shape[0])
-    seen = np.flatnonzero(counts >= cfg.min_returns_per_wall)
+    enough = np.bincount(k, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
+    seen = np.flatnonzero(enough)
     # Two walls at a useful angle, or one velocity component is not observed.
-    nseen = np.stack([nx[seen], ny[seen]], axis=1)
     if seen.size < 2:
         return None
+    nseen = np.stack([nx[seen], ny[seen]], axis=1)
     cross = np.abs(nseen[:, None, 0] * nseen[None, :, 1] - nseen[:, None, 1] * nseen[None, :, 0])
     if float(cross.max()) < math.sin(math.radians(cfg.min_wall_angle_deg)):
         return None
-    sel = (counts >= cfg.min_returns_per_wall)[k]
+    sel = enough[k]
     idx, k = idx[sel], k[sel]
     col = np.searchsorted(seen, k)  # wall column of each return
     nw = seen.size
