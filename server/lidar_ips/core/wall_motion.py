@@ -22,8 +22,9 @@ with ``b_k = n_k . dp + (the wall's survey offset)`` and ``beta_k`` the wall's r
 surface's constant range error moves its returns along the beams, so off the line by
 ``beta cos(incidence)``, which changes across an asymmetric sweep as a velocity would) free
 per wall, so neither the position, nor the outline's survey error, nor a surface's bias
-enters: only the *change* of the wall distance over the sweep is used. Both are eliminated
-per wall before the solve (Frisch-Waugh), so the system is 4 x 4. The heading-rate error
+enters: only the *change* of the wall distance over the sweep is used. They are solved
+jointly with the motion errors, which gives what eliminating them per wall would
+(Frisch-Waugh-Lovell): at most a dozen unknowns. The heading-rate error
 must be solved too, with a prior (``omega_sigma_deg_s``): it tilts the walls across the
 sweep as a velocity error does. A node that turns faster than ``max_rate_deg_s`` gets no
 measurement (see the config). The fit is weighted by the range noise law of the
@@ -49,6 +50,10 @@ import numpy.typing as npt
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
+
+_WEAK_PRIOR = 1e-12
+"""Information (1 / mm^2) of the prior on each wall's offset and range bias (sigma 1 km): a
+guard against a singular system, not information."""
 
 
 @dataclass(frozen=True)
@@ -139,37 +144,33 @@ class WallVelocity:
     rms_mm: float
 
 
-def _reduced(
-    Z: F64, col: npt.NDArray[np.intp], nw: int, c: F64, w: F64
-) -> tuple[F64, F64, F64, F64]:
-    """The weighted normal equations of ``y = b[wall] + beta[wall] c + X x`` with each wall's
-    offset ``b`` and range bias ``beta`` eliminated (Frisch-Waugh: per wall, ``X`` and ``y``
-    regressed on ``[1, c]`` and replaced by the residuals), so the system stays 4 x 4
-    whatever the number of walls. ``Z`` (m, 5) holds ``[X | y]``, ``c`` (m,) each return's
-    ``n . u`` (a range bias moves a return off its wall's line by ``beta n . u``, which
-    changes across the sweep with the incidence). Returns ``(N (4, 4), X' W y (4,),
-    residual X (m, 4), residual y (m,))``."""
-
-    onehot = (col[:, None] == np.arange(nw)[None, :]).astype(np.float64)  # (m, walls)
+def _design(col: npt.NDArray[np.intp], nw: int, c: F64, X: F64, w: F64) -> F64:
+    """The design matrix ``[onehot | onehot * c | X]`` of ``y = b[wall] + beta[wall] c +
+    X x``: each wall's offset ``b`` and range bias ``beta`` (a range bias moves a return off
+    its wall's line by ``beta n . u``; ``c`` (m,) is each return's ``n . u``), then the
+    velocity, heading and rate errors (``X`` (m, 4)). Solving the joint system gives exactly
+    what eliminating the walls' columns first would (Frisch-Waugh-Lovell), in a few numpy
+    calls whatever the number of walls. A wall seen at one incidence only (``c`` constant
+    under the weights ``w``) cannot separate its bias from its offset: it gets no bias
+    column (its bias is taken as 0)."""
+    m = col.shape[0]
+    s0 = np.bincount(col, w, minlength=nw)
     wc = w * c
-    s0, s1, s2 = (onehot.T @ np.stack([w, wc, wc * c], axis=1)).T
-    det = s0 * s2 - s1 * s1
-    # A wall seen at one incidence only (or with no weight left) cannot separate its bias
-    # from its offset: its bias is then taken as 0.
-    ok = det > 1e-9 * np.maximum(s0 * s2, 1e-300)
-    safe = np.where(ok, det, 1.0)[:, None]
-    t0 = onehot.T @ (Z * w[:, None])  # (walls, 5)
-    t1 = onehot.T @ (Z * wc[:, None])
-    a = np.where(
-        ok[:, None],
-        (s2[:, None] * t0 - s1[:, None] * t1) / safe,
-        t0 / np.where(s0 > 0.0, s0, 1.0)[:, None],
-    )
-    b = np.where(ok[:, None], (s0[:, None] * t1 - s1[:, None] * t0) / safe, 0.0)
-    zc = Z - onehot @ a - (onehot @ b) * c[:, None]
-    xc, yc = zc[:, :4], zc[:, 4]
-    xw = xc * w[:, None]
-    return xw.T @ xc, xw.T @ yc, xc, yc
+    s1 = np.bincount(col, wc, minlength=nw)
+    s2 = np.bincount(col, wc * c, minlength=nw)
+    biased = s0 * s2 - s1 * s1 > 1e-9 * s0 * s2
+    nb = int(biased.sum())
+    A = np.zeros((m, nw + nb + 4))
+    rows = np.arange(m)
+    A[rows, col] = 1.0
+    if nb == nw:
+        A[rows, nw + col] = c
+    elif nb:
+        bcol = np.cumsum(biased) - 1  # bias column of each biased wall
+        mine = biased[col]
+        A[rows[mine], nw + bcol[col[mine]]] = c[mine]
+    A[:, nw + nb :] = X
+    return A
 
 
 def _huber(z: F64, w0: F64) -> F64:
@@ -237,8 +238,8 @@ def wall_velocity(
     # Two walls at a useful angle, or one velocity component is not observed.
     if seen.size < 2:
         return None
-    nseen = np.stack([nx[seen], ny[seen]], axis=1)
-    cross = np.abs(nseen[:, None, 0] * nseen[None, :, 1] - nseen[:, None, 1] * nseen[None, :, 0])
+    sx, sy = nx[seen], ny[seen]
+    cross = np.abs(sx[:, None] * sy[None, :] - sy[:, None] * sx[None, :])
     if float(cross.max()) < math.sin(math.radians(cfg.min_wall_angle_deg)):
         return None
     sel = enough[k]
@@ -246,12 +247,16 @@ def wall_velocity(
     col = np.searchsorted(seen, k)  # wall column of each return
     nw = seen.size
     dti = dt[idx]
-    nk = np.stack([nx[k], ny[k]], axis=1)
-    g = d[idx] * (nk[:, 1] * ux[idx] - nk[:, 0] * uy[idx])  # n . (-sin, cos) * d
-    npar = 2 * nw + 4  # the walls' offsets and biases, the velocity, heading and rate errors
+    nkx, nky = nx[k], ny[k]
+    uxi, uyi = ux[idx], uy[idx]
+    g = d[idx] * (nky * uxi - nkx * uyi)  # n . (-sin, cos) * d
     y = e[idx, k]
-    Z = np.stack([dti * nk[:, 0], dti * nk[:, 1], g, g * dti, y], axis=1)
-    cinc = nk[:, 0] * ux[idx] + nk[:, 1] * uy[idx]  # n . u: the range bias's lever
+    X = np.empty((y.shape[0], 4))
+    np.multiply(dti, nkx, out=X[:, 0])
+    np.multiply(dti, nky, out=X[:, 1])
+    X[:, 2] = g
+    np.multiply(g, dti, out=X[:, 3])
+    cinc = nkx * uxi + nky * uyi  # n . u: the range bias's lever
     dm = d[idx] * 1e-3
     sig = np.sqrt(cfg.noise_sigma0_mm**2 + (cfg.noise_k_mm_per_m2 * dm * dm) ** 2)
     w0 = 1.0 / (sig * sig)
@@ -259,8 +264,17 @@ def wall_velocity(
     # then the rate test: is the prediction's rate off (a turn starting or stopping)? Only
     # then is the rate taken from the walls; otherwise its tight prior keeps the velocity
     # precise (the rate and the velocity are strongly correlated in one sweep).
-    loose = np.diag([0.0, 0.0, 0.0, 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2])
-    tight = np.diag([0.0, 0.0, 0.0, 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2])
+    # Unknowns: the walls' offsets and biases, the velocity, heading and rate errors. Priors
+    # (information, 1 / unit^2): a vanishing one on each wall's offset and bias (only keeps
+    # a wall whose returns all lost their weight from making the system singular), none on
+    # the velocity and heading errors, and the rate's, loose or tight.
+    A = _design(col, nw, cinc, X, w0)
+    npar = A.shape[1]
+    prior = np.full(npar, _WEAK_PRIOR)
+    prior[-4:] = 0.0
+    i_rate = npar - 1
+    prior[i_rate] = 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2
+    tight = 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2
     # Starting weights: each return against its own wall's median distance (the prediction's
     # errors move a wall's returns by tens of mm at most across one sweep, clutter in front
     # of it by its depth), so the first fit is not pulled by a cabinet against a wall.
@@ -269,54 +283,67 @@ def wall_velocity(
         mine = y[col == kk]
         med[kk] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
     w = _huber((y - med[col]) / sig, w0)
+    diag = np.arange(npar)
     for it in range(cfg.irls_iterations):
-        N, b, xc, yc = _reduced(Z, col, nw, cinc, w)
+        Aw = A * w[:, None]
+        N = Aw.T @ A  # N = A' W A
+        b = Aw.T @ y
+        N[diag, diag] += prior
         try:
-            sol = np.linalg.solve(N + loose, b)
+            if it < cfg.irls_iterations - 1:
+                sol = np.linalg.solve(N, b)
+                w = _huber((y - A @ sol) / sig, w0)
+            else:
+                cov_all = np.linalg.inv(N)
+                sol = cov_all @ b
         except np.linalg.LinAlgError:
             return None
-        if it < cfg.irls_iterations - 1:
-            w = _huber((yc - xc @ sol) / sig, w0)
     used = w > 0
     n_used = int(used.sum())
     if n_used <= npar:
         return None
 
     def variance_factor(res: F64) -> float:
-        return max(float(np.sum(w * res * res)) / (n_used - npar), 1.0)
+        return max(float(w @ (res * res)) / float(n_used - npar), 1.0)
 
-    r = yc - xc @ sol
+    r = y - A @ sol
     vf = variance_factor(r)
-    cov_all = np.linalg.inv(N + loose)
-    sd_rate = math.sqrt(max(float(cov_all[3, 3]) * vf, 0.0))
-    if abs(math.degrees(float(sol[2]))) > cfg.max_heading_error_deg:
+    sd_rate = math.sqrt(max(float(cov_all[i_rate, i_rate]) * vf, 0.0))
+    x = sol[-4:]
+    if abs(math.degrees(float(x[2]))) > cfg.max_heading_error_deg:
         return None  # too far for the linearised heading (and the walls' assignment)
-    if abs(float(sol[3])) <= cfg.rate_test_sigmas * sd_rate:
+    if abs(float(x[3])) <= cfg.rate_test_sigmas * sd_rate:
         # The prediction's rate is right within the walls' resolution: its tight prior
         # (otherwise, a turn starting or stopping, the rate from the walls is kept).
+        N[i_rate, i_rate] += tight - prior[i_rate]
         try:
-            cov_all = np.linalg.inv(N + tight)
+            cov_all = np.linalg.inv(N)
         except np.linalg.LinAlgError:
             return None
         sol = cov_all @ b
-        r = yc - xc @ sol
+        x = sol[-4:]
+        r = y - A @ sol
         vf = variance_factor(r)
-    cov = cov_all[0:2, 0:2] * (vf * cfg.cov_scale)
-    var_psi = float(cov_all[2, 2]) * vf * cfg.cov_scale
-    if not np.all(np.isfinite(cov)) or float(np.linalg.det(cov)) <= 0.0:
+    s = vf * cfg.cov_scale
+    cxx, cxy, cyy = (float(v) * s for v in (cov_all[-4, -4], cov_all[-4, -3], cov_all[-3, -3]))
+    var_psi = float(cov_all[-2, -2]) * s
+    if not (math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy)):
         return None
+    if cxx * cyy - cxy * cxy <= 0.0:
+        return None
+    cov = np.array([[cxx, cxy], [cxy, cyy]])
     res = r[used]
-    t_c = float(np.sum(w * t[idx]) / np.sum(w))
+    t_c = float(w @ t[idx]) / float(w.sum())
     dt_c = t_c - t0
-    heading_c = heading_deg + omega_deg_s * dt_c - math.degrees(float(sol[2] + sol[3] * dt_c))
+    heading_c = heading_deg + omega_deg_s * dt_c - math.degrees(float(x[2] + x[3] * dt_c))
     return WallVelocity(
         t_s=t_c,
-        velocity_mm_s=np.array([v0[0] - sol[0], v0[1] - sol[1]]),
-        cov=0.5 * (cov + cov.T),
-        heading_error_deg=math.degrees(float(sol[2])),
+        velocity_mm_s=np.array([v0[0] - x[0], v0[1] - x[1]]),
+        cov=cov,
+        heading_error_deg=math.degrees(float(x[2])),
         heading_deg=heading_c % 360.0,
         heading_sigma_deg=math.degrees(math.sqrt(max(var_psi, 0.0))),
         n_returns=n_used,
         n_walls=int(np.count_nonzero(np.bincount(col[used], minlength=nw))),
-        rms_mm=float(np.sqrt(np.mean(res * res))),
+        rms_mm=math.sqrt(float(res @ res) / res.size),
     )
