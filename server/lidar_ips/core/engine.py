@@ -843,10 +843,12 @@ class PositioningEngine:
         # that much with every revolution, which is the map, not a wrong surface.
         map_var = 0.0 if self.config.use_ec else self.config.survey_sigma_mm**2
         R = sig**2 + map_var + dt**2 * np.einsum("ni,ij,nj->n", H, vc, H)
-        try:
-            info0 = np.linalg.inv(p0 * self.config.consistency_prior_scale**2)
-        except np.linalg.LinAlgError:
+        k2 = self.config.consistency_prior_scale**2
+        q11, q12, q22 = float(p0[0, 0]) * k2, float(p0[0, 1]) * k2, float(p0[1, 1]) * k2
+        qdet = q11 * q22 - q12 * q12
+        if not qdet > 0.0:
             return None
+        info0 = np.array([[q22 / qdet, -q12 / qdet], [-q12 / qdet, q11 / qdet]])
         w = H / R[:, None]
         info_all = info0 + H.T @ w
         b_all = w.T @ nu
@@ -922,7 +924,7 @@ class PositioningEngine:
             x_mm=float(xy[0]),
             y_mm=float(xy[1]),
             heading_deg=heading,
-            sigma_mm=float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))),
+            sigma_mm=_semi_major(cov),
             cov=cov,
             refs_used=tuple(self._ids[i] for i in idx),
             residual_rms_mm=rms,
@@ -971,7 +973,7 @@ class PositioningEngine:
             x_mm=float(est.xy[0]),
             y_mm=float(est.xy[1]),
             heading_deg=float(heading),
-            sigma_mm=float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))),
+            sigma_mm=_semi_major(cov),
             cov=cov,
             refs_used=tuple(self._ids[o.ref_index] for o in used),
             residual_rms_mm=rms,
@@ -1002,9 +1004,12 @@ class PositioningEngine:
         else:
             return np.zeros((2, 2))
         info = (u.T / np.maximum(s2, 1e-6)) @ u
-        if abs(float(np.linalg.det(info))) < 1e-12:
+        a, b, c = float(info[0, 0]), float(info[0, 1]), float(info[1, 1])
+        det = a * c - b * b
+        if abs(det) < 1e-12:
             return np.zeros((2, 2))
-        return np.asarray(np.linalg.inv(info), np.float64)
+        # The 2 x 2 inverse in closed form (numpy's inv costs ~10 us a call).
+        return np.array([[c / det, -b / det], [-b / det, a / det]])
 
     # ------------------------------------------------------------------ state
 
@@ -1076,6 +1081,13 @@ class PositioningEngine:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
         return eng
+
+
+def _semi_major(cov: F64) -> float:
+    """1-sigma semi-major axis (mm) of a (2, 2) covariance: the square root of its larger
+    eigenvalue, ``tr / 2 + sqrt(((a - c) / 2)^2 + b^2)``, in closed form."""
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    return math.sqrt(max(0.5 * (a + c) + math.hypot(0.5 * (a - c), b), 0.0))
 
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:
