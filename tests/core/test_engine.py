@@ -422,3 +422,44 @@ def test_a_failing_engine_in_a_batch_does_not_cost_the_others_their_poses() -> N
     assert info.value.results[0] is None
     rec = info.value.results[1]
     assert rec is not None and rec.has_fix
+
+
+def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
+    """A bearing turns the heading with the track's position held; a range 3 sigma and more
+    off says the position (a start the track lags) or the target's fit is off, so that
+    target's bearing is left out (``bearing_range_nis_max``). Traced on the benchmark's
+    harness (installation 134, a lateral walk): one such bearing, 2.8 deg off in a start,
+    turned the heading by 1.3 deg and its rate to -27 deg/s, and the track then published a
+    fix 190 mm off. Here: a standing node, then one revolution in which plate A's returns
+    read 95 mm long (about 3.5 sigma of an uncalibrated range): the range is still fused
+    (Huber-inflated), its bearing is not, unless the guard is switched off."""
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 4.0)
+    revs = RevolutionAssembler().push(_batch(cap))
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    eng = PositioningEngine(site, "cart-1", config=cfg)
+    for rev in revs[:-3]:
+        eng.process_revolution(rev)
+    state = json.loads(json.dumps(eng.to_state()))
+    rev = revs[-3]
+    x, y, h = cap.truth_at(rev.t_s)
+    phi = np.radians(h - rev.angle_deg)
+    a = site.reference_points[0]
+    px = x + rev.distance_mm * np.cos(phi)
+    py = y + rev.distance_mm * np.sin(phi)
+    on_a = (np.hypot(px - a.x, py - a.y) < 150.0) & (rev.distance_mm > 0)
+    assert on_a.sum() >= 3
+    long = rev.distance_mm.copy()
+    long[on_a] += 95.0
+    bad = replace(rev, distance_mm=long)
+    fused: dict[float, int] = {}
+    for nis_max in (9.0, math.inf):
+        e = PositioningEngine.from_state(
+            state, site, config=replace(cfg, bearing_range_nis_max=nis_max)
+        )
+        before = sum(e._tracker.stats.bearing_counts.values())
+        rec = e.process_revolution(bad)
+        assert rec is not None and a.id in rec.refs_used  # the range itself is fused
+        fused[nis_max] = sum(e._tracker.stats.bearing_counts.values()) - before
+    assert fused[math.inf] == 3
+    assert fused[9.0] == 2

@@ -118,6 +118,12 @@ class EngineConfig:
     about the weight of one lost walk: docs/accuracy.md)."""
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
+    bearing_range_nis_max: float = math.inf
+    """A bearing is not fused when its own range's normalised innovation exceeds this (3
+    sigma): the bearing turns the heading with the track's position held, and a range that
+    far off says the position (a start the track lags) or the target's fit is off. Traced
+    on harness seed 134: one such bearing, 2.8 deg off, turned the heading by 1.3 deg and
+    its rate to -27 deg/s in a start, and the track lost a reference for three revolutions."""
     localisation_seconds: float = 2.0
     """Data gathered before localising from the scan when the heading is unknown."""
     localisation_revolutions: int = 12
@@ -669,7 +675,9 @@ class PositioningEngine:
             if res.accepted:
                 used.append(o)
                 innovations.append(res.innovation)
-                if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg:
+                if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg and not (
+                    res.nis > cfg.bearing_range_nis_max
+                ):
                     tr.update_bearing(
                         o.t_s,
                         ref[o.ref_index],
