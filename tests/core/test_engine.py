@@ -452,14 +452,12 @@ def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
     long = rev.distance_mm.copy()
     long[on_a] += 95.0
     bad = replace(rev, distance_mm=long)
-    fused: dict[float, int] = {}
-    for nis_max in (9.0, math.inf):
-        e = PositioningEngine.from_state(
-            state, site, config=replace(cfg, bearing_range_nis_max=nis_max)
-        )
+    fused: dict[str, int] = {}
+    for name, c in (("default", cfg), ("off", replace(cfg, bearing_range_nis_max=math.inf))):
+        e = PositioningEngine.from_state(state, site, config=c)
         before = sum(e._tracker.stats.bearing_counts.values())
         rec = e.process_revolution(bad)
         assert rec is not None and a.id in rec.refs_used  # the range itself is fused
-        fused[nis_max] = sum(e._tracker.stats.bearing_counts.values()) - before
-    assert fused[math.inf] == 3
-    assert fused[9.0] == 2
+        fused[name] = sum(e._tracker.stats.bearing_counts.values()) - before
+    assert fused["off"] == 3
+    assert fused["default"] == 2

@@ -118,7 +118,7 @@ class EngineConfig:
     about the weight of one lost walk: docs/accuracy.md)."""
     bearing_sigma_max_deg: float = 1.0
     """Bearings with a larger sigma were not measured (plate edges unresolved); not fused."""
-    bearing_range_nis_max: float = math.inf
+    bearing_range_nis_max: float = 9.0
     """A bearing is not fused when its own range's normalised innovation exceeds this (3
     sigma): the bearing turns the heading with the track's position held, and a range that
     far off says the position (a start the track lags) or the target's fit is off. Traced
