@@ -59,6 +59,22 @@ def test_noise_free_sweep_recovers_velocity_and_heading_error() -> None:
     assert rev.t_s[0] < got.t_s < rev.t_s[-1]
 
 
+def test_a_prediction_left_decimetres_behind_still_measures_the_walk() -> None:
+    # A track left 350 mm behind a walker (a start it lagged, flush plates confirming the
+    # stale position): the walls' returns sit 350 mm off their lines at the prediction, so
+    # each wall's gate is centred on its own returns, not on its line (the old gate, +-80 mm
+    # around the line, left only the walls parallel to the walk: no velocity).
+    _, scene = paper_scene()
+    v = (0.0, 1400.0)
+    rev = synth_revolution(scene, (2600.0, 3700.0, HEADING), None, velocity_mm_s=v)
+    got = _fit(rev, xy0=(2600.0, 3350.0), v0=(0.0, 0.0))
+    assert got is not None
+    np.testing.assert_allclose(got.velocity_mm_s, v, atol=30.0)
+    assert got.n_walls >= 3
+    narrow = _fit(rev, xy0=(2600.0, 3350.0), v0=(0.0, 0.0), config=WallMotionConfig(search_mm=80.0))
+    assert narrow is None
+
+
 def test_a_wrong_heading_rate_is_absorbed() -> None:
     # The prediction turns at 1.5 deg/s, the node does not: without the rate in the fit the
     # walls' tilt across the sweep would read as ~100 mm/s.

@@ -61,8 +61,10 @@ class WallMotionConfig:
     """Settings of :func:`wall_velocity` (units in the names)."""
 
     gate_mm: float = 80.0
-    """A return is a wall's when it lies this close to the wall's line at the prediction
-    (plus 3 sigma of the prediction's position)."""
+    """A return is a wall's when it lies this close to the median distance of that wall's
+    returns from its line at the prediction (plus 3 sigma of the prediction's position)."""
+    search_mm: float = 500.0
+    """Returns up to this far from a wall's line at the prediction give that median."""
     end_margin_mm: float = 150.0
     """Returns this close to a wall's ends (corners, door frames) are not used."""
     target_clearance_mm: float = 150.0
@@ -105,7 +107,7 @@ class WallMotionConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "gate_mm", "cov_scale", "noise_sigma0_mm", "omega_sigma_deg_s",
+            "gate_mm", "search_mm", "cov_scale", "noise_sigma0_mm", "omega_sigma_deg_s",
             "turn_omega_sigma_deg_s", "rate_test_sigmas", "max_rate_deg_s",
             "max_heading_error_deg",
         )  # fmt: skip
@@ -227,10 +229,23 @@ def wall_velocity(
     ae = np.where(inside, np.abs(e), np.inf)
     k_of = np.argmin(ae, axis=1)  # the nearest wall line of each return
     rows = np.arange(t.size)
-    keep = ae[rows, k_of] < cfg.gate_mm + 3.0 * max(position_sigma_mm, 0.0)
+    e_k = e[rows, k_of]
+    keep = ae[rows, k_of] < cfg.search_mm  # (inf off every wall's extent)
     if target_xy.shape[0]:
         gap = np.hypot(px[:, None] - target_xy[:, 0], py[:, None] - target_xy[:, 1])
         keep &= np.all(gap > target_half_mm + cfg.target_clearance_mm, axis=1)
+    # Each wall's returns are gated around their median distance from its line, not around
+    # the line: a prediction off by decimetres (a track left behind by a start) moves a
+    # wall's returns by its error along the normal, which the wall's free offset absorbs, so
+    # the walls still measure the velocity that brings the track back.
+    wide = np.flatnonzero(keep)
+    kw = k_of[wide]
+    centre = np.zeros(walls.shape[0])
+    counted = np.bincount(kw, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
+    for j in np.flatnonzero(counted).tolist():
+        mine = e_k[wide[kw == j]]
+        centre[j] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
+    keep &= np.abs(e_k - centre[k_of]) < cfg.gate_mm + 3.0 * max(position_sigma_mm, 0.0)
     idx = np.flatnonzero(keep)
     k = k_of[idx]
     enough = np.bincount(k, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
