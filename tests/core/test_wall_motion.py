@@ -172,18 +172,26 @@ def test_no_walls_or_no_returns_give_nothing() -> None:
     scale=st.floats(-1.0, 10.0),
     omega=st.floats(-1.0, 10.0),
     iters=st.integers(-1, 5),
+    search=st.floats(-10.0, 800.0),
 )
 def test_config_is_validated(  # noqa: PLR0917 - hypothesis passes the fields by keyword
-    gate: float, margin: float, n_min: int, angle: float, scale: float, omega: float, iters: int
+    gate: float,
+    margin: float,
+    n_min: int,
+    angle: float,
+    scale: float,
+    omega: float,
+    iters: int,
+    search: float,
 ) -> None:
     ok = (
         gate > 0 and margin >= 0 and n_min >= 3 and 0 < angle <= 90 and scale > 0 and omega > 0
-        and iters >= 1
+        and iters >= 1 and search > 0
     )  # fmt: skip
     kw = {
         "gate_mm": gate, "end_margin_mm": margin, "min_returns_per_wall": n_min,
         "min_wall_angle_deg": angle, "cov_scale": scale, "omega_sigma_deg_s": omega,
-        "irls_iterations": iters,
+        "irls_iterations": iters, "search_mm": search,
     }  # fmt: skip
     if ok:
         WallMotionConfig(**kw)  # type: ignore[arg-type]
