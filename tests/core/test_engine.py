@@ -6,10 +6,13 @@ import json
 import math
 from dataclasses import dataclass, replace
 from functools import cache
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from lidar_ips.core.engine import (
     EngineBatchError,
@@ -250,6 +253,45 @@ def test_paper_method_runs_as_published_without_calibration() -> None:
     err = _errors(recs, cap, t_min=1.0)
     assert err.size > 10
     assert float(np.median(err)) < 200.0
+
+
+@given(
+    field_name=st.sampled_from(
+        [
+            "acquire_sigma_xy_mm",
+            "bearing_sigma_scale",
+            "bearing_range_nis_max",
+            "consistency_z",
+            "survey_sigma_mm",
+            "check_disagreement_mm",
+            "motion_margin_mm",
+            "paper_alpha",
+        ]
+    ),
+    value=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(0.0)),
+)
+def test_engine_config_values_are_validated(field_name: str, value: float) -> None:
+    if field_name == "motion_margin_mm":
+        ok = value >= 0
+    elif field_name == "paper_alpha":
+        ok = 0 < value <= 1
+    else:
+        ok = value > 0
+    kw: dict[str, Any] = {field_name: value}
+    if ok:
+        assert getattr(EngineConfig(**kw), field_name) == value
+    else:
+        with pytest.raises(EstimationError, match=f"EngineConfig.{field_name}"):
+            EngineConfig(**kw)
+
+
+def test_engine_config_counts_and_method_are_validated() -> None:
+    with pytest.raises(EstimationError, match="check_confirmations"):
+        EngineConfig(check_confirmations=0)
+    with pytest.raises(EstimationError, match="reacquire_after_weak_revolutions"):
+        EngineConfig(reacquire_after_weak_revolutions=2.5)  # type: ignore[arg-type]
+    with pytest.raises(EstimationError, match="method"):
+        EngineConfig(method="fast")  # type: ignore[arg-type]
 
 
 def test_bad_configuration_is_refused_with_a_clear_message() -> None:

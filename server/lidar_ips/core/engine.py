@@ -170,6 +170,37 @@ class EngineConfig:
     """Fuse each tracking revolution's velocity measured from the outline walls
     (:mod:`lidar_ips.core.wall_motion`); None: ranges and bearings only."""
 
+    def __post_init__(self) -> None:
+        if self.method not in ("ours", "paper"):
+            raise EstimationError(
+                f"EngineConfig.method must be 'ours' or 'paper', got {self.method!r}"
+            )
+        positive = (
+            "acquire_sigma_xy_mm", "acquire_sigma_heading_deg", "window_sigma_xy_cap_mm",
+            "window_sigma_heading_cap_deg", "bearing_sigma_scale", "bearing_sigma_max_deg",
+            "bearing_range_nis_max", "localisation_seconds", "localisation_interval_s",
+            "acquire_agreement_mm", "acquire_residual_mm", "consistency_z",
+            "consistency_prior_scale", "survey_sigma_mm", "widen_max_mm",
+            "widen_max_heading_deg", "check_sigma_xy_mm", "check_disagreement_mm",
+        )  # fmt: skip
+        for name in positive:
+            v = getattr(self, name)
+            if not v > 0:  # NaN fails too
+                raise EstimationError(f"EngineConfig.{name} must be > 0, got {v}")
+        if not self.motion_margin_mm >= 0:
+            raise EstimationError(
+                f"EngineConfig.motion_margin_mm must be >= 0, got {self.motion_margin_mm}"
+            )
+        if not 0.0 < self.paper_alpha <= 1.0:
+            raise EstimationError(
+                f"EngineConfig.paper_alpha must be in (0, 1], got {self.paper_alpha}"
+            )
+        for name in ("localisation_revolutions", "check_confirmations",
+                     "reacquire_after_weak_revolutions"):  # fmt: skip
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise EstimationError(f"EngineConfig.{name} must be an integer >= 1, got {v!r}")
+
 
 @dataclass(frozen=True)
 class PoseRecord:
