@@ -217,6 +217,33 @@ def test_a_cart_turning_on_the_spot_keeps_its_fix(xy: tuple[float, float], rate:
     assert worst[True] < worst[False] + 10.0
 
 
+@pytest.mark.parametrize("rate", [90.0, -180.0])
+def test_a_node_turning_from_the_start_is_acquired_and_tracked(rate: float) -> None:
+    """Acquisition while turning on the spot: the rate is read from two revolutions' range
+    profiles, the revolutions de-skewed to one heading and matched without the heading the
+    node started at. Without it (``acquire_turn_deg_s`` beyond any turn) the scan match
+    sees a scan turned 15-30 deg per revolution and finds no pose for seconds."""
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, f"turn:M;rate={rate}", 4.0)
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    eng = PositioningEngine(site, "cart-1", config=cfg)
+    recs = _run(eng, cap)
+    fixes = [r for r in recs if r.has_fix]
+    assert fixes, eng.events
+    assert fixes[0].t_s < 0.8  # the third revolution
+    assert any("while turning" in e for e in eng.events)
+    assert float(np.max(_errors(recs, cap))) < 15.0
+    t = np.array([r.t_s for r in fixes])
+    _, _, h = cap.truth_at(t)
+    dh = (np.array([r.heading_deg for r in fixes]) - h + 180.0) % 360.0 - 180.0
+    assert float(np.max(np.abs(dh))) < 6.0  # the first revolutions settle the rate
+    assert float(np.max(np.abs(dh[-10:]))) < 4.0  # at 180 deg/s, 20 ms of the turn is 3.6 deg
+    assert len(fixes) >= 0.9 * len([r for r in recs if r.t_s >= fixes[0].t_s])
+    still = PositioningEngine(site, "cart-1", config=replace(cfg, acquire_turn_deg_s=1e9))
+    late = [r.t_s for r in _run(still, cap) if r.has_fix]
+    assert not late or late[0] > 3.0
+
+
 def test_state_round_trip_continues_the_track() -> None:
     """Export mid-stream (mid-revolution), import into a fresh engine, continue: the same
     poses to the last bit."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from lidar_ips.core.localisation import (
     LocalisationConfig,
     estimate_heading,
     localise,
+    rotation_rate,
 )
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import Revolution
@@ -129,3 +131,41 @@ def test_config_validation() -> None:
         LocalisationConfig(position_step_mm=0.0)
     with pytest.raises(ValueError, match="counts"):
         LocalisationConfig(coarse_points=3)
+
+
+def _turning_revolutions(path: str, seconds: float = 2.0) -> list[Revolution]:
+    from lidar_ips.core.x2 import PacketBatch, RevolutionAssembler, StreamDecoder
+    from lidar_ips.sim.scenes import build_scene
+    from lidar_ips.sim.trajectories import parse_path
+    from lidar_ips.sim.x2_emulator import render
+
+    scene = build_scene("paper-room", seed=3)
+    cap = render(scene, "cart-1", parse_path(path, scene.site, node_id="cart-1"), seconds, seed=5)
+    dec = StreamDecoder()
+    batch = PacketBatch.concat([dec.feed_many([(p, t) for t, p in cap.records]), dec.finish()])
+    return [r for r in RevolutionAssembler().push(batch) if r.complete]
+
+
+@pytest.mark.parametrize("rate", [-120.0, -45.0, 90.0, 200.0])
+def test_rotation_rate_of_a_node_turning_on_the_spot(rate: float) -> None:
+    revs = _turning_revolutions(f"turn:M;rate={rate}")
+    got = [rotation_rate(a, b) for a, b in pairwise(revs)]
+    assert len(got) >= 8
+    assert all(g is not None for g in got)
+    # Without the sweep's correction (D / T) 90 deg/s read 93.9 and 200 read 220.
+    assert float(np.median([g for g in got if g is not None])) == pytest.approx(rate, rel=0.02)
+
+
+def test_rotation_rate_of_a_still_node_is_about_zero_and_of_a_walker_unknown() -> None:
+    still = _turning_revolutions("static:M")
+    got = [rotation_rate(a, b) for a, b in pairwise(still)]
+    assert all(g is not None and abs(g) < 3.0 for g in got)
+    walking = _turning_revolutions("line:1300,3720,3840,3720")
+    # a walker's profiles match under no rotation: no rate rather than a wrong one
+    assert all(rotation_rate(a, b) is None for a, b in pairwise(walking))
+
+
+def test_rotation_rate_without_returns_is_unknown() -> None:
+    empty = Revolution(0, True, 0.0, np.zeros(0), np.zeros(0), np.zeros(0), 6.0, 6.0)
+    later = Revolution(1, True, 0.2, np.array([0.2]), np.array([10.0]), np.array([0.0]), 6.0, 6.0)
+    assert rotation_rate(empty, later) is None

@@ -56,7 +56,7 @@ from lidar_ips.core.extraction import (
     serve,
     widening_steps,
 )
-from lidar_ips.core.localisation import localise
+from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site
@@ -128,6 +128,12 @@ class EngineConfig:
     """Data gathered before localising from the scan when the heading is unknown."""
     localisation_revolutions: int = 12
     localisation_interval_s: float = 1.0
+    acquire_turn_deg_s: float = 20.0
+    """A node found turning faster than this while acquiring (its rate read from two
+    consecutive revolutions' range profiles, ``localisation.rotation_rate``) is localised
+    from revolutions de-skewed to one heading, without the heading it started at: the scan
+    match assumes a still scan, and at 50 deg/s and more it found no pose at all (the scan
+    turns 8 deg per revolution and 100 deg in the two seconds it gathers)."""
     acquire_agreement_mm: float = 100.0
     acquire_residual_mm: float = 80.0
     """A first fix is accepted when its refit from a tight prior lands within
@@ -182,6 +188,7 @@ class EngineConfig:
             "acquire_agreement_mm", "acquire_residual_mm", "consistency_z",
             "consistency_prior_scale", "survey_sigma_mm", "widen_max_mm",
             "widen_max_heading_deg", "check_sigma_xy_mm", "check_disagreement_mm",
+            "acquire_turn_deg_s",
         )  # fmt: skip
         for name in positive:
             v = getattr(self, name)
@@ -306,7 +313,9 @@ class PositioningEngine:
         self._weak_revs = 0
         self._check_strikes = 0
         self._scan_prior: PosePrior | None = None
+        self._turn_prior: tuple[PosePrior, float] | None = None  # (pose, the time it holds at)
         self._next_localise_t = -math.inf
+        self._next_turn_localise_t = -math.inf  # the turning path's own interval
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
         self.revolutions = 0
@@ -412,10 +421,76 @@ class PositioningEngine:
 
     def _acquire(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         t_end = float(rev.t_s[-1])
+        cfg = self.config
+        prev = self._pending_revs[-1] if self._pending_revs else None
+        # Two whole consecutive revolutions (the stream's first is cut at its start).
+        consecutive = prev is not None and prev.index == rev.index - 1
+        omega = (
+            rotation_rate(prev, rev)
+            if prev is not None and consecutive and prev.complete and rev.complete
+            else None
+        )
+        if omega is not None and abs(omega) >= cfg.acquire_turn_deg_s:
+            turning = yield from self._acquisition_turning(rev, omega)
+            if turning is not None:
+                self._pending_revs.append(rev)
+                fix, obs, statuses, heading0, t0 = turning
+                t_fix = float(np.mean([o.t_s for o in obs]))
+                heading = (heading0 + omega * (t_fix - t0)) % 360.0
+                return self._start_track(rev, fix, obs, statuses, heading, omega_deg_s=omega)
+            # Not found turning (or the rate was wrong): the still node's way, as before.
         found = yield from self._acquisition(rev)
         if found is None:
             return self._no_fix(rev, t_end, self._last_statuses)
         return self._start_track(rev, *found)
+
+    def _acquisition_turning(
+        self, rev: Revolution, omega: float
+    ) -> ExtractionSteps[
+        tuple[Fix, list[RangeObservation], list[ReferenceStatus], float, float] | None
+    ]:
+        """A verified fix of a node turning at ``omega`` deg/s: the revolutions gathered are
+        de-skewed to the heading at this revolution's middle ``t0`` (X2 angle ``a - omega (t
+        - t0)``, constant rate assumed over the last few revolutions), matched against the map
+        without a heading, and the fix verified on this revolution de-skewed the same way.
+        Returns the fix, its observations (angles de-skewed), statuses, the heading at ``t0``
+        and ``t0``."""
+        cfg = self.config
+        t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
+        revs = [*self._pending_revs[-(_TURN_REVOLUTIONS - 1) :], rev]
+        recent = [_deskewed(r, omega, t0) for r in revs]
+        if len(recent) < 2 or self.site.outline is None:
+            return None
+        t_now = float(rev.t_s[-1])
+        if t_now >= self._next_turn_localise_t:
+            self._next_turn_localise_t = t_now + cfg.localisation_interval_s
+            try:
+                loc = localise(recent, self.site, heading_deg=None)
+            except EstimationError as exc:
+                self.events.append(
+                    f"revolution {rev.index}: localisation while turning at {omega:.0f} deg/s "
+                    f"failed: {exc}"
+                )
+                self._turn_prior = None
+                return None
+            # The match's heading is the heading at t0; the next revolutions turn it on.
+            self._turn_prior = (loc.prior(), t0)
+        if self._turn_prior is None:
+            return None
+        prior, t_prior = self._turn_prior
+        if t0 != t_prior:
+            prior = replace(prior, heading_deg=(prior.heading_deg + omega * (t0 - t_prior)) % 360.0)
+        cur = recent[-1]
+        got = yield from self._verified_fix(cur, prior)
+        if got is None:
+            got = yield from self._verified_fix(cur, prior.scaled(2.0))
+        if got is None:
+            return None
+        self.events.append(
+            f"revolution {rev.index}: localised while turning at {omega:.0f} deg/s at "
+            f"({got[0].xy[0]:.0f}, {got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg"
+        )
+        return got[0], got[1], got[2], got[3], t0
 
     def _start_track(
         self,
@@ -424,19 +499,24 @@ class PositioningEngine:
         obs: list[RangeObservation],
         statuses: list[ReferenceStatus],
         heading: float,
+        *,
+        omega_deg_s: float = 0.0,
     ) -> PoseRecord:
-        """(Re)start the tracker at a verified one-revolution fix; its ``reinit`` pose."""
+        """(Re)start the tracker at a verified one-revolution fix; its ``reinit`` pose.
+        ``heading`` at the fix's time (the observations' mean time); ``omega_deg_s`` the
+        heading rate (a node acquired while turning)."""
         t_fix = float(np.mean([o.t_s for o in obs]))
         # A one-revolution fix of a node that may be moving carries up to half a
         # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
         cov = fix.cov + np.eye(2) * 60.0**2
-        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0)
+        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0, omega_deg_s=omega_deg_s)
         self._tracking = True
         self._pending_revs = []
         self._reacquire = None
         self._weak_revs = 0
         self._check_strikes = 0
         self._scan_prior = None
+        self._turn_prior = None
         self._last_fix = fix.xy.copy()
         self._last_heading = heading
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
@@ -1120,6 +1200,18 @@ class PositioningEngine:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
         return eng
+
+
+_TURN_REVOLUTIONS = 4
+"""Revolutions a turning node is localised from (its rate is assumed constant over them)."""
+
+
+def _deskewed(rev: Revolution, omega_deg_s: float, t0: float) -> Revolution:
+    """``rev`` as a still node at the heading of ``t0`` would have seen it: X2 angles ``a -
+    omega (t - t0)`` (room bearing ``heading(t) - a`` with ``heading(t) = heading(t0) +
+    omega (t - t0)``), deg, [0, 360)."""
+    a = np.mod(rev.angle_deg - omega_deg_s * (rev.t_s - t0), 360.0)
+    return replace(rev, angle_deg=a)
 
 
 def _semi_major(cov: F64) -> float:

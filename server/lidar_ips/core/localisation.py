@@ -754,3 +754,72 @@ def _heading_from_refs(
         sig = math.sqrt(1.0 / wsum)
         n_refs = len(refs)
     return h, sig, n_refs
+
+
+# --------------------------------------------------------------------------- turning
+
+ROTATION_BIN_DEG = 0.5
+"""Bin width of the range profiles :func:`rotation_rate` matches (deg)."""
+
+
+def _range_profile(scan: Scan) -> F64:
+    """(720,) mean range per 0.5-degree bin of X2 angle, NaN where the bin has no return."""
+    d = np.asarray(scan.distance_mm, dtype=np.float64)
+    a = np.asarray(scan.angle_deg, dtype=np.float64)
+    ok = d > 0
+    n_bins = round(360.0 / ROTATION_BIN_DEG)
+    b = (np.mod(a[ok], 360.0) / ROTATION_BIN_DEG).astype(np.intp) % n_bins
+    s = np.bincount(b, d[ok], minlength=n_bins)
+    c = np.bincount(b, minlength=n_bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def rotation_rate(
+    previous: Scan,
+    current: Scan,
+    *,
+    max_step_deg: float = 70.0,
+    tolerance_mm: float = 50.0,
+    min_agreement: float = 0.6,
+) -> float | None:
+    """The node's rate of turn (deg/s, counter-clockwise positive) between two consecutive
+    revolutions of a node turning on the spot, or None when their range profiles do not
+    match under any rotation up to ``max_step_deg`` (a moving node, clutter, too few returns).
+
+    A node that turns by ``D`` between the revolutions sees every room feature ``D`` further
+    on in X2 angle (``a = heading - bearing``, X2 angles clockwise), so ``current(a) ~
+    previous(a - D)``: the shift with the most bins agreeing within ``tolerance_mm`` is
+    ``D`` (refined by a parabola through its neighbours), and the rate follows from ``D`` and
+    the time between the revolutions' middles. Frames: X2 angles (deg), node-clock seconds. A
+    still node reads about 0.
+    """
+    p = _range_profile(previous)
+    q = _range_profile(current)
+    n = p.shape[0]
+    k_max = int(max_step_deg / ROTATION_BIN_DEG)
+    shifts = np.arange(-k_max, k_max + 1)
+    idx = (np.arange(n)[None, :] - shifts[:, None]) % n  # previous(a - D), one row per shift
+    pp = p[idx]
+    both = np.isfinite(pp) & np.isfinite(q)[None, :]
+    agree = both & (np.abs(pp - q[None, :]) <= tolerance_mm)
+    n_both = both.sum(axis=1)
+    frac = np.where(n_both > 0, agree.sum(axis=1) / np.maximum(n_both, 1), 0.0)
+    j = int(np.argmax(frac))
+    if frac[j] < min_agreement or n_both[j] < n // 4:
+        return None
+    step = float(shifts[j])
+    if 0 < j < shifts.size - 1:  # parabola through the peak and its neighbours
+        y0, y1, y2 = float(frac[j - 1]), float(frac[j]), float(frac[j + 1])
+        den = y0 - 2.0 * y1 + y2
+        if den < 0.0:
+            step += max(-0.5, min(0.5, 0.5 * (y0 - y2) / den))
+    t_prev = 0.5 * (float(previous.t_s[0]) + float(previous.t_s[-1]))
+    t_cur = 0.5 * (float(current.t_s[0]) + float(current.t_s[-1]))
+    if not t_cur > t_prev:
+        return None
+    # The beam sweeps clockwise at rho = 360 / T while the node turns at omega, so a feature
+    # comes round every 360 / (rho - omega) s, D = 360 omega / (rho - omega) further on:
+    # omega = D rho / (360 + D) (D / T alone reads 4 % high at 90 deg/s, 10 % at 200).
+    d_deg = step * ROTATION_BIN_DEG
+    return d_deg * 360.0 / ((t_cur - t_prev) * (360.0 + d_deg))

@@ -710,8 +710,11 @@ class Tracker:
         *,
         velocity_mm_s: npt.ArrayLike | None = None,
         velocity_cov: npt.ArrayLike | None = None,
+        omega_deg_s: float = 0.0,
     ) -> None:
         """(Re)start the filter at ``t_s`` from a position ``xy`` (2,) mm with ``cov`` (2, 2).
+        ``omega_deg_s``: the heading rate to start from (a node acquired while it turns), with
+        the configured initial rate sigma.
 
         ``cov`` must be honest: a fix from one revolution while moving carries up to a
         revolution of motion (233 mm at 1.4 m/s) on top of its noise covariance. Velocity is 0
@@ -763,9 +766,13 @@ class Tracker:
         else:
             if not (math.isfinite(heading_deg) and heading_sigma_deg > 0.0):
                 raise EstimationError("initialise: heading must be finite, its sigma > 0")
+            if not math.isfinite(omega_deg_s):
+                raise EstimationError("initialise: omega_deg_s must be finite")
             self._heading_known = True
             self._set_heading(
-                _wrap(math.radians(heading_deg)), math.radians(heading_sigma_deg) ** 2
+                _wrap(math.radians(heading_deg)),
+                math.radians(heading_sigma_deg) ** 2,
+                math.radians(omega_deg_s),
             )
         self._bad_ranges = 0
         self._bad_bearings = 0
@@ -1021,12 +1028,12 @@ class Tracker:
 
     # ------------------------------------------------------------------ heading
 
-    def _set_heading(self, psi: float, var: float) -> None:
-        """Both heading models at ``psi`` (rad) with variance ``var``, rate 0 +- the
-        configured initial rate sigma; equal model probabilities (a new heading says
+    def _set_heading(self, psi: float, var: float, omega: float = 0.0) -> None:
+        """Both heading models at ``psi`` (rad) with variance ``var``, rate ``omega`` (rad/s)
+        +- the configured initial rate sigma; equal model probabilities (a new heading says
         nothing about turning)."""
         ww = math.radians(self.config.initial_omega_sigma_deg_s) ** 2
-        self._h = [[psi, 0.0, var, 0.0, ww], [psi, 0.0, var, 0.0, ww]]
+        self._h = [[psi, omega, var, 0.0, ww], [psi, omega, var, 0.0, ww]]
         self._hmu = [0.5, 0.5]
 
     def _heading_pi(self, dt: float) -> tuple[float, float, float, float]:
