@@ -423,17 +423,13 @@ class PositioningEngine:
         t_end = float(rev.t_s[-1])
         cfg = self.config
         prev = self._pending_revs[-1] if self._pending_revs else None
+        omega = None
         # Two whole consecutive revolutions (the stream's first is cut at its start).
-        consecutive = prev is not None and prev.index == rev.index - 1
-        omega = (
-            rotation_rate(prev, rev)
-            if prev is not None and consecutive and prev.complete and rev.complete
-            else None
-        )
+        if prev is not None and prev.index == rev.index - 1 and prev.complete and rev.complete:
+            omega = rotation_rate(prev, rev)
         if omega is not None and abs(omega) >= cfg.acquire_turn_deg_s:
             turning = yield from self._acquisition_turning(rev, omega)
             if turning is not None:
-                self._pending_revs.append(rev)
                 fix, obs, statuses, heading0, t0 = turning
                 t_fix = float(np.mean([o.t_s for o in obs]))
                 heading = (heading0 + omega * (t_fix - t0)) % 360.0
@@ -456,14 +452,15 @@ class PositioningEngine:
         Returns the fix, its observations (angles de-skewed), statuses, the heading at ``t0``
         and ``t0``."""
         cfg = self.config
-        t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        revs = [*self._pending_revs[-(_TURN_REVOLUTIONS - 1) :], rev]
-        recent = [_deskewed(r, omega, t0) for r in revs]
-        if len(recent) < 2 or self.site.outline is None:
+        if self.site.outline is None:
             return None
+        t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
+        cur = _deskewed(rev, omega, t0)
         t_now = float(rev.t_s[-1])
         if t_now >= self._next_turn_localise_t:
             self._next_turn_localise_t = t_now + cfg.localisation_interval_s
+            older = self._pending_revs[-(_TURN_REVOLUTIONS - 1) :]
+            recent = [*(_deskewed(r, omega, t0) for r in older), cur]
             try:
                 loc = localise(recent, self.site, heading_deg=None)
             except EstimationError as exc:
@@ -480,7 +477,6 @@ class PositioningEngine:
         prior, t_prior = self._turn_prior
         if t0 != t_prior:
             prior = replace(prior, heading_deg=(prior.heading_deg + omega * (t0 - t_prior)) % 360.0)
-        cur = recent[-1]
         got = yield from self._verified_fix(cur, prior)
         if got is None:
             got = yield from self._verified_fix(cur, prior.scaled(2.0))

@@ -175,6 +175,16 @@ def _design(col: npt.NDArray[np.intp], nw: int, c: F64, X: F64, w: F64) -> F64:
     return A
 
 
+def _group_medians(values: F64, group: npt.NDArray[np.intp], groups: npt.ArrayLike, n: int) -> F64:
+    """(n,) the (upper) median of ``values`` over each group listed in ``groups`` (0 for the
+    others), by partition (np.median's own overhead is 10x)."""
+    out = np.zeros(n)
+    for j in np.asarray(groups, dtype=np.intp).tolist():
+        mine = values[group == j]
+        out[j] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
+    return out
+
+
 def _huber(z: F64, w0: F64) -> F64:
     """IRLS weights: Huber at 2 robust sigma (the median absolute z, at least 1), zero
     beyond 5."""
@@ -240,11 +250,8 @@ def wall_velocity(
     # the walls still measure the velocity that brings the track back.
     wide = np.flatnonzero(keep)
     kw = k_of[wide]
-    centre = np.zeros(walls.shape[0])
     counted = np.bincount(kw, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
-    for j in np.flatnonzero(counted).tolist():
-        mine = e_k[wide[kw == j]]
-        centre[j] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
+    centre = _group_medians(e_k[wide], kw, np.flatnonzero(counted), walls.shape[0])
     keep &= np.abs(e_k - centre[k_of]) < cfg.gate_mm + 3.0 * max(position_sigma_mm, 0.0)
     idx = np.flatnonzero(keep)
     k = k_of[idx]
@@ -293,10 +300,7 @@ def wall_velocity(
     # Starting weights: each return against its own wall's median distance (the prediction's
     # errors move a wall's returns by tens of mm at most across one sweep, clutter in front
     # of it by its depth), so the first fit is not pulled by a cabinet against a wall.
-    med = np.zeros(nw)
-    for kk in range(nw):
-        mine = y[col == kk]
-        med[kk] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
+    med = _group_medians(y, col, range(nw), nw)
     w = _huber((y - med[col]) / sig, w0)
     diag = np.arange(npar)
     for it in range(cfg.irls_iterations):
