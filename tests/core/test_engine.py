@@ -19,10 +19,11 @@ from lidar_ips.core.engine import (
     EngineConfig,
     PoseRecord,
     PositioningEngine,
+    _deskewed,
     process_revolutions,
 )
 from lidar_ips.core.extraction import serve
-from lidar_ips.core.site import Site
+from lidar_ips.core.site import NodeConfig, Site
 from lidar_ips.core.wall_motion import WallMotionConfig
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler, StreamDecoder
 from lidar_ips.errors import EstimationError
@@ -242,6 +243,64 @@ def test_a_node_turning_from_the_start_is_acquired_and_tracked(rate: float) -> N
     still = PositioningEngine(site, "cart-1", config=replace(cfg, acquire_turn_deg_s=1e9))
     late = [r.t_s for r in _run(still, cap) if r.has_fix]
     assert not late or late[0] > 3.0
+
+
+@given(
+    st.floats(-2000.0, 2000.0),
+    st.floats(-2000.0, 2000.0),
+    st.floats(0.0, 360.0),
+    st.lists(
+        st.tuples(st.floats(0.0, 360.0), st.floats(0.0, 12000.0), st.floats(0.0, 0.17)),
+        min_size=1,
+        max_size=40,
+    ),
+)
+def test_deskewing_by_velocity_keeps_every_return_where_it_was(
+    vx: float, vy: float, heading: float, returns: list[tuple[float, float, float]]
+) -> None:
+    """A return seen at time t from p(t) = p(t0) + v (t - t0) lies where the de-skewed
+    return, seen from p(t0), puts it (closed form, room frame); no-returns stay no-returns."""
+    a = np.array([r[0] for r in returns])
+    d = np.array([r[1] if r[1] > 50.0 else 0.0 for r in returns])
+    t = np.array([r[2] for r in returns])
+    rev = Revolution(0, True, 0.0, t, a, d, 6.0, 6.0)
+    t0 = 0.085
+    v = np.array([vx, vy])
+    out = _deskewed(rev, t0, heading_deg=heading, velocity_mm_s=v)
+    ok = d > 0
+    assert np.all(out.distance_mm[~ok] == 0.0)
+    assert np.all((out.angle_deg >= 0.0) & (out.angle_deg < 360.0))
+    phi = np.radians(heading - a[ok])
+    seen = v * (t[ok, None] - t0) + d[ok, None] * np.column_stack([np.cos(phi), np.sin(phi)])
+    phi2 = np.radians(heading - out.angle_deg[ok])
+    again = out.distance_mm[ok, None] * np.column_stack([np.cos(phi2), np.sin(phi2)])
+    np.testing.assert_allclose(again, seen, atol=1e-6)
+    np.testing.assert_array_equal(out.t_s, t)  # the beams' times stay
+
+
+@pytest.mark.parametrize("path", ["line:700,3720,5200,3720;gait", "line:2600,6300,2600,1200;gait"])
+def test_a_node_walking_from_the_start_is_acquired_at_its_pose_and_speed(path: str) -> None:
+    """No heading, no initial pose, walking at 1.4 m/s from the first revolution (a gateway
+    restarted under a moving cart). The walls around the first one-revolution fix give the
+    velocity; the revolution is de-skewed by it before the fix is verified, and the track
+    starts at that velocity. Without it (``acquire_moving_mm_s`` beyond any walk) the first
+    fix carried the revolution's travel: 110-190 mm off on this scene."""
+    scene, site = _ideal_truth_site()
+    site = replace(site, nodes=(NodeConfig("cart-1"),))
+    cap = _capture(scene, path, 3.2)
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    eng = PositioningEngine(site, "cart-1", config=cfg)
+    recs = _run(eng, cap)
+    fixes = [r for r in recs if r.has_fix]
+    assert fixes, eng.events
+    assert fixes[0].t_s < 2.2  # the issue: a pose within about two seconds of data
+    assert any("moving at" in e for e in eng.events), eng.events
+    err = _errors(recs, cap)
+    assert err[0] < 10.0
+    assert float(np.max(err)) < 25.0
+    skewed = PositioningEngine(site, "cart-1", config=replace(cfg, acquire_moving_mm_s=1e9))
+    err_skewed = _errors(_run(skewed, cap), cap)
+    assert err_skewed.size == 0 or err_skewed[0] > 60.0
 
 
 def test_state_round_trip_continues_the_track() -> None:
@@ -491,6 +550,48 @@ def test_a_failing_engine_in_a_batch_does_not_cost_the_others_their_poses() -> N
     assert info.value.results[0] is None
     rec = info.value.results[1]
     assert rec is not None and rec.has_fix
+
+
+def test_a_bearing_the_revolutions_others_contradict_is_not_fused() -> None:
+    """One revolution's bearings share the heading's error (and its rate's): a bearing
+    that alone moves by a degree or more (a plate of two returns picked beside its edge
+    under a lagging prior, traced on harness seed 144) is left out
+    (``bearing_consistency_z``), while the whole scene turned by as much (a real turn) is
+    fused whole. Here: a standing node (heading sigma ~0.2 deg); in one revolution the X2
+    angles around plate A turned by 1.5 deg, or every X2 angle."""
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 4.0)
+    revs = RevolutionAssembler().push(_batch(cap))
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    eng = PositioningEngine(site, "cart-1", config=cfg)
+    for rev in revs[:-3]:
+        eng.process_revolution(rev)
+    state = json.loads(json.dumps(eng.to_state()))
+    rev = revs[-3]
+    x, y, h = cap.truth_at(rev.t_s)
+    phi = np.radians(h - rev.angle_deg)
+    a = site.reference_points[0]
+    px = x + rev.distance_mm * np.cos(phi)
+    py = y + rev.distance_mm * np.sin(phi)
+    on_a = (np.hypot(px - a.x, py - a.y) < 150.0) & (rev.distance_mm > 0)
+    assert on_a.sum() >= 3
+    # A's sector (the plate and the wall around it) turned alone, or the whole scene.
+    ca = float(np.median(rev.angle_deg[on_a]))
+    sector = np.abs((rev.angle_deg - ca + 180.0) % 360.0 - 180.0) < 8.0
+    moved = replace(rev, angle_deg=np.where(sector, (rev.angle_deg + 1.5) % 360.0, rev.angle_deg))
+    turned = replace(rev, angle_deg=(rev.angle_deg + 1.5) % 360.0)
+
+    def bearings_fused(r: Revolution, c: EngineConfig) -> int:
+        e = PositioningEngine.from_state(state, site, config=c)
+        before = sum(e._tracker.stats.bearing_counts.values())
+        rec = e.process_revolution(r)
+        assert rec is not None and a.id in rec.refs_used  # the range is fused either way
+        return sum(e._tracker.stats.bearing_counts.values()) - before
+
+    off = replace(cfg, bearing_consistency_z=math.inf)
+    assert bearings_fused(moved, off) == 3
+    assert bearings_fused(moved, cfg) == 2
+    assert bearings_fused(turned, cfg) == 3
 
 
 def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:

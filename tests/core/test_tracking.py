@@ -646,6 +646,28 @@ def test_predict_model_is_each_models_own_prediction() -> None:
         tr.predict_model(0.2, len(MODEL_NAMES))
 
 
+def test_initial_mode_probabilities_can_be_given_and_are_checked() -> None:
+    """A node measured moving at its start is started off the stationary model: the
+    mixture then carries the whole velocity forward."""
+    tr = Tracker()
+    mu = (1e-6, 0.3, 0.4, 0.3 - 1e-6)
+    tr.initialise(0.0, [2000.0, 3000.0], np.eye(2) * 100.0, 10.0, 2.0, velocity_mm_s=[1400, 0],
+                  velocity_cov=np.eye(2) * 50.0**2, mode_probabilities=mu)  # fmt: skip
+    assert tr.mode_probabilities == pytest.approx(mu)
+    assert tr.predict(0.1).xy[0] == pytest.approx(2140.0, abs=0.1)
+    uniform = Tracker()
+    uniform.initialise(0.0, [2000.0, 3000.0], np.eye(2) * 100.0, 10.0, 2.0,
+                       velocity_mm_s=[1400, 0], velocity_cov=np.eye(2) * 50.0**2)  # fmt: skip
+    assert uniform.predict(0.1).xy[0] == pytest.approx(2105.0, abs=0.1)  # a quarter stands
+    for bad in ((0.5, 0.5), (0.0, 0.5, 0.25, 0.25), (0.3, 0.3, 0.3, 0.3)):
+        with pytest.raises(EstimationError, match="mode_probabilities"):
+            Tracker().initialise(0.0, [0.0, 0.0], np.eye(2), mode_probabilities=bad)
+    fresh = Tracker()
+    with pytest.raises(EstimationError):
+        fresh.initialise(0.0, [0.0, 0.0], np.eye(2), mode_probabilities=(1.0,))
+    assert not fresh.initialised  # nothing half-set
+
+
 def test_heading_unknown_is_set_by_the_first_bearing() -> None:
     tr = Tracker()
     xy = np.array([2600.0, 3700.0])

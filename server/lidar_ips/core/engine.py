@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -79,8 +79,22 @@ rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN
 
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
-_Found = tuple[Fix, list[RangeObservation], list[ReferenceStatus], float]
-"""A verified fix: the fix, its observations and statuses, the heading (deg)."""
+
+
+class _Found(NamedTuple):
+    """A verified fix: the fix, its observations and statuses, the heading (deg) and the
+    time ``t_s`` the fix holds at (its observations' mean time). ``motion``: the walls'
+    velocity when the node was found moving; its revolution was then de-skewed to
+    ``t_s`` (the revolution's middle) and the fix holds there."""
+
+    fix: Fix
+    obs: list[RangeObservation]
+    statuses: list[ReferenceStatus]
+    heading_deg: float
+    t_s: float
+    motion: WallVelocity | None = None
+
+
 _WALKING = MODEL_NAMES.index("walking")
 """The tracker model whose prediction is the consistency test's prior (measured best: the
 mixture and the manoeuvring model were worse, docs/accuracy.md)."""
@@ -124,6 +138,10 @@ class EngineConfig:
     far off says the position (a start the track lags) or the target's fit is off. Traced
     on harness seed 134: one such bearing, 2.8 deg off, turned the heading by 1.3 deg and
     its rate to -27 deg/s in a start, and the track lost a reference for three revolutions."""
+    bearing_consistency_z: float = 3.0
+    """A revolution's bearing whose leave-one-out residual against the revolution's other
+    bearings and the track's heading exceeds this many sigma is not fused
+    (:meth:`PositioningEngine._inconsistent_bearing`)."""
     localisation_seconds: float = 2.0
     """Data gathered before localising from the scan when the heading is unknown."""
     localisation_revolutions: int = 12
@@ -134,6 +152,14 @@ class EngineConfig:
     from revolutions de-skewed to one heading, without the heading it started at: the scan
     match assumes a still scan, and at 50 deg/s and more it found no pose at all (the scan
     turns 8 deg per revolution and 100 deg in the two seconds it gathers)."""
+    acquire_moving_mm_s: float = 150.0
+    """A node whose walls say it moves faster than this (and beyond 3 sigma) while it is
+    acquired has its revolution de-skewed by that velocity before its fix is verified, and
+    its track starts at that velocity (:meth:`PositioningEngine._verified_fix`). Below it a
+    revolution's travel (25 mm at 150 mm/s) is within the verification's tolerances."""
+    acquire_skew_mm: float = 120.0
+    """How far a walker's one-revolution fix may lie from its pose at the revolution's
+    middle (half a revolution at 1.4 m/s): the walls' gate is widened by it."""
     acquire_agreement_mm: float = 100.0
     acquire_residual_mm: float = 80.0
     """A first fix is accepted when its refit from a tight prior lands within
@@ -184,11 +210,12 @@ class EngineConfig:
         positive = (
             "acquire_sigma_xy_mm", "acquire_sigma_heading_deg", "window_sigma_xy_cap_mm",
             "window_sigma_heading_cap_deg", "bearing_sigma_scale", "bearing_sigma_max_deg",
-            "bearing_range_nis_max", "localisation_seconds", "localisation_interval_s",
+            "bearing_range_nis_max", "bearing_consistency_z", "localisation_seconds",
+            "localisation_interval_s",
             "acquire_agreement_mm", "acquire_residual_mm", "consistency_z",
             "consistency_prior_scale", "survey_sigma_mm", "widen_max_mm",
             "widen_max_heading_deg", "check_sigma_xy_mm", "check_disagreement_mm",
-            "acquire_turn_deg_s",
+            "acquire_turn_deg_s", "acquire_moving_mm_s", "acquire_skew_mm",
         )  # fmt: skip
         for name in positive:
             v = getattr(self, name)
@@ -430,37 +457,29 @@ class PositioningEngine:
         if omega is not None and abs(omega) >= cfg.acquire_turn_deg_s:
             turning = yield from self._acquisition_turning(rev, omega)
             if turning is not None:
-                fix, obs, statuses, heading0, t0 = turning
-                t_fix = float(np.mean([o.t_s for o in obs]))
-                heading = (heading0 + omega * (t_fix - t0)) % 360.0
-                return self._start_track(rev, fix, obs, statuses, heading, omega_deg_s=omega)
+                return self._start_track(rev, turning, omega_deg_s=omega)
             # Not found turning (or the rate was wrong): the still node's way, as before.
         found = yield from self._acquisition(rev)
         if found is None:
             return self._no_fix(rev, t_end, self._last_statuses)
-        return self._start_track(rev, *found)
+        return self._start_track(rev, found)
 
-    def _acquisition_turning(
-        self, rev: Revolution, omega: float
-    ) -> ExtractionSteps[
-        tuple[Fix, list[RangeObservation], list[ReferenceStatus], float, float] | None
-    ]:
+    def _acquisition_turning(self, rev: Revolution, omega: float) -> ExtractionSteps[_Found | None]:
         """A verified fix of a node turning at ``omega`` deg/s: the revolutions gathered are
         de-skewed to the heading at this revolution's middle ``t0`` (X2 angle ``a - omega (t
         - t0)``, constant rate assumed over the last few revolutions), matched against the map
         without a heading, and the fix verified on this revolution de-skewed the same way.
-        Returns the fix, its observations (angles de-skewed), statuses, the heading at ``t0``
-        and ``t0``."""
+        Its observations' angles are de-skewed; its heading is turned on to their mean time."""
         cfg = self.config
         if self.site.outline is None:
             return None
         t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        cur = _deskewed(rev, omega, t0)
+        cur = _deskewed(rev, t0, omega_deg_s=omega)
         t_now = float(rev.t_s[-1])
         if t_now >= self._next_turn_localise_t:
             self._next_turn_localise_t = t_now + cfg.localisation_interval_s
             older = self._pending_revs[-(_TURN_REVOLUTIONS - 1) :]
-            recent = [*(_deskewed(r, omega, t0) for r in older), cur]
+            recent = [*(_deskewed(r, t0, omega_deg_s=omega) for r in older), cur]
             try:
                 loc = localise(recent, self.site, heading_deg=None)
             except EstimationError as exc:
@@ -477,35 +496,48 @@ class PositioningEngine:
         prior, t_prior = self._turn_prior
         if t0 != t_prior:
             prior = replace(prior, heading_deg=(prior.heading_deg + omega * (t0 - t_prior)) % 360.0)
-        got = yield from self._verified_fix(cur, prior)
+        got = yield from self._verified_fix(cur, prior, deskew=False)
         if got is None:
-            got = yield from self._verified_fix(cur, prior.scaled(2.0))
+            got = yield from self._verified_fix(cur, prior.scaled(2.0), deskew=False)
         if got is None:
             return None
         self.events.append(
             f"revolution {rev.index}: localised while turning at {omega:.0f} deg/s at "
-            f"({got[0].xy[0]:.0f}, {got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg"
+            f"({got.fix.xy[0]:.0f}, {got.fix.xy[1]:.0f}) mm, heading {got.heading_deg:.1f} deg"
         )
-        return got[0], got[1], got[2], got[3], t0
+        return got._replace(heading_deg=(got.heading_deg + omega * (got.t_s - t0)) % 360.0)
 
     def _start_track(
-        self,
-        rev: Revolution,
-        fix: Fix,
-        obs: list[RangeObservation],
-        statuses: list[ReferenceStatus],
-        heading: float,
-        *,
-        omega_deg_s: float = 0.0,
+        self, rev: Revolution, found: _Found, *, omega_deg_s: float = 0.0
     ) -> PoseRecord:
         """(Re)start the tracker at a verified one-revolution fix; its ``reinit`` pose.
-        ``heading`` at the fix's time (the observations' mean time); ``omega_deg_s`` the
-        heading rate (a node acquired while turning)."""
-        t_fix = float(np.mean([o.t_s for o in obs]))
-        # A one-revolution fix of a node that may be moving carries up to half a
-        # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking docstring).
-        cov = fix.cov + np.eye(2) * 60.0**2
-        self._tracker.initialise(t_fix, fix.xy, cov, heading, 2.0, omega_deg_s=omega_deg_s)
+        ``omega_deg_s`` the heading rate (a node acquired while turning)."""
+        fix, obs, t_fix = found.fix, found.obs, found.t_s
+        if found.motion is None:
+            # A one-revolution fix of a node that may be moving carries up to half a
+            # revolution of motion (117 mm at 1.4 m/s) on top of its noise (tracking
+            # docstring).
+            cov = fix.cov + np.eye(2) * 60.0**2
+            v = vcov = None
+            modes = None
+        else:
+            # De-skewed by the walls' velocity: what is left is that velocity's error over
+            # the quarter revolution between a target's beam and the revolution's middle.
+            m = found.motion
+            cov = fix.cov + m.cov * (0.25 / 6.0) ** 2 + np.eye(2) * self.config.motion_margin_mm**2
+            v, vcov = m.velocity_mm_s, m.cov
+            # The stationary model explains the measured velocity only as an error of it:
+            # its prior probability times that velocity's likelihood under v = 0 (relative to
+            # the moving models, which start at it). Left uniform, a quarter of the mixture
+            # stood still and the first poses lagged a walker by 30 mm.
+            mu = list(self.config.tracker.initial_mode_probabilities)
+            chi2 = float(v @ np.linalg.solve(vcov, v))
+            mu[0] *= max(math.exp(-0.5 * chi2), 1e-6)
+            modes = [p / sum(mu) for p in mu]
+        self._tracker.initialise(
+            t_fix, fix.xy, cov, found.heading_deg, 2.0,
+            velocity_mm_s=v, velocity_cov=vcov, omega_deg_s=omega_deg_s, mode_probabilities=modes,
+        )  # fmt: skip
         self._tracking = True
         self._pending_revs = []
         self._reacquire = None
@@ -514,9 +546,11 @@ class PositioningEngine:
         self._scan_prior = None
         self._turn_prior = None
         self._last_fix = fix.xy.copy()
-        self._last_heading = heading
+        self._last_heading = found.heading_deg
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
-        return self._record(rev, est, obs, statuses, quality="reinit", residuals=fix.residuals_mm)
+        return self._record(
+            rev, est, obs, found.statuses, quality="reinit", residuals=fix.residuals_mm
+        )
 
     def _acquisition(self, rev: Revolution) -> ExtractionSteps[_Found | None]:
         """A verified first fix, or None (keep acquiring).
@@ -593,9 +627,13 @@ class PositioningEngine:
         if got is None:
             got = yield from self._verified_fix(rev, prior.scaled(2.0))
         if got is not None:
+            moving = ""
+            if got.motion is not None:
+                vx, vy = got.motion.velocity_mm_s
+                moving = f", moving at ({vx:.0f}, {vy:.0f}) mm/s"
             self.events.append(
-                f"revolution {rev.index}: localised at ({got[0].xy[0]:.0f}, "
-                f"{got[0].xy[1]:.0f}) mm, heading {got[3]:.1f} deg{note}"
+                f"revolution {rev.index}: localised at ({got.fix.xy[0]:.0f}, "
+                f"{got.fix.xy[1]:.0f}) mm, heading {got.heading_deg:.1f} deg{moving}{note}"
             )
         return got
 
@@ -640,19 +678,36 @@ class PositioningEngine:
             return None
         return fix, obs, statuses
 
-    def _verified_fix(self, rev: Revolution, prior: PosePrior) -> ExtractionSteps[_Found | None]:
+    def _verified_fix(
+        self, rev: Revolution, prior: PosePrior, *, deskew: bool = True
+    ) -> ExtractionSteps[_Found | None]:
         """Fix from ``prior``, then again from a tight prior at that fix; accepted only when
         the two agree and the ranges fit (a wrong surface picked under a loose prior moves the
-        second search away or leaves a residual)."""
+        second search away or leaves a residual).
+
+        ``deskew``: when the walls around the first fix say the node is moving
+        (:meth:`_moving`), the second search runs on the revolution de-skewed to its middle
+        by that velocity, and the fix holds there. A walker's revolution otherwise puts its
+        targets up to a revolution of travel apart (233 mm at 1.4 m/s): its one-revolution
+        fix came 100-190 mm off, and a track started still behind a walker lagged by 70-150
+        mm for a second (measured on the ideal scene, docs/positioning.md)."""
         cfg = self.config
         first = yield from self._solve(rev, prior, widen=True)
         if first is None:
             return None
         fix1, obs1, _ = first
         heading1 = self._heading_from_bearings(fix1.xy, obs1, prior.heading_deg)
+        xy1 = fix1.xy
+        motion = self._moving(rev, fix1, heading1) if deskew else None
+        t_mid = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
+        if motion is not None:
+            # fix1 holds near its observations' mean time: move it to the middle.
+            t1 = float(np.mean([o.t_s for o in obs1]))
+            xy1 = fix1.xy + motion.velocity_mm_s * (t_mid - t1)
+            rev = _deskewed(rev, t_mid, heading_deg=heading1, velocity_mm_s=motion.velocity_mm_s)
         tight = PosePrior(
-            float(fix1.xy[0]),
-            float(fix1.xy[1]),
+            float(xy1[0]),
+            float(xy1[1]),
             heading1,
             max(2.0 * fix1.sigma_mm, cfg.motion_margin_mm),
             1.0,
@@ -661,7 +716,14 @@ class PositioningEngine:
         if second is None:
             return None
         fix2, obs2, statuses2 = second
-        moved = float(np.hypot(*(fix2.xy - fix1.xy)))
+        if motion is not None:
+            # xy1 came from the skewed revolution, and a search's prior pulls its ranges
+            # towards itself: search the de-skewed revolution again around its own fix.
+            again = replace(tight, x_mm=float(fix2.xy[0]), y_mm=float(fix2.xy[1]))
+            third = yield from self._solve(rev, again, widen=False)
+            if third is not None:
+                fix2, obs2, statuses2 = third
+        moved = float(np.hypot(*(fix2.xy - xy1)))
         worst = float(np.max(np.abs(fix2.residuals_mm)))
         if moved > cfg.acquire_agreement_mm or worst > cfg.acquire_residual_mm:
             self.events.append(
@@ -670,7 +732,26 @@ class PositioningEngine:
             )
             return None
         heading2 = self._heading_from_bearings(fix2.xy, obs2, heading1)
-        return fix2, obs2, statuses2, heading2
+        t_fix = t_mid if motion is not None else float(np.mean([o.t_s for o in obs2]))
+        return _Found(fix2, obs2, statuses2, heading2, t_fix, motion)
+
+    def _moving(self, rev: Revolution, fix: Fix, heading_deg: float) -> WallVelocity | None:
+        """The walls' velocity of ``rev`` around a one-revolution ``fix`` (a still
+        prediction at the revolution's middle) when it says the node moves: faster than
+        ``acquire_moving_mm_s`` and beyond 3 sigma; else None."""
+        t_mid = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
+        # The fix is off by up to half a revolution of travel: widen the walls' gate by it.
+        sigma = math.hypot(fix.sigma_mm, self.config.acquire_skew_mm)
+        wv = self._walls_fit(
+            rev, t0=t_mid, xy0=fix.xy, v0=np.zeros(2), heading_deg=heading_deg,
+            omega_deg_s=0.0, sigma_mm=sigma,
+        )  # fmt: skip
+        if wv is None:
+            return None
+        speed = float(np.hypot(*wv.velocity_mm_s))
+        if speed < self.config.acquire_moving_mm_s or speed < 3.0 * _semi_major(wv.cov):
+            return None
+        return wv
 
     def _heading_from_bearings(
         self, xy: F64, obs: Sequence[RangeObservation], fallback: float
@@ -766,11 +847,12 @@ class PositioningEngine:
                 for s in statuses
             ]
             del obs[bad]
+        skip_bearing = self._inconsistent_bearing(obs, ref)
         innovations: list[float] = []
         used: list[RangeObservation] = []
-        wv = self._wall_velocity(rev, ref)
+        wv = self._wall_velocity(rev)
         wv_fused: WallVelocity | None = None
-        for o in obs:
+        for k, o in enumerate(obs):
             if wv is not None and o.t_s > wv.t_s:
                 wv_fused = self._fuse_walls(wv)
                 wv = None
@@ -782,8 +864,10 @@ class PositioningEngine:
             if res.accepted:
                 used.append(o)
                 innovations.append(res.innovation)
-                if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg and not (
-                    res.nis > cfg.bearing_range_nis_max
+                if (
+                    o.sigma_angle_deg <= cfg.bearing_sigma_max_deg
+                    and not res.nis > cfg.bearing_range_nis_max
+                    and k != skip_bearing
                 ):
                     tr.update_bearing(
                         o.t_s,
@@ -861,23 +945,44 @@ class PositioningEngine:
             tr.update_heading(wv.t_s, wv.heading_deg, wv.heading_sigma_deg)
         return wv
 
-    def _wall_velocity(self, rev: Revolution, ref: F64) -> WallVelocity | None:
+    def _wall_velocity(self, rev: Revolution) -> WallVelocity | None:
         """This revolution's velocity from the walls, around the track's prediction at the
         revolution's middle (None: disabled, no outline, or not determined)."""
-        wcfg = self.config.wall_motion
-        rmap = self._rmap
-        if wcfg is None or rmap.walls.shape[0] < 2 or rev.t_s.size == 0:
+        if rev.t_s.size == 0:
             return None
         tr = self._tracker
         t_mid = max(0.5 * float(rev.t_s[0] + rev.t_s[-1]), tr.time_s)
         e = tr.predict(t_mid)
         if e.heading_deg is None:
             return None
+        return self._walls_fit(
+            rev, t0=t_mid, xy0=e.xy, v0=e.velocity_mm_s, heading_deg=e.heading_deg,
+            omega_deg_s=e.omega_deg_s or 0.0, sigma_mm=e.sigma_mm,
+        )  # fmt: skip
+
+    def _walls_fit(
+        self,
+        rev: Revolution,
+        *,
+        t0: float,
+        xy0: F64,
+        v0: F64,
+        heading_deg: float,
+        omega_deg_s: float,
+        sigma_mm: float,
+    ) -> WallVelocity | None:
+        """:func:`wall_velocity` of ``rev`` around the prediction ``(xy0, v0, heading_deg,
+        omega_deg_s)`` at ``t0`` with position sigma ``sigma_mm`` (None: disabled, no
+        outline, or not determined)."""
+        wcfg = self.config.wall_motion
+        rmap = self._rmap
+        if wcfg is None or rmap.walls.shape[0] < 2:
+            return None
         half = np.where(rmap.is_pole, rmap.radius_mm, 0.5 * rmap.width_mm)
         return wall_velocity(
-            rev.t_s, rev.angle_deg, rev.distance_mm, t0=t_mid, xy0=e.xy,
-            v0=e.velocity_mm_s, heading_deg=e.heading_deg, omega_deg_s=e.omega_deg_s or 0.0,
-            walls=rmap.walls, target_xy=ref, target_half_mm=half, position_sigma_mm=e.sigma_mm,
+            rev.t_s, rev.angle_deg, rev.distance_mm, t0=t0, xy0=xy0, v0=v0,
+            heading_deg=heading_deg, omega_deg_s=omega_deg_s, walls=rmap.walls,
+            target_xy=self._ref_xy(), target_half_mm=half, position_sigma_mm=sigma_mm,
             config=wcfg,
         )  # fmt: skip
 
@@ -899,12 +1004,11 @@ class PositioningEngine:
             max(est.sigma_mm, cfg.check_sigma_xy_mm),
             cfg.acquire_sigma_heading_deg,
         )
-        got = yield from self._verified_fix(rev, prior)
+        got = yield from self._verified_fix(rev, prior, deskew=False)
         if got is None:
             self._check_strikes = 0
             return None
-        fix, obs, _, _ = got
-        t_fix = float(np.mean([o.t_s for o in obs]))
+        fix, t_fix = got.fix, got.t_s
         e_fix = tr.predict(max(t_fix, tr.time_s))
         gap = float(np.hypot(*(fix.xy - e_fix.xy)))
         limit = max(cfg.check_disagreement_mm, 3.0 * math.hypot(e_fix.sigma_mm, fix.sigma_mm))
@@ -918,7 +1022,7 @@ class PositioningEngine:
             f"revolution {rev.index}: track {gap:.0f} mm from this revolution's verified fix, "
             f"restarting there"
         )
-        return self._start_track(rev, *got)
+        return self._start_track(rev, got)
 
     def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one range to drop, or None (all consistent).
@@ -986,6 +1090,72 @@ class PositioningEngine:
             z[i] = abs(res) / math.sqrt(var)
         worst = int(np.argmax(z))
         return worst if z[worst] > self.config.consistency_z else None
+
+    def _inconsistent_bearing(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
+        """Index in ``obs`` of the one bearing not to fuse, or None (all consistent).
+
+        Each bearing ``a_i`` (X2 angle) measures the heading at its time: its innovation
+        ``nu_i = a_i + beta_i - psi(t_i)`` (``beta_i`` the room bearing of reference ``i``
+        from the predicted position at ``t_i``; ``psi(t) = psi + omega (t - t0)`` the
+        predicted heading), noise ``s_i = (scale sigma_i)^2 + g_i P g_i'`` (the position's
+        consider noise, as the tracker fuses it). The revolution's bearings share one error
+        of the heading and of its rate, ``x = (d_psi, d_omega)``, with the tracker's
+        covariance of them as the prior: ``nu_i = h_i x + e_i``, ``h_i = (1, t_i - t0)``.
+        Leave-one-out, as for the ranges (:meth:`_inconsistent`): ``A_i = P^-1 + sum_{j != i}
+        h_j' h_j / s_j``, ``x_i = A_i^-1 sum_{j != i} h_j' nu_j / s_j``, ``z_i = |nu_i - h_i
+        x_i| / sqrt(s_i + h_i A_i^-1 h_i')``. A single bearing off by a degree (a plate of two
+        returns picked beside its edge under a prior lagging in a start) otherwise went into
+        the heading filter's turning model as a turn: traced on harness seed 144, the heading
+        then swung by 2 deg and the track lost a reference for two revolutions, 124 mm off. A
+        real turn moves every bearing alike, along ``h_i``."""
+        cfg = self.config
+        cand = [k for k, o in enumerate(obs) if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg]
+        if len(cand) < 2:
+            return None
+        tr = self._tracker
+        t0 = max(sum(obs[k].t_s for k in cand) / len(cand), tr.time_s)
+        hm = tr.heading_moments(t0)
+        if hm is None:
+            return None
+        psi0, omega, ppp, ppw, pww = hm
+        det = ppp * pww - ppw * ppw
+        if not det > 0.0:
+            return None
+        e = tr.predict(t0)
+        cxx, cxy, cyy = float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1])
+        # Information of the prior and of all the bearings, 2 x 2 symmetric: (i11, i12, i22).
+        i11, i12, i22 = pww / det, -ppw / det, ppp / det
+        b1 = b2 = 0.0
+        rows: list[tuple[float, float, float]] = []  # (nu, dt, 1 / s)
+        for k in cand:
+            o = obs[k]
+            dt = o.t_s - t0
+            dx = float(ref[o.ref_index, 0] - e.xy[0] - e.velocity_mm_s[0] * dt)
+            dy = float(ref[o.ref_index, 1] - e.xy[1] - e.velocity_mm_s[1] * dt)
+            d2 = max(dx * dx + dy * dy, 1.0)
+            gx, gy = dy / d2, -dx / d2
+            sig = math.radians(o.sigma_angle_deg * cfg.bearing_sigma_scale)
+            w = 1.0 / (sig * sig + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy)
+            nu = math.remainder(
+                math.radians(o.x2_angle_deg) + math.atan2(dy, dx) - psi0 - omega * dt, math.tau
+            )
+            rows.append((nu, dt, w))
+            i11, i12, i22 = i11 + w, i12 + w * dt, i22 + w * dt * dt
+            b1, b2 = b1 + w * nu, b2 + w * dt * nu
+        worst, z_worst = -1, 0.0
+        for j, (nu, dt, w) in enumerate(rows):
+            a11, a12, a22 = i11 - w, i12 - w * dt, i22 - w * dt * dt
+            da = a11 * a22 - a12 * a12
+            if not da > 0.0:
+                return None
+            c1, c2 = b1 - w * nu, b2 - w * dt * nu
+            x1 = (a22 * c1 - a12 * c2) / da
+            x2 = (a11 * c2 - a12 * c1) / da
+            var = 1.0 / w + (a22 - 2.0 * a12 * dt + a11 * dt * dt) / da
+            z = abs(nu - x1 - dt * x2) / math.sqrt(var)
+            if z > z_worst:
+                worst, z_worst = j, z
+        return cand[worst] if z_worst > cfg.bearing_consistency_z else None
 
     # ------------------------------------------------------------------ paper
 
@@ -1202,12 +1372,33 @@ _TURN_REVOLUTIONS = 4
 """Revolutions a turning node is localised from (its rate is assumed constant over them)."""
 
 
-def _deskewed(rev: Revolution, omega_deg_s: float, t0: float) -> Revolution:
-    """``rev`` as a still node at the heading of ``t0`` would have seen it: X2 angles ``a -
-    omega (t - t0)`` (room bearing ``heading(t) - a`` with ``heading(t) = heading(t0) +
-    omega (t - t0)``), deg, [0, 360)."""
+def _deskewed(
+    rev: Revolution,
+    t0: float,
+    *,
+    omega_deg_s: float = 0.0,
+    heading_deg: float = 0.0,
+    velocity_mm_s: F64 | None = None,
+) -> Revolution:
+    """``rev`` as a still node at its pose of ``t0`` would have seen it. Turning at
+    ``omega_deg_s``: X2 angles ``a - omega (t - t0)`` (room bearing ``heading(t) - a`` with
+    ``heading(t) = heading(t0) + omega (t - t0)``). Moving at ``velocity_mm_s`` (room frame)
+    with ``heading_deg`` at ``t0``: return ``i`` lies at ``p(t0) + v (t_i - t0) + d_i
+    u(phi_i)`` (``phi_i`` its room bearing), so it is re-expressed as the range and X2 angle
+    of ``r_i = v (t_i - t0) + d_i u(phi_i)``. Angles deg in [0, 360); no-returns (distance 0)
+    stay so."""
     a = np.mod(rev.angle_deg - omega_deg_s * (rev.t_s - t0), 360.0)
-    return replace(rev, angle_deg=a)
+    if velocity_mm_s is None:
+        return replace(rev, angle_deg=a)
+    d = rev.distance_mm
+    ok = d > 0
+    dt = rev.t_s - t0
+    phi = np.radians(heading_deg - a)
+    rx = velocity_mm_s[0] * dt + d * np.cos(phi)
+    ry = velocity_mm_s[1] * dt + d * np.sin(phi)
+    d_new = np.where(ok, np.hypot(rx, ry), 0.0)
+    a_new = np.where(ok, np.mod(heading_deg - np.degrees(np.arctan2(ry, rx)), 360.0), a)
+    return replace(rev, angle_deg=a_new, distance_mm=d_new)
 
 
 def _semi_major(cov: F64) -> float:

@@ -711,10 +711,12 @@ class Tracker:
         velocity_mm_s: npt.ArrayLike | None = None,
         velocity_cov: npt.ArrayLike | None = None,
         omega_deg_s: float = 0.0,
+        mode_probabilities: Sequence[float] | None = None,
     ) -> None:
         """(Re)start the filter at ``t_s`` from a position ``xy`` (2,) mm with ``cov`` (2, 2).
         ``omega_deg_s``: the heading rate to start from (a node acquired while it turns), with
-        the configured initial rate sigma.
+        the configured initial rate sigma. ``mode_probabilities`` (in :data:`MODEL_NAMES`
+        order) replace the configured initial ones: a node measured moving is not standing.
 
         ``cov`` must be honest: a fix from one revolution while moving carries up to a
         revolution of motion (233 mm at 1.4 m/s) on top of its noise covariance. Velocity is 0
@@ -745,6 +747,12 @@ class Tracker:
             if vc.shape != (2, 2) or not np.all(np.isfinite(vc)):
                 raise EstimationError("initialise: velocity_cov must be a finite (2, 2) matrix")
             vc = 0.5 * (vc + vc.T)
+        mu = cfg.initial_mode_probabilities if mode_probabilities is None else mode_probabilities
+        if len(mu) != _N_MODELS or any(not p > 0.0 for p in mu) or abs(sum(mu) - 1.0) > 1e-9:
+            raise EstimationError(
+                f"initialise: mode_probabilities must be {_N_MODELS} positive numbers summing "
+                f"to 1, got {list(mu)}"
+            )
         pos = [float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]
         t = float(t_s)
         if not math.isfinite(t):
@@ -757,7 +765,7 @@ class Tracker:
                 self._m[j] = [float(x[0]), float(x[1]), float(v[0]), float(v[1])]
                 uu, uv, vv = float(vc[0, 0]), float(vc[0, 1]), float(vc[1, 1])
             self._p[j] = [pos[0], pos[1], 0.0, 0.0, pos[2], 0.0, 0.0, uu, uv, vv]
-        self._mu = list(cfg.initial_mode_probabilities)
+        self._mu = [float(p) for p in mu]
         self._t = t
         self._t_mix = t
         self._t_head = t
@@ -1094,6 +1102,14 @@ class Tracker:
         preds = [self._predict_heading_model(self._h[j], dt, self._omega_q[j]) for j in range(2)]
         psi, om, pp, pw, ww = self._mix_heading((c0, 1.0 - c0), preds)
         return psi, om, pp, pw, ww
+
+    def heading_moments(self, t_s: float) -> tuple[float, float, float, float, float] | None:
+        """The heading mixture predicted to ``t_s`` (not before the heading's own clock), in
+        radians: ``(psi, omega, P_psi_psi, P_psi_omega, P_omega_omega)``; None while the
+        heading is unknown. Changes nothing."""
+        if not self._heading_known:
+            return None
+        return self._predict_heading(max(float(t_s), self._t_head))
 
     def _position_moments(self) -> tuple[float, float, float, float, float]:
         """Combined position mean and covariance at the filter time: (x, y, Pxx, Pxy, Pyy)."""
