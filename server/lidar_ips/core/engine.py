@@ -743,7 +743,7 @@ class PositioningEngine:
         # The fix is off by up to half a revolution of travel: widen the walls' gate by it.
         sigma = math.hypot(fix.sigma_mm, self.config.acquire_skew_mm)
         wv = self._walls_fit(
-            rev, t0=t_mid, xy0=fix.xy, v0=np.zeros(2), heading_deg=heading_deg,
+            rev, self._ref_xy(), t0=t_mid, xy0=fix.xy, v0=np.zeros(2), heading_deg=heading_deg,
             omega_deg_s=0.0, sigma_mm=sigma,
         )  # fmt: skip
         if wv is None:
@@ -850,7 +850,7 @@ class PositioningEngine:
         skip_bearing = self._inconsistent_bearing(obs, ref)
         innovations: list[float] = []
         used: list[RangeObservation] = []
-        wv = self._wall_velocity(rev)
+        wv = self._wall_velocity(rev, ref)
         wv_fused: WallVelocity | None = None
         for k, o in enumerate(obs):
             if wv is not None and o.t_s > wv.t_s:
@@ -945,9 +945,10 @@ class PositioningEngine:
             tr.update_heading(wv.t_s, wv.heading_deg, wv.heading_sigma_deg)
         return wv
 
-    def _wall_velocity(self, rev: Revolution) -> WallVelocity | None:
+    def _wall_velocity(self, rev: Revolution, ref: F64) -> WallVelocity | None:
         """This revolution's velocity from the walls, around the track's prediction at the
-        revolution's middle (None: disabled, no outline, or not determined)."""
+        revolution's middle (None: disabled, no outline, or not determined); ``ref`` the
+        reference coordinates (the targets' returns are left out)."""
         if rev.t_s.size == 0:
             return None
         tr = self._tracker
@@ -956,13 +957,14 @@ class PositioningEngine:
         if e.heading_deg is None:
             return None
         return self._walls_fit(
-            rev, t0=t_mid, xy0=e.xy, v0=e.velocity_mm_s, heading_deg=e.heading_deg,
+            rev, ref, t0=t_mid, xy0=e.xy, v0=e.velocity_mm_s, heading_deg=e.heading_deg,
             omega_deg_s=e.omega_deg_s or 0.0, sigma_mm=e.sigma_mm,
         )  # fmt: skip
 
     def _walls_fit(
         self,
         rev: Revolution,
+        ref: F64,
         *,
         t0: float,
         xy0: F64,
@@ -972,8 +974,8 @@ class PositioningEngine:
         sigma_mm: float,
     ) -> WallVelocity | None:
         """:func:`wall_velocity` of ``rev`` around the prediction ``(xy0, v0, heading_deg,
-        omega_deg_s)`` at ``t0`` with position sigma ``sigma_mm`` (None: disabled, no
-        outline, or not determined)."""
+        omega_deg_s)`` at ``t0`` with position sigma ``sigma_mm``, the targets at ``ref``
+        (None: disabled, no outline, or not determined)."""
         wcfg = self.config.wall_motion
         rmap = self._rmap
         if wcfg is None or rmap.walls.shape[0] < 2:
@@ -982,7 +984,7 @@ class PositioningEngine:
         return wall_velocity(
             rev.t_s, rev.angle_deg, rev.distance_mm, t0=t0, xy0=xy0, v0=v0,
             heading_deg=heading_deg, omega_deg_s=omega_deg_s, walls=rmap.walls,
-            target_xy=self._ref_xy(), target_half_mm=half, position_sigma_mm=sigma_mm,
+            target_xy=ref, target_half_mm=half, position_sigma_mm=sigma_mm,
             config=wcfg,
         )  # fmt: skip
 
