@@ -16,6 +16,7 @@ from lidar_ips.core.geometry import (
     bearing_deg,
     cast_rays,
     distance_to_surfaces,
+    mod360_deg,
     plate_segment,
     point_circle_distance,
     point_segment_distance,
@@ -186,6 +187,14 @@ def test_world_sensor_world_round_trip() -> None:
     a, d = room_to_sensor(pts, x, y, h)
     assert np.all((a >= 0) & (a < 360))
     np.testing.assert_allclose(sensor_to_room(a, d, x, y, h), pts, atol=1e-8)
+
+
+def test_mod360_stays_below_360_where_np_mod_rounds_up() -> None:
+    assert float(np.mod(-1e-14, 360.0)) == 360.0  # what np.mod does
+    np.testing.assert_array_equal(mod360_deg([-1e-14, 0.0, 360.0, 725.0, -90.0]), [0, 0, 0, 5, 270])
+    # a point straight ahead of a node at heading 0 minus a hair: angle 0, not 360
+    a, _ = room_to_sensor([[1000.0, 1e-14]], 0.0, 0.0, 0.0)
+    assert 0.0 <= float(a[0]) < 360.0
 
 
 def test_wrap_and_bearing() -> None:

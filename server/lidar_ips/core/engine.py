@@ -56,6 +56,7 @@ from lidar_ips.core.extraction import (
     serve,
     widening_steps,
 )
+from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
@@ -1389,18 +1390,16 @@ def _deskewed(
     u(phi_i)`` (``phi_i`` its room bearing), so it is re-expressed as the range and X2 angle
     of ``r_i = v (t_i - t0) + d_i u(phi_i)``. Angles deg in [0, 360); no-returns (distance 0)
     stay so."""
-    a = np.mod(rev.angle_deg - omega_deg_s * (rev.t_s - t0), 360.0)
+    a = mod360_deg(rev.angle_deg - omega_deg_s * (rev.t_s - t0))
     if velocity_mm_s is None:
         return replace(rev, angle_deg=a)
-    d = rev.distance_mm
-    ok = d > 0
+    ok = rev.distance_mm > 0
     dt = rev.t_s - t0
-    phi = np.radians(heading_deg - a)
-    rx = velocity_mm_s[0] * dt + d * np.cos(phi)
-    ry = velocity_mm_s[1] * dt + d * np.sin(phi)
-    d_new = np.where(ok, np.hypot(rx, ry), 0.0)
-    a_new = np.where(ok, np.mod(heading_deg - np.degrees(np.arctan2(ry, rx)), 360.0), a)
-    return replace(rev, angle_deg=a_new, distance_mm=d_new)
+    seen = sensor_to_room(
+        a, rev.distance_mm, velocity_mm_s[0] * dt, velocity_mm_s[1] * dt, heading_deg
+    )
+    a_new, d_new = room_to_sensor(seen, 0.0, 0.0, heading_deg)
+    return replace(rev, angle_deg=np.where(ok, a_new, a), distance_mm=np.where(ok, d_new, 0.0))
 
 
 def _semi_major(cov: F64) -> float:

@@ -310,6 +310,13 @@ def distance_to_surfaces(
 # --------------------------------------------------------------------------- frames
 
 
+def mod360_deg(angle_deg: npt.ArrayLike) -> F64:
+    """Angles in [0, 360) degrees. ``np.mod`` alone rounds a tiny negative angle (-1e-14)
+    up to exactly 360.0."""
+    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    return np.asarray(np.where(a >= 360.0, 0.0, a), dtype=np.float64)
+
+
 def wrap_deg(angle_deg: npt.ArrayLike) -> F64:
     """Angles wrapped into [-180, 180) degrees."""
     a = np.asarray(angle_deg, dtype=np.float64)
@@ -355,5 +362,5 @@ def room_to_sensor(
     dx = q[:, 0] - np.asarray(x_mm, dtype=np.float64)
     dy = q[:, 1] - np.asarray(y_mm, dtype=np.float64)
     b = np.degrees(np.arctan2(dy, dx))
-    a = np.mod(np.asarray(heading_deg, dtype=np.float64) - b, 360.0)
-    return np.asarray(a, dtype=np.float64), np.asarray(np.hypot(dx, dy), dtype=np.float64)
+    a = mod360_deg(np.asarray(heading_deg, dtype=np.float64) - b)
+    return a, np.asarray(np.hypot(dx, dy), dtype=np.float64)
