@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.core.calibration import PointCapture, WalkCapture
+from lidar_ips.core.calibration import PointCapture, WalkCapture, calibrate
 from lidar_ips.core.observations import RangeObservation
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
 from lidar_ips.errors import CalibrationError
@@ -208,3 +210,37 @@ def test_points_calibration_is_none_when_the_points_cannot_determine_one() -> No
         scene.site, "N", [("n", _batches(_static(scene, "N")))], node_id=None, heading_deg=90.0
     )
     assert points_calibration(scene.site, [one]) is None
+
+
+def test_a_plate_mounted_off_its_surveyed_facing_is_calibrated_to_its_true_facing() -> None:
+    """The issue's calibration estimates the plates' facing angles: plate A's survey says it
+    faces 6 deg away from where it was mounted. Its face lines, fitted per revolution from
+    the returns alone (the extraction's prior on the surveyed facing removed), put it back
+    within a degree and a half; B and C stay at their (right) surveyed facings."""
+    scene = _scene(3)
+    true = {r.id: r.facing_deg for r in scene.references}
+    refs = tuple(
+        replace(r, facing_deg=(r.facing_deg or 0.0) + 6.0) if r.id == "A" else r
+        for r in scene.site.reference_points
+    )
+    site = replace(scene.site, reference_points=refs)
+    points = [
+        point_capture(site, p, [(p, _batches(_static(scene, p, seed=11 + k)))], node_id=None,
+                      heading_deg=90.0)
+        for k, p in enumerate(("N", "L", "G", "H"))
+    ]  # fmt: skip
+    traj = parse_path("loop:N,L,G,H;speed=1000;dwell=0", site, node_id="cart-1")
+    cap = render(scene, "cart-1", traj, 15.0, seed=21)
+    start = (float(traj.pose(np.array([0.0]))[0][0]), float(traj.pose(np.array([0.0]))[1][0]))
+    walk = walk_capture(
+        site, "walk", _batches(cap), node_id=None, initial_xy=start, heading_deg=90.0,
+        calibration=points_calibration(site, points),
+    )  # fmt: skip
+    cal = calibrate(site, points, [walk], method="joint")
+    for r in cal.references:
+        assert r.facing_estimated and r.facing_deg is not None and r.facing_sigma_deg is not None
+        err = math.remainder(r.facing_deg - (true[r.ref_id] or 0.0), 360.0)
+        print(f"{r.ref_id}: facing {r.facing_deg:.2f} +- {r.facing_sigma_deg:.2f}, {err:+.2f} off")
+        assert abs(err) < 1.5
+        assert r.facing_sigma_deg < 1.0
+    assert not any("facing" in m for m in cal.not_determined)

@@ -26,6 +26,7 @@ from lidar_ips.core.calibration import (
     PointCapture,
     WalkCapture,
     WalkEpoch,
+    _facings,
     calibrate,
     solve_linearised_batch,
 )
@@ -548,3 +549,41 @@ def test_bad_observations_are_rejected_with_a_clear_message() -> None:
         calibrate(site, [PointCapture("N", 1.0, 2.0, (bad,))] * 2)
     with pytest.raises(CalibrationError, match="unknown calibration method"):
         calibrate(site, [], method="magic")  # type: ignore[arg-type]
+
+
+def test_facings_combine_captures_with_the_survey_as_prior() -> None:
+    """A plate's facing from its captures' face lines: each capture's mean worth at most
+    ``facing_floor_deg`` (its revolutions share one view), the captures combined with the
+    surveyed facing as the prior, a capture far off down-weighted (Huber); a plate whose
+    observations carry no face line keeps its surveyed facing, not estimated."""
+    site = Site(
+        "s",
+        (
+            ReferencePoint("A", 0.0, 1406.0, "plate", 0.0, 160.0),
+            ReferencePoint("B", 2536.0, 7647.0, "plate", 270.0, 160.0),
+            ReferencePoint("P", 5970.0, 1406.0, "pole", None, None, 40.0),
+        ),
+    )
+    rng = np.random.default_rng(2)
+
+    def capture(ref: int, facing: float, n: int = 18) -> list[RangeObservation]:
+        return [
+            RangeObservation(ref, k / 6.0, 3000.0, 0.0, 3.0, 0.2, 3, 1.0,
+                             facing + float(rng.normal(0.0, 3.0)), 3.0)
+            for k in range(n)
+        ]  # fmt: skip
+
+    opts = JointOptions()
+    # A mounted at 4 deg (surveyed 0), seen from four captures, one of them 15 deg off.
+    caps = [capture(0, 4.0) for _ in range(3)] + [capture(0, 19.0)]
+    caps.append([RangeObservation(1, 0.0, 3000.0, 0.0, 3.0, 0.2, 3, 1.0)])  # B: no face line
+    (fa, sa, ea), (fb, sb, eb), (fp, sp, ep) = _facings(site, caps, opts)
+    assert ea and fa is not None and sa is not None
+    assert abs(fa - 4.0) < 1.5  # the 19 deg capture barely moves it
+    assert 1.0 / math.sqrt(1.0 / 25.0 + 4.0 / (1.0 + 0.5)) < sa < 1.0
+    assert (fb, sb, eb) == (270.0, None, False)
+    assert (fp, sp, ep) == (None, None, False)
+    # Wrapped: a facing of 359 deg surveyed as 1 deg is 2 deg off, not 358.
+    near = Site("w", (ReferencePoint("A", 0.0, 1406.0, "plate", 1.0, 160.0),))
+    ((fw, _, ew),) = _facings(near, [capture(0, -1.0) for _ in range(4)], opts)
+    assert ew and fw is not None and abs(math.remainder(fw - 359.0, 360.0)) < 1.5

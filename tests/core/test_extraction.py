@@ -317,6 +317,53 @@ def test_calibrated_coordinates_override_the_survey() -> None:
         extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior, ref_xy=np.zeros((2, 2)))
 
 
+def test_a_plates_facing_is_measured_from_its_returns_not_from_the_map() -> None:
+    """Each plate observation carries its face line's facing fitted from the returns alone
+    (the calibration estimates the facings from them): with the map's facing of plate 0
+    six degrees off, its measured facing averages to the true one within 3 sigma and a
+    quarter of that error, the others' within 3 sigma, and the sigmas are honest. A pole
+    has none."""
+    site, scene = paper_scene("plate")
+    true_f = [float(r.facing_deg or 0.0) for r in site.reference_points]
+    wrong = Site(
+        "off",
+        tuple(
+            ReferencePoint(
+                r.id, r.x, r.y, r.kind, (r.facing_deg or 0.0) + (6.0 if k == 0 else 0.0), r.width_mm
+            )
+            for k, r in enumerate(site.reference_points)
+        ),
+        outline=ROOM_OUTLINE,
+    )
+    rng = np.random.default_rng(5)
+    rows: dict[int, list[tuple[float, float]]] = {0: [], 1: [], 2: []}
+    for name in ("J", "M", "K", "D"):
+        x, y = TEST_POINTS[name]
+        for r in range(10):
+            h = float(rng.uniform(0.0, 360.0))
+            rev = synth_revolution(scene, (x, y, h), rng, t0=r / 6.0, index=r)
+            obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, wrong, PosePrior(x, y, h))
+            for o in obs:
+                if math.isfinite(o.facing_deg):
+                    rows[o.ref_index].append((o.facing_deg, o.sigma_facing_deg))
+    for i, got in rows.items():
+        f = np.array(got)
+        assert f.shape[0] >= 25
+        err = (f[:, 0] - true_f[i] + 180.0) % 360.0 - 180.0
+        w = 1.0 / f[:, 1] ** 2
+        # Within 3 sigma of the mean; plate 0: the map's facing still selects the returns
+        # (the face's ends), which pulls up to a quarter of its error back in.
+        mean, sd = float(np.sum(w * err) / np.sum(w)), 1.0 / math.sqrt(float(np.sum(w)))
+        assert abs(mean) < 3.0 * sd + (1.5 if i == 0 else 0.0), (i, mean, sd)
+        z = err / f[:, 1]
+        assert 0.3 < float(np.sqrt(np.mean(z**2))) < 2.0, i
+    psite, pscene = paper_scene("pole")
+    x, y = TEST_POINTS["J"]
+    rev = synth_revolution(pscene, (x, y, 30.0), rng)
+    obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, psite, PosePrior(x, y, 30.0))
+    assert obs and all(math.isnan(o.facing_deg) and math.isnan(o.sigma_facing_deg) for o in obs)
+
+
 def test_only_and_no_outline() -> None:
     site, scene = paper_scene(outline=False)
     x, y = TEST_POINTS["I"]

@@ -134,14 +134,17 @@ def report(cal: Calibration) -> str:
     lines = [f"calibration ({cal.method}) of site {cal.site_name}", "", "references:"]
     lines.append(
         f"  {'id':<6}{'surveyed x,y':>18}{'estimated x,y':>18}{'+-':>8}"
-        f"{'bias':>8}{'+-':>6}{'resid rms':>11}{'samples':>9}"
+        f"{'bias':>8}{'+-':>6}{'resid rms':>11}{'samples':>9}{'facing':>9}{'+-':>6}"
     )
     for r in cal.references:
         sig = None if r.xy_sigma_mm is None else max(r.xy_sigma_mm)
+        # A facing not estimated is the surveyed one, marked "s".
+        facing = _fmt(r.facing_deg) + ("" if r.facing_estimated or r.facing_deg is None else "s")
         lines.append(
             f"  {r.ref_id:<6}{r.surveyed_xy[0]:>9.1f},{r.surveyed_xy[1]:<8.1f}"
             f"{r.xy[0]:>9.1f},{r.xy[1]:<8.1f}{_fmt(sig):>8}{r.bias_mm:>8.1f}"
             f"{_fmt(r.bias_sigma_mm):>6}{_fmt(r.residual_rms_mm, 2):>11}{r.samples_used:>9}"
+            f"{facing:>9}{_fmt(r.facing_sigma_deg):>6}"
         )
     if cal.scale_sigma is not None:
         lines.append(

@@ -60,10 +60,17 @@ Two methods produce one :class:`Calibration`:
     below ``determined_ratio`` x prior sigma are reported as "not determined by the data" and
     fixed at their prior (survey) value; references never observed likewise.
 
-    Facing angles of the plates are not parameters: the range model has no incidence term, so
-    ranges carry no information on them; they are reported from the site unchanged
-    (``facing_estimated = False``). An incidence-dependent remainder ends up in the residual
-    field.
+    Facing angles of the plates: the range model has no incidence term, so ranges carry no
+    information on them; the plates' fitted faces do. Every plate observation carries the
+    facing of its face line fitted from its returns alone (the extraction's prior on the
+    surveyed facing removed, ``RangeObservation.facing_deg``); :func:`_facings` averages them
+    per capture (each worth at most ``facing_floor_deg``: its revolutions share one view) and
+    combines the captures robustly (Huber at ``huber_k``) with the surveyed facing as the
+    prior (``facing_sigma_deg``). Nothing else in the model depends on the facing (a
+    separate block of the information matrix), so this is the joint estimate's facing part.
+    A facing whose posterior sigma is not below ``determined_ratio`` x its prior's stays as
+    surveyed and is reported as not determined. An incidence-dependent remainder of the
+    ranges ends up in the residual field.
 
     After the fit, a :class:`ResidualField` interpolates each reference's remaining mean
     residual between the calibration points smoothly (regularised Gaussian RBF / simple
@@ -170,6 +177,8 @@ class JointOptions:
     area_mm: tuple[float, float, float, float] | None = None  # xmin, xmax, ymin, ymax
     area_margin_mm: float = 0.0
     area_grid: int = 21
+    facing_sigma_deg: float = 5.0  # a plate's mounted facing about its surveyed one
+    facing_floor_deg: float = 1.0  # one capture's mean facing: the view's geometric error
 
 
 @dataclass(frozen=True, eq=False)
@@ -616,6 +625,7 @@ class ReferenceCalibration:
     facing_estimated: bool
     residual_rms_mm: float | None
     samples_used: int
+    facing_sigma_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -720,6 +730,14 @@ class Calibration:
         """(n_refs, 2) reference coordinates to trilaterate against, room frame, mm."""
         return np.array([r.xy for r in self.references], dtype=np.float64).reshape(-1, 2)
 
+    def facing_deg(self) -> F64:
+        """(n_refs,) plate facings, room frame, deg (calibrated where estimated, else as
+        surveyed); NaN for poles."""
+        return np.array(
+            [math.nan if r.facing_deg is None else r.facing_deg for r in self.references],
+            dtype=np.float64,
+        )
+
     def bias(self) -> F64:
         """(n_refs,) constant range biases b_i, mm (0 for the paper's region offsets)."""
         return np.array([r.bias_mm for r in self.references], dtype=np.float64)
@@ -811,6 +829,7 @@ class Calibration:
                     "bias_mm": _jf(r.bias_mm),
                     "bias_sigma_mm": _jf(r.bias_sigma_mm),
                     "facing_deg": _jf(r.facing_deg),
+                    "facing_sigma_deg": _jf(r.facing_sigma_deg),
                     "facing_estimated": r.facing_estimated,
                     "residual_rms_mm": _jf(r.residual_rms_mm),
                     "samples_used": r.samples_used,
@@ -901,6 +920,7 @@ class Calibration:
                     facing_estimated=bool(r.get("facing_estimated", False)),
                     residual_rms_mm=_fo(r.get("residual_rms_mm")),
                     samples_used=int(r.get("samples_used", 0)),
+                    facing_sigma_deg=_fo(r.get("facing_sigma_deg")),
                 )
                 for r in _req(doc, "references")
             )
@@ -1639,6 +1659,58 @@ def _calibrate_paper(site: Site, points: Sequence[PointCapture]) -> Calibration:
     return replace(base, points=_point_reports(site, points, base))
 
 
+def _facings(
+    site: Site, captures: Sequence[Sequence[RangeObservation]], options: JointOptions
+) -> list[tuple[float | None, float | None, bool]]:
+    """Per reference ``(facing_deg, sigma_deg, estimated)`` (module docstring).
+
+    A plate's observed facings minus its surveyed one ``f_s`` (wrapped) are averaged per
+    capture (a point, a walk): a capture sees the plate from one view (or a few) in every
+    revolution, so its revolutions share the extraction's geometric error at that view and
+    its mean is worth at most ``facing_floor_deg`` (added in quadrature to the mean's own
+    sigma). The captures' means are combined with the survey as the prior, ``f_hat = f_s +
+    sum w_k m_k / (1 / sigma_p^2 + sum w_k)``, Huber-weighted (IRLS at ``huber_k``). Poles:
+    ``(None, None, False)``; a plate not determined keeps its surveyed facing."""
+    out: list[tuple[float | None, float | None, bool]] = []
+    prior_info = 1.0 / options.facing_sigma_deg**2
+    for i, r in enumerate(site.reference_points):
+        if r.kind != "plate" or r.facing_deg is None:
+            out.append((r.facing_deg, None, False))
+            continue
+        fs = float(r.facing_deg)
+        means: list[float] = []
+        variances: list[float] = []
+        for obs in captures:
+            rows = [
+                (math.remainder(o.facing_deg - fs, 360.0), 1.0 / o.sigma_facing_deg**2)
+                for o in obs
+                if o.ref_index == i and math.isfinite(o.facing_deg) and o.sigma_facing_deg > 0.0
+            ]
+            if rows:
+                wsum = sum(w for _, w in rows)
+                means.append(sum(e * w for e, w in rows) / wsum)
+                variances.append(1.0 / wsum + options.facing_floor_deg**2)
+        if not means:
+            out.append((fs, None, False))
+            continue
+        e = np.array(means)
+        w0 = 1.0 / np.array(variances)
+        w = w0
+        mean = 0.0
+        for _ in range(10):
+            mean = float(np.sum(w * e) / (prior_info + np.sum(w)))
+            w_new = w0 * _huber_weights((e - mean) * np.sqrt(w0), options.huber_k)
+            if np.allclose(w_new, w):
+                break
+            w = w_new
+        sigma = 1.0 / math.sqrt(prior_info + float(np.sum(w)))
+        if sigma >= options.determined_ratio * options.facing_sigma_deg:
+            out.append((fs, sigma, False))
+        else:
+            out.append((fs + mean, sigma, True))
+    return out
+
+
 def fit_joint(
     site: Site,
     points: Sequence[PointCapture],
@@ -1790,6 +1862,14 @@ def fit_joint(
     rs = _predicted_range_sigma(params, cov, np.column_stack([gx.ravel(), gy.ravel()]))
     range_rms = float(np.sqrt(np.mean(rs[:, seen > 0] ** 2)))
 
+    by_capture = [pc.observations for pc in pts] + [
+        [o for ep in w.epochs for o in ep.observations] for w in walks
+    ]
+    facings = _facings(site, by_capture, options)
+    for r, (_, _, estimated) in zip(site.reference_points, facings, strict=True):
+        # A plate without a surveyed facing faces the node: nothing to estimate.
+        if r.facing_deg is not None and not estimated and int(seen[ids.index(r.id)]) > 0:
+            not_det.append(f"{r.id}.facing")
     refs = []
     for i, r in enumerate(site.reference_points):
         refs.append(
@@ -1803,10 +1883,11 @@ def fit_joint(
                 ),
                 bias_mm=float(params.bias_mm[i]),
                 bias_sigma_mm=_sd(float(cov[2 * n + i, 2 * n + i])),
-                facing_deg=r.facing_deg,
-                facing_estimated=False,
+                facing_deg=facings[i][0],
+                facing_estimated=facings[i][2],
                 residual_rms_mm=rms[i],
                 samples_used=int(seen[i]),
+                facing_sigma_deg=facings[i][1],
             )
         )
     base = Calibration(

@@ -328,7 +328,10 @@ class PositioningEngine:
                 update_references=cfg.use_rpum,
                 position_calibration=cfg.use_ec,
             )
-        self._rmap = ReferenceMap.from_site(site, self._ref_xy())
+        # Ours with EC searches the plates with their calibrated facings (the paper's
+        # method and an uncalibrated engine with the surveyed ones).
+        facing = cal.facing_deg() if cfg.method == "ours" and cfg.use_ec else None
+        self._rmap = ReferenceMap.from_site(site, self._ref_xy(), facing)
         self._assembler = RevolutionAssembler()
         self._tracker = Tracker(cfg.tracker)
         self._tracking = False

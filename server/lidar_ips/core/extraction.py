@@ -316,8 +316,14 @@ class ReferenceMap:
         return int(self.ref_xy.shape[0])
 
     @classmethod
-    def from_site(cls, site: Site, ref_xy: npt.ArrayLike | None = None) -> ReferenceMap:
-        """Arrays of ``site``; ``ref_xy`` (n, 2), if given, replaces the surveyed points."""
+    def from_site(
+        cls,
+        site: Site,
+        ref_xy: npt.ArrayLike | None = None,
+        facing_deg: npt.ArrayLike | None = None,
+    ) -> ReferenceMap:
+        """Arrays of ``site``; ``ref_xy`` (n, 2) and ``facing_deg`` (n,) (NaN = as surveyed),
+        if given, replace the surveyed points and plate facings (a calibration's)."""
         refs = site.reference_points
         xy = site.ref_xy() if ref_xy is None else np.asarray(ref_xy, dtype=np.float64)
         if xy.shape != (len(refs), 2):
@@ -338,6 +344,12 @@ class ReferenceMap:
             [math.nan if r.facing_deg is None else float(r.facing_deg) for r in refs],
             dtype=np.float64,
         )
+        if facing_deg is not None:
+            given = np.asarray(facing_deg, dtype=np.float64)
+            if given.shape != facing.shape:
+                raise ValueError(f"facing_deg must have shape {facing.shape}, got {given.shape}")
+            plate = ~is_pole & np.isfinite(given)
+            facing = np.where(plate, given, facing)
         outline = site.outline_array()
         walls = np.zeros((0, 2, 2), dtype=np.float64)
         convex = True
@@ -427,6 +439,8 @@ class _Raw(NamedTuple):
     fit_rms_mm: list[float]
     score: list[float]  # 0.5 evidence - 0.5 (delta / sigma_angle)^2, comparable across chunks
     delta_deg: list[float]  # heading correction found (incl. the chunk's offset)
+    facing_deg: list[float]  # plates: the fitted face's facing from its returns alone
+    sigma_facing_deg: list[float]
 
 
 def _as_1d(name: str, x: npt.ArrayLike) -> F64:
@@ -583,7 +597,7 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
     out_score, out_delta = [-math.inf] * n, [nan] * n
     raw = _Raw(
         refs, used, reason, detail, evidence, out_range, out_angle, out_t,
-        out_sigma, out_sig_a, out_n, out_rms, out_score, out_delta,
+        out_sigma, out_sig_a, out_n, out_rms, out_score, out_delta, [nan] * n, [nan] * n,
     )  # fmt: skip
     d_off = chunk[0] if chunk is not None else 0.0
     if n == 0 or t_all.size == 0:
@@ -1086,7 +1100,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     rej_k, hub_k, n_it = cfg.reject_sigmas, cfg.huber_k, cfg.irls_iterations
     for jb, (p, f) in enumerate(zip(preps, first, strict=False)):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
-         out_n, out_rms, out_score, out_delta) = p.raw  # fmt: skip
+         out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
         h, rate, d_off, suspect = p.h, p.rate, p.d_off, suspect_l[jb]
         beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
         for c in range(f, f + len(p.cand)):
@@ -1192,7 +1206,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                     good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
                     rej=rej_k, hub=hub_k, iters=n_it,
                 )  # fmt: skip
-            rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc = fit
+            rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc, turn, var_turn = fit
             if n_used <= 1:
                 var_rng *= cfg.single_return_inflation**2
             if is_pole:
@@ -1227,9 +1241,15 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
                 out_n[pos] = n_used
                 out_rms[pos] = rms
+                if not is_pole and var_turn > 0.0:
+                    # The face's normal, predicted at beta + nu, turned by the fit.
+                    out_facing[pos] = (row[_BETA] + math.degrees(nu + turn)) % 360.0
+                    out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
 
 
-_Fit = tuple[float, float, float, float, float, int, int, float]
+_Fit = tuple[float, float, float, float, float, int, int, float, float, float]
+"""(range, its variance, bearing sigma, psi, rms, returns used, rejected, centre time, the face's
+turn from its returns alone (rad, CCW) and its variance; 0 and -1 when not measured)."""
 """range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t."""
 
 
@@ -1286,7 +1306,7 @@ def _fit_plate(
         h22 += 1.0 / sig_m2
         det = h11 * h22 - h12 * h12
         if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan)
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
         c = (h22 * b1 - h12 * b2) / det
         m = (h11 * b2 - h12 * b1) / det
         z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
@@ -1295,9 +1315,19 @@ def _fit_plate(
         wts = _irls_weights(z, wts, rej, hub)
     den = cnu + m * snu
     rng = D + c / den
+    # The slope from the returns alone (the prior's information removed): the face turned by
+    # -atan(m) from the predicted one (tau runs along the normal turned +90 deg), its
+    # variance the slope's (h11 / det of the data-only normal matrix) through d atan.
+    h22d = h22 - 1.0 / sig_m2
+    det_d = h11 * h22d - h12 * h12
+    turn, var_turn = 0.0, -1.0
+    if det_d > 1e-12 * h11 * h22d:
+        m_d = (h11 * b2 - h12 * b1) / det_d
+        g = 1.0 / (1.0 + m_d * m_d)
+        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
     return _fit_stats(
         good, wts, z, so_l, rng=rng, var=h22 / det / (den * den), sig_ang=math.nan, psi=0.0,
-        to_range=1.0 / cos_a,
+        to_range=1.0 / cos_a, turn=turn, var_turn=var_turn,
     )  # fmt: skip
 
 
@@ -1346,7 +1376,7 @@ def _fit_pole(
         g2 -= lam * psi
         det = h11 * h22 - h12 * h12
         if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan)
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
         d1 = (h22 * g1 - h12 * g2) / det
         d2 = (h11 * g2 - h12 * g1) / det
         Dc += d1
@@ -1373,19 +1403,22 @@ def _fit_stats(
     sig_ang: float,
     psi: float,
     to_range: float,
+    turn: float = 0.0,
+    var_turn: float = -1.0,
 ) -> _Fit:
-    """Inflate the variance by chi2/dof when the residuals exceed the noise law."""
+    """Inflate the variances by chi2/dof when the residuals exceed the noise law."""
     neff = sum(wts)
     n_used = sum(1 for w in wts if w > 0)
     chi2 = sum(w * zz * zz for w, zz in zip(wts, z, strict=True))
     dof = neff - 2.0
     if dof > 0.5:
         var *= max(1.0, chi2 / dof)
+        var_turn *= max(1.0, chi2 / dof)
     rms = to_range * math.sqrt(
         sum(w * (zz * s) ** 2 for w, zz, s in zip(wts, z, scale, strict=True)) / max(neff, 1e-12)
     )
     tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
-    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc)
+    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
@@ -1574,6 +1607,8 @@ def _package(raw: _Raw) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
                     sigma_angle_deg=raw.sigma_angle_deg[i],
                     n_samples=raw.n_samples[i],
                     fit_rms_mm=raw.fit_rms_mm[i],
+                    facing_deg=raw.facing_deg[i],
+                    sigma_facing_deg=raw.sigma_facing_deg[i],
                 )
             )
             status.append(ReferenceStatus(ref, True))

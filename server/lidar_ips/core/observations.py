@@ -5,6 +5,7 @@ Room frame, mm, seconds on the node clock. Pure data; no behaviour beyond conver
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -34,6 +35,9 @@ class RangeObservation:
     measured from the fitted surface. ``bearing_deg``: measured X2 angle of the
     target centre in degrees (clockwise, sensor frame), so heading can be tracked.
     ``sigma_mm``: 1-sigma range uncertainty of this observation. ``n_samples``: returns used.
+    ``facing_deg`` / ``sigma_facing_deg``: plates only, the room direction the fitted face
+    looks (deg, CCW from +x) from its returns alone, without the extraction's prior on the
+    surveyed facing, and its 1-sigma; NaN for poles and for a plate seen with one return.
     """
 
     ref_index: int
@@ -44,6 +48,8 @@ class RangeObservation:
     sigma_angle_deg: float
     n_samples: int
     fit_rms_mm: float
+    facing_deg: float = math.nan
+    sigma_facing_deg: float = math.nan
 
 
 @dataclass(frozen=True)
