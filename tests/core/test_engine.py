@@ -552,17 +552,29 @@ def test_a_failing_engine_in_a_batch_does_not_cost_the_others_their_poses() -> N
     assert rec is not None and rec.has_fix
 
 
-def test_a_bearing_the_revolutions_others_contradict_is_not_fused() -> None:
-    """One revolution's bearings share the heading's error (and its rate's): a bearing
-    that alone moves by a degree or more (a plate of two returns picked beside its edge
-    under a lagging prior, traced on harness seed 144) is left out
-    (``bearing_consistency_z``), while the whole scene turned by as much (a real turn) is
-    fused whole. Here: a standing node (heading sigma ~0.2 deg); in one revolution the X2
-    angles around plate A turned by 1.5 deg, or every X2 angle."""
+@dataclass(frozen=True)
+class _OneRevolution:
+    """A node standing at M on the ideal scene (its engine's state after all but three
+    revolutions), the next revolution, and which of its returns lie on plate A."""
+
+    site: Site
+    state: dict[str, Any]
+    rev: Revolution
+    on_a: npt.NDArray[np.bool_]
+
+    def bearings_fused(self, r: Revolution, c: EngineConfig) -> int:
+        """Bearings the engine fuses in revolution ``r`` (A's range is fused either way)."""
+        e = PositioningEngine.from_state(self.state, self.site, config=c)
+        before = sum(e._tracker.stats.bearing_counts.values())
+        rec = e.process_revolution(r)
+        assert rec is not None and self.site.reference_points[0].id in rec.refs_used
+        return sum(e._tracker.stats.bearing_counts.values()) - before
+
+
+def _standing_at_m(cfg: EngineConfig) -> _OneRevolution:
     scene, site = _ideal_truth_site()
     cap = _capture(scene, "static:M", 4.0)
     revs = RevolutionAssembler().push(_batch(cap))
-    cfg = EngineConfig(use_ec=False, use_rpum=False)
     eng = PositioningEngine(site, "cart-1", config=cfg)
     for rev in revs[:-3]:
         eng.process_revolution(rev)
@@ -575,23 +587,29 @@ def test_a_bearing_the_revolutions_others_contradict_is_not_fused() -> None:
     py = y + rev.distance_mm * np.sin(phi)
     on_a = (np.hypot(px - a.x, py - a.y) < 150.0) & (rev.distance_mm > 0)
     assert on_a.sum() >= 3
+    return _OneRevolution(site, state, rev, on_a)
+
+
+def test_a_bearing_the_revolutions_others_contradict_is_not_fused() -> None:
+    """One revolution's bearings share the heading's error (and its rate's): a bearing
+    that alone moves by a degree or more (a plate of two returns picked beside its edge
+    under a lagging prior, traced on harness seed 144) is left out
+    (``bearing_consistency_z``), while the whole scene turned by as much (a real turn) is
+    fused whole. Here: a standing node (heading sigma ~0.2 deg); in one revolution the X2
+    angles around plate A turned by 1.5 deg, or every X2 angle."""
+    cfg = EngineConfig(use_ec=False, use_rpum=False)
+    one = _standing_at_m(cfg)
+    rev, on_a = one.rev, one.on_a
     # A's sector (the plate and the wall around it) turned alone, or the whole scene.
     ca = float(np.median(rev.angle_deg[on_a]))
     sector = np.abs((rev.angle_deg - ca + 180.0) % 360.0 - 180.0) < 8.0
     moved = replace(rev, angle_deg=np.where(sector, (rev.angle_deg + 1.5) % 360.0, rev.angle_deg))
     turned = replace(rev, angle_deg=(rev.angle_deg + 1.5) % 360.0)
 
-    def bearings_fused(r: Revolution, c: EngineConfig) -> int:
-        e = PositioningEngine.from_state(state, site, config=c)
-        before = sum(e._tracker.stats.bearing_counts.values())
-        rec = e.process_revolution(r)
-        assert rec is not None and a.id in rec.refs_used  # the range is fused either way
-        return sum(e._tracker.stats.bearing_counts.values()) - before
-
     off = replace(cfg, bearing_consistency_z=math.inf)
-    assert bearings_fused(moved, off) == 3
-    assert bearings_fused(moved, cfg) == 2
-    assert bearings_fused(turned, cfg) == 3
+    assert one.bearings_fused(moved, off) == 3
+    assert one.bearings_fused(moved, cfg) == 2
+    assert one.bearings_fused(turned, cfg) == 3
 
 
 def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
@@ -603,31 +621,14 @@ def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
     fix 190 mm off. Here: a standing node, then one revolution in which plate A's returns
     read 95 mm long (about 3.5 sigma of an uncalibrated range): the range is still fused
     (Huber-inflated), its bearing is not, unless the guard is switched off."""
-    scene, site = _ideal_truth_site()
-    cap = _capture(scene, "static:M", 4.0)
-    revs = RevolutionAssembler().push(_batch(cap))
     cfg = EngineConfig(use_ec=False, use_rpum=False)
-    eng = PositioningEngine(site, "cart-1", config=cfg)
-    for rev in revs[:-3]:
-        eng.process_revolution(rev)
-    state = json.loads(json.dumps(eng.to_state()))
-    rev = revs[-3]
-    x, y, h = cap.truth_at(rev.t_s)
-    phi = np.radians(h - rev.angle_deg)
-    a = site.reference_points[0]
-    px = x + rev.distance_mm * np.cos(phi)
-    py = y + rev.distance_mm * np.sin(phi)
-    on_a = (np.hypot(px - a.x, py - a.y) < 150.0) & (rev.distance_mm > 0)
-    assert on_a.sum() >= 3
-    long = rev.distance_mm.copy()
-    long[on_a] += 95.0
-    bad = replace(rev, distance_mm=long)
-    fused: dict[str, int] = {}
-    for name, c in (("default", cfg), ("off", replace(cfg, bearing_range_nis_max=math.inf))):
-        e = PositioningEngine.from_state(state, site, config=c)
-        before = sum(e._tracker.stats.bearing_counts.values())
-        rec = e.process_revolution(bad)
-        assert rec is not None and a.id in rec.refs_used  # the range itself is fused
-        fused[name] = sum(e._tracker.stats.bearing_counts.values()) - before
+    one = _standing_at_m(cfg)
+    long = one.rev.distance_mm.copy()
+    long[one.on_a] += 95.0
+    bad = replace(one.rev, distance_mm=long)
+    fused = {
+        name: one.bearings_fused(bad, c)
+        for name, c in (("default", cfg), ("off", replace(cfg, bearing_range_nis_max=math.inf)))
+    }
     assert fused["off"] == 3
     assert fused["default"] == 2
