@@ -1248,9 +1248,8 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
 
 
 _Fit = tuple[float, float, float, float, float, int, int, float, float, float]
-"""(range, its variance, bearing sigma, psi, rms, returns used, rejected, centre time, the face's
-turn from its returns alone (rad, CCW) and its variance; 0 and -1 when not measured)."""
-"""range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t."""
+"""Range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t; the
+face's turn from its returns alone (rad, CCW; plates) and its variance (-1: not measured)."""
 
 
 def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> list[float]:
