@@ -67,8 +67,12 @@ def test_calibrate_then_locate(
     report = capsys.readouterr().out
     for word in ("references:", "calibration points", "before mm", "after mm", "A", "B", "C"):
         assert word in report
+    assert "facing" in report
     doc = json.loads(cal.read_text())
     assert doc["method"] == "joint"
+    # The plates' facings are estimated, with their uncertainty, and written down.
+    for r in doc["references"]:
+        assert r["facing_estimated"] is True and 0.0 < r["facing_sigma_deg"] < 2.0
 
     raw = tmp_path / "raw.csv"
     calibrated = tmp_path / "cal.csv"
