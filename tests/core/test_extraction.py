@@ -23,6 +23,8 @@ from lidar_ips.core.extraction import (
     ExtractionRequest,
     PosePrior,
     ReferenceMap,
+    _Job,
+    _plan,
     extract,
     extract_many,
     extract_widening,
@@ -362,6 +364,25 @@ def test_a_plates_facing_is_measured_from_its_returns_not_from_the_map() -> None
     rev = synth_revolution(pscene, (x, y, 30.0), rng)
     obs, _ = extract(rev.t_s, rev.angle_deg, rev.distance_mm, psite, PosePrior(x, y, 30.0))
     assert obs and all(math.isnan(o.facing_deg) and math.isnan(o.sigma_facing_deg) for o in obs)
+
+
+def test_a_prior_that_says_nothing_costs_one_turn_of_trial_headings() -> None:
+    """A scan match that did not determine the pose once handed the engine a prior of 1 km
+    sigma: its search was planned as 38 000 template passes and asked for 6 GB (found on the
+    calibration walk of a benchmark installation, tracked uncalibrated). The trial headings
+    now cover one turn at most; the search still runs and answers."""
+    site, scene = paper_scene()
+    x, y = TEST_POINTS["J"]
+    rev = synth_revolution(scene, (x, y, 40.0), np.random.default_rng(8))
+    rmap = ReferenceMap.from_site(site)
+    cfg = ExtractionConfig()
+    loose = PosePrior(x, y, 40.0, 1.0e6, 0.5)
+    jobs, _ = _plan(
+        _Job(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, loose, 1.0, None, None), cfg
+    )
+    assert len(jobs) <= 2 * math.ceil(180.0 / cfg.search_chunk_deg) + 1
+    _, status = extract(rev.t_s, rev.angle_deg, rev.distance_mm, rmap, loose)
+    assert len(status) == len(site.reference_points)
 
 
 def test_only_and_no_outline() -> None:

@@ -1483,7 +1483,10 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
     rel = rmap.ref_xy - np.array([prior.x_mm, prior.y_mm])
     D = np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1.0)
     U = k * np.hypot(sig_h, np.degrees(sig_xy / D))
-    m = math.ceil(float(U.max()) / half)
+    # Trial headings over one turn at most: a prior that says nothing (a scan match that did
+    # not determine the pose put sigma_xy at 1 km) asked for 38 000 passes and 6 GB; beyond
+    # +-180 deg the trials repeat headings already tried, at a worse prior penalty.
+    m = min(math.ceil(float(U.max()) / half), math.ceil(180.0 / half))
     offsets = [j * half for j in range(-m, m + 1)]
     jobs = []
     for off in offsets:
