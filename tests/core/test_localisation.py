@@ -104,6 +104,12 @@ def test_localise_refuses_what_it_cannot_determine() -> None:
     ]
     with pytest.raises(EstimationError, match="does not match the outline"):
         localise(junk, site)
+    # A pose whose position sigma exceeds the bound is no pose (seen: 1 km, when a walker's
+    # revolutions were read as a turn); here the bound is set below this scan's few mm.
+    with pytest.raises(EstimationError, match="does not determine the pose"):
+        localise(revs, site, config=LocalisationConfig(max_sigma_xy_mm=0.01))
+    with pytest.raises(ValueError, match="max_sigma_xy_mm"):
+        LocalisationConfig(max_sigma_xy_mm=0.0)
 
 
 @pytest.mark.parametrize("with_outline", [True, False])

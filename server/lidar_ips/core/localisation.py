@@ -93,7 +93,8 @@ class LocalisationConfig:
     the best and the runner-up candidate (a pose farther than ``distinct_mm`` or
     ``distinct_deg`` from the best), ``evidence_revolutions`` revolutions scored for
     reference evidence, ``motion_threshold_mm`` first-to-last displacement that counts as
-    moving, ``cov_inflation`` factor on the Gauss-Newton covariance.
+    moving, ``cov_inflation`` factor on the Gauss-Newton covariance, ``max_sigma_xy_mm`` the
+    position sigma beyond which the scan did not determine the pose (an error, not a pose).
     """
 
     position_step_mm: float = 100.0
@@ -116,6 +117,7 @@ class LocalisationConfig:
     evidence_revolutions: int = 6
     motion_threshold_mm: float = 40.0
     cov_inflation: float = 10.0
+    max_sigma_xy_mm: float = 1000.0
     min_range_mm: float = 120.0
     max_range_mm: float = 8000.0
 
@@ -123,6 +125,7 @@ class LocalisationConfig:
         for name in (
             "position_step_mm", "heading_step_deg", "field_cell_mm", "coarse_tau_mm",
             "known_heading_step_deg", "wall_sigma_mm", "fine_tau_mm", "cov_inflation",
+            "max_sigma_xy_mm",
         ):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"LocalisationConfig.{name} must be > 0")
@@ -589,6 +592,15 @@ def localise(
                         final.x, final.y, final.heading_deg, final.chi2, final.rms,
                         final.inliers, scatter,
                     )  # fmt: skip
+    # Walls that leave a direction free (a walker's revolutions read as a turn, so the scatter
+    # of its per-revolution poses became the covariance) gave a sigma of 1 km: the engine's
+    # searches around such a "pose" cost a hundred template passes each and found nothing.
+    sigma_xy = math.sqrt(max(float(final.cov[0, 0] + final.cov[1, 1]) / 2.0, 0.0))
+    if not sigma_xy <= cfg.max_sigma_xy_mm:
+        raise EstimationError(
+            f"the scan does not determine the pose: position sigma {sigma_xy:.0f} mm at "
+            f"({final.x:.0f}, {final.y:.0f}) (more than {cfg.max_sigma_xy_mm:.0f} mm)"
+        )
     return LocalisationResult(
         x_mm=final.x,
         y_mm=final.y,
