@@ -1866,9 +1866,9 @@ def fit_joint(
         [o for ep in w.epochs for o in ep.observations] for w in walks
     ]
     facings = _facings(site, by_capture, options)
-    for r, (_, _, estimated) in zip(site.reference_points, facings, strict=True):
+    for i, (r, (_, _, estimated)) in enumerate(zip(site.reference_points, facings, strict=True)):
         # A plate without a surveyed facing faces the node: nothing to estimate.
-        if r.facing_deg is not None and not estimated and int(seen[ids.index(r.id)]) > 0:
+        if r.facing_deg is not None and not estimated and int(seen[i]) > 0:
             not_det.append(f"{r.id}.facing")
     refs = []
     for i, r in enumerate(site.reference_points):

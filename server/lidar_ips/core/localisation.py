@@ -592,16 +592,7 @@ def localise(
                         final.x, final.y, final.heading_deg, final.chi2, final.rms,
                         final.inliers, scatter,
                     )  # fmt: skip
-    # Walls that leave a direction free (a walker's revolutions read as a turn, so the scatter
-    # of its per-revolution poses became the covariance) gave a sigma of 1 km: the engine's
-    # searches around such a "pose" cost a hundred template passes each and found nothing.
-    sigma_xy = math.sqrt(max(float(final.cov[0, 0] + final.cov[1, 1]) / 2.0, 0.0))
-    if not sigma_xy <= cfg.max_sigma_xy_mm:
-        raise EstimationError(
-            f"the scan does not determine the pose: position sigma {sigma_xy:.0f} mm at "
-            f"({final.x:.0f}, {final.y:.0f}) (more than {cfg.max_sigma_xy_mm:.0f} mm)"
-        )
-    return LocalisationResult(
+    result = LocalisationResult(
         x_mm=final.x,
         y_mm=final.y,
         heading_deg=final.heading_deg,
@@ -615,6 +606,15 @@ def localise(
         moving=moving,
         candidates=tuple(c for c, _ in cands),
     )
+    # Walls that leave a direction free (a walker's revolutions read as a turn, so the scatter
+    # of its per-revolution poses became the covariance) gave a sigma of 1 km: the engine's
+    # searches around such a "pose" cost a hundred template passes each and found nothing.
+    if not result.sigma_xy_mm <= cfg.max_sigma_xy_mm:
+        raise EstimationError(
+            f"the scan does not determine the pose: position sigma {result.sigma_xy_mm:.0f} mm "
+            f"at ({final.x:.0f}, {final.y:.0f}) (more than {cfg.max_sigma_xy_mm:.0f} mm)"
+        )
+    return result
 
 
 def estimate_heading(

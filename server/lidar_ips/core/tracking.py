@@ -115,6 +115,11 @@ _N_MODELS = 4
 _MU_FLOOR = 1e-300  # keeps every mode probability > 0 (a zero would never come back)
 
 
+def _valid_mode_probabilities(mu: Sequence[float]) -> bool:
+    """One positive probability per model, summing to 1."""
+    return len(mu) == _N_MODELS and all(p > 0.0 for p in mu) and abs(sum(mu) - 1.0) <= 1e-9
+
+
 def _wrap(a: float) -> float:
     """Angle wrapped to (-pi, pi]."""
     a = math.fmod(a + math.pi, _TWO_PI)
@@ -292,8 +297,7 @@ class TrackerConfig:
         hs = self.heading_switch_rates_hz
         if len(hs) != 2 or not all(math.isfinite(v) and v > 0.0 for v in hs):
             raise EstimationError("TrackerConfig.heading_switch_rates_hz must be 2 rates > 0 (1/s)")
-        mu = self.initial_mode_probabilities
-        if len(mu) != _N_MODELS or any(not v > 0.0 for v in mu) or abs(sum(mu) - 1.0) > 1e-9:
+        if not _valid_mode_probabilities(self.initial_mode_probabilities):
             raise EstimationError(
                 f"TrackerConfig.initial_mode_probabilities must be {_N_MODELS} positive numbers "
                 "summing to 1"
@@ -748,7 +752,7 @@ class Tracker:
                 raise EstimationError("initialise: velocity_cov must be a finite (2, 2) matrix")
             vc = 0.5 * (vc + vc.T)
         mu = cfg.initial_mode_probabilities if mode_probabilities is None else mode_probabilities
-        if len(mu) != _N_MODELS or any(not p > 0.0 for p in mu) or abs(sum(mu) - 1.0) > 1e-9:
+        if not _valid_mode_probabilities(mu):
             raise EstimationError(
                 f"initialise: mode_probabilities must be {_N_MODELS} positive numbers summing "
                 f"to 1, got {list(mu)}"
