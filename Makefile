@@ -1,4 +1,4 @@
-.PHONY: test demo setup bench
+.PHONY: test demo setup bench lock
 setup:
 	scripts/setup
 test:
@@ -7,3 +7,5 @@ demo:
 	scripts/demo
 bench:
 	scripts/setup && .venv/bin/python benchmarks/decode.py
+lock:
+	scripts/lock

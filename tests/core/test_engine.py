@@ -54,11 +54,13 @@ def _run(engine: PositioningEngine, cap: Capture) -> list[PoseRecord]:
     return engine.feed(_batch(cap)) + engine.finish()
 
 
-def _errors(recs: list[PoseRecord], cap: Capture, t_min: float = 0.0) -> np.ndarray:
+def _errors(recs: list[PoseRecord], cap: Capture, t_min: float = 0.0) -> npt.NDArray[np.float64]:
     fixes = [r for r in recs if r.has_fix and r.t_s >= t_min]
     t = np.array([r.t_s for r in fixes])
     x, y, _ = cap.truth_at(t)
-    return np.hypot(np.array([r.x_mm for r in fixes]) - x, np.array([r.y_mm for r in fixes]) - y)
+    ex = np.array([r.x_mm for r in fixes]) - x
+    ey = np.array([r.y_mm for r in fixes]) - y
+    return np.asarray(np.hypot(ex, ey), dtype=np.float64)
 
 
 def _ideal_truth_site() -> tuple[Scene, Site]:

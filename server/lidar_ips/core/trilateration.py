@@ -405,8 +405,9 @@ def two_circle_intersection(
         return np.asarray(a_pt + s * ex, dtype=np.float64)
     a = (dist * dist + r1 * r1 - r2 * r2) / (2.0 * dist)
     h = math.sqrt(max(r1 * r1 - a * a, 0.0))
-    c1 = a_pt + a * ex + h * ey
-    c2 = a_pt + a * ex - h * ey
+    # np.asarray pins the dtype numpy's stubs lose in the mixed scalar-array arithmetic.
+    c1 = np.asarray(a_pt + a * ex + h * ey, dtype=np.float64)
+    c2 = np.asarray(a_pt + a * ex - h * ey, dtype=np.float64)
     return c1 if float(np.sum((c1 - near) ** 2)) <= float(np.sum((c2 - near) ** 2)) else c2
 
 
