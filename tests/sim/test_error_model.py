@@ -1,4 +1,4 @@
-"""The error model's laws and presets (values from shared/research/accuracy.md)."""
+"""The error model's laws and presets (values from docs/research/accuracy.md)."""
 
 from __future__ import annotations
 

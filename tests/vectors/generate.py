@@ -6,7 +6,7 @@ Check:       ``.venv/bin/python tests/vectors/generate.py --check``  (exit 1 if 
 The expected values are computed here, **independently of** ``lidar_ips.core.x2``:
 
 * by :func:`reference_decode`, a deliberately plain, byte-at-a-time pure-Python decoder
-  written from ``shared/research/x2-protocol.md`` (sections 1.3-1.9, 1.13) and
+  written from ``docs/research/x2-protocol.md`` (sections 1.3-1.9, 1.13) and
   ``docs/protocol-x2.md``; it shares no code with the production decoder;
 * for V1-V7 the reference decoder is additionally checked against the worked values printed
   in the research note (section 3.3), which were themselves cross-checked there with lds2d

@@ -1,7 +1,7 @@
 """YDLIDAR X2 serial protocol: packets, checksums, angles, revolutions, sample times.
 
 The protocol as implemented here is the one in ``docs/protocol-x2.md`` (restated from the
-vendor's development manual and SDK; see ``shared/research/x2-protocol.md``):
+vendor's development manual and SDK; see ``docs/research/x2-protocol.md``):
 
 * 115200 8N1, one-way (the X2 has no Rx line); it streams from power-on.
 * Scan packet, little-endian: ``AA 55`` header, CT (bit 0 = ring start, bits 7..1 = scan

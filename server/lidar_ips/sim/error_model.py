@@ -1,6 +1,6 @@
 """The simulator's error model: every number in one place, each with its source.
 
-All values come from ``shared/research/accuracy.md`` (cited as "accuracy.md section N") or
+All values come from ``docs/research/accuracy.md`` (cited as "accuracy.md section N") or
 the X2 protocol note. None of them has been measured on our own X2: accuracy.md section 1
 says plainly that the X2 has no published range accuracy, so the noise law is an
 *assumption* bracketed by the ``nominal`` and ``pessimistic`` presets. Replace the numbers

@@ -1,7 +1,7 @@
 """The paper's room as a scene: 5970 x 7647 mm, references A, B, C, test points D ... N.
 
 Coordinates are the paper's (seed paper, its room figure and Table 2; restated in
-``shared/research/accuracy.md``): room frame, mm, origin at the bottom-left corner, x across
+``docs/research/accuracy.md``): room frame, mm, origin at the bottom-left corner, x across
 (0 .. 5970), y along (0 .. 7647). The paper gives each reference as a point *on its wall*:
 A (0, 1406) left, B (2536, 7647) top, C (5970, 1406) right. Our targets have a body, so the
 surveyed reference coordinate (the centre of a plate's front face, a pole's axis) stands
