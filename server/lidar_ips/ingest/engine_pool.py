@@ -1,0 +1,262 @@
+"""Engines off the event loop: one decoder and engine per node, run on a worker pool.
+
+The gateway's socket handlers receive X2 bytes on the asyncio event loop; decoding and
+positioning cost milliseconds per revolution and must not run there (a browser's push or a
+node's acknowledgement would wait behind them). :class:`EnginePool` hands each node's bytes
+to a thread pool with three guarantees:
+
+- **Order per node.** At most one job per node is in flight; bytes that arrive meanwhile
+  queue and go, coalesced, into the node's next job. An engine is never entered by two
+  threads and sees its stream in arrival order. Different nodes run in parallel.
+- **Ingest never waits.** :meth:`EnginePool.submit` only appends to a queue and returns. When
+  a node's queue exceeds ``max_pending_bytes`` (its engine cannot keep up: an overloaded
+  box, a pathological scan), the oldest queued chunks are dropped and counted
+  (``dropped_bytes``): a live map wants the newest revolutions, and the decoder resynchronises
+  on the next packet header, with every chunk's node-clock stamp intact. Nothing else is
+  ever dropped.
+- **A failing engine fails alone.** An exception in a node's job is logged with the node id
+  and the job size, counted, and the node gets a fresh processor from its factory (a new
+  acquisition); other nodes and the gateway carry on.
+
+Results come back on the event loop through ``on_result``, in each node's order. The threads
+share the GIL with the loop today (numpy releases it only in its larger operations); once the
+engine's kernels release it (``nogil``) the same pool runs them truly in parallel, and a
+process pool sharded by node can replace it behind the same interface.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.x2 import DecodeStats, StreamDecoder
+from lidar_ips.errors import LidarIpsError
+
+log = logging.getLogger(__name__)
+
+#: one chunk of a node's stream: its X2 bytes and the node-clock microsecond of its first byte
+Chunk = tuple[bytes, int | None]
+
+
+@dataclass
+class JobResult:
+    """What one job of one node produced: its poses in order, and its decoder's counters."""
+
+    node_id: str
+    poses: list[PoseRecord]
+    stats: DecodeStats
+    bytes_in: int
+    error: str | None = None
+    final: bool = False
+
+
+class NodeProcessor:
+    """One node's streaming decoder and engine; owned by whichever worker runs its job."""
+
+    def __init__(self, engine: PositioningEngine) -> None:
+        self.engine = engine
+        self.decoder = StreamDecoder()
+
+    def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
+        """Decode ``chunks`` in order and position the revolutions they complete."""
+        before = _copy_stats(self.decoder.stats)
+        batch = self.decoder.feed_many(chunks)
+        poses = self.engine.feed(batch)
+        return poses, _stats_delta(self.decoder.stats, before)
+
+    def finish(self) -> tuple[list[PoseRecord], DecodeStats]:
+        """End of the node's stream: flush the decoder's tail and the revolution in flight."""
+        before = _copy_stats(self.decoder.stats)
+        poses = self.engine.feed(self.decoder.finish()) + self.engine.finish()
+        return poses, _stats_delta(self.decoder.stats, before)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The engine's state (JSON-able) for the database, so a restart resumes the track."""
+        return self.engine.to_state()
+
+
+def _copy_stats(st: DecodeStats) -> DecodeStats:
+    out = DecodeStats()
+    out.add(st)
+    return out
+
+
+def _stats_delta(now: DecodeStats, before: DecodeStats) -> DecodeStats:
+    now_d, before_d = now.as_dict(), before.as_dict()
+    out = DecodeStats()
+    for name in now_d:
+        if hasattr(out, name):
+            setattr(out, name, now_d[name] - before_d.get(name, 0))
+    return out
+
+
+@dataclass
+class NodeQueueStats:
+    """Per-node counters of the pool (for status and metrics)."""
+
+    jobs: int = 0
+    bytes_processed: int = 0
+    dropped_bytes: int = 0
+    dropped_chunks: int = 0
+    failures: int = 0
+    pending_bytes: int = 0
+    max_pending_bytes_seen: int = 0
+
+
+@dataclass
+class _Node:
+    processor: NodeProcessor
+    factory: Callable[[], NodeProcessor]
+    pending: deque[Chunk] = field(default_factory=deque)
+    running: bool = False
+    closing: bool = False
+    stats: NodeQueueStats = field(default_factory=NodeQueueStats)
+    idle: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+class EnginePool:
+    """Per-node ordered, never-blocking, bounded hand-off of X2 bytes to worker threads.
+
+    Every method is called on the event loop that created the pool (the socket handlers'
+    loop); ``on_result`` is called there too.
+    """
+
+    def __init__(
+        self,
+        on_result: Callable[[JobResult], None],
+        *,
+        workers: int = 2,
+        max_pending_bytes: int = 256 * 1024,
+    ) -> None:
+        if workers < 1:
+            raise ValueError("workers must be >= 1")
+        if max_pending_bytes < 1:
+            raise ValueError("max_pending_bytes must be >= 1")
+        self._on_result = on_result
+        self._max_pending = max_pending_bytes
+        self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="engine")
+        self._nodes: dict[str, _Node] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # ------------------------------------------------------------------ nodes
+
+    def add_node(self, node_id: str, factory: Callable[[], NodeProcessor]) -> None:
+        """Start processing ``node_id`` with a processor from ``factory`` (kept for restarts)."""
+        if node_id in self._nodes:
+            raise LidarIpsError(f"node {node_id!r} is already attached to the engine pool")
+        node = _Node(processor=factory(), factory=factory)
+        node.idle.set()
+        self._nodes[node_id] = node
+
+    def __contains__(self, node_id: object) -> bool:
+        return node_id in self._nodes
+
+    def stats(self, node_id: str) -> NodeQueueStats:
+        return self._nodes[node_id].stats
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes waiting for a worker over all nodes (a gauge for /metrics)."""
+        return sum(n.stats.pending_bytes for n in self._nodes.values())
+
+    # ------------------------------------------------------------------ data
+
+    def submit(self, node_id: str, data: bytes, t_us: int | None) -> None:
+        """Queue ``data`` (stamped ``t_us``, node clock) for ``node_id``; never blocks."""
+        node = self._nodes.get(node_id)
+        if node is None or node.closing:
+            raise LidarIpsError(f"node {node_id!r} is not attached to the engine pool")
+        if not data:
+            return
+        node.pending.append((data, t_us))
+        st = node.stats
+        st.pending_bytes += len(data)
+        # Drop the oldest chunks, never the newest: a live map wants the latest revolutions.
+        while st.pending_bytes > self._max_pending and len(node.pending) > 1:
+            old, _ = node.pending.popleft()
+            st.pending_bytes -= len(old)
+            st.dropped_bytes += len(old)
+            st.dropped_chunks += 1
+        st.max_pending_bytes_seen = max(st.max_pending_bytes_seen, st.pending_bytes)
+        if not node.running:
+            self._start(node_id, node)
+
+    async def drain(self, node_id: str) -> None:
+        """Wait until everything submitted for ``node_id`` so far has been processed."""
+        node = self._nodes[node_id]
+        while node.running or node.pending:
+            node.idle.clear()
+            await node.idle.wait()
+
+    async def remove_node(self, node_id: str) -> dict[str, Any] | None:
+        """Process what is queued, flush the stream's end, detach; returns the final engine
+        state (for the checkpoint), or None if the engine failed at the end."""
+        node = self._nodes[node_id]
+        await self.drain(node_id)
+        node.closing = True
+        loop = asyncio.get_running_loop()
+        try:
+            poses, stats = await loop.run_in_executor(self._executor, node.processor.finish)
+            state: dict[str, Any] | None = await loop.run_in_executor(
+                self._executor, node.processor.checkpoint
+            )
+        except Exception as exc:  # an engine bug must not stop a disconnect
+            log.exception("node %s: engine failed at the end of its stream", node_id)
+            self._on_result(JobResult(node_id, [], DecodeStats(), 0, repr(exc), final=True))
+            del self._nodes[node_id]
+            return None
+        self._on_result(JobResult(node_id, poses, stats, 0, final=True))
+        del self._nodes[node_id]
+        return state
+
+    async def close(self) -> None:
+        """Detach every node (flushing each) and stop the workers."""
+        for node_id in list(self._nodes):
+            await self.remove_node(node_id)
+        self._executor.shutdown(wait=True)
+
+    # ------------------------------------------------------------------ jobs
+
+    def _start(self, node_id: str, node: _Node) -> None:
+        chunks = list(node.pending)
+        node.pending.clear()
+        size = sum(len(c[0]) for c in chunks)
+        node.stats.pending_bytes = 0
+        node.running = True
+        node.idle.clear()
+        loop = asyncio.get_running_loop()
+        fut = loop.run_in_executor(self._executor, node.processor.process, chunks)
+        fut.add_done_callback(lambda f: self._done(node_id, node, f, size))
+
+    def _done(self, node_id: str, node: _Node, fut: asyncio.Future[Any], size: int) -> None:
+        node.running = False
+        st = node.stats
+        st.jobs += 1
+        st.bytes_processed += size
+        exc = fut.exception()
+        if exc is not None:
+            st.failures += 1
+            log.error(
+                "node %s: engine failed on a job of %d bytes (failure %d): %r; "
+                "restarting its engine (new acquisition)",
+                node_id,
+                size,
+                st.failures,
+                exc,
+                exc_info=exc,
+            )
+            node.processor = node.factory()
+            self._on_result(JobResult(node_id, [], DecodeStats(), size, repr(exc)))
+        else:
+            poses, stats = fut.result()
+            self._on_result(JobResult(node_id, poses, stats, size))
+        if node.pending and not node.closing:
+            self._start(node_id, node)
+        else:
+            node.idle.set()

@@ -1,0 +1,151 @@
+"""The engine pool: per-node order, parallel nodes, bounded queues, failures isolated."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from functools import cache
+
+from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.x2 import DecodeStats, StreamDecoder
+from lidar_ips.ingest.engine_pool import Chunk, EnginePool, JobResult, NodeProcessor
+from lidar_ips.sim.scenes import build_scene
+from lidar_ips.sim.trajectories import parse_path
+from lidar_ips.sim.x2_emulator import Capture, render
+
+SCENE = build_scene("paper-room", seed=3, variant="nominal")
+
+
+@cache
+def _capture(path: str, seconds: float, seed: int) -> Capture:
+    traj = parse_path(path, SCENE.site, node_id="cart-1")
+    return render(SCENE, "cart-1", traj, seconds, seed=seed)
+
+
+def _engine() -> PositioningEngine:
+    return PositioningEngine(SCENE.site, "cart-1")
+
+
+def _offline(cap: Capture) -> list[tuple[float, float, float, str]]:
+    dec = StreamDecoder()
+    eng = _engine()
+    recs = eng.feed(dec.feed_many([(p, t) for t, p in cap.records]))
+    recs += eng.feed(dec.finish()) + eng.finish()
+    return [_key(r) for r in recs]
+
+
+def _key(r: PoseRecord) -> tuple[float, float, float, str]:
+    return (r.t_s, r.x_mm, r.y_mm, r.quality)
+
+
+def _stream(pool: EnginePool, node: str, cap: Capture) -> None:
+    for t_us, payload in cap.records:
+        pool.submit(node, payload, t_us)
+
+
+def test_two_nodes_interleaved_each_get_exactly_their_offline_poses() -> None:
+    caps = {"a": _capture("static:M", 3.0, 1), "b": _capture("line:N,L", 3.0, 2)}
+    got: dict[str, list[tuple[float, float, float, str]]] = {"a": [], "b": []}
+    finals: list[str] = []
+
+    def on_result(res: JobResult) -> None:
+        assert res.error is None
+        got[res.node_id] += [_key(r) for r in res.poses]
+        if res.final:
+            finals.append(res.node_id)
+
+    async def main() -> None:
+        pool = EnginePool(on_result, workers=2)
+        for node in caps:
+            pool.add_node(node, lambda: NodeProcessor(_engine()))
+        recs = {n: list(c.records) for n, c in caps.items()}
+        for i in range(max(len(r) for r in recs.values())):
+            for node, rr in recs.items():
+                if i < len(rr):
+                    pool.submit(node, rr[i][1], rr[i][0])
+            if i % 7 == 0:
+                await asyncio.sleep(0)  # let jobs start and finish between submissions
+        states = [await pool.remove_node(n) for n in caps]
+        assert all(s is not None for s in states)
+        await pool.close()
+
+    asyncio.run(main())
+    for node, cap in caps.items():
+        assert got[node] == _offline(cap), node
+        assert len(got[node]) > 10
+    assert sorted(finals) == ["a", "b"]
+
+
+class _Blocking(NodeProcessor):
+    """A processor whose jobs wait for a gate: an engine that cannot keep up."""
+
+    def __init__(self, gate: threading.Event) -> None:
+        super().__init__(_engine())
+        self.gate = gate
+        self.seen: list[Chunk] = []
+
+    def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
+        self.gate.wait(10)
+        self.seen += chunks
+        return [], DecodeStats()
+
+
+def test_a_slow_engine_drops_its_oldest_queued_bytes_and_never_blocks_ingest() -> None:
+    gate = threading.Event()
+    proc = _Blocking(gate)
+    results: list[JobResult] = []
+
+    async def main() -> None:
+        pool = EnginePool(results.append, workers=1, max_pending_bytes=1000)
+        pool.add_node("a", lambda: proc)
+        for i in range(50):  # the first chunk starts a job that blocks; 49 queue behind it
+            pool.submit("a", bytes([i]) * 100, i * 1000)
+        st = pool.stats("a")
+        assert st.pending_bytes <= 1000
+        assert st.dropped_chunks == 49 - 10 and st.dropped_bytes == 3900
+        gate.set()
+        await pool.drain("a")
+        await pool.close()
+
+    asyncio.run(main())
+    # the first chunk (already running) and the newest ten survive, in order
+    assert [c[1] for c in proc.seen] == [0] + [i * 1000 for i in range(40, 50)]
+
+
+class _Failing(NodeProcessor):
+    def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
+        raise RuntimeError("kernel bug")
+
+
+def test_a_failing_engine_is_restarted_and_the_other_node_is_untouched() -> None:
+    made: list[str] = []
+    results: list[JobResult] = []
+    cap = _capture("static:M", 2.0, 1)
+
+    def factory() -> NodeProcessor:
+        made.append("x")
+        return _Failing(_engine()) if len(made) == 1 else NodeProcessor(_engine())
+
+    failures: list[int] = []
+
+    async def main() -> None:
+        pool = EnginePool(results.append, workers=2)
+        pool.add_node("bad", factory)
+        pool.add_node("good", lambda: NodeProcessor(_engine()))
+        pool.submit("bad", b"\xaa\x55" * 10, 0)
+        await pool.drain("bad")
+        _stream(pool, "good", cap)
+        _stream(pool, "bad", cap)
+        await pool.drain("bad")
+        failures.append(pool.stats("bad").failures)
+        await pool.close()
+
+    asyncio.run(main())
+    assert failures == [1]
+    errors = [r for r in results if r.error]
+    assert len(errors) == 1 and "kernel bug" in (errors[0].error or "")
+    assert len(made) == 2
+    good = [_key(p) for r in results if r.node_id == "good" for p in r.poses]
+    bad = [_key(p) for r in results if r.node_id == "bad" and not r.error for p in r.poses]
+    assert good == _offline(cap)
+    assert bad == good  # the restarted engine positions the same stream the same way
