@@ -6,8 +6,19 @@ these (``raise CaptureError(...) from exc``); the CLI maps them to a message and
 code 2, the API (later) to HTTP status codes.
 
     LidarIpsError
-    ├── ProtocolError            bytes that are not the X2 protocol (used for strict APIs;
-    │                            the streaming decoder counts rejects instead of raising)
+    ├── ProtocolError            bytes that break a wire protocol: the X2's (strict APIs; the
+    │   │                        streaming decoder counts rejects instead of raising) or ours
+    │   └── FrameError           a message of the node ingest protocol (docs/protocol.md);
+    │       │                    ``code`` is the ErrorCode the gateway reports to the node
+    │       ├── FrameMagicError      the first two bytes are not the magic
+    │       ├── FrameTruncatedError  fewer bytes than the header says
+    │       ├── FrameLengthError     more bytes than the header says, or a header length
+    │       │                        that does not fit the type and version
+    │       ├── FrameTooLargeError   over the protocol's or the configured size limit
+    │       ├── FrameVersionError    a major version we do not speak (closes the socket)
+    │       ├── FrameFieldError      a field out of range: type, flags, counts, text
+    │       ├── FramePayloadError    a data payload that is not whole X2 packets
+    │       └── FrameSequenceError   a valid message at the wrong time (data before hello)
     ├── CaptureError             a .x2t/.bin capture that cannot be read or written
     │   └── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
     ├── SiteError                a site document that is invalid (names the field)
@@ -25,7 +36,65 @@ class LidarIpsError(Exception):
 
 
 class ProtocolError(LidarIpsError):
-    """Bytes that violate the YDLIDAR X2 protocol."""
+    """Bytes that violate a wire protocol (the YDLIDAR X2's, or the node ingest protocol)."""
+
+
+class FrameError(ProtocolError):
+    """A message of the node ingest protocol that cannot be accepted.
+
+    ``code`` is the ``lidar_ips.protocol.ErrorCode`` value the gateway reports to the node in
+    an ERROR message (an int here so that this leaf module imports nothing).
+    """
+
+    code = 0
+
+
+class FrameMagicError(FrameError):
+    """The message does not start with the protocol's magic."""
+
+    code = 1
+
+
+class FrameTruncatedError(FrameError):
+    """The message is shorter than its header (or the fixed header) says."""
+
+    code = 2
+
+
+class FrameTooLargeError(FrameError):
+    """The message is over the protocol's or the configured size limit."""
+
+    code = 3
+
+
+class FrameVersionError(FrameError):
+    """A major version this side does not speak (the socket is closed with 4426)."""
+
+    code = 4
+
+
+class FrameLengthError(FrameError):
+    """Bytes after the declared end, or a header length wrong for the type and version."""
+
+    code = 5
+
+
+class FrameFieldError(FrameError):
+    """A header field out of range: unknown type, reserved flags, counts, text."""
+
+    code = 6
+
+
+class FramePayloadError(FrameError):
+    """A data payload that is not a chain of whole X2 packets matching its packet count."""
+
+    code = 7
+
+
+class FrameSequenceError(FrameError):
+    """A valid message at the wrong point of the conversation (e.g. data before hello)."""
+
+    code = 8
 
 
 class CaptureError(LidarIpsError):
