@@ -6,6 +6,8 @@ COPY requirements/runtime.txt requirements/runtime.txt
 RUN pip install --no-cache-dir --require-hashes --no-deps -r requirements/runtime.txt
 COPY pyproject.toml README.md LICENSE ./
 COPY server ./server
+# server/lidar_ips/storage/migrations links to migrations/: pip copies the files through it.
+COPY migrations ./migrations
 RUN pip install --no-cache-dir --no-deps .
 ENTRYPOINT ["lidar-ips"]
 CMD ["--help"]

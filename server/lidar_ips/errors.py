@@ -13,8 +13,13 @@ code 2, the API (later) to HTTP status codes.
     ├── SiteError                a site document that is invalid (names the field)
     ├── SceneError               a simulator scene or trajectory that cannot be built
     ├── SourceError              a byte source (serial port, file) that failed
-    └── EstimationError          the positioning engine cannot produce what was asked
-        └── CalibrationError     calibration data that cannot determine the parameters
+    ├── EstimationError          the positioning engine cannot produce what was asked
+    │   └── CalibrationError     calibration data that cannot determine the parameters
+    ├── SettingsError            gateway settings that are invalid (names the setting)
+    └── StorageError             the database refused or cannot serve a request
+        ├── NotFoundError        no such site, node, reference, calibration, key or run
+        ├── ConflictError        the row exists already, or changed under the request
+        └── SchemaError          the database schema is older or newer than the code
 """
 
 from __future__ import annotations
@@ -59,3 +64,23 @@ class EstimationError(LidarIpsError):
 
 class CalibrationError(EstimationError):
     """Calibration data that cannot determine the requested parameters."""
+
+
+class SettingsError(LidarIpsError):
+    """Invalid gateway settings; one line per problem, each naming the setting."""
+
+
+class StorageError(LidarIpsError):
+    """The database refused or cannot serve a request."""
+
+
+class NotFoundError(StorageError):
+    """No such site, node, reference point, calibration, API key or calibration run."""
+
+
+class ConflictError(StorageError):
+    """A row with that identity exists already, or it changed under the request."""
+
+
+class SchemaError(StorageError):
+    """The database schema is not the one this code was written for (says what to run)."""

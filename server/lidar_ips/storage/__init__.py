@@ -1,0 +1,1 @@
+"""The gateway's database: tables, the async engine, queries, the batched writer."""
