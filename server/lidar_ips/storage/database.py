@@ -37,12 +37,20 @@ SQLITE_PRAGMAS = (
 
 
 def _sqlite_on_connect(dbapi_connection: Any, _record: Any) -> None:
+    # The sqlite3 module opens transactions itself, late and without telling SQLAlchemy,
+    # which breaks SAVEPOINT; with its handling off, SQLAlchemy emits BEGIN (below). The
+    # recipe of SQLAlchemy's SQLite dialect documentation ("Serializable isolation").
+    dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
     try:
         for pragma in SQLITE_PRAGMAS:
             cursor.execute(pragma)
     finally:
         cursor.close()
+
+
+def _sqlite_on_begin(conn: Any) -> None:
+    conn.exec_driver_sql("BEGIN")
 
 
 def is_sqlite(url: str) -> bool:
@@ -62,6 +70,7 @@ def create_engine(url: str, **kwargs: Any) -> AsyncEngine:
             Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
         engine = _create_async_engine(async_url, **kwargs)
         event.listen(engine.sync_engine, "connect", _sqlite_on_connect)
+        event.listen(engine.sync_engine, "begin", _sqlite_on_begin)
         return engine
     # pool_pre_ping: a PostgreSQL restart leaves dead connections in the pool; checking
     # one costs a round trip per checkout, small beside a batch of writes.

@@ -30,7 +30,7 @@ from sqlalchemy.ext.asyncio import AsyncEngine
 from lidar_ips.errors import SchemaError
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-"""The Alembic script directory (``env.py``, ``versions/``), resolved through the link."""
+"""The Alembic script directory (``env.py``, ``versions/``): the link, or the wheel's copy."""
 
 SchemaState = Literal["empty", "current", "older", "newer"]
 

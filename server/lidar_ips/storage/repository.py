@@ -88,11 +88,13 @@ def finite_or_none(value: float | None) -> float | None:
     return float(value)
 
 
-async def _flush(session: AsyncSession, what: str) -> None:
+async def _flush(session: AsyncSession, what: str, *rows: object) -> None:
+    """Add ``rows`` and flush in a savepoint: a conflict undoes only this step, so the
+    caller's transaction stays usable (and says which row conflicted)."""
     try:
-        await session.flush()
+        async with session.begin_nested():
+            session.add_all(rows)
     except IntegrityError as exc:
-        await session.rollback()
         raise ConflictError(f"{what} conflicts with an existing row") from exc
 
 
@@ -154,8 +156,7 @@ async def import_site(
     points = [{"id": p.id, "x": p.x, "y": p.y} for p in site.calibration_points]
     if row is None:
         row = SiteRow(name=site.name, outline=outline, calibration_points=points)
-        session.add(row)
-        await _flush(session, f"site {site.name!r}")
+        await _flush(session, f"site {site.name!r}", row)
     else:
         row.outline = outline
         row.calibration_points = points
@@ -312,8 +313,7 @@ async def add_reference_revision(
         author=author,
         note=note,
     )
-    session.add(row)
-    await _flush(session, f"reference {ref_id!r} revision")
+    await _flush(session, f"reference {ref_id!r} revision", row)
     return row
 
 
@@ -385,8 +385,7 @@ async def add_calibration(
         source=source,
         author=author,
     )
-    session.add(row)
-    await _flush(session, "calibration")
+    await _flush(session, "calibration", row)
     return row
 
 
@@ -415,8 +414,7 @@ async def apply_calibration(
         if cal.site_id != site_id:
             raise ConflictError(f"calibration {calibration_id} belongs to another site")
     row = CalibrationApplication(site_id=site_id, calibration_id=calibration_id, author=author)
-    session.add(row)
-    await _flush(session, "calibration application")
+    await _flush(session, "calibration application", row)
     return row
 
 
@@ -604,8 +602,7 @@ async def create_api_key(
     if role not in API_ROLES:
         raise StorageError(f"role must be one of {API_ROLES}, got {role!r}")
     row = ApiKeyRow(name=name, prefix=prefix, key_hash=key_hash, role=role, created_by=created_by)
-    session.add(row)
-    await _flush(session, f"API key {prefix!r}")
+    await _flush(session, f"API key {prefix!r}", row)
     return row
 
 
