@@ -107,7 +107,7 @@ def test_prepare_refuses_tables_without_a_revision(database_url: str) -> None:
         finally:
             await engine.dispose()
 
-    with pytest.raises(SchemaError, match="older than this lidar-ips.*lidar-ips db upgrade"):
+    with pytest.raises(SchemaError, match=r"older than this lidar-ips.*lidar-ips db upgrade"):
         asyncio.run(run())
 
 

@@ -88,8 +88,8 @@ def test_revisions_keep_order_and_history_and_resurrect(database_url: str) -> No
             )
             assert new.position == len(SITE.reference_points)
             current = await repo.current_references(s, site.id)
-            assert [r.ref_id for r in current][0] == first.id
-            assert [r.ref_id for r in current][-1] == "Z"
+            assert current[0].ref_id == first.id
+            assert current[-1].ref_id == "Z"
             with pytest.raises(StorageError, match="source"):
                 await repo.add_reference_revision(
                     s, site.id, "Q", kind="pole", x_mm=0, y_mm=0, source="magic"

@@ -38,7 +38,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from itertools import islice
 from typing import Any
 
@@ -50,7 +50,7 @@ from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
 from lidar_ips.core.engine import PoseRecord
 from lidar_ips.errors import StorageError
-from lidar_ips.storage.models import PoseRow, RangeMeasurementRow, utcnow
+from lidar_ips.storage.models import Base, PoseRow, RangeMeasurementRow, utcnow
 from lidar_ips.storage.repository import checkpoint_upsert, finite_or_none
 
 logger = logging.getLogger(__name__)
@@ -82,7 +82,8 @@ class PoseWrite:
     node_t_s: float | None = None
 
     def row(self) -> dict[str, Any]:
-        out = asdict(self)
+        # Not dataclasses.asdict: it deep-copies, and cost 40 % of a batch in the benchmark.
+        out = {name: getattr(self, name) for name in _POSE_FIELDS}
         out["refs_used"] = list(self.refs_used)
         return out
 
@@ -104,7 +105,14 @@ class MeasurementWrite:
     n_samples: int | None = None
 
     def row(self) -> dict[str, Any]:
-        return asdict(self)
+        return {name: getattr(self, name) for name in _MEASUREMENT_FIELDS}
+
+
+_POSE_FIELDS = tuple(f.name for f in fields(PoseWrite))
+_MEASUREMENT_FIELDS = tuple(f.name for f in fields(MeasurementWrite))
+# Core INSERTs of the tables, not the ORM's bulk path (which costs per row in Python).
+_POSES = Base.metadata.tables[PoseRow.__tablename__]
+_MEASUREMENTS = Base.metadata.tables[RangeMeasurementRow.__tablename__]
 
 
 @dataclass(frozen=True)
@@ -414,9 +422,9 @@ class BatchedWriter:
         checkpoints: Mapping[int, CheckpointWrite],
     ) -> None:
         if poses:
-            await session.execute(insert(PoseRow), [p.row() for p in poses])
+            await session.execute(insert(_POSES), [p.row() for p in poses])
         if measurements:
-            await session.execute(insert(RangeMeasurementRow), [m.row() for m in measurements])
+            await session.execute(insert(_MEASUREMENTS), [m.row() for m in measurements])
         if checkpoints:
             rows = [c.row() for c in checkpoints.values()]
             await session.execute(checkpoint_upsert(session, rows))
