@@ -13,6 +13,10 @@ code 2, the API (later) to HTTP status codes.
     ├── SiteError                a site document that is invalid (names the field)
     ├── SceneError               a simulator scene or trajectory that cannot be built
     ├── SourceError              a byte source (serial port, file) that failed
+    ├── OutputError              an output path that cannot be written, or that names an
+    │                            input of the same run (refused before anything is written)
+    ├── UsageError               options that cannot be run together, or a value a command
+    │                            cannot use (``--smooth`` with ``--method paper``)
     └── EstimationError          the positioning engine cannot produce what was asked
         └── CalibrationError     calibration data that cannot determine the parameters
 """
@@ -51,6 +55,14 @@ class SceneError(LidarIpsError):
 
 class SourceError(LidarIpsError):
     """A byte source (serial port, file) that failed."""
+
+
+class OutputError(LidarIpsError):
+    """An output that cannot be written safely; the message names the option and the path."""
+
+
+class UsageError(LidarIpsError):
+    """Options that cannot be run together; the message names them and what to do instead."""
 
 
 class EstimationError(LidarIpsError):

@@ -255,7 +255,14 @@ def test_stdin_raw_and_forced_x2t(
     assert timed["source"] == "<stdin>"
     assert timed["records"] == 12
     monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
-    _, out, _ = run(["-", "--json"], capsys)
+    code, out, err = run(["-", "--json"], capsys)
+    assert (code, out) == (2, "")  # stdin has no suffix: the format must be given
+    assert err == (
+        "lidar-ips decode: error: reading standard input ('-') needs --format x2t or "
+        "--format raw\n"
+    )
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
+    _, out, _ = run(["-", "--format", "bin", "--json"], capsys)  # bin: raw's other name
     raw = json.loads(out)
     assert raw["format"] == "raw"
     # Read as raw, the record headers are garbage between packets, yet no packet is lost.
@@ -281,8 +288,12 @@ def test_interrupted_file_decode_prints_totals_and_exits_130(
 ) -> None:
     data = b"".join(x2_packets(2, seed=4))
     monkeypatch.setattr(sys, "stdin", SimpleNamespace(buffer=_InterruptingReader(data)))
-    code, out, _ = run(["-", "--json"], capsys)
+    code, out, err = run(["-", "--format", "raw", "--json"], capsys)
     assert code == 130
+    assert err.splitlines() == [
+        f"lidar-ips decode: interrupted: after {len(data)} bytes of <stdin> (2 revolutions, "
+        "in the totals above)"
+    ]
     doc = json.loads(out)
     assert doc["interrupted"] is True
     assert doc["stats"]["bytes_in"] == len(data)
@@ -330,27 +341,34 @@ def test_docs_example_decodes_to_the_documented_csv(
         ["a.bin", "--json", "--quiet"],
     ],
 )
-def test_bad_usage_exits_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as info:
-        main(["decode", *argv])
-    assert info.value.code == 2
-    assert "usage: lidar-ips decode" in capsys.readouterr().err
+def test_bad_usage_exits_2(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    dump = tmp_path / "a.bin"
+    dump.write_bytes(b"".join(x2_packets(1, seed=2)))
+    argv = [str(dump) if a == "a.bin" else a for a in argv]
+    assert main(["decode", *argv]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lidar-ips decode: error: "), err
 
 
 def test_missing_file_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run([str(tmp_path / "none.x2t")], capsys)
     assert code == 2
     assert out == ""
-    assert err.startswith("lidar-ips decode: error: cannot open capture ")
+    assert err.startswith("lidar-ips decode: error: argument FILE: ")
     assert "none.x2t: no such file" in err
 
 
 def test_csv_into_missing_directory_is_an_error(
     capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, _, err = run([str(capture), "--csv", str(tmp_path / "no" / "s.csv")], capsys)
-    assert code == 2
-    assert "cannot write CSV" in err
+    code, out, err = run([str(capture), "--csv", str(tmp_path / "no" / "s.csv")], capsys)
+    assert (code, out) == (2, "")  # checked before decoding: no report either
+    assert err == f"lidar-ips decode: error: --csv {tmp_path / 'no' / 's.csv'}: folder " \
+        f"{tmp_path / 'no'} does not exist\n"
 
 
 def test_missing_serial_port_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:

@@ -141,10 +141,16 @@ def test_variant_seed_and_noise_change_the_stream(tmp_path: Path) -> None:
         (["--scene", "kitchen"], "unknown scene 'kitchen'"),
         (["--node", "cart-9"], "no node 'cart-9'"),
         (["--variant", "round"], "unknown paper-room variant"),
-        (["--seconds", "0"], "needs --serial"),
-        (["--seconds", "-2"], "--seconds must be > 0"),
-        (["--garbage", "3"], "garbage rate"),
-        (["--truth-rate", "0", "--truth", "TRUTH"], "--truth-rate must be > 0"),
+        (["--seconds", "0"], "argument --seconds: must be > 0 (s), got 0"),
+        (["--seconds", "-2"], "argument --seconds: must be > 0 (s), got -2"),
+        (["--seconds", "nan"], "argument --seconds: expected a finite number (s)"),
+        (["--garbage", "3"], "argument --garbage: must be <= 1 (probability), got 3"),
+        (["--truth-rate", "0", "--truth", "TRUTH"], "argument --truth-rate: must be > 0 (Hz)"),
+        (["--seed", "-1"], "argument --seed: must be >= 0 (seed), got -1"),
+        (["--seed", "1.5"], "argument --seed: expected a whole number (seed), got '1.5'"),
+        (["--run-seed", "-3"], "argument --run-seed: must be >= 0 (seed), got -3"),
+        (["--speed", "0"], "argument --speed: must be > 0 (mm/s), got 0"),
+        (["--motor-hz", "40"], "argument --motor-hz: must be <= 12 (Hz), got 40"),
     ],
 )
 def test_bad_arguments_exit_2_with_a_message(
@@ -153,7 +159,10 @@ def test_bad_arguments_exit_2_with_a_message(
     argv = [a.replace("TRUTH", str(tmp_path / "t.csv")) for a in argv]
     rc = main(["sim", "-o", str(tmp_path / "x.x2t"), *argv])
     assert rc == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.splitlines()) == 1 and err.startswith("lidar-ips sim: error: ")
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary file left
 
 
 def test_needs_exactly_one_output(capsys: pytest.CaptureFixture[str]) -> None:
@@ -161,11 +170,14 @@ def test_needs_exactly_one_output(capsys: pytest.CaptureFixture[str]) -> None:
     assert "exactly one of" in capsys.readouterr().err
 
 
-def test_unwritable_output_is_a_capture_error(
+def test_output_in_a_missing_folder_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["sim", "--seconds", "0.2", "-o", str(tmp_path / "no" / "dir.x2t")]) == 2
-    assert "cannot write" in capsys.readouterr().err
+    target = tmp_path / "no" / "dir.x2t"
+    assert main(["sim", "--seconds", "0.2", "-o", str(target)]) == 2
+    assert capsys.readouterr().err == (
+        f"lidar-ips sim: error: -o/--output {target}: folder {target.parent} does not exist\n"
+    )
 
 
 def test_serial_streams_the_bytes_through_a_pty() -> None:

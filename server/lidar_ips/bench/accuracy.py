@@ -21,11 +21,10 @@ operator would give it; initialisation from the scan alone is tested separately.
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -604,60 +603,10 @@ def plot(res: Results, out_dir: Path, methods: Sequence[Method] = METHODS) -> li
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="lidar-ips bench accuracy", description=__doc__.split("\n")[0]
-    )
-    add_arguments(ap)
-    return run_from_args(ap.parse_args(argv))
+    """``python benchmarks/accuracy.py ARGS``: the same as ``lidar-ips bench accuracy ARGS``
+    (one parser, one set of checks: ``lidar_ips.cli.bench_cmd``)."""
+    import sys
 
+    from lidar_ips.cli import main as cli_main
 
-def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--installations", type=int, default=10)
-    ap.add_argument("--variant", action="append", help="scene variant(s); default nominal")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="2 installations, shorter captures")
-    ap.add_argument("--plots", type=Path, help="write PNG plots into this folder")
-    ap.add_argument(
-        "--no-outliers",
-        action="store_true",
-        help="nominal error model without its 1 %% bad ranges (the robustness comparison)",
-    )
-    ap.add_argument(
-        "--methods", help="comma-separated subset of: " + ", ".join(m.name for m in METHODS)
-    )
-    ap.add_argument(
-        "--walks-only",
-        action="store_true",
-        help="only the walks (the same ones the full run scores): a quick harness",
-    )
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    methods: Sequence[Method] = METHODS
-    if args.methods:
-        wanted = [w.strip() for w in args.methods.split(",")]
-        methods = [m for m in METHODS if m.name in wanted]
-    n = 2 if args.quick else args.installations
-    for variant in args.variant or ["nominal"]:
-        t0 = time.perf_counter()
-        res = run(
-            n,
-            variant=variant,
-            seed0=args.seed,
-            methods=methods,
-            static_seconds=6.0 if args.quick else 8.0,
-            paper_seconds=10.0 if args.quick else 200 / 6.0,
-            progress=lambda s: print(f"  {s}", flush=True),
-            error_model=replace(ErrorModel.nominal(), outlier_rate=0.0)
-            if args.no_outliers
-            else None,
-            walks_only=args.walks_only,
-        )
-        if args.no_outliers:
-            res.variant = f"{variant}, no outliers"
-        print(report_markdown(res, methods))
-        print(f"\n({time.perf_counter() - t0:.0f} s)\n", flush=True)
-        if args.plots:
-            for p in plot(res, args.plots, methods):
-                print(f"wrote {p}")
-    return 0
+    return cli_main(["bench", "accuracy", *(sys.argv[1:] if argv is None else argv)])

@@ -6,23 +6,55 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
+from lidar_ips.cli.args import (
+    EXIT_OK,
+    Interrupted,
+    add_parser,
+    existing_file,
+    output_path,
+    progress,
+)
 from lidar_ips.core.calibration import Calibration, PointCapture, WalkCapture, calibrate
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import PacketBatch
-from lidar_ips.errors import CalibrationError, LidarIpsError
+from lidar_ips.errors import CalibrationError, UsageError
 from lidar_ips.ingest.replay import Replay
+from lidar_ips.outputs import OutputSet, check_outputs
 from lidar_ips.procedures import point_capture, points_calibration, walk_capture
 from lidar_ips.site_document import load_site
 
 
+class _PointAction(argparse.Action):
+    """``--point ID FILE`` (repeatable): FILE must be a readable capture, checked at parse
+    time like every other input."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        assert isinstance(values, list) and len(values) == 2
+        point_id, path = values
+        if not point_id:
+            raise argparse.ArgumentError(self, "expected a calibration point id, got ''")
+        try:
+            existing_file()(path)
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentError(self, str(exc)) from None
+        items = list(getattr(namespace, self.dest) or [])
+        items.append((point_id, path))
+        setattr(namespace, self.dest, items)
+
+
 def register(sub: Any) -> None:
-    p = sub.add_parser(
+    p = add_parser(
+        sub,
         "calibrate",
         help="calibrate the reference points from captures on surveyed points (and a walk)",
         description=(
@@ -30,25 +62,48 @@ def register(sub: Any) -> None:
             "range scale from captures taken while the node stood on surveyed calibration "
             "points of the site, plus optional walks with no ground truth."
         ),
+        epilog=(
+            "output: the calibration document (JSON, docs/calibration-document.md), replaced "
+            "only when the calibration succeeded; the report goes to standard output. "
+            "exit status: 0 written; 2 bad input (nothing written); 130 interrupted (nothing "
+            "written). See docs/cli.md."
+        ),
     )
-    p.add_argument("--site", required=True, help="site document (JSON or YAML)")
+    p.add_argument(
+        "--site", required=True, type=existing_file(), help="site document (JSON or YAML)"
+    )
     p.add_argument(
         "--point",
         nargs=2,
-        action="append",
+        action=_PointAction,
         metavar=("ID", "FILE"),
         default=[],
-        help="a capture taken standing on calibration point ID (repeat)",
+        help="a capture (.x2t or raw .bin) taken standing on calibration point ID (repeat; "
+        "required)",
     )
-    p.add_argument("--walk", action="append", default=[], metavar="FILE", help="a walk capture")
-    p.add_argument("--node", help="node id in the site (its heading)")
+    p.add_argument(
+        "--walk",
+        action="append",
+        default=[],
+        type=existing_file(),
+        metavar="FILE",
+        help="a walk capture with no ground truth (repeat; joint method only; default: none)",
+    )
+    p.add_argument("--node", help="node id in the site: its heading (default: the only node)")
     p.add_argument(
         "--method",
         choices=("joint", "paper"),
         default="joint",
-        help="'joint' (ours, default) or the paper's EC (offsets per region)",
+        help="'joint' (ours) or the paper's EC (offsets per region)",
     )
-    p.add_argument("-o", "--output", required=True, help="calibration document (JSON) to write")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        type=output_path,
+        metavar="JSON",
+        help="calibration document to write (replaced only when complete)",
+    )
     p.set_defaults(func=run)
 
 
@@ -64,7 +119,10 @@ def _heading(site: Site, node: str | None) -> float | None:
     try:
         return site.node(node).heading_deg
     except KeyError as exc:
-        raise LidarIpsError(str(exc)) from exc
+        known = ", ".join(n.id for n in site.nodes) or "none"
+        raise UsageError(
+            f"--node {node}: no such node in site {site.name!r} (nodes: {known})"
+        ) from exc
 
 
 def collect(
@@ -90,7 +148,7 @@ def collect(
         replays.append(replay)
         return replay.batches()
 
-    with tqdm(desc="revolutions", unit="rev", file=sys.stderr, disable=None) as bar:
+    with progress("calibrate", unit="rev") as bar:
         point_caps = []
         for point_id, paths in by_point.items():
             bar.set_postfix_str(f"point {point_id}")
@@ -176,14 +234,24 @@ def report(cal: Calibration) -> str:
 def run(args: argparse.Namespace) -> int:
     if not args.point:
         raise CalibrationError("no --point ID FILE given: calibration needs surveyed points")
+    inputs = [("--site", args.site)]
+    inputs += [(f"--point {pid}", path) for pid, path in args.point]
+    inputs += [("--walk", path) for path in args.walk]
+    check_outputs([("-o/--output", args.output)], inputs)
     site = load_site(args.site)
     node = _node_id(site, args.node)
-    points, walks = collect(site, [tuple(p) for p in args.point], args.walk, node)
-    cal = calibrate(site, points, walks if args.method == "joint" else (), method=args.method)
-    out = Path(args.output)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(cal.to_document(), indent=2, allow_nan=False) + "\n")
-    tmp.replace(out)
+    try:
+        points, walks = collect(site, list(args.point), args.walk, node)
+        cal = calibrate(site, points, walks if args.method == "joint" else (), method=args.method)
+        with OutputSet() as outs:
+            outs.write(
+                "-o/--output",
+                args.output,
+                json.dumps(cal.to_document(), indent=2, allow_nan=False) + "\n",
+            )
+            outs.commit()
+    except KeyboardInterrupt:
+        raise Interrupted(f"calibration not finished; {args.output} left as it was") from None
     print(report(cal))
-    print(f"\nwrote {out}")
-    return 0
+    print(f"\nwrote {args.output}")
+    return EXIT_OK

@@ -4,16 +4,21 @@
 
     lidar-ips decode run.x2t                      one line per revolution, then the totals
     lidar-ips decode dump.bin --csv samples.csv   raw dump, every sample to CSV
-    cat dump.bin | lidar-ips decode - --summary-only
+    cat dump.bin | lidar-ips decode - --format raw --summary-only
     lidar-ips decode --serial /dev/ttyUSB0 --seconds 10 --record run.x2t
 
 Nothing in the bytes is fatal: garbage, bad checksums, bad LSN or check bits and truncated
 packets are counted in the totals (``DecodeStats``). A ``.x2t`` file damaged part-way is
 decoded up to the damage; a warning on stderr says where it stopped and the exit code stays
-0, since everything before it is valid data. Exit 2 for a file or port that cannot be
-opened; a source that fails part-way (serial device unplugged, read error) still gets its
-totals, then the error and exit 2. Exit 130 when a file decode is interrupted; a live
-``--serial`` run stopped with Ctrl-C is a normal end (totals, exit 0).
+0, since everything before it is valid data. Exit statuses as in ``docs/cli.md``: 2 for a
+file or port that cannot be opened and for a source that fails part-way (serial device
+unplugged: the totals first); 130 when interrupted (totals, then a one-line summary), a file
+decode and a live ``--serial`` run alike; 1 when no byte arrived from the port.
+
+Outputs (``--csv``, ``--record``) go through :mod:`lidar_ips.outputs`: replaced only when a
+file decode completes. A live run is the exception: bytes from a port cannot be read again,
+so its outputs are committed whatever ended it (Ctrl-C, unplugged) and the summary names
+them; a run in which no byte arrived writes nothing.
 
 CSV (``--csv PATH``, ``-`` for stdout, which moves the report to stderr): header
 ``t_s,rev,angle_deg,distance_mm,valid``, one row per sample in stream order. ``t_s``
@@ -28,17 +33,31 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from itertools import repeat
-from typing import Any, TextIO
+from typing import Any, BinaryIO, TextIO
 
 import numpy as np
 
+from lidar_ips.cli.args import (
+    EXIT_OK,
+    Interrupted,
+    NothingUsable,
+    add_format_option,
+    add_parser,
+    capture_format,
+    existing_file,
+    output_path,
+    positive_int,
+    seconds,
+)
+from lidar_ips.core.capture import encode_record
 from lidar_ips.core.x2 import BAUD_RATE, DecodeStats, Revolution, RevolutionAssembler, StreamDecoder
-from lidar_ips.errors import CaptureError, LidarIpsError
-from lidar_ips.ingest.file_source import STDIO_PATH, CaptureFormat, Chunk, FileSource
+from lidar_ips.errors import LidarIpsError, SourceError, UsageError
+from lidar_ips.ingest.file_source import CaptureFormat, Chunk, FileSource
 from lidar_ips.ingest.serial_source import SerialSource
+from lidar_ips.outputs import STDIO_PATH, OutputSet, check_outputs
 
 CSV_HEADER = "t_s,rev,angle_deg,distance_mm,valid\n"
 _CSV_ROW = "%.6f,%d,%.4f,%.2f,%d\n"
@@ -66,45 +85,73 @@ _REV_HEADER = (
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = subparsers.add_parser(
+    p = add_parser(
+        subparsers,
         "decode",
         help="decode X2 bytes from a capture file or a serial port",
         description=(
             "Decode YDLIDAR X2 bytes: a timed capture (.x2t), a raw dump (any other name, "
-            "or '-' for stdin) or a live X2 on a serial port. Prints one line per "
-            "revolution and the decoder's counters; bad packets are counted, never fatal."
+            "or '-' for stdin with --format) or a live X2 on a serial port. Prints one line "
+            "per revolution and the decoder's counters; bad packets are counted, never fatal."
         ),
         epilog=(
-            "revolution columns: index, start time (node clock), frequency the X2 reports "
-            "(CT bits, '-' if none) and the one measured between ring starts, samples, valid "
-            "samples, complete flag, min/median/max of the valid distances. "
-            "CSV columns: t_s,rev,angle_deg,distance_mm,valid (see docs/capture-format.md)."
+            "revolution columns: index, start time (s, node clock), frequency the X2 reports "
+            "(Hz, CT bits, '-' if none) and the one measured between ring starts (Hz), "
+            "samples, valid samples, complete flag, min/median/max of the valid distances "
+            "(mm).\nCSV columns: t_s (s, node clock), rev, angle_deg (deg, clockwise), "
+            "distance_mm (mm, 0 = no return), valid (0/1); see docs/capture-format.md.\n"
+            "Outputs (--csv, --record) replace their files only when the run completes; a "
+            "live --serial run keeps what was read, even when stopped with Ctrl-C (exit 130) "
+            "or unplugged (exit 2). No byte from the port: exit 1, nothing written."
         ),
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("file", nargs="?", metavar="FILE", help=".x2t capture, raw dump, or -")
-    src.add_argument("--serial", metavar="PORT", help="read a live X2 on this serial port")
-    p.add_argument(
-        "--format",
-        choices=("auto", "x2t", "raw"),
-        default="auto",
-        help="force the file format (default: .x2t suffix means x2t, anything else raw)",
+    src.add_argument(
+        "file",
+        nargs="?",
+        metavar="FILE",
+        type=existing_file(stdin=True),
+        help=".x2t capture, raw dump, or - (standard input, needs --format)",
     )
-    p.add_argument("--baud", type=int, default=BAUD_RATE, help="serial baud rate (115200)")
-    p.add_argument("--seconds", type=float, help="stop reading the port after this long")
-    p.add_argument("--max-bytes", type=int, help="stop reading the port after this many bytes")
-    p.add_argument("--record", metavar="PATH", help="also save the bytes read as a .x2t capture")
-    p.add_argument("--csv", metavar="PATH", help="write every sample as CSV ('-' for stdout)")
+    src.add_argument("--serial", metavar="PORT", help="read a live X2 on this serial port")
+    add_format_option(p)
+    p.add_argument(
+        "--baud", type=positive_int("baud"), default=BAUD_RATE, help="serial baud rate, bit/s"
+    )
+    p.add_argument(
+        "--seconds",
+        type=seconds,
+        metavar="S",
+        help="stop reading the port after S s (> 0; default: until Ctrl-C)",
+    )
+    p.add_argument(
+        "--max-bytes",
+        type=positive_int("bytes"),
+        metavar="N",
+        help="stop reading the port after N bytes (default: no limit)",
+    )
+    p.add_argument(
+        "--record",
+        metavar="PATH",
+        type=output_path,
+        help="also save the bytes read from the port as a .x2t capture (--serial only)",
+    )
+    p.add_argument(
+        "--csv",
+        metavar="PATH",
+        type=output_path,
+        help="write every sample as CSV ('-': standard output, the report moves to stderr)",
+    )
     out = p.add_mutually_exclusive_group()
     out.add_argument(
         "--summary-only", action="store_true", help="only the totals, no revolution lines"
     )
     out.add_argument("--json", action="store_true", help="only the totals, as one JSON object")
     out.add_argument("-q", "--quiet", action="store_true", help="no report (warnings still)")
-    p.set_defaults(func=lambda args: run(args, p))
+    p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+def run(args: argparse.Namespace) -> int:
     live = args.serial is not None
     if not live:
         for flag, value in (
@@ -113,19 +160,15 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             ("--record", args.record),
         ):
             if value is not None:
-                parser.error(f"{flag} applies to --serial only")
+                raise UsageError(f"{flag} applies to --serial only")
         if args.baud != BAUD_RATE:
-            parser.error("--baud applies to --serial only")
-    elif args.format != "auto":
-        parser.error("--format applies to files only")
-    if args.seconds is not None and args.seconds < 0:
-        parser.error("--seconds must be >= 0")
-    if args.max_bytes is not None and args.max_bytes < 0:
-        parser.error("--max-bytes must be >= 0")
-    if args.baud <= 0:
-        parser.error("--baud must be positive")
+            raise UsageError("--baud applies to --serial only")
+    elif args.format is not None:
+        raise UsageError("--format applies to files only (a port is always raw bytes)")
     if args.record == STDIO_PATH:
-        parser.error("--record needs a file path (stdout carries the report)")
+        raise UsageError("--record needs a file path (stdout carries the report)")
+    outputs = [("--csv", args.csv), ("--record", args.record)]
+    check_outputs(outputs, [("--serial", args.serial)] if live else [("FILE", args.file)])
 
     report = sys.stderr if args.csv == STDIO_PATH else sys.stdout
     mode = next(
@@ -140,61 +183,98 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         ),
         "full",
     )
-    csv_out = _open_csv(args.csv) if args.csv is not None else None
-    try:
-        if live:
-            return _run_serial(args, report, mode, csv_out)
-        return _run_file(args, report, mode, csv_out)
-    finally:
-        if csv_out is not None and csv_out is not sys.stdout:
-            csv_out.close()
+    if live:
+        return _run_serial(args, report, mode)
+    return _run_file(args, report, mode)
 
 
-def _run_file(args: argparse.Namespace, report: TextIO, mode: str, csv_out: TextIO | None) -> int:
-    src = FileSource(args.file, None if args.format == "auto" else args.format)
-    out = _Output(report, mode, csv_out, live=False)
-    end = decode_chunks(src, out)
-    if end.failure is not None and src.bytes_read == 0:
-        raise end.failure  # nothing was read (cannot open): no totals to show
-    out.totals(
-        source=src.name,
-        fmt=src.format.value,
-        records=src.records_read if src.format is CaptureFormat.X2T else None,
-        damage=src.damage,
-        interrupted=end.interrupted,
-    )
-    if end.failure is not None:
-        raise end.failure
-    if src.damage is not None:
-        print(
-            f"lidar-ips decode: warning: {src.damage}; the totals cover the "
-            f"{src.records_read} intact records before it",
-            file=sys.stderr,
-        )
-    return 130 if end.interrupted else 0
-
-
-def _run_serial(args: argparse.Namespace, report: TextIO, mode: str, csv_out: TextIO | None) -> int:
-    out = _Output(report, mode, csv_out, live=True)
-    with SerialSource(
-        args.serial,
-        args.baud,
-        seconds=args.seconds,
-        max_bytes=args.max_bytes,
-        record_to=args.record,
-    ) as src:
+def _run_file(args: argparse.Namespace, report: TextIO, mode: str) -> int:
+    src = FileSource(args.file, capture_format(args.file, args.format))
+    with OutputSet() as outs:
+        csv_out = None if args.csv is None else outs.text("--csv", args.csv, encoding="ascii")
+        out = _Output(report, mode, csv_out, live=False)
         end = decode_chunks(src, out)
-    out.totals(
-        source=args.serial,
-        fmt="serial",
-        records=src.chunks_read,
-        damage=None,
-        interrupted=end.interrupted,
-        recorded=args.record,
-    )
+        if end.failure is not None and src.bytes_read == 0:
+            raise end.failure  # nothing was read (cannot open): no totals to show
+        out.totals(
+            source=src.name,
+            fmt=src.format.value,
+            records=src.records_read if src.format is CaptureFormat.X2T else None,
+            damage=src.damage,
+            interrupted=end.interrupted,
+        )
+        if end.failure is not None:
+            raise end.failure
+        if end.interrupted:
+            kept = "" if args.csv in (None, STDIO_PATH) else f"; {args.csv} left as it was"
+            raise Interrupted(
+                f"after {src.bytes_read} bytes of {src.name} ({out.revolutions} revolutions, "
+                f"in the totals above){kept}"
+            )
+        if src.damage is not None:
+            print(
+                f"lidar-ips decode: warning: {src.damage}; the totals cover the "
+                f"{src.records_read} intact records before it",
+                file=sys.stderr,
+            )
+        outs.commit()
+    return EXIT_OK
+
+
+def _recorded(src: SerialSource, record: BinaryIO | None, counter: list[int]) -> Iterator[Chunk]:
+    """The port's chunks, each also appended to ``record`` as a ``.x2t`` record first (what
+    was read is on its way to disk before it is decoded). ``counter[0]``: bytes recorded."""
+    for t_us, data in src:
+        if record is not None:
+            record.write(encode_record(t_us, data))
+            counter[0] += len(data)
+        yield t_us, data
+
+
+def _run_serial(args: argparse.Namespace, report: TextIO, mode: str) -> int:
+    port = args.serial
+    with (
+        SerialSource(port, args.baud, seconds=args.seconds, max_bytes=args.max_bytes) as src,
+        OutputSet() as outs,
+    ):
+        csv_out = None if args.csv is None else outs.text("--csv", args.csv, encoding="ascii")
+        record = None if args.record is None else outs.binary("--record", args.record)
+        out = _Output(report, mode, csv_out, live=True)
+        end = decode_chunks(_recorded(src, record, [0]), out)
+        if src.bytes_read == 0:
+            outs.abort()  # an empty "capture" would pretend to be one
+            kept = "; nothing written" if args.record or args.csv not in (None, STDIO_PATH) else ""
+            if end.failure is not None:
+                raise end.failure
+            waited = "" if args.seconds is None else f" in {args.seconds:g} s"
+            if end.interrupted:
+                raise Interrupted(f"no byte had arrived from {port}{kept}")
+            raise NothingUsable(
+                f"no byte arrived from {port}{waited}: is the X2 powered and its Tx wired "
+                f"to the adapter's Rx?{kept}"
+            )
+        out.totals(
+            source=port,
+            fmt="serial",
+            records=src.chunks_read,
+            damage=None,
+            interrupted=end.interrupted,
+            recorded=args.record,
+        )
+        # Live data cannot be read again: what was read is kept, whatever ended the run.
+        outs.commit()
+    kept = ", ".join(p for p in outs.committed)
+    kept_msg = f"; kept in {kept}" if kept else ""
     if end.failure is not None:
-        raise end.failure  # e.g. unplugged: the totals above cover what was read
-    return 0
+        raise SourceError(f"{end.failure}; the {src.bytes_read} bytes read{kept_msg}") from (
+            end.failure
+        )
+    if end.interrupted:
+        raise Interrupted(
+            f"after {src.bytes_read} bytes from {port} ({out.revolutions} revolutions, in the "
+            f"totals above){kept_msg}"
+        )
+    return EXIT_OK
 
 
 @dataclass(frozen=True)
@@ -231,15 +311,6 @@ def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
 
 
 # --------------------------------------------------------------------------- output
-
-
-def _open_csv(path: str) -> TextIO:
-    if path == STDIO_PATH:
-        return sys.stdout
-    try:
-        return open(path, "w", encoding="ascii", newline="")
-    except OSError as exc:
-        raise CaptureError(f"cannot write CSV {path}: {exc.strerror or exc}") from exc
 
 
 def csv_rows(rev: Revolution) -> str:

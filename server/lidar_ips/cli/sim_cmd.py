@@ -6,13 +6,17 @@ Examples::
     lidar-ips sim --path "line:N,L" --speed 1400 --gait -o walk.x2t --truth walk.csv
     lidar-ips sim --variant flush+e-left --seed 4 --site-out site.json -o - > s.x2t
     lidar-ips sim --path static:M --raw -o m.bin
-    lidar-ips sim --path "loop:N,L,G,H" --seconds 0 --serial /dev/pts/5   # until Ctrl-C
+    lidar-ips sim --path "loop:N,L,G,H" --serial /dev/pts/5   # until Ctrl-C
 
 Output: ``.x2t`` timed records (``lidar_ips.core.capture``) or, with ``--raw``, the bare
 byte stream. ``--serial`` sends the raw bytes to a port at 115200 baud, paced in real time
 by the records' timestamps, so the gateway sees what it would see from a real X2.
 ``--truth`` writes the true pose at ``--truth-rate`` Hz; ``--site-out`` the scene's
 *surveyed* site document (what an operator would enter), not the truth.
+
+``--seconds S`` (> 0) is the capture length; omitted, 10 s to a file and, with ``--serial``,
+until Ctrl-C. Every file output (``-o``, ``--truth``, ``--site-out``) is replaced only when
+the whole run has succeeded (``lidar_ips.outputs``); Ctrl-C leaves them as they were.
 """
 
 from __future__ import annotations
@@ -21,19 +25,31 @@ import argparse
 import csv
 import json
 import logging
-import math
 import sys
 import time
-from collections.abc import Callable, Iterable
-from pathlib import Path
-from typing import Any, BinaryIO, Protocol
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, BinaryIO, Protocol, TextIO
 
 import numpy as np
 
+from lidar_ips.cli.args import (
+    EXIT_OK,
+    SEED_MAX,
+    Interrupted,
+    add_parser,
+    number,
+    output_path,
+    positive_float,
+    probability,
+    progress,
+    seconds,
+    seed,
+)
 from lidar_ips.core.capture import encode_record
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import BAUD_RATE
-from lidar_ips.errors import CaptureError, SceneError, SourceError
+from lidar_ips.errors import SceneError, SourceError, UsageError
+from lidar_ips.outputs import STDIO_PATH, OutputSet, check_outputs
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scenes import build_scene, scene_names
 from lidar_ips.sim.trajectories import DEFAULT_SPEED_MM_S, Trajectory, parse_path
@@ -48,15 +64,20 @@ class _Writable(Protocol):
     def flush(self) -> None: ...
 
 
+DEFAULT_FILE_SECONDS = 10.0
+"""Capture length written to a file when ``--seconds`` is omitted."""
+
+
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = subparsers.add_parser(
+    p = add_parser(
+        subparsers,
         "sim",
         help="simulate an X2 node in a scene (capture file or serial port)",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Path syntax: static[:ID|:X,Y] | line:P,Q[,...] | loop:P,Q,...  | "
-        "turn[:ID|:X,Y], options after ';' (speed=, accel=, dwell=, wait=, heading=, "
-        "rate=, gait). See docs/simulator.md.",
+        "turn[:ID|:X,Y], options after ';' (speed= mm/s, accel= mm/s^2, dwell= s, wait= s, "
+        "heading= deg, rate= deg/s, gait). See docs/simulator.md.\n"
+        "Outputs are replaced only when the run succeeds; exit status as in docs/cli.md.",
     )
     scene = p.add_argument_group("scene")
     scene.add_argument(
@@ -68,14 +89,17 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--variant",
         default=None,
         help="scene variant, modifiers joined by '+' (paper-room: nominal, flush, poles, "
-        "e-left, e-bottom, pessimistic, ideal)",
+        "e-left, e-bottom, pessimistic, ideal; default: nominal)",
     )
     scene.add_argument(
-        "--seed", type=int, default=0, help="installation seed: survey errors, biases (0)"
+        "--seed",
+        type=seed,
+        default=0,
+        help=f"installation seed, 0..{SEED_MAX}: survey errors, biases",
     )
     scene.add_argument(
         "--run-seed",
-        type=int,
+        type=seed,
         default=None,
         help="capture seed: noise, motor phase, jitter, garbage (default: --seed)",
     )
@@ -87,22 +111,29 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     motion = p.add_argument_group("node and motion")
     motion.add_argument("--node", default=None, help="node id (default: the site's first)")
-    motion.add_argument("--path", default="static", help="trajectory (default: static)")
+    motion.add_argument("--path", default="static", help="trajectory")
     motion.add_argument(
         "--speed",
-        type=float,
+        type=positive_float("mm/s"),
         default=DEFAULT_SPEED_MM_S,
-        help=f"walking speed, mm/s ({DEFAULT_SPEED_MM_S:g})",
+        help="walking speed, mm/s",
     )
     motion.add_argument("--gait", action="store_true", help="add the walking gait")
     motion.add_argument(
         "--seconds",
-        type=float,
-        default=10.0,
-        help="capture length in s (10); 0 streams until interrupted (--serial only)",
+        type=seconds,
+        default=None,
+        metavar="S",
+        help=f"capture length, s (> 0; default: {DEFAULT_FILE_SECONDS:g} s to a file, "
+        "until Ctrl-C with --serial)",
     )
     x2 = p.add_argument_group("X2 and node")
-    x2.add_argument("--motor-hz", type=float, default=6.0, help="revolution rate (6)")
+    x2.add_argument(
+        "--motor-hz",
+        type=number("Hz", ge=1.0, le=12.0),
+        default=6.0,
+        help="revolution rate, Hz (1..12; the X2 runs 5..8)",
+    )
     x2.add_argument(
         "--no-ct-freq",
         action="store_true",
@@ -110,26 +141,43 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     x2.add_argument(
         "--garbage",
-        type=float,
+        type=probability,
         default=0.0,
         metavar="RATE",
-        help="probability per packet of 1..16 garbage bytes after it (0)",
+        help="probability per packet (0..1) of 1..16 garbage bytes after it",
     )
     x2.add_argument(
         "--power-on",
         action="store_true",
         help="start with the power-on device-info and A5 5A 05 00 00 40 81 frames",
     )
-    out = p.add_argument_group("output")
-    out.add_argument("-o", "--output", default=None, help="capture file, '-' for stdout")
+    out = p.add_argument_group("output (exactly one of -o and --serial)")
+    out.add_argument(
+        "-o", "--output", type=output_path, default=None, help="capture file, '-' for stdout"
+    )
     out.add_argument("--raw", action="store_true", help="write a raw .bin stream, no records")
     out.add_argument(
         "--serial", default=None, metavar="PORT", help="stream in real time to a serial port"
     )
-    out.add_argument("--truth", default=None, metavar="CSV", help="write the true pose track")
-    out.add_argument("--truth-rate", type=float, default=100.0, help="truth CSV rate, Hz (100)")
     out.add_argument(
-        "--site-out", default=None, metavar="JSON", help="write the surveyed site document"
+        "--truth",
+        type=output_path,
+        default=None,
+        metavar="CSV",
+        help="write the true pose track: t_s (s), x_mm, y_mm (mm), heading_deg (deg)",
+    )
+    out.add_argument(
+        "--truth-rate",
+        type=positive_float("Hz", le=10_000.0),
+        default=100.0,
+        help="truth CSV rate, Hz",
+    )
+    out.add_argument(
+        "--site-out",
+        type=output_path,
+        default=None,
+        metavar="JSON",
+        help="write the surveyed site document (what `locate --site` takes)",
     )
     p.set_defaults(func=run)
 
@@ -143,17 +191,16 @@ def site_document(site: Site) -> dict[str, Any]:
     return site_to_document(site)
 
 
-def write_truth_csv(path: Path, trajectory: Trajectory, seconds: float, rate_hz: float) -> int:
+def write_truth_csv(out: TextIO, trajectory: Trajectory, seconds: float, rate_hz: float) -> int:
     """The true pose at ``rate_hz`` over [0, seconds): rows ``t_s,x_mm,y_mm,heading_deg``."""
     if not rate_hz > 0:
         raise SceneError(f"--truth-rate must be > 0 Hz, got {rate_hz}")
     t = np.arange(0.0, seconds, 1.0 / rate_hz)
     x, y, h = trajectory.pose(t)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["t_s", "x_mm", "y_mm", "heading_deg"])
-        for row in zip(t, x, y, h, strict=True):
-            w.writerow([f"{row[0]:.4f}", f"{row[1]:.3f}", f"{row[2]:.3f}", f"{row[3]:.4f}"])
+    w = csv.writer(out)
+    w.writerow(["t_s", "x_mm", "y_mm", "heading_deg"])
+    for row in zip(t, x, y, h, strict=True):
+        w.writerow([f"{row[0]:.4f}", f"{row[1]:.3f}", f"{row[2]:.3f}", f"{row[3]:.4f}"])
     return int(t.size)
 
 
@@ -166,23 +213,25 @@ def stream_paced(
     *,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
+    counter: list[int] | None = None,
 ) -> tuple[int, int]:
     """Write each record's payload when the wall clock reaches its ``t_us``.
 
-    Returns (records, bytes) written. A writer that falls behind does not sleep; it
+    Returns (records, bytes) written; ``counter`` ([records, bytes]) follows them as they
+    go, for a summary after a Ctrl-C. A writer that falls behind does not sleep; it
     catches up as fast as the port takes the bytes.
     """
     start = clock()
-    n_rec = n_bytes = 0
+    count = [0, 0] if counter is None else counter
     for t_us, payload in records:
         delay = start + t_us / 1e6 - clock()
         if delay > 0:
             sleep(delay)
         port.write(payload)
         port.flush()
-        n_rec += 1
-        n_bytes += len(payload)
-    return n_rec, n_bytes
+        count[0] += 1
+        count[1] += len(payload)
+    return count[0], count[1]
 
 
 def _open_serial(port: str) -> Any:
@@ -198,16 +247,14 @@ def _open_serial(port: str) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    outputs = [args.output is not None, args.serial is not None]
-    if sum(outputs) != 1:
-        raise SceneError("give exactly one of -o/--output FILE and --serial PORT")
-    forever = args.seconds == 0
-    if forever and args.serial is None:
-        raise SceneError("--seconds 0 (stream forever) needs --serial")
-    if not forever and not (args.seconds > 0 and math.isfinite(args.seconds)):
-        raise SceneError(f"--seconds must be > 0, got {args.seconds}")
+    if (args.output is None) == (args.serial is None):
+        raise UsageError("give exactly one of -o/--output FILE and --serial PORT")
+    forever = args.seconds is None and args.serial is not None
     if forever and args.truth is not None:
-        raise SceneError("--truth needs a finite --seconds")
+        raise UsageError("--truth with --serial needs --seconds (a streamed run has no end)")
+    outputs = [("-o/--output", args.output), ("--truth", args.truth)]
+    outputs += [("--site-out", args.site_out)]
+    check_outputs(outputs, [("--serial", args.serial)])
 
     em = ErrorModel.preset(args.noise) if args.noise is not None else None
     scene = build_scene(args.scene, seed=args.seed, variant=args.variant, error_model=em)
@@ -224,35 +271,62 @@ def run(args: argparse.Namespace) -> int:
     )
     run_seed = args.run_seed if args.run_seed is not None else args.seed
     emulator = X2Emulator(scene, node_id, trajectory, run_seed, config)
-    seconds = None if forever else float(args.seconds)
+    seconds_: float | None = None
+    if not forever:
+        seconds_ = DEFAULT_FILE_SECONDS if args.seconds is None else float(args.seconds)
 
-    if args.site_out is not None:
-        Path(args.site_out).write_text(json.dumps(site_document(scene.site), indent=2) + "\n")
-    if args.truth is not None:
-        assert seconds is not None
-        write_truth_csv(Path(args.truth), trajectory, seconds, args.truth_rate)
+    with OutputSet() as outs, progress("sim", unit="s", total=seconds_) as bar:
+        if args.site_out is not None:
+            doc = json.dumps(site_document(scene.site), indent=2) + "\n"
+            outs.write("--site-out", args.site_out, doc)
+        if args.truth is not None:
+            assert seconds_ is not None
+            write_truth_csv(outs.text("--truth", args.truth), trajectory, seconds_, args.truth_rate)
+        records = _ticking(emulator.records(seconds_), bar)
+        counter = [0, 0]
+        if args.serial is not None:
+            port = _open_serial(args.serial)
+            try:
+                stream_paced(port, records, counter=counter)
+            except KeyboardInterrupt:
+                outs.commit()  # --site-out: the scene is complete whenever streaming stops
+                raise Interrupted(
+                    f"streamed {counter[0]} records, {counter[1]} bytes to {args.serial}"
+                    + _kept(outs)
+                ) from None
+            finally:
+                port.close()
+            outs.commit()
+            where = args.serial
+        else:
+            fh = outs.binary("-o/--output", args.output)
+            try:
+                _write(fh, records, args.raw, counter)
+            except KeyboardInterrupt:
+                left = "" if args.output == STDIO_PATH else "; every output left as it was"
+                raise Interrupted(
+                    f"after {counter[0]} records ({counter[1]} bytes){left}"
+                ) from None
+            outs.commit()
+            where = "stdout" if args.output == STDIO_PATH else args.output
+    verb = "streamed" if args.serial is not None else "wrote"
+    _summary(f"{verb} {counter[0]} records, {counter[1]} bytes to {where}", emulator)
+    return EXIT_OK
 
-    if args.serial is not None:
-        port = _open_serial(args.serial)
-        try:
-            n_rec, n_bytes = stream_paced(port, emulator.records(seconds))
-        finally:
-            port.close()
-        _summary(f"streamed {n_rec} records, {n_bytes} bytes to {args.serial}", emulator)
-        return 0
 
-    if args.output == "-":
-        n_rec, n_bytes = _write(sys.stdout.buffer, emulator, seconds, args.raw)
-        _summary(f"wrote {n_rec} records, {n_bytes} bytes to stdout", emulator)
-        return 0
-    path = Path(args.output)
-    try:
-        with path.open("wb") as fh:
-            n_rec, n_bytes = _write(fh, emulator, seconds, args.raw)
-    except OSError as exc:
-        raise CaptureError(f"cannot write {path}: {exc.strerror or exc}") from exc
-    _summary(f"wrote {n_rec} records, {n_bytes} bytes to {path}", emulator)
-    return 0
+def _kept(outs: OutputSet) -> str:
+    return f"; wrote {', '.join(outs.committed)}" if outs.committed else ""
+
+
+def _ticking(records: Iterable[tuple[int, bytes]], bar: Any) -> Iterator[tuple[int, bytes]]:
+    """``records`` unchanged; ``bar`` follows their capture time (s)."""
+    shown = 0.0
+    for t_us, payload in records:
+        t = t_us / 1e6
+        if t - shown >= 0.1:
+            bar.update(t - shown)
+            shown = t
+        yield t_us, payload
 
 
 def _first_node(site: Site) -> str:
@@ -261,15 +335,16 @@ def _first_node(site: Site) -> str:
     return site.nodes[0].id
 
 
-def _write(fh: BinaryIO, emulator: X2Emulator, seconds: float | None, raw: bool) -> tuple[int, int]:
-    n_rec = n_bytes = 0
-    for t_us, payload in emulator.records(seconds):
+def _write(
+    fh: BinaryIO, records: Iterable[tuple[int, bytes]], raw: bool, counter: list[int]
+) -> None:
+    """Write ``records`` (raw payloads or ``.x2t`` records); ``counter``: [records, bytes]."""
+    for t_us, payload in records:
         data = payload if raw else encode_record(t_us, payload)
         fh.write(data)
-        n_rec += 1
-        n_bytes += len(data)
+        counter[0] += 1
+        counter[1] += len(data)
     fh.flush()
-    return n_rec, n_bytes
 
 
 def _summary(text: str, emulator: X2Emulator) -> None:

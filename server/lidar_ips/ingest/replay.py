@@ -14,7 +14,7 @@ from lidar_ips.core.x2 import (
     RevolutionAssembler,
     StreamDecoder,
 )
-from lidar_ips.ingest.file_source import FileSource
+from lidar_ips.ingest.file_source import CaptureFormat, FileSource
 
 logger = logging.getLogger(__name__)
 
@@ -26,15 +26,17 @@ class Replay:
     """Decode one capture file; iterate :meth:`batches` or :meth:`revolutions` once.
 
     After iterating, ``stats`` holds the decoder's counters and ``damage`` the file's damage
-    message (None when intact).
+    message (None when intact). ``fmt`` forces the format (``-``, standard input, has no
+    suffix to tell); None follows the suffix (``FileSource``).
     """
 
     path: str | os.PathLike[str]
+    fmt: CaptureFormat | str | None = None
     stats: DecodeStats = field(default_factory=DecodeStats)
     damage: str | None = None
 
     def batches(self) -> Iterator[PacketBatch]:
-        source = FileSource(self.path)
+        source = FileSource(self.path, self.fmt)
         dec = StreamDecoder()
         group: list[tuple[bytes, int | None]] = []
         size = 0
