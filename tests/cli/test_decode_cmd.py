@@ -258,8 +258,7 @@ def test_stdin_raw_and_forced_x2t(
     code, out, err = run(["-", "--json"], capsys)
     assert (code, out) == (2, "")  # stdin has no suffix: the format must be given
     assert err == (
-        "lidar-ips decode: error: reading standard input ('-') needs --format x2t or "
-        "--format raw\n"
+        "lidar-ips decode: error: reading standard input ('-') needs --format x2t or --format raw\n"
     )
     monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
     _, out, _ = run(["-", "--format", "bin", "--json"], capsys)  # bin: raw's other name
@@ -367,8 +366,10 @@ def test_csv_into_missing_directory_is_an_error(
 ) -> None:
     code, out, err = run([str(capture), "--csv", str(tmp_path / "no" / "s.csv")], capsys)
     assert (code, out) == (2, "")  # checked before decoding: no report either
-    assert err == f"lidar-ips decode: error: --csv {tmp_path / 'no' / 's.csv'}: folder " \
+    assert (
+        err == f"lidar-ips decode: error: --csv {tmp_path / 'no' / 's.csv'}: folder "
         f"{tmp_path / 'no'} does not exist\n"
+    )
 
 
 def test_missing_serial_port_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:

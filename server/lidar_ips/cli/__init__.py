@@ -124,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return EXIT_USAGE
-    name = f"lidar-ips {args.command}"
+    name: str = getattr(args, "prog_name", f"lidar-ips {args.command}")
     debug: bool = args.debug
 
     def fail(message: str, code: int) -> int:

@@ -14,6 +14,7 @@ import argparse
 import math
 import os
 import sys
+import textwrap
 from collections.abc import Callable
 from typing import Any, NoReturn, TextIO
 
@@ -98,8 +99,23 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 def add_parser(sub: Any, name: str, **kwargs: Any) -> argparse.ArgumentParser:
     """A sub-command parser with the shared class and help format."""
     kwargs.setdefault("formatter_class", HelpFormatter)
+    for key in ("description", "epilog"):
+        if kwargs.get(key):
+            kwargs[key] = _wrap(kwargs[key])
     parser: argparse.ArgumentParser = sub.add_parser(name, **kwargs)
+    parser.set_defaults(prog_name=parser.prog)  # "lidar-ips bench accuracy", for messages
     return parser
+
+
+def _wrap(text: str, width: int = 88) -> str:
+    """Long lines of a description or epilog wrapped (the formatter keeps text as written,
+    so tables and indented lines stay; only lines over ``width`` are filled)."""
+    return "\n".join(
+        textwrap.fill(line, width, subsequent_indent=" " * (len(line) - len(line.lstrip())))
+        if len(line) > width
+        else line
+        for line in text.splitlines()
+    )
 
 
 # --------------------------------------------------------------------------- option types

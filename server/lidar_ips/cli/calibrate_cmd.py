@@ -79,7 +79,7 @@ def register(sub: Any) -> None:
         metavar=("ID", "FILE"),
         default=[],
         help="a capture (.x2t or raw .bin) taken standing on calibration point ID (repeat; "
-        "required)",
+        "at least one required; default: none)",
     )
     p.add_argument(
         "--walk",

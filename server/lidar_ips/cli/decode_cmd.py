@@ -113,7 +113,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=existing_file(stdin=True),
         help=".x2t capture, raw dump, or - (standard input, needs --format)",
     )
-    src.add_argument("--serial", metavar="PORT", help="read a live X2 on this serial port")
+    src.add_argument(
+        "--serial",
+        metavar="PORT",
+        help="read a live X2 on this serial port (default: none, read FILE)",
+    )
     add_format_option(p)
     p.add_argument(
         "--baud", type=positive_int("baud"), default=BAUD_RATE, help="serial baud rate, bit/s"
@@ -134,13 +138,15 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--record",
         metavar="PATH",
         type=output_path,
-        help="also save the bytes read from the port as a .x2t capture (--serial only)",
+        help="also save the bytes read from the port as a .x2t capture (--serial only; "
+        "default: not saved)",
     )
     p.add_argument(
         "--csv",
         metavar="PATH",
         type=output_path,
-        help="write every sample as CSV ('-': standard output, the report moves to stderr)",
+        help="write every sample as CSV ('-': standard output, the report moves to stderr; "
+        "default: no CSV)",
     )
     out = p.add_mutually_exclusive_group()
     out.add_argument(

@@ -127,8 +127,8 @@ def load_calibration(path: str) -> Calibration:
         )
     try:
         return Calibration.from_document(doc)
-    except LidarIpsError:
-        raise
+    except LidarIpsError as exc:
+        raise CalibrationError(f"calibration {path}: {exc}") from exc
     except (ValueError, TypeError, KeyError, IndexError, ArithmeticError) as exc:
         # The document's own checks live in core.calibration; what they miss must still
         # be a message naming the file, not a traceback (--debug shows the cause).

@@ -73,7 +73,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         subparsers,
         "sim",
         help="simulate an X2 node in a scene (capture file or serial port)",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description="A simulated X2 node in a scene, written as a capture (.x2t or raw "
+        "bytes) or streamed in real time to a serial port.",
         epilog="Path syntax: static[:ID|:X,Y] | line:P,Q[,...] | loop:P,Q,...  | "
         "turn[:ID|:X,Y], options after ';' (speed= mm/s, accel= mm/s^2, dwell= s, wait= s, "
         "heading= deg, rate= deg/s, gait). See docs/simulator.md.\n"
@@ -116,6 +117,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--speed",
         type=positive_float("mm/s"),
         default=DEFAULT_SPEED_MM_S,
+        metavar="MM_S",
         help="walking speed, mm/s",
     )
     motion.add_argument("--gait", action="store_true", help="add the walking gait")
@@ -132,6 +134,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--motor-hz",
         type=number("Hz", ge=1.0, le=12.0),
         default=6.0,
+        metavar="HZ",
         help="revolution rate, Hz (1..12; the X2 runs 5..8)",
     )
     x2.add_argument(
@@ -153,23 +156,34 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     out = p.add_argument_group("output (exactly one of -o and --serial)")
     out.add_argument(
-        "-o", "--output", type=output_path, default=None, help="capture file, '-' for stdout"
+        "-o",
+        "--output",
+        type=output_path,
+        default=None,
+        metavar="FILE",
+        help="capture file (.x2t records, or raw bytes with --raw); '-' for stdout "
+        "(default: none, then --serial)",
     )
     out.add_argument("--raw", action="store_true", help="write a raw .bin stream, no records")
     out.add_argument(
-        "--serial", default=None, metavar="PORT", help="stream in real time to a serial port"
+        "--serial",
+        default=None,
+        metavar="PORT",
+        help="stream in real time to a serial port, 115200 baud (default: none, then -o)",
     )
     out.add_argument(
         "--truth",
         type=output_path,
         default=None,
         metavar="CSV",
-        help="write the true pose track: t_s (s), x_mm, y_mm (mm), heading_deg (deg)",
+        help="write the true pose track: t_s (s), x_mm, y_mm (mm), heading_deg (deg) "
+        "(default: not written)",
     )
     out.add_argument(
         "--truth-rate",
         type=positive_float("Hz", le=10_000.0),
         default=100.0,
+        metavar="HZ",
         help="truth CSV rate, Hz",
     )
     out.add_argument(
@@ -177,7 +191,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=output_path,
         default=None,
         metavar="JSON",
-        help="write the surveyed site document (what `locate --site` takes)",
+        help="write the surveyed site document, what `locate --site` takes (default: not written)",
     )
     p.set_defaults(func=run)
 
