@@ -9,6 +9,8 @@ import json
 import os
 import pty
 import re
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -483,3 +485,102 @@ def test_serial_unplugged_prints_totals_then_fails(
     code, out, _ = run([str(record), "--json"], capsys)  # the recording was kept
     assert code == 0
     assert json.loads(out)["stats"] == live["stats"]
+
+
+# --------------------------------------------------------------------------- output safety
+
+AS_IN_A_TERMINAL = (
+    "import signal, sys\n"
+    # A shell's background jobs start with SIGINT ignored; a terminal's command does not.
+    "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+    "from lidar_ips.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+def test_csv_naming_the_capture_is_refused(
+    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = capture.read_bytes()
+    link = tmp_path / "link.csv"
+    link.symlink_to(capture)
+    for target in (capture, link):
+        code, out, err = run([str(capture), "--csv", str(target)], capsys)
+        assert (code, out) == (2, "")
+        assert err == (
+            f"lidar-ips decode: error: --csv {target} is the same file as FILE {capture}: "
+            "refusing to overwrite an input\n"
+        )
+    assert capture.read_bytes() == before
+
+
+def test_interrupted_file_decode_leaves_the_csv(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = b"".join(x2_packets(2, seed=4))
+    out_csv = tmp_path / "s.csv"
+    out_csv.write_text("previous\n")
+    monkeypatch.setattr(sys, "stdin", SimpleNamespace(buffer=_InterruptingReader(data)))
+    code, _, err = run(["-", "--format", "raw", "--csv", str(out_csv), "--quiet"], capsys)
+    assert code == 130
+    assert err.endswith(f"; {out_csv} left as it was\n")
+    assert out_csv.read_text() == "previous\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv"]
+
+
+def test_seconds_zero_is_refused_for_the_port_too(capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(["--serial", "/dev/ttyUSB0", "--seconds", "0"], capsys)
+    assert code == 2
+    assert err.startswith("lidar-ips decode: error: argument --seconds: must be > 0 (s), got 0")
+
+
+def test_serial_with_no_byte_exits_1_and_records_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    record = tmp_path / "silent.x2t"
+    try:
+        argv = ["--serial", os.ttyname(slave), "--seconds", "0.3", "--record", str(record)]
+        code, out, err = run(argv, capsys)
+    finally:
+        os.close(slave)
+        os.close(master)
+    assert (code, out) == (1, "")
+    assert err == (
+        f"lidar-ips decode: no byte arrived from {argv[1]} in "
+        "0.3 s: is the X2 powered and its Tx wired to the adapter's Rx?; nothing written\n"
+    )
+    assert list(tmp_path.iterdir()) == []  # no 0-byte file pretending to be a capture
+
+
+def test_ctrl_c_on_a_live_port_exits_130_and_keeps_the_recording(
+    streaming_x2: StreamingX2, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    record = tmp_path / "live.x2t"
+    argv = ["decode", "--serial", streaming_x2.port, "--record", str(record), "--json"]
+    proc = subprocess.Popen([sys.executable, "-c", AS_IN_A_TERMINAL, *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        for _ in range(600):  # at work once the recording has bytes
+            parts = [p for p in tmp_path.iterdir() if p.name.startswith(".live.x2t.")]
+            if parts and parts[0].stat().st_size > 2000:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    live = json.loads(out)
+    assert live["interrupted"] is True and live["stats"]["bytes_in"] > 2000
+    assert re.fullmatch(
+        rf"lidar-ips decode: interrupted: after {live['stats']['bytes_in']} bytes from "
+        rf"{re.escape(streaming_x2.port)} \(\d+ revolutions, in the totals above\); kept in "
+        rf"{re.escape(str(record))}\n",
+        err.decode(),
+    ), err
+    code, out2, _ = run([str(record), "--json"], capsys)  # what was read is the capture
+    assert code == 0
+    assert json.loads(out2)["stats"]["bytes_in"] == live["stats"]["bytes_in"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.x2t"]

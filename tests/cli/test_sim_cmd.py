@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import pty
+import re
 import select
+import signal
+import subprocess
+import sys
 import threading
+import time
 import tty
 from pathlib import Path
 
@@ -267,3 +273,140 @@ def test_site_document_of_poles_and_missing_optionals() -> None:
     ]
     assert doc["nodes"][0] == {"id": "n"}
     assert doc["calibration_points"] == [{"id": "X", "x": 0, "y": 0.25}]
+
+
+# --------------------------------------------------------------------------- output safety
+
+AS_IN_A_TERMINAL = (
+    "import signal, sys\n"
+    # A shell's background jobs start with SIGINT ignored; a terminal's command does not.
+    "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+    "from lidar_ips.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+class FakeTerminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_seconds_omitted_is_ten_seconds_to_a_file(tmp_path: Path) -> None:
+    out = tmp_path / "m.x2t"
+    assert main(["sim", "--path", "static:M", "-o", str(out)]) == 0
+    samples, _ = _decode_x2t(out.read_bytes())
+    assert samples == 30_000  # 10 s at 3000 Hz
+
+
+@pytest.mark.parametrize("option", ["--truth", "--site-out", "-o"])
+def test_every_output_is_checked_before_any_is_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], option: str
+) -> None:
+    """A bad --truth or --site-out path fails before the capture (or any other output) is
+    written, with one line naming the option."""
+    paths = {"-o": tmp_path / "m.x2t", "--truth": tmp_path / "t.csv",
+             "--site-out": tmp_path / "s.json"}  # fmt: skip
+    for p in paths.values():
+        p.write_text("previous\n")
+    (tmp_path / "dir").mkdir()
+    label = "-o/--output" if option == "-o" else option
+    missing = tmp_path / "missing" / "x"
+    for bad, message in (
+        (missing, f"{label} {missing}: folder {missing.parent} does not exist"),
+        (tmp_path / "dir", f"{label} {tmp_path / 'dir'}: is a directory, expected a file name"),
+    ):
+        argv = ["sim", "--seconds", "0.5"]
+        for opt, p in paths.items():
+            argv += [opt, str(bad if opt == option else p)]
+        assert main(argv) == 2
+        assert capsys.readouterr().err == f"lidar-ips sim: error: {message}\n"
+    assert all(p.read_text() == "previous\n" for p in paths.values())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir", "m.x2t", "s.json", "t.csv"]
+
+
+def test_two_outputs_naming_one_file_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    same = tmp_path / "x"
+    assert main(["sim", "--seconds", "0.5", "-o", str(same), "--truth", str(same)]) == 2
+    assert capsys.readouterr().err == (
+        f"lidar-ips sim: error: -o/--output and --truth both name {same}\n"
+    )
+    assert not same.exists()
+
+
+def test_truth_with_an_endless_stream_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["sim", "--serial", "/dev/null", "--truth", str(tmp_path / "t.csv")]) == 2
+    assert "--truth with --serial needs --seconds" in capsys.readouterr().err
+
+
+def test_ctrl_c_leaves_every_output_as_it_was(tmp_path: Path) -> None:
+    outs = {"-o": tmp_path / "long.x2t", "--truth": tmp_path / "t.csv",
+            "--site-out": tmp_path / "s.json"}  # fmt: skip
+    for p in outs.values():
+        p.write_text("previous\n")
+    argv = ["sim", "--path", "loop:N,L,G,H", "--seconds", "3600", "--truth-rate", "1"]
+    for opt, p in outs.items():
+        argv += [opt, str(p)]
+    proc = subprocess.Popen([sys.executable, "-c", AS_IN_A_TERMINAL, *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        # At work once the capture's temporary file has grown (an hour takes minutes).
+        for _ in range(600):
+            parts = [p for p in tmp_path.iterdir() if p.name.startswith(".long.x2t.")]
+            if parts and parts[0].stat().st_size > 100_000:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert re.fullmatch(
+        rb"lidar-ips sim: interrupted: after \d+ records \(\d+ bytes\); every output left as "
+        rb"it was\n",
+        err,
+    ), err
+    assert all(p.read_text() == "previous\n" for p in outs.values())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.x2t", "s.json", "t.csv"]
+
+
+def test_progress_bar_on_a_terminal_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    argv = ["sim", "--path", "static:M", "--seconds", "1", "-o", str(tmp_path / "m.x2t")]
+    assert main(argv) == 0
+    assert capsys.readouterr().err.count("\n") == 1  # the summary line, nothing else
+    terminal = FakeTerminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert main(argv) == 0
+    monkeypatch.undo()
+    assert "sim:" in terminal.getvalue() and "\r" in terminal.getvalue()
+
+
+def test_progress_bar_on_a_real_terminal(tmp_path: Path) -> None:
+    """The installed command, its stderr a pty: the bar is drawn (tqdm's own tty test)."""
+    master, slave = pty.openpty()
+    try:
+        done = subprocess.run(
+            [str(Path(sys.executable).parent / "lidar-ips"), "sim", "--seconds", "2", "-o",
+             str(tmp_path / "m.x2t")],
+            stderr=slave, stdout=subprocess.DEVNULL, check=False, timeout=120,
+        )  # fmt: skip
+        os.close(slave)
+        drawn = b""
+        while select.select([master], [], [], 0.5)[0]:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            drawn += chunk
+    finally:
+        os.close(master)
+    assert done.returncode == 0
+    assert b"sim:" in drawn and b"\r" in drawn
+    assert b"lidar-ips sim: wrote" in drawn
