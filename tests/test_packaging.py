@@ -15,9 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_version_flag_prints_package_version(capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["--version"])
-    assert exc.value.code == 0
+    assert main(["--version"]) == 0  # main returns the exit status, never raises it
     assert capsys.readouterr().out.strip() == f"lidar-ips {__version__}"
     assert __version__[0].isdigit()
 
@@ -29,8 +27,7 @@ def test_console_script_runs() -> None:
 
 
 def test_help_lists_the_foundation_commands(capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit):
-        main(["--help"])
+    assert main(["--help"]) == 0
     text = capsys.readouterr().out
     for command in ("sim", "decode"):
         assert command in text

@@ -167,7 +167,6 @@ def test_locate_smooth_labels_every_row_and_keeps_the_times(
 # --------------------------------------------------------------------------- bad input
 
 
-LIDAR_IPS = Path(sys.executable).parent / "lidar-ips"
 AS_IN_A_TERMINAL = (
     "import signal, sys\n"
     # A shell's background jobs (CI runners) start with SIGINT ignored, which Python keeps;
@@ -328,25 +327,24 @@ def test_no_fix_at_all_exits_1_and_writes_nothing(
 
 
 def test_locate_reads_standard_input_with_format(
-    installation: dict[str, Path], tmp_path: Path
+    installation: dict[str, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     site, blob = str(installation["site"]), installation["test"].read_bytes()
-
-    def locate(*extra: str) -> subprocess.CompletedProcess[bytes]:
-        return subprocess.run([str(LIDAR_IPS), "locate", "--site", site, "-", *extra],
-                              input=blob, capture_output=True, check=False)  # fmt: skip
-
-    refused = locate()
-    assert refused.returncode == 2 and refused.stdout == b""
-    assert refused.stderr == (
-        b"lidar-ips locate: error: reading standard input ('-') needs --format x2t or "
-        b"--format raw\n"
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
+    assert main(["locate", "--site", site, "-"]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err == (
+        "lidar-ips locate: error: reading standard input ('-') needs --format x2t or --format raw\n"
     )
-    done = locate("--format", "x2t")
-    assert done.returncode == 0
-    out = tmp_path / "file.csv"
-    assert main(["locate", "--site", site, str(installation["test"]), "-o", str(out)]) == 0
-    assert done.stdout == out.read_bytes()  # stdin and the file give the same poses
+    assert main(["locate", "--site", site, "-", "--format", "x2t"]) == 0
+    from_stdin = capsys.readouterr().out
+    out_csv = tmp_path / "file.csv"
+    assert main(["locate", "--site", site, str(installation["test"]), "-o", str(out_csv)]) == 0
+    assert from_stdin == out_csv.read_text()  # stdin and the file give the same poses
 
 
 def run_interrupted(

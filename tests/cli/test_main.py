@@ -14,7 +14,6 @@ import pytest
 from lidar_ips.cli import build_parser, main
 from lidar_ips.cli.args import EXIT_INTERNAL, EXIT_STATUSES, HelpFormatter
 
-LIDAR_IPS = Path(sys.executable).parent / "lidar-ips"
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 COMMANDS = (["sim"], ["decode"], ["calibrate"], ["locate"], ["bench"], ["bench", "accuracy"])
 
@@ -86,7 +85,7 @@ def test_exit_statuses_in_help_and_in_the_docs(capsys: pytest.CaptureFixture[str
     doc = (DOCS / "cli.md").read_text()
     for code, meaning in EXIT_STATUSES:
         assert re.search(rf"^ +{code}  {re.escape(meaning)}$", out, re.MULTILINE)
-        assert re.search(rf"^\| {code} +\|", doc, re.MULTILINE), code
+        assert re.search(rf"^\| {code} +\| {re.escape(meaning)} \|$", doc, re.MULTILINE), code
 
 
 def test_no_command_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
@@ -136,12 +135,15 @@ def test_a_bug_is_one_line_exit_70_and_debug_shows_it(
     assert list(tmp_path.iterdir()) == []
 
 
-def test_installed_command_and_module_agree(tmp_path: Path) -> None:
-    for cmd in ([str(LIDAR_IPS)], [sys.executable, "-m", "lidar_ips.cli"]):
-        done = subprocess.run([*cmd, "sim", "--seed", "-1", "-o", str(tmp_path / "x.x2t")],
-                              capture_output=True, text=True, check=False)  # fmt: skip
-        assert done.returncode == 2
-        assert done.stderr == (
-            "lidar-ips sim: error: argument --seed: must be >= 0 (seed), got -1 "
-            "(see lidar-ips sim --help)\n"
-        )
+def test_module_entry_point(tmp_path: Path) -> None:
+    """``python -m lidar_ips.cli`` (the console script is tested in test_packaging)."""
+    done = subprocess.run(
+        [sys.executable, "-m", "lidar_ips.cli", "sim", "--seed", "-1", "-o", "x.x2t"],
+        capture_output=True, text=True, check=False, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr == (
+        "lidar-ips sim: error: argument --seed: must be >= 0 (seed), got -1 "
+        "(see lidar-ips sim --help)\n"
+    )
+    assert list(tmp_path.iterdir()) == []
