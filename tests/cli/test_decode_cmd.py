@@ -9,6 +9,8 @@ import json
 import os
 import pty
 import re
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -255,7 +257,13 @@ def test_stdin_raw_and_forced_x2t(
     assert timed["source"] == "<stdin>"
     assert timed["records"] == 12
     monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
-    _, out, _ = run(["-", "--json"], capsys)
+    code, out, err = run(["-", "--json"], capsys)
+    assert (code, out) == (2, "")  # stdin has no suffix: the format must be given
+    assert err == (
+        "lidar-ips decode: error: reading standard input ('-') needs --format x2t or --format raw\n"
+    )
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(blob)))
+    _, out, _ = run(["-", "--format", "bin", "--json"], capsys)  # bin: raw's other name
     raw = json.loads(out)
     assert raw["format"] == "raw"
     # Read as raw, the record headers are garbage between packets, yet no packet is lost.
@@ -281,8 +289,12 @@ def test_interrupted_file_decode_prints_totals_and_exits_130(
 ) -> None:
     data = b"".join(x2_packets(2, seed=4))
     monkeypatch.setattr(sys, "stdin", SimpleNamespace(buffer=_InterruptingReader(data)))
-    code, out, _ = run(["-", "--json"], capsys)
+    code, out, err = run(["-", "--format", "raw", "--json"], capsys)
     assert code == 130
+    assert err.splitlines() == [
+        f"lidar-ips decode: interrupted: after {len(data)} bytes of <stdin> (2 revolutions, "
+        "in the totals above)"
+    ]
     doc = json.loads(out)
     assert doc["interrupted"] is True
     assert doc["stats"]["bytes_in"] == len(data)
@@ -330,27 +342,36 @@ def test_docs_example_decodes_to_the_documented_csv(
         ["a.bin", "--json", "--quiet"],
     ],
 )
-def test_bad_usage_exits_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as info:
-        main(["decode", *argv])
-    assert info.value.code == 2
-    assert "usage: lidar-ips decode" in capsys.readouterr().err
+def test_bad_usage_exits_2(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    dump = tmp_path / "a.bin"
+    dump.write_bytes(b"".join(x2_packets(1, seed=2)))
+    argv = [str(dump) if a == "a.bin" else a for a in argv]
+    assert main(["decode", *argv]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lidar-ips decode: error: "), err
 
 
 def test_missing_file_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run([str(tmp_path / "none.x2t")], capsys)
     assert code == 2
     assert out == ""
-    assert err.startswith("lidar-ips decode: error: cannot open capture ")
+    assert err.startswith("lidar-ips decode: error: argument FILE: ")
     assert "none.x2t: no such file" in err
 
 
 def test_csv_into_missing_directory_is_an_error(
     capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, _, err = run([str(capture), "--csv", str(tmp_path / "no" / "s.csv")], capsys)
-    assert code == 2
-    assert "cannot write CSV" in err
+    code, out, err = run([str(capture), "--csv", str(tmp_path / "no" / "s.csv")], capsys)
+    assert (code, out) == (2, "")  # checked before decoding: no report either
+    assert (
+        err == f"lidar-ips decode: error: --csv {tmp_path / 'no' / 's.csv'}: folder "
+        f"{tmp_path / 'no'} does not exist\n"
+    )
 
 
 def test_missing_serial_port_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
@@ -464,3 +485,102 @@ def test_serial_unplugged_prints_totals_then_fails(
     code, out, _ = run([str(record), "--json"], capsys)  # the recording was kept
     assert code == 0
     assert json.loads(out)["stats"] == live["stats"]
+
+
+# --------------------------------------------------------------------------- output safety
+
+AS_IN_A_TERMINAL = (
+    "import signal, sys\n"
+    # A shell's background jobs start with SIGINT ignored; a terminal's command does not.
+    "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+    "from lidar_ips.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+def test_csv_naming_the_capture_is_refused(
+    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = capture.read_bytes()
+    link = tmp_path / "link.csv"
+    link.symlink_to(capture)
+    for target in (capture, link):
+        code, out, err = run([str(capture), "--csv", str(target)], capsys)
+        assert (code, out) == (2, "")
+        assert err == (
+            f"lidar-ips decode: error: --csv {target} is the same file as FILE {capture}: "
+            "refusing to overwrite an input\n"
+        )
+    assert capture.read_bytes() == before
+
+
+def test_interrupted_file_decode_leaves_the_csv(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = b"".join(x2_packets(2, seed=4))
+    out_csv = tmp_path / "s.csv"
+    out_csv.write_text("previous\n")
+    monkeypatch.setattr(sys, "stdin", SimpleNamespace(buffer=_InterruptingReader(data)))
+    code, _, err = run(["-", "--format", "raw", "--csv", str(out_csv), "--quiet"], capsys)
+    assert code == 130
+    assert err.endswith(f"; {out_csv} left as it was\n")
+    assert out_csv.read_text() == "previous\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv"]
+
+
+def test_seconds_zero_is_refused_for_the_port_too(capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(["--serial", "/dev/ttyUSB0", "--seconds", "0"], capsys)
+    assert code == 2
+    assert err.startswith("lidar-ips decode: error: argument --seconds: must be > 0 (s), got 0")
+
+
+def test_serial_with_no_byte_exits_1_and_records_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    record = tmp_path / "silent.x2t"
+    try:
+        argv = ["--serial", os.ttyname(slave), "--seconds", "0.3", "--record", str(record)]
+        code, out, err = run(argv, capsys)
+    finally:
+        os.close(slave)
+        os.close(master)
+    assert (code, out) == (1, "")
+    assert err == (
+        f"lidar-ips decode: no byte arrived from {argv[1]} in "
+        "0.3 s: is the X2 powered and its Tx wired to the adapter's Rx?; nothing written\n"
+    )
+    assert list(tmp_path.iterdir()) == []  # no 0-byte file pretending to be a capture
+
+
+def test_ctrl_c_on_a_live_port_exits_130_and_keeps_the_recording(
+    streaming_x2: StreamingX2, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    record = tmp_path / "live.x2t"
+    argv = ["decode", "--serial", streaming_x2.port, "--record", str(record), "--json"]
+    proc = subprocess.Popen([sys.executable, "-c", AS_IN_A_TERMINAL, *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        for _ in range(600):  # at work once the recording has bytes
+            parts = [p for p in tmp_path.iterdir() if p.name.startswith(".live.x2t.")]
+            if parts and parts[0].stat().st_size > 2000:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    live = json.loads(out)
+    assert live["interrupted"] is True and live["stats"]["bytes_in"] > 2000
+    assert re.fullmatch(
+        rf"lidar-ips decode: interrupted: after {live['stats']['bytes_in']} bytes from "
+        rf"{re.escape(streaming_x2.port)} \(\d+ revolutions, in the totals above\); kept in "
+        rf"{re.escape(str(record))}\n",
+        err.decode(),
+    ), err
+    code, out2, _ = run([str(record), "--json"], capsys)  # what was read is the capture
+    assert code == 0
+    assert json.loads(out2)["stats"]["bytes_in"] == live["stats"]["bytes_in"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.x2t"]
