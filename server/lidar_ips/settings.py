@@ -23,13 +23,14 @@ in ``LIDAR_IPS_PROT`` would otherwise leave the port at its default without a wo
 from __future__ import annotations
 
 import os
+import secrets
 import tomllib
 from collections.abc import Mapping
 from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import (
     BaseSettings,
     EnvSettingsSource,
@@ -177,6 +178,22 @@ class Settings(BaseSettings):
         description="Range measurements held before new ones are dropped (shed first).",
     )
     log_level: LogLevel = Field(default="info", description="Gateway log level.")
+    secret_key: SecretStr | None = Field(
+        default=None,
+        min_length=16,
+        description=(
+            "Signs the short-lived WebSocket tickets of browsers. Default: a random key made "
+            "once and kept in data_dir/secret_key (mode 0600). Set the same value on every "
+            "gateway process that shares a database, so each accepts the others' tickets."
+        ),
+    )
+    public_url: str | None = Field(
+        default=None,
+        description=(
+            "The address users reach the gateway at (behind a reverse proxy), printed at "
+            "start; default http://HOST:PORT."
+        ),
+    )
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -200,6 +217,26 @@ class Settings(BaseSettings):
     def recordings_dir(self) -> Path:
         """Where raw streams are recorded (``record_raw_streams``)."""
         return self.data_dir / "recordings"
+
+    def signing_secret(self) -> bytes:
+        """``secret_key``, or the key kept in ``data_dir/secret_key`` (made on first use)."""
+        if self.secret_key is not None:
+            return self.secret_key.get_secret_value().encode("utf-8")
+        path = self.data_dir / "secret_key"
+        try:
+            return path.read_bytes()
+        except FileNotFoundError:
+            pass
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        key = secrets.token_urlsafe(32).encode("ascii")
+        # O_EXCL: two processes starting at once on one data_dir agree on the first key.
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            return path.read_bytes()
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(key)
+        return key
 
     @property
     def worker_count(self) -> int:

@@ -149,3 +149,35 @@ def test_a_failing_engine_is_restarted_and_the_other_node_is_untouched() -> None
     bad = [_key(p) for r in results if r.node_id == "bad" and not r.error for p in r.poses]
     assert good == _offline(cap)
     assert bad == good  # the restarted engine positions the same stream the same way
+
+
+def test_a_stream_break_flushes_the_tail_and_a_state_comes_with_the_next_result() -> None:
+    cap = _capture("static:M", 2.0, 1)
+    results: list[JobResult] = []
+    recs = list(cap.records)
+    # the first stream ends inside a packet: its 5 trailing bytes must not join the next
+    cut_t, cut_payload = recs[len(recs) // 2]
+
+    async def main() -> None:
+        pool = EnginePool(results.append, workers=1)
+        pool.add_node("a", lambda: NodeProcessor(_engine()))
+        for t_us, payload in recs[: len(recs) // 2]:
+            pool.submit("a", payload, t_us)
+        pool.submit("a", cut_payload[:5], cut_t)
+        pool.break_stream("a")
+        for t_us, payload in recs[len(recs) // 2 + 1 :]:
+            pool.submit("a", payload, t_us)
+        await pool.drain("a")
+        pool.request_state("a")
+        await pool.drain("a")
+        await pool.close()
+
+    asyncio.run(main())
+    stats = DecodeStats()
+    for r in results:
+        stats.add(r.stats)
+    assert stats.truncated_packets == 1  # the cut packet, counted once at the break
+    states = [r.state for r in results if r.state is not None]
+    assert len(states) == 1 and states[0]["revolutions"] > 5
+    poses = [p for r in results for p in r.poses]
+    assert sum(p.has_fix for p in poses) >= len(poses) - 4  # acquisition, then a fix each

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -40,8 +41,11 @@ from lidar_ips.errors import LidarIpsError
 
 log = logging.getLogger(__name__)
 
-#: one chunk of a node's stream: its X2 bytes and the node-clock microsecond of its first byte
+#: one chunk of a node's stream: its X2 bytes and the engine-time microsecond of its first byte
 Chunk = tuple[bytes, int | None]
+#: the end of one byte stream and the start of another (a node that rebooted): the decoder's
+#: tail is flushed so that a packet cut off at the end of one cannot join the next
+STREAM_BREAK: Chunk = (b"", None)
 
 
 @dataclass
@@ -54,6 +58,10 @@ class JobResult:
     bytes_in: int
     error: str | None = None
     final: bool = False
+    state: dict[str, Any] | None = None
+    """The engine's state after the job, when asked for (:meth:`EnginePool.request_state`)."""
+    submitted_s: float = 0.0
+    """``time.monotonic()`` when the oldest chunk of the job was submitted (for latency)."""
 
 
 class NodeProcessor:
@@ -66,8 +74,17 @@ class NodeProcessor:
     def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
         """Decode ``chunks`` in order and position the revolutions they complete."""
         before = _copy_stats(self.decoder.stats)
-        batch = self.decoder.feed_many(chunks)
-        poses = self.engine.feed(batch)
+        poses: list[PoseRecord] = []
+        start = 0
+        for i, chunk in enumerate([*chunks, STREAM_BREAK]):
+            if chunk is not STREAM_BREAK:
+                continue
+            if i > start:
+                poses += self.engine.feed(self.decoder.feed_many(chunks[start:i]))
+            if i < len(chunks):  # a real break, not the end of this job
+                poses += self.engine.feed(self.decoder.finish())
+                self.decoder = _continued(self.decoder)
+            start = i + 1
         return poses, _stats_delta(self.decoder.stats, before)
 
     def finish(self) -> tuple[list[PoseRecord], DecodeStats]:
@@ -79,6 +96,21 @@ class NodeProcessor:
     def checkpoint(self) -> dict[str, Any]:
         """The engine's state (JSON-able) for the database, so a restart resumes the track."""
         return self.engine.to_state()
+
+
+def _continued(old: StreamDecoder) -> StreamDecoder:
+    """A fresh decoder for the next stream that keeps counting where ``old`` stopped."""
+    new = StreamDecoder()
+    new.stats.add(old.stats)
+    return new
+
+
+def _job(
+    processor: NodeProcessor, chunks: list[Chunk], want_state: bool
+) -> tuple[list[PoseRecord], DecodeStats, dict[str, Any] | None]:
+    """One worker job: the chunks, then the state if it was asked for."""
+    poses, stats = processor.process(chunks) if chunks else ([], DecodeStats())
+    return poses, stats, processor.checkpoint() if want_state else None
 
 
 def _copy_stats(st: DecodeStats) -> DecodeStats:
@@ -116,6 +148,8 @@ class _Node:
     pending: deque[Chunk] = field(default_factory=deque)
     running: bool = False
     closing: bool = False
+    want_state: bool = False
+    oldest_submit_s: float = 0.0
     stats: NodeQueueStats = field(default_factory=NodeQueueStats)
     idle: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -174,6 +208,8 @@ class EnginePool:
             raise LidarIpsError(f"node {node_id!r} is not attached to the engine pool")
         if not data:
             return
+        if not node.pending:
+            node.oldest_submit_s = time.monotonic()
         node.pending.append((data, t_us))
         st = node.stats
         st.pending_bytes += len(data)
@@ -184,6 +220,23 @@ class EnginePool:
             st.dropped_bytes += len(old)
             st.dropped_chunks += 1
         st.max_pending_bytes_seen = max(st.max_pending_bytes_seen, st.pending_bytes)
+        if not node.running:
+            self._start(node_id, node)
+
+    def break_stream(self, node_id: str) -> None:
+        """The node's byte stream ended and a new one begins (``STREAM_BREAK``)."""
+        node = self._nodes[node_id]
+        if not node.pending:
+            node.oldest_submit_s = time.monotonic()
+        node.pending.append(STREAM_BREAK)
+        if not node.running:
+            self._start(node_id, node)
+
+    def request_state(self, node_id: str) -> None:
+        """Ask for the engine's state with the node's next result (its checkpoint); taken on
+        the worker between two jobs, so it is always a consistent state."""
+        node = self._nodes[node_id]
+        node.want_state = True
         if not node.running:
             self._start(node_id, node)
 
@@ -230,11 +283,15 @@ class EnginePool:
         node.stats.pending_bytes = 0
         node.running = True
         node.idle.clear()
+        want_state, node.want_state = node.want_state, False
+        submitted = node.oldest_submit_s
         loop = asyncio.get_running_loop()
-        fut = loop.run_in_executor(self._executor, node.processor.process, chunks)
-        fut.add_done_callback(lambda f: self._done(node_id, node, f, size))
+        fut = loop.run_in_executor(self._executor, _job, node.processor, chunks, want_state)
+        fut.add_done_callback(lambda f: self._done(node_id, node, f, size, submitted))
 
-    def _done(self, node_id: str, node: _Node, fut: asyncio.Future[Any], size: int) -> None:
+    def _done(
+        self, node_id: str, node: _Node, fut: asyncio.Future[Any], size: int, submitted: float
+    ) -> None:
         node.running = False
         st = node.stats
         st.jobs += 1
@@ -252,11 +309,15 @@ class EnginePool:
                 exc_info=exc,
             )
             node.processor = node.factory()
-            self._on_result(JobResult(node_id, [], DecodeStats(), size, repr(exc)))
+            self._on_result(
+                JobResult(node_id, [], DecodeStats(), size, repr(exc), submitted_s=submitted)
+            )
         else:
-            poses, stats = fut.result()
-            self._on_result(JobResult(node_id, poses, stats, size))
-        if node.pending and not node.closing:
+            poses, stats, state = fut.result()
+            self._on_result(
+                JobResult(node_id, poses, stats, size, state=state, submitted_s=submitted)
+            )
+        if (node.pending or node.want_state) and not node.closing:
             self._start(node_id, node)
         else:
             node.idle.set()

@@ -13,7 +13,6 @@ Missing rows raise :class:`NotFoundError`, duplicates :class:`ConflictError`. Se
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -27,6 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from lidar_ips.core.site import CalibrationPoint, InitialPose, NodeConfig, ReferencePoint, Site
+from lidar_ips.credentials import digest, matches
 from lidar_ips.errors import ConflictError, NotFoundError, StorageError
 from lidar_ips.storage.models import (
     API_ROLES,
@@ -53,19 +53,13 @@ MAX_PAGE = 10_000
 
 
 def hash_secret(secret: str) -> str:
-    """SHA-256 hex of a node token or API key.
-
-    The secrets are random (>= 128 bits), so a fast hash is enough: there is nothing to
-    brute-force. Compare with :func:`secret_matches` (constant time).
-    """
-    return hashlib.sha256(secret.encode("utf-8")).hexdigest()
+    """SHA-256 hex of a node token or API key (:func:`lidar_ips.credentials.digest`)."""
+    return digest(secret)
 
 
 def secret_matches(secret: str, stored_hash: str | None) -> bool:
     """Whether ``secret`` hashes to ``stored_hash``, in time independent of where they differ."""
-    if stored_hash is None:
-        return False
-    return hmac.compare_digest(hash_secret(secret), stored_hash)
+    return stored_hash is not None and matches(secret, stored_hash)
 
 
 def to_us(t: datetime) -> int:

@@ -1,4 +1,4 @@
-"""Keys, tokens and tickets (lidar_ips.api.auth)."""
+"""The project's credentials (lidar_ips.credentials): keys, tokens, tickets."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.api.auth import (
+from lidar_ips.credentials import (
     AuthError,
     Role,
     bearer,
