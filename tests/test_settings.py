@@ -23,7 +23,7 @@ INT_BOUNDS = {
     ("workers",): (0, 256),
     ("raw_retention_days",): (0, 36_500),
     ("write_batch_size",): (1, 100_000),
-    ("limits", "max_frame_bytes"): (64, 16 * 1024 * 1024),
+    ("limits", "max_frame_bytes"): (118, 8192),
     ("limits", "connection_attempts_per_minute"): (1, 100_000),
 }
 

@@ -42,6 +42,7 @@ from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError
 
 from lidar_ips.errors import SettingsError
+from lidar_ips.protocol import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_BYTES, MIN_MAX_FRAME_BYTES
 
 ENV_PREFIX = "LIDAR_IPS_"
 CONFIG_ENV = "LIDAR_IPS_CONFIG"
@@ -87,12 +88,13 @@ class Limits(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     max_frame_bytes: int = Field(
-        default=65_536,
-        ge=64,
-        le=16 * 1024 * 1024,
+        default=DEFAULT_MAX_FRAME_BYTES,
+        ge=MIN_MAX_FRAME_BYTES,
+        le=MAX_FRAME_BYTES,
         description=(
-            "Largest node frame accepted, bytes (header + X2 packets). A 100 ms frame of an "
-            "X2 at 115200 baud is about 1.2 kB; larger frames are counted as bad and dropped."
+            "Largest node message accepted, bytes (header + X2 packets), announced to nodes "
+            "in WELCOME (docs/protocol.md). A 100 ms frame of an X2 is about 1.2 kB; larger "
+            "messages are counted as bad and dropped."
         ),
     )
     max_body_bytes: int = Field(

@@ -78,6 +78,9 @@ class LinkConfig:
     ack_interval_ms: int = DEFAULT_ACK_INTERVAL_MS
     status_interval_s: int = DEFAULT_STATUS_INTERVAL_S
     hello_timeout_ms: int = HELLO_TIMEOUT_MS
+    decode: bool = True
+    """Keep deliveries for :meth:`GatewayLink.take_packets`. The gateway passes False: it
+    decodes on its engine workers, off the event loop, from ``LinkEvents.deliveries``."""
     report_interval_s: float = 10.0
 
     def __post_init__(self) -> None:
@@ -373,7 +376,8 @@ class GatewayLink:
         fit = self.clock.observe(frame.node_clock_us, now_s)
         d = Delivery(self.boot_id, frame, now_s, fit.to_gateway(frame.node_clock_us * 1e-6))
         ev.deliveries.append(d)
-        self._pending.append(d)
+        if self.config.decode:
+            self._pending.append(d)
         self._count_unacked(ev, now_s)
 
     # ------------------------------------------------------------------ decoding

@@ -1,0 +1,233 @@
+"""The live path end to end over real sockets: a node streams a simulated capture through
+the ingest protocol, poses arrive on the push socket and in the database, as the offline
+engine computes them."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import pytest
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed
+
+from lidar_ips.core.engine import PositioningEngine
+from lidar_ips.core.x2 import StreamDecoder
+from lidar_ips.credentials import Role
+from lidar_ips.ingest.uplink import NodeUplink
+from lidar_ips.protocol import CloseCode
+from lidar_ips.sim.scenes import build_scene
+from lidar_ips.sim.trajectories import parse_path
+from lidar_ips.sim.x2_emulator import Capture, render
+from lidar_ips.storage import repository as repo
+
+from ._gateway import Running, running_gateway
+
+SCENE = build_scene("paper-room", seed=3, variant="nominal")
+
+
+@cache
+def _capture(path: str = "static:M", seconds: float = 3.0, seed: int = 1) -> Capture:
+    traj = parse_path(path, SCENE.site, node_id="cart-1")
+    return render(SCENE, "cart-1", traj, seconds, seed=seed)
+
+
+def _offline(cap: Capture) -> dict[int, tuple[float, float]]:
+    """Revolution -> (x, y) of every fix of the offline engine on ``cap``."""
+    dec = StreamDecoder()
+    eng = PositioningEngine(SCENE.site, "cart-1")
+    recs = eng.feed(dec.feed_many([(p, t) for t, p in cap.records]))
+    recs += eng.feed(dec.finish()) + eng.finish()
+    return {r.revolution: (r.x_mm, r.y_mm) for r in recs if r.has_fix}
+
+
+async def _pump(ws: ClientConnection, up: NodeUplink, now_us: int) -> None:
+    """Read what the gateway sent (WELCOME, ACKs) without waiting; send what it triggers."""
+    while True:
+        try:
+            msg = await asyncio.wait_for(ws.recv(), 0.001)
+        except TimeoutError:
+            return
+        for out in up.on_message(msg if isinstance(msg, bytes) else msg.encode(), now_us):
+            await ws.send(out)
+
+
+async def _stream(
+    gw: Running,
+    node: str,
+    token: str,
+    cap: Capture,
+    *,
+    stop_after: int | None = None,
+    up: NodeUplink | None = None,
+    start: int = 0,
+) -> tuple[NodeUplink, int]:
+    """Stream ``cap``'s records from index ``start`` as a node would; returns where it
+    stopped (after ``stop_after`` records the socket is dropped without a close)."""
+    up = up or NodeUplink(boot_id=0x1234)
+    headers = {"Authorization": f"Bearer {token}"}
+    async with connect(f"{gw.ws}/api/v1/nodes/{node}/stream", additional_headers=headers) as ws:
+        await ws.send(up.connect())
+        msg = await ws.recv()
+        for out in up.on_message(msg if isinstance(msg, bytes) else msg.encode(), 0):
+            await ws.send(out)
+        i = start
+        for i, (t_us, payload) in enumerate(cap.records[start:], start):
+            for out in up.feed_samples(payload, t_us, t_us):
+                await ws.send(out)
+            await _pump(ws, up, t_us)
+            if stop_after is not None and i - start + 1 >= stop_after:
+                ws.transport.abort()  # a Wi-Fi drop: no close frame
+                return up, i + 1
+        end = cap.records[-1][0] + 1_000_000
+        for out in up.poll(end):
+            await ws.send(out)
+        deadline = time.monotonic() + 5
+        while up.oldest_seq < up.next_seq and time.monotonic() < deadline:
+            await _pump(ws, up, end)
+            await asyncio.sleep(0.02)
+    return up, len(cap.records)
+
+
+async def _subscribe(gw: Running, key: str, into: list[dict[str, Any]]) -> asyncio.Task[None]:
+    ws = await connect(
+        f"{gw.ws}/api/v1/ws/poses?node=cart-1",
+        additional_headers={"Authorization": f"Bearer {key}"},
+    )
+
+    async def read() -> None:
+        try:
+            async for text in ws:
+                data = json.loads(text)
+                into.extend(data if isinstance(data, list) else [data])
+        except ConnectionClosed:
+            pass
+
+    return asyncio.create_task(read())
+
+
+def test_a_streamed_capture_gives_the_offline_poses_live_and_in_the_database(
+    tmp_path: Path,
+) -> None:
+    cap = _capture()
+    pushed: list[dict[str, Any]] = []
+
+    async def main() -> tuple[int, Any]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            key = await gw.add_key(Role.viewer)
+            reader = await _subscribe(gw, key, pushed)
+            await asyncio.sleep(0.1)
+            await _stream(gw, "cart-1", token, cap)
+            await gw.gateway.nodes.end("cart-1")  # finish the engine now, not after the grace
+            await asyncio.sleep(0.2)
+            reader.cancel()
+        # the gateway stopped: everything it accepted is in the database
+        async with running_gateway(tmp_path) as gw2, gw2.gateway.sessions() as db:
+            node = await repo.get_node(db, "cart-1")
+            page = await repo.pose_history(db, node.id, limit=1000)
+            return node.id, page
+
+    _, page = asyncio.run(main())
+    offline = _offline(cap)
+    assert len(offline) > 10
+    # Node-side framing re-stamps each packet to the microsecond (docs/protocol.md), so the
+    # gateway's engine sees times within 1 us of the offline decoder's: the same poses to
+    # well under a millimetre.
+    # The push socket may supersede poses that came in one burst (a capture streamed faster
+    # than real time); each one it sent is the offline engine's pose of that revolution.
+    live = [p for p in pushed if p["type"] == "pose" and p["x_mm"] is not None]
+    assert live and live[-1]["revolution"] == max(offline)
+    for p in live:
+        x, y = offline[p["revolution"]]
+        assert abs(p["x_mm"] - x) < 1.0 and abs(p["y_mm"] - y) < 1.0
+        assert (
+            p["node"] == "cart-1" and p["site"] == SCENE.site.name and p["quality"] != "acquiring"
+        )
+        assert p["t"].endswith("Z") and len(p["cov_mm2"]) == 3 and p["sigma_mm"] > 0
+    # The database has every one of them.
+    stored = {r.revolution: (r.x_mm, r.y_mm) for r in page.poses if r.x_mm is not None}
+    assert stored.keys() == offline.keys()
+    for rev, (x, y) in offline.items():
+        assert abs(stored[rev][0] - x) < 1.0 and abs(stored[rev][1] - y) < 1.0
+    statuses = [p for p in pushed if p["type"] == "node_status"]
+    assert statuses and statuses[0]["state"] == "online"
+
+
+def test_a_node_dropped_mid_stream_resends_and_nothing_is_lost_or_doubled(
+    tmp_path: Path,
+) -> None:
+    cap = _capture(seconds=3.0)
+
+    async def main() -> tuple[int, int, int, list[int]]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            up, at = await _stream(gw, "cart-1", token, cap, stop_after=len(cap.records) // 2)
+            unacked = up.next_seq - up.oldest_seq
+            up.disconnect()
+            await asyncio.sleep(0.1)
+            await _stream(gw, "cart-1", token, cap, up=up, start=at)
+            c = gw.gateway.nodes.sessions["cart-1"].link.counters
+            frames, lost = c.frames, c.frames_lost
+            await gw.gateway.nodes.end("cart-1")
+            await gw.gateway.writer.flush()
+            async with gw.gateway.sessions() as db:
+                node = await repo.get_node(db, "cart-1")
+                page = await repo.pose_history(db, node.id, limit=1000)
+            return frames, lost, unacked, [r.revolution for r in page.poses if r.x_mm is not None]
+
+    frames, lost, unacked, revolutions = asyncio.run(main())
+    assert unacked > 0  # the drop left frames to resend
+    assert lost == 0
+    assert frames > 20
+    assert len(revolutions) == len(set(revolutions))  # nothing twice
+    assert set(revolutions) == set(_offline(cap))  # nothing missing
+
+
+@pytest.mark.parametrize(
+    ("token_of", "code"),
+    [
+        (lambda t: None, CloseCode.UNAUTHORIZED),
+        (lambda t: "not-a-token", CloseCode.UNAUTHORIZED),
+        (lambda t: t[:-4] + "AAAA", CloseCode.FORBIDDEN),
+    ],
+)
+def test_bad_node_credentials_are_refused_with_the_protocol_close_codes(
+    tmp_path: Path, token_of: Any, code: CloseCode
+) -> None:
+    async def main() -> int | None:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            bad = token_of(token)
+            headers = {"Authorization": f"Bearer {bad}"} if bad else {}
+            async with connect(
+                f"{gw.ws}/api/v1/nodes/cart-1/stream", additional_headers=headers
+            ) as ws:
+                with pytest.raises(ConnectionClosed) as info:
+                    await ws.recv()
+                return info.value.rcvd.code if info.value.rcvd else None
+
+    assert asyncio.run(main()) == code
+
+
+def test_an_unknown_node_is_refused(tmp_path: Path) -> None:
+    async def main() -> int | None:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            headers = {"Authorization": f"Bearer {token}"}
+            async with connect(
+                f"{gw.ws}/api/v1/nodes/cart-9/stream", additional_headers=headers
+            ) as ws:
+                with pytest.raises(ConnectionClosed) as info:
+                    await ws.recv()
+                return info.value.rcvd.code if info.value.rcvd else None
+
+    assert asyncio.run(main()) == CloseCode.UNKNOWN_NODE
