@@ -19,7 +19,18 @@ import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.core.site import Site
+from lidar_ips.core.limits import (
+    MAX_ANGLE_DEG,
+    MAX_COORDINATE_MM,
+    MAX_PLATE_WIDTH_MM,
+    MAX_POLE_RADIUS_MM,
+    MIN_PLATE_WIDTH_MM,
+    MIN_POLE_RADIUS_MM,
+    MIN_REFERENCE_POINTS,
+    MIN_REFERENCE_SEPARATION_MM,
+    MIN_REFERENCE_SPREAD_MM,
+)
+from lidar_ips.core.site import Site, point_set_width
 from lidar_ips.errors import SiteError
 from lidar_ips.site_document import (
     OUTLINE_TOLERANCE_MM,
@@ -91,21 +102,20 @@ def test_paper_document_parses_to_the_site() -> None:
     assert [c.id for c in site.calibration_points] == ["M", "N"]
 
 
+THREE_REFS: list[Doc] = [
+    {"id": "A", "kind": "plate", "x": 1e6, "y": -5, "facing_deg": 720.5},
+    {"id": "B", "kind": "pole", "x": 0, "y": 0, "radius_mm": 5},
+    {"id": "C", "kind": "plate", "x": 0, "y": 3000, "facing_deg": 0, "width_mm": 20},
+]
+
+
 def test_minimal_document_without_optional_parts() -> None:
-    doc = {
-        "name": "r",
-        "reference_points": [{"id": "A", "kind": "plate", "x": 1e9, "y": -5, "facing_deg": 720.5}],
-    }
+    doc = {"name": "r", "reference_points": copy.deepcopy(THREE_REFS)}
     site = parse_site(doc)
     assert site.outline is None and site.nodes == () and site.calibration_points == ()
     assert site.reference_points[0].facing_deg == 720.5  # kept as given, not normalised
-    assert parse_site({"name": "r", "reference_points": [], "nodes": []}).nodes == ()
-    assert (
-        parse_site({"name": "r", "reference_points": [], "nodes": [{"id": "n"}]})
-        .nodes[0]
-        .heading_deg
-        is None
-    )
+    assert parse_site(doc | {"nodes": []}).nodes == ()
+    assert parse_site(doc | {"nodes": [{"id": "n"}]}).nodes[0].heading_deg is None
 
 
 def test_points_on_or_within_tolerance_of_the_outline_are_accepted() -> None:
@@ -295,19 +305,19 @@ REJECTIONS: list[tuple[str, Mutation, str, str]] = [
         "zero radius",
         _set(("reference_points", 2, "radius_mm"), 0),
         "reference_points[2].radius_mm",
-        "must be > 0",
+        "must be within [5, 2000] mm (documented limit), got 0",
     ),
     (
         "neg radius",
         _set(("reference_points", 2, "radius_mm"), -1.5),
         "reference_points[2].radius_mm",
-        "must be > 0, got -1.5",
+        "must be within [5, 2000] mm (documented limit), got -1.5",
     ),
     (
         "zero width",
         _set(("reference_points", 0, "width_mm"), 0.0),
         "reference_points[0].width_mm",
-        "must be > 0",
+        "must be within [20, 5000] mm (documented limit), got 0.0",
     ),
     # kinds
     (
@@ -533,7 +543,7 @@ def test_invalid_document_in_a_file_names_file_and_fields(tmp_path: Path) -> Non
         ("s.yaml", "- 1\n", "document: expected an object, got array"),
         ("s.yaml", "name: r\nreference_points: []\n? [1, 2]\n: 3\n", "unhashable key"),
         ("s.yaml", "name: 2024-01-01\nreference_points: []\n", "name: expected a string, got date"),
-        ("s.yaml", "name: r\nreference_points: &a [*a]\n", "line 2, column 19: invalid YAML"),
+        ("s.yaml", "name: r\nreference_points: &a [*a]\n", "line 2, column 23: invalid YAML: aliases"),
         ("s.yaml", "name: r\nreference_points: !!python/object:os.system {}\n", "invalid YAML"),
         ("s.json", "[" * 100_000, "invalid JSON"),
     ],
@@ -692,8 +702,22 @@ ids = st.builds(
     st.text(alphabet=ID_CHARS + " ", max_size=6),
     st.sampled_from(ID_CHARS),
 ) | st.sampled_from(ID_CHARS)
-any_number = st.floats(allow_nan=False, allow_infinity=False) | st.integers(-(10**15), 10**15)
-positive = st.floats(min_value=0.0, exclude_min=True, allow_infinity=False) | st.integers(1, 10**6)
+coordinate = st.floats(-MAX_COORDINATE_MM, MAX_COORDINATE_MM) | st.integers(-(10**6), 10**6)
+angle = st.floats(-MAX_ANGLE_DEG, MAX_ANGLE_DEG) | st.integers(-3600, 3600)
+plate_width = st.floats(MIN_PLATE_WIDTH_MM, MAX_PLATE_WIDTH_MM) | st.integers(20, 5000)
+pole_radius = st.floats(MIN_POLE_RADIUS_MM, MAX_POLE_RADIUS_MM) | st.integers(5, 2000)
+
+
+def _geometry_ok(refs: list[Doc]) -> bool:
+    """The references pass the validator's geometry rules (separation, overlap, spread)."""
+    pts = [(float(r["x"]), float(r["y"])) for r in refs]
+    for a in range(len(refs)):
+        for b in range(a):
+            d = math.dist(pts[a], pts[b])
+            ra, rb = refs[a].get("radius_mm", 0), refs[b].get("radius_mm", 0)
+            if d < MIN_REFERENCE_SEPARATION_MM or (ra and rb and d < ra + rb):
+                return False
+    return point_set_width(pts) >= MIN_REFERENCE_SPREAD_MM
 
 
 Points = Callable[[], st.SearchStrategy[tuple[Any, Any]]]
@@ -704,7 +728,7 @@ def region(draw: st.DrawFn) -> tuple[list[list[Any]] | None, Points]:
     """An outline (or None) and a strategy for points inside or on it."""
     choice = draw(st.sampled_from(["none", "rectangle", "convex"]))
     if choice == "none":
-        return None, lambda: st.tuples(any_number, any_number)
+        return None, lambda: st.tuples(coordinate, coordinate)
     if choice == "rectangle":
         # Integer rooms with points on the walls as often as inside (plates sit on walls).
         x0, y0 = draw(st.integers(-5000, 5000)), draw(st.integers(-5000, 5000))
@@ -739,7 +763,7 @@ def valid_documents(draw: st.DrawFn) -> Doc:
     if outline is not None:
         doc["outline"] = outline
     refs = []
-    for ident in draw(st.lists(ids, unique=True, max_size=5)):
+    for ident in draw(st.lists(ids, unique=True, min_size=MIN_REFERENCE_POINTS, max_size=5)):
         x, y = draw(points())
         if draw(st.booleans()):
             ref: Doc = {
@@ -747,20 +771,21 @@ def valid_documents(draw: st.DrawFn) -> Doc:
                 "kind": "plate",
                 "x": x,
                 "y": y,
-                "facing_deg": draw(any_number),
+                "facing_deg": draw(angle),
             }
             if draw(st.booleans()):
-                ref["width_mm"] = draw(positive)
+                ref["width_mm"] = draw(plate_width)
         else:
-            ref = {"id": ident, "kind": "pole", "x": x, "y": y, "radius_mm": draw(positive)}
+            ref = {"id": ident, "kind": "pole", "x": x, "y": y, "radius_mm": draw(pole_radius)}
         refs.append(ref)
+    assume(_geometry_ok(refs))
     doc["reference_points"] = refs
     if draw(st.booleans()):
         nodes = []
         for ident in draw(st.lists(ids, unique=True, max_size=3)):
             node: Doc = {"id": ident}
             if draw(st.booleans()):
-                node["heading_deg"] = draw(any_number)
+                node["heading_deg"] = draw(angle)
             if draw(st.booleans()):
                 x, y = draw(points())
                 node["initial"] = {"x": x, "y": y}

@@ -33,7 +33,7 @@ import json
 import math
 import re
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Sized
 from pathlib import Path
 from typing import Annotated, Any, Final, Literal, NamedTuple, NoReturn
 
@@ -49,6 +49,7 @@ from pydantic.json_schema import GenerateJsonSchema, JsonSchemaValue
 from pydantic_core import ErrorDetails as _ErrorDetails
 from pydantic_core import PydanticCustomError, core_schema
 
+from lidar_ips.core import limits as L
 from lidar_ips.core.site import (
     CalibrationPoint,
     InitialPose,
@@ -56,6 +57,7 @@ from lidar_ips.core.site import (
     ReferencePoint,
     Site,
     distance_outside_polygon,
+    point_set_width,
     polygon_defects,
 )
 from lidar_ips.errors import SiteError
@@ -99,17 +101,37 @@ Id = Annotated[
     str,
     Field(
         min_length=1,
+        max_length=L.MAX_ID_LENGTH,
         pattern=_ID_PATTERN,
-        description="Non-empty, one line, no leading or trailing whitespace.",
+        description=(
+            f"Non-empty, one line, no leading or trailing whitespace, at most "
+            f"{L.MAX_ID_LENGTH} characters."
+        ),
     ),
 ]
-PositiveMm = Annotated[float, Field(gt=0)]
+Name = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=L.MAX_NAME_LENGTH,
+        pattern=_ID_PATTERN,
+        description=(
+            f"Non-empty, one line, no leading or trailing whitespace, at most "
+            f"{L.MAX_NAME_LENGTH} characters."
+        ),
+    ),
+]
+Coordinate = Annotated[float, Field(ge=-L.MAX_COORDINATE_MM, le=L.MAX_COORDINATE_MM)]
+"""A room-frame coordinate, mm, within the documented range."""
+Angle = Annotated[float, Field(ge=-L.MAX_ANGLE_DEG, le=L.MAX_ANGLE_DEG)]
+PlateWidth = Annotated[float, Field(ge=L.MIN_PLATE_WIDTH_MM, le=L.MAX_PLATE_WIDTH_MM)]
+PoleRadius = Annotated[float, Field(ge=L.MIN_POLE_RADIUS_MM, le=L.MAX_POLE_RADIUS_MM)]
 Vertex = Annotated[
-    list[float],
+    list[Coordinate],
     Field(min_length=2, max_length=2, description="[x, y] in mm, room frame."),
 ]
 
-Outline = Annotated[list[Vertex], Field(min_length=3)]
+Outline = Annotated[list[Vertex], Field(min_length=3, max_length=L.MAX_OUTLINE_VERTICES)]
 
 
 class _Doc(BaseModel):
@@ -131,12 +153,12 @@ class PlateDoc(_Doc):
 
     id: Id
     kind: Literal["plate"] = Field(description="A flat target on a wall or stand.")
-    x: float = Field(description="Centre of the front face, mm, room frame.")
-    y: float = Field(description="Centre of the front face, mm, room frame.")
-    facing_deg: float = Field(
+    x: Coordinate = Field(description="Centre of the front face, mm, room frame.")
+    y: Coordinate = Field(description="Centre of the front face, mm, room frame.")
+    facing_deg: Angle = Field(
         description="Room bearing the face looks towards, degrees CCW from +x (kept as given)."
     )
-    width_mm: Annotated[PositiveMm | None, BeforeValidator(_not_null)] = Field(
+    width_mm: Annotated[PlateWidth | None, BeforeValidator(_not_null)] = Field(
         default=None, description="Face width in mm (default 160, the paper's plates)."
     )
 
@@ -146,9 +168,9 @@ class PoleDoc(_Doc):
 
     id: Id
     kind: Literal["pole"] = Field(description="A vertical cylinder.")
-    x: float = Field(description="Axis position, mm, room frame.")
-    y: float = Field(description="Axis position, mm, room frame.")
-    radius_mm: PositiveMm = Field(description="Cylinder radius in mm.")
+    x: Coordinate = Field(description="Axis position, mm, room frame.")
+    y: Coordinate = Field(description="Axis position, mm, room frame.")
+    radius_mm: PoleRadius = Field(description="Cylinder radius in mm.")
 
 
 ReferencePointDoc = Annotated[PlateDoc | PoleDoc, Field(discriminator="kind")]
@@ -163,15 +185,15 @@ _KIND_FIELDS: Final[dict[str, frozenset[str]]] = {
 class InitialPoseDoc(_Doc):
     """Where a node starts, to seed tracking before its first fix."""
 
-    x: float = Field(description="mm, room frame.")
-    y: float = Field(description="mm, room frame.")
+    x: Coordinate = Field(description="mm, room frame.")
+    y: Coordinate = Field(description="mm, room frame.")
 
 
 class NodeDoc(_Doc):
     """A moving node (one X2)."""
 
     id: Id
-    heading_deg: Annotated[float | None, BeforeValidator(_not_null)] = Field(
+    heading_deg: Annotated[Angle | None, BeforeValidator(_not_null)] = Field(
         default=None,
         description=(
             "Room bearing of the X2's 0-degree mark, degrees CCW from +x (kept as given). "
@@ -188,19 +210,22 @@ class CalibrationPointDoc(_Doc):
     """A surveyed spot where a node is placed to calibrate range corrections."""
 
     id: Id
-    x: float = Field(description="mm, room frame.")
-    y: float = Field(description="mm, room frame.")
+    x: Coordinate = Field(description="mm, room frame.")
+    y: Coordinate = Field(description="mm, room frame.")
 
 
 class SiteDocument(_Doc):
     """A surveyed room: reference targets, outline, nodes and calibration points."""
 
-    schema_uri: Annotated[str | None, BeforeValidator(_not_null)] = Field(
+    schema_uri: Annotated[
+        Annotated[str, Field(max_length=L.MAX_SCHEMA_URI_LENGTH)] | None,
+        BeforeValidator(_not_null),
+    ] = Field(
         default=None,
         alias="$schema",
         description="Optional, ignored: lets editors find this schema.",
     )
-    name: Id = Field(description="Site name.")
+    name: Name = Field(description="Site name.")
     outline: Annotated[Outline | None, BeforeValidator(_not_null)] = Field(
         default=None,
         description=(
@@ -210,11 +235,22 @@ class SiteDocument(_Doc):
         ),
     )
     reference_points: list[ReferencePointDoc] = Field(
-        description="Fixed targets the nodes range to; ids unique."
+        min_length=L.MIN_REFERENCE_POINTS,
+        max_length=L.MAX_REFERENCE_POINTS,
+        description=(
+            f"Fixed targets the nodes range to; ids unique; at least "
+            f"{L.MIN_REFERENCE_POINTS} (to position and to calibrate), no two within "
+            f"{L.MIN_REFERENCE_SEPARATION_MM:g} mm, not all within "
+            f"{L.MIN_REFERENCE_SPREAD_MM:g} mm of one line."
+        ),
     )
-    nodes: list[NodeDoc] = Field(default_factory=list, description="Moving nodes; ids unique.")
+    nodes: list[NodeDoc] = Field(
+        default_factory=list, max_length=L.MAX_NODES, description="Moving nodes; ids unique."
+    )
     calibration_points: list[CalibrationPointDoc] = Field(
-        default_factory=list, description="Surveyed calibration spots; ids unique."
+        default_factory=list,
+        max_length=L.MAX_CALIBRATION_POINTS,
+        description="Surveyed calibration spots; ids unique.",
     )
 
 
@@ -359,8 +395,14 @@ def _problem_from_error(error: _ErrorDetails) -> SiteProblem:
         return SiteProblem(path, f"must be a finite number, got {_short(value)}")
     if etype == "greater_than":
         return SiteProblem(path, f"must be > {ctx.get('gt', 0):g}, got {_short(value)}")
+    if etype in ("greater_than_equal", "less_than_equal"):
+        return SiteProblem(path, f"{_range_of(loc, kind_of)}, got {_short(value)}")
     if etype == "string_too_short":
         return SiteProblem(path, "must not be empty")
+    if etype == "string_too_long":
+        return SiteProblem(
+            path, f"at most {ctx.get('max_length')} characters, got {len(str(value))}"
+        )
     if etype == "string_pattern_mismatch":
         return SiteProblem(
             path, f"must be one line without leading or trailing whitespace, got {_short(value)}"
@@ -368,10 +410,39 @@ def _problem_from_error(error: _ErrorDetails) -> SiteProblem:
     if etype == "too_short":
         if loc == ["outline"]:
             return SiteProblem(path, f"needs at least 3 vertices, got {ctx.get('actual_length')}")
+        if loc == ["reference_points"]:
+            return SiteProblem(path, _too_few_refs(ctx.get("actual_length")))
         return SiteProblem(path, f"expected [x, y], got {ctx.get('actual_length')} item(s)")
     if etype == "too_long":
+        if len(loc) == 1 and loc[0] in _MAX_ITEMS:
+            return SiteProblem(path, _too_many(str(loc[0]), ctx.get("actual_length")))
         return SiteProblem(path, f"expected [x, y], got {ctx.get('actual_length')} items")
     return SiteProblem(path, error["msg"])
+
+
+def _too_few_refs(n: object) -> str:
+    return (
+        f"needs at least {L.MIN_REFERENCE_POINTS} reference points (to position and to "
+        f"calibrate), got {n}"
+    )
+
+
+def _too_many(section: str, n: object) -> str:
+    return f"at most {_MAX_ITEMS[section]} items (documented limit), got {n}"
+
+
+def _range_of(loc: Sequence[int | str], kind_of: str | None) -> str:
+    """The documented range of the number at ``loc`` (a bound was violated)."""
+    name = str(loc[-1]) if loc and isinstance(loc[-1], str) else ""
+    if name == "width_mm":
+        lo, hi, unit = L.MIN_PLATE_WIDTH_MM, L.MAX_PLATE_WIDTH_MM, "mm"
+    elif name == "radius_mm":
+        lo, hi, unit = L.MIN_POLE_RADIUS_MM, L.MAX_POLE_RADIUS_MM, "mm"
+    elif name in ("facing_deg", "heading_deg"):
+        lo, hi, unit = -L.MAX_ANGLE_DEG, L.MAX_ANGLE_DEG, "deg"
+    else:
+        lo, hi, unit = -L.MAX_COORDINATE_MM, L.MAX_COORDINATE_MM, "mm"
+    return f"must be within [{lo:g}, {hi:g}] {unit} (documented limit)"
 
 
 def _finite(value: object) -> float | None:
@@ -408,6 +479,80 @@ def _vertices(outline: object) -> list[tuple[float, float]] | None:
 
 
 _ID_LISTS: Final = ("reference_points", "nodes", "calibration_points")
+_MAX_ITEMS: Final[dict[str, int]] = {
+    "outline": L.MAX_OUTLINE_VERTICES,
+    "reference_points": L.MAX_REFERENCE_POINTS,
+    "nodes": L.MAX_NODES,
+    "calibration_points": L.MAX_CALIBRATION_POINTS,
+}
+
+
+def _size_problems(data: Mapping[Any, Any]) -> list[SiteProblem]:
+    """The list-length limits, checked before anything is validated or built: a list over
+    its limit is the only problem reported (its items are not looked at)."""
+    out: list[SiteProblem] = []
+    for section, most in _MAX_ITEMS.items():
+        items = data.get(section)
+        if isinstance(items, Sized) and not isinstance(items, str | bytes) and len(items) > most:
+            out.append(SiteProblem(section, _too_many(section, len(items))))
+    return out
+
+
+def _in_range(xy: tuple[float, float] | None) -> tuple[float, float] | None:
+    if xy is None or max(abs(xy[0]), abs(xy[1])) > L.MAX_COORDINATE_MM:
+        return None
+    return xy
+
+
+def _reference_problems(items: object) -> list[SiteProblem]:
+    """Degenerate reference geometry: coincident or overlapping references, all collinear.
+
+    Pairwise, O(n**2) in the references: bounded by :data:`limits.MAX_REFERENCE_POINTS`.
+    """
+    if not isinstance(items, list) or len(items) > L.MAX_REFERENCE_POINTS:
+        return []
+    refs: list[tuple[int, float, float, float]] = []  # (index, x, y, pole radius or 0)
+    for i, item in enumerate(items):
+        xy = _in_range(_xy(item))
+        if xy is None:
+            return []  # pass 1 reports it; the geometry of the rest would mislead
+        radius = _finite(item.get("radius_mm")) if item.get("kind") == "pole" else None
+        refs.append((i, xy[0], xy[1], radius or 0.0))
+    problems: list[SiteProblem] = []
+    for a in range(len(refs)):
+        i, xi, yi, ri = refs[a]
+        for j, xj, yj, rj in refs[:a]:
+            d = math.hypot(xi - xj, yi - yj)
+            if d < L.MIN_REFERENCE_SEPARATION_MM:
+                problems.append(
+                    SiteProblem(
+                        f"reference_points[{i}]",
+                        f"coincides with reference_points[{j}] ({d:.1f} mm apart; at least "
+                        f"{L.MIN_REFERENCE_SEPARATION_MM:g} mm)",
+                    )
+                )
+                break
+            if ri > 0 and rj > 0 and d < ri + rj:
+                problems.append(
+                    SiteProblem(
+                        f"reference_points[{i}]",
+                        f"pole overlaps the pole reference_points[{j}] (axes {d:.1f} mm "
+                        f"apart, radii {ri:g} + {rj:g} mm)",
+                    )
+                )
+                break
+    if len(refs) >= L.MIN_REFERENCE_POINTS and not problems:
+        width = point_set_width([(x, y) for _, x, y, _ in refs])
+        if width < L.MIN_REFERENCE_SPREAD_MM:
+            problems.append(
+                SiteProblem(
+                    "reference_points",
+                    f"all lie within {width:.1f} mm of one straight line: positions on "
+                    f"either side of it fit the same ranges (need a spread of at least "
+                    f"{L.MIN_REFERENCE_SPREAD_MM:g} mm)",
+                )
+            )
+    return problems
 
 
 def _cross_field_problems(data: Mapping[Any, Any]) -> list[SiteProblem]:
@@ -431,8 +576,9 @@ def _cross_field_problems(data: Mapping[Any, Any]) -> list[SiteProblem]:
                 )
             else:
                 first[ident] = i
+    problems.extend(_reference_problems(data.get("reference_points")))
     vertices = _vertices(data.get("outline"))
-    if vertices is None:
+    if vertices is None or any(_in_range(v) is None for v in vertices):
         return problems
     defects = polygon_defects(vertices)
     problems.extend(SiteProblem("outline", d) for d in defects)
@@ -443,13 +589,13 @@ def _cross_field_problems(data: Mapping[Any, Any]) -> list[SiteProblem]:
         items = data.get(section)
         if isinstance(items, list):
             for i, item in enumerate(items):
-                xy = _xy(item)
+                xy = _in_range(_xy(item))
                 if xy is not None:
                     points.append((f"{section}[{i}]", xy))
     nodes = data.get("nodes")
     if isinstance(nodes, list):
         for i, node in enumerate(nodes):
-            xy = _xy(node.get("initial")) if isinstance(node, Mapping) else None
+            xy = _in_range(_xy(node.get("initial"))) if isinstance(node, Mapping) else None
             if xy is not None:
                 points.append((f"nodes[{i}].initial", xy))
     if points:
@@ -470,7 +616,9 @@ def _validate(data: object) -> tuple[SiteDocument | None, list[SiteProblem]]:
     if not isinstance(data, Mapping):
         return None, [SiteProblem(ROOT, f"expected an object, got {_json_type(data)}")]
     raw = dict(data)
-    problems: list[SiteProblem] = []
+    problems = _size_problems(raw)
+    if problems:
+        return None, problems
     document: SiteDocument | None = None
     try:
         document = SiteDocument.model_validate(raw)
@@ -514,7 +662,9 @@ def _to_site(doc: SiteDocument) -> Site:
 
 
 def _raise(problems: Sequence[SiteProblem], context: str | None = None) -> NoReturn:
-    lines = [str(p) for p in problems]
+    lines = [str(p) for p in problems[: L.MAX_PROBLEMS]]
+    if len(problems) > L.MAX_PROBLEMS:
+        lines.append(f"{ROOT}: ... and {len(problems) - L.MAX_PROBLEMS} more problems")
     if context is not None:
         lines.insert(0, f"{context}: invalid site document")
     raise SiteError("\n".join(lines))
@@ -546,7 +696,21 @@ def _json_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 
 
 class _StrictYamlLoader(yaml.SafeLoader):
-    """Safe loader that rejects duplicate mapping keys (PyYAML keeps the last silently)."""
+    """Safe loader that rejects duplicate mapping keys (PyYAML keeps the last silently) and
+    aliases: ``*name`` shares a node, so a 1 KB document of nested aliases stands for 10**9
+    values (a "billion laughs"), and every walk over it (validation, an error message's
+    repr) would take that long. A site document never needs one."""
+
+    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node | None:
+        if self.check_event(yaml.events.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(
+                None,
+                None,
+                "aliases (*name) are not allowed in a site document",
+                event.start_mark,
+            )
+        return super().compose_node(parent, index)  # type: ignore[no-untyped-call]
 
 
 def _construct_strict_mapping(loader: yaml.SafeLoader, node: yaml.Node) -> dict[Any, Any]:
@@ -599,7 +763,8 @@ def _decode(text: str, fmt: DocumentFormat, source: str) -> object:
         where = "" if mark is None else f"line {mark.line + 1}, column {mark.column + 1}: "
         what = " ".join(str(m) for m in (exc.context, exc.problem) if m)
         raise SiteError(f"{source}: {where}invalid YAML: {what}") from exc
-    except (yaml.YAMLError, RecursionError) as exc:
+    except (yaml.YAMLError, RecursionError, ValueError, TypeError, OverflowError) as exc:
+        # ValueError: an integer of more digits than Python converts (sys.int_info).
         raise SiteError(f"{source}: invalid YAML: {exc}") from exc
 
 
@@ -612,6 +777,12 @@ def loads_site(text: str, fmt: DocumentFormat | None = None, *, source: str = "<
 
     ``source`` names the text in error messages (load_site passes the file path).
     """
+    # Characters <= bytes <= 4 characters: encode only when the count cannot decide.
+    if len(text) > L.MAX_SITE_DOCUMENT_BYTES or (
+        4 * len(text) > L.MAX_SITE_DOCUMENT_BYTES
+        and len(text.encode("utf-8", "surrogatepass")) > L.MAX_SITE_DOCUMENT_BYTES
+    ):
+        raise SiteError(_too_large(source))
     chosen = _sniff(text) if fmt is None else fmt
     if chosen not in ("json", "yaml"):
         raise SiteError(f"{source}: unknown site document format {chosen!r} (json or yaml)")
@@ -620,6 +791,30 @@ def loads_site(text: str, fmt: DocumentFormat | None = None, *, source: str = "<
     if document is None:
         _raise(problems, context=source)
     return _to_site(document)
+
+
+def _too_large(source: str, size: int | None = None) -> str:
+    got = "" if size is None else f" ({size} bytes)"
+    return (
+        f"{source}: too large{got}: a site document is at most "
+        f"{L.MAX_SITE_DOCUMENT_BYTES} bytes (documented limit)"
+    )
+
+
+def parse_site_bytes(
+    data: bytes, fmt: DocumentFormat | None = None, *, source: str = "<bytes>"
+) -> Site:
+    """A site document's bytes (UTF-8, BOM allowed; JSON or YAML as :func:`loads_site`)
+    -> :class:`Site`. The entry point for documents from outside (the gateway's REST body,
+    the fuzz script): any bytes give a Site or a :class:`SiteError`, never another
+    exception, at a cost bounded by :data:`limits.MAX_SITE_DOCUMENT_BYTES`."""
+    if len(data) > L.MAX_SITE_DOCUMENT_BYTES:
+        raise SiteError(_too_large(source, len(data)))
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise SiteError(f"{source}: not UTF-8 text (byte {exc.start})") from exc
+    return loads_site(text, fmt, source=source)
 
 
 _SUFFIX_FORMATS: Final[dict[str, DocumentFormat]] = {
@@ -636,12 +831,14 @@ def load_site(path: str | Path) -> Site:
     if fmt is None:
         raise SiteError(f"{p}: unknown site document extension {p.suffix!r} (.json, .yaml, .yml)")
     try:
-        text = p.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise SiteError(f"{p}: not UTF-8 text (byte {exc.start})") from exc
+        with p.open("rb") as f:
+            # One byte beyond the limit tells a file over it without reading all of it.
+            data = f.read(L.MAX_SITE_DOCUMENT_BYTES + 1)
     except OSError as exc:
         raise SiteError(f"{p}: cannot read: {exc.strerror or exc}") from exc
-    return loads_site(text, fmt, source=str(p))
+    if len(data) > L.MAX_SITE_DOCUMENT_BYTES:
+        raise SiteError(_too_large(str(p)))
+    return parse_site_bytes(data, fmt, source=str(p))
 
 
 # --------------------------------------------------------------------------- writing

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from _naive_polygon import meeting_pairs, overlapping_adjacent
 
 from lidar_ips.core.site import (
     MAX_POLYGON_DEFECTS,
@@ -80,12 +83,9 @@ def test_simple_polygons_have_no_defects(vertices: list[tuple[float, float]]) ->
         ([(0, 0), (1, 0), (math.nan, 1)], ["vertices must be finite"]),
         ([(0, 0), (1, 0), (2, 0)], ["edges 0 and 2 overlap", "edges 1 and 2 overlap"]),
         # a spike doubling back along the bottom edge
-        ([(0, 0), (4, 0), (2, 0), (2, 2)], ["edges 0 and 1 overlap", "edges 0 and 2 intersect"]),
-        # vertex 4 touches edge 0 without crossing it
-        (
-            [(0, 0), (4, 0), (4, 4), (3, 4), (2, 0), (0, 4)],
-            ["edges 0 and 3 intersect", "edges 0 and 4 intersect"],
-        ),
+        ([(0, 0), (4, 0), (2, 0), (2, 2)], ["edges 0 and 1 overlap"]),
+        # a non-adjacent vertex repeated: the polygon touches itself there
+        ([(0, 0), (4, 0), (2, 2), (4, 4), (0, 4), (2, 2)], ["edges 1 and 4 intersect"]),
     ],
 )
 def test_defects_are_named(vertices: list[tuple[float, float]], expected: list[str]) -> None:
@@ -98,14 +98,51 @@ def test_bad_shape_is_reported_not_raised() -> None:
     assert polygon_defects([1.0, 2.0, 3.0]) == ["vertices must have shape (n, 2), got (3,)"]
 
 
+def test_a_touch_is_named_by_one_of_its_pairs() -> None:
+    # vertex 4 touches edge 0 without crossing it: edges 3 and 4 both meet edge 0 there
+    defects = polygon_defects([(0, 0), (4, 0), (4, 4), (3, 4), (2, 0), (0, 4)])
+    assert defects in (["edges 0 and 3 intersect"], ["edges 0 and 4 intersect"])
+
+
 def test_many_defects_are_capped() -> None:
-    # A zig-zag closed back to the start: every long diagonal crosses many others.
-    n = 40
-    rng = np.random.default_rng(7)
-    vertices = rng.uniform(0, 1000, size=(n, 2))
+    # Every vertex doubled: 40 zero-length edges.
+    vertices = [p for k in range(40) for p in [(k, k * k), (k, k * k)]]
     defects = polygon_defects(vertices)
     assert len(defects) == MAX_POLYGON_DEFECTS + 1
-    assert defects[-1].startswith("... and ") and defects[-1].endswith(" more")
+    assert defects[-1] == f"... and {40 - MAX_POLYGON_DEFECTS} more"
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 4)), min_size=3, max_size=9))
+def test_the_sweep_agrees_with_every_pair_tested(points: list[tuple[int, int]]) -> None:
+    # A 5 x 5 integer grid: collinear edges, shared vertices and touches everywhere.
+    pts = [(float(x), float(y)) for x, y in points]
+    defects = polygon_defects(pts)
+    n = len(pts)
+    if any(pts[i] == pts[(i + 1) % n] for i in range(n)):
+        assert defects and "zero length" in defects[0]
+        return
+    if overlapping_adjacent(pts):
+        assert defects and all(d.endswith(" overlap") for d in defects)
+        return
+    pairs = meeting_pairs(pts)
+    if not pairs:
+        assert defects == []
+        return
+    assert len(defects) == 1, defects
+    i, j = (int(w) for w in re.findall(r"\d+", defects[0]))
+    assert (i, j) in pairs
+
+
+def test_a_large_outline_is_checked_in_bounded_time_and_memory() -> None:
+    # 20 000 vertices: the pairwise test needed 200 million pairs (killed for memory).
+    n = 20_000
+    t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    ellipse = np.column_stack([3000 * np.cos(t), 2000 * np.sin(t)])
+    assert polygon_defects(ellipse) == []
+    crossed = ellipse.copy()
+    crossed[[10, 11]] = crossed[[11, 10]]
+    assert polygon_defects(crossed) == ["edges 9 and 11 intersect"]
 
 
 def _convex(angles: list[float], radius: float) -> np.ndarray:

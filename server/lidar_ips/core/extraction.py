@@ -1473,20 +1473,20 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
     k = cfg.gate_sigmas
     sig_xy = prior.sigma_xy_mm * search_scale
     sig_h = prior.sigma_heading_deg * search_scale
-    # The widest search over the references (the nearest has the widest angular window).
-    d_min = min(
-        (max(math.hypot(r[0] - prior.x_mm, r[1] - prior.y_mm), 1.0) for r in rmap.rows),
-        default=math.inf,
-    )
-    if k * math.hypot(sig_h, math.degrees(sig_xy / d_min)) <= half:
-        return [req], _first
+    # The widest search over the references searched (the nearest has the widest angular
+    # window). Only those of ``only``: a job for one far reference chunked as widely as the
+    # site's nearest one cost (references x chunks) template passes a revolution, each over
+    # every return (100 poles: 1400 passes per revolution, 25 s per 10 s capture).
+    searched = _refs(rmap, only)
     rel = rmap.ref_xy - np.array([prior.x_mm, prior.y_mm])
     D = np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1.0)
     U = k * np.hypot(sig_h, np.degrees(sig_xy / D))
+    if not searched or float(U[searched].max()) <= half:
+        return [req], _first
     # Trial headings over one turn at most: a prior that says nothing (a scan match that did
     # not determine the pose put sigma_xy at 1 km) asked for 38 000 passes and 6 GB; beyond
     # +-180 deg the trials repeat headings already tried, at a worse prior penalty.
-    m = min(math.ceil(float(U.max()) / half), math.ceil(180.0 / half))
+    m = min(math.ceil(float(U[searched].max()) / half), math.ceil(180.0 / half))
     offsets = [j * half for j in range(-m, m + 1)]
     jobs = []
     for off in offsets:

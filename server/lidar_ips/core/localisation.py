@@ -223,12 +223,18 @@ def _walls(site: Site) -> F64:
     return np.stack([outline, np.roll(outline, -1, axis=0)], axis=1)
 
 
-def _distance_to_walls(points: F64, walls: F64, chunk: int = 65536) -> F64:
+_BLOCK_ELEMENTS = 1 << 20
+"""Points x walls per vectorised block of :func:`_distance_to_walls` (a few temporaries of
+this many float64 each: ~25 MB), so memory stays bounded whatever the outline's size."""
+
+
+def _distance_to_walls(points: F64, walls: F64) -> F64:
     """(m,) Euclidean distance of each point (m, 2) to the nearest wall segment."""
     a = walls[:, 0]
     e = walls[:, 1] - a
     ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
     out = np.empty(points.shape[0])
+    chunk = max(1, _BLOCK_ELEMENTS // max(walls.shape[0], 1))
     for s in range(0, points.shape[0], chunk):
         p = points[s : s + chunk]
         rel = p[:, None, :] - a[None]
@@ -271,17 +277,53 @@ class _Field:
     cell: float
 
 
+_FIELD_CACHE: dict[tuple[bytes, float, float], tuple[float, _Field]] = {}
+_FIELD_CACHE_SIZE = 8
+"""Likelihood fields kept per (walls, cell, truncation): one per site in practice. The field
+is the scan match's costliest part (all of it, before: 2.4 of the 3.1 s of a localisation
+with a 200-vertex outline) and depends on the site alone, so it is built once per site."""
+
+
 def _likelihood_field(walls: F64, pad: float, cell: float, tau: float) -> _Field:
+    """The truncated squared wall distance on a grid covering the walls plus ``pad`` mm.
+
+    Cached per site (``_FIELD_CACHE``); a cached field with at least ``pad`` is reused. Built
+    piece by piece: a wall affects only the cells within ``tau`` of it, so each wall (cut
+    into pieces at most ``2 tau`` long) updates the cells of its box grown by ``tau``; the
+    cost is linear in the outline's length and vertices, not (cells x walls).
+    """
+    key = (np.ascontiguousarray(walls, dtype=np.float64).tobytes(), float(cell), float(tau))
+    hit = _FIELD_CACHE.get(key)
+    if hit is not None and hit[0] >= pad:
+        return hit[1]
+    pad = 1000.0 * math.ceil(pad / 1000.0)  # later scans reaching a little further reuse it
     lo = walls.reshape(-1, 2).min(axis=0) - pad
     hi = walls.reshape(-1, 2).max(axis=0) + pad
     nx = math.ceil((hi[0] - lo[0]) / cell) + 1
     ny = math.ceil((hi[1] - lo[1]) / cell) + 1
-    gx = lo[0] + cell * np.arange(nx)
-    gy = lo[1] + cell * np.arange(ny)
-    pts = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
-    dist = _distance_to_walls(pts, walls)
-    cost = (np.minimum(dist, tau) / tau) ** 2
-    return _Field(cost.reshape(nx, ny).astype(np.float32), (float(lo[0]), float(lo[1])), cell)
+    d2 = np.full((nx, ny), tau * tau)
+    for (x0, y0), (x1, y1) in walls.tolist():
+        n_pieces = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / (2.0 * tau)))
+        for k in range(n_pieces):
+            ax, ay = x0 + (x1 - x0) * k / n_pieces, y0 + (y1 - y0) * k / n_pieces
+            bx, by = x0 + (x1 - x0) * (k + 1) / n_pieces, y0 + (y1 - y0) * (k + 1) / n_pieces
+            i0 = max(0, math.floor((min(ax, bx) - tau - lo[0]) / cell))
+            i1 = min(nx, math.ceil((max(ax, bx) + tau - lo[0]) / cell) + 1)
+            j0 = max(0, math.floor((min(ay, by) - tau - lo[1]) / cell))
+            j1 = min(ny, math.ceil((max(ay, by) + tau - lo[1]) / cell) + 1)
+            gx = (lo[0] + cell * np.arange(i0, i1))[:, None]
+            gy = (lo[1] + cell * np.arange(j0, j1))[None, :]
+            ex, ey = bx - ax, by - ay
+            ee = max(ex * ex + ey * ey, 1e-12)
+            t = np.clip(((gx - ax) * ex + (gy - ay) * ey) / ee, 0.0, 1.0)
+            dx, dy = gx - ax - t * ex, gy - ay - t * ey
+            np.minimum(d2[i0:i1, j0:j1], dx * dx + dy * dy, out=d2[i0:i1, j0:j1])
+    cost = np.minimum(d2 / (tau * tau), 1.0)
+    field = _Field(cost.astype(np.float32), (float(lo[0]), float(lo[1])), cell)
+    if len(_FIELD_CACHE) >= _FIELD_CACHE_SIZE:
+        del _FIELD_CACHE[next(iter(_FIELD_CACHE))]
+    _FIELD_CACHE[key] = (pad, field)
+    return field
 
 
 # --------------------------------------------------------------------------- coarse search

@@ -12,6 +12,8 @@ site document happens in the shell (``lidar_ips.site_document``), which builds t
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -117,17 +119,111 @@ MAX_POLYGON_DEFECTS = 10
 """Defects listed by :func:`polygon_defects` before the rest are summarised in one line."""
 
 
-def _cross(o: F64, p: F64, q: F64) -> F64:
-    """z of ``(p - o) x (q - o)`` row-wise: > 0 when o -> p -> q turns counter-clockwise."""
-    return (p[:, 0] - o[:, 0]) * (q[:, 1] - o[:, 1]) - (p[:, 1] - o[:, 1]) * (q[:, 0] - o[:, 0])
+Point = tuple[float, float]
 
 
-def _within_box(p: F64, q: F64, r: F64) -> npt.NDArray[np.bool_]:
-    """Row-wise: r lies in the bounding box of segment p-q (so on it, when collinear)."""
-    lo = np.minimum(p, q)
-    hi = np.maximum(p, q)
-    inside: npt.NDArray[np.bool_] = np.all((r >= lo) & (r <= hi), axis=1)
-    return inside
+def _orient(a: Point, b: Point, c: Point) -> float:
+    """z of ``(b - a) x (c - a)``: > 0 when a -> b -> c turns counter-clockwise."""
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+def _on_box(a: Point, b: Point, c: Point) -> bool:
+    """c lies in the bounding box of segment a-b (so on it, when collinear)."""
+    return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(
+        a[1], b[1]
+    )
+
+
+def segments_meet(a: Point, b: Point, c: Point, d: Point) -> bool:
+    """Segments a-b and c-d cross or touch (endpoints included)."""
+    o1, o2, o3, o4 = _orient(a, b, c), _orient(a, b, d), _orient(c, d, a), _orient(c, d, b)
+    # Signs, not products: products of large cross terms could overflow.
+    if ((o1 > 0 and o2 < 0) or (o1 < 0 and o2 > 0)) and (
+        (o3 > 0 and o4 < 0) or (o3 < 0 and o4 > 0)
+    ):
+        return True
+    return (
+        (o1 == 0 and _on_box(a, b, c))
+        or (o2 == 0 and _on_box(a, b, d))
+        or (o3 == 0 and _on_box(c, d, a))
+        or (o4 == 0 and _on_box(c, d, b))
+    )
+
+
+class _Meet(Exception):
+    """Internal: the sweep found edges ``i`` and ``j`` meeting."""
+
+    def __init__(self, i: int, j: int) -> None:
+        super().__init__(i, j)
+        self.pair = (min(i, j), max(i, j))
+
+
+def _first_meeting(pts: Sequence[Point]) -> tuple[int, int] | None:
+    """Two non-adjacent edges of the closed polygon ``pts`` that cross or touch, or None.
+
+    Shamos and Hoey's sweep (1976; de Berg et al., *Computational Geometry*, 2.1): edges
+    enter the sweep-line status at their lexicographically smaller endpoint and leave at the
+    other, and only edges that become neighbours in the status are tested, so the first
+    meeting is found in O(n log n) comparisons (the status is a Python list: its inserts
+    are memmoves, negligible at :data:`lidar_ips.core.limits.MAX_OUTLINE_VERTICES`). At an
+    event point, entries come before exits, so edges that only touch there are neighbours
+    once. Assumes no zero-length edge and no adjacent edges overlapping (checked first).
+    """
+    n = len(pts)
+    lo: list[Point] = []
+    hi: list[Point] = []
+    events: list[tuple[Point, int, int]] = []
+    for k in range(n):
+        a, b = pts[k], pts[(k + 1) % n]
+        if b < a:
+            a, b = b, a
+        lo.append(a)
+        hi.append(b)
+        events.append((a, 0, k))
+        events.append((b, 1, k))
+    events.sort()
+
+    def adjacent(i: int, j: int) -> bool:
+        return abs(i - j) in (1, n - 1)
+
+    def check(i: int, j: int) -> None:
+        if not adjacent(i, j) and segments_meet(lo[i], hi[i], lo[j], hi[j]):
+            raise _Meet(i, j)
+
+    def below(s: int, k: int) -> bool:
+        """Edge s (in the status) passes below the left endpoint of k (entering)."""
+        o = _orient(lo[s], hi[s], lo[k])
+        if o != 0:
+            return o > 0
+        # lo[k] lies on s (s spans the sweep position): a meeting unless they share it.
+        if not adjacent(s, k):
+            raise _Meet(s, k)
+        return _orient(lo[s], hi[s], hi[k]) >= 0
+
+    status: list[int] = []
+    try:
+        for _, kind, k in events:
+            if kind == 0:
+                a, b = 0, len(status)
+                while a < b:
+                    mid = (a + b) // 2
+                    if below(status[mid], k):
+                        a = mid + 1
+                    else:
+                        b = mid
+                status.insert(a, k)
+                if a > 0:
+                    check(status[a - 1], k)
+                if a + 1 < len(status):
+                    check(k, status[a + 1])
+            else:
+                at = status.index(k)
+                if 0 < at < len(status) - 1:
+                    check(status[at - 1], status[at + 1])
+                del status[at]
+    except _Meet as hit:
+        return hit.pair
+    return None
 
 
 def polygon_defects(vertices: npt.ArrayLike) -> list[str]:
@@ -135,19 +231,20 @@ def polygon_defects(vertices: npt.ArrayLike) -> list[str]:
 
     ``vertices``: (n, 2) float, any unit and either orientation; the polygon is closed
     implicitly (do not repeat the first vertex) and edge ``i`` runs from vertex ``i`` to
-    vertex ``(i + 1) mod n``. Reported, in this order of precedence:
+    vertex ``(i + 1) mod n``. Reported, in this order of precedence (only the first kind
+    found is listed):
 
     * fewer than 3 vertices or non-finite coordinates;
-    * zero-length edges (consecutive equal vertices; when there are any, only these are
-      reported, since they make the edge numbering of any crossing ambiguous);
-    * non-adjacent edges that cross or touch, and adjacent edges that overlap (the outline
-      doubles back on itself), as ``"edges i and j intersect"`` / ``"... overlap"``.
+    * zero-length edges (consecutive equal vertices);
+    * adjacent edges that overlap (the outline doubles back on itself at a vertex), as
+      ``"edges i and j overlap"``;
+    * non-adjacent edges that cross or touch, as ``"edges i and j intersect"``: the first
+      pair the sweep meets (:func:`_first_meeting`), not every pair.
 
-    Orientation tests are exact for integer coordinates below 2**25 in magnitude (33 km in
-    mm: any surveyed room); non-integer input is tested in float64 as given. All
-    n (n - 1) / 2 edge pairs are tested at once (O(n**2) memory, fine for outlines of a few
-    hundred vertices).
-    At most :data:`MAX_POLYGON_DEFECTS` are listed, then one line counts the rest.
+    Cost O(n log n) time and O(n) memory (before: all n (n - 1) / 2 pairs at once, 2.4 GB
+    for 5000 vertices). Orientation tests are exact for integer coordinates below 2**25 in
+    magnitude (33 km in mm: any surveyed room); non-integer input is tested in float64 as
+    given. At most :data:`MAX_POLYGON_DEFECTS` are listed, then one line counts the rest.
     """
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 2:
@@ -157,44 +254,24 @@ def polygon_defects(vertices: npt.ArrayLike) -> list[str]:
         return [f"needs at least 3 vertices, got {n}"]
     if not np.all(np.isfinite(v)):
         return ["vertices must be finite"]
-    a = v
-    b = np.roll(v, -1, axis=0)
-    defects: list[str] = []
-    zero = np.all(a == b, axis=1)
-    if np.any(zero):
-        defects = [
-            f"edge {i} has zero length (vertices {i} and {(i + 1) % n} coincide)"
-            for i in np.flatnonzero(zero).tolist()
-        ]
-        return _cap(defects)
-    i, j = np.triu_indices(n, k=1)
-    ai, bi, aj, bj = a[i], b[i], a[j], b[j]
-    d1 = _cross(ai, bi, aj)
-    d2 = _cross(ai, bi, bj)
-    d3 = _cross(aj, bj, ai)
-    d4 = _cross(aj, bj, bi)
-    # Signs, not products: products of large cross terms could overflow.
-    s1, s2, s3, s4 = np.sign(d1), np.sign(d2), np.sign(d3), np.sign(d4)
-    crossing = (s1 * s2 < 0) & (s3 * s4 < 0)
-    touching = (
-        ((d1 == 0) & _within_box(ai, bi, aj))
-        | ((d2 == 0) & _within_box(ai, bi, bj))
-        | ((d3 == 0) & _within_box(aj, bj, ai))
-        | ((d4 == 0) & _within_box(aj, bj, bi))
-    )
-    next_edge = j == i + 1  # share vertex j = end of edge i = start of edge j
-    closing = (i == 0) & (j == n - 1) & ~next_edge  # share vertex 0 (n > 2)
-    adjacent = next_edge | closing
-    # Adjacent edges always touch at their shared vertex; they are a defect only when
-    # collinear and pointing back over each other (positive dot product about the vertex).
-    back_next = (d2 == 0) & (np.einsum("ij,ij->i", ai - bi, bj - bi) > 0)
-    back_closing = (d4 == 0) & (np.einsum("ij,ij->i", bi - ai, aj - ai) > 0)
-    overlap = (next_edge & back_next) | (closing & back_closing)
-    bad = (~adjacent & (crossing | touching)) | overlap
-    for k in np.flatnonzero(bad).tolist():
-        verb = "overlap" if overlap[k] else "intersect"
-        defects.append(f"edges {int(i[k])} and {int(j[k])} {verb}")
-    return _cap(defects)
+    pts: list[Point] = [(float(x), float(y)) for x, y in v.tolist()]
+    zero = [i for i in range(n) if pts[i] == pts[(i + 1) % n]]
+    if zero:
+        return _cap(
+            [f"edge {i} has zero length (vertices {i} and {(i + 1) % n} coincide)" for i in zero]
+        )
+    overlaps: list[tuple[int, int]] = []
+    for i in range(n):
+        # Vertex i ends edge i - 1 and starts edge i: they overlap when collinear and the
+        # second turns back over the first (positive dot product about the vertex).
+        a, b, c = pts[i - 1], pts[i], pts[(i + 1) % n]
+        back = (a[0] - b[0]) * (c[0] - b[0]) + (a[1] - b[1]) * (c[1] - b[1]) > 0
+        if _orient(a, b, c) == 0 and back:
+            overlaps.append(tuple(sorted(((i - 1) % n, i))))  # type: ignore[arg-type]
+    if overlaps:
+        return _cap([f"edges {i} and {j} overlap" for i, j in sorted(overlaps)])
+    meet = _first_meeting(pts)
+    return [] if meet is None else [f"edges {meet[0]} and {meet[1]} intersect"]
 
 
 def _cap(defects: list[str]) -> list[str]:
@@ -223,7 +300,13 @@ def distance_outside_polygon(points: npt.ArrayLike, vertices: npt.ArrayLike) -> 
     on the boundary get 0 (within rounding), whatever the crossing test says about them.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    v = np.asarray(vertices, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
+    # Blocks of points x edges bounded (a few temporaries of ~1M float64 each).
+    chunk = max(1, (1 << 20) // max(v.shape[0], 1))
+    if p.shape[0] > chunk:
+        return np.concatenate(
+            [distance_outside_polygon(p[s : s + chunk], v) for s in range(0, p.shape[0], chunk)]
+        )
     a = v[None, :, :]
     b = np.roll(v, -1, axis=0)[None, :, :]
     px = p[:, 0:1]
@@ -244,3 +327,38 @@ def distance_outside_polygon(points: npt.ArrayLike, vertices: npt.ArrayLike) -> 
     nearest = a + t[..., None] * d
     dist = np.sqrt(np.min(np.sum((p[:, None, :] - nearest) ** 2, axis=2), axis=1))
     return np.where(inside, 0.0, dist)
+
+
+def point_set_width(points: Sequence[Point]) -> float:
+    """The width (same unit as ``points``) of a point set: the least distance between two
+    parallel lines enclosing it; 0 for collinear points (all within 0 of one line).
+
+    The minimum is attained with one of the lines through an edge of the convex hull
+    (Toussaint 1983, rotating calipers), so it is the least over the hull's edges of the
+    farthest hull point from the edge's line: O(m log m + h**2) for m points, h on the hull
+    (bounded here by the number of references).
+    """
+    pts = sorted(set(points))
+    if len(pts) < 3:
+        return 0.0
+    # Andrew's monotone chain.
+    lower: list[Point] = []
+    upper: list[Point] = []
+    for p in pts:
+        while len(lower) >= 2 and _orient(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(pts):
+        while len(upper) >= 2 and _orient(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    hull = lower[:-1] + upper[:-1]
+    if len(hull) < 3:
+        return 0.0
+    best = math.inf
+    for k in range(len(hull)):
+        a, b = hull[k], hull[(k + 1) % len(hull)]
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        far = max(abs(_orient(a, b, c)) for c in hull) / length
+        best = min(best, far)
+    return best
