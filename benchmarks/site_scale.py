@@ -61,7 +61,10 @@ def ellipse_document(n: int) -> str:
     a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
     # The ellipse through the room's corners (semi-axes sqrt(2) times the half sides).
     doc["outline"] = [
-        [round(cx + math.sqrt(2) * cx * math.cos(t), 3), round(cy + math.sqrt(2) * cy * math.sin(t), 3)]
+        [
+            round(cx + math.sqrt(2) * cx * math.cos(t), 3),
+            round(cy + math.sqrt(2) * cy * math.sin(t), 3),
+        ]
         for t in a
     ]
     return json.dumps(doc)
@@ -69,7 +72,12 @@ def ellipse_document(n: int) -> str:
 
 def cut_rectangle(n: int) -> tuple[tuple[float, float], ...]:
     """The room's rectangle with its four walls cut into n vertices in all (n >= 4)."""
-    corners = [(0.0, 0.0), (ROOM_WIDTH_MM, 0.0), (ROOM_WIDTH_MM, ROOM_LENGTH_MM), (0.0, ROOM_LENGTH_MM)]
+    corners = [
+        (0.0, 0.0),
+        (ROOM_WIDTH_MM, 0.0),
+        (ROOM_WIDTH_MM, ROOM_LENGTH_MM),
+        (0.0, ROOM_LENGTH_MM),
+    ]
     per = [n // 4 + (1 if k < n % 4 else 0) for k in range(4)]
     out: list[tuple[float, float]] = []
     for k in range(4):
@@ -195,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         fixes = f"{r['fixes']:.0f}" if "fixes" in r else ""
         poses = f"{r['poses']:.0f}" if "poses" in r else ""
         err = f"{r['median_error_mm']:.1f}" if "median_error_mm" in r else ""
-        print(f"{label:<22}{r['seconds']:>9.2f}{r['peak_rss_mb']:>9.0f}{fixes:>7}{poses:>7}{err:>15}")
+        print(
+            f"{label:<22}{r['seconds']:>9.2f}{r['peak_rss_mb']:>9.0f}{fixes:>7}{poses:>7}{err:>15}"
+        )
     return 0
 
 

@@ -16,6 +16,8 @@ from lidar_ips.core.observations import RangeObservation
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
 from lidar_ips.errors import CalibrationError
 from lidar_ips.procedures import (
+    POINT_CHECK_TOLERANCE_MM,
+    check_capture_position,
     consensus,
     pinned_observations,
     point_capture,
@@ -244,3 +246,55 @@ def test_a_plate_mounted_off_its_surveyed_facing_is_calibrated_to_its_true_facin
         assert abs(err) < 1.5
         assert r.facing_sigma_deg < 1.0
     assert not any("facing" in m for m in cal.not_determined)
+
+
+# --------------------------------------------------------------------------- captures checked
+
+
+def test_a_capture_of_another_point_is_refused_naming_both() -> None:
+    # Before: one point's capture given for four points moved a reference by 180 mm.
+    scene = _scene(3)
+    cap = _static(scene, "G")
+    with pytest.raises(CalibrationError, match=r"point N: g\.x2t: the scan puts the node") as e:
+        point_capture(scene.site, "N", [("g.x2t", _batches(cap))], node_id=None, heading_deg=90.0)
+    assert "looks like a capture of point G" in str(e.value)
+    assert f"tolerance {POINT_CHECK_TOLERANCE_MM:g} mm" in str(e.value)
+
+
+def test_the_capture_of_the_point_itself_passes_the_check() -> None:
+    scene = _scene(3)
+    pc = point_capture(
+        scene.site, "G", [("g.x2t", _batches(_static(scene, "G")))], node_id=None, heading_deg=90.0
+    )
+    assert pc.observations
+
+
+@pytest.mark.parametrize("heading", [90.0, None])
+def test_an_empty_capture_is_an_error_naming_the_point(heading: float | None) -> None:
+    # Before: `calibrate --point H empty.x2t` exited 0.
+    scene = _scene(3)
+    with pytest.raises(CalibrationError, match=r"point H: empty\.x2t: no (fix|reference obs)"):
+        point_capture(scene.site, "H", [("empty.x2t", [])], node_id=None, heading_deg=heading)
+
+
+def test_a_capture_that_observes_nothing_is_an_error() -> None:
+    # A capture of another room: the node sees walls, never the references.
+    scene = _scene(3)
+    far = replace(
+        scene.site,
+        reference_points=tuple(
+            replace(r, x=r.x + 50_000.0, y=r.y + 50_000.0) for r in scene.site.reference_points
+        ),
+        outline=None,
+    )
+    cap = _static(scene, "H")
+    with pytest.raises(CalibrationError, match=r"point H: h\.x2t: no (fix|reference observed)"):
+        point_capture(far, "H", [("h.x2t", _batches(cap))], node_id=None, heading_deg=90.0)
+
+
+def test_check_capture_position_names_the_point_and_the_distance() -> None:
+    site = _scene(3).site
+    cp = site.calibration_point("H")
+    check_capture_position(site, "H", "h.x2t", (cp.x + POINT_CHECK_TOLERANCE_MM, cp.y))
+    with pytest.raises(CalibrationError, match=r"point H: h\.x2t: .* 260 mm from the point"):
+        check_capture_position(site, "H", "h.x2t", (cp.x, cp.y + 260.0))

@@ -19,11 +19,18 @@ import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from lidar_ips.core import limits
 from lidar_ips.core.limits import (
     MAX_ANGLE_DEG,
+    MAX_CALIBRATION_POINTS,
     MAX_COORDINATE_MM,
+    MAX_NODES,
+    MAX_OUTLINE_VERTICES,
     MAX_PLATE_WIDTH_MM,
     MAX_POLE_RADIUS_MM,
+    MAX_PROBLEMS,
+    MAX_REFERENCE_POINTS,
+    MAX_SITE_DOCUMENT_BYTES,
     MIN_PLATE_WIDTH_MM,
     MIN_POLE_RADIUS_MM,
     MIN_REFERENCE_POINTS,
@@ -39,6 +46,7 @@ from lidar_ips.site_document import (
     loads_site,
     main,
     parse_site,
+    parse_site_bytes,
     site_document_problems,
     site_json_schema,
     site_json_schema_text,
@@ -543,7 +551,11 @@ def test_invalid_document_in_a_file_names_file_and_fields(tmp_path: Path) -> Non
         ("s.yaml", "- 1\n", "document: expected an object, got array"),
         ("s.yaml", "name: r\nreference_points: []\n? [1, 2]\n: 3\n", "unhashable key"),
         ("s.yaml", "name: 2024-01-01\nreference_points: []\n", "name: expected a string, got date"),
-        ("s.yaml", "name: r\nreference_points: &a [*a]\n", "line 2, column 23: invalid YAML: aliases"),
+        (
+            "s.yaml",
+            "name: r\nreference_points: &a [*a]\n",
+            "line 2, column 23: invalid YAML: aliases",
+        ),
         ("s.yaml", "name: r\nreference_points: !!python/object:os.system {}\n", "invalid YAML"),
         ("s.json", "[" * 100_000, "invalid JSON"),
     ],
@@ -942,3 +954,180 @@ def test_loads_never_raises_anything_but_site_error(text: str, fmt: Any) -> None
     # Anything but a SiteError propagates and fails the test.
     with contextlib.suppress(SiteError):
         loads_site(text, fmt)
+
+
+# --------------------------------------------------------------------------- limits
+
+
+def _ellipse(n: int) -> list[list[float]]:
+    # Around the paper room: semi-axes sqrt(2) x the half sides, grown so even the polygon's
+    # edges (not only its vertices) clear the room's corners.
+    grow = 1.0 / math.cos(math.pi / n)
+    t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    cx, cy = 5970 / 2, 7647 / 2
+    k = math.sqrt(2) * grow
+    return np.column_stack([cx + k * cx * np.cos(t), cy + k * cy * np.sin(t)]).tolist()
+
+
+def test_an_outline_at_the_vertex_limit_is_valid() -> None:
+    doc = paper_doc() | {"outline": _ellipse(MAX_OUTLINE_VERTICES)}
+    assert len(parse_site(doc).outline or ()) == MAX_OUTLINE_VERTICES
+
+
+@pytest.mark.parametrize(
+    ("section", "most", "item"),
+    [
+        ("outline", MAX_OUTLINE_VERTICES, [0, 0]),
+        ("reference_points", MAX_REFERENCE_POINTS, {"id": "A"}),
+        ("nodes", MAX_NODES, {"id": "n"}),
+        ("calibration_points", MAX_CALIBRATION_POINTS, {"id": "c"}),
+    ],
+)
+def test_a_list_over_its_limit_is_the_only_problem(section: str, most: int, item: Any) -> None:
+    # Before: a 20 000-vertex outline was validated pairwise until the process was killed.
+    doc = paper_doc() | {section: [item] * (most + 1)}
+    assert problems_of(doc) == [
+        f"{section}: at most {most} items (documented limit), got {most + 1}"
+    ]
+
+
+def test_far_coordinates_are_refused_before_any_geometry() -> None:
+    # Before: an outline at 1e12 mm tried to allocate 149 GiB.
+    doc = paper_doc()
+    doc["outline"] = [[0, 0], [1e12, 0], [1e12, 1e12], [0, 1e12]]
+    lines = problems_of(doc)
+    assert lines[0] == (
+        "outline[1][0]: must be within [-1e+06, 1e+06] mm (documented limit), got 1000000000000.0"
+    )
+    assert all(line.startswith("outline[") for line in lines)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "path", "fragment"),
+    [
+        (_set(("reference_points", 0, "width_mm"), 1e-9), "reference_points[0].width_mm",
+         "must be within [20, 5000] mm (documented limit), got 1e-09"),
+        (_set(("reference_points", 0, "width_mm"), 6000), "reference_points[0].width_mm",
+         "must be within [20, 5000] mm"),
+        (_set(("reference_points", 2, "radius_mm"), 1e-9), "reference_points[2].radius_mm",
+         "must be within [5, 2000] mm"),
+        (_set(("reference_points", 1, "facing_deg"), 1e9), "reference_points[1].facing_deg",
+         "must be within [-3600, 3600] deg"),
+        (_set(("nodes", 0, "heading_deg"), -4000), "nodes[0].heading_deg",
+         "must be within [-3600, 3600] deg"),
+        (_set(("calibration_points", 0, "x"), -2e6), "calibration_points[0].x",
+         "must be within [-1e+06, 1e+06] mm"),
+        (_set(("nodes", 0, "initial"), {"x": 0, "y": 3e6}), "nodes[0].initial.y",
+         "must be within [-1e+06, 1e+06] mm"),
+        (_set(("reference_points", 0, "id"), "A" * 65), "reference_points[0].id",
+         "at most 64 characters, got 65"),
+        (_set(("name",), "r" * 129), "name", "at most 128 characters, got 129"),
+        (_set(("$schema",), "s" * 2049), "$schema", "at most 2048 characters"),
+        (_set(("reference_points",), []), "reference_points",
+         "needs at least 3 reference points (to position and to calibrate), got 0"),
+        (lambda d: d["reference_points"].pop(), "reference_points",
+         "needs at least 3 reference points (to position and to calibrate), got 2"),
+    ],
+)  # fmt: skip
+def test_limits_and_minimums_name_the_field(mutate: Mutation, path: str, fragment: str) -> None:
+    doc = paper_doc()
+    mutate(doc)
+    assert_problem(doc, path, fragment)
+
+
+def test_coincident_references_are_refused() -> None:
+    doc = paper_doc()
+    doc["reference_points"][2] = {"id": "P", "kind": "pole", "x": 0, "y": 1410, "radius_mm": 5}
+    assert_problem(doc, "reference_points[2]", "coincides with reference_points[0] (4.0 mm apart")
+
+
+def test_overlapping_poles_are_refused() -> None:
+    doc = paper_doc()
+    doc["reference_points"].append(
+        {"id": "Q", "kind": "pole", "x": 5050, "y": 5000, "radius_mm": 40.5}
+    )
+    assert_problem(doc, "reference_points[3]", "pole overlaps the pole reference_points[2]")
+
+
+def test_collinear_references_are_refused() -> None:
+    doc = paper_doc()
+    for k, ref in enumerate(doc["reference_points"]):
+        ref.update(x=1000 * (k + 1), y=7647)
+        if ref["kind"] == "plate":
+            ref["facing_deg"] = 270
+    assert_problem(doc, "reference_points", "all lie within 0.0 mm of one straight line")
+    doc["reference_points"][2]["y"] = 7647 - 99
+    assert_problem(doc, "reference_points", "all lie within 49.4 mm of one straight line")
+    doc["reference_points"][2]["y"] = 7647 - 250
+    parse_site(doc)
+
+
+def test_many_problems_are_capped() -> None:
+    doc = paper_doc()
+    doc["outline"] = [[True, True]] * 40
+    lines = problems_of(doc)
+    assert len(lines) == MAX_PROBLEMS + 1
+    assert lines[-1] == f"document: ... and {80 - MAX_PROBLEMS} more problems"
+
+
+def test_documents_over_the_size_limit_are_refused_unread(tmp_path: Path) -> None:
+    big = b"{" + b" " * MAX_SITE_DOCUMENT_BYTES + b"}"
+    with pytest.raises(SiteError, match=r"too large .* at most 1048576 bytes"):
+        parse_site_bytes(big)
+    with pytest.raises(SiteError, match="too large"):
+        loads_site(big.decode())
+    path = tmp_path / "big.json"
+    path.write_bytes(big)
+    with pytest.raises(SiteError, match=r"big\.json: too large"):
+        load_site(path)
+
+
+def test_parse_site_bytes_reads_what_load_site_reads() -> None:
+    assert parse_site_bytes(EXAMPLE_JSON.read_bytes()) == load_site(EXAMPLE_JSON)
+    assert parse_site_bytes(b"\xef\xbb\xbf" + EXAMPLE_YAML.read_bytes()) == load_site(EXAMPLE_YAML)
+    with pytest.raises(SiteError, match="<bytes>: not UTF-8 text"):
+        parse_site_bytes(b"\x89PNG\r\n\x1a\n\xff")
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        # a "billion laughs": 9 levels of 9 aliases
+        "a: &a [1,1,1,1,1,1,1,1,1]\n"
+        + "".join(
+            f"{c}: &{c} [{', '.join(['*' + p] * 9)}]\n"
+            for p, c in zip("abcdefgh", "bcdefghi", strict=True)
+        )
+        + "name: *i\n",
+        "name: r\nreference_points: [{x: " + "9" * 5000 + "}]\n",
+    ],
+)
+def test_hostile_yaml_is_refused_cheaply(text: str) -> None:
+    with pytest.raises(SiteError, match="invalid YAML"):
+        loads_site(text, "yaml")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200) | valid_documents().map(lambda d: json.dumps(d).encode()))
+def test_any_bytes_give_a_site_or_a_site_error(data: bytes) -> None:
+    try:
+        site = parse_site_bytes(data)
+    except SiteError as exc:
+        assert str(exc)
+    else:
+        assert isinstance(site, Site)
+        assert len(site.reference_points) <= MAX_REFERENCE_POINTS
+
+
+def test_the_limits_table_in_the_docs_matches_the_code() -> None:
+    text = (ROOT / "docs" / "site-document.md").read_text()
+    rows = dict(re.findall(r"^\| `([A-Z_]+)` \| ([0-9,.]+) ", text, flags=re.MULTILINE))
+    for name in (
+        "MAX_SITE_DOCUMENT_BYTES", "MAX_OUTLINE_VERTICES", "MAX_REFERENCE_POINTS",
+        "MIN_REFERENCE_POINTS", "MAX_NODES", "MAX_CALIBRATION_POINTS", "MAX_COORDINATE_MM",
+        "MAX_ANGLE_DEG", "MIN_PLATE_WIDTH_MM", "MAX_PLATE_WIDTH_MM", "MIN_POLE_RADIUS_MM",
+        "MAX_POLE_RADIUS_MM", "MIN_REFERENCE_SEPARATION_MM", "MIN_REFERENCE_SPREAD_MM",
+        "MAX_ID_LENGTH", "MAX_NAME_LENGTH", "MAX_SCHEMA_URI_LENGTH",
+    ):  # fmt: skip
+        assert name in rows, name
+        assert float(rows[name].replace(",", "")) == getattr(limits, name), name

@@ -14,7 +14,10 @@ code 2, the API (later) to HTTP status codes.
     ├── SceneError               a simulator scene or trajectory that cannot be built
     ├── SourceError              a byte source (serial port, file) that failed
     └── EstimationError          the positioning engine cannot produce what was asked
-        └── CalibrationError     calibration data that cannot determine the parameters
+        └── CalibrationError     calibration data that cannot determine the parameters, or a
+            │                    calibration document that is invalid (names the field)
+            └── CalibrationMismatchError  a calibration that does not fit the site it is
+                                 applied to (another site, reference ids or kinds differ)
 """
 
 from __future__ import annotations
@@ -59,3 +62,7 @@ class EstimationError(LidarIpsError):
 
 class CalibrationError(EstimationError):
     """Calibration data that cannot determine the requested parameters."""
+
+
+class CalibrationMismatchError(CalibrationError):
+    """A calibration applied to a site it was not made for (name, ids or kinds differ)."""

@@ -181,21 +181,50 @@ def point_capture(
     obs: list[RangeObservation] = []
     sources = []
     for name, source in captures:
-        heading = heading_deg
-        batches: Iterable[PacketBatch] = source
-        if heading is None:
-            batches = list(source)
-            records = track_capture(
-                site, batches, node_id=node_id, initial_xy=(cp.x, cp.y), heading_deg=None
+        batches = list(source)
+        # The capture's own position, from the scan and the engine's windows (the mark is
+        # only where acquisition starts looking): it must be the claimed point's.
+        records = track_capture(
+            site, batches, node_id=node_id, initial_xy=(cp.x, cp.y), heading_deg=heading_deg
+        )
+        fixed = [r for r in records if r.has_fix]
+        if heading_deg is None and not fixed:
+            raise CalibrationError(
+                f"point {point_id}: {name}: no fix in the capture, so the node's heading is "
+                "unknown (give the node's heading_deg in the site document)"
             )
-            fixed = [r.heading_deg for r in records if r.has_fix]
-            if not fixed:
+        heading = (
+            heading_deg
+            if heading_deg is not None
+            else float(np.median([r.heading_deg for r in fixed]))
+        )
+        if fixed:
+            # Checked first: pinned around the wrong mark, a mislabelled capture finds little.
+            xy = (
+                float(np.median([r.x_mm for r in fixed])),
+                float(np.median([r.y_mm for r in fixed])),
+            )
+            check_capture_position(site, point_id, name, xy)
+        got = pinned_observations(site, batches, (cp.x, cp.y), heading, progress=progress)
+        if not got:
+            raise CalibrationError(
+                f"point {point_id}: {name}: no reference observed from the point in this "
+                "capture (is it a capture of this site, taken on the point?)"
+            )
+        if not fixed:
+            # No track (a hard start): the static fix of the pinned ranges, averaged.
+            n = len(site.reference_points)
+            mean = np.full(n, np.nan)
+            for i in {o.ref_index for o in got}:
+                mean[i] = float(np.median([o.range_mm for o in got if o.ref_index == i]))
+            fix = Calibration.uncalibrated(site).locate_static(mean, np.array([cp.x, cp.y]))
+            if not np.all(np.isfinite(fix)):
                 raise CalibrationError(
-                    f"point {point_id}: {name}: no fix in the capture, so the node's heading "
-                    "is unknown (give the node's heading_deg in the site document)"
+                    f"point {point_id}: {name}: no fix in the capture and fewer than 3 "
+                    "references seen from the point, so it cannot be checked against the point"
                 )
-            heading = float(np.median(fixed))
-        obs += pinned_observations(site, batches, (cp.x, cp.y), heading, progress=progress)
+            check_capture_position(site, point_id, name, (float(fix[0]), float(fix[1])))
+        obs += got
         sources.append(name)
     kept, dropped = consensus(obs)
     if dropped:
@@ -205,6 +234,36 @@ def point_capture(
             point_id, dropped, len(obs),
         )  # fmt: skip
     return PointCapture(point_id, cp.x, cp.y, tuple(kept), sources=tuple(sources))
+
+
+POINT_CHECK_TOLERANCE_MM = 250.0
+"""How far (mm) a calibration capture's position from the scan may lie from its claimed
+point. The uncalibrated engine's fixes carry the survey's error (30 mm per coordinate per
+reference: about 30-100 mm at a mark in the accuracy benchmark's installations), while
+calibration points stand a metre or more apart; a capture further than this was taken
+elsewhere (a mislabelled file moved a reference by 180 mm before this check)."""
+
+
+def check_capture_position(site: Site, point_id: str, source: str, xy: tuple[float, float]) -> None:
+    """Raise :class:`CalibrationError` naming the point when a capture's position from the
+    scan ``xy`` (room frame, mm: the median of its fixes) is more than
+    :data:`POINT_CHECK_TOLERANCE_MM` from the point."""
+    cp = site.calibration_point(point_id)
+    x, y = xy
+    off = math.hypot(x - cp.x, y - cp.y)
+    if off <= POINT_CHECK_TOLERANCE_MM:
+        return
+    nearest = min(site.calibration_points, key=lambda p: math.hypot(x - p.x, y - p.y))
+    hint = ""
+    if nearest.id != point_id and math.hypot(x - nearest.x, y - nearest.y) <= (
+        POINT_CHECK_TOLERANCE_MM
+    ):
+        hint = f"; it looks like a capture of point {nearest.id}"
+    raise CalibrationError(
+        f"point {point_id}: {source}: the scan puts the node at ({x:.0f}, {y:.0f}) mm, "
+        f"{off:.0f} mm from the point ({cp.x:g}, {cp.y:g}) (tolerance "
+        f"{POINT_CHECK_TOLERANCE_MM:g} mm){hint}"
+    )
 
 
 def walk_capture(

@@ -49,7 +49,7 @@ from pydantic.json_schema import GenerateJsonSchema, JsonSchemaValue
 from pydantic_core import ErrorDetails as _ErrorDetails
 from pydantic_core import PydanticCustomError, core_schema
 
-from lidar_ips.core import limits as L
+from lidar_ips.core import limits
 from lidar_ips.core.site import (
     CalibrationPoint,
     InitialPose,
@@ -101,11 +101,11 @@ Id = Annotated[
     str,
     Field(
         min_length=1,
-        max_length=L.MAX_ID_LENGTH,
+        max_length=limits.MAX_ID_LENGTH,
         pattern=_ID_PATTERN,
         description=(
             f"Non-empty, one line, no leading or trailing whitespace, at most "
-            f"{L.MAX_ID_LENGTH} characters."
+            f"{limits.MAX_ID_LENGTH} characters."
         ),
     ),
 ]
@@ -113,25 +113,25 @@ Name = Annotated[
     str,
     Field(
         min_length=1,
-        max_length=L.MAX_NAME_LENGTH,
+        max_length=limits.MAX_NAME_LENGTH,
         pattern=_ID_PATTERN,
         description=(
             f"Non-empty, one line, no leading or trailing whitespace, at most "
-            f"{L.MAX_NAME_LENGTH} characters."
+            f"{limits.MAX_NAME_LENGTH} characters."
         ),
     ),
 ]
-Coordinate = Annotated[float, Field(ge=-L.MAX_COORDINATE_MM, le=L.MAX_COORDINATE_MM)]
+Coordinate = Annotated[float, Field(ge=-limits.MAX_COORDINATE_MM, le=limits.MAX_COORDINATE_MM)]
 """A room-frame coordinate, mm, within the documented range."""
-Angle = Annotated[float, Field(ge=-L.MAX_ANGLE_DEG, le=L.MAX_ANGLE_DEG)]
-PlateWidth = Annotated[float, Field(ge=L.MIN_PLATE_WIDTH_MM, le=L.MAX_PLATE_WIDTH_MM)]
-PoleRadius = Annotated[float, Field(ge=L.MIN_POLE_RADIUS_MM, le=L.MAX_POLE_RADIUS_MM)]
+Angle = Annotated[float, Field(ge=-limits.MAX_ANGLE_DEG, le=limits.MAX_ANGLE_DEG)]
+PlateWidth = Annotated[float, Field(ge=limits.MIN_PLATE_WIDTH_MM, le=limits.MAX_PLATE_WIDTH_MM)]
+PoleRadius = Annotated[float, Field(ge=limits.MIN_POLE_RADIUS_MM, le=limits.MAX_POLE_RADIUS_MM)]
 Vertex = Annotated[
     list[Coordinate],
     Field(min_length=2, max_length=2, description="[x, y] in mm, room frame."),
 ]
 
-Outline = Annotated[list[Vertex], Field(min_length=3, max_length=L.MAX_OUTLINE_VERTICES)]
+Outline = Annotated[list[Vertex], Field(min_length=3, max_length=limits.MAX_OUTLINE_VERTICES)]
 
 
 class _Doc(BaseModel):
@@ -218,7 +218,7 @@ class SiteDocument(_Doc):
     """A surveyed room: reference targets, outline, nodes and calibration points."""
 
     schema_uri: Annotated[
-        Annotated[str, Field(max_length=L.MAX_SCHEMA_URI_LENGTH)] | None,
+        Annotated[str, Field(max_length=limits.MAX_SCHEMA_URI_LENGTH)] | None,
         BeforeValidator(_not_null),
     ] = Field(
         default=None,
@@ -235,21 +235,21 @@ class SiteDocument(_Doc):
         ),
     )
     reference_points: list[ReferencePointDoc] = Field(
-        min_length=L.MIN_REFERENCE_POINTS,
-        max_length=L.MAX_REFERENCE_POINTS,
+        min_length=limits.MIN_REFERENCE_POINTS,
+        max_length=limits.MAX_REFERENCE_POINTS,
         description=(
             f"Fixed targets the nodes range to; ids unique; at least "
-            f"{L.MIN_REFERENCE_POINTS} (to position and to calibrate), no two within "
-            f"{L.MIN_REFERENCE_SEPARATION_MM:g} mm, not all within "
-            f"{L.MIN_REFERENCE_SPREAD_MM:g} mm of one line."
+            f"{limits.MIN_REFERENCE_POINTS} (to position and to calibrate), no two within "
+            f"{limits.MIN_REFERENCE_SEPARATION_MM:g} mm, not all within "
+            f"{limits.MIN_REFERENCE_SPREAD_MM:g} mm of one line."
         ),
     )
     nodes: list[NodeDoc] = Field(
-        default_factory=list, max_length=L.MAX_NODES, description="Moving nodes; ids unique."
+        default_factory=list, max_length=limits.MAX_NODES, description="Moving nodes; ids unique."
     )
     calibration_points: list[CalibrationPointDoc] = Field(
         default_factory=list,
-        max_length=L.MAX_CALIBRATION_POINTS,
+        max_length=limits.MAX_CALIBRATION_POINTS,
         description="Surveyed calibration spots; ids unique.",
     )
 
@@ -422,7 +422,7 @@ def _problem_from_error(error: _ErrorDetails) -> SiteProblem:
 
 def _too_few_refs(n: object) -> str:
     return (
-        f"needs at least {L.MIN_REFERENCE_POINTS} reference points (to position and to "
+        f"needs at least {limits.MIN_REFERENCE_POINTS} reference points (to position and to "
         f"calibrate), got {n}"
     )
 
@@ -435,13 +435,13 @@ def _range_of(loc: Sequence[int | str], kind_of: str | None) -> str:
     """The documented range of the number at ``loc`` (a bound was violated)."""
     name = str(loc[-1]) if loc and isinstance(loc[-1], str) else ""
     if name == "width_mm":
-        lo, hi, unit = L.MIN_PLATE_WIDTH_MM, L.MAX_PLATE_WIDTH_MM, "mm"
+        lo, hi, unit = limits.MIN_PLATE_WIDTH_MM, limits.MAX_PLATE_WIDTH_MM, "mm"
     elif name == "radius_mm":
-        lo, hi, unit = L.MIN_POLE_RADIUS_MM, L.MAX_POLE_RADIUS_MM, "mm"
+        lo, hi, unit = limits.MIN_POLE_RADIUS_MM, limits.MAX_POLE_RADIUS_MM, "mm"
     elif name in ("facing_deg", "heading_deg"):
-        lo, hi, unit = -L.MAX_ANGLE_DEG, L.MAX_ANGLE_DEG, "deg"
+        lo, hi, unit = -limits.MAX_ANGLE_DEG, limits.MAX_ANGLE_DEG, "deg"
     else:
-        lo, hi, unit = -L.MAX_COORDINATE_MM, L.MAX_COORDINATE_MM, "mm"
+        lo, hi, unit = -limits.MAX_COORDINATE_MM, limits.MAX_COORDINATE_MM, "mm"
     return f"must be within [{lo:g}, {hi:g}] {unit} (documented limit)"
 
 
@@ -480,10 +480,10 @@ def _vertices(outline: object) -> list[tuple[float, float]] | None:
 
 _ID_LISTS: Final = ("reference_points", "nodes", "calibration_points")
 _MAX_ITEMS: Final[dict[str, int]] = {
-    "outline": L.MAX_OUTLINE_VERTICES,
-    "reference_points": L.MAX_REFERENCE_POINTS,
-    "nodes": L.MAX_NODES,
-    "calibration_points": L.MAX_CALIBRATION_POINTS,
+    "outline": limits.MAX_OUTLINE_VERTICES,
+    "reference_points": limits.MAX_REFERENCE_POINTS,
+    "nodes": limits.MAX_NODES,
+    "calibration_points": limits.MAX_CALIBRATION_POINTS,
 }
 
 
@@ -499,7 +499,7 @@ def _size_problems(data: Mapping[Any, Any]) -> list[SiteProblem]:
 
 
 def _in_range(xy: tuple[float, float] | None) -> tuple[float, float] | None:
-    if xy is None or max(abs(xy[0]), abs(xy[1])) > L.MAX_COORDINATE_MM:
+    if xy is None or max(abs(xy[0]), abs(xy[1])) > limits.MAX_COORDINATE_MM:
         return None
     return xy
 
@@ -509,7 +509,7 @@ def _reference_problems(items: object) -> list[SiteProblem]:
 
     Pairwise, O(n**2) in the references: bounded by :data:`limits.MAX_REFERENCE_POINTS`.
     """
-    if not isinstance(items, list) or len(items) > L.MAX_REFERENCE_POINTS:
+    if not isinstance(items, list) or len(items) > limits.MAX_REFERENCE_POINTS:
         return []
     refs: list[tuple[int, float, float, float]] = []  # (index, x, y, pole radius or 0)
     for i, item in enumerate(items):
@@ -523,12 +523,12 @@ def _reference_problems(items: object) -> list[SiteProblem]:
         i, xi, yi, ri = refs[a]
         for j, xj, yj, rj in refs[:a]:
             d = math.hypot(xi - xj, yi - yj)
-            if d < L.MIN_REFERENCE_SEPARATION_MM:
+            if d < limits.MIN_REFERENCE_SEPARATION_MM:
                 problems.append(
                     SiteProblem(
                         f"reference_points[{i}]",
                         f"coincides with reference_points[{j}] ({d:.1f} mm apart; at least "
-                        f"{L.MIN_REFERENCE_SEPARATION_MM:g} mm)",
+                        f"{limits.MIN_REFERENCE_SEPARATION_MM:g} mm)",
                     )
                 )
                 break
@@ -541,15 +541,15 @@ def _reference_problems(items: object) -> list[SiteProblem]:
                     )
                 )
                 break
-    if len(refs) >= L.MIN_REFERENCE_POINTS and not problems:
+    if len(refs) >= limits.MIN_REFERENCE_POINTS and not problems:
         width = point_set_width([(x, y) for _, x, y, _ in refs])
-        if width < L.MIN_REFERENCE_SPREAD_MM:
+        if width < limits.MIN_REFERENCE_SPREAD_MM:
             problems.append(
                 SiteProblem(
                     "reference_points",
                     f"all lie within {width:.1f} mm of one straight line: positions on "
                     f"either side of it fit the same ranges (need a spread of at least "
-                    f"{L.MIN_REFERENCE_SPREAD_MM:g} mm)",
+                    f"{limits.MIN_REFERENCE_SPREAD_MM:g} mm)",
                 )
             )
     return problems
@@ -662,9 +662,9 @@ def _to_site(doc: SiteDocument) -> Site:
 
 
 def _raise(problems: Sequence[SiteProblem], context: str | None = None) -> NoReturn:
-    lines = [str(p) for p in problems[: L.MAX_PROBLEMS]]
-    if len(problems) > L.MAX_PROBLEMS:
-        lines.append(f"{ROOT}: ... and {len(problems) - L.MAX_PROBLEMS} more problems")
+    lines = [str(p) for p in problems[: limits.MAX_PROBLEMS]]
+    if len(problems) > limits.MAX_PROBLEMS:
+        lines.append(f"{ROOT}: ... and {len(problems) - limits.MAX_PROBLEMS} more problems")
     if context is not None:
         lines.insert(0, f"{context}: invalid site document")
     raise SiteError("\n".join(lines))
@@ -701,16 +701,16 @@ class _StrictYamlLoader(yaml.SafeLoader):
     values (a "billion laughs"), and every walk over it (validation, an error message's
     repr) would take that long. A site document never needs one."""
 
-    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node | None:
+    def compose_node(self, parent: yaml.Node | None, index: int) -> yaml.Node | None:
         if self.check_event(yaml.events.AliasEvent):
-            event = self.peek_event()
+            event = self.peek_event()  # type: ignore[no-untyped-call]
             raise yaml.composer.ComposerError(
                 None,
                 None,
                 "aliases (*name) are not allowed in a site document",
                 event.start_mark,
             )
-        return super().compose_node(parent, index)  # type: ignore[no-untyped-call]
+        return super().compose_node(parent, index)
 
 
 def _construct_strict_mapping(loader: yaml.SafeLoader, node: yaml.Node) -> dict[Any, Any]:
@@ -778,9 +778,9 @@ def loads_site(text: str, fmt: DocumentFormat | None = None, *, source: str = "<
     ``source`` names the text in error messages (load_site passes the file path).
     """
     # Characters <= bytes <= 4 characters: encode only when the count cannot decide.
-    if len(text) > L.MAX_SITE_DOCUMENT_BYTES or (
-        4 * len(text) > L.MAX_SITE_DOCUMENT_BYTES
-        and len(text.encode("utf-8", "surrogatepass")) > L.MAX_SITE_DOCUMENT_BYTES
+    if len(text) > limits.MAX_SITE_DOCUMENT_BYTES or (
+        4 * len(text) > limits.MAX_SITE_DOCUMENT_BYTES
+        and len(text.encode("utf-8", "surrogatepass")) > limits.MAX_SITE_DOCUMENT_BYTES
     ):
         raise SiteError(_too_large(source))
     chosen = _sniff(text) if fmt is None else fmt
@@ -797,7 +797,7 @@ def _too_large(source: str, size: int | None = None) -> str:
     got = "" if size is None else f" ({size} bytes)"
     return (
         f"{source}: too large{got}: a site document is at most "
-        f"{L.MAX_SITE_DOCUMENT_BYTES} bytes (documented limit)"
+        f"{limits.MAX_SITE_DOCUMENT_BYTES} bytes (documented limit)"
     )
 
 
@@ -808,7 +808,7 @@ def parse_site_bytes(
     -> :class:`Site`. The entry point for documents from outside (the gateway's REST body,
     the fuzz script): any bytes give a Site or a :class:`SiteError`, never another
     exception, at a cost bounded by :data:`limits.MAX_SITE_DOCUMENT_BYTES`."""
-    if len(data) > L.MAX_SITE_DOCUMENT_BYTES:
+    if len(data) > limits.MAX_SITE_DOCUMENT_BYTES:
         raise SiteError(_too_large(source, len(data)))
     try:
         text = data.decode("utf-8-sig")
@@ -833,10 +833,10 @@ def load_site(path: str | Path) -> Site:
     try:
         with p.open("rb") as f:
             # One byte beyond the limit tells a file over it without reading all of it.
-            data = f.read(L.MAX_SITE_DOCUMENT_BYTES + 1)
+            data = f.read(limits.MAX_SITE_DOCUMENT_BYTES + 1)
     except OSError as exc:
         raise SiteError(f"{p}: cannot read: {exc.strerror or exc}") from exc
-    if len(data) > L.MAX_SITE_DOCUMENT_BYTES:
+    if len(data) > limits.MAX_SITE_DOCUMENT_BYTES:
         raise SiteError(_too_large(str(p)))
     return parse_site_bytes(data, fmt, source=str(p))
 

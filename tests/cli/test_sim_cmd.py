@@ -244,14 +244,23 @@ def test_stream_paced_writes_each_record_at_its_timestamp() -> None:
 def test_site_document_of_poles_and_missing_optionals() -> None:
     site = Site(
         name="s",
-        reference_points=(ReferencePoint("P", 1.5, 2.0, "pole", radius_mm=60.0),),
+        reference_points=(
+            ReferencePoint("P", 1.5, 2.0, "pole", radius_mm=60.0),
+            # a site document needs 3 references, not all on one line
+            ReferencePoint("Q", 3000.0, 2.0, "pole", radius_mm=60.0),
+            ReferencePoint("R", 0.0, 3000.0, "pole", radius_mm=60.0),
+        ),
         nodes=(NodeConfig("n"), NodeConfig("m", 10.0, InitialPose(1.0, 2.0))),
         calibration_points=(CalibrationPoint("X", 0.0, 0.25),),
     )
     doc = site_document(site)
     assert "outline" not in doc
-    assert doc["reference_points"] == [
-        {"id": "P", "x": 1.5, "y": 2, "kind": "pole", "radius_mm": 60}
-    ]
+    assert doc["reference_points"][0] == {
+        "id": "P",
+        "x": 1.5,
+        "y": 2,
+        "kind": "pole",
+        "radius_mm": 60,
+    }
     assert doc["nodes"][0] == {"id": "n"}
     assert doc["calibration_points"] == [{"id": "X", "x": 0, "y": 0.25}]

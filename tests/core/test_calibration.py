@@ -530,12 +530,12 @@ def test_document_round_trip_is_json_safe_and_lossless() -> None:
         np.testing.assert_array_equal(back.correct_ranges(r, xy), cal.correct_ranges(r, xy))
         np.testing.assert_array_equal(back.ref_xy(), cal.ref_xy())
     doc = calibrate(site, caps).to_document()
-    assert doc["schema_version"] == 1
+    assert doc["schema_version"] == 2
     with pytest.raises(CalibrationError, match="schema_version"):
         Calibration.from_document({**doc, "schema_version": 99})
     with pytest.raises(CalibrationError, match="not a calibration document"):
         Calibration.from_document({"kind": "x"})
-    with pytest.raises(CalibrationError, match="lacks 'references'"):
+    with pytest.raises(CalibrationError, match="references: required field missing"):
         Calibration.from_document({k: v for k, v in doc.items() if k != "references"})
 
 

@@ -7,10 +7,9 @@ import re
 
 import numpy as np
 import pytest
+from _naive_polygon import meeting_pairs, overlapping_adjacent
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from _naive_polygon import meeting_pairs, overlapping_adjacent
 
 from lidar_ips.core.site import (
     MAX_POLYGON_DEFECTS,

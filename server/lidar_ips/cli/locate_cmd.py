@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
+from lidar_ips import calibration_document
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
-from lidar_ips.errors import CalibrationError, LidarIpsError
+from lidar_ips.errors import LidarIpsError
 from lidar_ips.ingest.replay import Replay
 from lidar_ips.site_document import load_site
 
@@ -56,13 +56,7 @@ def register(sub: Any) -> None:
 
 
 def load_calibration(path: str) -> Calibration:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise CalibrationError(f"cannot read calibration {path}: {exc.strerror}") from exc
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(f"calibration {path} is not JSON: {exc}") from exc
-    return Calibration.from_document(doc)
+    return calibration_document.load_calibration(path)
 
 
 def format_row(r: PoseRecord) -> list[str]:
@@ -89,6 +83,11 @@ def _records(engine: PositioningEngine, replay: Replay) -> Iterator[PoseRecord]:
 def run(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     calibration = load_calibration(args.calibration) if args.calibration else None
+    if calibration is not None:
+        # Refuses another site's calibration; warns when the survey moved since.
+        calibration, warnings = calibration_document.calibration_for_site(calibration, site)
+        for warning in warnings:
+            print(f"lidar-ips locate: warning: {args.calibration}: {warning}", file=sys.stderr)
     if (
         args.method == "paper"
         and not args.no_ec

@@ -87,6 +87,8 @@ helpers for initial poses and reports; the engine's solver lives in ``core/trila
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -95,16 +97,25 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core import limits
 from lidar_ips.core.observations import RangeObservation
-from lidar_ips.core.site import Site
-from lidar_ips.errors import CalibrationError
+from lidar_ips.core.site import ReferenceKind, Site
+from lidar_ips.errors import CalibrationError, CalibrationMismatchError
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 B8 = npt.NDArray[np.bool_]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2 (0.5): the document records the survey it was made against (``survey``). Version 1
+documents are still read; their fit to a site can be checked by site name, reference ids
+and surveyed positions only (:meth:`Calibration.for_site` warns so)."""
+READABLE_VERSIONS = (1, 2)
 DOCUMENT_KIND = "lidar_ips.calibration"
+SURVEY_CHANGE_TOLERANCE_MM = 1.0
+"""A reference whose surveyed position now differs by more than this (mm) from the one the
+calibration was made against has moved, or been re-surveyed, since: applying the
+calibration warns, naming it (documents round to the millimetre)."""
 
 CalibrationMethod = Literal["paper", "joint", "none"]
 
@@ -612,6 +623,70 @@ def _rbf(a: F64, b: F64, length: float, amplitude: float) -> F64:
 
 
 @dataclass(frozen=True)
+class SurveyedReference:
+    """A reference as the site surveyed it when a calibration was made (mm, deg, room
+    frame). ``size_mm``: a plate's width or a pole's radius; ``facing_deg`` None for
+    poles."""
+
+    id: str
+    kind: ReferenceKind
+    x: float
+    y: float
+    facing_deg: float | None
+    size_mm: float
+
+
+@dataclass(frozen=True)
+class Survey:
+    """The survey a calibration was made against: the site's name and references."""
+
+    site_name: str
+    references: tuple[SurveyedReference, ...]
+
+    @staticmethod
+    def of(site: Site) -> Survey:
+        return Survey(
+            site.name,
+            tuple(
+                SurveyedReference(
+                    r.id,
+                    r.kind,
+                    float(r.x),
+                    float(r.y),
+                    None if r.facing_deg is None else float(r.facing_deg),
+                    float(r.plate_width_mm if r.kind == "plate" else (r.radius_mm or 0.0)),
+                )
+                for r in site.reference_points
+            ),
+        )
+
+    @property
+    def fingerprint(self) -> str:
+        """``sha256:`` of the references' ids, kinds, positions, facings and sizes, in id
+        order (so independent of the site's order), as canonical JSON."""
+        rows = sorted([r.id, r.kind, r.x, r.y, r.facing_deg, r.size_mm] for r in self.references)
+        text = json.dumps(rows, separators=(",", ":"), allow_nan=False)
+        return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+    def to_document(self) -> dict[str, Any]:
+        return {
+            "site_name": self.site_name,
+            "fingerprint": self.fingerprint,
+            "references": [
+                {
+                    "id": r.id,
+                    "kind": r.kind,
+                    "x": r.x,
+                    "y": r.y,
+                    "facing_deg": r.facing_deg,
+                    "size_mm": r.size_mm,
+                }
+                for r in self.references
+            ],
+        }
+
+
+@dataclass(frozen=True)
 class ReferenceCalibration:
     """Calibrated parameters of one reference (mm; sigmas are posterior 1-sigma, None = n/a)."""
 
@@ -697,6 +772,8 @@ class Calibration:
     range_sigma_rms_mm: float | None = None
     area_mm: tuple[float, float, float, float] | None = None
     solver: SolverReport | None = None
+    survey: Survey | None = None
+    """The survey it was made against (None: read from a version 1 document)."""
 
     # ---- run time ----------------------------------------------------------------------
 
@@ -719,7 +796,12 @@ class Calibration:
             for r in site.reference_points
         )
         return Calibration(
-            method="none", site_name=site.name, references=refs, scale=0.0, scale_sigma=None
+            method="none",
+            site_name=site.name,
+            references=refs,
+            scale=0.0,
+            scale_sigma=None,
+            survey=Survey.of(site),
         )
 
     @property
@@ -879,111 +961,594 @@ class Calibration:
                 "final_cost": _jf(self.solver.final_cost),
                 "cost_history": [_jf(c) for c in self.solver.cost_history],
             },
+            "survey": None if self.survey is None else self.survey.to_document(),
         }
 
     @staticmethod
-    def from_document(doc: Mapping[str, Any]) -> Calibration:
-        """Inverse of :meth:`to_document`; ``CalibrationError`` names what is wrong."""
+    def from_document(doc: object) -> Calibration:
+        """Inverse of :meth:`to_document` for any parsed JSON value: a :class:`Calibration`
+        or a :class:`CalibrationError` whose message names the field (``references[1].xy:
+        ...``), never another exception. The documented limits
+        (:mod:`lidar_ips.core.limits`) are checked before anything is built; every number is
+        finite (``null`` where the document allows "not available") and within its range."""
+        _check_limits(doc, "", 0)
         try:
-            return Calibration._from_document(doc)
+            return _from_document(_obj(doc, "document"))
         except CalibrationError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
-            # A field of the wrong shape deep inside (a list where an object belongs, ...).
+            # Not reached by the checks above (a bug there); still ours.
             raise CalibrationError(f"malformed calibration document: {exc!r}") from exc
 
-    @staticmethod
-    def _from_document(doc: Mapping[str, Any]) -> Calibration:
-        if not isinstance(doc, Mapping):
-            raise CalibrationError("calibration document must be a mapping")
-        if doc.get("kind") != DOCUMENT_KIND:
-            raise CalibrationError(f"not a calibration document (kind={doc.get('kind')!r})")
-        version = doc.get("schema_version")
-        if version != SCHEMA_VERSION:
+    # ---- fit to a site ------------------------------------------------------------------
+
+    def reordered(self, ids: Sequence[str]) -> Calibration:
+        """The same calibration with its references in the order ``ids`` (a permutation of
+        its reference ids): covariance, residual field and paper offsets follow."""
+        index = {r.ref_id: k for k, r in enumerate(self.references)}
+        perm = [index[i] for i in ids]
+        if perm == list(range(self.n_refs)):
+            return self
+        n = self.n_refs
+        cov = self.covariance
+        if cov is not None:
+            idx = [q for j in perm for q in (2 * j, 2 * j + 1)] + [2 * n + j for j in perm]
+            idx.append(3 * n)
+            cov = cov[np.ix_(idx, idx)]
+        rf = self.residual_field
+        if rf is not None:
+            rf = replace(
+                rf,
+                alpha=rf.alpha[:, perm],
+                values_mm=rf.values_mm[:, perm],
+                sigma_mm=rf.sigma_mm[:, perm],
+                amplitude_mm=rf.amplitude_mm[perm],
+            )
+        pe = self.paper_ec
+        if pe is not None:
+            pe = replace(pe, offsets_mm=pe.offsets_mm[:, perm], ref_xy=pe.ref_xy[perm])
+        return replace(
+            self,
+            references=tuple(self.references[j] for j in perm),
+            covariance=cov,
+            residual_field=rf,
+            paper_ec=pe,
+        )
+
+    def for_site(self, site: Site) -> tuple[Calibration, list[str]]:
+        """This calibration matched to ``site`` by reference id, and warnings.
+
+        Refused (:class:`CalibrationMismatchError`, naming what differs): another site's
+        name, reference ids that differ (missing or extra), a reference whose kind differs
+        (a pole's calibration applied to a plate). Warned, naming the reference: a survey
+        that changed since the calibration (a position moved by more than
+        :data:`SURVEY_CHANGE_TOLERANCE_MM`, a size or facing changed), and a version 1
+        document, which records no kinds or sizes to check. The engine and the gateway
+        apply a calibration only through this.
+        """
+        if self.site_name != site.name:
+            raise CalibrationMismatchError(
+                f"the calibration was made for site {self.site_name!r}, not {site.name!r}"
+            )
+        mine = [r.ref_id for r in self.references]
+        theirs = [r.id for r in site.reference_points]
+        missing = [i for i in theirs if i not in set(mine)]
+        extra = [i for i in mine if i not in set(theirs)]
+        if missing or extra or len(mine) != len(theirs):
+            parts = []
+            if missing:
+                parts.append(f"it has no reference {', '.join(map(repr, missing))}")
+            if extra:
+                parts.append(f"the site has no reference {', '.join(map(repr, extra))}")
+            if not parts:
+                parts.append("it lists a reference id twice")
+            raise CalibrationMismatchError(
+                f"the calibration does not fit site {site.name!r}: {'; '.join(parts)}"
+            )
+        cal = self.reordered(theirs)
+        warnings: list[str] = []
+        now = Survey.of(site)
+        if cal.survey is None:
+            warnings.append(
+                "the calibration document (schema_version 1) records no survey: reference "
+                "kinds and sizes cannot be checked against the site (recalibrate to record "
+                "them)"
+            )
+            then_xy = {r.ref_id: r.surveyed_xy for r in cal.references}
+            for r in now.references:
+                _moved(warnings, r.id, then_xy[r.id], (r.x, r.y))
+            return cal, warnings
+        if cal.survey.fingerprint == now.fingerprint:
+            return cal, warnings
+        then = {r.id: r for r in cal.survey.references}
+        for r in now.references:
+            old = then.get(r.id)
+            if old is None:
+                raise CalibrationMismatchError(
+                    f"the calibration's survey has no reference {r.id!r}"
+                )
+            if old.kind != r.kind:
+                raise CalibrationMismatchError(
+                    f"reference {r.id!r} is a {r.kind} in site {site.name!r}, but the "
+                    f"calibration was made with it as a {old.kind}"
+                )
+            _moved(warnings, r.id, (old.x, old.y), (r.x, r.y))
+            if abs(old.size_mm - r.size_mm) > SURVEY_CHANGE_TOLERANCE_MM:
+                what = "width" if r.kind == "plate" else "radius"
+                warnings.append(
+                    f"reference {r.id}: its {what} changed since the calibration "
+                    f"({old.size_mm:g} -> {r.size_mm:g} mm)"
+                )
+            if (old.facing_deg is None) != (r.facing_deg is None) or (
+                old.facing_deg is not None
+                and r.facing_deg is not None
+                and abs(_wrap_deg(old.facing_deg - r.facing_deg)) > 0.1
+            ):
+                warnings.append(
+                    f"reference {r.id}: its surveyed facing changed since the calibration "
+                    f"({old.facing_deg} -> {r.facing_deg} deg)"
+                )
+        return cal, warnings
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _moved(
+    warnings: list[str], ref_id: str, then: tuple[float, float], now: tuple[float, float]
+) -> None:
+    d = math.hypot(now[0] - then[0], now[1] - then[1])
+    if not d <= SURVEY_CHANGE_TOLERANCE_MM:
+        warnings.append(
+            f"reference {ref_id} moved {d:.1f} mm since the calibration (surveyed at "
+            f"({then[0]:g}, {then[1]:g}) then, ({now[0]:g}, {now[1]:g}) now): its "
+            "calibration no longer describes it; recalibrate"
+        )
+
+
+# ---- reading documents ------------------------------------------------------------------
+
+_TOP_FIELDS = frozenset(
+    {
+        "kind", "schema_version", "method", "site_name", "references", "scale", "scale_sigma",
+        "points", "walks", "warnings", "not_determined", "covariance", "residual_field",
+        "paper_ec", "range_sigma_rms_mm", "area_mm", "solver", "survey",
+    }
+)  # fmt: skip
+
+
+def _check_limits(value: object, path: str, depth: int) -> None:
+    """The size limits over the whole parsed document, before anything is built: nesting,
+    list lengths (the covariance's by the reference limit), string lengths."""
+    where = path or "document"
+    if depth > limits.MAX_CALIBRATION_DEPTH:
+        raise CalibrationError(
+            f"{where}: nested deeper than {limits.MAX_CALIBRATION_DEPTH} (documented limit)"
+        )
+    if isinstance(value, str):
+        if len(value) > limits.MAX_CALIBRATION_STRING_LENGTH:
             raise CalibrationError(
-                f"calibration schema_version {version!r} is not supported "
-                f"(expected {SCHEMA_VERSION})"
+                f"{where}: a string of {len(value)} characters (at most "
+                f"{limits.MAX_CALIBRATION_STRING_LENGTH}, documented limit)"
             )
-        method = _req(doc, "method")
-        if method not in ("paper", "joint", "none"):
-            raise CalibrationError(f"calibration method {method!r} is not paper|joint|none")
-        try:
-            refs = tuple(
-                ReferenceCalibration(
-                    ref_id=str(_req(r, "id")),
-                    surveyed_xy=_pair(_req(r, "surveyed_xy")),
-                    xy=_pair(_req(r, "xy")),
-                    xy_sigma_mm=None if r.get("xy_sigma_mm") is None else _pair(r["xy_sigma_mm"]),
-                    bias_mm=float(_req(r, "bias_mm")),
-                    bias_sigma_mm=_fo(r.get("bias_sigma_mm")),
-                    facing_deg=_fo(r.get("facing_deg")),
-                    facing_estimated=bool(r.get("facing_estimated", False)),
-                    residual_rms_mm=_fo(r.get("residual_rms_mm")),
-                    samples_used=int(r.get("samples_used", 0)),
-                    facing_sigma_deg=_fo(r.get("facing_sigma_deg")),
-                )
-                for r in _req(doc, "references")
+    elif isinstance(value, list | tuple):
+        most = limits.MAX_CALIBRATION_ITEMS
+        if path.startswith("covariance"):
+            most = 3 * limits.MAX_REFERENCE_POINTS + 1
+        elif path == "references" or path.endswith("amplitude_mm") or path.endswith("ref_xy"):
+            most = limits.MAX_REFERENCE_POINTS
+        if len(value) > most:
+            raise CalibrationError(
+                f"{where}: {len(value)} items (at most {most}, documented limit)"
             )
-            points = tuple(
-                PointReport(
-                    point_id=str(_req(p, "id")),
-                    xy=_pair(_req(p, "xy")),
-                    n_observations=int(_req(p, "n_observations")),
-                    n_revolutions=int(_req(p, "n_revolutions")),
-                    duration_s=_fnan(p.get("duration_s")),
-                    sources=tuple(str(s) for s in p.get("sources", [])),
-                    error_before_mm=_fnan(p.get("error_before_mm")),
-                    error_after_mm=_fnan(p.get("error_after_mm")),
-                )
-                for p in doc.get("points", [])
+        for k, item in enumerate(value):
+            _check_limits(item, f"{path}[{k}]", depth + 1)
+    elif isinstance(value, Mapping):
+        if len(value) > 64:
+            raise CalibrationError(f"{where}: {len(value)} fields (at most 64)")
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise CalibrationError(f"{where}: keys must be strings, got {key!r}")
+            _check_limits(item, f"{path}.{key}" if path else key, depth + 1)
+
+
+def _jtype(v: object) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "boolean"
+    if isinstance(v, int | float):
+        return "number"
+    if isinstance(v, str):
+        return "string"
+    if isinstance(v, Mapping):
+        return "object"
+    if isinstance(v, list | tuple):
+        return "array"
+    return type(v).__name__
+
+
+def _obj(v: object, path: str) -> Mapping[str, Any]:
+    if not isinstance(v, Mapping):
+        raise CalibrationError(f"{path}: expected an object, got {_jtype(v)}")
+    return v
+
+
+def _field(doc: Mapping[str, Any], key: str, path: str) -> Any:
+    if key not in doc:
+        raise CalibrationError(f"{_p(path, key)}: required field missing")
+    return doc[key]
+
+
+def _p(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path and path != "document" else key
+
+
+def _num(
+    v: object,
+    path: str,
+    *,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    null: bool = False,
+    lo_open: bool = False,
+) -> float:
+    """A finite number in [lo, hi] (``(lo, hi]`` with ``lo_open``); None -> NaN if ``null``."""
+    if v is None and null:
+        return math.nan
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise CalibrationError(f"{path}: expected a number, got {_jtype(v)}")
+    try:
+        f = float(v)
+    except OverflowError:
+        raise CalibrationError(f"{path}: number too large: {v}") from None
+    if not math.isfinite(f):
+        raise CalibrationError(f"{path}: must be a finite number, got {f}")
+    if f < lo or f > hi or (lo_open and f == lo):
+        left = "(" if lo_open else "["
+        raise CalibrationError(f"{path}: must be within {left}{lo:g}, {hi:g}], got {f:g}")
+    return f
+
+
+def _int(v: object, path: str, *, hi: int = 10**12) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= hi:
+        raise CalibrationError(f"{path}: expected an integer in [0, {hi}], got {v!r}")
+    return v
+
+
+def _bool(v: object, path: str) -> bool:
+    if not isinstance(v, bool):
+        raise CalibrationError(f"{path}: expected true or false, got {_jtype(v)}")
+    return v
+
+
+def _str(v: object, path: str) -> str:
+    if not isinstance(v, str):
+        raise CalibrationError(f"{path}: expected a string, got {_jtype(v)}")
+    return v
+
+
+def _list(v: object, path: str) -> list[Any]:
+    if not isinstance(v, list | tuple):
+        raise CalibrationError(f"{path}: expected an array, got {_jtype(v)}")
+    return list(v)
+
+
+_C = limits.MAX_COORDINATE_MM
+_B = limits.MAX_ABS_BIAS_MM
+
+
+def _xy(v: object, path: str, *, null: bool = False, lo: float = -_C) -> tuple[float, float]:
+    items = _list(v, path)
+    if len(items) != 2:
+        raise CalibrationError(f"{path}: expected [x, y], got {len(items)} item(s)")
+    return (
+        _num(items[0], f"{path}[0]", lo=lo, hi=_C, null=null),
+        _num(items[1], f"{path}[1]", lo=lo, hi=_C, null=null),
+    )
+
+
+def _matrix(
+    v: object, path: str, shape: tuple[int, int], *, lo: float, hi: float, null: bool = False
+) -> F64:
+    rows = _list(v, path)
+    if len(rows) != shape[0]:
+        raise CalibrationError(f"{path}: expected {shape[0]} rows, got {len(rows)}")
+    out = np.empty(shape)
+    for i, row in enumerate(rows):
+        items = _list(row, f"{path}[{i}]")
+        if len(items) != shape[1]:
+            raise CalibrationError(f"{path}[{i}]: expected {shape[1]} items, got {len(items)}")
+        for j, x in enumerate(items):
+            out[i, j] = _num(x, f"{path}[{i}][{j}]", lo=lo, hi=hi, null=null)
+    return out
+
+
+def _vector(v: object, path: str, n: int, *, lo: float, hi: float) -> F64:
+    items = _list(v, path)
+    if len(items) != n:
+        raise CalibrationError(f"{path}: expected {n} items, got {len(items)}")
+    return np.array([_num(x, f"{path}[{k}]", lo=lo, hi=hi) for k, x in enumerate(items)])
+
+
+def _opt(doc: Mapping[str, Any], key: str) -> Any:
+    return doc.get(key)
+
+
+def _from_document(doc: Mapping[str, Any]) -> Calibration:
+    unknown = sorted(k for k in doc if k not in _TOP_FIELDS)
+    if unknown:
+        raise CalibrationError(f"{unknown[0]}: unknown field")
+    if doc.get("kind") != DOCUMENT_KIND:
+        raise CalibrationError(
+            f"kind: not a calibration document (expected {DOCUMENT_KIND!r}, got "
+            f"{_short_repr(doc.get('kind'))})"
+        )
+    version = doc.get("schema_version")
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
+        raise CalibrationError(
+            f"schema_version: {_short_repr(version)} is not supported (this lidar-ips reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))})"
+        )
+    method = _field(doc, "method", "")
+    if method not in ("paper", "joint", "none"):
+        raise CalibrationError(f"method: must be paper, joint or none, got {_short_repr(method)}")
+    site_name = _str(_field(doc, "site_name", ""), "site_name")
+    refs_raw = _list(_field(doc, "references", ""), "references")
+    if not refs_raw:
+        raise CalibrationError("references: must not be empty")
+    refs: list[ReferenceCalibration] = []
+    seen: set[str] = set()
+    for k, raw in enumerate(refs_raw):
+        path = f"references[{k}]"
+        r = _obj(raw, path)
+        ident = _str(_field(r, "id", path), f"{path}.id")
+        if ident in seen:
+            raise CalibrationError(f"{path}.id: duplicate id {ident!r}")
+        seen.add(ident)
+        sig = r.get("xy_sigma_mm")
+        refs.append(
+            ReferenceCalibration(
+                ref_id=ident,
+                surveyed_xy=_xy(_field(r, "surveyed_xy", path), f"{path}.surveyed_xy"),
+                xy=_xy(_field(r, "xy", path), f"{path}.xy"),
+                xy_sigma_mm=None if sig is None else _xy(sig, f"{path}.xy_sigma_mm", lo=0.0),
+                bias_mm=_num(_field(r, "bias_mm", path), f"{path}.bias_mm", lo=-_B, hi=_B),
+                bias_sigma_mm=_nn(
+                    _num(r.get("bias_sigma_mm"), f"{path}.bias_sigma_mm", lo=0, hi=_B, null=True)
+                ),
+                facing_deg=_nn(
+                    _num(
+                        r.get("facing_deg"),
+                        f"{path}.facing_deg",
+                        lo=-limits.MAX_ANGLE_DEG,
+                        hi=limits.MAX_ANGLE_DEG,
+                        null=True,
+                    )
+                ),
+                facing_estimated=_bool(
+                    r.get("facing_estimated", False), f"{path}.facing_estimated"
+                ),
+                residual_rms_mm=_nn(
+                    _num(
+                        r.get("residual_rms_mm"), f"{path}.residual_rms_mm", lo=0, hi=_B, null=True
+                    )
+                ),
+                samples_used=_int(r.get("samples_used", 0), f"{path}.samples_used"),
+                facing_sigma_deg=_nn(
+                    _num(
+                        r.get("facing_sigma_deg"),
+                        f"{path}.facing_sigma_deg",
+                        lo=0,
+                        hi=360,
+                        null=True,
+                    )
+                ),
             )
-            walks = tuple(
-                WalkReport(
-                    source=str(w.get("source", "")),
-                    n_epochs=int(_req(w, "n_epochs")),
-                    n_epochs_used=int(_req(w, "n_epochs_used")),
-                    n_observations=int(_req(w, "n_observations")),
-                    duration_s=_fnan(w.get("duration_s")),
-                )
-                for w in doc.get("walks", [])
+        )
+    n = len(refs)
+    scale = _num(
+        _field(doc, "scale", ""), "scale", lo=-limits.MAX_ABS_SCALE, hi=limits.MAX_ABS_SCALE
+    )
+    scale_sigma = _nn(_num(doc.get("scale_sigma"), "scale_sigma", lo=0, hi=1, null=True))
+    points = []
+    for k, raw in enumerate(_list(doc.get("points", []), "points")):
+        path = f"points[{k}]"
+        q = _obj(raw, path)
+        points.append(
+            PointReport(
+                point_id=_str(_field(q, "id", path), f"{path}.id"),
+                xy=_xy(_field(q, "xy", path), f"{path}.xy"),
+                n_observations=_int(_field(q, "n_observations", path), f"{path}.n_observations"),
+                n_revolutions=_int(_field(q, "n_revolutions", path), f"{path}.n_revolutions"),
+                duration_s=_num(q.get("duration_s"), f"{path}.duration_s", lo=0, null=True),
+                sources=tuple(
+                    _str(x, f"{path}.sources[{j}]")
+                    for j, x in enumerate(_list(q.get("sources", []), f"{path}.sources"))
+                ),
+                error_before_mm=_num(
+                    q.get("error_before_mm"), f"{path}.error_before_mm", lo=0, null=True
+                ),
+                error_after_mm=_num(
+                    q.get("error_after_mm"), f"{path}.error_after_mm", lo=0, null=True
+                ),
             )
-            cov = doc.get("covariance")
-            rf = doc.get("residual_field")
-            pe = doc.get("paper_ec")
-            area = doc.get("area_mm")
-            sv = doc.get("solver")
-            solver = (
-                None
-                if sv is None
-                else SolverReport(
-                    iterations=int(_req(sv, "iterations")),
-                    phases=int(_req(sv, "phases")),
-                    converged=bool(_req(sv, "converged")),
-                    final_cost=_fnan(sv.get("final_cost")),
-                    cost_history=tuple(_fnan(c) for c in sv.get("cost_history", [])),
-                )
+        )
+    walks = []
+    for k, raw in enumerate(_list(doc.get("walks", []), "walks")):
+        path = f"walks[{k}]"
+        w = _obj(raw, path)
+        walks.append(
+            WalkReport(
+                source=_str(w.get("source", ""), f"{path}.source"),
+                n_epochs=_int(_field(w, "n_epochs", path), f"{path}.n_epochs"),
+                n_epochs_used=_int(_field(w, "n_epochs_used", path), f"{path}.n_epochs_used"),
+                n_observations=_int(_field(w, "n_observations", path), f"{path}.n_observations"),
+                duration_s=_num(w.get("duration_s"), f"{path}.duration_s", lo=0, null=True),
             )
-            return Calibration(
-                method=method,
-                site_name=str(_req(doc, "site_name")),
-                references=refs,
-                scale=float(_req(doc, "scale")),
-                scale_sigma=_fo(doc.get("scale_sigma")),
-                points=points,
-                walks=walks,
-                warnings=tuple(str(w) for w in doc.get("warnings", [])),
-                not_determined=tuple(str(w) for w in doc.get("not_determined", [])),
-                covariance=None if cov is None else _arr(cov),
-                residual_field=None if rf is None else ResidualField.from_document(rf),
-                paper_ec=None if pe is None else PaperEC.from_document(pe),
-                range_sigma_rms_mm=_fo(doc.get("range_sigma_rms_mm")),
-                area_mm=None
-                if area is None
-                else (float(area[0]), float(area[1]), float(area[2]), float(area[3])),
-                solver=solver,
+        )
+    strings = {
+        key: tuple(_str(x, f"{key}[{j}]") for j, x in enumerate(_list(doc.get(key, []), key)))
+        for key in ("warnings", "not_determined")
+    }
+    cov_raw = doc.get("covariance")
+    m = 3 * n + 1
+    cov = None if cov_raw is None else _matrix(cov_raw, "covariance", (m, m), lo=-1e12, hi=1e12)
+    rf_raw = doc.get("residual_field")
+    rf = None if rf_raw is None else _read_residual_field(_obj(rf_raw, "residual_field"), n)
+    pe_raw = doc.get("paper_ec")
+    pe = None if pe_raw is None else _read_paper_ec(_obj(pe_raw, "paper_ec"), n)
+    if method == "paper" and pe is None:
+        raise CalibrationError("paper_ec: required for method 'paper'")
+    area_raw = doc.get("area_mm")
+    area = None
+    if area_raw is not None:
+        a = _vector(area_raw, "area_mm", 4, lo=-_C, hi=_C)
+        area = (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
+    sv = doc.get("solver")
+    solver = None
+    if sv is not None:
+        so = _obj(sv, "solver")
+        solver = SolverReport(
+            iterations=_int(_field(so, "iterations", "solver"), "solver.iterations"),
+            phases=_int(_field(so, "phases", "solver"), "solver.phases"),
+            converged=_bool(_field(so, "converged", "solver"), "solver.converged"),
+            final_cost=_num(so.get("final_cost"), "solver.final_cost", null=True),
+            cost_history=tuple(
+                _num(c, f"solver.cost_history[{j}]", null=True)
+                for j, c in enumerate(_list(so.get("cost_history", []), "solver.cost_history"))
+            ),
+        )
+    survey = None
+    if version >= 2:
+        survey = _read_survey(_obj(_field(doc, "survey", ""), "survey"), [r.ref_id for r in refs])
+        if survey.site_name != site_name:
+            raise CalibrationError(
+                f"survey.site_name: {survey.site_name!r} is not the document's site_name "
+                f"{site_name!r}"
             )
-        except (TypeError, ValueError, KeyError, IndexError) as exc:
-            raise CalibrationError(f"malformed calibration document: {exc}") from exc
+    range_rms = _nn(
+        _num(doc.get("range_sigma_rms_mm"), "range_sigma_rms_mm", lo=0, hi=_B, null=True)
+    )
+    return Calibration(
+        method=method,
+        site_name=site_name,
+        references=tuple(refs),
+        scale=scale,
+        scale_sigma=scale_sigma,
+        points=tuple(points),
+        walks=tuple(walks),
+        warnings=strings["warnings"],
+        not_determined=strings["not_determined"],
+        covariance=cov,
+        residual_field=rf,
+        paper_ec=pe,
+        range_sigma_rms_mm=range_rms,
+        area_mm=area,
+        solver=solver,
+        survey=survey,
+    )
+
+
+def _nn(f: float) -> float | None:
+    """NaN (a ``null`` read by :func:`_num`) -> None."""
+    return None if math.isnan(f) else f
+
+
+def _short_repr(v: object) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _read_residual_field(d: Mapping[str, Any], n: int) -> ResidualField:
+    path = "residual_field"
+    centres_raw = _list(_field(d, "centres_xy", path), f"{path}.centres_xy")
+    k = len(centres_raw)
+    return ResidualField(
+        centres_xy=_matrix(centres_raw, f"{path}.centres_xy", (k, 2), lo=-_C, hi=_C),
+        alpha=_matrix(_field(d, "alpha", path), f"{path}.alpha", (k, n), lo=-1e12, hi=1e12),
+        values_mm=_matrix(
+            _field(d, "values_mm", path), f"{path}.values_mm", (k, n), lo=-_B, hi=_B, null=True
+        ),
+        sigma_mm=_matrix(
+            _field(d, "sigma_mm", path), f"{path}.sigma_mm", (k, n), lo=0, hi=_B, null=True
+        ),
+        length_scale_mm=_num(
+            _field(d, "length_scale_mm", path),
+            f"{path}.length_scale_mm",
+            lo=0.0,
+            lo_open=True,
+            hi=limits.MAX_LENGTH_SCALE_MM,
+        ),
+        amplitude_mm=_vector(
+            _field(d, "amplitude_mm", path), f"{path}.amplitude_mm", n, lo=0, hi=_B
+        ),
+    )
+
+
+def _read_paper_ec(d: Mapping[str, Any], n: int) -> PaperEC:
+    path = "paper_ec"
+    ids_raw = _list(_field(d, "point_ids", path), f"{path}.point_ids")
+    k = len(ids_raw)
+    if k == 0:
+        raise CalibrationError(f"{path}.point_ids: must not be empty")
+    return PaperEC(
+        point_ids=tuple(_str(x, f"{path}.point_ids[{j}]") for j, x in enumerate(ids_raw)),
+        point_xy=_matrix(_field(d, "point_xy", path), f"{path}.point_xy", (k, 2), lo=-_C, hi=_C),
+        offsets_mm=_matrix(
+            _field(d, "offsets_mm", path), f"{path}.offsets_mm", (k, n), lo=-_B, hi=_B
+        ),
+        position_offsets_mm=_matrix(
+            _field(d, "position_offsets_mm", path),
+            f"{path}.position_offsets_mm",
+            (k, 2),
+            lo=-_B,
+            hi=_B,
+        ),
+        ref_xy=_matrix(_field(d, "ref_xy", path), f"{path}.ref_xy", (n, 2), lo=-_C, hi=_C),
+        warnings=tuple(
+            _str(x, f"{path}.warnings[{j}]")
+            for j, x in enumerate(_list(d.get("warnings", []), f"{path}.warnings"))
+        ),
+    )
+
+
+def _read_survey(d: Mapping[str, Any], ids: Sequence[str]) -> Survey:
+    refs = []
+    for k, raw in enumerate(_list(_field(d, "references", "survey"), "survey.references")):
+        path = f"survey.references[{k}]"
+        r = _obj(raw, path)
+        kind = _field(r, "kind", path)
+        if kind not in ("plate", "pole"):
+            raise CalibrationError(f"{path}.kind: must be plate or pole, got {_short_repr(kind)}")
+        facing = r.get("facing_deg")
+        refs.append(
+            SurveyedReference(
+                id=_str(_field(r, "id", path), f"{path}.id"),
+                kind=kind,
+                x=_num(_field(r, "x", path), f"{path}.x", lo=-_C, hi=_C),
+                y=_num(_field(r, "y", path), f"{path}.y", lo=-_C, hi=_C),
+                facing_deg=None
+                if facing is None
+                else _num(
+                    facing, f"{path}.facing_deg", lo=-limits.MAX_ANGLE_DEG, hi=limits.MAX_ANGLE_DEG
+                ),
+                size_mm=_num(_field(r, "size_mm", path), f"{path}.size_mm", lo=0, hi=_C),
+            )
+        )
+    survey = Survey(_str(_field(d, "site_name", "survey"), "survey.site_name"), tuple(refs))
+    if sorted(r.id for r in refs) != sorted(ids):
+        raise CalibrationError("survey.references: ids differ from the document's references")
+    fp = _field(d, "fingerprint", "survey")
+    if fp != survey.fingerprint:
+        raise CalibrationError(
+            "survey.fingerprint: does not match the survey's references (the document was "
+            "edited or damaged)"
+        )
+    return survey
 
 
 # ---- JSON helpers -----------------------------------------------------------------------
@@ -1574,10 +2139,12 @@ def calibrate(
 ) -> Calibration:
     """Calibrate ``site`` from static captures on calibration points (and walks for "joint")."""
     if method == "paper":
-        return _calibrate_paper(site, points)
-    if method == "joint":
-        return fit_joint(site, points, walks, options=options, initial=initial)
-    raise CalibrationError(f"unknown calibration method {method!r} (paper|joint)")
+        cal = _calibrate_paper(site, points)
+    elif method == "joint":
+        cal = fit_joint(site, points, walks, options=options, initial=initial)
+    else:
+        raise CalibrationError(f"unknown calibration method {method!r} (paper|joint)")
+    return replace(cal, survey=Survey.of(site))
 
 
 def _point_reports(

@@ -129,9 +129,7 @@ def _orient(a: Point, b: Point, c: Point) -> float:
 
 def _on_box(a: Point, b: Point, c: Point) -> bool:
     """c lies in the bounding box of segment a-b (so on it, when collinear)."""
-    return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(
-        a[1], b[1]
-    )
+    return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
 
 
 def segments_meet(a: Point, b: Point, c: Point, d: Point) -> bool:
@@ -150,7 +148,7 @@ def segments_meet(a: Point, b: Point, c: Point, d: Point) -> bool:
     )
 
 
-class _Meet(Exception):
+class _MeetError(Exception):
     """Internal: the sweep found edges ``i`` and ``j`` meeting."""
 
     def __init__(self, i: int, j: int) -> None:
@@ -188,7 +186,7 @@ def _first_meeting(pts: Sequence[Point]) -> tuple[int, int] | None:
 
     def check(i: int, j: int) -> None:
         if not adjacent(i, j) and segments_meet(lo[i], hi[i], lo[j], hi[j]):
-            raise _Meet(i, j)
+            raise _MeetError(i, j)
 
     def below(s: int, k: int) -> bool:
         """Edge s (in the status) passes below the left endpoint of k (entering)."""
@@ -197,31 +195,31 @@ def _first_meeting(pts: Sequence[Point]) -> tuple[int, int] | None:
             return o > 0
         # lo[k] lies on s (s spans the sweep position): a meeting unless they share it.
         if not adjacent(s, k):
-            raise _Meet(s, k)
+            raise _MeetError(s, k)
         return _orient(lo[s], hi[s], hi[k]) >= 0
 
     status: list[int] = []
     try:
         for _, kind, k in events:
             if kind == 0:
-                a, b = 0, len(status)
-                while a < b:
-                    mid = (a + b) // 2
+                first, last = 0, len(status)
+                while first < last:
+                    mid = (first + last) // 2
                     if below(status[mid], k):
-                        a = mid + 1
+                        first = mid + 1
                     else:
-                        b = mid
-                status.insert(a, k)
-                if a > 0:
-                    check(status[a - 1], k)
-                if a + 1 < len(status):
-                    check(k, status[a + 1])
+                        last = mid
+                status.insert(first, k)
+                if first > 0:
+                    check(status[first - 1], k)
+                if first + 1 < len(status):
+                    check(k, status[first + 1])
             else:
                 at = status.index(k)
                 if 0 < at < len(status) - 1:
                     check(status[at - 1], status[at + 1])
                 del status[at]
-    except _Meet as hit:
+    except _MeetError as hit:
         return hit.pair
     return None
 
