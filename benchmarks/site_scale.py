@@ -8,10 +8,12 @@ includes the ~100 MB of Python, numpy and pydantic themselves) is its own. Times
 wall-clock seconds on this machine (busy machines inflate them).
 
 * ``validate N``: :func:`lidar_ips.site_document.loads_site` of the paper room's document with
-  an elliptical outline of N vertices around it (text prepared untimed).
+  an elliptical outline of N vertices around it (text prepared untimed). Beyond
+  ``MAX_OUTLINE_VERTICES`` the document is refused: the time is then the time to refuse it.
 * ``locate outline N``: the positioning engine over a 10 s capture of a node walking in the
   paper room (rendered by the simulator, untimed) with the site's outline given as the room's
   rectangle with its walls cut into N vertices in all (the same walls, so the same poses).
+  The Site is built directly, so outlines beyond the document limit can be measured too.
 * ``locate refs N``: the same walk in the paper room with N poles (radius 40 mm) standing
   along its walls, 150 mm out, instead of the three plates (3: A, B, C as poles).
 """
@@ -33,6 +35,7 @@ from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.engine import EngineConfig, PositioningEngine
 from lidar_ips.core.site import ReferencePoint, Site
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
+from lidar_ips.errors import SiteError
 from lidar_ips.sim.scene import make_scene
 from lidar_ips.sim.scenes.paper_room import ROOM_LENGTH_MM, ROOM_WIDTH_MM, paper_room_site
 from lidar_ips.sim.trajectories import parse_path
@@ -43,10 +46,12 @@ WALK = "line:1300,3720,3840,3720,1300,3720;wait=1;accel=1500"
 CASES: tuple[tuple[str, int], ...] = (
     ("validate", 4),
     ("validate", 200),
+    ("validate", 1000),
     ("validate", 5000),
     ("validate", 20000),
     ("outline", 4),
     ("outline", 200),
+    ("outline", 1000),
     ("outline", 5000),
     ("refs", 3),
     ("refs", 100),
@@ -59,13 +64,11 @@ def ellipse_document(n: int) -> str:
     doc = site_to_document(paper_room_site())
     cx, cy = ROOM_WIDTH_MM / 2, ROOM_LENGTH_MM / 2
     a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
-    # The ellipse through the room's corners (semi-axes sqrt(2) times the half sides).
+    # The ellipse through the room's corners (semi-axes sqrt(2) times the half sides), grown
+    # by 1 / cos(pi / n) so the polygon's edges, not only its vertices, clear the corners.
+    k = math.sqrt(2) / math.cos(math.pi / n)
     doc["outline"] = [
-        [
-            round(cx + math.sqrt(2) * cx * math.cos(t), 3),
-            round(cy + math.sqrt(2) * cy * math.sin(t), 3),
-        ]
-        for t in a
+        [round(cx + k * cx * math.cos(t), 3), round(cy + k * cy * math.sin(t), 3)] for t in a
     ]
     return json.dumps(doc)
 
@@ -121,7 +124,10 @@ def run_case(kind: str, n: int) -> dict[str, float]:
     if kind == "validate":
         text = ellipse_document(n)
         t0 = time.perf_counter()
-        loads_site(text, "json")
+        try:
+            loads_site(text, "json")
+        except SiteError:
+            return {"seconds": time.perf_counter() - t0, "refused": 1.0}
         return {"seconds": time.perf_counter() - t0}
     base = paper_room_site()
     if kind == "outline":
@@ -203,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         fixes = f"{r['fixes']:.0f}" if "fixes" in r else ""
         poses = f"{r['poses']:.0f}" if "poses" in r else ""
         err = f"{r['median_error_mm']:.1f}" if "median_error_mm" in r else ""
+        if r.get("refused"):
+            err = "refused (limit)"
         print(
             f"{label:<22}{r['seconds']:>9.2f}{r['peak_rss_mb']:>9.0f}{fixes:>7}{poses:>7}{err:>15}"
         )

@@ -966,7 +966,10 @@ def _ellipse(n: int) -> list[list[float]]:
     t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
     cx, cy = 5970 / 2, 7647 / 2
     k = math.sqrt(2) * grow
-    return np.column_stack([cx + k * cx * np.cos(t), cy + k * cy * np.sin(t)]).tolist()
+    out: list[list[float]] = np.column_stack(
+        [cx + k * cx * np.cos(t), cy + k * cy * np.sin(t)]
+    ).tolist()
+    return out
 
 
 def test_an_outline_at_the_vertex_limit_is_valid() -> None:

@@ -223,25 +223,88 @@ def _walls(site: Site) -> F64:
     return np.stack([outline, np.roll(outline, -1, axis=0)], axis=1)
 
 
-_BLOCK_ELEMENTS = 1 << 20
-"""Points x walls per vectorised block of :func:`_distance_to_walls` (a few temporaries of
-this many float64 each: ~25 MB), so memory stays bounded whatever the outline's size."""
+_INDEX_REACH_MM = 300.0
+"""Distances up to this are exact in a :class:`_WallIndex` (the widest truncation any user
+of it applies: ``_refine``'s first 300 mm and the wall margin); farther ones are only known
+to be farther."""
+_INDEX_CELL_MM = 500.0
 
 
-def _distance_to_walls(points: F64, walls: F64) -> F64:
-    """(m,) Euclidean distance of each point (m, 2) to the nearest wall segment."""
-    a = walls[:, 0]
-    e = walls[:, 1] - a
-    ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
-    out = np.empty(points.shape[0])
-    chunk = max(1, _BLOCK_ELEMENTS // max(walls.shape[0], 1))
-    for s in range(0, points.shape[0], chunk):
-        p = points[s : s + chunk]
-        rel = p[:, None, :] - a[None]
-        t = np.clip(np.einsum("mej,ej->me", rel, e) / ee, 0.0, 1.0)
-        diff = rel - t[..., None] * e[None]
-        out[s : s + chunk] = np.sqrt(np.min(np.einsum("mej,mej->me", diff, diff), axis=1))
-    return out
+@dataclass(frozen=True, eq=False)
+class _WallIndex:
+    """The walls near each cell of a grid, to find a point's nearest wall among a few.
+
+    ``table[c]``: indices of the walls within ``_INDEX_REACH_MM`` of cell ``c`` (their box
+    grown by the reach overlaps the cell), padded with a sentinel wall 1e9 mm away. A wall
+    within the reach of a point is in its cell's list, so the nearest wall is exact whenever
+    it is that near, and anything farther reads at least as far: what ``_refine`` and the
+    wall margin need. Cost per point: the walls near its cell, not all walls (a
+    1000-vertex outline: ~40 instead of 1000). Built once per site (``_INDEX_CACHE``).
+    """
+
+    origin: tuple[float, float]
+    shape: tuple[int, int]
+    table: npt.NDArray[np.intp]
+    a: F64  # (e + 1, 2) wall starts, the sentinel last
+    e: F64  # (e + 1, 2) wall vectors
+    ee: F64  # (e + 1,) squared lengths
+
+    @staticmethod
+    def build(walls: F64) -> _WallIndex:
+        reach, cell = _INDEX_REACH_MM, _INDEX_CELL_MM
+        lo = walls.reshape(-1, 2).min(axis=0) - reach
+        hi = walls.reshape(-1, 2).max(axis=0) + reach
+        nx = max(1, math.ceil((hi[0] - lo[0]) / cell))
+        ny = max(1, math.ceil((hi[1] - lo[1]) / cell))
+        cells: list[list[int]] = [[] for _ in range(nx * ny)]
+        for k, ((x0, y0), (x1, y1)) in enumerate(walls.tolist()):
+            i0 = max(0, math.floor((min(x0, x1) - reach - lo[0]) / cell))
+            i1 = min(nx - 1, math.floor((max(x0, x1) + reach - lo[0]) / cell))
+            j0 = max(0, math.floor((min(y0, y1) - reach - lo[1]) / cell))
+            j1 = min(ny - 1, math.floor((max(y0, y1) + reach - lo[1]) / cell))
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    cells[i * ny + j].append(k)
+        n_walls = walls.shape[0]
+        width = max(1, *(len(c) for c in cells))
+        table = np.full((nx * ny + 1, width), n_walls, dtype=np.intp)  # last row: outside
+        for c, ks in enumerate(cells):
+            table[c, : len(ks)] = ks
+        a = np.vstack([walls[:, 0], [[1e9, 1e9]]])
+        e = np.vstack([walls[:, 1] - walls[:, 0], [[1.0, 0.0]]])
+        ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
+        return _WallIndex((float(lo[0]), float(lo[1])), (nx, ny), table, a, e, ee)
+
+    def nearest(self, points: F64) -> tuple[F64, F64, npt.NDArray[np.intp]]:
+        """Per point (m, 2): distance (m,), vector from its nearest wall point (m, 2), wall
+        index (m,); exact within ``_INDEX_REACH_MM``."""
+        nx, ny = self.shape
+        i = np.floor((points[:, 0] - self.origin[0]) / _INDEX_CELL_MM)
+        j = np.floor((points[:, 1] - self.origin[1]) / _INDEX_CELL_MM)
+        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        c = np.where(inside, i * ny + j, nx * ny).astype(np.intp)
+        cand = self.table[c]  # (m, K)
+        rel = points[:, None, :] - self.a[cand]
+        ec = self.e[cand]
+        t = np.clip(np.einsum("mkj,mkj->mk", rel, ec) / self.ee[cand], 0.0, 1.0)
+        diff = rel - t[..., None] * ec
+        d2 = np.einsum("mkj,mkj->mk", diff, diff)
+        k = np.argmin(d2, axis=1)
+        rows = np.arange(points.shape[0])
+        return np.sqrt(d2[rows, k]), diff[rows, k], cand[rows, k]
+
+
+_INDEX_CACHE: dict[bytes, _WallIndex] = {}
+
+
+def _wall_index(walls: F64) -> _WallIndex:
+    key = np.ascontiguousarray(walls, dtype=np.float64).tobytes()
+    got = _INDEX_CACHE.get(key)
+    if got is None:
+        if len(_INDEX_CACHE) >= 8:
+            del _INDEX_CACHE[next(iter(_INDEX_CACHE))]
+        got = _INDEX_CACHE[key] = _WallIndex.build(walls)
+    return got
 
 
 def _sensor_points(angle_deg: F64, distance_mm: F64) -> F64:
@@ -354,7 +417,7 @@ def _coarse(
     px, py = ox + cell * pi, oy + cell * pj
     grid = np.stack(np.meshgrid(px, py, indexing="ij"), axis=-1).reshape(-1, 2)
     inside = distance_outside_polygon(grid, walls[:, 0]) == 0
-    inside &= _distance_to_walls(grid, walls) >= cfg.wall_margin_mm
+    inside &= _wall_index(walls).nearest(grid)[0] >= cfg.wall_margin_mm
     if not np.any(inside):
         raise EstimationError("no candidate position inside the outline")
     inside_m = inside.reshape(pi.size, pj.size)
@@ -425,9 +488,9 @@ def _refine(
     fixed_xy: bool = False,
 ) -> _Refined:
     """Robust point-to-wall Gauss-Newton over (x, y, heading) (or heading only)."""
-    a = walls[:, 0]
-    e = walls[:, 1] - a
-    ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-12)
+    index = _wall_index(walls)
+    e = index.e
+    ee = index.ee
     th = math.radians(heading_deg)
     sw = cfg.wall_sigma_mm
     taus = [300.0, 200.0, 120.0, cfg.fine_tau_mm, cfg.fine_tau_mm, cfg.fine_tau_mm]
@@ -440,13 +503,8 @@ def _refine(
         rx = c * q[:, 0] - s * q[:, 1]
         ry = s * q[:, 0] + c * q[:, 1]
         p = np.stack([x + rx, y + ry], axis=1)
-        rel = p[:, None, :] - a[None]
-        t = np.clip(np.einsum("mej,ej->me", rel, e) / ee, 0.0, 1.0)
-        diff = rel - t[..., None] * e[None]
-        d2 = np.einsum("mej,mej->me", diff, diff)
-        j = np.argmin(d2, axis=1)
-        vec = diff[np.arange(q.shape[0]), j]
-        r = np.sqrt(d2[np.arange(q.shape[0]), j])
+        # Nearest wall of each return among the walls near it (exact within the widest tau).
+        r, vec, j = index.nearest(p)
         # Gradient of the distance: along vec; on the wall itself, the wall's normal.
         ej = e[j]
         nrm = np.stack([-ej[:, 1], ej[:, 0]], axis=1) / np.sqrt(ee[j])[:, None]
