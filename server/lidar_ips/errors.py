@@ -29,7 +29,10 @@ code 2, the API (later) to HTTP status codes.
     ├── UsageError               options that cannot be run together, or a value a command
     │                            cannot use (``--smooth`` with ``--method paper``)
     ├── EstimationError          the positioning engine cannot produce what was asked
-    │   └── CalibrationError     calibration data that cannot determine the parameters
+    │   └── CalibrationError     calibration data that cannot determine the parameters, or a
+    │       │                    calibration document that is invalid (names the field)
+    │       └── CalibrationMismatchError  a calibration that does not fit the site it is
+    │                            applied to (another site, reference ids or kinds differ)
     ├── SettingsError            gateway settings that are invalid (names the setting)
     └── StorageError             the database refused or cannot serve a request
         ├── NotFoundError        no such site, node, reference, calibration, key or run
@@ -145,6 +148,10 @@ class EstimationError(LidarIpsError):
 
 class CalibrationError(EstimationError):
     """Calibration data that cannot determine the requested parameters."""
+
+
+class CalibrationMismatchError(CalibrationError):
+    """A calibration applied to a site it was not made for (name, ids or kinds differ)."""
 
 
 class SettingsError(LidarIpsError):

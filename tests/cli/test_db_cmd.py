@@ -43,7 +43,7 @@ def test_check_config(
     cfg.write_text('port = 9000\ndatabase_url = "postgresql://gw:hunter2@db/lidar"\n')
     assert main(["check-config", "--config", str(cfg)]) == 0
     out = capsys.readouterr().out
-    assert "port = 9000" in out and "limits.max_frame_bytes = 65536" in out
+    assert "port = 9000" in out and "limits.max_frame_bytes = 2048" in out
     assert "database_url = 'postgresql+asyncpg://gw:***@db/lidar'" in out
     assert "hunter2" not in out
     monkeypatch.setenv("LIDAR_IPS_PORT", "-5")

@@ -271,11 +271,11 @@ def test_calibration_documents_that_are_not_are_one_line(
     site, capture = str(installation["site"]), str(installation["test"])
     rng = np.random.default_rng(14)
     docs = {
-        "binary.json": (rng.bytes(200), "is not UTF-8 text"),
-        "text.json": (b"calibration", "is not JSON"),
-        "list.json": (b"[1, 2]", "expected a JSON object, got list"),
-        "empty.json": (b"{}", "empty.json: not a calibration document"),
-        "deep.json": (b"[" * 100_000, "nested too deeply"),
+        "binary.json": (rng.bytes(200), "not UTF-8 text"),
+        "text.json": (b"calibration", "invalid JSON"),
+        "list.json": (b"[1, 2]", "expected an object, got array"),
+        "empty.json": (b"{}", "not a calibration document"),
+        "deep.json": (b"[" * 100_000, "invalid JSON"),
     }
     out = tmp_path / "p.csv"
     for name, (data, message) in docs.items():
@@ -284,15 +284,10 @@ def test_calibration_documents_that_are_not_are_one_line(
                    "-o", str(out)])  # fmt: skip
         assert rc == 2, name
         line = _one_error_line(capsys.readouterr().err, "locate")
-        assert f"calibration {tmp_path / name}" in line and message in line
+        assert f"{tmp_path / name}" in line and message in line
     assert not out.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the calibration document's own checks (scale range) are the document-limits "
-    "work of issue 14, in core/calibration.py; until then this is exit 70, one line",
-)
 def test_negative_scale_in_a_calibration_is_bad_input(
     installation: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import sys
 from collections.abc import Iterable, Iterator
 from typing import Any
 
+from lidar_ips import calibration_document
 from lidar_ips.cli.args import (
     EXIT_OK,
     Interrupted,
@@ -23,7 +23,7 @@ from lidar_ips.cli.args import (
 )
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
-from lidar_ips.errors import CalibrationError, LidarIpsError, UsageError
+from lidar_ips.errors import UsageError
 from lidar_ips.ingest.replay import Replay
 from lidar_ips.outputs import STDIO_PATH, OutputSet, check_outputs
 from lidar_ips.site_document import load_site
@@ -102,39 +102,8 @@ def register(sub: Any) -> None:
 
 def load_calibration(path: str) -> Calibration:
     """Read a calibration document; :class:`CalibrationError` naming the file for anything
-    that is not a calibration document (unreadable, not UTF-8, not JSON, wrong fields)."""
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise CalibrationError(f"cannot read calibration {path}: {exc.strerror or exc}") from exc
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise CalibrationError(
-            f"calibration {path} is not UTF-8 text (byte {exc.start}): expected the JSON "
-            f"document `lidar-ips calibrate` writes"
-        ) from exc
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(f"calibration {path} is not JSON: {exc}") from exc
-    except RecursionError as exc:  # [[[[...]]]] nested beyond the parser's stack
-        raise CalibrationError(f"calibration {path}: JSON nested too deeply") from exc
-    if not isinstance(doc, dict):
-        raise CalibrationError(
-            f"calibration {path}: expected a JSON object, got {type(doc).__name__}"
-        )
-    try:
-        return Calibration.from_document(doc)
-    except LidarIpsError as exc:
-        raise CalibrationError(f"calibration {path}: {exc}") from exc
-    except (ValueError, TypeError, KeyError, IndexError, ArithmeticError) as exc:
-        # The document's own checks live in core.calibration; what they miss must still
-        # be a message naming the file, not a traceback (--debug shows the cause).
-        raise CalibrationError(
-            f"calibration {path} is not a valid calibration document: {type(exc).__name__}: {exc}"
-        ) from exc
+    that is not a calibration document (``lidar_ips.calibration_document``)."""
+    return calibration_document.load_calibration(path)
 
 
 def format_row(r: PoseRecord) -> list[str]:
@@ -166,6 +135,11 @@ def run(args: argparse.Namespace) -> int:
     fmt = capture_format(args.capture, args.format)
     site = load_site(args.site)
     calibration = load_calibration(args.calibration) if args.calibration else None
+    if calibration is not None:
+        # Refuses another site's calibration; warns when the survey moved since.
+        calibration, warnings = calibration_document.calibration_for_site(calibration, site)
+        for warning in warnings:
+            print(f"lidar-ips locate: warning: {args.calibration}: {warning}", file=sys.stderr)
     if (
         args.method == "paper"
         and not args.no_ec
