@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "calibrate_cmd",
     "locate_cmd",
     "bench_cmd",
+    "node_cmd",
 )
 
 

@@ -260,6 +260,23 @@ class NodeUplink:
             self._close(out)
         return out
 
+    def flush_due_us(self) -> int | None:
+        """Node time at which :meth:`poll` closes the open frame; None when none is open
+        (a client sleeps until then instead of polling on a fixed tick)."""
+        return self._first_done_us + self.config.flush_after_us if self._packets else None
+
+    def flush(self) -> list[bytes]:
+        """Close the open frame now, however young (the end of a finite source)."""
+        out: list[bytes] = []
+        if self._packets:
+            self._close(out)
+        return out
+
+    @property
+    def unacked_sent(self) -> int:
+        """Frames in the ring that went out at least once and have no ACK yet."""
+        return sum(1 for s in self.ring if s.sent)
+
     def ack_overdue(self, now_us: int, timeout_us: int) -> bool:
         """Frames are outstanding on a streaming link and no ACK came for ``timeout_us``."""
         sent = any(s.sent for s in self.ring)
@@ -386,12 +403,16 @@ class NodeUplink:
         motor_duty_permille: int = U16_MAX,
         rssi_dbm: int = RSSI_UNKNOWN,
         reset_reason: int = 0,
+        uptime_s: int | None = None,
     ) -> bytes:
-        """The STATUS message from this uplink's counters and the platform's readings."""
+        """The STATUS message from this uplink's counters and the platform's readings.
+
+        ``uptime_s``: seconds since the node started (default: the node clock, us since
+        boot, as on the ESP32; a host client passes its own run time)."""
         c = self.counters
         return StatusFrame(
             node_clock_us=node_clock_us,
-            uptime_s=node_clock_us // 1_000_000,
+            uptime_s=node_clock_us // 1_000_000 if uptime_s is None else uptime_s,
             free_heap_bytes=free_heap_bytes,
             min_free_heap_bytes=min_free_heap_bytes,
             uart_overruns=c.uart_overruns,
