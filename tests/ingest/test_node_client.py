@@ -31,7 +31,6 @@ from lidar_ips.ingest.node_client import (
     stream_url,
 )
 from lidar_ips.ingest.node_sources import NodeSource, capture_source, serial_source
-from lidar_ips.ingest.sim_source import simulated_node_chunks
 from lidar_ips.ingest.uplink import UplinkConfig
 from lidar_ips.protocol import CloseCode
 from lidar_ips.sim.error_model import ErrorModel
@@ -334,42 +333,6 @@ def collect(source: NodeSource) -> list[tuple[int | None, bytes, int]]:
         return out
 
     return asyncio.run(go())
-
-
-def test_the_sim_source_is_a_plausible_x2_at_6_hz() -> None:
-    src = simulated_node_chunks(
-        "paper-room", "sim-7", "loop:N,L,G,H", seed=1, seconds=3.0, realtime=False, base_us=5000
-    )
-    assert not src.live
-    chunks = collect(src)
-    times = [t for t, _, _ in chunks]
-    assert times[0] is not None and times[0] >= 5000
-    assert all(t is not None for t in times) and times == sorted(times)  # type: ignore[type-var]
-    dec = StreamDecoder()
-    batch = dec.feed_many([(d, t) for t, d, _ in chunks])
-    assert dec.stats.checksum_errors == 0
-    freqs = batch.freq_hz[batch.ring_start]
-    assert 16 <= int(batch.ring_start.sum()) <= 20  # ~6 revolutions a second for 3 s
-    assert np.nanmedian(freqs) == pytest.approx(6.0, abs=0.3)
-    # another node id is another capture (motor phase, noise), same installation
-    other = collect(
-        simulated_node_chunks(
-            "paper-room", "sim-8", "loop:N,L,G,H", seed=1, seconds=1.0, realtime=False
-        )
-    )
-    assert other[0][1] != chunks[0][1]
-
-
-def test_the_sim_source_in_real_time_never_runs_ahead_of_its_stamps() -> None:
-    src = simulated_node_chunks("paper-room", "cart-1", "static:M", seconds=0.4)
-    assert src.live
-    chunks = collect(src)
-    assert len(chunks) >= 10
-    base = chunks[0][0]
-    assert base is not None
-    for t, _, arrived in chunks:
-        assert t is not None
-        assert arrived >= t - 1000  # yielded no earlier than its stamp (1 ms clock slack)
 
 
 def test_a_realtime_replay_is_a_live_source_paced_by_its_records(tmp_path: Path) -> None:

@@ -27,6 +27,7 @@ import math
 import os
 import sys
 from collections.abc import Callable
+from typing import TypeAlias
 
 from lidar_ips.errors import NodeLinkError, SourceError
 from lidar_ips.ingest.node_client import NodeClient, NodeClientConfig
@@ -35,7 +36,7 @@ from lidar_ips.ingest.node_sources import NodeSource, capture_source, serial_sou
 TOKEN_ENV = "LIDAR_IPS_NODE_TOKEN"
 """Where ``--token`` is read from when not given (keeps it out of the process list)."""
 
-_Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]
+_Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
 
 def register(subparsers: _Subparsers) -> None:
