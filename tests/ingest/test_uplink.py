@@ -98,3 +98,21 @@ def test_the_full_ring_drops_its_oldest_and_counts_them() -> None:
     hello = decode_node_message(node.connect())
     assert isinstance(hello, protocol.Hello)
     assert (hello.oldest_seq, hello.next_seq) == (2, 5)
+
+
+def test_flush_closes_the_open_frame_and_says_when_poll_would() -> None:
+    up = NodeUplink(7, UplinkConfig(flush_after_us=15_000))
+    assert up.flush_due_us() is None and up.flush() == []
+    up.feed_samples(_stream(3)[:300], 0, now_us=1_000)
+    assert up.flush_due_us() == 16_000  # the open frame's first packet + flush_after_us
+    assert up.poll(15_999) == [] and up.counters.frames == 0
+    up.flush()  # offline: the frame goes into the ring, nothing to send yet
+    assert up.counters.frames == 1 and len(up.ring) == 1 and up.flush_due_us() is None
+
+
+def test_status_takes_the_uptime_of_a_host_client() -> None:
+    up = NodeUplink(7)
+    default = decode_node_message(up.status(90_000_000, "v"))
+    assert isinstance(default, StatusFrame) and default.uptime_s == 90
+    own = decode_node_message(up.status(90_000_000, "v", uptime_s=4))
+    assert isinstance(own, StatusFrame) and own.uptime_s == 4
