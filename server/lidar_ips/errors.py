@@ -19,16 +19,16 @@ code 2, the API (later) to HTTP status codes.
     │       ├── FrameFieldError      a field out of range: type, flags, counts, text
     │       ├── FramePayloadError    a data payload that is not whole X2 packets
     │       └── FrameSequenceError   a valid message at the wrong time (data before hello)
-    ├── CaptureError             a .x2t/.bin capture that cannot be read or written
-    │   └── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
-    ├── SiteError                a site document that is invalid (names the field)
-    ├── SceneError               a simulator scene or trajectory that cannot be built
-    ├── SourceError              a byte source (serial port, file) that failed
     ├── NodeLinkError            a node's link to a gateway that cannot go on (node client)
     │   ├── NodeAuthError            the gateway refused the node: token or node id
     │   │                            (HTTP 401/403/404, close 4401/4403/4404)
     │   ├── NodeVersionError         the gateway does not speak this protocol major (4426)
     │   └── NodeReplacedError        a newer connection of the same node took over (4409)
+    ├── CaptureError             a .x2t/.bin capture that cannot be read or written
+    │   └── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
+    ├── SiteError                a site document that is invalid (names the field)
+    ├── SceneError               a simulator scene or trajectory that cannot be built
+    ├── SourceError              a byte source (serial port, file) that failed
     └── EstimationError          the positioning engine cannot produce what was asked
         └── CalibrationError     calibration data that cannot determine the parameters
 """
@@ -102,6 +102,28 @@ class FrameSequenceError(FrameError):
     code = 8
 
 
+class NodeLinkError(LidarIpsError):
+    """A node's link to its gateway that cannot go on; ``close_code`` is the WebSocket close
+    code (or the HTTP status of a refused handshake) that ended it, None when unknown."""
+
+    def __init__(self, message: str, close_code: int | None = None) -> None:
+        super().__init__(message)
+        self.close_code = close_code
+
+
+class NodeAuthError(NodeLinkError):
+    """The gateway refused the node's token or does not know the node: retrying will not help
+    until a person fixes the credentials (``lidar-ips node add``)."""
+
+
+class NodeVersionError(NodeLinkError):
+    """The gateway does not speak this node's protocol major version (close code 4426)."""
+
+
+class NodeReplacedError(NodeLinkError):
+    """A newer connection of the same node took over (close code 4409): this one stops."""
+
+
 class CaptureError(LidarIpsError):
     """A capture file that cannot be read or written."""
 
@@ -125,28 +147,6 @@ class SceneError(LidarIpsError):
 
 class SourceError(LidarIpsError):
     """A byte source (serial port, file) that failed."""
-
-
-class NodeLinkError(LidarIpsError):
-    """A node's link to its gateway that cannot go on; ``close_code`` is the WebSocket close
-    code (or the HTTP status of a refused handshake) that ended it, None when unknown."""
-
-    def __init__(self, message: str, close_code: int | None = None) -> None:
-        super().__init__(message)
-        self.close_code = close_code
-
-
-class NodeAuthError(NodeLinkError):
-    """The gateway refused the node's token or does not know the node: retrying will not help
-    until a person fixes the credentials (``lidar-ips node add``)."""
-
-
-class NodeVersionError(NodeLinkError):
-    """The gateway does not speak this node's protocol major version (close code 4426)."""
-
-
-class NodeReplacedError(NodeLinkError):
-    """A newer connection of the same node took over (close code 4409): this one stops."""
 
 
 class EstimationError(LidarIpsError):

@@ -2,19 +2,26 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from conftest import StubGateway
 from lidar_ips.cli import build_parser, main
 from lidar_ips.ingest.file_source import write_capture
 from lidar_ips.ingest.link import LinkConfig
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.sim.trajectories import parse_path
 from lidar_ips.sim.x2_emulator import render
+from stub_gateway import StubGateway, stub_gateways
 
 TOKEN = "tok-cart-1"
+
+
+@pytest.fixture
+def stub_gateway() -> Iterator[type[StubGateway]]:
+    with stub_gateways() as make:
+        yield make
 
 
 def capture(tmp_path: Path, seconds: float = 1.0) -> Path:

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import StubGateway
 from lidar_ips.core.capture import Record
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder, decode_bytes
 from lidar_ips.errors import NodeAuthError, NodeLinkError, NodeVersionError, SourceError
@@ -37,8 +36,17 @@ from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.sim.trajectories import parse_path
 from lidar_ips.sim.x2_emulator import render
+from stub_gateway import StubGateway, stub_gateways
 
 TOKEN = "s3cret-token"
+
+
+@pytest.fixture
+def stub_gateway() -> Iterator[type[StubGateway]]:
+    with stub_gateways() as make:
+        yield make
+
+
 FAST = Backoff(min_s=0.01, max_s=0.05)  # tests reconnect quickly; the policy is tested alone
 
 

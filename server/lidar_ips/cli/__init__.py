@@ -20,11 +20,11 @@ from lidar_ips.errors import LidarIpsError
 # Order here is the order in `lidar-ips --help`.
 _COMMAND_MODULES = (
     "sim_cmd",
+    "node_cmd",
     "decode_cmd",
     "calibrate_cmd",
     "locate_cmd",
     "bench_cmd",
-    "node_cmd",
 )
 
 
