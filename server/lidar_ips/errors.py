@@ -19,6 +19,11 @@ code 2, the API (later) to HTTP status codes.
     │       ├── FrameFieldError      a field out of range: type, flags, counts, text
     │       ├── FramePayloadError    a data payload that is not whole X2 packets
     │       └── FrameSequenceError   a valid message at the wrong time (data before hello)
+    ├── NodeLinkError            a node's link to a gateway that cannot go on (node client)
+    │   ├── NodeAuthError            the gateway refused the node: token or node id
+    │   │                            (HTTP 401/403/404, close 4401/4403/4404)
+    │   ├── NodeVersionError         the gateway does not speak this protocol major (4426)
+    │   └── NodeReplacedError        a newer connection of the same node took over (4409)
     ├── CaptureError             a .x2t/.bin capture that cannot be read or written
     │   └── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
     ├── SiteError                a site document that is invalid (names the field)
@@ -107,6 +112,28 @@ class FrameSequenceError(FrameError):
     """A valid message at the wrong point of the conversation (e.g. data before hello)."""
 
     code = 8
+
+
+class NodeLinkError(LidarIpsError):
+    """A node's link to its gateway that cannot go on; ``close_code`` is the WebSocket close
+    code (or the HTTP status of a refused handshake) that ended it, None when unknown."""
+
+    def __init__(self, message: str, close_code: int | None = None) -> None:
+        super().__init__(message)
+        self.close_code = close_code
+
+
+class NodeAuthError(NodeLinkError):
+    """The gateway refused the node's token or does not know the node: retrying will not help
+    until a person fixes the credentials (``lidar-ips node add``)."""
+
+
+class NodeVersionError(NodeLinkError):
+    """The gateway does not speak this node's protocol major version (close code 4426)."""
+
+
+class NodeReplacedError(NodeLinkError):
+    """A newer connection of the same node took over (close code 4409): this one stops."""
 
 
 class CaptureError(LidarIpsError):
