@@ -9,7 +9,8 @@ code 2, the API (later) to HTTP status codes.
     ├── ProtocolError            bytes that are not the X2 protocol (used for strict APIs;
     │                            the streaming decoder counts rejects instead of raising)
     ├── CaptureError             a .x2t/.bin capture that cannot be read or written
-    │   └── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
+    │   ├── CaptureTruncatedError    the file ends inside a record (data up to it is kept)
+    │   └── NoPacketsError           a capture or stream without one valid X2 packet
     ├── SiteError                a site document that is invalid (names the field)
     ├── SceneError               a simulator scene or trajectory that cannot be built
     ├── SourceError              a byte source (serial port, file) that failed
@@ -39,6 +40,11 @@ class CaptureTruncatedError(CaptureError):
         super().__init__(message)
         self.records_read = records_read
         self.byte_offset = byte_offset
+
+
+class NoPacketsError(CaptureError):
+    """A capture (or stream) in which not one valid X2 packet was found: empty, noise, or
+    not X2 data at all. Garbage is an error, never an empty result."""
 
 
 class SiteError(LidarIpsError):

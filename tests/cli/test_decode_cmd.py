@@ -41,6 +41,10 @@ STAT_LABELS = [
     "truncated packets",
     "info frames",
     "wrap anomalies",
+    "times rejected",
+    "time gaps",
+    "short revolutions",
+    "split revolutions",
 ]
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 import struct
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lidar_ips.core.capture import (
     MAX_PAYLOAD_BYTES,
     RECORD_HEADER_BYTES,
+    TIME_SLACK_US,
+    Frame,
     Record,
     RecordParser,
     decode_records,
@@ -107,3 +109,93 @@ def test_header_declaring_more_than_present_is_truncation() -> None:
     blob = struct.pack("<QH", 7, 100) + bytes(40)
     with pytest.raises(CaptureTruncatedError, match="50 stray bytes at offset 0 after 0"):
         list(decode_records(blob))
+
+
+# --------------------------------------------------------------------------- resync mode
+
+PROPS = settings(max_examples=150, deadline=None)
+
+plausible_records_st = st.lists(
+    st.tuples(st.integers(0, TIME_SLACK_US), st.binary(max_size=120)), max_size=12
+).map(
+    lambda pairs: [Record(sum(s for s, _ in pairs[: i + 1]), p) for i, (_, p) in enumerate(pairs)]
+)
+
+
+def _frames(data: bytes, cuts: list[int]) -> tuple[list[Frame], RecordParser]:
+    """Resync-mode frames of ``data`` fed in pieces of the ``cuts`` sizes, adjacent untimed
+    frames merged (where the parser hands skipped bytes on depends on the chunking, what it
+    hands on does not)."""
+    parser = RecordParser(resync=True)
+    got: list[Frame] = []
+    pos = i = 0
+    while pos < len(data):
+        step = cuts[i % len(cuts)]
+        got += parser.feed_frames(data[pos : pos + step])
+        pos += step
+        i += 1
+    got += parser.finish_frames()
+    merged: list[Frame] = []
+    for f in got:
+        if f.t_us is None and merged and merged[-1].t_us is None:
+            merged[-1] = Frame(None, merged[-1].payload + f.payload)
+        elif f.t_us is not None or f.payload:
+            merged.append(f)
+    return merged, parser
+
+
+@PROPS
+@given(plausible_records_st, st.lists(st.integers(1, 64), min_size=1, max_size=20))
+def test_resync_mode_reads_plausible_records_exactly(
+    records: list[Record], cuts: list[int]
+) -> None:
+    frames, parser = _frames(encode_records(records), cuts)
+    assert frames == [Frame(r.t_us, r.payload) for r in records]
+    assert parser.resyncs == 0 and parser.truncated is None
+
+
+@PROPS
+@given(
+    plausible_records_st,
+    st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=6),
+    st.integers(0, 2000),
+    st.lists(st.integers(1, 300), min_size=1, max_size=20),
+)
+def test_resync_mode_on_damaged_captures_is_independent_of_chunking(
+    records: list[Record], flips: list[tuple[int, int]], cut: int, cuts: list[int]
+) -> None:
+    data = bytearray(encode_records(records))
+    for at, value in flips:
+        if data:
+            data[at % len(data)] = value
+    blob = bytes(data[: len(data) - cut % (len(data) + 1)])
+    whole, parser = _frames(blob, [len(blob) + 1])
+    pieces, _ = _frames(blob, cuts)
+    assert pieces == whole
+    # Nothing is invented: every payload byte handed on is a byte of the file.
+    assert sum(len(f.payload) for f in whole) <= len(blob)
+    assert parser.bytes_read == len(blob)
+
+
+@PROPS
+@given(st.binary(max_size=3000), st.lists(st.integers(1, 500), min_size=1, max_size=10))
+def test_resync_mode_never_raises_on_arbitrary_bytes(data: bytes, cuts: list[int]) -> None:
+    whole, _ = _frames(data, [len(data) + 1])
+    assert _frames(data, cuts)[0] == whole
+    assert sum(len(f.payload) for f in whole) <= len(data)
+
+
+def test_resync_mode_skips_a_corrupt_length_and_keeps_the_rest() -> None:
+    records = [Record(1000 * i, bytes([i]) * 50) for i in range(10)]
+    data = bytearray(encode_records(records))
+    data[3 * 60 + 8] ^= 0x40  # record 3: 50 -> 114 bytes, over record 4 and into 5
+    frames, parser = _frames(bytes(data), [7])
+    assert parser.resyncs == 1
+    assert "framing lost at byte" in (parser.first_resync or "")
+    timed = [f for f in frames if f.t_us is not None]
+    assert [f.t_us for f in timed] == [0, 1000, 2000, 3000, 6000, 7000, 8000, 9000]
+
+
+def test_plain_feed_refuses_resync_mode() -> None:
+    with pytest.raises(CaptureError, match="feed_frames"):
+        RecordParser(resync=True).feed(b"")

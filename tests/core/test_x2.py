@@ -395,21 +395,21 @@ def test_timed_records_anchor_at_first_packet_starting_in_each() -> None:
     cut2 = len(p2) // 2  # p2 straddles records 1 and 2
     cut4 = len(p4) // 3  # p4 starts in record 2, record 3 holds its middle only
     records = [
-        (1_000_000, p1 + p2[:cut2]),
-        (2_000_000, p2[cut2:] + p3 + p4[:cut4]),
-        (5_000_000, p4[cut4 : 2 * cut4]),
-        (9_000_000, p4[2 * cut4 :] + p5),
-    ]
+        (10_000, p1 + p2[:cut2]),
+        (20_000, p2[cut2:] + p3 + p4[:cut4]),
+        (50_000, p4[cut4 : 2 * cut4]),
+        (90_000, p4[2 * cut4 :] + p5),
+    ]  # plausible times (RecordClock): within 0.1 s of each other
     dec = StreamDecoder()
     batch = PacketBatch.concat([dec.feed(d, t) for t, d in records] + [dec.finish()])
     r = 1.0 / SAMPLE_RATE_HZ
     want = np.concatenate(
         [
-            1.0 + np.arange(5) * r,  # p1: record 1
-            1.0 + (5 + np.arange(5)) * r,  # p2 started in record 1: continues its anchor
-            2.0 + np.arange(5) * r,  # p3: first packet starting in record 2
-            2.0 + (5 + np.arange(21)) * r,  # p4 started in record 2; record 3 has no start
-            9.0 + np.arange(5) * r,  # p5: first packet starting in record 4
+            0.01 + np.arange(5) * r,  # p1: record 1
+            0.01 + (5 + np.arange(5)) * r,  # p2 started in record 1: continues its anchor
+            0.02 + np.arange(5) * r,  # p3: first packet starting in record 2
+            0.02 + (5 + np.arange(21)) * r,  # p4 started in record 2; record 3 has no start
+            0.09 + np.arange(5) * r,  # p5: first packet starting in record 4
         ]
     )
     np.testing.assert_allclose(batch.t_s, want, rtol=0, atol=1e-12)
@@ -426,17 +426,17 @@ def test_timed_records_anchor_at_first_packet_starting_in_each() -> None:
 def test_record_starting_with_a_ring_start() -> None:
     dec = StreamDecoder()
     a = dec.feed(ordinary(300.0, 304.0, [4000] * 5), 0)
-    b = dec.feed(ring(340.0) + ordinary(341.0, 345.0, [4000] * 5), 3_000_000)
+    b = dec.feed(ring(340.0) + ordinary(341.0, 345.0, [4000] * 5), 30_000)
     assert a.t_s[-1] == pytest.approx(4 / SAMPLE_RATE_HZ)
     # The ring sample and the next ordinary sample both get the record's time.
-    np.testing.assert_allclose(b.t_s, 3.0 + np.array([0, 0, 1, 2, 3, 4]) / SAMPLE_RATE_HZ)
+    np.testing.assert_allclose(b.t_s, 0.03 + np.array([0, 0, 1, 2, 3, 4]) / SAMPLE_RATE_HZ)
 
 
 def test_raw_bytes_after_records_continue_the_last_anchor() -> None:
     dec = StreamDecoder()
-    dec.feed(ordinary(0.0, 4.0, [4000] * 5), 2_000_000)
+    dec.feed(ordinary(0.0, 4.0, [4000] * 5), 20_000)
     later = dec.feed(ordinary(5.0, 9.0, [4000] * 5))
-    np.testing.assert_allclose(later.t_s, 2.0 + (5 + np.arange(5)) / SAMPLE_RATE_HZ)
+    np.testing.assert_allclose(later.t_s, 0.02 + (5 + np.arange(5)) / SAMPLE_RATE_HZ)
 
 
 # --------------------------------------------------------------------------- revolutions
@@ -444,7 +444,7 @@ def test_raw_bytes_after_records_continue_the_last_anchor() -> None:
 
 def _revolutions(chunks: list[bytes]) -> list[Revolution]:
     dec = StreamDecoder()
-    asm = RevolutionAssembler()
+    asm = RevolutionAssembler(min_samples=1)  # toy revolutions of a few samples
     out: list[Revolution] = []
     for c in chunks:
         out += asm.push(dec.feed(c))

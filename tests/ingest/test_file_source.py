@@ -8,11 +8,12 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.core.capture import RECORD_HEADER_BYTES, Record, encode_records
+from lidar_ips.core.capture import RECORD_HEADER_BYTES, TIME_SLACK_US, Record, encode_records
 from lidar_ips.errors import CaptureError, CaptureTruncatedError
 from lidar_ips.ingest.file_source import (
     CaptureFormat,
@@ -24,15 +25,19 @@ from lidar_ips.ingest.file_source import (
 )
 
 
-# Non-decreasing times, as every writer produces them.
-def _sorted_times(pairs: list[tuple[int, bytes]]) -> list[Record]:
-    times = sorted(t for t, _ in pairs)
-    return [Record(t, p) for t, (_, p) in zip(times, pairs, strict=True)]
+# Non-decreasing times that advance as a streaming X2 allows (capture.max_advance_us: any
+# step up to TIME_SLACK_US is plausible whatever the bytes), as every writer produces them.
+def _plausible_times(pairs: list[tuple[int, bytes]]) -> list[Record]:
+    out, t = [], 0
+    for step, p in pairs:
+        t += step
+        out.append(Record(t, p))
+    return out
 
 
-records_st = st.lists(st.tuples(st.integers(0, 2**40), st.binary(max_size=200)), max_size=15).map(
-    _sorted_times
-)
+records_st = st.lists(
+    st.tuples(st.integers(0, TIME_SLACK_US), st.binary(max_size=200)), max_size=15
+).map(_plausible_times)
 
 
 # --------------------------------------------------------------------------- formats
@@ -112,25 +117,90 @@ def test_damage_is_logged_as_warning(tmp_path: Path, caplog: pytest.LogCaptureFi
     path = tmp_path / "cut.x2t"
     path.write_bytes(encode_records([(0, b"abc"), (10, b"defg")])[:-2])
     with caplog.at_level(logging.WARNING, logger="lidar_ips.ingest.file_source"):
-        assert list(FileSource(path)) == [(0, b"abc")]
+        assert list(FileSource(path)) == [(0, b"abc"), (None, b"de")]  # the cut tail, untimed
     assert [r.levelname for r in caplog.records] == ["WARNING"]
     assert "damaged capture" in caplog.records[0].getMessage()
 
 
-def test_time_going_backwards_stops_reading(tmp_path: Path) -> None:
-    # What a corrupt length field looks like once the framing is lost: a "record" whose
-    # time is before its predecessor's. Nothing from it on can be trusted.
+def test_time_going_back_keeps_the_framing_and_every_record(tmp_path: Path) -> None:
+    # One bad time (a flipped bit) with a plausible successor: the framing is intact, every
+    # record is read; judging the time is the decoder's clock's job (RecordClock).
     blob = encode_records([(1000, b"\x01" * 8), (2000, b"\x02" * 8), (5, b"\x03"), (3000, b"")])
-    path = tmp_path / "shifted.x2t"
+    path = tmp_path / "flipped.x2t"
     path.write_bytes(blob)
     src = FileSource(path, block_size=5)
-    assert list(src) == [(1000, b"\x01" * 8), (2000, b"\x02" * 8)]
-    assert src.damage is not None
-    assert "record 2 at byte 36 goes back in time (5 us after 2000 us)" in src.damage
-    assert src.records_read == 2
+    assert list(src) == [(1000, b"\x01" * 8), (2000, b"\x02" * 8), (5, b"\x03"), (3000, b"")]
+    assert src.damage is None
+    assert src.records_read == 4
+    # strict: the plain framing, which stops at a time going back.
     with pytest.raises(CaptureTruncatedError, match="goes back in time") as info:
         list(FileSource(path, strict=True))
     assert info.value.byte_offset == 36
+
+
+def _sim_records(n: int = 60) -> list[Record]:
+    """Records like a recording's: ~200-byte payloads, ~30 ms apart."""
+    rng = np.random.default_rng(5)
+    return [
+        Record(
+            1000 + 30_000 * i,
+            rng.integers(0, 256, int(rng.integers(150, 260))).astype(np.uint8).tobytes(),
+        )
+        for i in range(n)
+    ]
+
+
+@pytest.mark.parametrize("index", [0, 7, 30, 59])
+@pytest.mark.parametrize("bit", [3, 20, 40, 63])
+def test_one_flipped_time_bit_costs_one_time_never_the_rest(
+    tmp_path: Path, index: int, bit: int
+) -> None:
+    records = _sim_records()
+    bad = list(records)
+    bad[index] = Record(records[index].t_us ^ (1 << bit), records[index].payload)
+    path = tmp_path / "flip.x2t"
+    path.write_bytes(encode_records(bad))
+    got = list(FileSource(path, block_size=997))
+    assert [p for _, p in got] == [r.payload for r in records]  # every byte, same framing
+    assert [t for t, _ in got] == [r.t_us for r in bad]
+
+
+@pytest.mark.parametrize("index", [0, 5, 31, 58])
+@pytest.mark.parametrize("delta", [1, -1, 300, -150, 0x4000])
+def test_corrupt_length_field_resynchronises_on_the_next_records(
+    tmp_path: Path, index: int, delta: int
+) -> None:
+    records = _sim_records()
+    blob = bytearray(encode_records(records))
+    at = sum(RECORD_HEADER_BYTES + len(r.payload) for r in records[:index]) + 8
+    size = int.from_bytes(blob[at : at + 2], "little")
+    blob[at : at + 2] = ((size + delta) % 65536).to_bytes(2, "little")
+    path = tmp_path / "len.x2t"
+    path.write_bytes(bytes(blob))
+    src = FileSource(path, block_size=4096)
+    got = list(src)
+    # Every byte of the file reaches the decoder (payloads, and the misread part untimed).
+    assert sum(len(p) for _, p in got) <= len(blob)
+    timed = [(t, p) for t, p in got if t is not None]
+    # Framing is found again at the first record that starts after the damaged record's
+    # claimed end (one inside it cannot be told from its payload): the rest is intact.
+    starts = np.cumsum([0] + [RECORD_HEADER_BYTES + len(r.payload) for r in records])
+    claimed_end = at + 2 + (size + delta) % 65536
+    tail = [
+        (r.t_us, r.payload) for r, s0 in zip(records, starts, strict=False) if s0 >= claimed_end
+    ]
+    assert timed[len(timed) - len(tail) :] == tail
+    assert len(timed) >= len(tail) + index
+    assert src.damage is not None and ("framing" in src.damage or "ends inside" in src.damage)
+
+
+@pytest.mark.parametrize("size", [0, 1, 9, 10, 100, 5000, 200_000])
+def test_noise_named_x2t_is_read_untimed_without_error(tmp_path: Path, size: int) -> None:
+    data = np.random.default_rng(size).integers(0, 256, size).astype(np.uint8).tobytes()
+    path = tmp_path / "noise.x2t"
+    path.write_bytes(data)
+    got = list(FileSource(path))
+    assert b"".join(p for _, p in got) in (data, data[RECORD_HEADER_BYTES:]) or len(data) < 11
 
 
 def test_equal_times_are_not_damage(tmp_path: Path) -> None:

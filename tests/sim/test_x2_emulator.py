@@ -224,7 +224,7 @@ def test_garbage_and_power_on_frames_are_skipped_and_counted() -> None:
     batch, stats = decode_bytes(dirty.raw_bytes())
     assert stats.bytes_skipped == dirty.counts.garbage_bytes + dirty.counts.power_on_bytes
     assert stats.info_frames == 2
-    assert stats.packets == dirty.counts.packets + dirty.counts.ring_starts
+    assert stats.packets == dirty.counts.packets
     # Garbage has its own random stream: the samples themselves are unchanged.
     clean_batch, _ = decode_bytes(clean.raw_bytes())
     np.testing.assert_array_equal(batch.distance_mm, clean_batch.distance_mm)

@@ -35,7 +35,14 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from lidar_ips.core.x2 import BAUD_RATE, DecodeStats, Revolution, RevolutionAssembler, StreamDecoder
+from lidar_ips.core.x2 import (
+    BAUD_RATE,
+    DecodeStats,
+    Revolution,
+    RevolutionAssembler,
+    StreamDecoder,
+    require_packets,
+)
 from lidar_ips.errors import CaptureError, LidarIpsError
 from lidar_ips.ingest.file_source import STDIO_PATH, CaptureFormat, Chunk, FileSource
 from lidar_ips.ingest.serial_source import SerialSource
@@ -57,6 +64,10 @@ _STAT_LABELS = {
     "truncated_packets": "truncated packets",
     "info_frames": "info frames",
     "wrap_anomalies": "wrap anomalies",
+    "times_rejected": "times rejected",
+    "time_gaps": "time gaps",
+    "short_revolutions": "short revolutions",
+    "split_revolutions": "split revolutions",
 }
 
 _REV_HEADER = (
@@ -165,12 +176,10 @@ def _run_file(args: argparse.Namespace, report: TextIO, mode: str, csv_out: Text
     )
     if end.failure is not None:
         raise end.failure
-    if src.damage is not None:
-        print(
-            f"lidar-ips decode: warning: {src.damage}; the totals cover the "
-            f"{src.records_read} intact records before it",
-            file=sys.stderr,
-        )
+    for note in (src.damage, out.time_note):
+        if note is not None:
+            print(f"lidar-ips decode: warning: {note}", file=sys.stderr)
+    require_packets(out.stats, src.name)
     return 130 if end.interrupted else 0
 
 
@@ -194,6 +203,7 @@ def _run_serial(args: argparse.Namespace, report: TextIO, mode: str, csv_out: Te
     )
     if end.failure is not None:
         raise end.failure  # e.g. unplugged: the totals above cover what was read
+    require_packets(out.stats, args.serial)
     return 0
 
 
@@ -212,7 +222,7 @@ def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
     still flushed, so the revolutions and totals cover everything that was read.
     """
     dec = StreamDecoder()
-    asm = RevolutionAssembler()
+    asm = RevolutionAssembler(stats=dec.stats)
     end = DecodeEnd()
     try:
         for t_us, data in chunks:
@@ -227,6 +237,7 @@ def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
     for rev in asm.finish():
         out.revolution(rev)
     out.stats = dec.stats
+    out.time_note = dec.clock.describe()
     return end
 
 
@@ -283,6 +294,7 @@ class _Output:
     complete: int = 0
     t_first: float = math.nan
     t_last: float = math.nan
+    time_note: str | None = None
     _header_done: bool = False
     _csv_started: bool = False
 

@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from lidar_ips.errors import ProtocolError
+from lidar_ips.core.capture import RecordClock
+from lidar_ips.errors import NoPacketsError, ProtocolError
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -187,6 +188,10 @@ class DecodeStats:
     truncated_packets: int = 0  # candidates cut off by finish() (end of stream)
     info_frames: int = 0  # A5 5A response / device-info headers outside packets
     wrap_anomalies: int = 0  # packets whose angle step exceeds 1.5 deg (lost ring, bad wrap)
+    times_rejected: int = 0  # record times not believed (RecordClock: back, or a jump)
+    time_gaps: int = 0  # forward jumps confirmed by the next record (the stream paused)
+    short_revolutions: int = 0  # ring starts ignored: too few samples since the last one
+    split_revolutions: int = 0  # revolutions cut at MAX_REVOLUTION_SAMPLES (ring start lost)
 
     @property
     def rejected_packets(self) -> int:
@@ -581,6 +586,9 @@ class StreamDecoder:
     _k: int = 0  # ordinary samples decoded so far
     _anchor_t: float = 0.0
     _anchor_k: int = 0
+    clock: RecordClock = field(default_factory=RecordClock)
+    """Which record times are believed (:class:`lidar_ips.core.capture.RecordClock`): a
+    rejected time leaves its record on the nominal time base of the one before."""
 
     @property
     def stream_offset(self) -> int:
@@ -598,19 +606,8 @@ class StreamDecoder:
 
     def feed(self, data: bytes | bytearray | memoryview, t_us: int | None = None) -> PacketBatch:
         """Decode a chunk; returns the packets it completed, in stream order."""
-        if t_us is not None:
-            self._records.append(_Record(self.stream_offset, t_us / 1e6))
-        size = len(data)
-        self.stats.bytes_in += size
-        if size <= _BLOCK_BYTES:
-            return self._process(data, final=False)
-        view = memoryview(data)
-        return PacketBatch.concat(
-            [
-                self._process(view[i : i + _BLOCK_BYTES], final=False)
-                for i in range(0, size, _BLOCK_BYTES)
-            ]
-        )
+        self._timed(self.stream_offset, t_us, len(data))
+        return self._feed(data)
 
     def feed_many(
         self, chunks: Iterable[tuple[bytes | bytearray | memoryview, int | None]]
@@ -625,19 +622,44 @@ class StreamDecoder:
         parts: list[bytes | bytearray | memoryview] = []
         pending = 0
         for data, t_us in chunks:
-            if t_us is not None:
-                self._records.append(_Record(self.stream_offset + pending, t_us / 1e6))
+            self._timed(self.stream_offset + pending, t_us, len(data))
             parts.append(data)
             pending += len(data)
             if pending >= _BLOCK_BYTES:
-                out.append(self.feed(b"".join(parts)))
+                out.append(self._feed(b"".join(parts)))
                 parts, pending = [], 0
         if parts:
-            out.append(self.feed(b"".join(parts)))
+            out.append(self._feed(b"".join(parts)))
         return PacketBatch.concat(out)
+
+    def _timed(self, offset: int, t_us: int | None, size: int) -> None:
+        """Judge a chunk's time (if any) and register it as an anchor when believed."""
+        clock = self.clock
+        if t_us is not None:
+            t = clock.check(int(t_us))
+            if t is not None:
+                self._records.append(_Record(offset, t / 1e6))
+            self.stats.times_rejected = clock.rejected
+            self.stats.time_gaps = clock.gaps
+        clock.add_bytes(size)
+
+    def _feed(self, data: bytes | bytearray | memoryview) -> PacketBatch:
+        size = len(data)
+        self.stats.bytes_in += size
+        if size <= _BLOCK_BYTES:
+            return self._process(data, final=False)
+        view = memoryview(data)
+        return PacketBatch.concat(
+            [
+                self._process(view[i : i + _BLOCK_BYTES], final=False)
+                for i in range(0, size, _BLOCK_BYTES)
+            ]
+        )
 
     def finish(self) -> PacketBatch:
         """Decode what is left, treating an unfinished packet as truncated."""
+        self.clock.finish()
+        self.stats.times_rejected = self.clock.rejected
         return self._process(b"", final=True)
 
     # ------------------------------------------------------------------ internals
@@ -765,6 +787,18 @@ class StreamDecoder:
         self._records = kept
 
 
+def require_packets(stats: DecodeStats, source: str) -> None:
+    """Raise ``NoPacketsError`` naming ``source`` when the decoder found no valid packet.
+
+    Every reader of a whole capture or stream calls this at its end (``lidar-ips decode``,
+    :class:`lidar_ips.ingest.replay.Replay`): empty files, random bytes and noise are an
+    error with this message, not an empty result."""
+    if stats.packets == 0:
+        raise NoPacketsError(
+            f"no X2 packets found in {source} ({stats.bytes_skipped} bytes skipped)"
+        )
+
+
 def decode_bytes(data: bytes, t_us: int | None = None) -> tuple[PacketBatch, DecodeStats]:
     """Decode a complete byte string (one call, flushed)."""
     dec = StreamDecoder()
@@ -861,14 +895,37 @@ class Revolution:
         return self.measured_freq_hz
 
 
+MIN_REVOLUTION_SAMPLES = 187
+"""Fewest ordinary samples between two ring starts that make a revolution: the X2 turns at
+most ~8 Hz (375 samples a turn at 3000 Hz); half of that (16 Hz) leaves a margin of 2. A ring
+start sooner than this is damage (a crafted or corrupt stream: 200,000 ring-start packets in a
+row would otherwise be 200,000 revolutions of no time, each a full positioning pass). It is
+counted (``short_revolutions``) and ignored: the revolution continues."""
+MAX_REVOLUTION_SAMPLES = 3000
+"""Most ordinary samples in one revolution: one second, four turns at the X2's slowest ~4 Hz.
+A revolution reaching it (its ring starts lost or never sent) is closed there, incomplete,
+and counted (``split_revolutions``), so that the work per revolution stays bounded."""
+
+
 @dataclass
 class RevolutionAssembler:
-    """Groups decoded packets into revolutions, delimited by CT bit 0 (never by angle)."""
+    """Groups decoded packets into revolutions, delimited by CT bit 0 (never by angle).
 
+    Bounded per byte of input: a ring start less than :data:`MIN_REVOLUTION_SAMPLES`
+    ordinary samples after the previous one does not close a revolution, and a revolution
+    is cut at :data:`MAX_REVOLUTION_SAMPLES` (``min_samples`` / ``max_samples``: tests of
+    the framing with toy revolutions set them lower); both are counted in ``stats`` (pass the
+    decoder's :class:`DecodeStats` to have them with the decoder's counters).
+    """
+
+    stats: DecodeStats = field(default_factory=DecodeStats)
+    min_samples: int = MIN_REVOLUTION_SAMPLES
+    max_samples: int = MAX_REVOLUTION_SAMPLES
     _parts: list[PacketBatch] = field(default_factory=list)
     _started: bool = False  # the open revolution began with a ring start
     _t_start: float = math.nan
     _index: int = 0
+    _ordinary: int = 0  # ordinary samples in the open revolution
 
     def to_state(self) -> dict[str, Any]:
         """JSON-safe state: the revolution in flight (its packets) and the counters."""
@@ -877,6 +934,7 @@ class RevolutionAssembler:
             "started": self._started,
             "t_start": None if math.isnan(self._t_start) else self._t_start,
             "index": self._index,
+            "ordinary": self._ordinary,
             "open": {
                 name: getattr(open_rev, name).tolist() for name in PacketBatch.__dataclass_fields__
             },
@@ -893,14 +951,23 @@ class RevolutionAssembler:
         t = state["t_start"]
         asm._t_start = math.nan if t is None else float(t)
         asm._index = int(state["index"])
+        asm._ordinary = int(state.get("ordinary", 0))
         return asm
 
     def push(self, batch: PacketBatch) -> list[Revolution]:
         out: list[Revolution] = []
+        n = batch.n_packets
+        if n == 0:
+            return out
+        cum = np.zeros(n + 1, np.int64)
+        np.cumsum(np.where(batch.ring_start, 0, batch.lsn), out=cum[1:])
         prev = 0
         for r in np.flatnonzero(batch.ring_start).tolist():
-            if r > prev:
-                self._parts.append(batch.select_packets(prev, r))
+            self._append(batch, cum, prev, r, out)
+            prev = r
+            if self._started and self._ordinary < self.min_samples:
+                self.stats.short_revolutions += 1  # too soon: damage, not a revolution
+                continue
             t_ring = float(batch.t_s[batch.first_sample[r]])
             freq = float(batch.freq_hz[r])
             rev = self._close(closing_t=t_ring, reported=freq)
@@ -908,10 +975,29 @@ class RevolutionAssembler:
                 out.append(rev)
             self._started = True
             self._t_start = t_ring
-            prev = r
-        if prev < batch.n_packets:
-            self._parts.append(batch.select_packets(prev, batch.n_packets))
+        self._append(batch, cum, prev, n, out)
         return out
+
+    def _append(self, batch: PacketBatch, cum: I64, a: int, b: int, out: list[Revolution]) -> None:
+        """Packets ``a:b`` (a ring start only at ``a``) into the open revolution, closing it
+        (incomplete) wherever it reaches ``max_samples``."""
+        while a < b:
+            need = self.max_samples - self._ordinary
+            c = int(np.searchsorted(cum[a : b + 1], cum[a] + need, side="left")) + a
+            if c > b:
+                self._parts.append(batch.select_packets(a, b))
+                self._ordinary += int(cum[b] - cum[a])
+                return
+            c = max(c, a + 1)
+            self._parts.append(batch.select_packets(a, c))
+            self._ordinary += int(cum[c] - cum[a])
+            rev = self._close(closing_t=math.nan, reported=math.nan, complete=False)
+            if rev is not None:
+                out.append(rev)
+            self.stats.split_revolutions += 1
+            self._started = False
+            self._t_start = math.nan
+            a = c
 
     def finish(self) -> list[Revolution]:
         """Emit the open revolution (marked incomplete) if it holds any samples."""
@@ -921,6 +1007,7 @@ class RevolutionAssembler:
     def _close(self, closing_t: float, reported: float, complete: bool = True) -> Revolution | None:
         parts = PacketBatch.concat(self._parts)
         self._parts = []
+        self._ordinary = 0
         if parts.n_samples == 0:
             return None
         started = self._started

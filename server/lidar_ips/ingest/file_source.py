@@ -6,14 +6,18 @@ start of the capture, see :mod:`lidar_ips.core.capture`), for a raw dump blocks 
 ``t_us = None`` (the decoder then uses the nominal 3000 Hz time base from 0 s). Files are read
 in blocks of :data:`DEFAULT_BLOCK_BYTES`, so memory stays bounded whatever the file size.
 
-Damage. A ``.x2t`` file has no sync marks, so a record can only be trusted up to the first
-one that is visibly wrong: the file ends inside a record (truncated copy, crash while
-recording) or a record's time goes backwards (the writer only ever appends non-decreasing
-times, so a decreasing one means the length field before it was corrupt and the framing is
-lost). Reading stops there: every intact record before it has been yielded, ``damage`` holds a
-one-line description and a WARNING is logged. ``strict=True`` raises
-``CaptureTruncatedError`` instead. Raw dumps cannot be damaged in this sense; the decoder
-counts whatever bytes are not packets.
+Damage. A ``.x2t`` file has no sync marks, so the record framing is checked against the
+record times (:class:`lidar_ips.core.capture.RecordParser` with ``resync=True``): a record
+whose time is implausible while the next one's is plausible only has a bad time (a flipped
+bit of ``t_us``: the decoder's :class:`~lidar_ips.core.capture.RecordClock` doubts it and
+its samples take the nominal time base); two implausible in a row mean a corrupt length
+field, and the reader scans on for the next plausible pair of records, passing the bytes in
+between on untimed (they still hold X2 packets). A file that ends inside a record has its
+last bytes passed on untimed too. Reading never stops early: ``damage`` holds a one-line
+description and a WARNING is logged. ``strict=True`` uses the plain framing instead and
+raises ``CaptureTruncatedError`` at the first damage (a truncated tail, or a time going
+back). Raw dumps cannot be damaged in this sense; the decoder counts whatever bytes are not
+packets.
 
 Writing goes through :class:`CaptureWriter`: to a temporary file beside the target, renamed
 over it only when complete, so a reader never sees half a capture under the final name.
@@ -81,7 +85,8 @@ class FileSource:
     ``fmt`` forces the format (``"x2t"`` / ``"raw"``); by default it follows the suffix
     (:func:`detect_format`). Iterate to get :data:`Chunk` tuples. After (or during) the
     iteration: ``records_read`` (``.x2t`` records yielded; 0 for raw), ``bytes_read`` (file
-    bytes read), ``damage`` (None, or why reading stopped early; see the module docstring).
+    bytes read), ``resyncs`` (losses of the record framing), ``damage`` (None, or what was
+    damaged and how it was read past; see the module docstring).
     A file can be iterated again (counters restart); stdin only once.
 
     Raises ``CaptureError`` naming the path when the file cannot be opened or read, and with
@@ -110,6 +115,7 @@ class FileSource:
         self._stdin = stdin
         self.records_read = 0
         self.bytes_read = 0
+        self.resyncs = 0
         self.damage: str | None = None
 
     @property
@@ -124,6 +130,7 @@ class FileSource:
     def __iter__(self) -> Iterator[Chunk]:
         self.records_read = 0
         self.bytes_read = 0
+        self.resyncs = 0
         self.damage = None
         if self.is_stdin:
             stream = self._stdin if self._stdin is not None else sys.stdin.buffer
@@ -154,6 +161,32 @@ class FileSource:
             for block in self._blocks(stream):
                 yield None, block
             return
+        if self.strict:
+            yield from self._strict_chunks(stream)
+            return
+        parser = RecordParser(resync=True)
+        for block in self._blocks(stream):
+            for frame in parser.feed_frames(block):
+                self.records_read = parser.records_read
+                yield frame.t_us, frame.payload
+        for frame in parser.finish_frames():
+            yield frame.t_us, frame.payload
+        self.records_read = parser.records_read
+        self.resyncs = parser.resyncs
+        notes = []
+        if parser.resyncs:
+            notes.append(
+                f"{parser.resyncs} loss(es) of the record framing, {parser.resync_bytes} bytes "
+                f"read on as untimed X2 bytes until the next plausible records; first: "
+                f"{parser.first_resync}"
+            )
+        if parser.truncated is not None:
+            notes.append(parser.truncated + " (its bytes were decoded untimed)")
+        if notes:
+            self._damaged("; ".join(notes), parser.bytes_read)
+
+    def _strict_chunks(self, stream: BinaryIO) -> Iterator[Chunk]:
+        """Plain framing, stopping (raising) at the first sign of damage."""
         parser = RecordParser()
         offset = 0  # file offset of the next record
         last_t = -1

@@ -13,6 +13,7 @@ from lidar_ips.core.x2 import (
     Revolution,
     RevolutionAssembler,
     StreamDecoder,
+    require_packets,
 )
 from lidar_ips.ingest.file_source import FileSource
 
@@ -25,8 +26,10 @@ GROUP_BYTES = 1 << 16
 class Replay:
     """Decode one capture file; iterate :meth:`batches` or :meth:`revolutions` once.
 
-    After iterating, ``stats`` holds the decoder's counters and ``damage`` the file's damage
-    message (None when intact).
+    After iterating, ``stats`` holds the decoder's counters and ``damage`` the damage
+    message (None when intact): the file's (framing, truncation) and the record times the
+    decoder did not believe. A capture without one valid X2 packet raises
+    ``NoPacketsError`` at the end of the iteration.
     """
 
     path: str | os.PathLike[str]
@@ -35,7 +38,7 @@ class Replay:
 
     def batches(self) -> Iterator[PacketBatch]:
         source = FileSource(self.path)
-        dec = StreamDecoder()
+        dec = StreamDecoder(stats=self.stats)
         group: list[tuple[bytes, int | None]] = []
         size = 0
         # Records are fed in groups: a decoding pass has a fixed cost (~90 us), so one pass
@@ -55,13 +58,14 @@ class Replay:
         tail = dec.finish()
         if tail.n_packets:
             yield tail
-        self.stats = dec.stats
-        self.damage = source.damage
-        if self.damage:
-            logger.warning("%s: %s", source.name, self.damage)
+        notes = [n for n in (source.damage, dec.clock.describe()) if n]
+        self.damage = "; ".join(notes) if notes else None
+        if dec.clock.rejected:
+            logger.warning("%s: %s", source.name, dec.clock.describe())
+        require_packets(dec.stats, source.name)
 
     def revolutions(self) -> Iterator[Revolution]:
-        asm = RevolutionAssembler()
+        asm = RevolutionAssembler(stats=self.stats)
         for batch in self.batches():
             yield from asm.push(batch)
         yield from asm.finish()

@@ -242,7 +242,10 @@ class RingStarts:
 
 @dataclass
 class StreamCounts:
-    """What the emulator put on the wire."""
+    """What the emulator put on the wire, counted as the decoder counts it
+    (:class:`lidar_ips.core.x2.DecodeStats`): ``packets`` and ``samples`` include the
+    ring-start packets and their one sample each, so ``lidar-ips sim`` and ``lidar-ips
+    decode`` give the same figures for the same file."""
 
     packets: int = 0
     ring_starts: int = 0
@@ -538,9 +541,10 @@ class X2Emulator:
             ring_deg=cfg.ring_start_deg,
             t_first=self._times(np.concatenate([starts, ring_k])),
         )
-        self.counts.packets += n_p
+        # Ring-start packets (LSN 1) are packets with one sample to the decoder too.
+        self.counts.packets += n_p + int(ring_k.size)
         self.counts.ring_starts += int(ring_k.size)
-        self.counts.samples += m
+        self.counts.samples += m + int(ring_k.size)
         return items, truth, rings
 
     # ------------------------------------------------------------------ records
