@@ -634,3 +634,81 @@ def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
     }
     assert fused["off"] == 3
     assert fused["default"] == 2
+
+
+# --------------------------------------------------------------------------- publication gate
+
+
+def test_a_fix_outside_the_site_is_a_failed_fix_never_a_pose() -> None:
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 3.0)
+    x, y, _ = cap.truth_at(np.array([0.0]))
+    # The gate's polygon alone (localisation keeps the real walls): 2 m wide, ending 1 m
+    # west of the node, so every right fix lies outside it.
+    x0 = float(x[0]) - 3000.0
+    box = ((x0, 0.0), (x0 + 2000.0, 0.0), (x0 + 2000.0, 6000.0), (x0, 6000.0))
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, use_rpum=False))
+    eng._outline = np.array(box)
+    recs = _run(eng, cap)
+    assert recs and not any(r.has_fix for r in recs)
+    assert eng.rejected_poses > 0
+    assert any("outside the site (margin 500 mm)" in e for e in eng.events)
+    # The same site with its own outline: fixes, none rejected.
+    ok = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, use_rpum=False))
+    assert sum(r.has_fix for r in _run(ok, cap)) > 10 and ok.rejected_poses == 0
+
+
+@pytest.mark.parametrize("field", ["t_s", "x_mm", "y_mm", "heading_deg", "sigma_mm", "cov"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_the_gate_names_every_non_finite_field(field: str, value: float) -> None:
+    _, site = _ideal_truth_site()
+    eng = PositioningEngine(site, "cart-1")
+    good = PoseRecord(1.0, 2000.0, 3000.0, 90.0, 2.0, np.eye(2), ("A",), 1.0, "ok", 3)
+    assert eng.rejection(good) is None
+    bad = replace(good, **{field: np.full((2, 2), value) if field == "cov" else value})
+    why = eng.rejection(bad)
+    if field in ("x_mm", "y_mm"):
+        assert why is None or field in why  # a NaN position is no fix at all
+        assert not bad.has_fix or field in (why or "")
+    else:
+        assert why is not None and field in why
+
+
+@given(st.floats(-1e12, 1e12), st.floats(-1e12, 1e12))
+def test_the_gate_passes_exactly_the_points_near_the_outline(x: float, y: float) -> None:
+    _, site = _ideal_truth_site()
+    eng = PositioningEngine(site, "cart-1")
+    rec = PoseRecord(1.0, x, y, 0.0, 2.0, np.eye(2), (), 1.0, "ok", 0)
+    outline = site.outline_array()
+    assert outline is not None
+    lo, hi = outline.min(axis=0) - 500.0, outline.max(axis=0) + 500.0
+    inside_box = lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]
+    if eng.rejection(rec) is None:
+        assert inside_box  # never a pose far outside the room
+
+
+def test_without_an_outline_the_references_bound_the_site() -> None:
+    _, site = _ideal_truth_site()
+    eng = PositioningEngine(replace(site, outline=None), "cart-1")
+    ref = site.ref_xy()
+    near = PoseRecord(
+        1.0, float(ref[0, 0]), float(ref[0, 1]), 0.0, 2.0, np.eye(2), (), 1.0, "ok", 0
+    )
+    assert eng.rejection(near) is None
+    far = replace(near, x_mm=float(ref[:, 0].max()) + 9000.0)
+    assert "outside the site" in (eng.rejection(far) or "")
+
+
+def test_a_pause_of_the_stream_makes_the_track_re_acquire() -> None:
+    scene, site = _ideal_truth_site()
+    cap = _capture(scene, "static:M", 4.0)
+    late = [(t + (30_000_000 if t > 2_000_000 else 0), p) for t, p in cap.records]
+    eng = PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, use_rpum=False))
+    dec = StreamDecoder()
+    batch = PacketBatch.concat([dec.feed_many([(p, t) for t, p in late]), dec.finish()])
+    assert dec.stats.time_gaps == 1  # confirmed by the records after it: a real pause
+    recs = eng.feed(batch) + eng.finish()
+    assert any("s without data, re-acquiring" in e for e in eng.events)
+    fixes = [r for r in recs if r.has_fix]
+    assert fixes and max(r.t_s for r in fixes) > 30.0
+    assert eng.rejected_poses == 0

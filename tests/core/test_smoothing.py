@@ -9,9 +9,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
 from lidar_ips.core.metrics import along_cross_track
+from lidar_ips.core.observations import RangeObservation
 from lidar_ips.core.smoothing import _fuse, _segments, smooth_track
 from lidar_ips.core.tracking import Tracker
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
@@ -208,3 +211,73 @@ def test_a_backward_filter_that_diverges_restarts_instead_of_dragging_the_track(
     smooth = eng.smooth(recs)
     assert len(starts) == 2 and -4.1 < starts[1] < -3.6  # the segment end, then the restart
     assert early_error(smooth) < 5.0
+
+
+# --------------------------------------------------------------------------- robustness
+
+
+@cache
+def _gate_engine() -> PositioningEngine:
+    site = _ideal().true_site()
+    return PositioningEngine(site, "cart-1", config=EngineConfig(use_ec=False, use_rpum=False))
+
+
+def _obs(ref: int, t: float, rng_mm: float, sigma: float) -> RangeObservation:
+    return RangeObservation(ref, t, rng_mm, 0.0, sigma, 0.5, 5, 1.0)
+
+
+@st.composite
+def _published_tracks(draw: st.DrawFn) -> list[PoseRecord]:
+    """Tracks the engine could publish: every record passes its gate (finite, in the site),
+    with any time steps (a clock gap of days included), covariances and observations."""
+    eng = _gate_engine()
+    n_refs = len(eng.site.reference_points)
+    n = draw(st.integers(1, 12))
+    t = draw(st.floats(0.0, 1e6))
+    recs: list[PoseRecord] = []
+    for i in range(n):
+        t += draw(st.sampled_from([0.0, 1e-6, 0.17, 1.0, 2.5, 3600.0, 1.1e6]))
+        x = draw(st.floats(-300.0, 6250.0))  # the outline (0..5970, 0..7647) + < 500 mm
+        y = draw(st.floats(-300.0, 7900.0))
+        s, s2 = draw(st.floats(1e-6, 1e6)), draw(st.floats(1e-6, 1e6))
+        c = draw(st.floats(-0.99, 0.99)) * math.sqrt(s * s2)
+        cov = np.array([[s, c], [c, s2]])
+        obs = tuple(
+            _obs(
+                draw(st.integers(0, n_refs - 1)),
+                t - draw(st.floats(0.0, 0.2)),
+                draw(st.floats(0.0, 12000.0)),
+                draw(st.floats(1e-3, 1e4)),
+            )
+            for _ in range(draw(st.integers(0, 5)))
+        )
+        quality = draw(st.sampled_from(["ok", "degraded", "coasting", "reinit", "acquiring"]))
+        rec = PoseRecord(
+            t, x, y, draw(st.floats(0.0, 360.0)), math.sqrt(max(s, s2)), cov, (), 1.0,
+            quality, i, observations=obs,
+        )  # fmt: skip
+        if quality == "acquiring":
+            rec = replace(rec, x_mm=math.nan, y_mm=math.nan, cov=np.full((2, 2), math.nan))
+        assert eng.rejection(rec) is None
+        recs.append(rec)
+    return recs
+
+
+@settings(max_examples=150, deadline=None)
+@given(_published_tracks())
+def test_the_smoother_never_fails_on_a_track_the_engine_could_publish(
+    recs: list[PoseRecord],
+) -> None:
+    eng = _gate_engine()
+    out = eng.smooth(recs)
+    assert len(out) == len(recs)
+    for before, after in zip(recs, out, strict=True):
+        assert after.smoothed
+        assert after.has_fix == before.has_fix
+        assert eng.rejection(after) is None  # finite and in the site, like every pose
+
+
+def test_a_clock_jump_of_days_splits_the_segment() -> None:
+    recs = [_record(1.0, (1000.0, 1000.0)), _record(1.2, (1000.0, 1000.0))]
+    recs.append(_record(1.1e6, (1000.0, 1000.0)))
+    assert _segments(recs) == [(0, 2), (2, 3)]

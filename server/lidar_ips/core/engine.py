@@ -60,12 +60,12 @@ from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
-from lidar_ips.core.site import Site
+from lidar_ips.core.site import Site, distance_outside_polygon
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
 from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
 from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
-from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
+from lidar_ips.core.x2 import RATED_MAX_MM, PacketBatch, Revolution, RevolutionAssembler
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -78,6 +78,16 @@ Quality = Literal["ok", "degraded", "coasting", "acquiring", "reinit"]
 rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN);
 ``reinit``: this revolution (re)started the track."""
 
+
+SITE_MARGIN_MM = 500.0
+"""How far outside the site's outline a published pose may lie (mm): the outline is traced
+from the walls to a few centimetres and the X2's centre can sit close to a wall, so 0.5 m is
+well clear of any real pose and far inside any solution gone wrong (a flipped bit gave one
+890 km away). Beyond it the fix is rejected (:meth:`PositioningEngine._published`)."""
+MAX_TRACK_GAP_S = 2.0
+"""Longest pause of the data (s, node clock) the track is predicted across: at walking
+speed 2 s is 3 m, far beyond what the extraction windows absorb; after a longer pause the
+engine re-acquires around its last pose."""
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
 
@@ -350,6 +360,12 @@ class PositioningEngine:
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: list[str] = []
         self.revolutions = 0
+        self.rejected_poses = 0
+        """Fixes the publication gate turned into failed fixes (:meth:`_published`)."""
+        self._outline = site.outline_array()
+        ref = site.ref_xy()
+        grow = RATED_MAX_MM
+        self._ref_box = (ref.min(axis=0) - grow, ref.max(axis=0) + grow)
 
     # ------------------------------------------------------------------ model
 
@@ -408,7 +424,13 @@ class PositioningEngine:
         it. Not causal: for analysis after the fact, never for a live map."""
         if self.config.method != "ours":
             raise EstimationError("smoothing needs method 'ours' (the paper's has no track)")
-        return smoothed_records(records, self.range_model(), self.config.tracker)
+        out = smoothed_records(records, self.range_model(), self.config.tracker)
+        # The publication gate holds for smoothed poses too: one it would reject keeps the
+        # engine's own (gated) pose.
+        return [
+            sm if self.rejection(sm) is None else replace(rec, smoothed=True)
+            for rec, sm in zip(records, out, strict=True)
+        ]
 
     # ------------------------------------------------------------------ input
 
@@ -443,10 +465,88 @@ class PositioningEngine:
             return None
         self.revolutions += 1
         if self.config.method == "paper":
-            return (yield from self._paper_revolution(rev))
+            rec = yield from self._paper_revolution(rev)
+            return self._published(rev, rec)
+        if self._tracking and float(rev.t_s[0]) - self._tracker.time_s > MAX_TRACK_GAP_S:
+            # No motion model predicts across a pause of the stream (a cable unplugged, a
+            # confirmed jump of the record clock): search again around the last pose.
+            gap = float(rev.t_s[0]) - self._tracker.time_s
+            self.events.append(f"revolution {rev.index}: {gap:.1f} s without data, re-acquiring")
+            self._drop_track(self._reacquire_prior())
         if not self._tracking:
-            return (yield from self._acquire(rev))
-        return (yield from self._track(rev))
+            rec = yield from self._acquire(rev)
+        else:
+            rec = yield from self._track(rev)
+        return self._published(rev, rec)
+
+    def _reacquire_prior(self) -> PosePrior | None:
+        """The search prior around the last published pose (None before any)."""
+        if self._last_fix is None:
+            return None
+        cfg = self.config
+        return PosePrior(
+            float(self._last_fix[0]),
+            float(self._last_fix[1]),
+            self._last_heading if self._last_heading is not None else 0.0,
+            cfg.acquire_sigma_xy_mm,
+            cfg.acquire_sigma_heading_deg * 3.0,
+        )
+
+    def _drop_track(self, prior: PosePrior | None) -> None:
+        self._tracking = False
+        self._weak_revs = 0
+        self._reacquire = prior
+
+    def _published(self, rev: Revolution, rec: PoseRecord) -> PoseRecord:
+        """The gate every pose passes before it is published (:meth:`rejection`): a failed
+        fix becomes an ``acquiring`` record (no position), the event names the reason,
+        ``rejected_poses`` counts it, and the engine searches afresh from the site."""
+        why = self.rejection(rec)
+        if why is None:
+            return rec
+        self.rejected_poses += 1
+        self.events.append(f"revolution {rev.index}: fix rejected: {why}; re-acquiring")
+        self._last_fix = None  # nothing of the rejected solution is kept
+        self._drop_track(None)
+        t_s = rec.t_s if math.isfinite(rec.t_s) else float(rev.t_s[-1])
+        return self._no_fix(rev, t_s, rec.statuses)
+
+    def rejection(self, rec: PoseRecord) -> str | None:
+        """Why ``rec`` must not be published (None when it may): a fix with a non-finite
+        field (t_s, x_mm, y_mm, heading_deg, sigma_mm, cov), or one farther outside the site
+        than :data:`SITE_MARGIN_MM` (:meth:`outside_site_mm`). Records without a fix pass."""
+        if not rec.has_fix:
+            return None
+        fields = {
+            "t_s": rec.t_s,
+            "x_mm": rec.x_mm,
+            "y_mm": rec.y_mm,
+            "heading_deg": rec.heading_deg,
+            "sigma_mm": rec.sigma_mm,
+        }
+        bad = [name for name, v in fields.items() if not math.isfinite(v)]
+        if not np.all(np.isfinite(rec.cov)):
+            bad.append("cov")
+        if bad:
+            return f"non-finite {', '.join(bad)}"
+        out = self.outside_site_mm(rec.x_mm, rec.y_mm)
+        if out > SITE_MARGIN_MM:
+            return (
+                f"({rec.x_mm:.0f}, {rec.y_mm:.0f}) mm is {out:.0f} mm outside the site "
+                f"(margin {SITE_MARGIN_MM:.0f} mm)"
+            )
+        return None
+
+    def outside_site_mm(self, x_mm: float, y_mm: float) -> float:
+        """Distance (mm) of a room point outside the site: outside its outline, or without
+        an outline outside the box of its references grown by the X2's rated range (a node
+        farther than that from every reference cannot have measured them); 0 inside."""
+        if self._outline is not None:
+            return float(distance_outside_polygon((x_mm, y_mm), self._outline)[0])
+        lo, hi = self._ref_box
+        dx = max(lo[0] - x_mm, 0.0, x_mm - hi[0])
+        dy = max(lo[1] - y_mm, 0.0, y_mm - hi[1])
+        return math.hypot(dx, dy)
 
     # ------------------------------------------------------------------ ours
 
@@ -894,18 +994,10 @@ class PositioningEngine:
         if tr.needs_reinit or lost:
             why = "track diverged" if tr.needs_reinit else f"{self._weak_revs} weak revolutions"
             self.events.append(f"revolution {rev.index}: {why}, re-acquiring")
-            self._weak_revs = 0
             est = tr.predict(max(t_end, tr.time_s))
             self._last_fix = est.xy.copy()
             self._last_heading = est.heading_deg
-            self._tracking = False
-            self._reacquire = PosePrior(
-                float(est.xy[0]),
-                float(est.xy[1]),
-                est.heading_deg if est.heading_deg is not None else 0.0,
-                cfg.acquire_sigma_xy_mm,
-                cfg.acquire_sigma_heading_deg * 3.0,
-            )
+            self._drop_track(self._reacquire_prior())
             return (yield from self._acquire(rev))
         if len(used) < 3 and cfg.check_weak_revolutions:
             jumped = yield from self._check_track(rev)

@@ -31,6 +31,7 @@ pose (the poses before it are then smoothed by the ranges between them and the r
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -47,8 +48,14 @@ if TYPE_CHECKING:  # the engine imports this module (PositioningEngine.range_mod
 
 F64 = npt.NDArray[np.float64]
 
+logger = logging.getLogger(__name__)
+
 LOOSE_PRIOR_SIGMA_MM = 1000.0
 """The backward filter's starting uncertainty: no information beyond the linearisation point."""
+MAX_SEGMENT_GAP_S = 2.0
+"""The backward filter is not run across a pause longer than this (s): the engine's own
+``MAX_TRACK_GAP_S``, after which it re-acquires; predicting over a long pause (a record clock
+that jumped by days) overflows the motion models' covariances."""
 DISAGREEMENT_CHI2 = 50.0
 """Above this chi-square (2 dof, about 7 sigma) of the forward and backward estimates'
 difference they are not fused, and the backward filter restarts at the forward pose."""
@@ -68,11 +75,13 @@ class RangeModel:
 
 
 def _segments(records: Sequence[PoseRecord]) -> list[tuple[int, int]]:
-    """Index ranges ``[a, b)`` of consecutive records with a fix, split at re-initialisations."""
+    """Index ranges ``[a, b)`` of consecutive records with a fix, split at re-initialisations
+    and at pauses longer than :data:`MAX_SEGMENT_GAP_S`."""
     out: list[tuple[int, int]] = []
     a: int | None = None
     for k, r in enumerate(records):
-        if not r.has_fix or r.quality == "reinit":
+        pause = k > 0 and not (r.t_s - records[k - 1].t_s <= MAX_SEGMENT_GAP_S)
+        if not r.has_fix or r.quality == "reinit" or pause:
             if a is not None:
                 out.append((a, k))
             a = k if r.has_fix else None
@@ -102,47 +111,65 @@ def smooth_track(
         (r, np.array([r.x_mm, r.y_mm]), np.asarray(r.cov, np.float64)) for r in records
     ]
     for a, b in _segments(records):
-        seg = records[a:b]
-        last = seg[-1]
-        tr = Tracker(config)
-        xy_last = np.array([last.x_mm, last.y_mm])
-        tr.initialise(-last.t_s, xy_last, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
-        fused = 0
-        for k in range(len(seg) - 1, -1, -1):
-            rec = seg[k]
-            xf = np.array([rec.x_mm, rec.y_mm])
-            m_cov = model.model_cov(xf)
-            if fused:
-                est = tr.predict(max(-rec.t_s, tr.time_s))
-                pf = np.asarray(rec.cov, np.float64) - m_cov
-                xb, pb = np.asarray(est.xy, np.float64), np.asarray(est.cov, np.float64)
-                d = xf - xb
-                if float(d @ np.linalg.solve(pf + pb, d)) > DISAGREEMENT_CHI2:
-                    # The two filters do not describe the same track (the backward one
-                    # followed data the forward one did not, or held on through a jump
-                    # that its measured velocities deny): start it again here.
-                    tr.initialise(-rec.t_s, xf, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
-                    fused = 0
-                else:
-                    xs, ps = _fuse(xf, pf, xb, pb)
-                    out[a + k] = (rec, xs, ps + m_cov)
-            # This revolution's ranges (and wall velocity), latest first: the backward
-            # filter's time is -t, so its velocity is -v.
-            wv = rec.velocity
-            for o in sorted(rec.observations, key=lambda o: o.t_s, reverse=True):
-                if wv is not None and wv.t_s > o.t_s:
-                    tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
-                    wv = None
-                rng = model.correct(o, xf)
-                res = tr.update_range(-o.t_s, model.ref_xy[o.ref_index], rng, model.sigma(o))
-                fused += res.accepted
-            if wv is not None:
-                tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
-            if tr.needs_reinit:
-                # The backward filter lost the ranges (its own divergence guard): start it
-                # again from nothing at this pose, as at the segment's end.
+        try:
+            smoothed = _smooth_segment(records[a:b], model, config)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            # The smoother cannot fail on a track the engine published: a segment whose
+            # numbers do not hold up (a covariance not positive, an overflow) keeps the
+            # engine's own poses, which are valid causal estimates.
+            logger.warning("smoothing: records %d..%d kept unsmoothed (%s)", a, b - 1, exc)
+            continue
+        for k, item in smoothed.items():
+            if np.all(np.isfinite(item[1])) and np.all(np.isfinite(item[2])):
+                out[a + k] = item
+    return out
+
+
+def _smooth_segment(
+    seg: Sequence[PoseRecord], model: RangeModel, config: TrackerConfig | None
+) -> dict[int, tuple[PoseRecord, F64, F64]]:
+    """The smoothed records of one segment, by index in it (the others are not smoothed)."""
+    out: dict[int, tuple[PoseRecord, F64, F64]] = {}
+    last = seg[-1]
+    tr = Tracker(config)
+    xy_last = np.array([last.x_mm, last.y_mm])
+    tr.initialise(-last.t_s, xy_last, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
+    fused = 0
+    for k in range(len(seg) - 1, -1, -1):
+        rec = seg[k]
+        xf = np.array([rec.x_mm, rec.y_mm])
+        m_cov = model.model_cov(xf)
+        if fused:
+            est = tr.predict(max(-rec.t_s, tr.time_s))
+            pf = np.asarray(rec.cov, np.float64) - m_cov
+            xb, pb = np.asarray(est.xy, np.float64), np.asarray(est.cov, np.float64)
+            d = xf - xb
+            if float(d @ np.linalg.solve(pf + pb, d)) > DISAGREEMENT_CHI2:
+                # The two filters do not describe the same track (the backward one
+                # followed data the forward one did not, or held on through a jump
+                # that its measured velocities deny): start it again here.
                 tr.initialise(-rec.t_s, xf, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
                 fused = 0
+            else:
+                xs, ps = _fuse(xf, pf, xb, pb)
+                out[k] = (rec, xs, ps + m_cov)
+        # This revolution's ranges (and wall velocity), latest first: the backward
+        # filter's time is -t, so its velocity is -v.
+        wv = rec.velocity
+        for o in sorted(rec.observations, key=lambda o: o.t_s, reverse=True):
+            if wv is not None and wv.t_s > o.t_s:
+                tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
+                wv = None
+            rng = model.correct(o, xf)
+            res = tr.update_range(-o.t_s, model.ref_xy[o.ref_index], rng, model.sigma(o))
+            fused += res.accepted
+        if wv is not None:
+            tr.update_velocity(-wv.t_s, -wv.velocity_mm_s, wv.cov)
+        if tr.needs_reinit:
+            # The backward filter lost the ranges (its own divergence guard): start it
+            # again from nothing at this pose, as at the segment's end.
+            tr.initialise(-rec.t_s, xf, np.eye(2) * LOOSE_PRIOR_SIGMA_MM**2)
+            fused = 0
     return out
 
 
