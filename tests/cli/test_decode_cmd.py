@@ -163,15 +163,33 @@ def test_csv_to_stdout_moves_the_report_to_stderr(
     assert "rev" in err.splitlines()[0]
 
 
-def test_empty_input_still_gets_a_csv_header(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    ("name", "data"),
+    [
+        ("e.bin", b""),
+        ("e.x2t", b""),
+        ("r.bin", np.random.default_rng(3).integers(0, 256, 4000).astype(np.uint8).tobytes()),
+        ("r.x2t", np.random.default_rng(4).integers(0, 256, 4000).astype(np.uint8).tobytes()),
+    ],
+)
+def test_input_without_x2_packets_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, data: bytes
 ) -> None:
-    empty = tmp_path / "e.bin"
-    empty.write_bytes(b"")
-    code, out, err = run([str(empty), "--csv", "-"], capsys)
-    assert code == 0
-    assert out == "t_s,rev,angle_deg,distance_mm,valid\n"
-    assert totals(err)["revolutions"] == "0 (0 complete)"
+    path = tmp_path / name
+    path.write_bytes(data)
+    code, _, err = run([str(path), "--csv", "-"], capsys)
+    assert code == 2
+    assert f"no X2 packets found in {path} ({len(data)} bytes skipped)" in err
+    assert totals(err)["revolutions"] == "0 (0 complete)"  # the totals still say what was seen
+
+
+def test_stdin_without_x2_packets_is_an_error(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr("sys.stdin", io.TextIOWrapper(io.BytesIO(b"\x00" * 100)))
+    code, _, err = run(["-", "--summary-only"], capsys)
+    assert code == 2
+    assert "no X2 packets found in <stdin> (100 bytes skipped)" in err
 
 
 def test_report_modes(capture: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -239,10 +257,12 @@ def test_damaged_x2t_warns_and_exits_zero(
     assert doc["records"] == len(records) - 1
     assert "damaged capture" in doc["damage"]
     assert err.startswith("lidar-ips decode: warning: ")
-    assert f"the totals cover the {len(records) - 1} intact records" in err
+    assert f"after {len(records) - 1} intact records (its bytes were decoded untimed)" in err
     _, ref, _ = run([str(whole), "--json"], capsys)
     intact = b"".join(p for _, p in records[:-1])
-    assert doc["stats"]["bytes_in"] == len(intact) < json.loads(ref)["stats"]["bytes_in"]
+    # What is left of the cut record's payload is decoded too, without its time.
+    kept = len(intact) + len(records[-1][1]) - 25
+    assert doc["stats"]["bytes_in"] == kept < json.loads(ref)["stats"]["bytes_in"]
     code, out, err = run([str(cut)], capsys)
     assert code == 0
     assert "damaged capture" in totals(out)["damage"]

@@ -147,3 +147,14 @@ def test_locate_smooth_labels_every_row_and_keeps_the_times(
     rc = main([*base, "--method", "paper", "--smooth", "-o", str(tmp_path / "p.csv")])
     assert rc == 2
     assert "--smooth needs --method ours" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("data", [b"", bytes(5000), b"\xaa\x55" * 3000])
+def test_locate_of_a_capture_without_x2_packets_is_an_error(
+    installation: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], data: bytes
+) -> None:
+    path = tmp_path / "junk.x2t"
+    path.write_bytes(data)
+    rc = main(["locate", "--site", str(installation["site"]), str(path)])
+    assert rc == 2
+    assert f"no X2 packets found in {path}" in capsys.readouterr().err

@@ -14,10 +14,12 @@ from lidar_ips.core.capture import (
     TIME_SLACK_US,
     Frame,
     Record,
+    RecordClock,
     RecordParser,
     decode_records,
     encode_record,
     encode_records,
+    max_advance_us,
 )
 from lidar_ips.errors import CaptureError, CaptureTruncatedError
 
@@ -199,3 +201,66 @@ def test_resync_mode_skips_a_corrupt_length_and_keeps_the_rest() -> None:
 def test_plain_feed_refuses_resync_mode() -> None:
     with pytest.raises(CaptureError, match="feed_frames"):
         RecordParser(resync=True).feed(b"")
+
+
+# --------------------------------------------------------------------------- record clock
+
+
+def test_the_bound_is_the_x2_rate_with_a_margin_of_two() -> None:
+    # n bytes carry at most n / 2 samples of 1 / 3000 s: n / 6000 s, doubled, + span + slack.
+    assert max_advance_us(0) == 30_000 + TIME_SLACK_US
+    assert max_advance_us(6000) == 2_030_000 + TIME_SLACK_US
+
+
+def _clock_run(times: list[int], size: int = 200) -> tuple[list[int | None], RecordClock]:
+    clock = RecordClock()
+    out = []
+    for t in times:
+        out.append(clock.check(t))
+        clock.add_bytes(size)
+    clock.finish()
+    return out, clock
+
+
+def test_one_time_jumping_forward_is_rejected_and_the_rest_believed() -> None:
+    times = [1000 + 30_000 * i for i in range(10)]
+    times[4] += 1 << 40  # the flipped bit of the issue: 12 days later
+    got, clock = _clock_run(times)
+    assert got == [t if i != 4 else None for i, t in enumerate(times)]
+    assert (clock.rejected_jump, clock.rejected_back, clock.gaps) == (1, 0, 0)
+    assert "record 4" in (clock.describe() or "") and "jumps forward" in (clock.describe() or "")
+
+
+def test_one_time_going_back_is_rejected_and_the_rest_believed() -> None:
+    times = [1000 + 30_000 * i for i in range(10)]
+    times[6] -= 100_000
+    got, clock = _clock_run(times)
+    assert got == [t if i != 6 else None for i, t in enumerate(times)]
+    assert (clock.rejected_back, clock.rejected_jump) == (1, 0)
+
+
+def test_a_jump_confirmed_by_the_next_record_is_a_gap() -> None:
+    times = [1000 + 30_000 * i for i in range(5)] + [60_000_000 + 30_000 * i for i in range(5)]
+    got, clock = _clock_run(times)
+    assert got[5] is None and got[6:] == times[6:]  # the pause costs one record's anchor
+    assert (clock.gaps, clock.rejected) == (1, 0)
+
+
+def test_a_jump_at_the_end_is_rejected_at_finish() -> None:
+    got, clock = _clock_run([1000, 31_000, 10**12])
+    assert got == [1000, 31_000, None] and clock.rejected_jump == 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(-(2**63), 2**64), max_size=30), st.integers(0, 70_000))
+def test_the_clock_only_believes_plausible_times(times: list[int], size: int) -> None:
+    got, clock = _clock_run(times, size)
+    base, since, jumps = 0, 0, 0
+    for t in got:
+        if t is not None:
+            assert t >= base  # never back
+            jumps += t > base + max_advance_us(since)
+            base, since = t, 0
+        since += size
+    assert jumps <= clock.gaps  # a step beyond the bound only where a pause was confirmed
+    assert clock.rejected + clock.gaps + sum(t is not None for t in got) >= len(times)

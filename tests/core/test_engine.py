@@ -642,7 +642,7 @@ def test_a_bearing_is_not_fused_when_its_own_range_is_far_off() -> None:
 def test_a_fix_outside_the_site_is_a_failed_fix_never_a_pose() -> None:
     scene, site = _ideal_truth_site()
     cap = _capture(scene, "static:M", 3.0)
-    x, y, _ = cap.truth_at(np.array([0.0]))
+    x, _, _ = cap.truth_at(np.array([0.0]))
     # The gate's polygon alone (localisation keeps the real walls): 2 m wide, ending 1 m
     # west of the node, so every right fix lies outside it.
     x0 = float(x[0]) - 3000.0
@@ -665,7 +665,10 @@ def test_the_gate_names_every_non_finite_field(field: str, value: float) -> None
     eng = PositioningEngine(site, "cart-1")
     good = PoseRecord(1.0, 2000.0, 3000.0, 90.0, 2.0, np.eye(2), ("A",), 1.0, "ok", 3)
     assert eng.rejection(good) is None
-    bad = replace(good, **{field: np.full((2, 2), value) if field == "cov" else value})
+    if field == "cov":
+        bad = replace(good, cov=np.full((2, 2), value))
+    else:
+        bad = replace(good, **{field: value})  # type: ignore[arg-type]
     why = eng.rejection(bad)
     if field in ("x_mm", "y_mm"):
         assert why is None or field in why  # a NaN position is no fix at all

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine, Quality
 from lidar_ips.core.metrics import along_cross_track
 from lidar_ips.core.observations import RangeObservation
 from lidar_ips.core.smoothing import _fuse, _segments, smooth_track
@@ -226,6 +226,9 @@ def _obs(ref: int, t: float, rng_mm: float, sigma: float) -> RangeObservation:
     return RangeObservation(ref, t, rng_mm, 0.0, sigma, 0.5, 5, 1.0)
 
 
+QUALITIES: list[Quality] = ["ok", "degraded", "coasting", "reinit", "acquiring"]
+
+
 @st.composite
 def _published_tracks(draw: st.DrawFn) -> list[PoseRecord]:
     """Tracks the engine could publish: every record passes its gate (finite, in the site),
@@ -251,7 +254,7 @@ def _published_tracks(draw: st.DrawFn) -> list[PoseRecord]:
             )
             for _ in range(draw(st.integers(0, 5)))
         )
-        quality = draw(st.sampled_from(["ok", "degraded", "coasting", "reinit", "acquiring"]))
+        quality: Quality = draw(st.sampled_from(QUALITIES))
         rec = PoseRecord(
             t, x, y, draw(st.floats(0.0, 360.0)), math.sqrt(max(s, s2)), cov, (), 1.0,
             quality, i, observations=obs,

@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from lidar_ips.core.x2 import (
     MAX_LSN,
+    MIN_REVOLUTION_SAMPLES,
     SAMPLE_RATE_HZ,
     DecodeStats,
     PacketBatch,
@@ -37,11 +38,12 @@ from lidar_ips.core.x2 import (
     decode_packet,
     encode_packet,
     raw_to_angle_deg,
+    require_packets,
     ring_start_packet,
     room_to_x2_angle_deg,
     x2_to_room_bearing_deg,
 )
-from lidar_ips.errors import ProtocolError
+from lidar_ips.errors import NoPacketsError, ProtocolError
 
 VECTORS_DIR = Path(__file__).parents[1] / "vectors"
 ANGLE_TOL_DEG = 1e-6  # the JSON rounds angles to 6 decimals
@@ -742,3 +744,64 @@ def test_large_stream_matches_reference_and_any_chunking() -> None:
         batch, st2 = decode_chunks([data[i : i + size] for i in range(0, len(data), size)])
         assert_same_batches(batch, whole)
         assert st2 == stats
+
+
+# --------------------------------------------------------------------------- bounded revolutions
+
+
+def _assembled(
+    chunks: list[bytes], min_samples: int = MIN_REVOLUTION_SAMPLES, max_samples: int = 3000
+) -> tuple[list[Revolution], RevolutionAssembler]:
+    dec = StreamDecoder()
+    asm = RevolutionAssembler(stats=dec.stats, min_samples=min_samples, max_samples=max_samples)
+    out: list[Revolution] = []
+    for c in chunks:
+        out += asm.push(dec.feed(c))
+    out += asm.push(dec.finish())
+    out += asm.finish()
+    return out, asm
+
+
+def test_a_ring_start_flood_is_one_revolution_and_counted() -> None:
+    revs, asm = _assembled([ring(0.0) * 5000 + ordinary(1.0, 5.0, [4000] * 5)])
+    assert len(revs) == 1
+    assert asm.stats.short_revolutions == 4999
+    assert asm.stats.ring_starts == 5000
+
+
+def test_a_revolution_without_ring_starts_is_cut_at_the_maximum() -> None:
+    pkt = ordinary(1.0, 20.0, [4000] * 40)
+    revs, asm = _assembled([pkt * 200])  # 8000 samples, no ring start
+    assert [r.t_s.size for r in revs] == [3000, 3000, 2000]
+    assert not any(r.complete for r in revs)
+    assert asm.stats.split_revolutions == 2
+
+
+packet_kinds = st.lists(st.sampled_from(["ring", "p5", "p40"]), max_size=120)
+
+
+@PROPS
+@given(packet_kinds, cut_lists, st.integers(1, 60), st.integers(20, 400))
+def test_bounded_revolutions_do_not_depend_on_chunking(
+    kinds: list[str], cuts: list[int], min_samples: int, max_samples: int
+) -> None:
+    parts = {"ring": ring(10.0), "p5": ordinary(1.0, 5.0, [4000] * 5),
+             "p40": ordinary(1.0, 40.0, [4000] * 40)}  # fmt: skip
+    data = b"".join(parts[k] for k in kinds)
+    whole, a = _assembled([data], min_samples, max_samples)
+    pieces, b = _assembled(split(data, cuts), min_samples, max_samples)
+    assert [(r.index, r.complete, r.t_s.tobytes()) for r in whole] == [
+        (r.index, r.complete, r.t_s.tobytes()) for r in pieces
+    ]
+    assert a.stats == b.stats
+    # Every sample is in exactly one revolution, and none exceeds the bound by a packet.
+    assert sum(r.t_s.size for r in whole) == a.stats.samples
+    assert all(r.t_s.size <= max_samples + 40 + kinds.count("ring") for r in whole)
+
+
+def test_require_packets_names_the_source() -> None:
+    _, stats = decode_bytes(b"\x00" * 50)
+    with pytest.raises(NoPacketsError, match=r"no X2 packets found in x\.bin \(50 bytes skipped\)"):
+        require_packets(stats, "x.bin")
+    _, ok = decode_bytes(ring(0.0))
+    require_packets(ok, "y.bin")

@@ -344,3 +344,20 @@ def test_raw_angle_fields_are_the_mechanical_angle() -> None:
     fsa = raw_to_angle_deg(int.from_bytes(first[4:6], "little"))
     assert fsa == pytest.approx(cap.motor.angle_deg(0.0) % 360.0, abs=1 / 128 + 1e-12)
     assert math.isclose(cap.truth.first_level_deg[0], fsa)
+
+
+def test_the_emulator_counts_what_the_decoder_counts() -> None:
+    # One definition for every command (docs/protocol-x2.md, "Counters"): packets and samples
+    # include the ring-start packets and their one sample each, so `sim` and `decode` report
+    # the same figures for the same file (they differed by the 60 ring starts of 10 s).
+    scene = paper_room(seed=1)
+    traj = parse_path("static:M", scene.true_site())
+    cap = render(scene, "cart-1", traj, 2.0, seed=2, config=X2Config(garbage_rate=0.05))
+    _, stats = decode_bytes(cap.raw_bytes())
+    assert cap.counts.ring_starts > 5
+    assert (stats.packets, stats.ring_starts, stats.samples) == (
+        cap.counts.packets,
+        cap.counts.ring_starts,
+        cap.counts.samples,
+    )
+    assert stats.bytes_skipped == cap.counts.garbage_bytes

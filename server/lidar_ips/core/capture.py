@@ -373,18 +373,20 @@ class RecordParser:
     def _chain_ok(self, j: int, final: bool) -> bool | None:
         """Whether the record at ``j`` (its time already plausible) is followed, where its
         payload ends, by a header whose time follows plausibly or by the end of the input
-        (None: not decidable before more data arrives; see :data:`RESYNC_CHAIN`)."""
+        (None: not decidable before more data arrives)."""
         buf = self._buf
         n = len(buf)
+        t: int
+        size: int
         t, size = RECORD_HEADER.unpack_from(buf, j)
         nxt = j + RECORD_HEADER_BYTES + size
         if n - nxt < RECORD_HEADER_BYTES:
             if not final:
                 self._wait_for = nxt + RECORD_HEADER_BYTES
                 return None
-            return nxt == n
-        t1, _ = RECORD_HEADER.unpack_from(buf, nxt)
-        return bool(self._plausible(t1, t, size))
+            return bool(nxt == n)
+        t1: int = RECORD_HEADER.unpack_from(buf, nxt)[0]
+        return self._plausible(t1, t, size)
 
 
 def decode_records(data: bytes) -> Iterator[Record]:

@@ -65,7 +65,13 @@ from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
 from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
 from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
-from lidar_ips.core.x2 import RATED_MAX_MM, PacketBatch, Revolution, RevolutionAssembler
+from lidar_ips.core.x2 import (
+    RATED_MAX_MM,
+    DecodeStats,
+    PacketBatch,
+    Revolution,
+    RevolutionAssembler,
+)
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -411,6 +417,12 @@ class PositioningEngine:
         if self.config.use_ec:
             return obs.sigma_mm
         return math.hypot(obs.sigma_mm, self.config.survey_sigma_mm)
+
+    @property
+    def revolution_stats(self) -> DecodeStats:
+        """The engine's revolution counters (``short_revolutions``: ring starts ignored as
+        too soon, ``split_revolutions``: revolutions cut at the maximum length)."""
+        return self._assembler.stats
 
     @property
     def tracking(self) -> bool:
