@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from lidar_ips.cli import main
+from lidar_ips.core.capture import encode_records
 from lidar_ips.core.x2 import angle_to_raw, decode_bytes, encode_packet, ring_start_packet
 from lidar_ips.ingest.file_source import write_capture
 
@@ -488,3 +489,24 @@ def test_serial_unplugged_prints_totals_then_fails(
     code, out, _ = run([str(record), "--json"], capsys)  # the recording was kept
     assert code == 0
     assert json.loads(out)["stats"] == live["stats"]
+
+
+@pytest.mark.parametrize("bit", [40, 63, 25])
+def test_one_flipped_time_bit_keeps_the_duration_and_every_packet(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], bit: int
+) -> None:
+    records = x2t_records(x2_packets(4, seed=8))
+    clean = tmp_path / "clean.x2t"
+    write_capture(clean, records)
+    t, p = records[5]
+    records[5] = (t ^ (1 << bit), p)
+    flipped = tmp_path / "flipped.x2t"
+    flipped.write_bytes(encode_records(records))
+    _, ref, _ = run([str(clean), "--json"], capsys)
+    code, out, err = run([str(flipped), "--json"], capsys)
+    assert code == 0
+    doc, want = json.loads(out), json.loads(ref)
+    assert doc["duration_s"] == pytest.approx(want["duration_s"], abs=0.02)  # not 1,099,517 s
+    assert doc["stats"]["packets"] == want["stats"]["packets"]
+    assert doc["stats"]["times_rejected"] == 1
+    assert "record 5 at" in err and "rejected as implausible" in err
