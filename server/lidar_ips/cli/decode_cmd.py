@@ -7,10 +7,12 @@
     cat dump.bin | lidar-ips decode - --summary-only
     lidar-ips decode --serial /dev/ttyUSB0 --seconds 10 --record run.x2t
 
-Nothing in the bytes is fatal: garbage, bad checksums, bad LSN or check bits and truncated
-packets are counted in the totals (``DecodeStats``). A ``.x2t`` file damaged part-way is
-decoded up to the damage; a warning on stderr says where it stopped and the exit code stays
-0, since everything before it is valid data. Exit 2 for a file or port that cannot be
+Garbage, bad checksums, bad LSN or check bits and truncated packets are counted in the
+totals (``DecodeStats``), not fatal; but input without one valid X2 packet is an error
+(``NoPacketsError``: "no X2 packets found in FILE (N bytes skipped)", after the totals). A
+``.x2t`` file with damaged records or implausible record times is read past the damage
+(docs/capture-format.md); a warning on stderr says what was damaged and the exit code stays
+0. Exit 2 for a file or port that cannot be
 opened; a source that fails part-way (serial device unplugged, read error) still gets its
 totals, then the error and exit 2. Exit 130 when a file decode is interrupted; a live
 ``--serial`` run stopped with Ctrl-C is a normal end (totals, exit 0).
@@ -179,7 +181,8 @@ def _run_file(args: argparse.Namespace, report: TextIO, mode: str, csv_out: Text
     for note in (src.damage, out.time_note):
         if note is not None:
             print(f"lidar-ips decode: warning: {note}", file=sys.stderr)
-    require_packets(out.stats, src.name)
+    if not end.interrupted:
+        require_packets(out.stats, src.name)
     return 130 if end.interrupted else 0
 
 
