@@ -425,3 +425,14 @@ def test_progress_bar_on_a_terminal_only(
         monkeypatch.undo()
         drawn = terminal.getvalue()
         assert f"{argv[0]}:" in drawn and "\r" in drawn, drawn
+
+
+@pytest.mark.parametrize("data", [b"", bytes(5000), b"\xaa\x55" * 3000])
+def test_locate_of_a_capture_without_x2_packets_is_an_error(
+    installation: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], data: bytes
+) -> None:
+    path = tmp_path / "junk.x2t"
+    path.write_bytes(data)
+    rc = main(["locate", "--site", str(installation["site"]), str(path)])
+    assert rc == 2
+    assert f"no X2 packets found in {path}" in capsys.readouterr().err

@@ -91,7 +91,7 @@ def test_frames_never_acknowledged_exit_1(
     [
         ((), "give exactly one source"),
         (("a.x2t", "--serial", "/dev/null"), "give exactly one source"),
-        (("a.x2t", "--seconds", "0"), "--seconds must be > 0"),
+        (("a.x2t", "--seconds", "0"), "argument --seconds: must be > 0 (s), got 0"),
         (("a.x2t", "--record", "r.x2t"), "--record is for --serial"),
         (("--serial", "/dev/nonexistent-x2", "--realtime"), "--realtime is for captures"),
         (("--serial", "/dev/nonexistent-x2"), "cannot open serial port /dev/nonexistent-x2"),

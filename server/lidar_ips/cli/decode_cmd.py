@@ -7,13 +7,15 @@
     cat dump.bin | lidar-ips decode - --format raw --summary-only
     lidar-ips decode --serial /dev/ttyUSB0 --seconds 10 --record run.x2t
 
-Nothing in the bytes is fatal: garbage, bad checksums, bad LSN or check bits and truncated
-packets are counted in the totals (``DecodeStats``). A ``.x2t`` file damaged part-way is
-decoded up to the damage; a warning on stderr says where it stopped and the exit code stays
-0, since everything before it is valid data. Exit statuses as in ``docs/cli.md``: 2 for a
-file or port that cannot be opened and for a source that fails part-way (serial device
-unplugged: the totals first); 130 when interrupted (totals, then a one-line summary), a file
-decode and a live ``--serial`` run alike; 1 when no byte arrived from the port.
+Garbage, bad checksums, bad LSN or check bits and truncated packets are counted in the
+totals (``DecodeStats``), not fatal; but input without one valid X2 packet is an error
+(``NoPacketsError``: "no X2 packets found in FILE (N bytes skipped)", after the totals). A
+``.x2t`` file with damaged records or implausible record times is read past the damage
+(docs/capture-format.md); a warning on stderr says what was damaged and the exit code stays
+0. Exit statuses as in ``docs/cli.md``: 2 for a file or port that cannot be opened, for a
+source that fails part-way (serial device unplugged: the totals first) and for input with
+no X2 packet; 130 when interrupted (totals, then a one-line summary), a file decode and a
+live ``--serial`` run alike; 1 when no byte arrived from the port.
 
 Outputs (``--csv``, ``--record``) go through :mod:`lidar_ips.outputs`: replaced only when a
 file decode completes. A live run is the exception: bytes from a port cannot be read again,
@@ -53,7 +55,14 @@ from lidar_ips.cli.args import (
     seconds,
 )
 from lidar_ips.core.capture import encode_record
-from lidar_ips.core.x2 import BAUD_RATE, DecodeStats, Revolution, RevolutionAssembler, StreamDecoder
+from lidar_ips.core.x2 import (
+    BAUD_RATE,
+    DecodeStats,
+    Revolution,
+    RevolutionAssembler,
+    StreamDecoder,
+    require_packets,
+)
 from lidar_ips.errors import LidarIpsError, SourceError, UsageError
 from lidar_ips.ingest.file_source import CaptureFormat, Chunk, FileSource
 from lidar_ips.ingest.serial_source import SerialSource
@@ -76,6 +85,10 @@ _STAT_LABELS = {
     "truncated_packets": "truncated packets",
     "info_frames": "info frames",
     "wrap_anomalies": "wrap anomalies",
+    "times_rejected": "times rejected",
+    "time_gaps": "time gaps",
+    "short_revolutions": "short revolutions",
+    "split_revolutions": "split revolutions",
 }
 
 _REV_HEADER = (
@@ -217,12 +230,10 @@ def _run_file(args: argparse.Namespace, report: TextIO, mode: str) -> int:
                 f"after {src.bytes_read} bytes of {src.name} ({out.revolutions} revolutions, "
                 f"in the totals above){kept}"
             )
-        if src.damage is not None:
-            print(
-                f"lidar-ips decode: warning: {src.damage}; the totals cover the "
-                f"{src.records_read} intact records before it",
-                file=sys.stderr,
-            )
+        for note in (src.damage, out.time_note):
+            if note is not None:
+                print(f"lidar-ips decode: warning: {note}", file=sys.stderr)
+        require_packets(out.stats, src.name)  # before the commit: garbage writes nothing
         outs.commit()
     return EXIT_OK
 
@@ -280,6 +291,7 @@ def _run_serial(args: argparse.Namespace, report: TextIO, mode: str) -> int:
             f"after {src.bytes_read} bytes from {port} ({out.revolutions} revolutions, in the "
             f"totals above){kept_msg}"
         )
+    require_packets(out.stats, port)
     return EXIT_OK
 
 
@@ -298,7 +310,7 @@ def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
     still flushed, so the revolutions and totals cover everything that was read.
     """
     dec = StreamDecoder()
-    asm = RevolutionAssembler()
+    asm = RevolutionAssembler(stats=dec.stats)
     end = DecodeEnd()
     try:
         for t_us, data in chunks:
@@ -313,6 +325,7 @@ def decode_chunks(chunks: Iterable[Chunk], out: _Output) -> DecodeEnd:
     for rev in asm.finish():
         out.revolution(rev)
     out.stats = dec.stats
+    out.time_note = dec.clock.describe()
     return end
 
 
@@ -360,6 +373,7 @@ class _Output:
     complete: int = 0
     t_first: float = math.nan
     t_last: float = math.nan
+    time_note: str | None = None
     _header_done: bool = False
     _csv_started: bool = False
 

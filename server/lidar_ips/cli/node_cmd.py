@@ -29,6 +29,7 @@ import sys
 from collections.abc import Callable
 from typing import TypeAlias
 
+from lidar_ips.cli.args import positive_int, seconds
 from lidar_ips.errors import NodeLinkError, SourceError
 from lidar_ips.ingest.node_client import NodeClient, NodeClientConfig
 from lidar_ips.ingest.node_sources import NodeSource, capture_source, serial_source
@@ -78,7 +79,9 @@ def register_stream(actions: _Subparsers) -> None:
     )
     src = p.add_argument_group("source (one of)")
     src.add_argument("file", nargs="?", default=None, metavar="FILE", help=".x2t or raw .bin")
-    src.add_argument("--serial", default=None, metavar="PORT", help="an X2 on a serial port")
+    src.add_argument(
+        "--serial", default=None, metavar="PORT", help="an X2 on a serial port (default: read FILE)"
+    )
     p.add_argument(
         "--realtime",
         action="store_true",
@@ -86,14 +89,23 @@ def register_stream(actions: _Subparsers) -> None:
     )
     p.add_argument(
         "--seconds",
-        type=float,
+        type=seconds,
         default=None,
         metavar="N",
-        help="stop after N s (of capture time, or of reading the port)",
+        help="stop after N s of capture time, or of reading the port (> 0; default: the "
+        "whole file, or until Ctrl-C)",
     )
-    p.add_argument("--baud", type=int, default=115200, help="serial baud rate (115200)")
     p.add_argument(
-        "--record", default=None, metavar="X2T", help="also record the serial port to a capture"
+        "--baud",
+        type=positive_int("baud rate"),
+        default=115200,
+        help="serial baud rate (default: 115200)",
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="X2T",
+        help="also record the serial port to a capture (default: no recording)",
     )
     p.add_argument(
         "--final-ack-timeout",

@@ -35,6 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+from lidar_ips.core.capture import RecordClock
 from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.errors import LidarIpsError
@@ -69,7 +70,7 @@ class NodeProcessor:
 
     def __init__(self, engine: PositioningEngine) -> None:
         self.engine = engine
-        self.decoder = StreamDecoder()
+        self.decoder = StreamDecoder(clock=RecordClock(free_start=True))
 
     def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
         """Decode ``chunks`` in order and position the revolutions they complete."""
@@ -100,7 +101,7 @@ class NodeProcessor:
 
 def _continued(old: StreamDecoder) -> StreamDecoder:
     """A fresh decoder for the next stream that keeps counting where ``old`` stopped."""
-    new = StreamDecoder()
+    new = StreamDecoder(clock=RecordClock(free_start=True))
     new.stats.add(old.stats)
     return new
 

@@ -29,6 +29,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from lidar_ips.core.capture import RecordClock
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
 from lidar_ips.errors import FrameError, FrameSequenceError, FrameVersionError
 from lidar_ips.ingest.clock import ClockFit, NodeClock
@@ -231,7 +232,7 @@ class GatewayLink:
         self.gaps: deque[Gap] = deque(maxlen=GAPS_KEPT)
         self.last_status: StatusFrame | None = None
         self.clock = NodeClock()
-        self._decoder = StreamDecoder()
+        self._decoder = StreamDecoder(clock=RecordClock(free_start=True))
         self._pending: list[Delivery] = []
         self._decoded_boot: int | None = None
         self._hello_seen = False
