@@ -57,6 +57,7 @@ from lidar_ips.core.extraction import (
     widening_steps,
 )
 from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
+from lidar_ips.core.limits import MIN_REFERENCE_POINTS
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
@@ -304,8 +305,13 @@ class PositioningEngine:
     ) -> None:
         self.site = site
         self.config = config if config is not None else EngineConfig()
-        if len(site.reference_points) < 2:
-            raise EstimationError(f"site {site.name!r} needs at least 2 reference points")
+        if len(site.reference_points) < MIN_REFERENCE_POINTS:
+            # The one rule of the site document (core/limits.py): a track starts only from
+            # a fix of that many references seen in one revolution.
+            raise EstimationError(
+                f"site {site.name!r} needs at least {MIN_REFERENCE_POINTS} reference points "
+                f"to position, has {len(site.reference_points)}"
+            )
         node = None
         if node_id is not None:
             try:
