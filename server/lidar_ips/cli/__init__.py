@@ -51,6 +51,7 @@ _COMMAND_MODULES = (
     "calibrate_cmd",
     "locate_cmd",
     "bench_cmd",
+    "serve_cmd",
     "db_cmd",
 )
 

@@ -157,5 +157,72 @@ def run_stream(args: argparse.Namespace) -> int:
     return 0 if summary.complete else 1
 
 
-_ACTIONS: tuple[Callable[[_Subparsers], None], ...] = (register_stream,)
-"""The ``node`` actions, in ``--help`` order; ``node add`` (registration) joins here."""
+# --------------------------------------------------------------------------- add
+
+
+def register_add(actions: _Subparsers) -> None:
+    p = actions.add_parser(
+        "add",
+        help="register a node with the gateway's database and print its token (shown once)",
+        description="Register node ID (or give a node of a site document its token) in the "
+        "database the gateway's settings name, and print the token the node streams with. "
+        "A node already registered is refused: its token can only be rotated (REST API).",
+    )
+    p.add_argument("node_id", metavar="ID", help="node id (as in the site document)")
+    p.add_argument("--site", default=None, help="the site the node is in (default: none yet)")
+    p.add_argument(
+        "--heading",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="room bearing of the X2's 0-degree mark, deg (default: free, found by the engine)",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="TOML settings file (default: $LIDAR_IPS_CONFIG, else none)",
+    )
+    p.set_defaults(func=_add)
+
+
+def _add(args: argparse.Namespace) -> int:
+    from lidar_ips.credentials import new_node_token
+    from lidar_ips.settings import load_settings
+    from lidar_ips.storage import repository as repo
+    from lidar_ips.storage.database import create_engine, session_maker
+    from lidar_ips.storage.migrate import prepare
+
+    if args.heading is not None and not math.isfinite(args.heading):
+        raise SourceError(f"--heading must be a finite number of degrees, got {args.heading}")
+    settings = load_settings(args.config)
+    token = new_node_token()
+
+    async def work() -> None:
+        engine = create_engine(settings.resolved_database_url)
+        try:
+            await prepare(engine)
+            async with session_maker(engine)() as db:
+                site_id = None
+                if args.site is not None:
+                    site_id = (await repo.get_site(db, args.site)).id
+                await repo.register_node(
+                    db, args.node_id, token.digest, site_id=site_id, heading_deg=args.heading
+                )
+                await db.commit()
+        finally:
+            await engine.dispose()
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    asyncio.run(work())
+    print(token.secret)
+    print(
+        f"lidar-ips node add: node {args.node_id!r} registered; its token is shown only now "
+        f"(give it to the node: lidar-ips node stream --token, or the firmware's console)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+_ACTIONS: tuple[Callable[[_Subparsers], None], ...] = (register_stream, register_add)
+"""The ``node`` actions, in ``--help`` order."""
