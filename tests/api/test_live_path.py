@@ -231,3 +231,68 @@ def test_an_unknown_node_is_refused(tmp_path: Path) -> None:
                 return info.value.rcvd.code if info.value.rcvd else None
 
     assert asyncio.run(main()) == CloseCode.UNKNOWN_NODE
+
+
+def test_a_restarted_gateway_resumes_the_track_from_its_checkpoint(tmp_path: Path) -> None:
+    """The node keeps streaming across a gateway restart: the new gateway loads the engine
+    state, the link's resume point and the time base from the database, so its first pose
+    is a tracking one, not a new acquisition, and the revolutions carry on."""
+    cap = _capture(seconds=4.0)
+    half = len(cap.records) // 2
+
+    async def main() -> tuple[list[Any], int]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            up, at = await _stream(gw, "cart-1", token, cap, stop_after=half)
+            up.disconnect()
+        # the gateway stopped (its sessions ended with a checkpoint); a new one starts
+        async with running_gateway(tmp_path) as gw:
+            async with gw.gateway.sessions() as db:
+                node = await repo.get_node(db, "cart-1")
+                before = len((await repo.pose_history(db, node.id, limit=1000)).poses)
+            await _stream(gw, "cart-1", token, cap, up=up, start=at)
+            await gw.gateway.nodes.end("cart-1")
+            await gw.gateway.writer.flush()
+            async with gw.gateway.sessions() as db:
+                page = await repo.pose_history(db, node.id, limit=1000)
+        return sorted(page.poses, key=lambda p: p.id), before
+
+    poses, before = asyncio.run(main())
+    first_half, second_half = poses[:before], poses[before:]
+    assert first_half and second_half
+    assert first_half[0].quality in ("acquiring", "reinit")  # the first gateway acquired
+    assert second_half[0].quality not in ("acquiring", "reinit"), second_half[0].quality
+    assert second_half[0].revolution == max(p.revolution for p in first_half) + 1
+    times = [p.t_us for p in sorted(poses, key=lambda p: p.revolution) if p.revolution]
+    assert times == sorted(times)  # one timeline across the restart
+
+
+def test_recorded_streams_replay_offline_and_old_measurements_are_purged(tmp_path: Path) -> None:
+    cap = _capture(seconds=3.0)
+
+    async def main() -> tuple[int, int, int, int]:
+        async with running_gateway(tmp_path, record_raw_streams=True) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            await _stream(gw, "cart-1", token, cap)
+            await gw.gateway.nodes.end("cart-1")
+            await gw.gateway.writer.flush()
+            kept_now = await gw.gateway.purge_old_measurements()
+            deleted = await gw.gateway.purge_old_measurements(time.time() + 31 * 86400)
+            async with gw.gateway.sessions() as db:
+                node = await repo.get_node(db, "cart-1")
+                stored = (await repo.pose_history(db, node.id, limit=1000)).poses
+                left = sum([len(await repo.measurements_of(db, node.id, p.t_us)) for p in stored])
+            return kept_now, deleted, len(stored), left
+
+    kept_now, deleted, poses, left = asyncio.run(main())
+    assert kept_now == 0 and deleted > 0
+    assert poses > 10 and left == 0  # poses kept, their measurements gone
+    (recording,) = (tmp_path / "recordings").glob("cart-1-*.x2t")
+    from lidar_ips.ingest.replay import Replay
+
+    replay = Replay(recording)
+    eng = PositioningEngine(SCENE.site, "cart-1")
+    fixes = [r for b in replay.batches() for r in eng.feed(b)] + eng.finish()
+    assert {r.revolution for r in fixes if r.has_fix} == set(_offline(cap))

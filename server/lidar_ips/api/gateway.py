@@ -28,9 +28,13 @@ from lidar_ips.push import PushHub
 from lidar_ips.settings import Settings, display_database_url
 from lidar_ips.storage.database import create_engine, session_maker
 from lidar_ips.storage.migrate import prepare
+from lidar_ips.storage.repository import purge_measurements
 from lidar_ips.storage.writer import BatchedWriter
 
 log = logging.getLogger(__name__)
+
+#: how often old range measurements are purged (s)
+RETENTION_INTERVAL_S = 3600.0
 
 
 @dataclass
@@ -79,6 +83,7 @@ class Gateway:
             workers=settings.worker_count,
             observe_latency=metrics.latency.observe,
             count_pose=lambda q: metrics.poses.labels(quality=q).inc(),
+            record_dir=settings.recordings_dir if settings.record_raw_streams else None,
         )
         gw = cls(
             settings=settings,
@@ -91,6 +96,7 @@ class Gateway:
             secret=settings.signing_secret(),
             owner=owner,
         )
+        gw.background.append(asyncio.create_task(gw._retention_loop()))
         log.info(
             "lidar-ips %s gateway %s: database %s",
             __version__,
@@ -98,6 +104,28 @@ class Gateway:
             display_database_url(settings.resolved_database_url),
         )
         return gw
+
+    async def purge_old_measurements(self, now_s: float | None = None) -> int:
+        """Delete range measurements older than ``raw_retention_days`` (0: keep forever);
+        poses, sessions and revisions are kept. Returns the rows deleted."""
+        days = self.settings.raw_retention_days
+        if days <= 0:
+            return 0
+        before_us = int(((time.time() if now_s is None else now_s) - days * 86400) * 1e6)
+        async with self.sessions() as db:
+            deleted = await purge_measurements(db, before_us)
+            await db.commit()
+        if deleted:
+            log.info("retention: %d range measurements older than %d days deleted", deleted, days)
+        return deleted
+
+    async def _retention_loop(self) -> None:
+        while True:
+            try:
+                await self.purge_old_measurements()
+            except Exception:  # a failed purge is retried next time; the gateway goes on
+                log.exception("retention purge failed")
+            await asyncio.sleep(RETENTION_INTERVAL_S)
 
     async def stop(self) -> None:
         for task in self.background:

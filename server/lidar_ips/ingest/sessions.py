@@ -24,18 +24,21 @@ what they return. Everything else happens here, on the event loop, in O(1) per f
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
+from pathlib import Path
+from typing import Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration
+from lidar_ips.core.capture import encode_record
 from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.site import Site
 from lidar_ips.errors import EstimationError
@@ -97,6 +100,8 @@ class NodeSession:
     checkpoint_interval_s: float = 30.0
     observe_latency: Callable[[float], None] | None = None
     count_pose: Callable[[str], None] | None = None
+    record_dir: Path | None = None
+    """Record each stream's X2 bytes to ``record_dir/NODE-TIME-BOOT.x2t`` (for ``locate``)."""
     link: GatewayLink = field(init=False)
     poses_published: int = 0
     poses_refused: int = 0
@@ -105,9 +110,13 @@ class NodeSession:
     _streams: list[_Stream] = field(default_factory=list)
     _last_engine_us: int = 0
     _last_gateway_s: float = 0.0
+    _last_pose_s: float = 0.0
     _next_checkpoint_s: float = 0.0
     _ref_ids: tuple[str, ...] = ()
     _ref_xy: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    _recording: BinaryIO | None = None
+    _recording_boot: int | None = None
+    _recording_t0: int = 0
 
     def __post_init__(self) -> None:
         cp = self.ctx.checkpoint or {}
@@ -117,6 +126,7 @@ class NodeSession:
             tb = cp.get("timebase") or {}
             self._last_engine_us = int(tb.get("last_engine_us", 0))
             self._last_gateway_s = float(tb.get("last_gateway_s", 0.0))
+            self._last_pose_s = float(tb.get("last_pose_s", 0.0))
             if self.link.boot_id is not None and "offset_us" in tb:
                 self._streams.append(
                     _Stream(self.link.boot_id, int(tb["offset_us"]), self._last_engine_us)
@@ -181,9 +191,43 @@ class NodeSession:
             self._last_engine_us = max(self._last_engine_us, engine_us)
             self._last_gateway_s = d.gateway_time_s
             self.pool.submit(self.ctx.name, d.frame.payload, engine_us)
+            if self.record_dir is not None:
+                self._record(d.boot_id, d.frame.node_clock_us, d.frame.payload)
         if ev.deliveries and self._streams:
             self._streams[-1].fit = self.link.clock.fit
         return ev
+
+    def _record(self, boot_id: int, node_us: int, payload: bytes) -> None:
+        """Append a frame to the stream's recording (one ``.x2t`` per stream, times from
+        its first frame); a buffered write on the loop, flushed per 64 KiB."""
+        if self._recording is None or self._recording_boot != boot_id:
+            self._close_recording()
+            assert self.record_dir is not None
+            self.record_dir.mkdir(parents=True, exist_ok=True)
+            stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+            path = self.record_dir / f"{self.ctx.name}-{stamp}-{boot_id:08x}.x2t"
+            try:
+                self._recording = path.open("ab", buffering=64 * 1024)
+            except OSError as exc:
+                log.error(
+                    "node %s: cannot record to %s (%s); not recording", self.ctx.name, path, exc
+                )
+                self.record_dir = None
+                return
+            self._recording_boot, self._recording_t0 = boot_id, node_us
+            log.info("node %s: recording its stream to %s", self.ctx.name, path)
+        try:
+            self._recording.write(encode_record(max(node_us - self._recording_t0, 0), payload))
+        except OSError as exc:  # a full disk must not stop positioning
+            log.error("node %s: recording failed (%s); not recording", self.ctx.name, exc)
+            self._close_recording()
+            self.record_dir = None
+
+    def _close_recording(self) -> None:
+        if self._recording is not None:
+            with contextlib.suppress(OSError):
+                self._recording.close()
+            self._recording = None
 
     def _stream_for(self, boot_id: int, node_us: int, gateway_s: float) -> _Stream:
         if self._streams and self._streams[-1].boot_id == boot_id:
@@ -222,7 +266,10 @@ class NodeSession:
             self.engine_failures += 1
         now_mono = time.monotonic()
         for rec in res.poses:
-            t_s = self.gateway_time_s(rec.t_s)
+            # A node's poses never go back in time, even while its clock fit is young and
+            # moving (a refit can shift the mapping by the latency it learns).
+            t_s = max(self.gateway_time_s(rec.t_s), self._last_pose_s + 1e-6)
+            self._last_pose_s = t_s
             msg = self._message(rec, t_s)
             self.hub.publish(msg)
             self.last_pose = msg
@@ -253,6 +300,7 @@ class NodeSession:
             "timebase": {
                 "last_engine_us": self._last_engine_us,
                 "last_gateway_s": self._last_gateway_s,
+                "last_pose_s": self._last_pose_s,
                 **({"offset_us": stream.offset_us} if stream is not None else {}),
             },
         }
@@ -316,6 +364,7 @@ class NodeSession:
 
     async def close(self) -> dict[str, Any] | None:
         """The node is gone: finish its engine, queue the last checkpoint."""
+        self._close_recording()
         state = await self.pool.remove_node(self.ctx.name)
         if state is not None:
             self._checkpoint(state, [])
@@ -342,7 +391,9 @@ class NodeManager:
         checkpoint_interval_s: float = 30.0,
         observe_latency: Callable[[float], None] | None = None,
         count_pose: Callable[[str], None] | None = None,
+        record_dir: Path | None = None,
     ) -> None:
+        self.record_dir = record_dir
         self.writer = writer
         self.hub = hub
         self.link_config = link_config
@@ -379,6 +430,7 @@ class NodeManager:
             checkpoint_interval_s=self.checkpoint_interval_s,
             observe_latency=self._observe_latency,
             count_pose=self._count_pose,
+            record_dir=self.record_dir,
         )
         self.sessions[ctx.name] = s
         return s
