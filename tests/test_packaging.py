@@ -59,3 +59,26 @@ def test_core_imports_no_io_frameworks() -> None:
                 if stripped.startswith(("import ", "from ")):
                     module = stripped.split()[1].split(".")[0]
                     assert module not in banned, f"{path.name} imports {module}"
+
+
+def test_compose_secrets_have_no_defaults_and_its_commands_exist() -> None:
+    import re
+
+    import yaml
+
+    from lidar_ips.cli import build_parser
+
+    text = (ROOT / "docker-compose.yml").read_text()
+    for var in ("POSTGRES_PASSWORD", "LIDAR_IPS_SECRET_KEY"):
+        uses = re.findall(r"\$\{" + var + r"([^}]*)\}", text)
+        assert uses and all(u.startswith(":?") for u in uses), (var, uses)  # required
+    doc = yaml.safe_load(text)
+    parser = build_parser()
+    for name, service in doc["services"].items():
+        command = service.get("command")
+        if command is not None and name != "db":
+            args = parser.parse_args(command)  # a real lidar-ips command line
+            assert callable(args.func), name
+    ports = doc["services"]["gateway"]["ports"]
+    assert all(p.startswith("127.0.0.1:") for p in ports)  # loopback unless a proxy is added
+    assert "CMD serve" in (ROOT / "Dockerfile").read_text().replace('["serve"]', "serve")
