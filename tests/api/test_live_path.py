@@ -7,10 +7,12 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+import urllib.request
 from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
@@ -296,3 +298,50 @@ def test_recorded_streams_replay_offline_and_old_measurements_are_purged(tmp_pat
     eng = PositioningEngine(SCENE.site, "cart-1")
     fixes = [r for b in replay.batches() for r in eng.feed(b)] + eng.finish()
     assert {r.revolution for r in fixes if r.has_fix} == set(_offline(cap))
+
+
+def test_bad_frames_are_counted_and_answered_and_never_stop_the_stream(tmp_path: Path) -> None:
+    cap = _capture(seconds=2.0)
+    rng = np.random.default_rng(21)
+
+    async def main() -> tuple[Any, int, str]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            up = NodeUplink(boot_id=0x77)
+            headers = {"Authorization": f"Bearer {token}"}
+            url = f"{gw.ws}/api/v1/nodes/cart-1/stream"
+            replies = 0
+            async with connect(url, additional_headers=headers) as ws:
+                await ws.send(up.connect())
+                for out in up.on_message(await ws.recv(), 0):
+                    await ws.send(out)
+                for i, (t_us, payload) in enumerate(cap.records):
+                    for out in up.feed_samples(payload, t_us, t_us):
+                        await ws.send(out)
+                    if i % 10 == 5:  # garbage between good frames: random, truncated, text
+                        await ws.send(rng.bytes(int(rng.integers(1, 300))))
+                        await ws.send(b"LI\x01\x00\x02")
+                        await ws.send("not binary")
+                    await _pump(ws, up, t_us)
+                for out in up.poll(cap.records[-1][0] + 10**6):
+                    await ws.send(out)
+                deadline = time.monotonic() + 5
+                while up.oldest_seq < up.next_seq and time.monotonic() < deadline:
+                    await _pump(ws, up, 0)
+                    await asyncio.sleep(0.02)
+                replies = (
+                    up.counters.gateway_errors if hasattr(up.counters, "gateway_errors") else 0
+                )
+            c = gw.gateway.nodes.sessions["cart-1"].link.counters
+            metrics = await asyncio.to_thread(
+                lambda: urllib.request.urlopen(f"{gw.base}/metrics", timeout=5).read().decode()
+            )
+            await gw.gateway.nodes.end("cart-1")
+            return c, replies, metrics
+
+    counters, replies, metrics = asyncio.run(main())
+    assert replies >= 1  # the node was told (ERROR, at most one per report interval)
+    assert counters.bad_frames >= 3 * (len(cap.records) // 10)
+    assert counters.frames_lost == 0 and counters.frames > 10  # every good frame delivered
+    assert "lidar_ips_bad_frames_total" in metrics
