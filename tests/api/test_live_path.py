@@ -314,7 +314,9 @@ def test_bad_frames_are_counted_and_answered_and_never_stop_the_stream(tmp_path:
             replies = 0
             async with connect(url, additional_headers=headers) as ws:
                 await ws.send(up.connect())
-                for out in up.on_message(await ws.recv(), 0):
+                welcome = await ws.recv()
+                assert isinstance(welcome, bytes)
+                for out in up.on_message(welcome, 0):
                     await ws.send(out)
                 for i, (t_us, payload) in enumerate(cap.records):
                     for out in up.feed_samples(payload, t_us, t_us):
@@ -330,9 +332,7 @@ def test_bad_frames_are_counted_and_answered_and_never_stop_the_stream(tmp_path:
                 while up.oldest_seq < up.next_seq and time.monotonic() < deadline:
                     await _pump(ws, up, 0)
                     await asyncio.sleep(0.02)
-                replies = (
-                    up.counters.gateway_errors if hasattr(up.counters, "gateway_errors") else 0
-                )
+                replies = up.counters.errors_received
             c = gw.gateway.nodes.sessions["cart-1"].link.counters
             metrics = await asyncio.to_thread(
                 lambda: urllib.request.urlopen(f"{gw.base}/metrics", timeout=5).read().decode()
