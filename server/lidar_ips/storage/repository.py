@@ -444,6 +444,13 @@ async def list_nodes(session: AsyncSession, site_id: int | None = None) -> list[
     return list(await session.scalars(query))
 
 
+async def delete_node(session: AsyncSession, name: str) -> None:
+    """Delete a node with its sessions, poses, measurements and checkpoint (cascades)."""
+    row = await get_node(session, name)
+    await session.delete(row)
+    await session.flush()
+
+
 async def register_node(
     session: AsyncSession,
     name: str,
@@ -880,3 +887,48 @@ async def finish_run(
     row.finished_at = utcnow()
     await session.flush()
     return row
+
+
+# --------------------------------------------------------------------------- run data
+
+
+def _measured_between(node_id: int, start_us: int, end_us: int | None) -> list[Any]:
+    conds = [
+        RangeMeasurementRow.node_id == node_id,
+        RangeMeasurementRow.t_us >= start_us,
+        RangeMeasurementRow.range_mm.is_not(None),
+    ]
+    if end_us is not None:
+        conds.append(RangeMeasurementRow.t_us < end_us)
+    return conds
+
+
+async def measurement_counts(
+    session: AsyncSession, node_id: int, start_us: int, end_us: int | None = None
+) -> tuple[int, dict[str, int]]:
+    """What a node measured with ``start_us <= t_us < end_us`` (None: up to now): the
+    revolutions with at least one range, and the ranges per reference id (a calibration
+    run's progress)."""
+    conds = _measured_between(node_id, start_us, end_us)
+    scans = await session.scalar(
+        select(func.count(func.distinct(RangeMeasurementRow.t_us))).where(*conds)
+    )
+    per_ref = await session.execute(
+        select(RangeMeasurementRow.ref_id, func.count())
+        .where(*conds)
+        .group_by(RangeMeasurementRow.ref_id)
+        .order_by(RangeMeasurementRow.ref_id)
+    )
+    return int(scans or 0), {str(ref): int(n) for ref, n in per_ref.tuples()}
+
+
+async def measurements_between(
+    session: AsyncSession, node_id: int, start_us: int, end_us: int
+) -> list[RangeMeasurementRow]:
+    """A node's measured ranges with ``start_us <= t_us < end_us``, in time order."""
+    rows = await session.scalars(
+        select(RangeMeasurementRow)
+        .where(*_measured_between(node_id, start_us, end_us))
+        .order_by(RangeMeasurementRow.t_us, RangeMeasurementRow.id)
+    )
+    return list(rows)
