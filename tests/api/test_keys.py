@@ -40,7 +40,9 @@ def test_refusals(tmp_path: Path) -> None:
             await api.error(401, "POST", "/keys", None, json=body)
             await api.error(401, "GET", "/keys", None, headers={"Authorization": "Bearer nope"})
             forged = "lips_key_AAAAAAAA_" + "A" * 43
-            await api.error(401, "GET", "/keys", None, headers={"Authorization": f"Bearer {forged}"})
+            await api.error(
+                401, "GET", "/keys", None, headers={"Authorization": f"Bearer {forged}"}
+            )
             for role in (Role.viewer, Role.operator):
                 assert "admin" in await api.error(403, "POST", "/keys", role, json=body)
                 await api.error(403, "GET", "/keys", role)

@@ -808,22 +808,18 @@ async def close_node_socket(gw: Gateway, name: str, reason: str) -> None:
 # --------------------------------------------------------------------------- poses
 
 
-def parse_time_param(name: str, text: str | None) -> int | None:
-    """A query time as µs since the epoch: an integer (µs) or ISO 8601 (UTC when it has no
-    offset); UsageError (422) naming the parameter otherwise."""
-    if text is None:
-        return None
-    t = text.strip()
-    if t.lstrip("-").isdigit():
-        value = int(t)
-        if abs(value) > 2**62:
-            raise UsageError(f"{name}: out of range")
-        return value
-    try:
-        dt = datetime.fromisoformat(t)
-    except ValueError:
-        raise UsageError(f"{name}: not ISO 8601 nor integer µs: {text[:40]!r}") from None
-    return repo.to_us(dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC))
+def _us_of(t: datetime) -> int:
+    return repo.to_us(t if t.tzinfo is not None else t.replace(tzinfo=UTC))
+
+
+def time_range(
+    start: datetime | None, end: datetime | None, start_us: int | None, end_us: int | None
+) -> tuple[int | None, int | None]:
+    """A query's time bounds as µs since the epoch, ``start <= t < end``: ISO bounds (UTC
+    when they have no offset) and µs bounds together give the narrower range."""
+    los = [v for v in (None if start is None else _us_of(start), start_us) if v is not None]
+    his = [v for v in (None if end is None else _us_of(end), end_us) if v is not None]
+    return (max(los) if los else None), (min(his) if his else None)
 
 
 async def latest_poses(db: AsyncSession, site: str | None) -> list[s.PosePublic]:

@@ -1,7 +1,8 @@
 """Poses (viewer): the latest of every node, a node's history a page at a time, and exports.
 
-Times in queries are ISO 8601 (``2026-12-20T10:00:00Z``; UTC when no offset is given) or
-integer µs since the Unix epoch; ranges are ``start <= t < end``. History pages use a
+Time bounds in queries are ISO 8601 (``start``, ``end``: ``2026-12-20T10:00:00Z``, UTC when
+no offset is given) or integer µs since the Unix epoch (``start_us``, ``end_us``); ranges
+are ``start <= t < end`` (both forms given: the narrower bound holds). History pages use a
 keyset cursor (``next_cursor``: stable while new poses arrive). ``every_us`` decimates: the
 first pose of every ``every_us`` bucket of time. Exports stream, a page at a time from the
 database, so any range can be exported without the gateway holding it in memory.
@@ -10,6 +11,7 @@ database, so any range can be exported without the gateway holding it in memory.
 from __future__ import annotations
 
 import re
+from datetime import datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
@@ -23,11 +25,15 @@ from lidar_ips.storage import repository as repo
 router = APIRouter(tags=["poses"])
 
 TimeParam = Annotated[
+    datetime | None, Query(description="ISO 8601 date-time (UTC when it has no offset).")
+]
+MicrosParam = Annotated[
+    int | None,
+    Query(ge=-(2**62), le=2**62, description="The same bound as µs since the Unix epoch."),
+]
+Cursor = Annotated[
     str | None,
-    Query(
-        max_length=64,
-        description="ISO 8601 (UTC without an offset) or integer µs since the Unix epoch.",
-    ),
+    Query(pattern=r"^-?[0-9]{1,18}\.[0-9]{1,18}$", description="A page's next_cursor."),
 ]
 EveryParam = Annotated[
     int | None,
@@ -58,15 +64,18 @@ async def history(
     who: Viewer,
     start: TimeParam = None,
     end: TimeParam = None,
+    start_us: MicrosParam = None,
+    end_us: MicrosParam = None,
     limit: Annotated[int, Query(ge=1, le=repo.MAX_PAGE)] = 1000,
-    cursor: Annotated[str | None, Query(max_length=64)] = None,
+    cursor: Cursor = None,
     every_us: EveryParam = None,
 ) -> s.PosePage:
+    lo, hi = services.time_range(start, end, start_us, end_us)
     return await services.pose_page(
         db,
         node,
-        start_us=services.parse_time_param("start", start),
-        end_us=services.parse_time_param("end", end),
+        start_us=lo,
+        end_us=hi,
         limit=limit,
         cursor=cursor,
         every_us=every_us,
@@ -101,19 +110,20 @@ async def export(
     format: Literal["csv", "geojson"] = "csv",
     start: TimeParam = None,
     end: TimeParam = None,
+    start_us: MicrosParam = None,
+    end_us: MicrosParam = None,
     every_us: EveryParam = None,
 ) -> StreamingResponse:
     row = await repo.get_node(db, node)
-    start_us = services.parse_time_param("start", start)
-    end_us = services.parse_time_param("end", end)
+    lo, hi = services.time_range(start, end, start_us, end_us)
     body = services.export_poses(
         gw.sessions,
         row.id,
         row.name,
         await services.site_names(db),
         format,
-        start_us=start_us,
-        end_us=end_us,
+        start_us=lo,
+        end_us=hi,
         every_us=every_us,
     )
     # Header values are latin-1: a node id may be any text, the file name is only a hint.
