@@ -919,7 +919,7 @@ async def measurement_counts(
         .group_by(RangeMeasurementRow.ref_id)
         .order_by(RangeMeasurementRow.ref_id)
     )
-    return int(scans or 0), {str(ref): int(n) for ref, n in per_ref.tuples()}
+    return int(scans or 0), {str(ref): int(n) for ref, n in per_ref.all()}
 
 
 async def measurements_between(
