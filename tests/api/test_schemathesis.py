@@ -4,9 +4,9 @@ types, headers and schemas.
 
 The gateway runs in a thread (uvicorn on port 0, SQLite in a temporary folder) because
 schemathesis calls it synchronously; the requests carry an admin key, so every role check
-passes and the generated data reaches the handlers. A paper-room site, a node and a
-calibration exist, so ids the generator draws from the seeded examples find real rows.
-Bounded: ``MAX_EXAMPLES`` per operation with a fixed seed, about 10 s in all.
+passes and the generated data reaches the handlers. A paper-room site and a node exist
+(generated path ids rarely hit them: most generated lookups are 404s, which must be
+documented too). Bounded: ``MAX_EXAMPLES`` per operation with a fixed seed, about 10 s in all.
 """
 
 from __future__ import annotations
