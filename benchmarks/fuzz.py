@@ -23,7 +23,7 @@ Usage::
 The document entries take ``bytes`` and return anything (raising our errors for bad input).
 By default the site entry is ``lidar_ips.site_document.parse_site_bytes`` when it exists,
 else :func:`lidar_ips.site_document.loads_site` behind a UTF-8 decode; the calibration entry
-``lidar_ips.core.calibration.parse_calibration_bytes`` when it exists, else
+``lidar_ips.calibration_document.parse_calibration_bytes`` when it exists, else
 ``Calibration.from_document`` behind ``json.loads``. Inputs the wrapper itself refuses (not
 UTF-8, not JSON) are counted as ``refused by wrapper``, not as crashes.
 """
@@ -224,7 +224,7 @@ def make_site_target(spec: str | None) -> Callable[[bytes, random.Random], None]
 
 
 def make_calibration_target(spec: str | None) -> Callable[[bytes, random.Random], None]:
-    fn = _entry(spec, "lidar_ips.core.calibration", "parse_calibration_bytes")
+    fn = _entry(spec, "lidar_ips.calibration_document", "parse_calibration_bytes")
     if fn is not None:
         return _bytes_entry(fn)
     from lidar_ips.core.calibration import Calibration
