@@ -161,3 +161,45 @@ def test_serve_refuses_bad_settings_in_one_line(tmp_path: Path) -> None:
     )
     assert out.returncode == 2
     assert "LIDAR_IPS_PROT" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_serve_attaches_an_x2_on_a_serial_port_as_a_node(tmp_path: Path) -> None:
+    """``serve --serial PORT --node ID``: a simulated X2 writes to one end of a socat pty
+    pair in real time, the gateway reads the other end and positions it."""
+    import shutil
+
+    socat = shutil.which("socat")
+    if socat is None:  # scripts/setup installs it (docs/deployment.md, System packages)
+        pytest.fail("socat is missing: run scripts/setup as root")
+    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
+    pair = subprocess.Popen(
+        [socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(200):
+            if a.exists() and b.exists():
+                break
+            time.sleep(0.02)
+        site = tmp_path / "site.json"
+        sim = [sys.executable, "-m", "lidar_ips.cli", "sim", "--scene", "paper-room", "--seed",
+               "7", "--path", "static:M"]  # fmt: skip
+        subprocess.run(
+            [*sim, "--seconds", "1", "-o", str(tmp_path / "x.x2t"), "--site-out", str(site)],
+            check=True,
+        )
+        env = dict(os.environ, LIDAR_IPS_DATA_DIR=str(tmp_path / "data"))
+        argv = ["serve", "--port", "0", "--site", str(site), "--serial", str(b), "--node", "cart-1"]
+        proc, base = _start(argv, env, tmp_path)
+        x2 = subprocess.Popen([*sim, "--serial", str(a)], stderr=subprocess.DEVNULL)
+        try:
+            _wait_for_poses(base, None, timeout_s=60)
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            x2.kill()
+            proc.kill()
+        assert proc.returncode == 0, err
+        assert _poses_by_node(tmp_path / "data")["cart-1"] >= 20
+    finally:
+        pair.kill()
