@@ -345,3 +345,23 @@ def test_bad_frames_are_counted_and_answered_and_never_stop_the_stream(tmp_path:
     assert counters.bad_frames >= 3 * (len(cap.records) // 10)
     assert counters.frames_lost == 0 and counters.frames > 10  # every good frame delivered
     assert "lidar_ips_bad_frames_total" in metrics
+
+
+def test_a_gateway_stopped_right_after_the_last_ack_has_stored_every_pose(tmp_path: Path) -> None:
+    """What SIGTERM does (uvicorn's should_exit): the engines finish every acknowledged frame
+    and the writer stores every pose before the process ends."""
+    cap = _capture(seconds=3.0)
+
+    async def main() -> set[int]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            up, _ = await _stream(gw, "cart-1", token, cap)
+            assert up.oldest_seq == up.next_seq  # the gateway acknowledged every frame
+        # stopped at once: no end of session, no flush asked for
+        async with running_gateway(tmp_path) as gw, gw.gateway.sessions() as db:
+            node = await repo.get_node(db, "cart-1")
+            page = await repo.pose_history(db, node.id, limit=1000)
+        return {p.revolution for p in page.poses if p.x_mm is not None}
+
+    assert asyncio.run(main()) == set(_offline(cap))
