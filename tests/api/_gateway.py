@@ -50,11 +50,15 @@ class Running:
 
 
 @contextlib.asynccontextmanager
-async def running_gateway(data_dir: Path, **overrides: Any) -> AsyncIterator[Running]:
-    settings = load_settings(environ={}, data_dir=data_dir, port=0, workers=2, **overrides)
+async def running_gateway(
+    data_dir: Path, *, port: int = 0, **overrides: Any
+) -> AsyncIterator[Running]:
+    """``port`` 0: any free one; a fixed port lets a test restart the gateway where its
+    nodes reconnect."""
+    settings = load_settings(environ={}, data_dir=data_dir, port=port, workers=2, **overrides)
     app = create_app(settings)
     config = uvicorn.Config(
-        app, host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio", lifespan="on"
+        app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio", lifespan="on"
     )
     server = uvicorn.Server(config)
     task = asyncio.create_task(server.serve())

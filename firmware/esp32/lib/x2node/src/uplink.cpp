@@ -22,9 +22,26 @@ void Uplink::feed_received(const uint8_t* data, size_t len, uint64_t rx_end_us,
   out_ = &out;
   mode_ = Mode::kReceived;
   feed_now_us_ = rx_end_us;
-  feed_end_ = framer_.stream_offset() + len;
-  framer_.feed(data, len, *this);
+  feed_piece(data, len);
   after_feed(rx_end_us);
+}
+
+void Uplink::feed_piece(const uint8_t* data, size_t len) {
+  while (len > 0) {
+    const size_t n = len < kMaxFeedBytes ? len : kMaxFeedBytes;
+    feed_end_ = framer_.stream_offset() + n;
+    stage_len_ = 0;
+    framer_.feed(data, n, *this);
+    for (size_t at = 0; at < stage_len_;) {
+      const uint16_t back = get_u16(stage_ + at);
+      const uint8_t* pk = stage_ + at + 2;
+      const size_t size = protocol::kX2PacketHeaderBytes + 2u * pk[3];
+      add(pk, size, feed_end_ - back);
+      at += 2 + size;
+    }
+    data += n;
+    len -= n;
+  }
 }
 
 void Uplink::feed_samples(const uint8_t* data, size_t len, bool has_t, uint64_t t_us,
@@ -42,7 +59,7 @@ void Uplink::feed_samples(const uint8_t* data, size_t len, bool has_t, uint64_t 
   out_ = &out;
   mode_ = Mode::kSamples;
   feed_now_us_ = now_us;
-  framer_.feed(data, len, *this);
+  feed_piece(data, len);
   after_feed(now_us);
 }
 
@@ -56,16 +73,25 @@ static uint64_t samples_us(uint64_t n, uint32_t rate) {
 }
 
 void Uplink::on_packet(const Packet& pk) {
+  // Staged until the framer has seen the whole piece (feed_piece).
+  put_u16(stage_ + stage_len_, static_cast<uint16_t>(feed_end_ - pk.offset));
+  memcpy(stage_ + stage_len_ + 2, pk.data, pk.size);
+  stage_len_ += 2u + pk.size;
+}
+
+void Uplink::add(const uint8_t* data, size_t size, uint64_t offset) {
+  const uint8_t lsn = data[3];
+  const bool ring_start = (data[2] & 1) != 0;
   uint64_t stamp;
   if (mode_ == Mode::kReceived) {
-    const uint64_t back = (feed_end_ - pk.offset) * p::kX2ByteUs +
-                          (pk.ring_start ? 0 : pk.lsn * 1000000u / cfg_.sample_rate_hz);
+    const uint64_t back = (feed_end_ - offset) * p::kX2ByteUs +
+                          (ring_start ? 0 : lsn * 1000000u / cfg_.sample_rate_hz);
     stamp = feed_now_us_ > back ? feed_now_us_ - back : 0;
   } else {
-    if (rec_n_ > 0 && rec_offset_[0] <= pk.offset) {
+    if (rec_n_ > 0 && rec_offset_[0] <= offset) {
       // The latest record at or before this packet anchors it.
       size_t i = 0;
-      while (i + 1 < rec_n_ && rec_offset_[i + 1] <= pk.offset) ++i;
+      while (i + 1 < rec_n_ && rec_offset_[i + 1] <= offset) ++i;
       anchor_us_ = rec_t_[i];
       anchor_k_ = k_;
       memmove(rec_offset_, rec_offset_ + i + 1, (rec_n_ - i - 1) * sizeof rec_offset_[0]);
@@ -73,16 +99,16 @@ void Uplink::on_packet(const Packet& pk) {
       rec_n_ -= i + 1;
     }
     stamp = anchor_us_ + samples_us(k_ - anchor_k_, cfg_.sample_rate_hz);
-    if (!pk.ring_start) k_ += pk.lsn;
+    if (!ring_start) k_ += lsn;
   }
   const size_t limit = max_frame_ - p::kDataHeaderBytes;
-  if (frame_packets_ > 0 && frame_bytes_ + pk.size > limit) close();
+  if (frame_packets_ > 0 && frame_bytes_ + size > limit) close();
   if (frame_packets_ == 0) {
     stamp_us_ = stamp;
     first_done_us_ = feed_now_us_;
   }
-  memcpy(frame_ + p::kDataHeaderBytes + frame_bytes_, pk.data, pk.size);
-  frame_bytes_ += pk.size;
+  memcpy(frame_ + p::kDataHeaderBytes + frame_bytes_, data, size);
+  frame_bytes_ += size;
   ++frame_packets_;
   ++c_.packets;
 }

@@ -116,7 +116,20 @@ class Uplink : private PacketSink {
   enum class Mode : uint8_t { kReceived, kSamples };
   static constexpr size_t kMaxRecords = 16;
 
+ public:
+  // Larger feeds are cut into pieces of this size: the packets of a piece are staged, and
+  // framed once the framer has seen the whole piece, as the reference does (so a frame's
+  // dropped_packets includes the rejections found later in the same piece).
+  static constexpr size_t kMaxFeedBytes = 2048;
+
+ private:
+  static constexpr size_t kStageBytes =
+      kMaxFeedBytes + protocol::kX2MaxPacketBytes +
+      2 * ((kMaxFeedBytes + protocol::kX2MaxPacketBytes) / protocol::kX2MinPacketBytes + 1);
+
   void on_packet(const Packet& p) override;
+  void feed_piece(const uint8_t* data, size_t len);
+  void add(const uint8_t* packet, size_t size, uint64_t offset);
   void after_feed(uint64_t now_us);
   void close();
   void send_at(size_t pos);
@@ -150,6 +163,8 @@ class Uplink : private PacketSink {
   Mode mode_ = Mode::kReceived;
   uint64_t feed_now_us_ = 0;
   uint64_t feed_end_ = 0;
+  uint8_t stage_[kStageBytes];  // [u16 feed_end - offset][packet], back to back
+  size_t stage_len_ = 0;
 
   // Sample-time anchoring (feed_samples): (stream offset, t_us) records, the .x2t rule.
   uint64_t rec_offset_[kMaxRecords] = {};

@@ -1,0 +1,157 @@
+"""x2node-host (the firmware core on POSIX, firmware/esp32/host) against the real gateway.
+
+A simulated capture streams through the C++ core and its hand-written WebSocket client to a
+gateway on a real socket and poses arrive; the gateway is stopped and restarted mid-stream
+and the node reconnects and resends with nothing lost or stored twice; a wrong token is
+refused and the node backs off instead of hammering. The binary is built by the firmware
+step of scripts/test (cmake); the fixture builds it when it is missing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import struct
+import subprocess
+from functools import cache
+from pathlib import Path
+
+import pytest
+
+from api._gateway import running_gateway
+from lidar_ips.sim.x2_emulator import Capture
+from lidar_ips.storage import repository as repo
+
+from api.test_live_path import SCENE, _capture, _offline
+
+REPO = Path(__file__).resolve().parents[2]
+BUILD = REPO / "build" / "firmware"
+BINARY = BUILD / "host" / "x2node-host"
+
+
+@cache
+def _binary() -> Path:
+    if not BINARY.exists() or not (BINARY.parent / "x2node-trace").exists():
+        subprocess.run(
+            ["cmake", "-S", str(REPO / "firmware/esp32/test"), "-B", str(BUILD), "-G", "Ninja"],
+            check=True,
+            capture_output=True,
+        )
+        subprocess.run(
+            ["cmake", "--build", str(BUILD), "--target", "x2node-host", "x2node-trace"],
+            check=True,
+            capture_output=True,
+        )
+    return BINARY
+
+
+def _write_x2t(cap: Capture, path: Path) -> Path:
+    """The capture as a .x2t file (docs/capture-format.md: u64 t_us, u16 n, n bytes)."""
+    with path.open("wb") as fh:
+        for t_us, payload in cap.records:
+            fh.write(struct.pack("<QH", t_us, len(payload)) + payload)
+    return path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+async def _node(ws: str, token: str, capture: Path, *extra: str) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        str(_binary()),
+        "--gateway",
+        ws,
+        "--node",
+        "cart-1",
+        "--token",
+        token,
+        "--file",
+        str(capture),
+        *extra,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+
+
+async def _revolutions(gw: object) -> list[int]:
+    from api._gateway import Running
+
+    assert isinstance(gw, Running)
+    await gw.gateway.nodes.end("cart-1")
+    await gw.gateway.writer.flush()
+    async with gw.gateway.sessions() as db:
+        node = await repo.get_node(db, "cart-1")
+        page = await repo.pose_history(db, node.id, limit=1000)
+    return [p.revolution for p in page.poses if p.x_mm is not None]
+
+
+def test_a_capture_streamed_by_x2node_host_gives_the_offline_poses(tmp_path: Path) -> None:
+    cap = _capture(seconds=3.0)
+    path = _write_x2t(cap, tmp_path / "walk.x2t")
+
+    async def main() -> tuple[int, bytes, list[int], int]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            proc = await _node(gw.ws, token, path)
+            out, _ = await asyncio.wait_for(proc.communicate(), 60)
+            lost = gw.gateway.nodes.sessions["cart-1"].link.counters.frames_lost
+            return proc.returncode or 0, out, await _revolutions(gw), lost
+
+    code, out, revolutions, lost = asyncio.run(main())
+    assert code == 0, out
+    assert b"all acknowledged" in out
+    assert lost == 0
+    assert len(revolutions) == len(set(revolutions))
+    assert set(revolutions) == set(_offline(cap))
+
+
+def test_a_gateway_restarted_mid_stream_gets_everything_once(tmp_path: Path) -> None:
+    cap = _capture(seconds=5.0)
+    path = _write_x2t(cap, tmp_path / "walk.x2t")
+    port = _free_port()
+
+    async def main() -> tuple[int, bytes, bytes, list[int], int, int]:
+        async with running_gateway(tmp_path, port=port) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            proc = await _node(gw.ws, token, path, "--realtime", "--final-ack-timeout", "30")
+            await asyncio.sleep(2.0)  # the gateway stops mid-stream (1001 GOING_AWAY)
+        await asyncio.sleep(0.8)  # the node retries into a closed port meanwhile
+        async with running_gateway(tmp_path, port=port) as gw:
+            out, err = await asyncio.wait_for(proc.communicate(), 60)
+            c = gw.gateway.nodes.sessions["cart-1"].link.counters
+            lost, dups = c.frames_lost, c.duplicates
+            return proc.returncode or 0, out, err, await _revolutions(gw), lost, dups
+
+    code, out, err, revolutions, lost, dups = asyncio.run(main())
+    assert code == 0, (out, err)
+    assert b"all acknowledged" in out
+    assert err.count(b"connected to") >= 2  # it reconnected
+    assert lost == 0
+    assert dups == 0  # the restarted gateway asked only for what it lacked
+    assert revolutions and len(revolutions) == len(set(revolutions))
+
+
+def test_a_wrong_token_is_refused_and_the_node_backs_off(tmp_path: Path) -> None:
+    cap = _capture(seconds=1.0)
+    path = _write_x2t(cap, tmp_path / "walk.x2t")
+
+    async def main() -> tuple[bytes, int]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            proc = await _node(gw.ws, token[:-4] + "AAAA", path, "--final-ack-timeout", "3")
+            _, err = await asyncio.wait_for(proc.communicate(), 30)
+            return err, proc.returncode or 0
+
+    err, code = asyncio.run(main())
+    assert code == 1  # nothing was acknowledged
+    # Refused once (HTTP 403 at the handshake or close 4403), then a 5-minute back-off:
+    # no second attempt within the 3 s the node waited.
+    assert err.count(b"retrying in 300000 ms") == 1, err
+    assert err.count(b"connected to") + err.count(b"cannot connect") == 1, err
