@@ -16,13 +16,10 @@ import subprocess
 from functools import cache
 from pathlib import Path
 
-import pytest
-
-from api._gateway import running_gateway
+from api._gateway import Running, running_gateway
+from api.test_live_path import SCENE, _capture, _offline
 from lidar_ips.sim.x2_emulator import Capture
 from lidar_ips.storage import repository as repo
-
-from api.test_live_path import SCENE, _capture, _offline
 
 REPO = Path(__file__).resolve().parents[2]
 BUILD = REPO / "build" / "firmware"
@@ -77,10 +74,8 @@ async def _node(ws: str, token: str, capture: Path, *extra: str) -> asyncio.subp
     )
 
 
-async def _revolutions(gw: object) -> list[int]:
-    from api._gateway import Running
-
-    assert isinstance(gw, Running)
+async def _revolutions(gw: Running) -> list[int]:
+    """Revolutions of the stored fixes, after the node's session ended and was flushed."""
     await gw.gateway.nodes.end("cart-1")
     await gw.gateway.writer.flush()
     async with gw.gateway.sessions() as db:

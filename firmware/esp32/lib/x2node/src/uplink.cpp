@@ -101,6 +101,7 @@ void Uplink::add(const uint8_t* data, size_t size, uint64_t offset) {
     stamp = anchor_us_ + samples_us(k_ - anchor_k_, cfg_.sample_rate_hz);
     if (!ring_start) k_ += lsn;
   }
+  if (ring_start && ring_listener_ != nullptr) ring_listener_->on_ring_start(stamp);
   const size_t limit = max_frame_ - p::kDataHeaderBytes;
   if (frame_packets_ > 0 && frame_bytes_ + size > limit) close();
   if (frame_packets_ == 0) {

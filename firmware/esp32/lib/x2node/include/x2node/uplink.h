@@ -28,6 +28,15 @@ class MessageSink {
   ~MessageSink() = default;
 };
 
+class RingStartListener {
+ public:
+  // A ring-start packet (a new revolution) stamped at stamp_us: the motor PID's input.
+  virtual void on_ring_start(uint64_t stamp_us) = 0;
+
+ protected:
+  ~RingStartListener() = default;
+};
+
 struct UplinkConfig {
   uint16_t max_frame_bytes = protocol::kDefaultMaxFrameBytes;  // until a WELCOME lowers it
   uint32_t flush_after_us = protocol::kDefaultFlushAfterUs;    // framing latency budget
@@ -97,6 +106,8 @@ class Uplink : private PacketSink {
   // s are overwritten); returns its size (80).
   size_t status(uint8_t* out, Status s) const;
 
+  void set_ring_start_listener(RingStartListener* l) { ring_listener_ = l; }
+
   bool streaming() const { return state_ == State::kStreaming; }
   bool hello_sent() const { return state_ == State::kHelloSent; }
   uint32_t boot_id() const { return boot_id_; }
@@ -160,6 +171,7 @@ class Uplink : private PacketSink {
 
   // The feed in progress.
   MessageSink* out_ = nullptr;
+  RingStartListener* ring_listener_ = nullptr;
   Mode mode_ = Mode::kReceived;
   uint64_t feed_now_us_ = 0;
   uint64_t feed_end_ = 0;
