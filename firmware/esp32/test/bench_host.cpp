@@ -49,7 +49,11 @@ int main() {
     static x2node::UplinkStorage<86016, 2048> esp;
     bench::Figures g;
     bench::run(stream, len, seconds, esp, g);
-    printf("esp32 build: buffer RAM %zu bytes, outage buffered %.1f s\n", sizeof esp,
+    // The Uplink's staging is ~1.2 x X2NODE_MAX_FEED_BYTES (1024 on the ESP32, 2048 here).
+    const size_t staging = sizeof(x2node::Uplink) - 2048 * 6 / 5 + 1024 * 6 / 5;
+    printf("esp32 build: ring + frame %zu bytes + Uplink ~%zu = ~%zu bytes, outage buffered "
+           "%.1f s\n",
+           sizeof esp, staging, sizeof esp + staging,
            86016.0 / (static_cast<double>(g.data_bytes) / seconds));
   }
   printf("core objects: Uplink %zu, Link %zu bytes\n", sizeof(x2node::Uplink),

@@ -131,7 +131,12 @@ class Uplink : private PacketSink {
   // Larger feeds are cut into pieces of this size: the packets of a piece are staged, and
   // framed once the framer has seen the whole piece, as the reference does (so a frame's
   // dropped_packets includes the rejections found later in the same piece).
-  static constexpr size_t kMaxFeedBytes = 2048;
+  // Staging costs about 1.2 x this in RAM: the ESP32 build reads 1024 bytes at a time and
+  // sets X2NODE_MAX_FEED_BYTES=1024.
+#ifndef X2NODE_MAX_FEED_BYTES
+#define X2NODE_MAX_FEED_BYTES 2048
+#endif
+  static constexpr size_t kMaxFeedBytes = X2NODE_MAX_FEED_BYTES;
 
  private:
   static constexpr size_t kStageBytes =
