@@ -1,15 +1,18 @@
 """x2node-host (the firmware core on POSIX, firmware/esp32/host) against the real gateway.
 
 A simulated capture streams through the C++ core and its hand-written WebSocket client to a
-gateway on a real socket and poses arrive; the gateway is stopped and restarted mid-stream
-and the node reconnects and resends with nothing lost or stored twice; a wrong token is
-refused and the node backs off instead of hammering. The binary is built by the firmware
+gateway on a real socket and poses arrive; the gateway is stopped (1012, after acknowledging
+what it took) and restarted mid-stream and the node reconnects and resumes where the new
+gateway's record says, nothing lost or stored twice; a link cut mid-stream by a proxy (no
+close, frames in flight lost) makes the node resend them, again nothing lost or stored
+twice; a wrong token is refused and the node backs off instead of hammering. The binary is built by the firmware
 step of scripts/test (cmake); the fixture builds it when it is missing.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import struct
 import subprocess
@@ -150,3 +153,69 @@ def test_a_wrong_token_is_refused_and_the_node_backs_off(tmp_path: Path) -> None
     # no second attempt within the 3 s the node waited.
     assert err.count(b"retrying in 300000 ms") == 1, err
     assert err.count(b"connected to") + err.count(b"cannot connect") == 1, err
+
+
+class _DroppingProxy:
+    """A TCP relay to the gateway that cuts its first connection after ``cut_after``
+    node->gateway bytes, both ways at once and without a close (a Wi-Fi drop): what was in
+    flight is lost and no ACK for it comes back."""
+
+    def __init__(self, target_port: int, cut_after: int) -> None:
+        self.target_port = target_port
+        self.cut_after = cut_after
+        self.connections = 0
+        self.server: asyncio.Server | None = None
+
+    async def start(self) -> int:
+        self.server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
+        port: int = self.server.sockets[0].getsockname()[1]
+        return port
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        first = self.connections == 1
+        up_r, up_w = await asyncio.open_connection("127.0.0.1", self.target_port)
+
+        async def relay(src: asyncio.StreamReader, dst: asyncio.StreamWriter, cut: bool) -> None:
+            sent = 0
+            while data := await src.read(4096):
+                if cut and sent + len(data) > self.cut_after:
+                    writer.transport.abort()
+                    up_w.transport.abort()
+                    return
+                sent += len(data)
+                dst.write(data)
+                await dst.drain()
+            dst.close()
+
+        with contextlib.suppress(ConnectionError, OSError):
+            await asyncio.gather(relay(reader, up_w, first), relay(up_r, writer, False))
+
+
+def test_a_link_dropped_mid_stream_is_resent_and_nothing_is_lost_or_stored_twice(
+    tmp_path: Path,
+) -> None:
+    cap = _capture(seconds=4.0)
+    path = _write_x2t(cap, tmp_path / "walk.x2t")
+
+    async def main() -> tuple[int, bytes, bytes, list[int], int, int]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            port = int(gw.ws.rsplit(":", 1)[1])
+            proxy = _DroppingProxy(port, cut_after=12_000)
+            via = await proxy.start()
+            # In real time, so that frames are in flight when the link drops; ACK timeout
+            # or the socket's end makes the node reconnect.
+            proc = await _node(f"ws://127.0.0.1:{via}", token, path, "--realtime")
+            out, err = await asyncio.wait_for(proc.communicate(), 60)
+            c = gw.gateway.nodes.sessions["cart-1"].link.counters
+            return proc.returncode or 0, out, err, await _revolutions(gw), c.frames_lost, c.gaps
+
+    code, out, err, revolutions, lost, gaps = asyncio.run(main())
+    assert code == 0, (out, err)
+    resent = int(out.split(b" resent")[0].rsplit(b" ", 1)[1])
+    assert resent > 0, out  # frames in flight at the drop went out again
+    assert lost == 0 and gaps == 0
+    assert len(revolutions) == len(set(revolutions))  # nothing stored twice
+    assert set(revolutions) == set(_offline(cap))  # nothing missing
