@@ -383,9 +383,12 @@ void loop() {
   xSemaphoreTake(g_lock, portMAX_DELAY);
   platform.scan_freq_centihz = g_motor->scan_freq_centihz();
   platform.motor_duty_permille = g_motor->duty_permille();
-  const x2node::Link::Action action =
-      g_wifi_up || g_link->connected() ? g_link->tick(now, g_sink, platform)
-                                       : x2node::Link::Action::kNone;
+  x2node::Link::Action action = x2node::Link::Action::kNone;
+  if (g_wifi_up || g_link->connected()) {
+    action = g_link->tick(now, g_sink, platform);
+  } else {
+    g_up->poll(now, g_sink);  // offline: frames still close on time and go into the ring
+  }
   if (action == x2node::Link::Action::kConnect) {
     xSemaphoreGive(g_lock);  // connecting blocks: the UART task keeps framing meanwhile
     const int r = ws_open();
