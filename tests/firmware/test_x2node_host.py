@@ -5,8 +5,8 @@ gateway on a real socket and poses arrive; the gateway is stopped (1012, after a
 what it took) and restarted mid-stream and the node reconnects and resumes where the new
 gateway's record says, nothing lost or stored twice; a link cut mid-stream by a proxy (no
 close, frames in flight lost) makes the node resend them, again nothing lost or stored
-twice; a wrong token is refused and the node backs off instead of hammering. The binary is built by the firmware
-step of scripts/test (cmake); the fixture builds it when it is missing.
+twice; a wrong token is refused and the node backs off instead of hammering. The binary is
+built by the firmware step of scripts/test (cmake); the fixture builds it when missing.
 """
 
 from __future__ import annotations
