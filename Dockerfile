@@ -8,6 +8,8 @@ COPY pyproject.toml README.md LICENSE ./
 COPY server ./server
 # server/lidar_ips/storage/migrations links to migrations/: pip copies the files through it.
 COPY migrations ./migrations
+# server/lidar_ips/web links to web/ (the floor-plan page), likewise.
+COPY web ./web
 RUN pip install --no-cache-dir --no-deps . && useradd --system --create-home lidar \
     && mkdir -p /data && chown lidar /data
 USER lidar

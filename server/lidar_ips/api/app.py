@@ -3,7 +3,9 @@
 Routers are mounted under ``/api/v1`` (health and metrics at the root, where probes and
 scrapers look); the lifespan starts the :class:`~lidar_ips.api.gateway.Gateway` (database,
 writer, node manager) and stops it in reverse, flushing everything accepted. OpenAPI is at
-``/openapi.json`` and its pages at ``/docs``.
+``/openapi.json`` and its pages at ``/docs``. The floor-plan page (``web/`` in the
+repository, ``lidar_ips/web`` in the installed package) is served at ``/``, after every API
+route so it never shadows one.
 """
 
 from __future__ import annotations
@@ -11,9 +13,11 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from lidar_ips import __version__
 from lidar_ips.api.errors import error_body, install_error_handlers
@@ -25,7 +29,11 @@ log = logging.getLogger(__name__)
 API_PREFIX = "/api/v1"
 
 #: extra routers (resource modules) mounted under /api/v1; each exposes ``router``
-_RESOURCE_MODULES: tuple[str, ...] = ("keys", "sites", "nodes", "calibrations", "poses")
+_RESOURCE_MODULES: tuple[str, ...] = ("keys", "me", "sites", "nodes", "calibrations", "poses")
+
+#: the floor-plan page: plain files, no build step. In the repository lidar_ips/web links to
+#: web/ (an editable install serves the working copy); a wheel carries the files themselves.
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -80,4 +88,8 @@ def create_app(settings: Settings) -> FastAPI:
                 continue  # not built yet in this tree
             raise
         app.include_router(module.router, prefix=API_PREFIX)
+    if (WEB_DIR / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+    else:  # a package built without its data files: the API still serves
+        log.warning("the floor-plan page is missing from %s; serving the API only", WEB_DIR)
     return app

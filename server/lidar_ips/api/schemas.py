@@ -120,6 +120,14 @@ class ApiKeyPublic(_Out):
     revoked_at: datetime | None
 
 
+class WhoAmI(_Out):
+    """The key a request was made with (``GET /me``)."""
+
+    key_id: str = Field(description="The key's public id.")
+    name: str
+    role: RoleName
+
+
 class ApiKeyCreated(ApiKeyPublic):
     secret: str = Field(description="The key itself: shown this once, stored only hashed.")
 

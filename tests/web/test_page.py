@@ -1,0 +1,312 @@
+"""The floor-plan page in a real browser (Debian's Chromium through Playwright) against the
+real gateway with simulated nodes: sign-in, the plan to scale, live markers where the REST
+API says, the calibration wizard, history replay, the plan image, what a viewer cannot do.
+Every test fails on any console error or uncaught exception of the page."""
+
+from __future__ import annotations
+
+import struct
+import time
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import Browser, Page
+
+from lidar_ips.credentials import Role
+
+from ._browser import Console, Gateway, chromium, shot, sign_in
+
+# The view every geometric check uses: 0.08 px/mm, the site origin at (40, 660) px.
+S, OX, OY = 0.08, 40.0, 660.0
+
+
+@pytest.fixture(scope="module")
+def gateway(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gateway]:
+    gw = Gateway(tmp_path_factory.mktemp("web"))
+    try:
+        yield gw
+    finally:
+        gw.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with chromium() as b:
+        yield b
+
+
+@pytest.fixture
+def page(browser: Browser) -> Iterator[tuple[Page, Console]]:
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    pg = context.new_page()
+    console = Console(pg)
+    try:
+        yield pg, console
+    finally:
+        context.close()
+    assert not console.errors, console.errors
+
+
+def rest(gw: Gateway, path: str, role: Role = Role.admin) -> Any:
+    r = httpx.get(
+        f"{gw.base}/api/v1{path}", headers={"Authorization": f"Bearer {gw.keys[role]}"}
+    )
+    r.raise_for_status()
+    return r.json()
+
+
+def set_view(pg: Page) -> tuple[float, float]:
+    """Put the plan at the tests' view; the plan's page offset (left, top) in px."""
+    pg.evaluate(f"() => window.lips.plan.setView({S}, {OX}, {OY})")
+    frames(pg)
+    box = pg.locator("#plan").bounding_box()
+    assert box is not None
+    return box["x"], box["y"]
+
+
+def frames(pg: Page, n: int = 2) -> None:
+    pg.evaluate(
+        "n => new Promise(r => { const f = k => k ? requestAnimationFrame(() => f(k - 1)) : r();"
+        " f(n); })",
+        n,
+    )
+
+
+def centre(pg: Page, selector: str) -> tuple[float, float]:
+    box = pg.locator(selector).first.bounding_box()
+    assert box is not None, selector
+    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+
+def expected(origin: tuple[float, float], x_mm: float, y_mm: float) -> tuple[float, float]:
+    return origin[0] + OX + S * x_mm, origin[1] + OY - S * y_mm
+
+
+def test_signs_in_and_draws_the_site_to_scale(gateway: Gateway, page: tuple[Page, Console]) -> None:
+    pg, _ = page
+    sign_in(pg, gateway.base, gateway.keys[Role.admin])
+    assert pg.locator("#who").inner_text() == "admin-key · admin"
+    origin = set_view(pg)
+    refs = rest(gateway, "/sites/paper-room/references")
+    assert len(refs) == 3
+    for r in refs:
+        got = centre(pg, f".ref[data-id='{r['id']}'] .halo")
+        want = expected(origin, r["x_mm"], r["y_mm"])
+        assert abs(got[0] - want[0]) < 1 and abs(got[1] - want[1]) < 1, (r["id"], got, want)
+    site = rest(gateway, "/sites/paper-room")
+    for c in site["calibration_points"]:
+        got = centre(pg, f".cal[data-id='{c['id']}'] .halo")
+        want = expected(origin, c["x_mm"], c["y_mm"])
+        assert abs(got[0] - want[0]) < 1 and abs(got[1] - want[1]) < 1, (c["id"], got, want)
+    bar = pg.locator(".scalebar")
+    assert float(bar.get_attribute("data-px") or 0) == pytest.approx(
+        S * float(bar.get_attribute("data-mm") or 0)
+    )
+    pg.click("#fit")
+    frames(pg)
+    shot(pg, "plan-fit")
+
+
+def test_a_wrong_key_is_refused_with_a_message(
+    gateway: Gateway, page: tuple[Page, Console]
+) -> None:
+    pg, console = page
+    console.allowed.append("status of 401")  # the browser logs the refused request itself
+    pg.goto(gateway.base + "/")
+    pg.fill("#key", "lips_key_nothing_like_a_key")
+    pg.click("#signin-form button[type=submit]")
+    pg.wait_for_selector("#signin-error:not(:empty)")
+    assert "401" in pg.locator("#signin-error").inner_text()
+
+
+def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, Console]) -> None:
+    pg, _ = page
+    walks = {"cart-1": "loop:N,L,G,H", "cart-2": "loop:K,J,I,M", "cart-3": "loop:D,G,L,N,H"}
+    streams = {n: gateway.stream(n, gateway.add_node(n), p, 7.0) for n, p in walks.items()}
+    sign_in(pg, gateway.base, gateway.keys[Role.operator])
+    pg.wait_for_function(
+        "() => [...window.lips.live.nodes.values()].filter(n => n.fix && !n.stale).length === 3",
+        timeout=20000,
+    )
+    time.sleep(1.5)  # a few trail points
+    pg.click("#node-list li[data-node='cart-1']")  # follow it
+    pg.click("#fit")
+    frames(pg)
+    shot(pg, "live-map")
+    for f in streams.values():
+        f.result(30)
+    pg.wait_for_selector(".node[data-node='cart-1'].stale")
+    time.sleep(0.5)  # the writer's interval: the last poses stored
+    origin = set_view(pg)
+    latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
+    for name in walks:
+        p = latest[name]
+        assert p["x_mm"] is not None
+        got = centre(pg, f".node[data-node='{name}'] .dot")
+        want = expected(origin, p["x_mm"], p["y_mm"])
+        assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, got, want)
+    assert "offline" in (pg.locator(".node[data-node='cart-1'] text.q").text_content() or "")
+    shot(pg, "live-map-stale")
+
+
+def test_calibration_wizard_runs_to_an_applied_result(
+    gateway: Gateway, page: tuple[Page, Console]
+) -> None:
+    pg, _ = page
+    token = gateway.add_node("cal-1")
+    sign_in(pg, gateway.base, gateway.keys[Role.operator])
+    pg.click("#tabs button[data-view=calibration]")
+    pg.select_option("#cal-node", "cal-1")
+    pg.select_option("#cal-point", "M")
+    pg.fill("#cal-target", "10")
+    pg.click("#cal-start")
+    pg.wait_for_selector("#cal-count", state="attached")
+    for boot, point in enumerate(("M", "N", "J"), 1):
+        if point != "M":
+            # Between stands, once the writer has stored the last ranges: on SQLite a request
+            # that writes while the writer commits can fail with "database is locked" (a
+            # gateway issue reported with this page, not the page's).
+            time.sleep(1.0)
+            pg.select_option("#cal-next-point", point)
+            pg.click("#cal-move")
+            pg.wait_for_function(
+                f"() => document.querySelector('#cal-current').textContent.endsWith('{point}')"
+            )
+        gateway.stream("cal-1", token, f"static:{point}", 3.0, boot_id=boot).result(30)
+        pg.wait_for_function(
+            "() => /^[1-9]/.test(document.querySelector('#cal-count').textContent)", timeout=5000
+        )
+        if point == "M":
+            shot(pg, "wizard-collecting")
+    time.sleep(0.5)  # the last ranges stored
+    pg.click("#cal-finish")
+    pg.wait_for_selector("#cal-points tbody tr", timeout=30000)
+    assert pg.locator("#cal-points tbody tr").count() == 3
+    assert pg.locator("#cal-refs tbody tr").count() == 3
+    pg.click("#cal-apply")
+    pg.wait_for_function(
+        "() => document.querySelector('#cal-applied').textContent.includes('is in force')"
+    )
+    site = rest(gateway, "/sites/paper-room")
+    assert site["calibration_in_force"] is not None
+    assert f"#{site['calibration_in_force']}" in pg.locator("#cal-in-force").inner_text()
+    shot(pg, "wizard-report")
+
+
+def test_replay_plays_the_stored_poses(gateway: Gateway, page: tuple[Page, Console]) -> None:
+    pg, _ = page
+    gateway.stream("hist-1", gateway.add_node("hist-1"), "loop:N,L,G,H", 5.0).result(30)
+    time.sleep(0.5)
+    stored = rest(gateway, "/nodes/hist-1/poses?limit=10000")["poses"]
+    fixes = [p for p in stored if p["x_mm"] is not None]
+    assert len(fixes) > 5
+    sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+    pg.click("#tabs button[data-view=history]")
+    pg.select_option("#hist-node", "hist-1")
+    pg.click("#hist-load")
+    pg.wait_for_function("() => document.querySelector('#hist-info').textContent.length > 0")
+    assert pg.locator("#hist-info").inner_text().startswith(f"{len(stored)} poses")
+    origin = set_view(pg)
+    assert pg.locator("#replay-marker").get_attribute("data-index") == "0"
+    pg.select_option("#hist-speed", "10")
+    pg.click("#hist-play")
+    pg.wait_for_function(
+        "() => Number(document.querySelector('#replay-marker').dataset.index) > 0"
+    )
+    pg.wait_for_function("() => document.querySelector('#hist-play').textContent === 'Play'")
+    assert pg.locator("#replay-marker").get_attribute("data-index") == str(len(fixes) - 1)
+    got = centre(pg, "#replay-marker")
+    want = expected(origin, fixes[-1]["x_mm"], fixes[-1]["y_mm"])
+    assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1
+    pg.click("#fit")
+    frames(pg)
+    shot(pg, "replay")
+
+
+def _png(width: int, height: int) -> bytes:
+    """A grey PNG with a dark frame (what a scanned floor plan looks like, roughly)."""
+    rows = b""
+    for y in range(height):
+        row = bytes(
+            40 if x < 3 or y < 3 or x >= width - 3 or y >= height - 3 else 220
+            for x in range(width)
+        )
+        rows += b"\0" + row
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+
+
+def test_a_plan_image_is_placed_by_two_points(
+    gateway: Gateway, page: tuple[Page, Console], tmp_path: Path
+) -> None:
+    pg, _ = page
+    image = tmp_path / "plan.png"
+    image.write_bytes(_png(300, 400))
+    sign_in(pg, gateway.base, gateway.keys[Role.operator])
+    pg.click("#tabs button[data-view=setup]")
+    pg.set_input_files("#plan-image-file", str(image))
+    pg.wait_for_function("() => document.querySelector('#plan-image-status').textContent.includes('300 × 400')")
+    origin = set_view(pg)
+    # Pick image pixels (0, 400) and (300, 400) (the bottom corners) where the page shows them.
+    m = pg.evaluate("() => JSON.parse(localStorage.getItem('lidar-ips.plan-image.paper-room')).m")
+    def screen_of(u: float, v: float) -> tuple[float, float]:
+        x, y = m[0] * u + m[2] * v + m[4], m[1] * u + m[3] * v + m[5]
+        return expected(origin, x, y)
+    for n, (u, v) in ((1, (0, 400)), (2, (300, 400)), (3, (0, 0))):
+        pg.click(f"#plan-image-pick{n}")
+        pg.mouse.click(*screen_of(u, v))
+    # The plan's bottom edge is 6000 mm long, from (0, 0) along +x; its left edge 8000 mm.
+    pg.fill("#plan-image-distance", "6000")
+    pg.fill("#plan-image-x1", "0")
+    pg.fill("#plan-image-y1", "0")
+    pg.fill("#plan-image-bearing", "0")
+    pg.click("#plan-image-place")
+    placed = pg.evaluate("() => JSON.parse(localStorage.getItem('lidar-ips.plan-image.paper-room')).m")
+    assert placed[0] == pytest.approx(20, rel=0.01) and placed[3] == pytest.approx(-20, rel=0.01)
+    assert placed[4] == pytest.approx(0, abs=30) and placed[5] == pytest.approx(8000, abs=30)
+    pg.fill("#plan-image-check", "8000")
+    pg.click("#plan-image-verify")
+    assert abs(float(pg.locator("#plan-image-status").get_attribute("data-check-error-mm") or 1e9)) < 60
+    # The image itself is drawn where the placement says: its bottom-left corner at (0, 0).
+    frames(pg)
+    box = pg.locator(".image image").bounding_box()
+    assert box is not None
+    want = expected(origin, 0, 0)
+    assert abs(box["x"] - want[0]) < 3 and abs(box["y"] + box["height"] - want[1]) < 3
+    pg.click("#fit")
+    frames(pg)
+    shot(pg, "plan-image")
+    pg.evaluate("() => localStorage.clear()")
+
+
+def test_a_viewer_cannot_edit(gateway: Gateway, page: tuple[Page, Console]) -> None:
+    pg, _ = page
+    sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+    pg.click("#tabs button[data-view=setup]")
+    pg.wait_for_selector("#create-site")
+    assert pg.locator("#create-site").is_disabled()
+    assert pg.locator("button:text('Add pole')").is_disabled()
+    assert pg.locator("input[aria-label='A x']").is_disabled()
+    assert "Needs the operator role" in pg.locator(".why").first.inner_text()
+    # Dragging a reference pans the plan instead: the reference stays where it was.
+    before = rest(gateway, "/sites/paper-room/references/A")
+    a = centre(pg, ".ref[data-id='A'] .halo")
+    pg.mouse.move(*a)
+    pg.mouse.down()
+    pg.mouse.move(a[0] + 80, a[1] - 40, steps=5)
+    pg.mouse.up()
+    assert rest(gateway, "/sites/paper-room/references/A")["revision"] == before["revision"]
+    shot(pg, "viewer-setup")
+    pg.click("#tabs button[data-view=calibration]")
+    pg.wait_for_selector("#cal-start")
+    assert pg.locator("#cal-start").is_disabled()
+    pg.click("#tabs button[data-view=nodes]")
+    pg.wait_for_selector("#register-node")
+    assert pg.locator("#register-node").is_disabled()
+    assert "Needs the admin role" in pg.locator(".why").first.inner_text()
