@@ -82,3 +82,23 @@ def test_compose_secrets_have_no_defaults_and_its_commands_exist() -> None:
     ports = doc["services"]["gateway"]["ports"]
     assert all(p.startswith("127.0.0.1:") for p in ports)  # loopback unless a proxy is added
     assert "CMD serve" in (ROOT / "Dockerfile").read_text().replace('["serve"]', "serve")
+
+
+def test_the_wheel_and_the_image_carry_the_floor_plan_page(tmp_path: Path) -> None:
+    """pip install . (and so the Dockerfile) ships every file the page is served from."""
+    import zipfile
+
+    out = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+         "-w", str(tmp_path), str(ROOT)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    (wheel,) = tmp_path.glob("lidar_ips-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    web = ROOT / "web"
+    served = [p for p in web.rglob("*") if p.suffix in {".html", ".css", ".svg", ".js"}]
+    assert any(p.name == "index.html" for p in served)
+    for path in served:
+        assert f"lidar_ips/web/{path.relative_to(web).as_posix()}" in names, path
+    assert "COPY web ./web" in (ROOT / "Dockerfile").read_text()

@@ -134,8 +134,9 @@ def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, 
     )
     time.sleep(1.5)  # a few trail points
     pg.click("#node-list li[data-node='cart-1']")  # follow it
-    pg.click("#fit")
-    frames(pg)
+    pg.click("#zoom-in")
+    time.sleep(1.0)
+    assert pg.locator(".node[data-node='cart-1'].following").count() == 1
     shot(pg, "live-map")
     for f in streams.values():
         f.result(30)

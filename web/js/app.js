@@ -16,7 +16,7 @@ import { loadPlanImage } from "./planimage.js";
 
 const VIEWS = { map: mapView, nodes: nodesView, setup: setupView, calibration: calibrationView, history: historyView };
 
-const plan = new Plan(document.getElementById("plan"));
+const plan = new Plan(document.getElementById("plan"), document.getElementById("plan-static"));
 const live = new LiveMap(plan);
 const panel = document.getElementById("panel");
 const conn = document.getElementById("conn");
@@ -82,7 +82,7 @@ function show(view) {
   unmount = null;
   plan.dragHandler = null;
   plan.clickHandler = null;
-  plan.root.classList.remove("placing");
+  plan.surface.classList.remove("placing");
   live.setVisible(view !== "history");
   panel.replaceChildren();
   if (!session.me) return;

@@ -10,6 +10,9 @@ const TRAIL = 48; // trail points kept per node (~8 s at 6 Hz)
 const TRAIL_PARTS = 4; // the trail fades in this many steps
 const CHI2_95_2DOF = 5.991; // P(chi^2_2 <= 5.991) = 0.95: the 95 % ellipse of a 2-D Gaussian
 const ARROW_PX = 20;
+// Above this many nodes the trails are drawn as one path per fade step (a few elements to
+// paint instead of four per node) and only the followed node shows its quality line.
+export const MANY = 16;
 
 /** Semi-axes (mm) and orientation (degrees CCW from +x) of the 95 % ellipse of cov [xx, xy, yy] (mm^2). */
 export function ellipse95(cov) {
@@ -153,9 +156,53 @@ export class LiveMap {
         }
       }
     }
+    const many = this.nodes.size > MANY;
+    if (many !== this.many) {
+      this.many = many;
+      this.plan.g.nodes.classList.toggle("many", many);
+      for (const n of this.nodes.values()) n.el?.trail.replaceChildren();
+      this.shared?.remove();
+      this.shared = null;
+      viewChanged = true;
+    }
     const todo = viewChanged ? this.nodes.values() : this.dirty;
+    const changed = this.dirty.size > 0 || viewChanged;
     for (const n of todo) this._draw(n);
     this.dirty.clear();
+    if (many && changed) this._sharedTrails();
+  }
+
+  /** Every node's trail in TRAIL_PARTS paths, one per fade step (many nodes). */
+  _sharedTrails() {
+    if (!this.shared) {
+      this.shared = svg("g", { class: "trail shared", stroke: "#1f5fa8" });
+      this.sharedParts = [];
+      for (let i = 0; i < TRAIL_PARTS; i++) {
+        const p = svg("path", { "stroke-opacity": (0.1 + (0.45 * (i + 1)) / TRAIL_PARTS).toFixed(2), fill: "none" });
+        this.sharedParts.push(p);
+        this.shared.append(p);
+      }
+      this.plan.g.trails.append(this.shared);
+    }
+    const d = Array.from({ length: TRAIL_PARTS }, () => []);
+    const per = Math.ceil(TRAIL / TRAIL_PARTS);
+    const plan = this.plan;
+    for (const n of this.nodes.values()) {
+      const t = n.trail;
+      if (t.length < 2) continue;
+      const start = Math.max(0, t.length - TRAIL);
+      for (let i = 0; i < TRAIL_PARTS; i++) {
+        const from = start + i * per, to = Math.min(t.length, from + per + 1);
+        if (to - from < 2) continue;
+        let s = "M";
+        for (let k = from; k < to; k++) {
+          const [sx, sy] = plan.toScreen(t[k][0], t[k][1]);
+          s += `${sx.toFixed(1)},${sy.toFixed(1)}${k + 1 < to ? "L" : ""}`;
+        }
+        d[i].push(s);
+      }
+    }
+    for (let i = 0; i < TRAIL_PARTS; i++) this.sharedParts[i].setAttribute("d", d[i].join(""));
   }
 
   _elements(n) {
@@ -205,6 +252,7 @@ export class LiveMap {
     if (e.labelText !== n.name) { e.label.textContent = e.labelText = n.name; }
     const q = n.stale ? (n.state === "offline" ? "offline" : "stale") : `${n.pose.refs_used.length} refs · ${n.pose.quality}`;
     if (e.badgeText !== q) { e.badge.textContent = e.badgeText = q; }
+    if (this.many) return; // trails: _sharedTrails
     // the trail, oldest part faintest
     const t = n.trail;
     const per = Math.ceil(TRAIL / TRAIL_PARTS);
@@ -223,9 +271,14 @@ export class LiveMap {
   /** The side panel: every node with its connection, rate, drops, firmware, last seen. */
   panel(box) {
     const list = el("ul", { class: "node-list", id: "node-list" });
+    const items = new Map(); // name -> {li, texts}
     const fill = () => {
-      const items = [...this.nodes.values()].sort((a, b) => a.name.localeCompare(b.name));
-      list.replaceChildren(...items.map((n) => this._item(n)));
+      const names = [...this.nodes.keys()].sort((a, b) => a.localeCompare(b));
+      if (names.length !== items.size) {
+        for (const name of names) if (!items.has(name)) items.set(name, this._item(this.nodes.get(name)));
+        list.replaceChildren(...names.map((name) => items.get(name).li));
+      }
+      for (const name of names) this._update(this.nodes.get(name), items.get(name));
     };
     fill();
     append(box, 
@@ -237,6 +290,14 @@ export class LiveMap {
   }
 
   _item(n) {
+    const parts = { swatch: el("span", { class: "swatch", style: `background:${n.colour}` }), name: el("span", { class: "name" }, n.name), state: el("span", { class: "badge" }), quality: el("span", { class: "badge" }), where: el("div", { class: "facts" }), facts: el("div", { class: "facts" }) };
+    const li = el("li", { dataset: { node: n.name }, onclick: () => this.follow(this.following === n.name ? null : n.name) },
+      parts.swatch, parts.name, " ", parts.state, " ", parts.quality, parts.where, parts.facts);
+    return { li, parts, last: {} };
+  }
+
+  /** Refresh one list entry, touching the DOM only where its text changed. */
+  _update(n, item) {
     const st = n.status ?? {};
     const rate = this.rate(n);
     const live = n.state === "online" && !n.stale;
@@ -250,22 +311,29 @@ export class LiveMap {
     ].filter(Boolean).join(" · ");
     const p = n.pose;
     const where = n.fix ? `(${fmt.mm(n.fix.x_mm)}, ${fmt.mm(n.fix.y_mm)}) mm, σ ${fmt.mm(n.fix.sigma_mm)} mm` : "no fix yet";
-    const li = el("li", { class: `${live ? "" : "stale"}${this.following === n.name ? " following" : ""}`, dataset: { node: n.name }, onclick: () => this.follow(this.following === n.name ? null : n.name) },
-      el("span", { class: "swatch", style: `background:${n.colour}` }),
-      el("span", { class: "name" }, n.name), " ",
-      el("span", { class: `badge ${live ? "ok" : ""}` }, stateText), " ",
-      p ? el("span", { class: `badge ${p.quality}` }, `${p.quality} · ${p.refs_used.length} refs`) : null,
-      el("div", { class: "facts" }, where),
-      el("div", { class: "facts" }, facts),
-    );
-    return li;
+    const want = {
+      li: `${live ? "" : "stale"}${this.following === n.name ? " following" : ""}`,
+      state: stateText, stateClass: `badge ${live ? "ok" : ""}`,
+      quality: p ? `${p.quality} · ${p.refs_used.length} refs` : "", qualityClass: `badge ${p ? p.quality : ""}`,
+      where, facts,
+    };
+    const { li, parts, last } = item;
+    if (last.li !== want.li) li.className = want.li;
+    if (last.state !== want.state) parts.state.textContent = want.state;
+    if (last.stateClass !== want.stateClass) parts.state.className = want.stateClass;
+    if (last.quality !== want.quality) parts.quality.textContent = want.quality;
+    parts.quality.hidden = !p;
+    if (last.qualityClass !== want.qualityClass) parts.quality.className = want.qualityClass;
+    if (last.where !== want.where) parts.where.textContent = want.where;
+    if (last.facts !== want.facts) parts.facts.textContent = want.facts;
+    item.last = want;
   }
 }
 
 /** The Map view: the live node list beside the floor plan (the plan itself is always shown). */
 export function mount(box, ctx) {
   const fill = ctx.live.panel(box);
-  const timer = setInterval(fill, 500); // the list changes slower than the markers
+  const timer = setInterval(fill, 1000); // the list changes slower than the markers
   ctx.live.onSelect = fill;
   return () => {
     clearInterval(timer);

@@ -22,8 +22,11 @@ export function lengthLabel(mm) {
 }
 
 export class Plan {
-  constructor(root) {
+  /** `root`: the live SVG (on top); `under`: the site's SVG beneath it. */
+  constructor(root, under) {
     this.root = root;
+    this.under = under;
+    this.surface = root.parentElement; // takes the pointer events of both
     this.s = 0.1;
     this.ox = 40;
     this.oy = 400;
@@ -37,18 +40,21 @@ export class Plan {
     this.clickHandler = null; // (x_mm, y_mm, target) => void
     this.onInteract = () => {};
     this.g = {};
-    for (const name of ["grid", "image", "outline", "axes", "cal", "refs", "replay", "trails", "nodes", "placement", "hud"]) {
+    for (const name of ["grid", "image", "outline", "axes", "cal", "refs", "hud"]) {
+      this.g[name] = under.appendChild(svg("g", { class: name }));
+    }
+    for (const name of ["replay", "trails", "nodes", "placement"]) {
       this.g[name] = root.appendChild(svg("g", { class: name }));
     }
     this._gestures();
     new ResizeObserver(() => {
       if (!this.interacted) this.fit();
       else this.changed();
-    }).observe(root);
+    }).observe(this.surface);
   }
 
-  get width() { return this.root.clientWidth; }
-  get height() { return this.root.clientHeight; }
+  get width() { return this.surface.clientWidth; }
+  get height() { return this.surface.clientHeight; }
 
   toScreen(x, y) { return [this.ox + this.s * x, this.oy - this.s * y]; }
   toSite(px, py) { return [(px - this.ox) / this.s, (this.oy - py) / this.s]; }
@@ -238,18 +244,19 @@ export class Plan {
   // ------------------------------------------------------------------ gestures
 
   _local(ev) {
-    const r = this.root.getBoundingClientRect();
+    const r = this.surface.getBoundingClientRect();
     return [ev.clientX - r.left, ev.clientY - r.top];
   }
 
   _gestures() {
-    const root = this.root;
+    const root = this.surface;
     const pointers = new Map();
     let drag = null, down = null, pinch = null;
     const pos = document.getElementById("cursor-pos");
 
     root.addEventListener("pointerdown", (ev) => {
       if (ev.pointerType === "mouse" && ev.button !== 0) return;
+      if (ev.target.closest?.("button, .plan-tools")) return; // the plan's own buttons
       const [px, py] = this._local(ev);
       const target = ev.target.closest?.("[data-drag]");
       const id = target?.dataset.drag;

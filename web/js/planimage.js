@@ -90,12 +90,12 @@ export function mountPlanImage(ctx) {
   const pick = (n, label) => el("button", { id: `plan-image-pick${n}`, onclick: () => {
     if (!loadPlanImage(site)) { say("Upload an image first", "error"); return; }
     state.picking = n;
-    plan.root.classList.add("placing");
+    plan.surface.classList.add("placing");
     status.textContent = `Click ${label} on the image.`;
     plan.clickHandler = (x, y) => {
       const im = loadPlanImage(site);
       state.picks[n - 1] = imagePixel(im.m, x, y);
-      plan.root.classList.remove("placing");
+      plan.surface.classList.remove("placing");
       status.textContent = `Point ${n} at image pixel (${state.picks[n - 1].map((v) => v.toFixed(0)).join(", ")}).`;
       drawPicks();
       plan.clickHandler = previous;

@@ -129,7 +129,7 @@ export function mount(box, ctx) {
 
   async function place(kind, x, y) {
     adding = null;
-    plan.root.classList.remove("placing");
+    plan.surface.classList.remove("placing");
     addHint.textContent = "";
     if (kind === "cal") {
       const id = freeId(new Set(ctx.site.calibration_points.map((c) => c.id)), "P");
@@ -203,7 +203,7 @@ export function mount(box, ctx) {
   const adder = (kind, label) => {
     const b = el("button", { onclick: () => {
       adding = kind;
-      plan.root.classList.add("placing");
+      plan.surface.classList.add("placing");
       addHint.textContent = `Click on the plan where the ${label} goes.`;
     } }, `Add ${label}`);
     return b;
