@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import tempfile
 import threading
 import time
@@ -153,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hz", type=float, default=6.0)
     ap.add_argument("--seconds", type=float, default=10.0, help="measured time (after 3 s warm-up)")
     ap.add_argument(
-        "--css", default="", help="extra CSS for the page, to find where the time goes (e.g. '.trail{display:none}')"
+        "--css",
+        default="",
+        help="extra CSS for the page, to find where the time goes (e.g. '.trail{display:none}')",
     )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -170,7 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                 page.fill("#key", gw.key)
                 page.click("#signin-form button[type=submit]")
                 page.wait_for_function("() => window.lips && window.lips.site !== null")
-                page.wait_for_function("() => document.querySelector('#conn').textContent === 'live'")
+                page.wait_for_function(
+                    "() => document.querySelector('#conn').textContent === 'live'"
+                )
                 feed = asyncio.run_coroutine_threadsafe(
                     gw.stream(args.nodes, args.hz, args.seconds + 3), gw.loop
                 )
@@ -181,18 +186,38 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.monotonic()
                 sent = feed.result(args.seconds + 30)
                 measured_s = time.monotonic() - t0
-                b: dict[str, Any] = page.evaluate("() => { window.__bench.stop = true; return window.__bench; }")
+                b: dict[str, Any] = page.evaluate(
+                    "() => { window.__bench.stop = true; return window.__bench; }"
+                )
                 shown = page.evaluate("() => document.querySelectorAll('.node').length")
                 browser.close()
         finally:
             gw.close()
     frames, draw, iv = b["frames"], b["draw"], b["intervals"]
-    print(f"browser benchmark: {args.nodes} nodes at {args.hz:g} Hz, {measured_s:.1f} s measured, 1280x720, Chromium headless")
-    print(f"  poses published {sent} ({sent / (measured_s + 3):.0f}/s); page received {b['poses'] / measured_s:.0f}/s; markers on the plan: {shown}")
-    print(f"  frame time (callbacks + style + layout + paint): median {pct(frames, 50):.2f} ms, p95 {pct(frames, 95):.2f} ms, max {max(frames):.2f} ms over {len(frames)} frames  [target p95 < 16 ms]")
-    print(f"  page drawing per frame (Plan._frame): median {pct(draw, 50):.2f} ms, p95 {pct(draw, 95):.2f} ms")
+    slow = sum(1 for v in iv if v > 25)
+    print(
+        f"browser benchmark: {args.nodes} nodes at {args.hz:g} Hz, {measured_s:.1f} s measured,"
+        " 1280x720, Chromium headless"
+    )
+    print(
+        f"  poses published {sent} ({sent / (measured_s + 3):.0f}/s); page received"
+        f" {b['poses'] / measured_s:.0f}/s; markers on the plan: {shown}"
+    )
+    print(
+        f"  frame time (callbacks + style + layout + paint): median {pct(frames, 50):.2f} ms,"
+        f" p95 {pct(frames, 95):.2f} ms, max {max(frames):.2f} ms over {len(frames)} frames"
+        "  [target p95 < 16 ms]"
+    )
+    print(
+        f"  page drawing per frame (Plan._frame): median {pct(draw, 50):.2f} ms,"
+        f" p95 {pct(draw, 95):.2f} ms"
+    )
     print(f"  socket message handling: {b['handleMs'] / measured_s:.1f} ms per second")
-    print(f"  frame interval: median {pct(iv, 50):.1f} ms, p95 {pct(iv, 95):.1f} ms; frames over 25 ms apart: {sum(1 for v in iv if v > 25)}")
+    print(
+        f"  frame interval: median {pct(iv, 50):.1f} ms, p95 {pct(iv, 95):.1f} ms;"
+        f" frames over 25 ms apart: {slow}"
+    )
+    print(f"  load average while measured: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     if errors:
         print(f"  console errors: {errors[:3]}")
     return 0

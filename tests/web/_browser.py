@@ -18,13 +18,12 @@ from typing import Any, TypeVar
 
 from playwright.sync_api import Browser, ConsoleMessage, Page, sync_playwright
 
+from api._gateway import Running, running_gateway
 from lidar_ips.credentials import Role
 from lidar_ips.ingest.node_client import NodeClient, NodeClientConfig
 from lidar_ips.ingest.sim_source import simulated_node_chunks
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.site_document import site_to_document
-
-from api._gateway import Running, running_gateway
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[2]

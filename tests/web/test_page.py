@@ -52,9 +52,7 @@ def page(browser: Browser) -> Iterator[tuple[Page, Console]]:
 
 
 def rest(gw: Gateway, path: str, role: Role = Role.admin) -> Any:
-    r = httpx.get(
-        f"{gw.base}/api/v1{path}", headers={"Authorization": f"Bearer {gw.keys[role]}"}
-    )
+    r = httpx.get(f"{gw.base}/api/v1{path}", headers={"Authorization": f"Bearer {gw.keys[role]}"})
     r.raise_for_status()
     return r.json()
 
@@ -215,9 +213,7 @@ def test_replay_plays_the_stored_poses(gateway: Gateway, page: tuple[Page, Conso
     assert pg.locator("#replay-marker").get_attribute("data-index") == "0"
     pg.select_option("#hist-speed", "10")
     pg.click("#hist-play")
-    pg.wait_for_function(
-        "() => Number(document.querySelector('#replay-marker').dataset.index) > 0"
-    )
+    pg.wait_for_function("() => Number(document.querySelector('#replay-marker').dataset.index) > 0")
     pg.wait_for_function("() => document.querySelector('#hist-play').textContent === 'Play'")
     assert pg.locator("#replay-marker").get_attribute("data-index") == str(len(fixes) - 1)
     got = centre(pg, "#replay-marker")
@@ -233,14 +229,22 @@ def _png(width: int, height: int) -> bytes:
     rows = b""
     for y in range(height):
         row = bytes(
-            40 if x < 3 or y < 3 or x >= width - 3 or y >= height - 3 else 220
-            for x in range(width)
+            40 if x < 3 or y < 3 or x >= width - 3 or y >= height - 3 else 220 for x in range(width)
         )
         rows += b"\0" + row
+
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_a_plan_image_is_placed_by_two_points(
@@ -252,13 +256,17 @@ def test_a_plan_image_is_placed_by_two_points(
     sign_in(pg, gateway.base, gateway.keys[Role.operator])
     pg.click("#tabs button[data-view=setup]")
     pg.set_input_files("#plan-image-file", str(image))
-    pg.wait_for_function("() => document.querySelector('#plan-image-status').textContent.includes('300 × 400')")
+    pg.wait_for_function(
+        "() => document.querySelector('#plan-image-status').textContent.includes('300 × 400')"
+    )
     origin = set_view(pg)
     # Pick image pixels (0, 400) and (300, 400) (the bottom corners) where the page shows them.
     m = pg.evaluate("() => JSON.parse(localStorage.getItem('lidar-ips.plan-image.paper-room')).m")
+
     def screen_of(u: float, v: float) -> tuple[float, float]:
         x, y = m[0] * u + m[2] * v + m[4], m[1] * u + m[3] * v + m[5]
         return expected(origin, x, y)
+
     for n, (u, v) in ((1, (0, 400)), (2, (300, 400)), (3, (0, 0))):
         pg.click(f"#plan-image-pick{n}")
         pg.mouse.click(*screen_of(u, v))
@@ -268,12 +276,17 @@ def test_a_plan_image_is_placed_by_two_points(
     pg.fill("#plan-image-y1", "0")
     pg.fill("#plan-image-bearing", "0")
     pg.click("#plan-image-place")
-    placed = pg.evaluate("() => JSON.parse(localStorage.getItem('lidar-ips.plan-image.paper-room')).m")
+    placed = pg.evaluate(
+        "() => JSON.parse(localStorage.getItem('lidar-ips.plan-image.paper-room')).m"
+    )
     assert placed[0] == pytest.approx(20, rel=0.01) and placed[3] == pytest.approx(-20, rel=0.01)
     assert placed[4] == pytest.approx(0, abs=30) and placed[5] == pytest.approx(8000, abs=30)
     pg.fill("#plan-image-check", "8000")
     pg.click("#plan-image-verify")
-    assert abs(float(pg.locator("#plan-image-status").get_attribute("data-check-error-mm") or 1e9)) < 60
+    assert (
+        abs(float(pg.locator("#plan-image-status").get_attribute("data-check-error-mm") or 1e9))
+        < 60
+    )
     # The image itself is drawn where the placement says: its bottom-left corner at (0, 0).
     frames(pg)
     box = pg.locator(".image image").bounding_box()
@@ -311,3 +324,18 @@ def test_a_viewer_cannot_edit(gateway: Gateway, page: tuple[Page, Console]) -> N
     pg.wait_for_selector("#register-node")
     assert pg.locator("#register-node").is_disabled()
     assert "Needs the admin role" in pg.locator(".why").first.inner_text()
+
+
+def test_a_phone_sized_viewport_shows_the_plan_above_the_panel(
+    gateway: Gateway, page: tuple[Page, Console]
+) -> None:
+    pg, _ = page
+    pg.set_viewport_size({"width": 390, "height": 844})
+    sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+    plan, panel = pg.locator("#plan").bounding_box(), pg.locator("#panel").bounding_box()
+    assert plan is not None and panel is not None
+    assert (
+        plan["width"] == pytest.approx(390, abs=1) and panel["y"] >= plan["y"] + plan["height"] - 1
+    )
+    assert pg.locator(".ref").count() == 3
+    shot(pg, "phone")

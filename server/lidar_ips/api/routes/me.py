@@ -20,4 +20,4 @@ router = APIRouter(tags=["keys"])
     responses=s.errors(401),
 )
 async def me(who: Viewer) -> s.WhoAmI:
-    return s.WhoAmI(key_id=who.key_id, name=who.name, role=who.role.name)  # type: ignore[arg-type]
+    return s.WhoAmI(key_id=who.key_id, name=who.name, role=who.role.name)
