@@ -13,6 +13,7 @@ from lidar_ips.api.errors import ForbiddenError
 from lidar_ips.api.gateway import Gateway
 from lidar_ips.credentials import AuthError, Role, bearer, matches, parse_secret
 from lidar_ips.storage import repository as repo
+from lidar_ips.storage.database import reading
 
 
 def gateway_of(request: Request) -> Gateway:
@@ -23,9 +24,14 @@ def gateway_of(request: Request) -> Gateway:
 GatewayDep = Annotated[Gateway, Depends(gateway_of)]
 
 
-async def db_session(gw: GatewayDep) -> AsyncIterator[AsyncSession]:
-    """A session per request; the route commits what it changes (``await db.commit()``)."""
+async def db_session(request: Request, gw: GatewayDep) -> AsyncIterator[AsyncSession]:
+    """A session per request; the route commits what it changes (``await db.commit()``).
+    A request that cannot change anything (GET, HEAD) declares it, so that on SQLite it never
+    holds the write lock; the others take it at once (a read-then-write cannot then fail on
+    a concurrent commit)."""
     async with gw.sessions() as session:
+        if request.method in ("GET", "HEAD", "OPTIONS"):
+            await reading(session)
         yield session
 
 

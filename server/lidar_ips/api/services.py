@@ -38,6 +38,7 @@ from lidar_ips.errors import (
 from lidar_ips.procedures import check_capture_position, consensus
 from lidar_ips.site_document import parse_site_bytes, site_document_problems, site_to_document
 from lidar_ips.storage import repository as repo
+from lidar_ips.storage.database import reading
 from lidar_ips.storage.models import (
     NAME_LENGTH,
     ApiKeyRow,
@@ -940,6 +941,7 @@ async def export_poses(
     first = True
     while True:
         async with sessions() as db:
+            await reading(db)
             page = await repo.pose_history(
                 db,
                 node_id,

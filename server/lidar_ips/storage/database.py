@@ -49,8 +49,25 @@ def _sqlite_on_connect(dbapi_connection: Any, _record: Any) -> None:
         cursor.close()
 
 
+READ_ONLY = "lidar_ips_read_only"
+"""Execution option of a session that only reads (:func:`reading`)."""
+
+
 def _sqlite_on_begin(conn: Any) -> None:
-    conn.exec_driver_sql("BEGIN")
+    # A deferred transaction that reads and then writes while another connection commits
+    # cannot wait for the write lock: SQLite refuses to upgrade a stale read snapshot
+    # ("database is locked" at once, busy_timeout notwithstanding). So every transaction
+    # takes the write lock at BEGIN (IMMEDIATE, which waits up to busy_timeout), except
+    # those declared read-only (:func:`reading`): those stay deferred and, in WAL mode,
+    # never block nor wait for a writer, however long they read (an export).
+    read_only = conn.get_execution_options().get(READ_ONLY, False)
+    conn.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
+
+
+async def reading(session: AsyncSession) -> None:
+    """Declare, before its first statement, that ``session`` only reads (SQLite: a deferred
+    transaction that never holds the write lock; nothing changes on PostgreSQL)."""
+    await session.connection(execution_options={READ_ONLY: True})
 
 
 def is_sqlite(url: str) -> bool:
