@@ -180,6 +180,15 @@ class Settings(BaseSettings):
         description="Range measurements held before new ones are dropped (shed first).",
     )
     log_level: LogLevel = Field(default="info", description="Gateway log level.")
+    engine: Literal["positioning", "none"] = Field(
+        default="positioning",
+        description=(
+            "A benchmark aid (benchmarks/load.py): 'none' replaces every node's decoder and "
+            "engine by a stand-in that publishes one fixed pose per 1/6 s of node data, to "
+            "measure the gateway's own cost (ingest, storage, push) without the engine's. "
+            "Never set it on a gateway whose poses matter."
+        ),
+    )
     secret_key: SecretStr | None = Field(
         default=None,
         min_length=16,

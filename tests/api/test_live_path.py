@@ -231,3 +231,28 @@ def test_an_unknown_node_is_refused(tmp_path: Path) -> None:
                 return info.value.rcvd.code if info.value.rcvd else None
 
     assert asyncio.run(main()) == CloseCode.UNKNOWN_NODE
+
+
+def test_engine_none_publishes_the_stand_in_poses_instead_of_positions(tmp_path: Path) -> None:
+    cap = _capture()
+    pushed: list[dict[str, Any]] = []
+
+    async def main() -> None:
+        async with running_gateway(tmp_path, engine="none") as gw:
+            await gw.add_site(SCENE.site)
+            token = await gw.add_node("cart-1", SCENE.site.name)
+            key = await gw.add_key(Role.viewer)
+            reader = await _subscribe(gw, key, pushed)
+            await asyncio.sleep(0.1)
+            await _stream(gw, "cart-1", token, cap)
+            await gw.gateway.nodes.end("cart-1")
+            await asyncio.sleep(0.2)
+            reader.cancel()
+
+    asyncio.run(main())
+    poses = [p for p in pushed if p["type"] == "pose"]
+    cx, cy = SCENE.site.ref_xy().mean(axis=0)
+    # 3 s of stamps cross 17 or 18 sixths of a second; the push may supersede some of them.
+    assert poses and 16 <= poses[-1]["revolution"] <= 18
+    for p in poses:
+        assert p["quality"] == "ok" and abs(p["x_mm"] - cx) < 0.01 and abs(p["y_mm"] - cy) < 0.01

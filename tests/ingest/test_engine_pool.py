@@ -8,10 +8,20 @@ from functools import cache
 
 from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
-from lidar_ips.ingest.engine_pool import Chunk, EnginePool, JobResult, NodeProcessor
+from lidar_ips.ingest.engine_pool import (
+    NULL_ENGINE_STATE,
+    NULL_REFS_OBSERVED,
+    NULL_REVOLUTION_US,
+    Chunk,
+    EnginePool,
+    JobResult,
+    NodeProcessor,
+    NullProcessor,
+)
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.sim.trajectories import parse_path
 from lidar_ips.sim.x2_emulator import Capture, render
+from lidar_ips.storage.writer import rows_from_pose
 
 SCENE = build_scene("paper-room", seed=3, variant="nominal")
 
@@ -181,3 +191,28 @@ def test_a_stream_break_flushes_the_tail_and_a_state_comes_with_the_next_result(
     assert len(states) == 1 and states[0]["revolutions"] > 5
     poses = [p for r in results for p in r.poses]
     assert sum(p.has_fix for p in poses) >= len(poses) - 4  # acquisition, then a fix each
+
+
+def test_the_null_processor_publishes_one_fixed_pose_per_sixth_of_a_second_of_stamps() -> None:
+    site = SCENE.site
+    ids = tuple(r.id for r in site.reference_points)
+    proc = NullProcessor(ids, site.ref_xy())
+    us = NULL_REVOLUTION_US
+    # Stamps from just before the 10th boundary up to 3 boundaries later, in uneven chunks;
+    # a chunk without a stamp or without bytes moves nothing.
+    stamps = [10 * us - 5, 10 * us + 7, 11 * us - 1, 11 * us, 12 * us + 9, 13 * us + 1]
+    poses, stats = proc.process([(b"x", t) for t in stamps[:2]] + [(b"", 99 * us), (b"x", None)])
+    poses += proc.process([(b"x", t) for t in stamps[2:]])[0]
+    assert [p.t_s for p in poses] == [k * us * 1e-6 for k in (10, 11, 12, 13)]
+    assert [p.revolution for p in poses] == [0, 1, 2, 3]
+    assert stats.as_dict() == DecodeStats().as_dict()
+    cx, cy = site.ref_xy().mean(axis=0)
+    p = poses[0]
+    assert p.quality == "ok" and p.has_fix and (p.x_mm, p.y_mm) == (cx, cy)
+    assert p.refs_used == ids[:NULL_REFS_OBSERVED]
+    # Each observed reference becomes a measurement row, as for a real fix.
+    _, rows = rows_from_pose(p, node_id=1, site_id=1, t_us=0, ref_ids=ids, ref_xy=site.ref_xy())
+    assert [r.ref_id for r in rows] == list(ids[:NULL_REFS_OBSERVED])
+    assert all(r.used and r.residual_mm is not None and abs(r.residual_mm) < 1e-9 for r in rows)
+    assert proc.finish()[0] == []
+    assert proc.checkpoint() == {NULL_ENGINE_STATE: True, "revolutions": 4}

@@ -79,6 +79,7 @@ class Gateway:
             workers=settings.worker_count,
             observe_latency=metrics.latency.observe,
             count_pose=lambda q: metrics.poses.labels(quality=q).inc(),
+            null_engine=settings.engine == "none",
         )
         gw = cls(
             settings=settings,
@@ -91,6 +92,8 @@ class Gateway:
             secret=settings.signing_secret(),
             owner=owner,
         )
+        if settings.engine == "none":
+            log.warning("engine = none: poses are stand-ins, not positions (a benchmark aid)")
         log.info(
             "lidar-ips %s gateway %s: database %s",
             __version__,

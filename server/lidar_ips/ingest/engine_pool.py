@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -35,8 +36,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from lidar_ips.core.capture import RecordClock
 from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.observations import RangeObservation, ReferenceStatus
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.errors import LidarIpsError
 
@@ -97,6 +102,88 @@ class NodeProcessor:
     def checkpoint(self) -> dict[str, Any]:
         """The engine's state (JSON-able) for the database, so a restart resumes the track."""
         return self.engine.to_state()
+
+
+NULL_REVOLUTION_US = 166_667
+"""One revolution of an X2 at 6 Hz, us: the pose rate of :class:`NullProcessor`."""
+NULL_REFS_OBSERVED = 3
+"""References a :class:`NullProcessor` pose observes (one measurement row each)."""
+
+
+class NullProcessor(NodeProcessor):
+    """A stand-in for a node's decoder and engine (the ``engine = "none"`` setting), a
+    benchmark aid: ``benchmarks/load.py`` runs the same load with it to measure what the
+    gateway itself costs per revolution (link, hand-off, push, storage) without the engine.
+
+    It decodes nothing: one fixed pose (quality ``ok``, at the centroid of the references,
+    the first :data:`NULL_REFS_OBSERVED` of them observed at their true range, so storage
+    writes as many rows as for a real fix) each time the chunks' stamps cross a multiple of
+    :data:`NULL_REVOLUTION_US` (engine time, us), which is ~6 Hz for a live node.
+    """
+
+    def __init__(self, ref_ids: tuple[str, ...], ref_xy: npt.ArrayLike) -> None:
+        # No engine and no decoder: NodeProcessor's attributes are deliberately not set.
+        self._ref_ids = ref_ids
+        self._ref_xy = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
+        self.revolutions = 0
+        self._next_us: int | None = None
+
+    def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
+        poses: list[PoseRecord] = []
+        for data, t_us in chunks:
+            if t_us is None or not data:
+                continue
+            if self._next_us is None:
+                self._next_us = (t_us // NULL_REVOLUTION_US + 1) * NULL_REVOLUTION_US
+            while t_us >= self._next_us:
+                poses.append(self._pose(self._next_us))
+                self._next_us += NULL_REVOLUTION_US
+        return poses, DecodeStats()
+
+    def _pose(self, t_us: int) -> PoseRecord:
+        xy = self._ref_xy
+        x, y = (float(v) for v in xy.mean(axis=0)) if len(xy) else (0.0, 0.0)
+        t_s = t_us * 1e-6
+        seen = range(min(NULL_REFS_OBSERVED, len(xy), len(self._ref_ids)))
+        obs = tuple(
+            RangeObservation(
+                ref_index=i,
+                t_s=t_s,
+                range_mm=math.hypot(xy[i, 0] - x, xy[i, 1] - y),
+                x2_angle_deg=0.0,
+                sigma_mm=2.0,
+                sigma_angle_deg=0.5,
+                n_samples=6,
+                fit_rms_mm=1.0,
+            )
+            for i in seen
+        )
+        rec = PoseRecord(
+            t_s=t_s,
+            x_mm=x,
+            y_mm=y,
+            heading_deg=0.0,
+            sigma_mm=3.0,
+            cov=np.diag([9.0, 9.0]),
+            refs_used=tuple(self._ref_ids[i] for i in seen),
+            residual_rms_mm=0.5,
+            quality="ok",
+            revolution=self.revolutions,
+            statuses=tuple(ReferenceStatus(i, True) for i in seen),
+            observations=obs,
+        )
+        self.revolutions += 1
+        return rec
+
+    def finish(self) -> tuple[list[PoseRecord], DecodeStats]:
+        return [], DecodeStats()
+
+    def checkpoint(self) -> dict[str, Any]:
+        return {NULL_ENGINE_STATE: True, "revolutions": self.revolutions}
+
+
+NULL_ENGINE_STATE = "null_engine"
+"""The key that marks a :class:`NullProcessor`'s checkpoint (never restored into an engine)."""
 
 
 def _continued(old: StreamDecoder) -> StreamDecoder:

@@ -40,7 +40,13 @@ from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.site import Site
 from lidar_ips.errors import EstimationError
 from lidar_ips.ingest.clock import ClockFit
-from lidar_ips.ingest.engine_pool import EnginePool, JobResult, NodeProcessor
+from lidar_ips.ingest.engine_pool import (
+    NULL_ENGINE_STATE,
+    EnginePool,
+    JobResult,
+    NodeProcessor,
+    NullProcessor,
+)
 from lidar_ips.ingest.link import GatewayLink, LinkConfig, LinkEvents
 from lidar_ips.push import PushHub
 from lidar_ips.storage.writer import BatchedWriter, CheckpointWrite, rows_from_pose
@@ -97,6 +103,8 @@ class NodeSession:
     checkpoint_interval_s: float = 30.0
     observe_latency: Callable[[float], None] | None = None
     count_pose: Callable[[str], None] | None = None
+    null_engine: bool = False
+    """The ``engine = "none"`` setting: a :class:`NullProcessor` instead of the engine."""
     link: GatewayLink = field(init=False)
     poses_published: int = 0
     poses_refused: int = 0
@@ -133,9 +141,14 @@ class NodeSession:
     def _processor_factory(self, state: dict[str, Any] | None) -> Callable[[], NodeProcessor]:
         site, cal, name = self.ctx.site, self.ctx.calibration, self.ctx.name
         first = [state]
+        if self.null_engine:
+            ids, xy = self._ref_ids, self._ref_xy
+            return lambda: NullProcessor(ids, xy)
 
         def make() -> NodeProcessor:
             saved, first[0] = first[0], None  # a restart after a failure starts afresh
+            if saved is not None and NULL_ENGINE_STATE in saved:
+                saved = None  # left by a benchmark's stand-in: nothing to resume
             if saved is not None:
                 try:
                     return NodeProcessor(PositioningEngine.from_state(saved, site, cal))
@@ -342,8 +355,10 @@ class NodeManager:
         checkpoint_interval_s: float = 30.0,
         observe_latency: Callable[[float], None] | None = None,
         count_pose: Callable[[str], None] | None = None,
+        null_engine: bool = False,
     ) -> None:
         self.writer = writer
+        self.null_engine = null_engine
         self.hub = hub
         self.link_config = link_config
         self.owner = owner
@@ -379,6 +394,7 @@ class NodeManager:
             checkpoint_interval_s=self.checkpoint_interval_s,
             observe_latency=self._observe_latency,
             count_pose=self._count_pose,
+            null_engine=self.null_engine,
         )
         self.sessions[ctx.name] = s
         return s
