@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
 import contextlib
 import heapq
 import json
@@ -53,6 +54,7 @@ import pstats
 import random
 import re
 import secrets
+import shutil
 import signal
 import socket
 import struct
@@ -76,8 +78,9 @@ from websockets.exceptions import ConnectionClosed
 from lidar_ips.credentials import Role, new_api_key, new_node_token
 from lidar_ips.ingest.engine_pool import NULL_REVOLUTION_US
 from lidar_ips.ingest.sim_source import walking_paths
-from lidar_ips.ingest.uplink import NodeUplink
+from lidar_ips.ingest.uplink import NodeUplink, UplinkConfig
 from lidar_ips.protocol import (
+    DEFAULT_FLUSH_AFTER_US,
     MAX_FRAME_BYTES,
     Ack,
     DataFrame,
@@ -134,14 +137,17 @@ def _ring_starts(payload: bytes) -> tuple[int, ...]:
     return tuple(out)
 
 
-def make_replays(seconds: float, n: int = CAPTURES) -> list[Replay]:
-    """``n`` walking captures of ``seconds``, framed as a node frames them."""
+def make_replays(
+    seconds: float, n: int = CAPTURES, flush_after_us: int = DEFAULT_FLUSH_AFTER_US
+) -> list[Replay]:
+    """``n`` walking captures of ``seconds``, framed as a node frames them (a frame closed
+    ``flush_after_us`` after its first packet)."""
     scene = build_scene(SCENE, seed=SCENE_SEED)
     out = []
     for i, path in enumerate(walking_paths(n)):
         traj = parse_path(path, scene.true_site(), node_id=SCENE_NODE)
         cap = render(scene, SCENE_NODE, traj, seconds, seed=100 + i)
-        up = NodeUplink(1)
+        up = NodeUplink(1, UplinkConfig(flush_after_us=flush_after_us))
         up.connect()
         up.on_message(Welcome(1, 0, 2048, 16, 250, 10).encode(), 0)
         timed: list[tuple[int, bytes]] = []
@@ -372,6 +378,8 @@ def _parse_metrics(body: str) -> tuple[dict[str, float], list[tuple[float, float
             buckets.append((math.inf if le == "+Inf" else float(le), float(value)))
         base = name.split("{")[0]
         values[base] += float(value)
+        if base == "lidar_ips_poses_total":
+            values[name] = float(value)  # per quality too
     return dict(values), buckets
 
 
@@ -403,7 +411,19 @@ def _pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, round(q * (len(s) - 1)))]
 
 
-async def _prepare_db(url: str, n: int) -> tuple[list[tuple[str, str]], str]:
+def demo_calibration() -> dict[str, Any]:
+    """The calibration ``lidar-ips demo`` makes for the simulated room (kept in the temporary
+    folder after the first run): the nodes run calibrated, as in the demo."""
+    from lidar_ips.cli.serve_cmd import _demo_calibration
+
+    folder = Path(tempfile.gettempdir()) / "lidar-ips-load-calibration"
+    folder.mkdir(exist_ok=True)
+    return _demo_calibration(folder, build_scene(SCENE, seed=SCENE_SEED).site)
+
+
+async def _prepare_db(
+    url: str, n: int, calibration: dict[str, Any] | None
+) -> tuple[list[tuple[str, str]], str]:
     scene = build_scene(SCENE, seed=SCENE_SEED)
     site = scene.site
     engine = create_engine(url)
@@ -411,6 +431,9 @@ async def _prepare_db(url: str, n: int) -> tuple[list[tuple[str, str]], str]:
         await prepare(engine)
         async with session_maker(engine)() as db:
             row, _ = await repo.import_site(db, site, author="load")
+            if calibration is not None:
+                cal = await repo.add_calibration(db, row.id, calibration, label="load")
+                await repo.apply_calibration(db, row.id, cal.id, author="load")
             nodes = []
             heading = site.nodes[0].heading_deg if site.nodes else None
             for i in range(n):
@@ -486,6 +509,7 @@ class Step:
     poses_s: float = 0.0
     revs_s: float = 0.0  # revolutions the nodes completed in the window, per s
     delivered: float = 0.0  # share of them that arrived as poses
+    ok_share: float = 0.0  # share of the published poses of quality ok
     p50_gw_ms: float = math.nan
     p99_gw_ms: float = math.nan
     p50_e2e_ms: float = math.nan
@@ -522,6 +546,7 @@ async def run_step(
     *,
     replays_path: Path,
     replays: list[Replay],
+    calibration: dict[str, Any] | None,
     profile: Path | None = None,
 ) -> Step:
     step = Step(n, engine, load_avg=" ".join(Path("/proc/loadavg").read_text().split()[:3]))
@@ -534,7 +559,7 @@ async def run_step(
     else:
         url = f"sqlite:///{tmp / 'lidar-ips.db'}"
     try:
-        tokens, key = await _prepare_db(url, n)
+        tokens, key = await _prepare_db(url, n, calibration)
         gw, base = _start_gateway(tmp, url, engine, profile)
         try:
             await _drive(
@@ -558,6 +583,12 @@ async def run_step(
     finally:
         if pg_name is not None:
             await _pg(args.database_url, f'DROP DATABASE IF EXISTS "{pg_name}" WITH (FORCE)')
+        log = tmp / "gateway.log"
+        errors = (
+            [ln for ln in log.read_text().splitlines() if "ERROR" in ln] if log.exists() else []
+        )
+        step.errors += [f"gateway: {ln}" for ln in errors]
+        shutil.rmtree(tmp, ignore_errors=True)
     return step
 
 
@@ -579,7 +610,8 @@ async def _drive(
     gens = args.generators or (1 if len(tokens) <= 50 else 2)
     specs: list[list[dict[str, Any]]] = [[] for _ in range(gens)]
     for i, (name, tok) in enumerate(tokens):
-        first = rng.randrange(0, int(MAX_OFFSET_S * 30))
+        offset_us = rng.uniform(0, MAX_OFFSET_S * 1e6)
+        first = bisect.bisect_left(replays[i % len(replays)].send_us, offset_us)
         specs[i % gens].append(
             {
                 "name": name,
@@ -663,6 +695,7 @@ def _figures(
         return y.metrics.get(name, 0.0) - x.metrics.get(name, 0.0)
 
     poses = delta("lidar_ips_poses_total")
+    step.ok_share = delta('lidar_ips_poses_total{quality="ok"}') / poses if poses else 0.0
     step.poses_s = poses / dt
     step.frames_s = delta("lidar_ips_frames_total") / dt
     step.cpu_pct = 100 * (b.cpu_s - a.cpu_s) / dt
@@ -705,8 +738,8 @@ def _figures(
 # --------------------------------------------------------------------------- report
 
 _HEAD = (
-    f"{'nodes':>5} {'engine':>11} {'sust':>4} {'frames/s':>8} {'poses/s':>7} {'deliv':>5} "
-    f"{'p50gw':>6} {'p99gw':>6} {'p50e2e':>6} {'p99e2e':>6} {'lost':>4} {'dropB':>7} "
+    f"{'nodes':>5} {'engine':>11} {'sust':>4} {'frames/s':>8} {'poses/s':>7} {'ok':>4} "
+    f"{'deliv':>5} {'p50gw':>6} {'p99gw':>6} {'p50e2e':>6} {'p99e2e':>6} {'lost':>4} {'dropB':>7} "
     f"{'cpu%':>5} {'loop%':>5} {'gen%':>5} {'rssMB':>6} {'us/rev':>6}  load"
 )
 
@@ -714,7 +747,8 @@ _HEAD = (
 def _row(s: Step) -> str:
     return (
         f"{s.nodes:>5} {s.engine:>11} {'yes' if s.sustained else 'NO':>4} {s.frames_s:>8.0f} "
-        f"{s.poses_s:>7.0f} {100 * s.delivered:>4.0f}% {s.p50_gw_ms:>6.1f} {s.p99_gw_ms:>6.1f} "
+        f"{s.poses_s:>7.0f} {100 * s.ok_share:>3.0f}% {100 * s.delivered:>4.0f}% "
+        f"{s.p50_gw_ms:>6.1f} {s.p99_gw_ms:>6.1f} "
         f"{s.p50_e2e_ms:>6.1f} {s.p99_e2e_ms:>6.1f} {s.unacked + int(s.gaps):>4} "
         f"{s.dropped_bytes:>7.0f} {s.cpu_pct:>5.0f} {s.loop_pct:>5.0f} {s.gen_cpu_pct:>5.0f} "
         f"{s.rss_mb:>6.0f} {s.us_per_rev:>6.0f}  {s.load_avg}"
@@ -809,6 +843,12 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per step")
     p.add_argument("--warmup", type=float, default=5.0, help="seconds before the window")
     p.add_argument("--engine", choices=("positioning", "none", "both"), default="both")
+    p.add_argument(
+        "--flush-ms",
+        type=float,
+        default=DEFAULT_FLUSH_AFTER_US / 1000,
+        help="the nodes' frame flush delay, ms (default: the protocol's)",
+    )
     p.add_argument("--generators", type=int, default=0, help="load processes (0: 1 or 2)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="one more step of N nodes under cProfile (0: none)")  # fmt: skip
@@ -822,24 +862,28 @@ def main() -> None:
     engines = ["positioning", "none"] if args.engine == "both" else [args.engine]
     span = args.warmup + args.seconds + TAIL_S + MAX_OFFSET_S + 2.0
     t = time.perf_counter()
-    replays = make_replays(span)
+    replays = make_replays(span, flush_after_us=round(args.flush_ms * 1000))
     r0 = replays[0]
     print(
         f"{CAPTURES} captures of {span:.0f} s rendered and framed in "
         f"{time.perf_counter() - t:.1f} s: {len(r0.frames) / span:.1f} frames/s, "
         f"{sum(map(len, r0.frames)) / span / 1000:.1f} kB/s, "
-        f"{sum(map(len, r0.rings)) / span:.2f} revolutions/s per node"
+        f"{sum(map(len, r0.rings)) / span:.2f} revolutions/s per node "
+        f"(frames flushed {args.flush_ms:g} ms after their first packet)"
     )
     print(f"machine: {os.cpu_count()} cores, load average {Path('/proc/loadavg').read_text()[:14]}"
           f"; database {'PostgreSQL' if args.database_url else 'SQLite'}; "
           f"{args.warmup:g} s warm-up + {args.seconds:g} s measured per step")  # fmt: skip
+    cal = demo_calibration()
     with tempfile.TemporaryDirectory(prefix="lidar-ips-load-") as tmp:
         rp = Path(tmp) / "replays.pickle"
         rp.write_bytes(pickle.dumps(replays))
         print(_HEAD, flush=True)
         for engine in engines:
             for n in args.nodes:
-                step = asyncio.run(run_step(n, engine, args, replays_path=rp, replays=replays))
+                step = asyncio.run(
+                    run_step(n, engine, args, replays_path=rp, replays=replays, calibration=cal)
+                )
                 print(_row(step), flush=True)
                 for e in step.errors[:3]:
                     print(f"      {e}")
@@ -852,6 +896,7 @@ def main() -> None:
                     args,
                     replays_path=rp,
                     replays=replays,
+                    calibration=cal,
                     profile=prof,
                 )
             )

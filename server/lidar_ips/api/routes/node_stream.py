@@ -188,9 +188,13 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
             frames, dups, lost = before.frames, before.duplicates, before.frames_lost
             ev = session.receive(data, time.time())
             c = session.link.counters
-            m.frames.inc(c.frames - frames)
-            m.duplicate_frames.inc(c.duplicates - dups)
-            m.lost_frames.inc(c.frames_lost - lost)
+            # Only what moved: each inc takes a lock, and this runs for every frame.
+            if c.frames != frames:
+                m.frames.inc(c.frames - frames)
+            if c.duplicates != dups:
+                m.duplicate_frames.inc(c.duplicates - dups)
+            if c.frames_lost != lost:
+                m.lost_frames.inc(c.frames_lost - lost)
             m.frame_bytes.inc(len(data))
             for bad in ev.bad:
                 m.bad_frames.labels(kind=type(bad.error).__name__).inc()
