@@ -574,6 +574,9 @@ async def run_step(
                 tmp=tmp,
                 profiled=profile is not None,
             )
+        except Exception as exc:  # an overloaded gateway: report the step, run the next
+            step.sustained = False
+            step.errors.insert(0, f"step failed: {exc!r}")
         finally:
             gw.send_signal(signal.SIGTERM)
             try:
@@ -646,6 +649,28 @@ async def _drive(
             )
         )
         results.append(result)
+    try:
+        a, b, c, gen_cpu_s = await _window(step, gw, base, procs, args=args, profiled=profiled)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        sub.cancel()
+        await asyncio.gather(sub, return_exceptions=True)
+    _figures(step, (a, b, c), gen_cpu_s, results=results, received=received, args=args)
+
+
+async def _window(
+    step: Step,
+    gw: subprocess.Popen[str],
+    base: str,
+    procs: list[subprocess.Popen[str]],
+    *,
+    args: argparse.Namespace,
+    profiled: bool,
+) -> tuple[Snapshot, Snapshot, Snapshot, float]:
+    """Start the generators together, snapshot the gateway at the window's start and end
+    and after the generators finished; the generators' CPU seconds in the window."""
     for p in procs:
         assert p.stdout is not None
         line = await asyncio.to_thread(p.stdout.readline)
@@ -656,7 +681,8 @@ async def _drive(
         assert p.stdin is not None
         p.stdin.write(f"GO {t0}\n")
         p.stdin.flush()
-    async with httpx.AsyncClient(timeout=30) as http:
+    # An overloaded gateway answers /metrics late; a minute is still an answer.
+    async with httpx.AsyncClient(timeout=60) as http:
         await asyncio.sleep(max(0.0, t0 + args.warmup - time.time()))
         a = await _snapshot(http, base, gw.pid)
         gen_a = sum(_proc_cpu_s(p.pid) for p in procs)
@@ -672,9 +698,7 @@ async def _drive(
             await asyncio.to_thread(p.wait)
         await asyncio.sleep(0.5)
         c = await _snapshot(http, base, gw.pid)  # after the tail: every frame counted
-    sub.cancel()
-    await asyncio.gather(sub, return_exceptions=True)
-    _figures(step, (a, b, c), gen_b - gen_a, results=results, received=received, args=args)
+    return a, b, c, gen_b - gen_a
 
 
 def _figures(
