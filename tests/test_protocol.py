@@ -293,6 +293,24 @@ def test_any_bytes_give_a_message_or_a_frame_error(data: bytes) -> None:
         check_payload(data, 1)
 
 
+def _outcome(decode: Any, data: bytes, limit: int) -> Any:
+    try:
+        return decode(data, limit)
+    except FrameError as exc:
+        return type(exc), str(exc)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    data=st.one_of(mutated(), st.binary(max_size=64)),
+    limit=st.sampled_from([protocol.MIN_MAX_FRAME_BYTES, 2048, protocol.MAX_FRAME_BYTES]),
+)
+def test_the_data_fast_path_decodes_exactly_as_the_general_path(data: bytes, limit: int) -> None:
+    fast = _outcome(decode_node_message, data, limit)
+    general = _outcome(protocol._decode_node_message, data, limit)
+    assert fast == general
+
+
 def test_a_message_over_the_configured_limit_is_refused_before_parsing() -> None:
     raw = b"\x00" * 3000
     with pytest.raises(errors.FrameTooLargeError):

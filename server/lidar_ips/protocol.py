@@ -679,6 +679,9 @@ def _check_rest(kind: MessageType, rest: bytes, declared: int) -> None:
         raise FrameLengthError(f"{kind.name}: {len(rest) - declared} bytes after the declared end")
 
 
+_DATA_STRUCT: Final = _STRUCTS[MessageType.DATA]
+
+
 def decode_node_message(
     data: bytes | bytearray | memoryview, max_frame_bytes: int = MAX_FRAME_BYTES
 ) -> NodeMessage:
@@ -687,6 +690,30 @@ def decode_node_message(
     ``max_frame_bytes``: the configured limit (at most MAX_FRAME_BYTES). The payload of a
     DATA frame is checked for length only; :func:`check_payload` walks its packets.
     """
+    size = len(data)
+    if DATA_HEADER_BYTES <= size <= min(max_frame_bytes, MAX_FRAME_BYTES):
+        # The gateway's hot path (every frame of every node): a DATA frame of our major, of
+        # a minor up to ours, whose lengths agree, is what the general path below would
+        # return; anything else goes there for its check and its error.
+        (magic, major, minor, kind, flags, header_len, seq, payload_len, count, clock,
+         dropped, uart) = _DATA_STRUCT.unpack_from(data)  # fmt: skip
+        if (
+            kind == MessageType.DATA
+            and magic == MAGIC
+            and major == VERSION_MAJOR
+            and minor <= VERSION_MINOR
+            and header_len == DATA_HEADER_BYTES
+            and payload_len == size - DATA_HEADER_BYTES
+        ):
+            payload = bytes(data[DATA_HEADER_BYTES:])
+            return DataFrame(seq, clock, count, payload, dropped, uart, flags, minor)
+    return _decode_node_message(data, max_frame_bytes)
+
+
+def _decode_node_message(
+    data: bytes | bytearray | memoryview, max_frame_bytes: int = MAX_FRAME_BYTES
+) -> NodeMessage:
+    """:func:`decode_node_message` for any message (the general path)."""
     kind, head, f, rest = _decode(
         data,
         (MessageType.DATA, MessageType.STATUS, MessageType.HELLO),

@@ -74,3 +74,34 @@ def test_a_clock_that_runs_wild_is_clamped_to_a_plausible_drift() -> None:
 def test_no_observation_no_mapping() -> None:
     with pytest.raises(ValueError, match="no observations"):
         NodeClock().to_gateway(0)
+
+
+def _reference_minima(pairs: list[tuple[float, float]], buckets: int) -> list[tuple[float, float]]:
+    """The bucket minima as the clock's docstring defines them, written plainly."""
+    t0, span = pairs[0][0], pairs[-1][0] - pairs[0][0]
+    n_b = buckets if span > 0 else 1
+    minima: list[tuple[float, float] | None] = [None] * n_b
+    for node_s, arrival_s in pairs:
+        b = min(int((node_s - t0) / span * n_b), n_b - 1) if span > 0 else 0
+        cur = minima[b]
+        if cur is None or arrival_s - node_s < cur[1]:
+            minima[b] = (node_s, arrival_s - node_s)
+    return [m for m in minima if m is not None]
+
+
+def test_the_fit_goes_through_the_lower_envelope_of_each_bucket() -> None:
+    clock = NodeClock(window_pairs=300)
+    pairs: list[tuple[float, float]] = []
+    for node_us, arrival, _ in _stream(4, 500, 30e-6, 3.0):
+        clock.observe(node_us, arrival)
+        pairs = [*pairs, (node_us * 1e-6, arrival)][-300:]
+    fit = clock._refit()
+    pts = _reference_minima(pairs, 8)
+    assert fit.pairs == 300 and len(pts) == 8
+    # on or below every minimum, touching one
+    gaps = [lag - (fit.to_gateway(x) - x) for x, lag in pts]
+    assert min(gaps) == pytest.approx(0.0, abs=1e-9) and all(g >= -1e-9 for g in gaps)
+    # and the least-squares slope through them (within the drift clamp)
+    xs, ys = np.array(pts).T
+    slope = np.polyfit(xs - xs.mean(), ys - ys.mean(), 1)[0]  # centred: lags are ~1.7e9 s
+    assert fit.drift == pytest.approx(max(-MAX_DRIFT, min(MAX_DRIFT, slope)), abs=1e-9)

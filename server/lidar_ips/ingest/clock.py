@@ -18,6 +18,7 @@ gateway could have had the sample, the same for every frame of the node. A node 
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -100,18 +101,24 @@ class NodeClock:
         return self._fit.to_gateway(node_clock_us * 1e-6)
 
     def _refit(self) -> ClockFit:
-        pairs = list(self._pairs)
+        pairs = self._pairs
         t0 = pairs[0][0]
         span = pairs[-1][0] - t0
         n_b = self._buckets if span > 0 else 1
-        minima: list[tuple[float, float] | None] = [None] * n_b
+        # The bucket minima. This loop runs over the whole window once a second for every
+        # node, so it is kept to plain locals (the gateway profile showed it at the top).
+        lags = [math.inf] * n_b
+        xs = [0.0] * n_b
+        last = n_b - 1
         for node_s, arrival_s in pairs:
-            b = min(int((node_s - t0) / span * n_b), n_b - 1) if span > 0 else 0
+            b = int((node_s - t0) / span * n_b) if span > 0 else 0
+            if b > last:  # noqa: PLR1730 (min() costs a call per pair)
+                b = last
             lag = arrival_s - node_s
-            cur = minima[b]
-            if cur is None or lag < cur[1]:
-                minima[b] = (node_s, lag)
-        pts = [m for m in minima if m is not None]
+            if lag < lags[b]:
+                lags[b] = lag
+                xs[b] = node_s
+        pts = [(x, lag) for x, lag in zip(xs, lags, strict=True) if lag != math.inf]
         if len(pts) < 2:
             return ClockFit(pts[0][1], 0.0, pts[0][0], len(pairs))
         # Least squares line lag = a + b (x - x_mean) through the bucket minima.
