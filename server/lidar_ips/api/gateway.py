@@ -84,6 +84,7 @@ class Gateway:
             observe_latency=metrics.latency.observe,
             count_pose=lambda q: metrics.poses.labels(quality=q).inc(),
             record_dir=settings.recordings_dir if settings.record_raw_streams else None,
+            null_engine=settings.engine == "none",
         )
         gw = cls(
             settings=settings,
@@ -97,6 +98,8 @@ class Gateway:
             owner=owner,
         )
         gw.background.append(asyncio.create_task(gw._retention_loop()))
+        if settings.engine == "none":
+            log.warning("engine = none: poses are stand-ins, not positions (a benchmark aid)")
         log.info(
             "lidar-ips %s gateway %s: database %s",
             __version__,
