@@ -342,7 +342,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     def banner(base: str) -> None:
         print(f"lidar-ips {__version__} gateway on {base}", flush=True)
-        print(f"  API docs: {base}/docs   health: {base}/healthz   metrics: {base}/metrics")
+        print(f"  floor plan: {base}/   API docs: {base}/docs   health: {base}/healthz")
 
     return _run(settings, plan, args.seconds, banner)
 
@@ -403,7 +403,7 @@ def _demo(args: argparse.Namespace) -> int:
     def banner(base: str) -> None:
         print(f"lidar-ips {__version__} demo gateway on {base} (data in {data_dir})", flush=True)
         print(f"  API docs: {base}/docs   live poses: ws{base[4:]}/api/v1/ws/poses")
-        print("  the floor-plan page arrives with the web step; Ctrl-C stops", flush=True)
+        print(f"  floor plan: {base}/ (sign in with the admin key below); Ctrl-C stops", flush=True)
 
     return _run(settings, plan, args.seconds, banner)
 
