@@ -13,6 +13,7 @@ from typing import Any
 from websockets.asyncio.client import connect
 
 from lidar_ips.core.calibration import Calibration
+from lidar_ips.core.engine import MAX_TRACK_GAP_S
 from lidar_ips.credentials import Role
 from lidar_ips.ingest.uplink import NodeUplink
 from lidar_ips.sim.x2_emulator import Capture
@@ -130,6 +131,10 @@ def test_calibration_run(tmp_path: Path) -> None:
             # Carried to the next point: here a new stream (boot) per point, so each capture's
             # clock can start at zero.
             for boot, point in enumerate(("N", "J"), 2):
+                # Carried to the next mark: a node is off its stream for a while (here it
+                # teleports, so the pause must be long enough, MAX_TRACK_GAP_S, for the
+                # engine to re-acquire rather than track a jump of a metre).
+                await asyncio.sleep(MAX_TRACK_GAP_S + 0.5)
                 await api.ok("POST", f"{url}/point", Role.operator, json={"point": point})
                 cap = _capture(f"static:{point}", seconds=3.0, seed=2)
                 await _stand(api, token, cap, NodeUplink(boot_id=boot))
