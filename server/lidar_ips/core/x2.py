@@ -962,13 +962,15 @@ class RevolutionAssembler:
         cum = np.zeros(n + 1, np.int64)
         np.cumsum(np.where(batch.ring_start, 0, batch.lsn), out=cum[1:])
         prev = 0
-        counts = cum.tolist()
         for r in np.flatnonzero(batch.ring_start).tolist():
-            if self._started and self._ordinary + counts[r] - counts[prev] < self.min_samples:
-                self.stats.short_revolutions += 1  # too soon: damage, not a revolution
-                continue
+            # The packets before this ring start go in first (closing the open revolution
+            # wherever it reaches max_samples), so that the test below sees the same state
+            # however the stream was cut into batches.
             self._append(batch, cum, prev, r, out)
             prev = r
+            if self._started and self._ordinary < self.min_samples:
+                self.stats.short_revolutions += 1  # too soon: damage, not a revolution
+                continue
             t_ring = float(batch.t_s[batch.first_sample[r]])
             freq = float(batch.freq_hz[r])
             rev = self._close(closing_t=t_ring, reported=freq)
