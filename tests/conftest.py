@@ -16,10 +16,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 from sqlalchemy import text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.ext.asyncio import create_async_engine
+
+# Property tests are seeded like the rest of the suite: the same examples on every run, so
+# a red CI is a regression, not the luck of a draw. HYPOTHESIS_PROFILE=explore draws new
+# examples each run (what a developer does after touching a parser), and scripts/fuzz runs
+# 100,000 mutated cases per parser.
+settings.register_profile("seeded", derandomize=True, deadline=None)
+settings.register_profile("explore", derandomize=False, deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "seeded"))
 
 PG_ADMIN_URL = os.environ.get("TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 
