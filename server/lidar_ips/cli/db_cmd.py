@@ -50,9 +50,11 @@ def register(sub: Any) -> None:
     check.set_defaults(func=_check_config)
 
 
-def _settings(args: argparse.Namespace) -> Settings:
+def _settings(args: argparse.Namespace, **overrides: Any) -> Settings:
+    """The settings of ``--config`` (if the command has it), the environment and
+    ``overrides``; every problem printed on its own line with the command's prefix."""
     try:
-        return load_settings(args.config)
+        return load_settings(getattr(args, "config", None), **overrides)
     except SettingsError as exc:
         # One line per problem, each with the command's prefix (main prints only one).
         lines = str(exc).splitlines() or ["invalid settings"]

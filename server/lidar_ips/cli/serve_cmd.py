@@ -143,19 +143,13 @@ def register(sub: Any) -> None:
 
 
 def _load(args: argparse.Namespace, **overrides: Any) -> Any:
-    from lidar_ips.settings import load_settings
+    from lidar_ips.cli.db_cmd import _settings
 
     for name in ("host", "port"):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
-    try:
-        return load_settings(getattr(args, "config", None), **overrides)
-    except SettingsError as exc:
-        lines = str(exc).splitlines() or ["invalid settings"]
-        for line in lines[:-1]:
-            print(f"lidar-ips {args.command}: error: {line}", file=sys.stderr)
-        raise SettingsError(lines[-1]) from exc
+    return _settings(args, **overrides)
 
 
 def _configure_logging(settings: Any) -> None:
