@@ -76,7 +76,6 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from lidar_ips.credentials import Role, new_api_key, new_node_token
-from lidar_ips.ingest.engine_pool import NULL_REVOLUTION_US
 from lidar_ips.ingest.sim_source import walking_paths
 from lidar_ips.ingest.uplink import NodeUplink, UplinkConfig
 from lidar_ips.protocol import (
@@ -205,22 +204,6 @@ def _completions(replay: Replay, first: int) -> dict[int, list[int]]:
     return out
 
 
-def _null_completions(replay: Replay, first: int, clock0_us: int) -> dict[int, list[int]]:
-    """The same for the gateway's ``engine = none`` stand-in: revolution r is published on
-    the first frame stamped at or after the r-th multiple of NULL_REVOLUTION_US (node clock,
-    which is the engine's time on a node's first stream) after its first frame's stamp."""
-    out: dict[int, list[int]] = {}
-    nxt = ((clock0_us + replay.stamp_us[first]) // NULL_REVOLUTION_US + 1) * NULL_REVOLUTION_US
-    rev = 0
-    for k in range(first, len(replay.frames)):
-        t = clock0_us + replay.stamp_us[k]
-        while t >= nxt:
-            out.setdefault(k, []).append(rev)
-            rev += 1
-            nxt += NULL_REVOLUTION_US
-    return out
-
-
 async def _open(node: _Node, ws_base: str) -> None:
     url = f"{ws_base}/api/v1/nodes/{node.name}/stream"
     headers = {"Authorization": f"Bearer {node.token}"}
@@ -275,10 +258,8 @@ async def _generate(spec: dict[str, Any]) -> dict[str, Any]:
         node.start_wall = t0 + (i % 97) / 97 * 0.03
         r, node.k = node.replay, node.first
         node.clock0_us = round(node.start_wall * 1e6) - r.send_us[node.first]
-        if spec["engine"] == "none":
-            node.completes = _null_completions(r, node.first, node.clock0_us)
-        else:
-            node.completes = _completions(r, node.first)
+        # The engine and its ``none`` stand-in both close a revolution at each ring start.
+        node.completes = _completions(r, node.first)
         heapq.heappush(heap, (node.start_wall, i))
     sent = 0
     while heap:

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from lidar_ips import errors, protocol
 from lidar_ips.core import x2
+from lidar_ips.core.x2 import encode_packet, ring_start_packet
 from lidar_ips.errors import FrameError
 from lidar_ips.protocol import (
     Ack,
@@ -315,3 +316,13 @@ def test_a_message_over_the_configured_limit_is_refused_before_parsing() -> None
     raw = b"\x00" * 3000
     with pytest.raises(errors.FrameTooLargeError):
         decode_node_message(raw, max_frame_bytes=2048)
+
+
+def test_check_payload_says_whether_a_ring_start_packet_is_in_the_frame() -> None:
+    plain = encode_packet(0x00, 0x0101, 0x0201, [1000, 1001])
+    start = ring_start_packet(10.0, freq_hz=6.0)
+    assert check_payload(plain + plain, 2) is False
+    assert check_payload(plain + start, 2) is True
+    assert check_payload(start, 1) is True
+    # CT bits 7..1 without bit 0 (a frequency field on an ordinary packet) is no ring start
+    assert check_payload(encode_packet(0x3C, 0x0101, 0x0201, [1000]), 1) is False

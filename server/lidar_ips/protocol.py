@@ -754,14 +754,16 @@ def decode_gateway_message(data: bytes | bytearray | memoryview) -> GatewayMessa
     return Ack(**f, flags=flags, minor=minor)
 
 
-def check_payload(payload: bytes, packet_count: int) -> None:
-    """Check that ``payload`` is ``packet_count`` whole X2 packets back to back.
+def check_payload(payload: bytes, packet_count: int) -> bool:
+    """Check that ``payload`` is ``packet_count`` whole X2 packets back to back; True when
+    one of them is a ring start (CT bit 0: the packet that completes a revolution).
 
     Walks the ``AA 55`` headers by their LSN (no checksums: the X2 decoder counts those).
     Raises ``FramePayloadError`` naming the first packet that breaks the chain.
     """
     at = 0
     n = 0
+    ring = False
     size = len(payload)
     while at < size:
         if size - at < X2_PACKET_HEADER_BYTES:
@@ -780,10 +782,12 @@ def check_payload(payload: bytes, packet_count: int) -> None:
             raise FramePayloadError(
                 f"packet {n} at byte {at}: ends at byte {end}, after the payload's {size}"
             )
+        ring = ring or bool(payload[at + 2] & 1)
         at = end
         n += 1
     if n != packet_count:
         raise FramePayloadError(f"payload holds {n} packets, the header says {packet_count}")
+    return ring
 
 
 # --------------------------------------------------------------------------- C header

@@ -9,9 +9,10 @@ from functools import cache
 from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.ingest.engine_pool import (
+    HOLD_MAX_BYTES,
+    HOLD_MAX_S,
     NULL_ENGINE_STATE,
     NULL_REFS_OBSERVED,
-    NULL_REVOLUTION_US,
     Chunk,
     EnginePool,
     JobResult,
@@ -193,17 +194,23 @@ def test_a_stream_break_flushes_the_tail_and_a_state_comes_with_the_next_result(
     assert sum(p.has_fix for p in poses) >= len(poses) - 4  # acquisition, then a fix each
 
 
-def test_the_null_processor_publishes_one_fixed_pose_per_sixth_of_a_second_of_stamps() -> None:
+def _packets(*ring: bool) -> bytes:
+    """X2 packets of one sample each; ``True`` marks a ring start (CT bit 0)."""
+    return b"".join(bytes([0xAA, 0x55, int(r), 1]) + bytes(8) for r in ring)
+
+
+def test_the_null_processor_publishes_one_fixed_pose_per_ring_start() -> None:
     site = SCENE.site
     ids = tuple(r.id for r in site.reference_points)
     proc = NullProcessor(ids, site.ref_xy())
-    us = NULL_REVOLUTION_US
-    # Stamps from just before the 10th boundary up to 3 boundaries later, in uneven chunks;
-    # a chunk without a stamp or without bytes moves nothing.
-    stamps = [10 * us - 5, 10 * us + 7, 11 * us - 1, 11 * us, 12 * us + 9, 13 * us + 1]
-    poses, stats = proc.process([(b"x", t) for t in stamps[:2]] + [(b"", 99 * us), (b"x", None)])
-    poses += proc.process([(b"x", t) for t in stamps[2:]])[0]
-    assert [p.t_s for p in poses] == [k * us * 1e-6 for k in (10, 11, 12, 13)]
+    # The stream's very first packet is a ring start: it closes nothing (an empty revolution,
+    # as for the decoder). Then ring starts mid-chunk, at a chunk's start and two in a chunk;
+    # a chunk without bytes, and bytes that are not packets, move nothing.
+    poses, stats = proc.process(
+        [(_packets(True, False, True), 10), (b"", 99), (_packets(False), 20), (b"junk", 30)]
+    )
+    poses += proc.process([(_packets(True, False), 40), (_packets(True, True), None)])[0]
+    assert [round(p.t_s * 1e6) for p in poses] == [10, 40, 0, 0]
     assert [p.revolution for p in poses] == [0, 1, 2, 3]
     assert stats.as_dict() == DecodeStats().as_dict()
     cx, cy = site.ref_xy().mean(axis=0)
@@ -216,3 +223,63 @@ def test_the_null_processor_publishes_one_fixed_pose_per_sixth_of_a_second_of_st
     assert all(r.used and r.residual_mm is not None and abs(r.residual_mm) < 1e-9 for r in rows)
     assert proc.finish()[0] == []
     assert proc.checkpoint() == {NULL_ENGINE_STATE: True, "revolutions": 4}
+
+
+class _Counting(NodeProcessor):
+    """Records the chunks of every job (no engine)."""
+
+    def __init__(self) -> None:
+        self.jobs: list[list[Chunk]] = []
+
+    def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
+        self.jobs.append(list(chunks))
+        return [], DecodeStats()
+
+    def finish(self) -> tuple[list[PoseRecord], DecodeStats]:
+        return [], DecodeStats()
+
+    def checkpoint(self) -> dict[str, object]:
+        return {}
+
+
+def _counting_pool() -> tuple[EnginePool, _Counting]:
+    proc = _Counting()
+    pool = EnginePool(lambda res: None, workers=1)
+    pool.add_node("n", lambda: proc)
+    return pool, proc
+
+
+def test_chunks_without_a_ring_start_wait_for_the_one_that_completes_a_revolution() -> None:
+    async def main() -> None:
+        pool, proc = _counting_pool()
+        for i in range(5):
+            pool.submit("n", bytes([i]) * 10, i, complete=False)
+            await asyncio.sleep(0.01)
+        assert proc.jobs == []  # held: none of them can complete a revolution
+        pool.submit("n", b"\xff" * 10, 5, complete=True)
+        await pool.drain("n")
+        assert [len(j) for j in proc.jobs] == [6]  # one job, every chunk in order
+        assert [t for _, t in proc.jobs[0]] == [0, 1, 2, 3, 4, 5]
+        await pool.close()
+
+    asyncio.run(main())
+
+
+def test_held_chunks_go_after_the_hold_time_or_the_byte_bound_or_a_drain() -> None:
+    async def main() -> None:
+        pool, proc = _counting_pool()
+        pool.submit("n", b"a" * 10, 0, complete=False)
+        await asyncio.sleep(HOLD_MAX_S + 0.2)
+        assert [len(j) for j in proc.jobs] == [1]  # the hold timer started it
+
+        pool.submit("n", b"b" * (HOLD_MAX_BYTES // 2), 1, complete=False)
+        pool.submit("n", b"c" * (HOLD_MAX_BYTES // 2), 2, complete=False)
+        await asyncio.sleep(0.05)
+        assert [len(j) for j in proc.jobs] == [1, 2]  # the byte bound started it
+
+        pool.submit("n", b"d" * 10, 3, complete=False)
+        await asyncio.wait_for(pool.drain("n"), HOLD_MAX_S / 2)  # a drain does not wait
+        assert [len(j) for j in proc.jobs] == [1, 2, 1]
+        await pool.close()
+
+    asyncio.run(main())

@@ -297,7 +297,10 @@ def _run(settings: Any, plan: Plan, seconds_: float | None, banner: Callable[[st
     state: dict[str, Any] = {}
     attach = _attach(plan, state)
     try:
-        stop = asyncio.run(run_gateway(settings, attach, seconds=seconds_, on_listening=banner))
+        import uvloop
+
+        with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+            stop = runner.run(run_gateway(settings, attach, seconds=seconds_, on_listening=banner))
     except OSError as exc:
         raise SettingsError(
             f"cannot listen on {settings.host}:{settings.port}: {exc.strerror or exc}"

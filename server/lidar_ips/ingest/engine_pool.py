@@ -8,6 +8,12 @@ to a thread pool with three guarantees:
 - **Order per node.** At most one job per node is in flight; bytes that arrive meanwhile
   queue and go, coalesced, into the node's next job. An engine is never entered by two
   threads and sees its stream in arrival order. Different nodes run in parallel.
+- **One job a revolution, not one a frame.** A node sends ~35 frames a second and the engine
+  can only produce a pose when a revolution completes, which takes a ring-start packet. A
+  chunk submitted with ``complete=False`` (the link saw no ring start in it) is held until
+  one that may complete a revolution arrives, ``HOLD_MAX_BYTES`` are held, or the oldest
+  held chunk is ``HOLD_MAX_S`` old; a pose is never later for it, and the thread hand-off
+  (a wake-up of a worker and of the loop) is paid ~6 times a second instead of ~35.
 - **Ingest never waits.** :meth:`EnginePool.submit` only appends to a queue and returns. When
   a node's queue exceeds ``max_pending_bytes`` (its engine cannot keep up: an overloaded
   box, a pathological scan), the oldest queued chunks are dropped and counted
@@ -104,10 +110,27 @@ class NodeProcessor:
         return self.engine.to_state()
 
 
-NULL_REVOLUTION_US = 166_667
-"""One revolution of an X2 at 6 Hz, us: the pose rate of :class:`NullProcessor`."""
+HOLD_MAX_BYTES = 4096
+"""Held chunks of a node beyond which a job starts anyway (~3.5 revolutions of X2 data)."""
+HOLD_MAX_S = 0.25
+"""Age of the oldest held chunk beyond which a job starts anyway (a stream without ring
+starts, or one that stopped: its counters and partial data still reach the engine)."""
+
 NULL_REFS_OBSERVED = 3
 """References a :class:`NullProcessor` pose observes (one measurement row each)."""
+
+
+def _ring_start_packets(data: bytes) -> list[bool]:
+    """One entry per ring-start packet of ``data`` (whole X2 packets back to back, as
+    :func:`~lidar_ips.protocol.check_payload` let in): True for the chunk's first packet.
+    Stops at the first byte that is not a packet header (a payload the link could not walk)."""
+    out: list[bool] = []
+    at = 0
+    while at + 4 <= len(data) and data[at] == 0xAA and data[at + 1] == 0x55:
+        if data[at + 2] & 1:
+            out.append(at == 0)
+        at += 10 + 2 * data[at + 3]
+    return out
 
 
 class NullProcessor(NodeProcessor):
@@ -117,8 +140,10 @@ class NullProcessor(NodeProcessor):
 
     It decodes nothing: one fixed pose (quality ``ok``, at the centroid of the references,
     the first :data:`NULL_REFS_OBSERVED` of them observed at their true range, so storage
-    writes as many rows as for a real fix) each time the chunks' stamps cross a multiple of
-    :data:`NULL_REVOLUTION_US` (engine time, us), which is ~6 Hz for a live node.
+    writes as many rows as for a real fix) for each ring-start packet (CT bit 0) in the
+    chunks, stamped with its chunk's stamp: where and when the real decoder closes a
+    revolution, so the hand-off, push and storage see the same rhythm as with the engine.
+    The stream's very first packet closes nothing (as for the decoder: an empty revolution).
     """
 
     def __init__(self, ref_ids: tuple[str, ...], ref_xy: npt.ArrayLike) -> None:
@@ -126,18 +151,17 @@ class NullProcessor(NodeProcessor):
         self._ref_ids = ref_ids
         self._ref_xy = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
         self.revolutions = 0
-        self._next_us: int | None = None
+        self._started = False
 
     def process(self, chunks: list[Chunk]) -> tuple[list[PoseRecord], DecodeStats]:
         poses: list[PoseRecord] = []
         for data, t_us in chunks:
-            if t_us is None or not data:
+            if not data:
                 continue
-            if self._next_us is None:
-                self._next_us = (t_us // NULL_REVOLUTION_US + 1) * NULL_REVOLUTION_US
-            while t_us >= self._next_us:
-                poses.append(self._pose(self._next_us))
-                self._next_us += NULL_REVOLUTION_US
+            for first in _ring_start_packets(data):
+                if self._started or not first:
+                    poses.append(self._pose(0 if t_us is None else t_us))
+            self._started = True
         return poses, DecodeStats()
 
     def _pose(self, t_us: int) -> PoseRecord:
@@ -235,6 +259,10 @@ class _Node:
     factory: Callable[[], NodeProcessor]
     pending: deque[Chunk] = field(default_factory=deque)
     running: bool = False
+    urgent: bool = False
+    """A pending chunk may complete a revolution: start a job as soon as none runs."""
+    drainers: int = 0
+    """Callers of :meth:`EnginePool.drain` waiting: nothing is held meanwhile."""
     closing: bool = False
     want_state: bool = False
     oldest_submit_s: float = 0.0
@@ -289,16 +317,24 @@ class EnginePool:
 
     # ------------------------------------------------------------------ data
 
-    def submit(self, node_id: str, data: bytes, t_us: int | None) -> None:
-        """Queue ``data`` (stamped ``t_us``, node clock) for ``node_id``; never blocks."""
+    def submit(self, node_id: str, data: bytes, t_us: int | None, *, complete: bool = True) -> None:
+        """Queue ``data`` (stamped ``t_us``, node clock) for ``node_id``; never blocks.
+
+        ``complete=False``: the chunk cannot complete a revolution (no ring-start packet in
+        it), so it may be held for the node's next job (module docstring).
+        """
         node = self._nodes.get(node_id)
         if node is None or node.closing:
             raise LidarIpsError(f"node {node_id!r} is not attached to the engine pool")
         if not data:
             return
+        now = time.monotonic()
         if not node.pending:
-            node.oldest_submit_s = time.monotonic()
+            node.oldest_submit_s = now
+            if not complete:
+                asyncio.get_running_loop().call_later(HOLD_MAX_S, self._held_too_long, node)
         node.pending.append((data, t_us))
+        node.urgent = node.urgent or complete
         st = node.stats
         st.pending_bytes += len(data)
         # Drop the oldest chunks, never the newest: a live map wants the latest revolutions.
@@ -308,8 +344,20 @@ class EnginePool:
             st.dropped_bytes += len(old)
             st.dropped_chunks += 1
         st.max_pending_bytes_seen = max(st.max_pending_bytes_seen, st.pending_bytes)
-        if not node.running:
+        if not node.running and (
+            node.urgent
+            or st.pending_bytes >= HOLD_MAX_BYTES
+            or now - node.oldest_submit_s >= HOLD_MAX_S
+        ):
             self._start(node_id, node)
+
+    def _held_too_long(self, node: _Node) -> None:
+        """The hold timer of a node's oldest held chunk: start its job if none did since."""
+        if node.pending and not node.running and not node.closing:
+            for node_id, n in self._nodes.items():
+                if n is node:
+                    self._start(node_id, node)
+                    return
 
     def break_stream(self, node_id: str) -> None:
         """The node's byte stream ended and a new one begins (``STREAM_BREAK``)."""
@@ -317,6 +365,7 @@ class EnginePool:
         if not node.pending:
             node.oldest_submit_s = time.monotonic()
         node.pending.append(STREAM_BREAK)
+        node.urgent = True
         if not node.running:
             self._start(node_id, node)
 
@@ -331,9 +380,15 @@ class EnginePool:
     async def drain(self, node_id: str) -> None:
         """Wait until everything submitted for ``node_id`` so far has been processed."""
         node = self._nodes[node_id]
-        while node.running or node.pending:
-            node.idle.clear()
-            await node.idle.wait()
+        node.drainers += 1  # held chunks go at once while someone waits for them
+        try:
+            if node.pending and not node.running:
+                self._start(node_id, node)
+            while node.running or node.pending:
+                node.idle.clear()
+                await node.idle.wait()
+        finally:
+            node.drainers -= 1
 
     async def remove_node(self, node_id: str) -> dict[str, Any] | None:
         """Process what is queued, flush the stream's end, detach; returns the final engine
@@ -369,6 +424,7 @@ class EnginePool:
         node.pending.clear()
         size = sum(len(c[0]) for c in chunks)
         node.stats.pending_bytes = 0
+        node.urgent = False
         node.running = True
         node.idle.clear()
         want_state, node.want_state = node.want_state, False
@@ -405,7 +461,14 @@ class EnginePool:
             self._on_result(
                 JobResult(node_id, poses, stats, size, state=state, submitted_s=submitted)
             )
-        if (node.pending or node.want_state) and not node.closing:
+        held_long = node.pending and (
+            node.stats.pending_bytes >= HOLD_MAX_BYTES
+            or time.monotonic() - node.oldest_submit_s >= HOLD_MAX_S
+        )
+        go = node.urgent or node.want_state or held_long or (node.drainers and node.pending)
+        if go and not node.closing:
             self._start(node_id, node)
+        elif node.pending and not node.closing:
+            pass  # held: the next complete chunk, or the hold timer, starts the job
         else:
             node.idle.set()

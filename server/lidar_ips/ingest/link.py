@@ -151,13 +151,15 @@ class Delivery:
     """One DATA frame accepted in order: its payload goes to the decoder and the recorder.
 
     ``gateway_time_s``: the frame's first sample in gateway time (s since the epoch), from
-    the node clock's fit at arrival.
+    the node clock's fit at arrival. ``ring_start``: the payload holds a ring-start packet
+    (so it may complete a revolution), or could not be walked (then it is assumed to).
     """
 
     boot_id: int
     frame: DataFrame
     arrival_s: float
     gateway_time_s: float
+    ring_start: bool = True
 
 
 @dataclass(frozen=True)
@@ -364,8 +366,9 @@ class GatewayLink:
         if seq > self.next_seq:
             self._gap(ev, self.next_seq, seq - 1)
         self.next_seq = seq + 1
+        ring_start = True
         try:
-            check_payload(frame.payload, frame.packet_count)
+            ring_start = check_payload(frame.payload, frame.packet_count)
         except FrameError as exc:
             # Delivered anyway: the decoder resynchronises and keeps the good packets.
             c.payload_errors += 1
@@ -375,7 +378,13 @@ class GatewayLink:
         c.node_dropped_packets += frame.dropped_packets
         c.node_uart_errors += frame.uart_errors
         fit = self.clock.observe(frame.node_clock_us, now_s)
-        d = Delivery(self.boot_id, frame, now_s, fit.to_gateway(frame.node_clock_us * 1e-6))
+        d = Delivery(
+            self.boot_id,
+            frame,
+            now_s,
+            fit.to_gateway(frame.node_clock_us * 1e-6),
+            ring_start,
+        )
         ev.deliveries.append(d)
         if self.config.decode:
             self._pending.append(d)

@@ -203,7 +203,7 @@ class NodeSession:
             engine_us = d.frame.node_clock_us + stream.offset_us
             self._last_engine_us = max(self._last_engine_us, engine_us)
             self._last_gateway_s = d.gateway_time_s
-            self.pool.submit(self.ctx.name, d.frame.payload, engine_us)
+            self.pool.submit(self.ctx.name, d.frame.payload, engine_us, complete=d.ring_start)
             if self.record_dir is not None:
                 self._record(d.boot_id, d.frame.node_clock_us, d.frame.payload)
         if ev.deliveries and self._streams:

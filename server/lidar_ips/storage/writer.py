@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 from collections import deque
@@ -44,7 +45,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import insert
 from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
@@ -81,11 +81,26 @@ class PoseWrite:
     refs_used: tuple[str, ...]
     node_t_s: float | None = None
 
-    def row(self) -> dict[str, Any]:
-        # Not dataclasses.asdict: it deep-copies, and cost 40 % of a batch in the benchmark.
-        out = {name: getattr(self, name) for name in _POSE_FIELDS}
-        out["refs_used"] = list(self.refs_used)
-        return out
+    def row(self) -> tuple[Any, ...]:
+        """The row's values in the order of :data:`_POSE_FIELDS` (the driver's executemany)."""
+        return (
+            self.node_id,
+            self.site_id,
+            self.t_us,
+            self.revolution,
+            self.quality,
+            self.x_mm,
+            self.y_mm,
+            self.heading_deg,
+            self.sigma_mm,
+            self.cov_xx,
+            self.cov_xy,
+            self.cov_yy,
+            self.residual_rms_mm,
+            # The JSON column's text, as SQLAlchemy's JSON type would have serialised it.
+            json.dumps(list(self.refs_used)),
+            self.node_t_s,
+        )
 
 
 @dataclass(frozen=True)
@@ -104,15 +119,44 @@ class MeasurementWrite:
     residual_mm: float | None = None
     n_samples: int | None = None
 
-    def row(self) -> dict[str, Any]:
-        return {name: getattr(self, name) for name in _MEASUREMENT_FIELDS}
+    def row(self) -> tuple[Any, ...]:
+        """The row's values in the order of :data:`_MEASUREMENT_FIELDS`."""
+        return (
+            self.node_id,
+            self.t_us,
+            self.ref_id,
+            self.used,
+            self.reason,
+            self.detail,
+            self.range_mm,
+            self.x2_angle_deg,
+            self.sigma_mm,
+            self.residual_mm,
+            self.n_samples,
+        )
 
 
 _POSE_FIELDS = tuple(f.name for f in fields(PoseWrite))
 _MEASUREMENT_FIELDS = tuple(f.name for f in fields(MeasurementWrite))
-# Core INSERTs of the tables, not the ORM's bulk path (which costs per row in Python).
 _POSES = Base.metadata.tables[PoseRow.__tablename__]
 _MEASUREMENTS = Base.metadata.tables[RangeMeasurementRow.__tablename__]
+
+
+def _placeholders(paramstyle: str, n: int) -> str:
+    if paramstyle == "qmark":
+        return ", ".join("?" * n)
+    if paramstyle == "numeric_dollar":
+        return ", ".join(f"${i + 1}" for i in range(n))
+    if paramstyle in ("format", "pyformat"):
+        return ", ".join(["%s"] * n)
+    raise StorageError(f"unsupported DBAPI paramstyle {paramstyle!r}")
+
+
+def _insert_sql(table: str, columns: Sequence[str], paramstyle: str) -> str:
+    return (
+        f"INSERT INTO {table} ({', '.join(columns)}) "
+        f"VALUES ({_placeholders(paramstyle, len(columns))})"
+    )
 
 
 @dataclass(frozen=True)
@@ -421,13 +465,26 @@ class BatchedWriter:
         measurements: Sequence[MeasurementWrite],
         checkpoints: Mapping[int, CheckpointWrite],
     ) -> None:
-        if poses:
-            await session.execute(insert(_POSES), [p.row() for p in poses])
-        if measurements:
-            await session.execute(insert(_MEASUREMENTS), [m.row() for m in measurements])
+        # Poses and measurements are the bulk of the gateway's writes (500 nodes at 6 Hz:
+        # 3,000 poses and ~10,000 measurements a second). They go as plain tuples to the
+        # driver's executemany (SQLAlchemy's exec_driver_sql: no statement compilation and
+        # no per-row parameter processing, which cost ~100 us a pose on the event loop and
+        # held PostgreSQL at 2,900 poses/s); the rows carry no Python-side defaults, and
+        # errors are still wrapped in SQLAlchemy's exceptions (the row-by-row retry below).
+        conn = await session.connection()
+        style = conn.dialect.paramstyle
         if checkpoints:
             rows = [c.row() for c in checkpoints.values()]
             await session.execute(checkpoint_upsert(session, rows))
+        if poses:
+            await conn.exec_driver_sql(
+                _insert_sql(_POSES.name, _POSE_FIELDS, style), [p.row() for p in poses]
+            )
+        if measurements:
+            await conn.exec_driver_sql(
+                _insert_sql(_MEASUREMENTS.name, _MEASUREMENT_FIELDS, style),
+                [m.row() for m in measurements],
+            )
 
     async def _write_rows(
         self,
