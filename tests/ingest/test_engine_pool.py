@@ -283,3 +283,24 @@ def test_held_chunks_go_after_the_hold_time_or_the_byte_bound_or_a_drain() -> No
         await pool.close()
 
     asyncio.run(main())
+
+
+def test_a_hold_timer_does_not_start_a_later_hold_early() -> None:
+    """A hold that went out with a ring start leaves its timer behind; when it fires it must
+    not start the next hold's chunks (that would split a revolution over two jobs)."""
+
+    async def main() -> None:
+        pool, proc = _counting_pool()
+        step = HOLD_MAX_S / 5
+        pool.submit("n", b"a", 0, complete=False)  # hold 1 and its timer (fires at 5 steps)
+        await asyncio.sleep(step)
+        pool.submit("n", b"b", 1, complete=True)  # a ring start: hold 1 goes now
+        await asyncio.sleep(2 * step)
+        pool.submit("n", b"c", 2, complete=False)  # hold 2, 3 steps in
+        await asyncio.sleep(3 * step)  # hold 1's timer has fired meanwhile
+        assert [len(j) for j in proc.jobs] == [2]
+        await asyncio.sleep(3 * step)  # hold 2's own timer (8 steps in) starts it
+        assert [len(j) for j in proc.jobs] == [2, 1]
+        await pool.close()
+
+    asyncio.run(main())

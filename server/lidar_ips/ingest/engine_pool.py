@@ -73,7 +73,9 @@ class JobResult:
     state: dict[str, Any] | None = None
     """The engine's state after the job, when asked for (:meth:`EnginePool.request_state`)."""
     submitted_s: float = 0.0
-    """``time.monotonic()`` when the oldest chunk of the job was submitted (for latency)."""
+    """``time.monotonic()`` when the job's oldest chunk that could complete a revolution
+    (a ring start) was submitted, or its oldest chunk when none could: a pose's latency
+    counts from the frame that completed it, not from the chunks held for it."""
 
 
 class NodeProcessor:
@@ -255,6 +257,7 @@ class NodeQueueStats:
 
 @dataclass
 class _Node:
+    node_id: str
     processor: NodeProcessor
     factory: Callable[[], NodeProcessor]
     pending: deque[Chunk] = field(default_factory=deque)
@@ -266,6 +269,8 @@ class _Node:
     closing: bool = False
     want_state: bool = False
     oldest_submit_s: float = 0.0
+    urgent_since_s: float = 0.0
+    """When the oldest pending chunk that may complete a revolution came (while urgent)."""
     stats: NodeQueueStats = field(default_factory=NodeQueueStats)
     idle: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -300,7 +305,7 @@ class EnginePool:
         """Start processing ``node_id`` with a processor from ``factory`` (kept for restarts)."""
         if node_id in self._nodes:
             raise LidarIpsError(f"node {node_id!r} is already attached to the engine pool")
-        node = _Node(processor=factory(), factory=factory)
+        node = _Node(node_id, processor=factory(), factory=factory)
         node.idle.set()
         self._nodes[node_id] = node
 
@@ -332,9 +337,12 @@ class EnginePool:
         if not node.pending:
             node.oldest_submit_s = now
             if not complete:
-                asyncio.get_running_loop().call_later(HOLD_MAX_S, self._held_too_long, node)
+                asyncio.get_running_loop().call_later(
+                    HOLD_MAX_S, self._held_too_long, node, node.oldest_submit_s
+                )
         node.pending.append((data, t_us))
-        node.urgent = node.urgent or complete
+        if complete and not node.urgent:
+            node.urgent, node.urgent_since_s = True, now
         st = node.stats
         st.pending_bytes += len(data)
         # Drop the oldest chunks, never the newest: a live map wants the latest revolutions.
@@ -351,13 +359,15 @@ class EnginePool:
         ):
             self._start(node_id, node)
 
-    def _held_too_long(self, node: _Node) -> None:
-        """The hold timer of a node's oldest held chunk: start its job if none did since."""
+    def _held_too_long(self, node: _Node, since_s: float) -> None:
+        """The hold timer of the chunks held since ``since_s``: start their job if none did
+        since. A timer whose hold already went out in a job (a newer hold began) does
+        nothing: that hold has its own timer, and starting it early would split a
+        revolution over two jobs again."""
+        if node.oldest_submit_s != since_s:
+            return
         if node.pending and not node.running and not node.closing:
-            for node_id, n in self._nodes.items():
-                if n is node:
-                    self._start(node_id, node)
-                    return
+            self._start(node.node_id, node)
 
     def break_stream(self, node_id: str) -> None:
         """The node's byte stream ended and a new one begins (``STREAM_BREAK``)."""
@@ -365,7 +375,8 @@ class EnginePool:
         if not node.pending:
             node.oldest_submit_s = time.monotonic()
         node.pending.append(STREAM_BREAK)
-        node.urgent = True
+        if not node.urgent:
+            node.urgent, node.urgent_since_s = True, time.monotonic()
         if not node.running:
             self._start(node_id, node)
 
@@ -424,11 +435,13 @@ class EnginePool:
         node.pending.clear()
         size = sum(len(c[0]) for c in chunks)
         node.stats.pending_bytes = 0
+        # A pose's latency counts from the chunk that completed its revolution (the oldest
+        # such chunk in the job, so never less); chunks held before it waited by design.
+        submitted = node.urgent_since_s if node.urgent else node.oldest_submit_s
         node.urgent = False
         node.running = True
         node.idle.clear()
         want_state, node.want_state = node.want_state, False
-        submitted = node.oldest_submit_s
         loop = asyncio.get_running_loop()
         fut = loop.run_in_executor(self._executor, _job, node.processor, chunks, want_state)
         fut.add_done_callback(lambda f: self._done(node_id, node, f, size, submitted))

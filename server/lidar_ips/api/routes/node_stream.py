@@ -164,16 +164,36 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
             return False
         return True
 
+    m = gw.metrics
+    received_bytes = 0
+    c0 = session.link.counters  # a session (and its link) can outlive one connection
+    published = [c0.frames, c0.duplicates, c0.frames_lost, 0]  # what the metrics hold already
+
+    def publish_counts() -> None:
+        # Counters go to the metrics once per tick, not per frame (each inc takes a lock).
+        c = session.link.counters
+        now_counts = (c.frames, c.duplicates, c.frames_lost, received_bytes)
+        for i, (metric, value) in enumerate(
+            zip(
+                (m.frames, m.duplicate_frames, m.lost_frames, m.frame_bytes),
+                now_counts,
+                strict=True,
+            )
+        ):
+            if value != published[i]:
+                metric.inc(value - published[i])
+                published[i] = value
+
     async def ticker() -> None:
         while True:
             await asyncio.sleep(TICK_S)
+            publish_counts()
             if not await send(session.poll(time.time())):
                 return
 
     tick = asyncio.create_task(ticker())
     close_code: int | None = None
     close_reason = ""
-    m = gw.metrics
     try:
         while True:
             msg = await websocket.receive()
@@ -184,21 +204,12 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
             data = msg.get("bytes")
             if data is None:  # a text message: not our protocol
                 data = str(msg.get("text", "")).encode("utf-8", "replace")[:64] or b"\x00"
-            before = session.link.counters
-            frames, dups, lost = before.frames, before.duplicates, before.frames_lost
+            received_bytes += len(data)
             ev = session.receive(data, time.time())
-            c = session.link.counters
-            # Only what moved: each inc takes a lock, and this runs for every frame.
-            if c.frames != frames:
-                m.frames.inc(c.frames - frames)
-            if c.duplicates != dups:
-                m.duplicate_frames.inc(c.duplicates - dups)
-            if c.frames_lost != lost:
-                m.lost_frames.inc(c.frames_lost - lost)
-            m.frame_bytes.inc(len(data))
             for bad in ev.bad:
                 m.bad_frames.labels(kind=type(bad.error).__name__).inc()
-            if not await send(ev):
+            # Most frames need no reply: skip the send lock for them (this runs per frame).
+            if (ev.replies or ev.status is not None or ev.close is not None) and not await send(ev):
                 close_code = int(ev.close.code) if ev.close is not None else None
                 close_reason = ev.close.reason if ev.close is not None else ""
                 break
@@ -210,6 +221,7 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
         tick.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await tick
+        publish_counts()
         session.disconnected()
         owner = gw.nodes.sockets.get(node_id) is me
         if owner:

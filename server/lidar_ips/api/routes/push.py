@@ -90,32 +90,36 @@ async def poses_socket(websocket: WebSocket) -> None:
     sub = gw.hub.subscribe(flt, initial=_initial(gw))
 
     async def watch_close() -> None:
-        # A subscriber sends nothing we need; reading is how a close is noticed.
-        while True:
-            msg = await websocket.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
+        # A subscriber sends nothing we need; reading is how a close is noticed. Closing the
+        # subscription wakes the sender below, which then ends (no task per message).
+        try:
+            while True:
+                msg = await websocket.receive()
+                if msg["type"] == "websocket.disconnect":
+                    return
+        finally:
+            gw.hub.unsubscribe(sub)
 
     watcher = asyncio.create_task(watch_close())
     try:
-        while not sub.closed:
-            getter = asyncio.create_task(sub.next_batch())
-            done, _ = await asyncio.wait({getter, watcher}, return_when=asyncio.FIRST_COMPLETED)
-            if watcher in done:
-                getter.cancel()
-                break
-            batch: list[Any] = list(getter.result())
+        while True:
+            batch: list[Any] = await sub.next_batch()
+            if watcher.done():
+                break  # the client went away: nothing more to send
             if not batch:
+                if sub.closed:
+                    break
                 continue
             text = json.dumps(batch[0] if len(batch) == 1 else batch, separators=(",", ":"))
             await websocket.send_text(text)
     except Exception as exc:  # the client went away mid-send
         log.debug("push subscriber gone: %r", exc)
     finally:
+        code = 1001 if sub.closed else 1000  # closed here, the client still on: shutdown
         gw.hub.unsubscribe(sub)
         watcher.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await watcher
         if websocket.client_state == WebSocketState.CONNECTED:
             with contextlib.suppress(Exception):
-                await websocket.close(1001 if sub.closed else 1000)
+                await websocket.close(code)

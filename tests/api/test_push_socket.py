@@ -1,0 +1,62 @@
+"""The push socket's life cycle: a subscriber that leaves is forgotten, and the hub closing
+(the gateway shutting down) closes every subscriber's socket with 1001 after what was
+pending has gone out."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed
+
+from lidar_ips.credentials import Role
+
+from ._gateway import running_gateway
+
+
+async def _until(cond: Callable[[], bool], timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.01)
+
+
+def test_a_subscriber_that_leaves_is_unsubscribed(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with running_gateway(tmp_path) as gw:
+            key = await gw.add_key(Role.viewer)
+            hub = gw.gateway.hub
+            headers = {"Authorization": f"Bearer {key}"}
+            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
+                await _until(lambda: hub.subscribers == 1)
+                hub.publish({"type": "pose", "site": "s", "node": "a", "x_mm": 1.0})
+                assert json.loads(await ws.recv())["node"] == "a"
+            await _until(lambda: hub.subscribers == 0)
+
+    asyncio.run(main())
+
+
+def test_the_hub_closing_sends_what_is_pending_then_closes_with_1001(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with running_gateway(tmp_path) as gw:
+            key = await gw.add_key(Role.viewer)
+            hub = gw.gateway.hub
+            headers = {"Authorization": f"Bearer {key}"}
+            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
+                await _until(lambda: hub.subscribers == 1)
+                hub.publish({"type": "pose", "site": "s", "node": "b", "x_mm": 2.0})
+                hub.close()
+                got: list[dict[str, object]] = []
+                try:
+                    while True:
+                        data = json.loads(await ws.recv())
+                        got += data if isinstance(data, list) else [data]
+                except ConnectionClosed as exc:
+                    assert exc.rcvd is not None and exc.rcvd.code == 1001
+                assert [m["node"] for m in got] == ["b"]
+
+    asyncio.run(main())
