@@ -105,3 +105,21 @@ def test_the_fit_goes_through_the_lower_envelope_of_each_bucket() -> None:
     xs, ys = np.array(pts).T
     slope = np.polyfit(xs - xs.mean(), ys - ys.mean(), 1)[0]  # centred: lags are ~1.7e9 s
     assert fit.drift == pytest.approx(max(-MAX_DRIFT, min(MAX_DRIFT, slope)), abs=1e-9)
+
+
+def test_a_new_lower_envelope_point_is_taken_at_once_and_keeps_the_line_below() -> None:
+    clock = NodeClock()
+    stream = _stream(5, 200, 20e-6, 1.0)
+    for node_us, arrival, _ in stream:
+        clock.observe(node_us, arrival)
+    before = clock.fit
+    assert before is not None
+    # The next frame arrives 1 ms earlier than the mapping says it could: the mapping
+    # moves down through it at once, keeping its drift, so it stays under every pair.
+    node_us = stream[-1][0] + 10_000
+    arrival = clock.to_gateway(node_us) - 0.001
+    after = clock.observe(node_us, arrival)
+    assert after.to_gateway(node_us * 1e-6) == pytest.approx(arrival, abs=1e-9)
+    assert after.drift == before.drift
+    assert after.offset_s == pytest.approx(before.offset_s - 0.001, abs=1e-9)
+    assert all(after.to_gateway(n * 1e-6) <= a + 1e-9 for n, a, _ in stream)

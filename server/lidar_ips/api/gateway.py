@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 
 #: how often old range measurements are purged (s)
 RETENTION_INTERVAL_S = 3600.0
+#: the node sockets' timer period (s): ACKs due by time, HELLO deadlines, checkpoints, metrics
+TICK_S = 0.05
 
 
 @dataclass
@@ -53,6 +55,9 @@ class Gateway:
     """Per node, how to close its current socket (code, reason): a newer one replaces it."""
     connection_attempts: dict[str, list[float]] = field(default_factory=dict)
     background: list[asyncio.Task[None]] = field(default_factory=list)
+    node_ticks: dict[object, Callable[[float], None]] = field(default_factory=dict)
+    """Per open node socket, its timer (gateway time, s): one ticker serves them all
+    (a sleeping task per socket cost 20 wake-ups a second each)."""
 
     @classmethod
     async def start(cls, settings: Settings) -> Gateway:
@@ -98,6 +103,7 @@ class Gateway:
             owner=owner,
         )
         gw.background.append(asyncio.create_task(gw._retention_loop()))
+        gw.background.append(asyncio.create_task(gw._tick_loop()))
         if settings.engine == "none":
             log.warning("engine = none: poses are stand-ins, not positions (a benchmark aid)")
         log.info(
@@ -129,6 +135,17 @@ class Gateway:
             except Exception:  # a failed purge is retried next time; the gateway goes on
                 log.exception("retention purge failed")
             await asyncio.sleep(RETENTION_INTERVAL_S)
+
+    async def _tick_loop(self) -> None:
+        while True:
+            await asyncio.sleep(TICK_S)
+            now = time.time()
+            for key, tick in list(self.node_ticks.items()):
+                try:
+                    tick(now)
+                except Exception:  # one socket's timer must not stop the others'
+                    log.exception("a node socket's timer failed; it is stopped")
+                    self.node_ticks.pop(key, None)
 
     async def stop(self) -> None:
         for task in self.background:

@@ -82,16 +82,21 @@ class NodeClock:
         while self._pairs and node_s - self._pairs[0][0] > self._window_s:
             self._pairs.popleft()
         fit = self._fit
-        below = fit is not None and arrival_s < fit.to_gateway(node_s)
         if (
             fit is None
-            or below  # a new lower envelope point: take it at once
             or len(self._pairs) < EAGER_PAIRS
             or node_s - self._fitted_at_s >= REFIT_EVERY_S
         ):
             fit = self._refit()
             self._fit = fit
             self._fitted_at_s = node_s
+        elif (gap := fit.to_gateway(node_s) - arrival_s) > 0:
+            # A new lower envelope point: take it at once, O(1): the line moves down until
+            # it passes through it, so it still lies on or below every bucket minimum (it
+            # did before, and only went down). The drift is refitted on the usual cadence.
+            # (A full refit here cost O(window) for ~1 frame in 10: the gateway's top item.)
+            fit = ClockFit(fit.offset_s - gap, fit.drift, fit.ref_node_s, len(self._pairs))
+            self._fit = fit
         return fit
 
     def to_gateway(self, node_clock_us: int) -> float:

@@ -38,7 +38,6 @@ from lidar_ips.storage.models import SiteRow
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["nodes"])
 
-TICK_S = 0.05
 RESUME_GRACE_S = 30.0
 
 
@@ -184,14 +183,25 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
                 metric.inc(value - published[i])
                 published[i] = value
 
-    async def ticker() -> None:
-        while True:
-            await asyncio.sleep(TICK_S)
-            publish_counts()
-            if not await send(session.poll(time.time())):
-                return
+    replying: set[asyncio.Task[None]] = set()
 
-    tick = asyncio.create_task(ticker())
+    async def send_from_tick(ev: LinkEvents) -> None:
+        try:
+            await send(ev)
+        except Exception as exc:  # the socket went meanwhile: the receive loop ends it
+            log.debug("node %s: a timer reply was not sent: %r", node_id, exc)
+
+    def on_tick(now_s: float) -> None:
+        """The gateway's ticker, every TICK_S: metrics, and what the link's timer says
+        (an ACK due by time, a close for a missing HELLO), sent from a task of its own."""
+        publish_counts()
+        ev = session.poll(now_s)
+        if ev.replies or ev.status is not None or ev.close is not None:
+            task = asyncio.create_task(send_from_tick(ev))
+            replying.add(task)
+            task.add_done_callback(replying.discard)
+
+    gw.node_ticks[me] = on_tick
     close_code: int | None = None
     close_reason = ""
     try:
@@ -218,9 +228,10 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
     except RuntimeError:  # the socket was closed by us (replaced, shutting down)
         pass
     finally:
-        tick.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await tick
+        gw.node_ticks.pop(me, None)
+        for task in list(replying):
+            with contextlib.suppress(Exception):
+                await task
         publish_counts()
         session.disconnected()
         owner = gw.nodes.sockets.get(node_id) is me
