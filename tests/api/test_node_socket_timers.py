@@ -56,7 +56,9 @@ def test_no_hello_is_closed_by_the_timer_and_few_frames_are_acked_by_time(tmp_pa
                     for out in up.poll(k * 20_000 + 100_000):
                         await ws.send(out)
                 assert up.next_seq == 3
-                ack = decode_gateway_message(await asyncio.wait_for(ws.recv(), 2))
+                reply = await asyncio.wait_for(ws.recv(), 2)
+                assert isinstance(reply, bytes)
+                ack = decode_gateway_message(reply)
                 assert isinstance(ack, Ack) and ack.next_seq == 3
                 assert time.monotonic() - sent >= 0.2
                 assert len(gw.gateway.node_ticks) == 1
