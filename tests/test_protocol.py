@@ -51,6 +51,7 @@ GEN = _load_generator()
 DOC: dict[str, Any] = json.loads((VECTORS_DIR / "node_frames.json").read_text(encoding="utf-8"))
 CLASSES = {
     "DATA": DataFrame,
+    "DATA_COMPACT": DataFrame,
     "STATUS": StatusFrame,
     "HELLO": Hello,
     "WELCOME": Welcome,
@@ -98,6 +99,7 @@ def test_the_generators_hand_written_formats_match_the_module_layouts() -> None:
 
     for kind, fmt in (
         (MessageType.DATA, GEN.DATA_FMT),
+        (MessageType.DATA_COMPACT, GEN.COMPACT_FMT),
         (MessageType.STATUS, GEN.STATUS_FMT),
         (MessageType.HELLO, GEN.HELLO_FMT),
         (MessageType.WELCOME, GEN.WELCOME_FMT),
@@ -106,6 +108,8 @@ def test_the_generators_hand_written_formats_match_the_module_layouts() -> None:
     ):
         assert struct.calcsize(fmt) == protocol.HEADER_BYTES[kind]
         assert fmt == "<" + "".join(code for _, code in protocol.LAYOUTS[kind])
+    counters = "".join(code for _, code in protocol.COMPACT_COUNTER_FIELDS)
+    assert "<" + counters == GEN.COMPACT_COUNTERS_FMT
 
 
 def test_x2_sizes_agree_with_the_x2_decoder() -> None:
@@ -202,6 +206,40 @@ def test_data_frames_round_trip(
     assert len(raw) == protocol.DATA_HEADER_BYTES + len(payload)
     assert decode_node_message(raw) == f
     check_payload(payload, n)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    seq=st.integers(0, protocol.SEQ_MAX),
+    clock=st.integers(0, protocol.U48_MAX),
+    body=payloads(),
+    dropped=st.one_of(st.just(0), u16),
+    uart=st.one_of(st.just(0), u16),
+    resent=st.booleans(),
+)
+def test_compact_data_frames_round_trip_8_or_4_bytes_shorter(
+    *, seq: int, clock: int, body: tuple[bytes, int], dropped: int, uart: int, resent: bool
+) -> None:
+    payload, n = body
+    f = DataFrame(seq, clock, n, payload, dropped, uart, flags=int(resent), compact=True)
+    raw = f.encode()
+    counters = bool(dropped or uart)
+    assert raw[4] == MessageType.DATA_COMPACT
+    assert len(raw) == protocol.DATA_HEADER_BYTES + len(payload) - (4 if counters else 8)
+    got = decode_node_message(raw)
+    assert isinstance(got, DataFrame) and got.packet_count is None  # the header has none
+    assert got == DataFrame(seq, clock, None, payload, dropped, uart, int(resent), compact=True)
+    assert protocol.walk_payload(got.payload)[0] == n
+    assert got.encode() == raw
+
+
+def test_a_compact_frame_needs_a_48_bit_clock_and_a_data_frame_its_count() -> None:
+    with pytest.raises(errors.FrameFieldError, match="node_clock_us"):
+        DataFrame(0, protocol.U48_MAX + 1, 1, bytes(12), compact=True)
+    with pytest.raises(errors.FrameFieldError, match="packet_count"):
+        DataFrame(0, 0, None, bytes(12))
+    with pytest.raises(errors.FrameFieldError, match="at least one"):
+        DataFrame(0, 0, None, bytes(5), compact=True)
 
 
 @settings(max_examples=100, deadline=None)

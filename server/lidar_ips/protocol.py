@@ -1,4 +1,4 @@
-"""The node ingest protocol, version 1.0: constants, byte layouts, encoders and decoders (pure).
+"""The node ingest protocol, version 1.1: constants, byte layouts, encoders and decoders (pure).
 
 ``docs/protocol.md`` is the prose of this module: read it for the conversation (hello,
 welcome, data, acks, resend), the clock-stamp rule and the close codes. This module is the
@@ -11,13 +11,15 @@ header, little-endian::
 
     0  2  magic        "LI" (4C 49)
     2  1  major        1; a different major is refused (close code 4426)
-    3  1  minor        0; a newer minor may append header fields (skipped by header_len)
+    3  1  minor        1; a newer minor may append header fields (skipped by header_len)
     4  1  type         node -> gateway 0x01..0x7F, gateway -> node 0x81..0xFF
     5  1  flags        per type; bits not defined at the sender's minor must be 0
     6  2  header_len   bytes from the message start to its payload (or its end)
 
 Node -> gateway: HELLO (first message of every connection), DATA (header plus whole X2
-packets exactly as they came off the UART), STATUS (periodic health). Gateway -> node:
+packets exactly as they came off the UART), DATA_COMPACT (the same with a 20-byte header,
+minor 1: what a node sends once a gateway's WELCOME says it speaks minor 1), STATUS
+(periodic health). Gateway -> node:
 WELCOME (reply to hello: negotiated version, resume point, limits), ACK (cumulative),
 ERROR (a rejected message, for the node's log). All of them are fixed binary layouts: a
 firmware reads a field with two or four byte loads at a constant offset, no parser and no
@@ -51,7 +53,8 @@ from lidar_ips.errors import (
 MAGIC: Final = b"LI"
 """First two bytes of every message ("Lidar-Ips"); 0x494C as a little-endian u16."""
 VERSION_MAJOR: Final = 1
-VERSION_MINOR: Final = 0
+VERSION_MINOR: Final = 1
+"""1.1 added DATA_COMPACT (and its COUNTERS flag); 1.0 peers still interoperate."""
 
 #: X2 packet sizes (docs/protocol-x2.md): 10-byte header plus LSN (1..40) 16-bit samples
 X2_PACKET_HEADER_BYTES: Final = 10
@@ -93,8 +96,10 @@ RECONNECT_SLOW_MS: Final = 300000
 """Back-off after an authentication or version refusal: a person has to act first."""
 
 #: Node-side reference defaults (the firmware may choose others within the limits).
-DEFAULT_FLUSH_AFTER_US: Final = 15000
-"""A frame is sent once its first packet's last byte is this old (latency budget 20 ms)."""
+DEFAULT_FLUSH_AFTER_US: Final = 18000
+"""A frame is sent once its first packet's last byte is this old (latency budget 20 ms).
+18 ms gathers two 40-sample packets (13.3 ms apart at 3000 samples/s) into nearly every
+frame: 37.5 frames/s instead of 42 at 15 ms."""
 DEFAULT_RING_BYTES: Final = 98304
 """Unacknowledged frames kept: 96 KiB, over 12 s of X2 data at 6 Hz with headers."""
 
@@ -105,19 +110,26 @@ class MessageType(IntEnum):
     DATA = 0x01
     STATUS = 0x02
     HELLO = 0x03
+    DATA_COMPACT = 0x04
+    """DATA with a 20-byte header (minor 1): 48-bit clock, counters only when not zero."""
     WELCOME = 0x81
     ACK = 0x82
     ERROR = 0x83
 
 
 class DataFlag(IntEnum):
-    """``flags`` bits of a DATA frame."""
+    """``flags`` bits of a DATA or DATA_COMPACT frame."""
 
     RESENT = 0x01
     """Sent before, on an earlier connection (informational: duplicates go by ``seq``)."""
+    COUNTERS = 0x02
+    """DATA_COMPACT only: ``dropped_packets`` and ``uart_errors`` follow the 20-byte
+    header (``header_len`` 24); without it both are 0. A layout bit: the decoder does not
+    pass it on in :attr:`DataFrame.flags`."""
 
 
 DATA_FLAGS_KNOWN: Final = int(DataFlag.RESENT)
+COMPACT_FLAGS_KNOWN: Final = int(DataFlag.RESENT | DataFlag.COUNTERS)
 
 
 class CloseCode(IntEnum):
@@ -173,6 +185,8 @@ SEQ_MAX: Final = 0xFFFFFFFE
 draws a new ``boot_id`` and starts again at 0."""
 U16_MAX: Final = 0xFFFF
 U32_MAX: Final = 0xFFFFFFFF
+U48_MAX: Final = 0xFFFFFFFFFFFF
+"""The largest DATA_COMPACT clock stamp (8.9 years of node uptime, in us)."""
 U64_MAX: Final = 0xFFFFFFFFFFFFFFFF
 
 # --------------------------------------------------------------------------- layouts
@@ -197,6 +211,13 @@ LAYOUTS: Final[dict[MessageType, tuple[tuple[str, str], ...]]] = {
         ("node_clock_us", "Q"),
         ("dropped_packets", "H"),
         ("uart_errors", "H"),
+    ),
+    MessageType.DATA_COMPACT: (
+        *_COMMON_FIELDS,
+        ("seq", "I"),
+        ("payload_len", "H"),
+        ("node_clock_lo", "I"),  # node_clock_us, bits 0..31
+        ("node_clock_hi", "H"),  # node_clock_us, bits 32..47
     ),
     MessageType.STATUS: (
         *_COMMON_FIELDS,
@@ -245,6 +266,13 @@ LAYOUTS: Final[dict[MessageType, tuple[tuple[str, str], ...]]] = {
 }
 
 
+#: DATA_COMPACT's optional tail of its header, present when its COUNTERS flag is set.
+COMPACT_COUNTER_FIELDS: Final[tuple[tuple[str, str], ...]] = (
+    ("dropped_packets", "H"),
+    ("uart_errors", "H"),
+)
+
+
 def _struct(fields: tuple[tuple[str, str], ...]) -> struct.Struct:
     return struct.Struct("<" + "".join(code for _, code in fields))
 
@@ -253,7 +281,10 @@ def field_offsets(kind: MessageType) -> dict[str, int]:
     """Byte offset of every header field of ``kind`` (for docs, tests and the C header)."""
     out: dict[str, int] = {}
     at = 0
-    for name, code in LAYOUTS[kind]:
+    fields = LAYOUTS[kind]
+    if kind is MessageType.DATA_COMPACT:
+        fields = (*fields, *COMPACT_COUNTER_FIELDS)
+    for name, code in fields:
         out[name] = at
         at += struct.calcsize("<" + code)
     return out
@@ -265,6 +296,9 @@ COMMON_HEADER_BYTES: Final = _COMMON.size
 HEADER_BYTES: Final[dict[MessageType, int]] = {k: s.size for k, s in _STRUCTS.items()}
 """Header size of each type at this minor version (DATA 28, STATUS 80, HELLO 20, ...)."""
 DATA_HEADER_BYTES: Final = HEADER_BYTES[MessageType.DATA]
+COMPACT_HEADER_BYTES: Final = HEADER_BYTES[MessageType.DATA_COMPACT]
+_COMPACT_COUNTERS = _struct(COMPACT_COUNTER_FIELDS)
+COMPACT_COUNTERS_BYTES: Final = _COMPACT_COUNTERS.size
 MIN_MAX_FRAME_BYTES: Final = DATA_HEADER_BYTES + X2_MAX_PACKET_BYTES
 """The smallest ``max_frame_bytes`` a gateway may announce: one full packet must fit."""
 MAX_PAYLOAD_BYTES: Final = MAX_FRAME_BYTES - DATA_HEADER_BYTES
@@ -279,34 +313,49 @@ def _check_uint(name: str, value: int, limit: int) -> None:
 
 @dataclass(frozen=True, slots=True)
 class DataFrame:
-    """X2 packets with their node-clock stamp (node -> gateway).
+    """X2 packets with their node-clock stamp (node -> gateway), as DATA or DATA_COMPACT.
 
     ``node_clock_us``: node clock (us since the node's boot) at the first sample of the
     first packet (docs/protocol.md, "Clock stamp"). ``dropped_packets``/``uart_errors``:
     events since the previous frame (saturating at 65535); ``payload``: whole X2 packets.
+    ``compact``: sent as DATA_COMPACT (minor 1), whose header states no ``packet_count``:
+    a decoded compact frame has None there (:func:`walk_payload` counts them), and its
+    clock must fit 48 bits.
     """
 
     seq: int
     node_clock_us: int
-    packet_count: int
+    packet_count: int | None
     payload: bytes
     dropped_packets: int = 0
     uart_errors: int = 0
     flags: int = 0
     minor: int = VERSION_MINOR
+    compact: bool = False
 
     kind: ClassVar[MessageType] = MessageType.DATA
 
     def __post_init__(self) -> None:
         _check_uint("seq", self.seq, SEQ_MAX)
-        _check_uint("node_clock_us", self.node_clock_us, U64_MAX)
+        _check_uint("node_clock_us", self.node_clock_us, U48_MAX if self.compact else U64_MAX)
         _check_uint("dropped_packets", self.dropped_packets, U16_MAX)
         _check_uint("uart_errors", self.uart_errors, U16_MAX)
         _check_flags(self.flags, DATA_FLAGS_KNOWN, self.minor)
+        header = DATA_HEADER_BYTES
+        if self.compact:
+            counters = self.dropped_packets or self.uart_errors
+            header = COMPACT_HEADER_BYTES + (COMPACT_COUNTERS_BYTES if counters else 0)
         n, size = self.packet_count, len(self.payload)
-        if size > MAX_PAYLOAD_BYTES:
-            raise FrameTooLargeError(f"payload of {size} bytes > {MAX_PAYLOAD_BYTES}")
-        if not 1 <= n <= size // X2_MIN_PACKET_BYTES or size > n * X2_MAX_PACKET_BYTES:
+        if size > MAX_FRAME_BYTES - header:
+            raise FrameTooLargeError(f"payload of {size} bytes > {MAX_FRAME_BYTES - header}")
+        if n is None:
+            if not self.compact:
+                raise FrameFieldError("a DATA frame states its packet_count")
+            if size < X2_MIN_PACKET_BYTES:
+                raise FrameFieldError(
+                    f"payload of {size} bytes: at least one {X2_MIN_PACKET_BYTES}-byte packet"
+                )
+        elif not 1 <= n <= size // X2_MIN_PACKET_BYTES or size > n * X2_MAX_PACKET_BYTES:
             raise FrameFieldError(
                 f"packet_count {n} impossible for a payload of {size} bytes "
                 f"({X2_MIN_PACKET_BYTES}..{X2_MAX_PACKET_BYTES} bytes a packet, at least one)"
@@ -317,6 +366,10 @@ class DataFrame:
         return bool(self.flags & DataFlag.RESENT)
 
     def encode(self) -> bytes:
+        if self.compact:
+            return self._encode_compact()
+        if self.packet_count is None:  # pragma: no cover - __post_init__ refuses it
+            raise FrameFieldError("a DATA frame states its packet_count")
         return (
             _STRUCTS[self.kind].pack(
                 MAGIC,
@@ -334,6 +387,25 @@ class DataFrame:
             )
             + self.payload
         )
+
+    def _encode_compact(self) -> bytes:
+        counters = bool(self.dropped_packets or self.uart_errors)
+        kind = MessageType.DATA_COMPACT
+        head = _STRUCTS[kind].pack(
+            MAGIC,
+            VERSION_MAJOR,
+            self.minor,
+            kind,
+            self.flags | (DataFlag.COUNTERS if counters else 0),
+            COMPACT_HEADER_BYTES + (COMPACT_COUNTERS_BYTES if counters else 0),
+            self.seq,
+            len(self.payload),
+            self.node_clock_us & U32_MAX,
+            self.node_clock_us >> 32,
+        )
+        if counters:
+            head += _COMPACT_COUNTERS.pack(self.dropped_packets, self.uart_errors)
+        return head + self.payload
 
 
 @dataclass(frozen=True, slots=True)
@@ -652,6 +724,8 @@ def _decode(
     if kind not in allowed:
         raise FrameFieldError(f"{kind.name} (0x{kind:02x}) is not sent in this direction")
     want = HEADER_BYTES[kind]
+    if kind is MessageType.DATA_COMPACT and head.flags & DataFlag.COUNTERS:
+        want += COMPACT_COUNTERS_BYTES
     if head.minor <= VERSION_MINOR and head.header_len != want:
         raise FrameLengthError(
             f"header_len {head.header_len} for {kind.name} {head.major}.{head.minor}, want {want}"
@@ -665,6 +739,15 @@ def _decode(
     values = _STRUCTS[kind].unpack_from(data)
     names = [name for name, _ in LAYOUTS[kind]]
     fields = dict(zip(names, values, strict=True))
+    if kind is MessageType.DATA_COMPACT and head.flags & DataFlag.COUNTERS:
+        at = HEADER_BYTES[kind]
+        fields.update(
+            zip(
+                ("dropped_packets", "uart_errors"),
+                _COMPACT_COUNTERS.unpack_from(data, at),
+                strict=True,
+            )
+        )
     for name, _ in _COMMON_FIELDS:
         del fields[name]
     return kind, head, fields, bytes(data[head.header_len :])
@@ -680,6 +763,7 @@ def _check_rest(kind: MessageType, rest: bytes, declared: int) -> None:
 
 
 _DATA_STRUCT: Final = _STRUCTS[MessageType.DATA]
+_COMPACT_STRUCT: Final = _STRUCTS[MessageType.DATA_COMPACT]
 
 
 def decode_node_message(
@@ -691,7 +775,27 @@ def decode_node_message(
     DATA frame is checked for length only; :func:`check_payload` walks its packets.
     """
     size = len(data)
-    if DATA_HEADER_BYTES <= size <= min(max_frame_bytes, MAX_FRAME_BYTES):
+    if (
+        COMPACT_HEADER_BYTES <= size <= min(max_frame_bytes, MAX_FRAME_BYTES)
+        and data[4] == MessageType.DATA_COMPACT
+        and not data[5] & DataFlag.COUNTERS
+    ):
+        # The same for DATA_COMPACT without counters (what a 1.1 node sends nearly always).
+        magic, major, minor, kind, flags, header_len, seq, payload_len, lo, hi = (
+            _COMPACT_STRUCT.unpack_from(data)
+        )
+        if (
+            magic == MAGIC
+            and major == VERSION_MAJOR
+            and minor <= VERSION_MINOR
+            and header_len == COMPACT_HEADER_BYTES
+            and payload_len == size - COMPACT_HEADER_BYTES
+            and not flags & ~COMPACT_FLAGS_KNOWN
+            and payload_len >= X2_MIN_PACKET_BYTES
+        ):
+            payload = bytes(data[COMPACT_HEADER_BYTES:])
+            return DataFrame(seq, lo | hi << 32, None, payload, 0, 0, flags, minor, True)
+    elif DATA_HEADER_BYTES <= size <= min(max_frame_bytes, MAX_FRAME_BYTES):
         # The gateway's hot path (every frame of every node): a DATA frame of our major, of
         # a minor up to ours, whose lengths agree, is what the general path below would
         # return; anything else goes there for its check and its error.
@@ -716,13 +820,27 @@ def _decode_node_message(
     """:func:`decode_node_message` for any message (the general path)."""
     kind, head, f, rest = _decode(
         data,
-        (MessageType.DATA, MessageType.STATUS, MessageType.HELLO),
+        (MessageType.DATA, MessageType.DATA_COMPACT, MessageType.STATUS, MessageType.HELLO),
         min(max_frame_bytes, MAX_FRAME_BYTES),
     )
     minor, flags = head.minor, head.flags
     if kind is MessageType.DATA:
         _check_rest(kind, rest, f.pop("payload_len"))
         return DataFrame(**f, payload=rest, flags=flags, minor=minor)
+    if kind is MessageType.DATA_COMPACT:
+        _check_rest(kind, rest, f.pop("payload_len"))
+        if minor <= VERSION_MINOR and flags & ~COMPACT_FLAGS_KNOWN:
+            raise FrameFieldError(f"reserved flag bits set: 0x{flags & ~COMPACT_FLAGS_KNOWN:02x}")
+        clock = f.pop("node_clock_lo") | f.pop("node_clock_hi") << 32
+        return DataFrame(
+            **f,
+            node_clock_us=clock,
+            packet_count=None,
+            payload=rest,
+            flags=flags & ~DataFlag.COUNTERS,
+            minor=minor,
+            compact=True,
+        )
     _check_rest(kind, rest, 0)
     if kind is MessageType.STATUS:
         version: bytes = f.pop("firmware_version")
@@ -754,9 +872,9 @@ def decode_gateway_message(data: bytes | bytearray | memoryview) -> GatewayMessa
     return Ack(**f, flags=flags, minor=minor)
 
 
-def check_payload(payload: bytes, packet_count: int) -> bool:
-    """Check that ``payload`` is ``packet_count`` whole X2 packets back to back; True when
-    one of them is a ring start (CT bit 0: the packet that completes a revolution).
+def walk_payload(payload: bytes) -> tuple[int, bool]:
+    """The number of whole X2 packets back to back in ``payload``, and whether one of them
+    is a ring start (CT bit 0: the packet that completes a revolution).
 
     Walks the ``AA 55`` headers by their LSN (no checksums: the X2 decoder counts those).
     Raises ``FramePayloadError`` naming the first packet that breaks the chain.
@@ -785,7 +903,15 @@ def check_payload(payload: bytes, packet_count: int) -> bool:
         ring = ring or bool(payload[at + 2] & 1)
         at = end
         n += 1
-    if n != packet_count:
+    return n, ring
+
+
+def check_payload(payload: bytes, packet_count: int | None) -> bool:
+    """Check that ``payload`` is ``packet_count`` whole X2 packets back to back (any number
+    when None: a DATA_COMPACT frame states none); True when one of them is a ring start.
+    Raises ``FramePayloadError`` naming the first packet that breaks the chain."""
+    n, ring = walk_payload(payload)
+    if packet_count is not None and n != packet_count:
         raise FramePayloadError(f"payload holds {n} packets, the header says {packet_count}")
     return ring
 
@@ -827,6 +953,7 @@ def c_header() -> str:
     sizes: list[tuple[str, int]] = [
         ("CommonHeaderBytes", COMMON_HEADER_BYTES),
         *((f"{_camel(k.name)}HeaderBytes", HEADER_BYTES[k]) for k in MessageType),
+        ("CompactCountersBytes", COMPACT_COUNTERS_BYTES),
         ("MaxFrameBytes", MAX_FRAME_BYTES),
         ("DefaultMaxFrameBytes", DEFAULT_MAX_FRAME_BYTES),
         ("MinMaxFrameBytes", MIN_MAX_FRAME_BYTES),
@@ -847,6 +974,7 @@ def c_header() -> str:
         ("int8_t", "RssiUnknown", RSSI_UNKNOWN),
         ("uint32_t", "NoSeq", NO_SEQ),
         ("uint32_t", "SeqMax", SEQ_MAX),
+        ("uint64_t", "U48Max", U48_MAX),
         ("uint16_t", "DefaultAckEveryFrames", DEFAULT_ACK_EVERY_FRAMES),
         ("uint16_t", "DefaultAckIntervalMs", DEFAULT_ACK_INTERVAL_MS),
         ("uint16_t", "DefaultStatusIntervalS", DEFAULT_STATUS_INTERVAL_S),

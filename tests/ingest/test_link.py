@@ -156,7 +156,7 @@ def test_bad_frames_are_counted_described_and_answered_but_never_stop_the_link()
     (bad,) = ev.bad
     text = bad.describe()
     # no magic, so no trustworthy sequence number; the first bytes tell what came
-    assert "cart-7" in text and "seq ?" in text and "58 58 01 00" in text
+    assert "cart-7" in text and "seq ?" in text and "58 58 01 01" in text
     assert "FrameMagicError" in text and bad.report
     (err,) = ev.replies
     assert isinstance(err, ErrorMessage) and err.code == protocol.ErrorCode.BAD_MAGIC
@@ -434,7 +434,8 @@ def test_an_adversarial_channel_never_breaks_the_gateways_promises(
         w.now_us += 20_000
         sent = node.feed_samples(chunk, 1_000_000 if i == 0 else None, w.now_us)
         for raw in sent:
-            made.setdefault(int.from_bytes(raw[8:12], "little"), raw[28:])
+            header_len = int.from_bytes(raw[6:8], "little")  # DATA_COMPACT: 20 or 24
+            made.setdefault(int.from_bytes(raw[8:12], "little"), raw[header_len:])
         w.send(sent)
     for op, k in actions:
         if op == "send":
@@ -488,3 +489,34 @@ def test_acks_free_the_nodes_ring_and_welcome_resends_in_order() -> None:
     assert isinstance(frame0, DataFrame) and frame0.resent
     node.on_message(Ack(BOOT, 1).encode(), 2_200_000)
     assert not node.ring
+
+
+def test_a_1_0_node_is_welcomed_at_1_0_and_compact_frames_count_their_packets() -> None:
+    """The negotiated minor is the lower one; DATA and DATA_COMPACT frames are delivered
+    alike, a compact frame's packets counted by walking them (its header states none)."""
+    link = GatewayLink("n1")
+    link.connected(EPOCH_S)
+    ev = link.receive(Hello(BOOT, 0, 0, minor=0).encode(), EPOCH_S)
+    (welcome,) = ev.replies
+    assert isinstance(welcome, Welcome) and welcome.minor == 0
+    link = GatewayLink("n2")
+    link.connected(EPOCH_S)
+    assert hello(link, EPOCH_S).minor == 1
+    payload = encode_packet(0, 65, 641, [4000] * 8) * 3
+    frames = [
+        DataFrame(0, 1000, 3, payload).encode(),
+        DataFrame(1, 2000, None, payload, compact=True).encode(),
+        DataFrame(2, 3000, None, payload, dropped_packets=2, compact=True).encode(),
+    ]
+    assert [len(f) - len(payload) for f in frames] == [28, 20, 24]
+    delivered = []
+    for raw in frames:
+        delivered += link.receive(raw, EPOCH_S + 1).deliveries
+    assert [d.frame.seq for d in delivered] == [0, 1, 2]
+    assert [d.frame.compact for d in delivered] == [False, True, True]
+    c = link.counters
+    assert (c.frames, c.packets, c.node_dropped_packets, c.payload_errors) == (3, 9, 2, 0)
+    # A compact frame whose payload does not walk is delivered, counted as a payload error.
+    ev = link.receive(DataFrame(3, 4000, None, bytes(24), compact=True).encode(), EPOCH_S + 2)
+    assert len(ev.deliveries) == 1 and ev.deliveries[0].ring_start
+    assert (link.counters.payload_errors, link.counters.packets) == (1, 9)

@@ -67,10 +67,11 @@ def test_frames_hold_whole_packets_within_the_limit_and_carry_the_counters() -> 
     for f in data:
         assert len(f.encode()) <= 200
         check_payload(f.payload, f.packet_count)
-    assert sum(f.packet_count for f in data) == 9
+    counts = [f.packet_count or 0 for f in data]  # offline, never welcomed: DATA, with counts
+    assert sum(counts) == 9
     assert sum(f.dropped_packets for f in data) == 1 and data[0].uart_errors == 3
     # sample counting from the anchor: 12 samples a packet at 3000 Hz
-    assert data[1].node_clock_us == 5_000_000 + round(data[0].packet_count * 12 * 1e6 / 3000)
+    assert data[1].node_clock_us == 5_000_000 + round(counts[0] * 12 * 1e6 / 3000)
     status = decode_node_message(node.status(9_000_000, "x2node test"))
     assert isinstance(status, StatusFrame)
     assert (status.dropped_packets, status.uart_errors, status.uart_overruns) == (1, 3, 1)
@@ -116,3 +117,45 @@ def test_status_takes_the_uptime_of_a_host_client() -> None:
     assert isinstance(default, StatusFrame) and default.uptime_s == 90
     own = decode_node_message(up.status(90_000_000, "v", uptime_s=4))
     assert isinstance(own, StatusFrame) and own.uptime_s == 4
+
+
+def _welcome(node: NodeUplink, minor: int) -> list[bytes]:
+    node.connect()
+    w = protocol.Welcome(node.boot_id, node.oldest_seq, minor=minor).encode()
+    return node.on_message(w, 0)
+
+
+def _frame(node: NodeUplink, data: bytes, t_us: int) -> list[bytes]:
+    """``data`` as one frame of its own (fed, then the flush timer)."""
+    return node.feed_samples(data, t_us, t_us) + node.poll(t_us + 1)
+
+
+def test_frames_are_compact_after_a_1_1_welcome_and_dropped_for_a_1_0_gateway() -> None:
+    node = NodeUplink(9, UplinkConfig(flush_after_us=1))
+    assert _frame(node, GOOD, 1_000_000) == []  # offline: ringed, not sent
+    assert node.ring[0].data[4] == protocol.MessageType.DATA  # before any WELCOME: DATA
+    resent = _welcome(node, 1)
+    assert [r[4] for r in resent] == [protocol.MessageType.DATA]  # ringed as it was made
+    (sent,) = _frame(node, GOOD, 1_100_000)
+    frame = decode_node_message(sent)
+    assert sent[4] == protocol.MessageType.DATA_COMPACT and len(sent) == 20 + len(GOOD)
+    assert isinstance(frame, DataFrame) and frame.compact and frame.payload == GOOD
+    assert frame.node_clock_us == 1_100_000
+    # Offline again, more compact frames; then a 1.0 gateway: it could not read them, so
+    # they are dropped and counted, and the node makes DATA frames again.
+    node.disconnect()
+    _frame(node, GOOD, 1_200_000)
+    _frame(node, GOOD, 1_300_000)
+    t = protocol.MessageType
+    # (no ACK came: the first frame, a DATA, is still in the ring too)
+    assert [s.data[4] for s in node.ring] == [
+        t.DATA,
+        t.DATA_COMPACT,
+        t.DATA_COMPACT,
+        t.DATA_COMPACT,
+    ]
+    before = node.counters.ring_dropped_frames
+    assert [r[4] for r in _welcome(node, 0)] == [t.DATA]  # resent; the compact ones gone
+    assert node.counters.ring_dropped_frames == before + 3 and len(node.ring) == 1
+    (sent,) = _frame(node, GOOD, 1_400_000)
+    assert sent[4] == protocol.MessageType.DATA and len(sent) == 28 + len(GOOD)

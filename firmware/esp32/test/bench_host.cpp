@@ -34,15 +34,19 @@ int main() {
   printf("buffer RAM                 %zu bytes (ring storage %zu + open frame %zu)\n",
          sizeof storage, sizeof storage.ring, sizeof storage.frame);
   printf("outage buffered            %.1f s (target >= 10 s in < 100 kB)\n", ring_s);
-  printf("flush_after_ms  wire_B/s  frames/s  latency_max_ms  outage_s\n");
-  const uint32_t flushes[] = {10000, 15000, 20000, 25000, 30000};
-  for (uint32_t f : flushes) {
-    bench::Figures g;
-    bench::run(stream, len, seconds, storage, g, f);
-    printf("%14.0f  %8.0f  %8.1f  %14.1f  %8.1f\n", f / 1000.0,
-           static_cast<double>(g.wire_bytes) / seconds, static_cast<double>(g.data_frames) / seconds,
-           g.max_latency_us / 1000.0,
-           x2node::protocol::kDefaultRingBytes / (static_cast<double>(g.data_bytes) / seconds));
+  printf("frames  flush_after_ms  wire_B/s  frames/s  latency_max_ms  outage_s\n");
+  const uint32_t flushes[] = {10000, 15000, 18000, 20000, 25000, 30000};
+  // 1.1: DATA_COMPACT frames (a 1.1 gateway); 1.0: DATA frames (a 1.0 gateway).
+  const uint8_t minors[] = {1, 0};
+  for (uint8_t minor : minors) {
+    for (uint32_t f : flushes) {
+      bench::Figures g;
+      bench::run(stream, len, seconds, storage, g, f, minor);
+      printf("%-6s  %14.0f  %8.0f  %8.1f  %14.1f  %8.1f\n", minor ? "1.1" : "1.0", f / 1000.0,
+             static_cast<double>(g.wire_bytes) / seconds,
+             static_cast<double>(g.data_frames) / seconds, g.max_latency_us / 1000.0,
+             x2node::protocol::kDefaultRingBytes / (static_cast<double>(g.data_bytes) / seconds));
+    }
   }
   {
     // The ESP32 build's ring (src/main.cpp): 84 KiB, so all buffers stay under 100 kB.

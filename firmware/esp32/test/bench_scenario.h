@@ -32,7 +32,7 @@ struct CountingSink final : x2node::MessageSink {
   void send(const uint8_t* d, size_t n) override {
     ++fig->messages;
     fig->wire_bytes += n + (n < 126 ? 6 : 8);
-    if (d[4] == x2node::protocol::kTypeData) {
+    if (d[4] == x2node::protocol::kTypeData || d[4] == x2node::protocol::kTypeDataCompact) {
       ++fig->data_frames;
       fig->data_bytes += n;
     }
@@ -83,7 +83,8 @@ inline size_t make_stream(uint8_t* buf, size_t cap, uint32_t seconds) {
 // Runs the stream through an Uplink that is streaming; fills fig.
 template <class Storage>
 inline void run(const uint8_t* stream, size_t len, uint32_t seconds, Storage& storage, Figures& fig,
-                uint32_t flush_after_us = x2node::protocol::kDefaultFlushAfterUs) {
+                uint32_t flush_after_us = x2node::protocol::kDefaultFlushAfterUs,
+                uint8_t gateway_minor = x2node::protocol::kVersionMinor) {
   x2node::UplinkConfig cfg;
   cfg.flush_after_us = flush_after_us;
   x2node::Uplink up(0x12345678u, cfg, storage.buffers());
@@ -95,7 +96,8 @@ inline void run(const uint8_t* stream, size_t len, uint32_t seconds, Storage& st
   uint64_t now = 1000000;
   link.tick(now, sink, platform);
   link.opened(now, sink);
-  uint8_t welcome[24] = {0x4C, 0x49, 1, 0, 0x81, 0, 24, 0, 0x78, 0x56, 0x34, 0x12,
+  // gateway_minor 1: DATA_COMPACT frames; 0: a 1.0 gateway, DATA frames
+  uint8_t welcome[24] = {0x4C, 0x49, 1, gateway_minor, 0x81, 0, 24, 0, 0x78, 0x56, 0x34, 0x12,
                          0, 0, 0, 0, 0x00, 0x08, 16, 0, 250, 0, 10, 0};
   link.message(welcome, sizeof welcome, now, sink);
   const uint64_t byte_us = x2node::protocol::kX2ByteUs;

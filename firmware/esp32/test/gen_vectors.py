@@ -34,7 +34,7 @@ def main(x2_path: str, node_path: str, out_path: str) -> None:
         "struct X2Packet { uint32_t offset; uint8_t lsn; bool ring_start; };\n",
         "struct X2Vector { const char* name; const uint8_t* bytes; size_t len;\n"
         "  const X2Packet* packets; size_t n_packets; uint32_t dropped; };\n",
-        "enum Kind { kData, kStatus, kHello, kWelcome, kAck, kError };\n",
+        "enum Kind { kData, kDataCompact, kStatus, kHello, kWelcome, kAck, kError };\n",
         "struct NodeFrame { const char* name; Kind kind; const uint8_t* bytes; size_t len;\n"
         "  const uint8_t* payload; size_t payload_len; uint64_t f[16]; const char* text; };\n",
         "struct BadGatewayFrame { const char* name; const uint8_t* bytes; size_t len;"
@@ -60,6 +60,8 @@ def main(x2_path: str, node_path: str, out_path: str) -> None:
     order = {
         "DATA": ("kData", ["seq", "node_clock_us", "packet_count", "dropped_packets",
                            "uart_errors", "flags"]),
+        "DATA_COMPACT": ("kDataCompact", ["seq", "node_clock_us", "dropped_packets",
+                                          "uart_errors", "flags"]),
         "STATUS": ("kStatus", ["node_clock_us", "uptime_s", "free_heap_bytes",
                                "min_free_heap_bytes", "uart_overruns", "uart_errors",
                                "dropped_packets", "ring_dropped_frames", "reconnects",
@@ -71,6 +73,9 @@ def main(x2_path: str, node_path: str, out_path: str) -> None:
         "ACK": ("kAck", ["boot_id", "next_seq"]),
         "ERROR": ("kError", ["code", "seq"]),
     }
+    # The firmware writes messages of the file's protocol minor (what the encoder is tested
+    # on); it decodes gateway messages of any minor.
+    minor = int(node["protocol"].split(".")[1])
     good, bad = [], []
     for i, v in enumerate(node["vectors"]):
         e = v["expect"]
@@ -81,8 +86,8 @@ def main(x2_path: str, node_path: str, out_path: str) -> None:
                 bad.append(f"  {{{_c_string(v['name'])}, bad_{i}, {n}, {e['code']}}},\n")
             continue
         f = e["fields"]
-        if f.get("minor", 0) != 0:
-            continue  # a future minor's frame: this encoder speaks 1.0 only
+        if v["direction"] == "node_to_gateway" and f.get("minor", minor) != minor:
+            continue  # another minor's frame: this encoder writes the file's minor only
         kind, names = order[e["type"]]
         out.append(_bytes(f"good_{i}", v["hex"]))
         payload = e.get("payload_hex", "")

@@ -79,6 +79,18 @@ static void test_encoder() {
       x2node::encode_data_header(out, h);
       memcpy(out + 28, v.payload, v.payload_len);
       n = 28 + v.payload_len;
+    } else if (v.kind == golden::kDataCompact) {
+      x2node::DataHeader h{};
+      h.seq = static_cast<uint32_t>(v.f[0]);
+      h.node_clock_us = v.f[1];
+      h.dropped_packets = static_cast<uint16_t>(v.f[2]);
+      h.uart_errors = static_cast<uint16_t>(v.f[3]);
+      h.flags = static_cast<uint8_t>(v.f[4]);
+      h.payload_len = static_cast<uint16_t>(v.payload_len);
+      const size_t head = x2node::compact_header_bytes(h);
+      x2node::encode_compact_data_header(out, h);
+      memcpy(out + head, v.payload, v.payload_len);
+      n = head + v.payload_len;
     } else if (v.kind == golden::kHello) {
       n = x2node::encode_hello(out, static_cast<uint32_t>(v.f[0]), static_cast<uint32_t>(v.f[1]),
                                static_cast<uint32_t>(v.f[2]));
@@ -119,7 +131,8 @@ struct Count final : x2node::MessageSink {
   uint32_t last_seq = 0;
   void send(const uint8_t* d, size_t) override {
     ++messages;
-    if (d[4] == x2node::protocol::kTypeData) last_seq = x2node::get_u32(d + 8);
+    if (d[4] == x2node::protocol::kTypeData || d[4] == x2node::protocol::kTypeDataCompact)
+      last_seq = x2node::get_u32(d + 8);
   }
 };
 

@@ -28,6 +28,18 @@ TEST_CASE("encoding the golden frames' fields gives their bytes exactly") {
       encode_data_header(out.data(), h);
       memcpy(out.data() + 28, v.payload, v.payload_len);
       n = 28 + v.payload_len;
+    } else if (v.kind == golden::kDataCompact) {
+      DataHeader h{};
+      h.seq = static_cast<uint32_t>(v.f[0]);
+      h.node_clock_us = v.f[1];
+      h.dropped_packets = static_cast<uint16_t>(v.f[2]);
+      h.uart_errors = static_cast<uint16_t>(v.f[3]);
+      h.flags = static_cast<uint8_t>(v.f[4]);
+      h.payload_len = static_cast<uint16_t>(v.payload_len);
+      const size_t head = compact_header_bytes(h);
+      encode_compact_data_header(out.data(), h);
+      memcpy(out.data() + head, v.payload, v.payload_len);
+      n = head + v.payload_len;
     } else if (v.kind == golden::kStatus) {
       Status s{};
       s.node_clock_us = v.f[0];
@@ -88,7 +100,7 @@ TEST_CASE("the golden gateway messages decode to their fields") {
       CHECK(memcmp(m.reason, v.text, m.reason_len) == 0);
     }
   }
-  CHECK(decoded == 3);
+  CHECK(decoded == 4);  // WELCOME (1.1 and 1.0), ACK, ERROR
 }
 
 TEST_CASE("every invalid golden gateway message is refused with the gateway's code") {
@@ -99,7 +111,9 @@ TEST_CASE("every invalid golden gateway message is refused with the gateway's co
   }
   // Node -> gateway frames are not gateway messages.
   for (const auto& v : golden::kNodeFrames) {
-    if (v.kind != golden::kData && v.kind != golden::kStatus && v.kind != golden::kHello) continue;
+    if (v.kind != golden::kData && v.kind != golden::kDataCompact && v.kind != golden::kStatus &&
+        v.kind != golden::kHello)
+      continue;
     GatewayMessage m;
     CHECK(decode_gateway_message(v.bytes, v.len, m) == protocol::kErrorBadField);
   }

@@ -14,13 +14,19 @@
 using namespace x2node;
 namespace p = x2node::protocol;
 
-static std::vector<uint8_t> data_frame(uint32_t seq, size_t payload) {
-  std::vector<uint8_t> f(28 + payload, static_cast<uint8_t>(seq));
+static std::vector<uint8_t> data_frame(uint32_t seq, size_t payload, bool compact = false) {
   DataHeader h{};
   h.seq = seq;
   h.payload_len = static_cast<uint16_t>(payload);
   h.packet_count = 1;
-  encode_data_header(f.data(), h);
+  h.uart_errors = static_cast<uint16_t>(seq % 3 == 0);  // some compact ones with counters
+  const size_t head = compact ? compact_header_bytes(h) : 28;
+  std::vector<uint8_t> f(head + payload, static_cast<uint8_t>(seq));
+  if (compact) {
+    encode_compact_data_header(f.data(), h);
+  } else {
+    encode_data_header(f.data(), h);
+  }
   return f;
 }
 
@@ -82,9 +88,32 @@ TEST_CASE("frames longer than a WELCOME's limit are dropped from the middle of t
   CHECK(ring.oldest_seq() == 4);
 }
 
+TEST_CASE("DATA_COMPACT frames are kept beside DATA ones and dropped for a 1.0 gateway") {
+  std::vector<uint8_t> store(FrameRing::storage_bytes(4000, 600));
+  FrameRing ring(store.data(), store.size(), 4000);
+  std::vector<std::vector<uint8_t>> made;
+  for (uint32_t s = 0; s < 7; ++s) {
+    made.push_back(data_frame(s, 40 + 30 * s, s % 2 == 1));
+    ring.push(made.back().data(), made.back().size());
+  }
+  size_t i = 0;
+  for (size_t pos = ring.first(); pos != FrameRing::kEnd; pos = ring.next(pos), ++i) {
+    REQUIRE(ring.frame_len(pos) == made[i].size());  // 20, 24 or 28 header bytes
+    CHECK(memcmp(ring.frame(pos), made[i].data(), made[i].size()) == 0);
+  }
+  ring.drop_type(p::kTypeDataCompact);
+  CHECK(ring.frames() == 4);
+  CHECK(ring.dropped_frames() == 3);
+  std::vector<uint32_t> seqs;
+  for (size_t pos = ring.first(); pos != FrameRing::kEnd; pos = ring.next(pos)) seqs.push_back(ring.seq(pos));
+  CHECK(seqs == std::vector<uint32_t>{0, 2, 4, 6});
+}
+
 // A gateway that behaves as docs/protocol.md says: in-order delivery, gaps, duplicates,
-// cumulative ACKs every 16 frames.
+// cumulative ACKs every 16 frames. `minor`: what its WELCOME says (1: DATA_COMPACT welcome).
 struct FakeGateway {
+  uint8_t minor = 1;
+  uint32_t compact_frames = 0;
   uint32_t boot_id = 0, next_seq = 0;
   std::vector<uint32_t> delivered;
   std::vector<uint8_t> payload;  // delivered packets, in order
@@ -103,7 +132,7 @@ struct FakeGateway {
         next_seq = oldest;
       }
       std::vector<uint8_t> w(24, 0);
-      const uint8_t head[8] = {0x4C, 0x49, 1, 0, p::kTypeWelcome, 0, 24, 0};
+      const uint8_t head[8] = {0x4C, 0x49, 1, minor, p::kTypeWelcome, 0, 24, 0};
       memcpy(w.data(), head, 8);
       put_u32(w.data() + 8, boot_id);
       put_u32(w.data() + 12, next_seq);
@@ -112,14 +141,19 @@ struct FakeGateway {
       put_u16(w.data() + 20, 250);
       put_u16(w.data() + 22, 10);
       to_node.push_back(w);
-    } else if (m[4] == p::kTypeData) {
+    } else if (m[4] == p::kTypeData || m[4] == p::kTypeDataCompact) {
+      if (m[4] == p::kTypeDataCompact) {
+        REQUIRE(minor >= 1);  // never to a gateway that cannot read it
+        ++compact_frames;
+      }
       const uint32_t seq = get_u32(m.data() + 8);
+      const size_t header_len = get_u16(m.data() + 6);
       if (seq < next_seq) {
         ++duplicates;
       } else {
         if (seq > next_seq) ++gaps;
         delivered.push_back(seq);
-        payload.insert(payload.end(), m.begin() + 28, m.end());
+        payload.insert(payload.end(), m.begin() + static_cast<std::ptrdiff_t>(header_len), m.end());
         next_seq = seq + 1;
       }
       if (++unacked >= 16) ack();
@@ -144,7 +178,7 @@ TEST_CASE("under random disconnects every frame is delivered once, in order, non
   Link link(up, 7);
   FakeGateway gw;
   Wire wire;
-  std::vector<uint8_t> stream = random_x2_stream(rng, 3000);
+  std::vector<uint8_t> stream = random_x2_stream(rng, 4000);
   std::vector<uint8_t> sent_packets;
   Collect reference;
   {
@@ -205,6 +239,7 @@ TEST_CASE("under random disconnects every frame is delivered once, in order, non
     now += 5000 + rng.below(20000);
   }
   CHECK(disconnects > 10);
+  CHECK(gw.compact_frames > up.counters().frames / 2);  // all but those made before a WELCOME
   CHECK(up.counters().frames_resent > 0);
   CHECK(up.ring().dropped_frames() == 0);
   CHECK(gw.gaps == 0);
@@ -250,7 +285,7 @@ TEST_CASE("frames are stamped by the clock rule and closed after flush_after_us"
   up.feed_received(chunk.data(), chunk.size(), 2000000, wire);
   uint64_t due = 0;
   REQUIRE(up.flush_due(due));
-  CHECK(due == 2000000 + 15000);
+  CHECK(due == 2000000 + p::kDefaultFlushAfterUs);
   up.poll(due - 1, wire);
   CHECK(up.ring().frames() == 0);
   up.poll(due, wire);
@@ -259,4 +294,38 @@ TEST_CASE("frames are stamped by the clock rule and closed after flush_after_us"
   // ring start: 38 bytes back, no samples
   CHECK(get_u64(f + 16) == 2000000 - 38 * 87);
   CHECK(get_u16(f + 14) == 2);
+}
+
+TEST_CASE("a 1.0 gateway gets DATA frames; the ring's DATA_COMPACT ones are dropped, counted") {
+  static UplinkStorage<8192, 2048> store;
+  Uplink up(9, UplinkConfig(), store.buffers());
+  Wire wire;
+  auto pk = make_packet(0, 40, 100);
+  uint64_t now = 0;
+  FakeGateway gw;  // minor 1 first
+  uint8_t hello[20];
+  gw.receive(std::vector<uint8_t>(hello, hello + up.connect(hello)));
+  up.on_message(gw.to_node[0].data(), gw.to_node[0].size(), now, wire);
+  CHECK(up.compact());
+  for (int i = 0; i < 3; ++i, now += 30000) {
+    up.feed_received(pk.data(), pk.size(), now, wire);
+    up.poll(now + p::kDefaultFlushAfterUs, wire);  // one packet a frame
+  }
+  REQUIRE(wire.sent.size() == 3);
+  for (auto& m : wire.sent) CHECK((m[4] == p::kTypeDataCompact && m.size() == 20 + pk.size()));
+  wire.sent.clear();
+  // Reconnect to a 1.0 gateway: the 3 unacknowledged compact frames cannot go to it.
+  FakeGateway old;
+  old.minor = 0;
+  old.receive(std::vector<uint8_t>(hello, hello + up.connect(hello)));
+  up.on_message(old.to_node[0].data(), old.to_node[0].size(), now, wire);
+  CHECK(!up.compact());
+  CHECK(wire.sent.empty());
+  CHECK(up.ring().dropped_frames() == 3);
+  up.feed_received(pk.data(), pk.size(), now, wire);
+  up.flush(wire);
+  REQUIRE(wire.sent.size() == 1);
+  CHECK((wire.sent[0][4] == p::kTypeData && wire.sent[0].size() == 28 + pk.size()));
+  old.receive(wire.sent[0]);
+  CHECK(old.delivered.size() == 1);
 }

@@ -31,7 +31,7 @@ from typing import Any
 
 from lidar_ips.core.capture import RecordClock
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder
-from lidar_ips.errors import FrameError, FrameSequenceError, FrameVersionError
+from lidar_ips.errors import FrameError, FramePayloadError, FrameSequenceError, FrameVersionError
 from lidar_ips.ingest.clock import ClockFit, NodeClock
 from lidar_ips.protocol import (
     DEFAULT_ACK_EVERY_FRAMES,
@@ -52,9 +52,9 @@ from lidar_ips.protocol import (
     MessageType,
     StatusFrame,
     Welcome,
-    check_payload,
     decode_node_message,
     field_offsets,
+    walk_payload,
 )
 
 #: bytes of a rejected message shown in its log description
@@ -62,6 +62,7 @@ HEAD_BYTES_SHOWN = 32
 #: gap ranges remembered (to tell a late frame from a duplicate, and for the status page)
 GAPS_KEPT = 64
 _SEQ_AT = field_offsets(MessageType.DATA)["seq"]
+assert field_offsets(MessageType.DATA_COMPACT)["seq"] == _SEQ_AT  # the same place in both
 
 
 @dataclass(frozen=True)
@@ -367,14 +368,20 @@ class GatewayLink:
             self._gap(ev, self.next_seq, seq - 1)
         self.next_seq = seq + 1
         ring_start = True
+        packets = frame.packet_count
         try:
-            ring_start = check_payload(frame.payload, frame.packet_count)
+            n, ring_start = walk_payload(frame.payload)
+            if packets is None:  # DATA_COMPACT states no count: the walk is it
+                packets = n
+            elif n != packets:
+                raise FramePayloadError(f"payload holds {n} packets, the header says {packets}")
         except FrameError as exc:
             # Delivered anyway: the decoder resynchronises and keeps the good packets.
+            ring_start = True
             c.payload_errors += 1
             self._bad(ev, data, exc, now_s, count=False)
         c.frames += 1
-        c.packets += frame.packet_count
+        c.packets += packets or 0  # a compact frame that does not walk: its count is unknown
         c.node_dropped_packets += frame.dropped_packets
         c.node_uart_errors += frame.uart_errors
         fit = self.clock.observe(frame.node_clock_us, now_s)
@@ -471,7 +478,8 @@ class GatewayLink:
 
 def _seq_of(data: bytes) -> int | None:
     """The sequence number of something that looks like a DATA header, for the log."""
-    if len(data) >= _SEQ_AT + 4 and data[:2] == MAGIC and data[4] == MessageType.DATA:
+    data_types = (MessageType.DATA, MessageType.DATA_COMPACT)
+    if len(data) >= _SEQ_AT + 4 and data[:2] == MAGIC and data[4] in data_types:
         seq = int.from_bytes(data[_SEQ_AT : _SEQ_AT + 4], "little")
         return seq if seq < 0xFFFFFFFF else None
     return None

@@ -9,7 +9,8 @@ what an ESP32 speaks:
   after its ``AA``).
 * :class:`NodeUplink` stamps each packet with the node clock at its first sample, packs
   packets into DATA frames (closed when the next packet would not fit, or when the first
-  packet's last byte is ``flush_after_us`` old), keeps every frame in a ring until it is
+  packet's last byte is ``flush_after_us`` old; DATA_COMPACT frames once a gateway's
+  WELCOME said it speaks minor 1, 8 bytes less a frame), keeps every frame in a ring until it is
   acknowledged (the oldest dropped, and counted, when the ring is full), says HELLO on each
   connection and, after WELCOME, resends the ring from the gateway's resume point before
   streaming new frames.
@@ -33,6 +34,7 @@ from lidar_ips.protocol import (
     RSSI_UNKNOWN,
     SEQ_MAX,
     U16_MAX,
+    U48_MAX,
     X2_BYTE_US,
     X2_MAX_LSN,
     X2_PACKET_HEADER_BYTES,
@@ -42,6 +44,7 @@ from lidar_ips.protocol import (
     DataFrame,
     ErrorMessage,
     Hello,
+    MessageType,
     StatusFrame,
     Welcome,
     decode_gateway_message,
@@ -49,6 +52,7 @@ from lidar_ips.protocol import (
 )
 
 _FLAGS_AT = field_offsets(DataFrame.kind)["flags"]
+_TYPE_AT = field_offsets(DataFrame.kind)["type"]
 _LITTLE = sys.byteorder == "little"
 
 
@@ -187,6 +191,9 @@ class NodeUplink:
         self._anchor_k = 0
         self._k = 0  # ordinary samples framed so far
         self._last_ack_us = 0
+        # DATA_COMPACT once a gateway said it speaks minor 1 (before any WELCOME: DATA,
+        # which every gateway takes)
+        self.compact = False
 
     # ------------------------------------------------------------------ properties
 
@@ -314,6 +321,7 @@ class NodeUplink:
             payload=b"".join(p.data for p in self._packets),
             dropped_packets=min(dropped, U16_MAX),
             uart_errors=min(uart, U16_MAX),
+            compact=self.compact and self._stamp_us <= U48_MAX,
         )
         self.next_seq += 1
         self._packets = []
@@ -371,8 +379,15 @@ class NodeUplink:
             self.welcome = msg
             self.max_frame_bytes = min(self.config.max_frame_bytes, msg.max_frame_bytes)
             self._free_below(msg.resume_seq)
-            # Frames built for a larger limit than this gateway takes are dropped (counted).
-            kept = deque(s for s in self.ring if len(s.data) <= msg.max_frame_bytes)
+            # Frames built for a larger limit than this gateway takes are dropped (counted),
+            # and DATA_COMPACT frames when it speaks only 1.0 (it could not read them).
+            self.compact = msg.minor >= 1
+            kept = deque(
+                s
+                for s in self.ring
+                if len(s.data) <= msg.max_frame_bytes
+                and (self.compact or s.data[_TYPE_AT] != MessageType.DATA_COMPACT)
+            )
             self.counters.ring_dropped_frames += len(self.ring) - len(kept)
             self.ring = kept
             self.ring_size = sum(len(s.data) for s in kept)

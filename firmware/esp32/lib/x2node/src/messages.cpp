@@ -28,6 +28,27 @@ void encode_data_header(uint8_t* out, const DataHeader& h) {
   put_u16(out + p::data::kUartErrors, h.uart_errors);
 }
 
+size_t compact_header_bytes(const DataHeader& h) {
+  const bool counters = h.dropped_packets != 0 || h.uart_errors != 0;
+  return p::kDataCompactHeaderBytes + (counters ? p::kCompactCountersBytes : 0);
+}
+
+void encode_compact_data_header(uint8_t* out, const DataHeader& h) {
+  namespace f = p::data_compact;
+  const size_t len = compact_header_bytes(h);
+  const bool counters = len != p::kDataCompactHeaderBytes;
+  const uint8_t flags = static_cast<uint8_t>(h.flags | (counters ? p::kDataFlagCounters : 0));
+  put_common(out, p::kTypeDataCompact, flags, static_cast<uint16_t>(len));
+  put_u32(out + f::kSeq, h.seq);
+  put_u16(out + f::kPayloadLen, h.payload_len);
+  put_u32(out + f::kNodeClockLo, static_cast<uint32_t>(h.node_clock_us));
+  put_u16(out + f::kNodeClockHi, static_cast<uint16_t>(h.node_clock_us >> 32));
+  if (counters) {
+    put_u16(out + f::kDroppedPackets, h.dropped_packets);
+    put_u16(out + f::kUartErrors, h.uart_errors);
+  }
+}
+
 size_t encode_hello(uint8_t* out, uint32_t boot_id, uint32_t oldest_seq, uint32_t next_seq) {
   put_common(out, p::kTypeHello, 0, p::kHelloHeaderBytes);
   put_u32(out + p::hello::kBootId, boot_id);

@@ -12,8 +12,12 @@ namespace p = protocol;
 FrameRing::FrameRing(uint8_t* storage, size_t capacity, size_t ring_bytes)
     : buf_(storage), cap_(capacity), ring_bytes_(ring_bytes) {}
 
+static_assert(p::data::kPayloadLen == p::data_compact::kPayloadLen, "one offset for both");
+static_assert(p::data::kSeq == p::data_compact::kSeq, "one offset for both");
+
 size_t FrameRing::frame_len(size_t pos) const {
-  return p::kDataHeaderBytes + get_u16(buf_ + pos + 1 + p::data::kPayloadLen);
+  const uint8_t* f = buf_ + pos + 1;
+  return get_u16(f + p::data::kHeaderLen) + get_u16(f + p::data::kPayloadLen);
 }
 
 uint32_t FrameRing::seq(size_t pos) const { return get_u32(buf_ + pos + 1 + p::data::kSeq); }
@@ -136,6 +140,18 @@ void FrameRing::drop_longer_than(size_t max_len) {
       buf_[pos] |= kDead;
       --live_;
       total_ -= len;
+      ++dropped_;
+    }
+  }
+  pop_dead_head();
+}
+
+void FrameRing::drop_type(uint8_t type) {
+  for (size_t pos = first(); pos != kEnd; pos = next(pos)) {
+    if (frame(pos)[p::data::kType] == type) {
+      buf_[pos] |= kDead;
+      --live_;
+      total_ -= frame_len(pos);
       ++dropped_;
     }
   }

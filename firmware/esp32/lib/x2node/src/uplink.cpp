@@ -172,13 +172,21 @@ void Uplink::close() {
   h.dropped_packets = sat_u16(dropped);
   h.uart_errors = sat_u16(uart);
   h.flags = 0;
-  encode_data_header(frame_, h);
+  // The payload sits after room for the 28-byte DATA header; a DATA_COMPACT header (20 or
+  // 24 bytes) is written right before the payload instead, and the frame starts there.
+  size_t start = 0;
+  if (compact_ && stamp_us_ <= p::kU48Max) {
+    start = p::kDataHeaderBytes - compact_header_bytes(h);
+    encode_compact_data_header(frame_ + start, h);
+  } else {
+    encode_data_header(frame_, h);
+  }
   ++next_seq_;
-  const size_t len = p::kDataHeaderBytes + frame_bytes_;
+  const size_t len = p::kDataHeaderBytes - start + frame_bytes_;
   frame_packets_ = 0;
   frame_bytes_ = 0;
   ++c_.frames;
-  if (!ring_.push(frame_, len)) return;
+  if (!ring_.push(frame_ + start, len)) return;
   if (state_ == State::kStreaming && out_ != nullptr) {
     send_at(ring_.newest());
   }
@@ -228,8 +236,11 @@ void Uplink::on_message(const uint8_t* data, size_t len, uint64_t now_us, Messag
     max_frame_ = cfg_.max_frame_bytes < m.max_frame_bytes ? cfg_.max_frame_bytes
                                                            : m.max_frame_bytes;
     ring_.free_below(m.seq);
-    // Frames built for a larger limit than this gateway takes are dropped (counted).
+    // Frames built for a larger limit than this gateway takes are dropped (counted), and
+    // DATA_COMPACT frames when it speaks only 1.0 (it could not read them).
     ring_.drop_longer_than(m.max_frame_bytes);
+    compact_ = m.minor >= 1;
+    if (!compact_) ring_.drop_type(p::kTypeDataCompact);
     state_ = State::kStreaming;
     last_ack_us_ = now_us;
     out_ = &out;

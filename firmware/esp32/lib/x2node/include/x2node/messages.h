@@ -1,5 +1,6 @@
-// Encoders of the node -> gateway messages (DATA header, STATUS, HELLO) and the decoder of
-// the gateway -> node messages (WELCOME, ACK, ERROR) of node ingest protocol 1.0
+// Encoders of the node -> gateway messages (DATA and DATA_COMPACT headers, STATUS, HELLO)
+// and the decoder of the gateway -> node messages (WELCOME, ACK, ERROR) of node ingest
+// protocol 1.1
 // (docs/protocol.md). Same checks as decode_gateway_message in server/lidar_ips/protocol.py.
 #pragma once
 
@@ -22,6 +23,12 @@ struct DataHeader {
 
 // Writes the 28-byte DATA header to out (the payload follows it).
 void encode_data_header(uint8_t* out, const DataHeader& h);
+
+// The size of h's DATA_COMPACT header: 20 bytes, 24 when a counter is not zero.
+size_t compact_header_bytes(const DataHeader& h);
+// Writes h's DATA_COMPACT header (compact_header_bytes(h) bytes; packet_count is not part
+// of it, node_clock_us must fit 48 bits) to out; the payload follows it.
+void encode_compact_data_header(uint8_t* out, const DataHeader& h);
 
 // Writes the 20-byte HELLO; returns its size.
 size_t encode_hello(uint8_t* out, uint32_t boot_id, uint32_t oldest_seq, uint32_t next_seq);

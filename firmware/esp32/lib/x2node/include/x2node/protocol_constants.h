@@ -13,27 +13,31 @@ namespace protocol {
 constexpr uint8_t kMagic0 = 0x4C;  // 'L'
 constexpr uint8_t kMagic1 = 0x49;  // 'I'
 constexpr uint8_t kVersionMajor = 1;
-constexpr uint8_t kVersionMinor = 0;
+constexpr uint8_t kVersionMinor = 1;
 
 // Message types (the high bit is set on gateway -> node messages).
 constexpr uint8_t kTypeData = 0x01;
 constexpr uint8_t kTypeStatus = 0x02;
 constexpr uint8_t kTypeHello = 0x03;
+constexpr uint8_t kTypeDataCompact = 0x04;
 constexpr uint8_t kTypeWelcome = 0x81;
 constexpr uint8_t kTypeAck = 0x82;
 constexpr uint8_t kTypeError = 0x83;
 
 // DATA flags.
 constexpr uint8_t kDataFlagResent = 0x01;
+constexpr uint8_t kDataFlagCounters = 0x02;
 
 // Sizes in bytes.
 constexpr size_t kCommonHeaderBytes = 8;
 constexpr size_t kDataHeaderBytes = 28;
 constexpr size_t kStatusHeaderBytes = 80;
 constexpr size_t kHelloHeaderBytes = 20;
+constexpr size_t kDataCompactHeaderBytes = 20;
 constexpr size_t kWelcomeHeaderBytes = 24;
 constexpr size_t kAckHeaderBytes = 16;
 constexpr size_t kErrorHeaderBytes = 16;
+constexpr size_t kCompactCountersBytes = 4;
 constexpr size_t kMaxFrameBytes = 8192;
 constexpr size_t kDefaultMaxFrameBytes = 2048;
 constexpr size_t kMinMaxFrameBytes = 118;
@@ -52,6 +56,7 @@ constexpr uint32_t kX2ByteUs = 87u;
 constexpr int8_t kRssiUnknown = 127;
 constexpr uint32_t kNoSeq = 4294967295u;
 constexpr uint32_t kSeqMax = 4294967294u;
+constexpr uint64_t kU48Max = 281474976710655u;
 constexpr uint16_t kDefaultAckEveryFrames = 16u;
 constexpr uint16_t kDefaultAckIntervalMs = 250u;
 constexpr uint16_t kDefaultStatusIntervalS = 10u;
@@ -62,7 +67,7 @@ constexpr uint32_t kReconnectMinMs = 500u;
 constexpr uint32_t kReconnectMaxMs = 30000u;
 constexpr uint32_t kReconnectJitterPercent = 25u;
 constexpr uint32_t kReconnectSlowMs = 300000u;
-constexpr uint32_t kDefaultFlushAfterUs = 15000u;
+constexpr uint32_t kDefaultFlushAfterUs = 18000u;
 
 // WebSocket close codes (docs/protocol.md, 'Close codes').
 constexpr uint16_t kCloseNormal = 1000;
@@ -141,6 +146,22 @@ constexpr size_t kBootId = 8;
 constexpr size_t kOldestSeq = 12;
 constexpr size_t kNextSeq = 16;
 }  // namespace hello
+
+// DATA_COMPACT field offsets.
+namespace data_compact {
+constexpr size_t kMagic = 0;
+constexpr size_t kMajor = 2;
+constexpr size_t kMinor = 3;
+constexpr size_t kType = 4;
+constexpr size_t kFlags = 5;
+constexpr size_t kHeaderLen = 6;
+constexpr size_t kSeq = 8;
+constexpr size_t kPayloadLen = 12;
+constexpr size_t kNodeClockLo = 14;
+constexpr size_t kNodeClockHi = 18;
+constexpr size_t kDroppedPackets = 20;
+constexpr size_t kUartErrors = 22;
+}  // namespace data_compact
 
 // WELCOME field offsets.
 namespace welcome {

@@ -2,8 +2,9 @@
 // storage (no heap). Its logical size (the sum of the frames' encoded sizes) is held at most
 // ring_bytes by dropping the OLDEST frame, acknowledged or not, and counting it: during a
 // Wi-Fi outage the freshest data survives (docs/protocol.md, "Sequence, acks and resend").
-// Each frame is stored as one state byte followed by the frame; frames never wrap around the
-// end of the storage, so each can be sent from one contiguous span.
+// Each frame is stored as one state byte followed by the frame (DATA or DATA_COMPACT: its
+// length is header_len + payload_len, at the same offsets in both); frames never wrap
+// around the end of the storage, so each can be sent from one contiguous span.
 #pragma once
 
 #include <stddef.h>
@@ -15,8 +16,10 @@ class FrameRing {
  public:
   // Storage that always holds ring_bytes of frames of at most max_frame bytes each (state
   // bytes and the unusable tail before a wrap included).
+  // (The smallest frame, a DATA_COMPACT of one 12-byte packet, is 32 bytes: at most
+  // ring_bytes / 32 state bytes.)
   static constexpr size_t storage_bytes(size_t ring_bytes, size_t max_frame) {
-    return ring_bytes + ring_bytes / 40 + 1 + max_frame + 1;
+    return ring_bytes + ring_bytes / 32 + 1 + max_frame + 1;
   }
 
   FrameRing(uint8_t* storage, size_t capacity, size_t ring_bytes);
@@ -28,6 +31,8 @@ class FrameRing {
   void free_below(uint32_t seq);
   // Drops (and counts) every frame longer than max_len (a WELCOME lowered the limit).
   void drop_longer_than(size_t max_len);
+  // Drops (and counts) every frame of message type `type` (DATA_COMPACT for a 1.0 gateway).
+  void drop_type(uint8_t type);
   void clear_counted();
 
   size_t frames() const { return live_; }

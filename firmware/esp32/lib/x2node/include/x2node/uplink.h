@@ -3,7 +3,8 @@
 //
 // Each accepted X2 packet is stamped with the node clock at its first sample, packed into a
 // DATA frame (closed when the next packet would not fit in max_frame_bytes, or once its
-// first packet's arrival is flush_after_us old), kept in the ring until acknowledged, and
+// first packet's arrival is flush_after_us old; a DATA_COMPACT frame, 8 bytes shorter, once
+// a gateway's WELCOME said it speaks minor 1), kept in the ring until acknowledged, and
 // sent at once while streaming. On each connection: HELLO, wait for WELCOME, then the ring
 // is resent from resume_seq (RESENT flag on frames sent before) and new frames follow.
 // The caller owns the socket and the clock (now_us: node clock, us since boot).
@@ -118,6 +119,8 @@ class Uplink : private PacketSink {
   const Framer& framer() const { return framer_; }
   const UplinkCounters& counters() const { return c_; }
   bool has_welcome() const { return have_welcome_; }
+  // New frames are DATA_COMPACT (the last WELCOME's minor was 1 or more).
+  bool compact() const { return compact_; }
   const GatewayMessage& welcome() const { return welcome_; }
   uint16_t last_error_code() const { return last_error_code_; }
   uint32_t last_error_seq() const { return last_error_seq_; }
@@ -162,6 +165,7 @@ class Uplink : private PacketSink {
   State state_ = State::kOffline;
   GatewayMessage welcome_{};
   bool have_welcome_ = false;
+  bool compact_ = false;  // before any WELCOME: DATA, which every gateway takes
   uint16_t last_error_code_ = 0;
   uint32_t last_error_seq_ = protocol::kNoSeq;
 
