@@ -108,6 +108,20 @@ TAIL_S = 1.0
 BANNER = re.compile(r"gateway on (http://127\.0\.0\.1:\d+)")
 _OFF = field_offsets(MessageType.DATA)
 _SEQ_AT, _CLOCK_AT = _OFF["seq"], _OFF["node_clock_us"]
+_COMPACT_CLOCK_AT = field_offsets(MessageType.DATA_COMPACT)["node_clock_lo"]
+
+
+def restamp(frame: bytes, seq: int, clock_us: int) -> bytes:
+    """``frame`` (DATA or DATA_COMPACT) with its own sequence number and node-clock stamp."""
+    buf = bytearray(frame)
+    struct.pack_into("<I", buf, _SEQ_AT, seq)  # the same offset in both
+    if buf[4] == MessageType.DATA_COMPACT:
+        struct.pack_into("<IH", buf, _COMPACT_CLOCK_AT, clock_us & 0xFFFFFFFF, clock_us >> 32)
+    else:
+        struct.pack_into("<Q", buf, _CLOCK_AT, clock_us)
+    return bytes(buf)
+
+
 _TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -271,12 +285,10 @@ async def _generate(spec: dict[str, Any]) -> dict[str, Any]:
         heapq.heappop(heap)
         node = nodes[i]
         r = node.replay
-        buf = bytearray(r.frames[node.k])
-        struct.pack_into("<I", buf, _SEQ_AT, node.seq)
-        struct.pack_into("<Q", buf, _CLOCK_AT, node.clock0_us + r.stamp_us[node.k])
+        buf = restamp(r.frames[node.k], node.seq, node.clock0_us + r.stamp_us[node.k])
         assert node.ws is not None
         try:
-            await node.ws.send(bytes(buf))
+            await node.ws.send(buf)
         except ConnectionClosed as exc:
             node.error = f"closed: {exc!r}"
             continue
