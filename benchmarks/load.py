@@ -271,7 +271,9 @@ async def _generate(spec: dict[str, Any]) -> dict[str, Any]:
         # Starts spread over one frame period, so the nodes do not send in lock-step.
         node.start_wall = t0 + (i % 97) / 97 * 0.03
         r, node.k = node.replay, node.first
-        node.clock0_us = round(node.start_wall * 1e6) - r.send_us[node.first]
+        # A node clock is us since the node's boot: each node booted an hour or so ago.
+        uptime_us = 3_600_000_000 + i * 1_000_003
+        node.clock0_us = round((node.start_wall - t0) * 1e6) + uptime_us - r.send_us[node.first]
         # The engine and its ``none`` stand-in both close a revolution at each ring start.
         node.completes = _completions(r, node.first)
         heapq.heappush(heap, (node.start_wall, i))
