@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                 b: dict[str, Any] = page.evaluate(
                     "() => { window.__bench.stop = true; return window.__bench; }"
                 )
-                shown = page.evaluate("() => document.querySelectorAll('.node').length")
+                shown = page.evaluate("() => Object.keys(window.lips.live.drawn()).length")
                 browser.close()
         finally:
             gw.close()

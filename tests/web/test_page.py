@@ -121,6 +121,39 @@ def test_a_wrong_key_is_refused_with_a_message(
     assert "401" in pg.locator("#signin-error").inner_text()
 
 
+def drawn(pg: Page) -> dict[str, dict[str, Any]]:
+    """What the live canvas drew in its last frame, per node: page x, y (px), stale,
+    following, badge (the markers are canvas pixels, not elements)."""
+    result: dict[str, dict[str, Any]] = pg.evaluate("() => window.lips.live.drawn()")
+    return result
+
+
+def canvas_pixel(pg: Page, x: float, y: float) -> list[int]:
+    """The live canvas's RGBA at page pixel (x, y)."""
+    result: list[int] = pg.evaluate(
+        """([x, y]) => {
+          const c = document.getElementById("plan-live"), r = c.getBoundingClientRect();
+          const k = c.width / r.width;
+          const px = Math.floor((x - r.left) * k), py = Math.floor((y - r.top) * k);
+          return [...c.getContext("2d").getImageData(px, py, 1, 1).data];
+        }""",
+        [x, y],
+    )
+    return result
+
+
+def away_from_points(pg: Page, x: float, y: float) -> bool:
+    """(x, y) is clear of every reference and calibration point (a tap there is theirs)."""
+    near: bool = pg.evaluate(
+        """([x, y]) => [...document.querySelectorAll(".ref .halo, .cal .halo")].some((e) => {
+          const b = e.getBoundingClientRect();
+          return Math.hypot(b.x + b.width / 2 - x, b.y + b.height / 2 - y) < 24;
+        })""",
+        [x, y],
+    )
+    return not near
+
+
 def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, Console]) -> None:
     pg, _ = page
     walks = {"cart-1": "loop:N,L,G,H", "cart-2": "loop:K,J,I,M", "cart-3": "loop:D,G,L,N,H"}
@@ -131,24 +164,43 @@ def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, 
         timeout=20000,
     )
     time.sleep(1.5)  # a few trail points
-    pg.click("#node-list li[data-node='cart-1']")  # follow it
+    # A tap on a node on the plan follows it (one clear of the fixed points, whose tap it is).
+    pg.wait_for_function(
+        "() => Object.values(window.lips.live.drawn()).some((d) =>"
+        " ![...document.querySelectorAll('.cal .halo, .ref .halo')].some((e) => {"
+        " const b = e.getBoundingClientRect();"
+        " return Math.hypot(b.x + b.width / 2 - d.x, b.y + b.height / 2 - d.y) < 30; }))"
+    )
+    tapped = next(
+        (n, d) for n, d in drawn(pg).items() if away_from_points(pg, d["x"], d["y"])
+    )
+    pg.mouse.click(tapped[1]["x"], tapped[1]["y"])
+    frames(pg)
+    assert pg.evaluate("() => window.lips.live.following") == tapped[0]
+    assert drawn(pg)[tapped[0]]["following"]
+    pg.click("#node-list li[data-node='cart-1']")  # follow it from the list
     pg.click("#zoom-in")
     time.sleep(1.0)
-    assert pg.locator(".node[data-node='cart-1'].following").count() == 1
+    now = drawn(pg)
+    assert now["cart-1"]["following"] and sum(d["following"] for d in now.values()) == 1
     shot(pg, "live-map")
     for f in streams.values():
         f.result(30)
-    pg.wait_for_selector(".node[data-node='cart-1'].stale")
+    pg.wait_for_function("() => window.lips.live.drawn()['cart-1']?.stale === true")
     time.sleep(0.5)  # the writer's interval: the last poses stored
     origin = set_view(pg)
     latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
+    shown = drawn(pg)
+    stale_grey = [0x98, 0xA2, 0xB3, 255]  # --stale: every node's dot is grey by now
     for name in walks:
         p = latest[name]
         assert p["x_mm"] is not None
-        got = centre(pg, f".node[data-node='{name}'] .dot")
+        got = shown[name]["x"], shown[name]["y"]
         want = expected(origin, p["x_mm"], p["y_mm"])
         assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, got, want)
-    assert "offline" in (pg.locator(".node[data-node='cart-1'] text.q").text_content() or "")
+        # and the canvas really has the greyed dot there (not just the hook's word for it)
+        assert canvas_pixel(pg, *want) == stale_grey, (name, canvas_pixel(pg, *want))
+    assert shown["cart-1"]["badge"] == "offline"
     shot(pg, "live-map-stale")
 
 

@@ -16,7 +16,7 @@ import { loadPlanImage } from "./planimage.js";
 
 const VIEWS = { map: mapView, nodes: nodesView, setup: setupView, calibration: calibrationView, history: historyView };
 
-const plan = new Plan(document.getElementById("plan"), document.getElementById("plan-static"));
+const plan = new Plan(document.getElementById("plan"), document.getElementById("plan-static"), document.getElementById("plan-live"));
 const live = new LiveMap(plan);
 const panel = document.getElementById("panel");
 const conn = document.getElementById("conn");

@@ -1,17 +1,21 @@
 // The live map: every node's position, heading, 95 % uncertainty ellipse, fading trail and
 // quality badge on the floor plan, from the push socket; a side panel listing the nodes.
 // Messages only update the store; drawing happens once per animation frame (Plan.requestFrame)
-// for the nodes that changed, so 100 nodes at 6 Hz cost a few element updates per frame.
+// when anything changed: the whole layer is repainted on the plan's canvas from the latest
+// poses, so 100 nodes at 6 Hz cost one canvas repaint per frame and no DOM work.
 
-import { append, el, fmt, svg, colourOf } from "./ui.js";
+import { append, el, fmt, colourOf } from "./ui.js";
 
 export const STALE_MS = 2500; // no pose for this long: greyed (the X2 turns at ~6 Hz)
 const TRAIL = 48; // trail points kept per node (~8 s at 6 Hz)
 const TRAIL_PARTS = 4; // the trail fades in this many steps
 const CHI2_95_2DOF = 5.991; // P(chi^2_2 <= 5.991) = 0.95: the 95 % ellipse of a 2-D Gaussian
 const ARROW_PX = 20;
-// Above this many nodes the trails are drawn as one path per fade step (a few elements to
-// paint instead of four per node) and only the followed node shows its quality line.
+const DOT_PX = 6;
+const LABEL_FONT = "11px system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif";
+const HIT_PX = 12; // a tap this close to a node's centre follows it
+// Above this many nodes only the followed node shows its quality line (a plan of 100
+// quality lines is unreadable anyway).
 export const MANY = 16;
 
 /** Semi-axes (mm) and orientation (degrees CCW from +x) of the 95 % ellipse of cov [xx, xy, yy] (mm^2). */
@@ -33,7 +37,19 @@ export class LiveMap {
     this.socketLive = false;
     this.visible = true;
     this.onSelect = () => {};
+    this.shown = new Map(); // name -> what the last frame drew (drawn(), nodeAt())
+    this.sprites = new Map(); // label bitmaps by colour and text
+    this.redraw = false;
+    const css = getComputedStyle(document.documentElement);
+    const v = (name, fallback) => css.getPropertyValue(name).trim() || fallback;
+    this.colours = { stale: v("--stale", "#98a2b3"), arrow: v("--fg", "#1d2430"), text: v("--fg", "#1d2430"), follow: "#ffb000" };
+    plan.tapHandler = (px, py) => {
+      const name = this.visible ? this.nodeAt(px, py) : null;
+      if (name) this.follow(this.following === name ? null : name);
+      return name !== null;
+    };
     plan.addLayer((viewChanged) => this.render(viewChanged));
+    plan.beforeFrame = () => this._recentre();
     plan.onInteract = () => { if (this.following) this.follow(null); };
     // Staleness changes with time alone: look once a second.
     setInterval(() => this._restale(), 1000);
@@ -42,16 +58,17 @@ export class LiveMap {
   _node(name) {
     let n = this.nodes.get(name);
     if (!n) {
-      n = { name, colour: colourOf(name), pose: null, poseAt: null, status: null, state: "registered", trail: [], times: [], lastSeen: null, el: null, stale: true, hasFix: false };
+      n = { name, colour: colourOf(name), pose: null, poseAt: null, status: null, state: "registered", trail: [], times: [], lastSeen: null, stale: true, hasFix: false };
       this.nodes.set(name, n);
     }
     return n;
   }
 
   clear() {
-    for (const n of this.nodes.values()) { n.el?.g.remove(); n.el?.trail.remove(); }
     this.nodes.clear();
     this.following = null;
+    this.redraw = true;
+    this.plan.requestFrame();
   }
 
   /** Registered nodes and their stored latest poses (REST), before the socket speaks. */
@@ -128,7 +145,7 @@ export class LiveMap {
 
   follow(name) {
     this.following = name;
-    for (const n of this.nodes.values()) this.dirty.add(n);
+    this.redraw = true;
     if (name) {
       const n = this.nodes.get(name);
       if (n?.fix) this.plan.centreOn(n.fix.x_mm, n.fix.y_mm);
@@ -139,133 +156,165 @@ export class LiveMap {
 
   setVisible(v) {
     this.visible = v;
-    this.plan.g.nodes.style.display = this.plan.g.trails.style.display = v ? "" : "none";
+    this.plan.canvas.style.display = v ? "" : "none";
+    this.plan.requestFrame();
+  }
+
+  /** What the last frame drew, node by node, in page (client) pixels: {name: {x, y, stale,
+   * following, badge}}. For the browser tests (the markers are canvas pixels, not elements). */
+  drawn() {
+    const r = this.plan.canvas.getBoundingClientRect();
+    const out = {};
+    for (const [name, d] of this.shown) out[name] = { ...d, x: r.left + d.x, y: r.top + d.y };
+    return out;
+  }
+
+  /** The node drawn nearest to plan pixel (px, py), within its dot's reach, or null. */
+  nodeAt(px, py) {
+    let best = null, bestD = HIT_PX;
+    for (const [name, d] of this.shown) {
+      const dist = Math.hypot(d.x - px, d.y - py);
+      if (dist <= bestD) { best = name; bestD = dist; }
+    }
+    return best;
+  }
+
+  /** Before a frame draws: keep the followed node at the plan's centre (the view shifts in
+   * this same frame, so the site and the nodes move together). */
+  _recentre() {
+    const f = this.following && this.nodes.get(this.following);
+    if (!f?.fix || !this.dirty.has(f)) return;
+    const plan = this.plan;
+    const [px, py] = plan.toScreen(f.fix.x_mm, f.fix.y_mm);
+    if (Math.abs(px - plan.width / 2) > 0.5 || Math.abs(py - plan.height / 2) > 0.5) {
+      plan.ox += plan.width / 2 - px;
+      plan.oy += plan.height / 2 - py;
+      plan.viewDirty = true;
+    }
   }
 
   render(viewChanged) {
-    if (this.following) {
-      const f = this.nodes.get(this.following);
-      if (f?.fix && this.dirty.has(f)) {
-        const [px, py] = this.plan.toScreen(f.fix.x_mm, f.fix.y_mm);
-        if (Math.abs(px - this.plan.width / 2) > 0.5 || Math.abs(py - this.plan.height / 2) > 0.5) {
-          // recentre without a second frame: shift the view, then draw everything
-          this.plan.ox += this.plan.width / 2 - px;
-          this.plan.oy += this.plan.height / 2 - py;
-          this.plan.viewDirty = true;
-          this.plan.frameRequested || this.plan.requestFrame();
-        }
-      }
-    }
-    const many = this.nodes.size > MANY;
-    if (many !== this.many) {
-      this.many = many;
-      this.plan.g.nodes.classList.toggle("many", many);
-      for (const n of this.nodes.values()) n.el?.trail.replaceChildren();
-      this.shared?.remove();
-      this.shared = null;
-      viewChanged = true;
-    }
-    const todo = viewChanged ? this.nodes.values() : this.dirty;
-    const changed = this.dirty.size > 0 || viewChanged;
-    for (const n of todo) this._draw(n);
+    if (!viewChanged && !this.dirty.size && !this.redraw) return;
     this.dirty.clear();
-    if (many && changed) this._sharedTrails();
+    this.redraw = false;
+    this._paint();
   }
 
-  /** Every node's trail in TRAIL_PARTS paths, one per fade step (many nodes). */
-  _sharedTrails() {
-    if (!this.shared) {
-      this.shared = svg("g", { class: "trail shared", stroke: "#1f5fa8" });
-      this.sharedParts = [];
-      for (let i = 0; i < TRAIL_PARTS; i++) {
-        const p = svg("path", { "stroke-opacity": (0.1 + (0.45 * (i + 1)) / TRAIL_PARTS).toFixed(2), fill: "none" });
-        this.sharedParts.push(p);
-        this.shared.append(p);
-      }
-      this.plan.g.trails.append(this.shared);
-    }
-    const d = Array.from({ length: TRAIL_PARTS }, () => []);
-    const per = Math.ceil(TRAIL / TRAIL_PARTS);
-    const plan = this.plan;
+  /** The whole live layer, from the latest poses: trails, ellipses, arrows, dots, labels. */
+  _paint() {
+    const plan = this.plan, ctx = plan.canvas.getContext("2d");
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.clearRect(0, 0, plan.canvas.width, plan.canvas.height);
+    this.shown = new Map();
+    if (!this.visible) return;
+    ctx.setTransform(plan.dpr, 0, 0, plan.dpr, 0, 0);
+    const many = this.nodes.size > MANY;
+    const order = [];
     for (const n of this.nodes.values()) {
-      const t = n.trail;
-      if (t.length < 2) continue;
-      const start = Math.max(0, t.length - TRAIL);
-      for (let i = 0; i < TRAIL_PARTS; i++) {
-        const from = start + i * per, to = Math.min(t.length, from + per + 1);
-        if (to - from < 2) continue;
-        let s = "M";
-        for (let k = from; k < to; k++) {
-          const [sx, sy] = plan.toScreen(t[k][0], t[k][1]);
-          s += `${sx.toFixed(1)},${sy.toFixed(1)}${k + 1 < to ? "L" : ""}`;
-        }
-        d[i].push(s);
-      }
+      if (!n.fix) continue;
+      const [x, y] = plan.toScreen(n.fix.x_mm, n.fix.y_mm);
+      const following = this.following === n.name;
+      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : `${n.pose.refs_used.length} refs · ${n.pose.quality}`;
+      this.shown.set(n.name, { x, y, stale: n.stale, following, badge });
+      order.push([n, x, y, following]);
     }
-    for (let i = 0; i < TRAIL_PARTS; i++) this.sharedParts[i].setAttribute("d", d[i].join(""));
-  }
-
-  _elements(n) {
-    if (n.el) return n.el;
-    const g = svg("g", { class: "node", "data-node": n.name });
-    const ell = svg("ellipse", { class: "ellipse", fill: n.colour, stroke: n.colour });
-    const arrow = svg("path", { class: "arrow", d: `M0,0 L${ARROW_PX},0 M${ARROW_PX - 6},-4 L${ARROW_PX},0 L${ARROW_PX - 6},4` });
-    const dot = svg("circle", { class: "dot", r: 6, fill: n.colour });
-    const label = svg("text", { x: 10, y: -10, fill: n.colour });
-    const badge = svg("text", { x: 10, y: 20, class: "q" });
-    g.append(ell, arrow, dot, label, badge);
-    g.addEventListener("click", () => this.follow(this.following === n.name ? null : n.name));
-    const trail = svg("g", { class: "trail", stroke: n.colour });
-    const parts = [];
-    for (let i = 0; i < TRAIL_PARTS; i++) {
-      const pl = svg("polyline", { "stroke-opacity": (0.15 + (0.75 * (i + 1)) / TRAIL_PARTS).toFixed(2) });
-      parts.push(pl);
-      trail.append(pl);
-    }
-    this.plan.g.nodes.append(g);
-    this.plan.g.trails.append(trail);
-    n.el = { g, ell, arrow, dot, label, badge, trail, parts, labelText: "", badgeText: "" };
-    return n.el;
-  }
-
-  _draw(n) {
-    if (!n.fix) return;
-    const e = this._elements(n);
-    const p = n.fix;
-    const plan = this.plan;
-    const [px, py] = plan.toScreen(p.x_mm, p.y_mm);
-    e.g.setAttribute("transform", `translate(${px.toFixed(2)} ${py.toFixed(2)})`);
-    const cls = `node${n.stale ? " stale" : ""}${this.following === n.name ? " following" : ""}`;
-    if (e.g.getAttribute("class") !== cls) e.g.setAttribute("class", cls);
-    if (p.cov_mm2 && p.cov_mm2.every((v) => v !== null)) {
-      const { a, b, angle } = ellipse95(p.cov_mm2);
-      e.ell.setAttribute("rx", (a * plan.s).toFixed(2));
-      e.ell.setAttribute("ry", (b * plan.s).toFixed(2));
-      e.ell.setAttribute("transform", `rotate(${(-angle).toFixed(1)})`);
-    } else {
-      e.ell.setAttribute("rx", 0);
-      e.ell.setAttribute("ry", 0);
-    }
-    const h = n.pose.heading_deg ?? p.heading_deg;
-    e.arrow.style.display = h === null || h === undefined ? "none" : "";
-    if (h !== null && h !== undefined) e.arrow.setAttribute("transform", `rotate(${(-h).toFixed(1)})`);
-    if (e.labelText !== n.name) { e.label.textContent = e.labelText = n.name; }
-    const q = n.stale ? (n.state === "offline" ? "offline" : "stale") : `${n.pose.refs_used.length} refs · ${n.pose.quality}`;
-    if (e.badgeText !== q) { e.badge.textContent = e.badgeText = q; }
-    if (this.many) return; // trails: _sharedTrails
-    // the trail, oldest part faintest
-    const t = n.trail;
+    order.sort((a, b) => a[3] - b[3]); // the followed node on top
+    const col = (n) => (n.stale ? this.colours.stale : n.colour);
+    // trails: oldest part faintest, one path per node and fade step
+    ctx.lineWidth = 2;
+    ctx.lineJoin = "round";
     const per = Math.ceil(TRAIL / TRAIL_PARTS);
-    const start = Math.max(0, t.length - TRAIL);
     for (let i = 0; i < TRAIL_PARTS; i++) {
-      const from = start + i * per, to = Math.min(t.length, from + per + 1);
-      let pts = "";
-      for (let k = from; k < to; k++) {
-        const [sx, sy] = plan.toScreen(t[k][0], t[k][1]);
-        pts += `${sx.toFixed(1)},${sy.toFixed(1)} `;
+      ctx.globalAlpha = 0.15 + (0.75 * (i + 1)) / TRAIL_PARTS;
+      for (const [n] of order) {
+        const t = n.trail, from = i * per, to = Math.min(t.length, from + per + 1);
+        if (to - from < 2) continue;
+        ctx.beginPath();
+        for (let k = from; k < to; k++) {
+          const sx = plan.ox + plan.s * t[k][0], sy = plan.oy - plan.s * t[k][1];
+          k === from ? ctx.moveTo(sx, sy) : ctx.lineTo(sx, sy);
+        }
+        ctx.strokeStyle = col(n);
+        ctx.stroke();
       }
-      e.parts[i].setAttribute("points", pts);
     }
+    // 95 % ellipses
+    ctx.lineWidth = 1;
+    for (const [n, x, y] of order) {
+      const cov = n.fix.cov_mm2;
+      if (!cov || !cov.every((v) => v !== null)) continue;
+      const { a, b, angle } = ellipse95(cov);
+      if (!(a > 0)) continue;
+      ctx.beginPath();
+      ctx.ellipse(x, y, Math.max(a * plan.s, 0.5), Math.max(b * plan.s, 0.5), (-angle * Math.PI) / 180, 0, 2 * Math.PI);
+      ctx.fillStyle = ctx.strokeStyle = col(n);
+      ctx.globalAlpha = 0.12;
+      ctx.fill();
+      ctx.globalAlpha = 0.6;
+      ctx.stroke();
+    }
+    ctx.globalAlpha = 1;
+    // heading arrows (room bearing, CCW from +x; screen y is down)
+    ctx.lineWidth = 2;
+    ctx.strokeStyle = this.colours.arrow;
+    ctx.beginPath();
+    for (const [n, x, y] of order) {
+      const hd = n.pose.heading_deg ?? n.fix.heading_deg;
+      if (hd === null || hd === undefined) continue;
+      const r = (hd * Math.PI) / 180, c = Math.cos(r), sn = -Math.sin(r);
+      const tip = (along, across) => [x + c * along - sn * across, y + sn * along + c * across];
+      ctx.moveTo(x, y);
+      ctx.lineTo(...tip(ARROW_PX, 0));
+      ctx.moveTo(...tip(ARROW_PX - 6, -4));
+      ctx.lineTo(...tip(ARROW_PX, 0));
+      ctx.lineTo(...tip(ARROW_PX - 6, 4));
+    }
+    ctx.stroke();
+    // dots, white rim (amber when followed)
+    for (const [n, x, y, following] of order) {
+      ctx.beginPath();
+      ctx.arc(x, y, DOT_PX, 0, 2 * Math.PI);
+      ctx.fillStyle = col(n);
+      ctx.fill();
+      ctx.lineWidth = following ? 3 : 2;
+      ctx.strokeStyle = following ? this.colours.follow : "#fff";
+      ctx.stroke();
+    }
+    // labels (cached bitmaps: text is the costliest thing to paint); with many nodes the
+    // quality line only on the followed one
+    for (const [n, x, y, following] of order) {
+      const d = this.shown.get(n.name);
+      this._label(ctx, n.name, col(n), x + 10, y - 10);
+      if (!many || following) this._label(ctx, d.badge, n.stale ? this.colours.stale : this.colours.text, x + 10, y + 20);
+    }
+  }
+
+  /** `text` with a white halo, its baseline's left end at (x, y), from a bitmap cache. */
+  _label(ctx, text, colour, x, y) {
+    const dpr = this.plan.dpr;
+    const key = `${dpr}|${colour}|${text}`;
+    let sp = this.sprites.get(key);
+    if (!sp) {
+      if (this.sprites.size > 2000) this.sprites.clear();
+      const c = document.createElement("canvas");
+      let g = c.getContext("2d");
+      g.font = LABEL_FONT;
+      const wPx = Math.ceil(g.measureText(text).width + 6), hPx = 18;
+      c.width = Math.ceil(wPx * dpr); // resizing resets the context's state
+      c.height = Math.ceil(hPx * dpr);
+      g = c.getContext("2d");
+      g.scale(dpr, dpr);
+      g.font = LABEL_FONT;
+      g.lineJoin = "round";
+      g.lineWidth = 3;
+      g.strokeStyle = "#fff";
+      g.fillStyle = colour;
+      g.strokeText(text, 3, 13);
+      g.fillText(text, 3, 13);
+      sp = { c, w: wPx, h: hPx };
+      this.sprites.set(key, sp);
+    }
+    ctx.drawImage(sp.c, Math.round(x - 3), Math.round(y - 13), sp.w, sp.h);
   }
 
   /** The side panel: every node with its connection, rate, drops, firmware, last seen. */

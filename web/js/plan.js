@@ -1,7 +1,11 @@
-// The floor plan: one SVG in screen pixels, drawn from site millimetres through the view
-// (s px/mm, site origin at screen (ox, oy), y up on the floor plan and down on the screen).
-// Everything is redrawn in screen coordinates (so markers keep their size at any zoom), at
-// most once per animation frame: layers ask with requestFrame() and render together.
+// The floor plan in screen pixels, drawn from site millimetres through the view (s px/mm,
+// site origin at screen (ox, oy), y up on the floor plan and down on the screen). Three
+// stacked surfaces: the site's SVG (outline, grid, references, calibration points; redrawn
+// on pan and zoom only, and the target of the editing gestures), a canvas for the live
+// nodes (redrawn whole in one frame: 100 moving nodes cost one bitmap, not hundreds of SVG
+// elements to restyle and repaint) and a top SVG for replay and placement marks. Everything
+// is drawn in screen coordinates (so markers keep their size at any zoom), at most once per
+// animation frame: layers ask with requestFrame() and render together.
 
 import { svg } from "./ui.js";
 
@@ -22,10 +26,12 @@ export function lengthLabel(mm) {
 }
 
 export class Plan {
-  /** `root`: the live SVG (on top); `under`: the site's SVG beneath it. */
-  constructor(root, under) {
+  /** `root`: the SVG on top; `under`: the site's SVG beneath; `canvas`: the live layer between. */
+  constructor(root, under, canvas) {
     this.root = root;
     this.under = under;
+    this.canvas = canvas;
+    this.dpr = 1;
     this.surface = root.parentElement; // takes the pointer events of both
     this.s = 0.1;
     this.ox = 40;
@@ -38,12 +44,14 @@ export class Plan {
     this.interacted = false;
     this.dragHandler = null; // {can(id), move(id, x, y), end(id, x, y)}
     this.clickHandler = null; // (x_mm, y_mm, target) => void
+    this.tapHandler = null; // (px, py) => true when the live layer took the tap (a node)
     this.onInteract = () => {};
+    this.beforeFrame = () => {}; // may move the view before this frame draws (following)
     this.g = {};
     for (const name of ["grid", "image", "outline", "axes", "cal", "refs", "hud"]) {
       this.g[name] = under.appendChild(svg("g", { class: name }));
     }
-    for (const name of ["replay", "trails", "nodes", "placement"]) {
+    for (const name of ["replay", "placement"]) {
       this.g[name] = root.appendChild(svg("g", { class: name }));
     }
     this._gestures();
@@ -119,10 +127,22 @@ export class Plan {
 
   _frame() {
     this.frameRequested = false;
+    this.beforeFrame();
     const viewChanged = this.viewDirty;
     this.viewDirty = false;
-    if (viewChanged) this._drawStatic();
+    if (viewChanged) { this._sizeCanvas(); this._drawStatic(); }
     for (const render of this.layers) render(viewChanged);
+  }
+
+  /** The canvas's bitmap at the plan's size times the device pixel ratio (sharp lines). */
+  _sizeCanvas() {
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.round(this.width * dpr), h = Math.round(this.height * dpr);
+    if (this.canvas.width !== w || this.canvas.height !== h || this.dpr !== dpr) {
+      this.canvas.width = w;
+      this.canvas.height = h;
+      this.dpr = dpr;
+    }
   }
 
   // ------------------------------------------------------------------ static layers
@@ -315,8 +335,10 @@ export class Plan {
       if (pointers.size === 0) {
         root.classList.remove("panning");
         if (down && !down.moved && ev.type === "pointerup") {
-          const [x, y] = this.toSite(...this._local(ev));
-          this.clickHandler?.(x, y, down.target);
+          const [px, py] = this._local(ev);
+          // a reference or calibration point under the pointer goes first, then a live node
+          const onPoint = down.target?.closest?.("[data-drag]");
+          if (onPoint || !this.tapHandler?.(px, py)) this.clickHandler?.(...this.toSite(px, py), down.target);
         }
         down = null;
       }
