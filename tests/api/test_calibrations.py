@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import pytest
 from websockets.asyncio.client import connect
 
 from lidar_ips.core.calibration import Calibration
@@ -128,6 +130,17 @@ def test_calibration_run(tmp_path: Path) -> None:
                 m["point"] == "M" and m["scans"] > 0 and set(m["observations"]) <= {"A", "B", "C"}
             )
             assert sum(m["observations"].values()) >= m["scans"]
+            # Per reference, live: the mean range and its residual against the point.
+            mark = next(c for c in SITE.calibration_points if c.id == "M")
+            assert [r["ref"] for r in m["references"]] == sorted(m["observations"])
+            for r in m["references"]:
+                ref = next(x for x in SITE.reference_points if x.id == r["ref"])
+                assert r["ranges"] == m["observations"][r["ref"]]
+                assert r["expected_mm"] == pytest.approx(math.hypot(ref.x - mark.x, ref.y - mark.y))
+                assert r["residual_mm"] == pytest.approx(r["range_mm"] - r["expected_mm"])
+                # The simulated X2 is calibrated only by the scene's nominal biases: ranges
+                # within a few cm of the truth, with mm-level noise (not a constant).
+                assert abs(r["residual_mm"]) < 100 and 0 < r["range_sd_mm"] < 50, r
             # Carried to the next point: here a new stream (boot) per point, so each capture's
             # clock can start at zero.
             for boot, point in enumerate(("N", "J"), 2):
@@ -144,6 +157,10 @@ def test_calibration_run(tmp_path: Path) -> None:
             assert body["status"] == "finished" and body["result_calibration_id"] is not None
             assert [p["point"] for p in body["points"]] == ["M", "N", "J"]
             assert all(p["scans"] > 0 and p["finished_at"] for p in body["points"])
+            # Closed points keep their per-reference figures (the report's "before").
+            assert all(
+                sum(r["ranges"] for r in p["references"]) >= p["scans"] for p in body["points"]
+            )
             cal = await api.ok(
                 "GET", f"/sites/paper-room/calibrations/{body['result_calibration_id']}"
             )

@@ -273,12 +273,38 @@ class CalibrationRunFinish(_In):
     apply: bool = Field(default=False, description="Put the result in force at once.")
 
 
+class RunReferencePublic(_Out):
+    """What the node measured to one reference at one point of a run, so far."""
+
+    ref: str
+    ranges: int = Field(description="Ranges collected.")
+    range_mm: float = Field(description="Their mean, mm.")
+    range_sd_mm: float = Field(description="Their standard deviation, mm (the range noise).")
+    expected_mm: float | None = Field(
+        description="Distance from the calibration point to the reference as the site has "
+        "it now, mm (None: the reference is no longer in the site)."
+    )
+    residual_mm: float | None = Field(
+        description="range_mm - expected_mm: the bias the calibration will correct there "
+        "(the paper's EC offset), mm."
+    )
+    pose_residual_mm: float | None = Field(
+        description="Mean of the ranges minus the distance from the node's published pose, "
+        "mm (None without a fix)."
+    )
+
+
 class RunPointPublic(_Out):
     point: str
     started_at: datetime
     finished_at: datetime | None
     scans: int = Field(description="Revolutions with at least one reference range.")
     observations: dict[str, int] = Field(description="Ranges collected, per reference id.")
+    references: list[RunReferencePublic] = Field(
+        default_factory=list,
+        description="Per reference id (sorted): ranges and residuals so far (empty for a "
+        "point of a cancelled run that was never closed).",
+    )
 
 
 class CalibrationRunPublic(_Out):
@@ -331,6 +357,10 @@ class PosePublic(_Out):
     sigma_mm: float | None
     cov_mm2: list[float | None] | None = Field(description="[xx, xy, yy] mm², or null.")
     refs_used: list[str]
+    residual_rms_mm: float | None = Field(
+        default=None,
+        description="RMS of the fused ranges' residuals (innovations), mm; null without a fix.",
+    )
     quality: str = Field(description="ok, degraded, coasting, acquiring or reinit.")
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-from collections.abc import AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncIterator, Iterable, Mapping, Sequence
 from dataclasses import replace
 from datetime import UTC, datetime
 from typing import Any, Literal
@@ -26,7 +26,7 @@ from lidar_ips.calibration_document import calibration_for_site, parse_calibrati
 from lidar_ips.core import limits
 from lidar_ips.core.calibration import Calibration, PointCapture, calibrate
 from lidar_ips.core.observations import RangeObservation
-from lidar_ips.core.site import ReferencePoint, Site
+from lidar_ips.core.site import CalibrationPoint, ReferencePoint, Site
 from lidar_ips.errors import (
     CalibrationError,
     CalibrationMismatchError,
@@ -496,34 +496,70 @@ def _parse_time(text: str | None) -> datetime | None:
     return None if text is None else datetime.fromisoformat(text)
 
 
-async def _point_counts(
-    db: AsyncSession, node_id: int | None, start: datetime, end: datetime | None
-) -> tuple[int, dict[str, int]]:
+async def _point_progress(
+    db: AsyncSession,
+    node_id: int | None,
+    *,
+    point: CalibrationPoint | None,
+    refs: Mapping[str, ReferencePoint],
+    start: datetime,
+    end: datetime | None,
+) -> tuple[int, list[s.RunReferencePublic]]:
+    """Scans and per-reference ranges and residuals of a node at ``point`` over [start, end)."""
     if node_id is None:
-        return 0, {}
+        return 0, []
+    start_us = repo.to_us(start)
     end_us = repo.to_us(end) if end is not None else None
-    return await repo.measurement_counts(db, node_id, repo.to_us(start), end_us)
+    scans, _ = await repo.measurement_counts(db, node_id, start_us, end_us)
+    out = []
+    for st in await repo.measurement_stats(db, node_id, start_us, end_us):
+        ref = refs.get(st.ref_id)
+        expected = (
+            None if ref is None or point is None else math.hypot(ref.x - point.x, ref.y - point.y)
+        )
+        out.append(
+            s.RunReferencePublic(
+                ref=st.ref_id,
+                ranges=st.ranges,
+                range_mm=st.mean_mm,
+                range_sd_mm=st.sd_mm,
+                expected_mm=expected,
+                residual_mm=None if expected is None else st.mean_mm - expected,
+                pose_residual_mm=st.mean_pose_residual_mm,
+            )
+        )
+    return scans, out
 
 
 async def run_public(
     gw: Gateway, db: AsyncSession, run: CalibrationRunRow, *, warnings: Sequence[str] = ()
 ) -> s.CalibrationRunPublic:
-    """A run with its progress: scans per point counted from the range measurements the
-    node's session stored (written within ``write_interval_s`` of their revolution)."""
+    """A run with its progress: scans per point, and per reference the ranges and their
+    residual against the calibration point, from the range measurements the node's session
+    stored (written within ``write_interval_s`` of their revolution)."""
     site = await db.get(SiteRow, run.site_id)
     node = None if run.node_id is None else await db.get(NodeRow, run.node_id)
+    model = None if site is None else await repo.load_site(db, site.name)
+    refs = {} if model is None else {r.id: r for r in model.reference_points}
+    marks = {} if model is None else {c.id: c for c in model.calibration_points}
     points = []
     total = 0
     for p in run.points:
         start = _parse_time(p["started_at"])
         assert start is not None  # run_progress always stamps it
         end = _parse_time(p.get("finished_at"))
+        mark = marks.get(p["point"])
+        per_ref: list[s.RunReferencePublic] = []
         if end is None and run.status == "running":
-            scans, per_ref = await _point_counts(db, run.node_id, start, None)
+            scans, per_ref = await _point_progress(
+                db, run.node_id, point=mark, refs=refs, start=start, end=None
+            )
         elif end is None:
-            scans, per_ref = int(p["scans"]), {}
+            scans = int(p["scans"])
         else:
-            scans, per_ref = await _point_counts(db, run.node_id, start, end)
+            scans, per_ref = await _point_progress(
+                db, run.node_id, point=mark, refs=refs, start=start, end=end
+            )
         total += scans
         points.append(
             s.RunPointPublic(
@@ -531,7 +567,8 @@ async def run_public(
                 started_at=start,
                 finished_at=end,
                 scans=scans,
-                observations=per_ref,
+                observations={r.ref: r.ranges for r in per_ref},
+                references=per_ref,
             )
         )
     status = run.status if run.status in ("running", "finished", "failed") else "cancelled"
@@ -592,7 +629,10 @@ async def _close_point(gw: Gateway, db: AsyncSession, run: CalibrationRunRow) ->
     entry = next(p for p in run.points if p["point"] == run.current_point and not p["finished_at"])
     start = _parse_time(entry["started_at"])
     assert start is not None
-    scans, _ = await _point_counts(db, run.node_id, start, datetime.now(UTC))
+    assert run.node_id is not None  # a running run has its node
+    scans, _ = await repo.measurement_counts(
+        db, run.node_id, repo.to_us(start), repo.to_us(datetime.now(UTC))
+    )
     await repo.run_progress(db, run.id, point=run.current_point, scans=scans, finished_point=True)
 
 
@@ -764,6 +804,7 @@ def pose_public(row: PoseRow, node: str, site: str | None) -> s.PosePublic:
         sigma_mm=row.sigma_mm,
         cov_mm2=cov,
         refs_used=[str(r) for r in row.refs_used],
+        residual_rms_mm=row.residual_rms_mm if row.x_mm is not None else None,
         quality=row.quality,
     )
 

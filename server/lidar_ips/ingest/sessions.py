@@ -344,6 +344,7 @@ class NodeSession:
             if fix
             else None,
             "refs_used": list(rec.refs_used),
+            "residual_rms_mm": _finite(round(rec.residual_rms_mm, 2)) if fix else None,
             "quality": rec.quality,
             "revolution": int(rec.revolution),
         }

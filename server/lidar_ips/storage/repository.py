@@ -922,6 +922,54 @@ async def measurement_counts(
     return int(scans or 0), {str(ref): int(n) for ref, n in per_ref.all()}
 
 
+@dataclass(frozen=True)
+class ReferenceRangeStats:
+    """What a node measured to one reference over a time window: ``ranges`` stored ranges,
+    their mean ``mean_mm`` and standard deviation ``sd_mm`` (population; 0 for one range),
+    mm, and the mean of their ``residual_mm`` (range minus the distance predicted from the
+    published pose; None when no range had a fix)."""
+
+    ref_id: str
+    ranges: int
+    mean_mm: float
+    sd_mm: float
+    mean_pose_residual_mm: float | None
+
+
+async def measurement_stats(
+    session: AsyncSession, node_id: int, start_us: int, end_us: int | None = None
+) -> list[ReferenceRangeStats]:
+    """Per reference id (sorted), the ranges a node measured with ``start_us <= t_us <
+    end_us`` (None: up to now): a calibration run's live ranges. The standard deviation comes
+    from the mean of the squares (SQLite has no stddev), clamped at 0 against rounding."""
+    r = RangeMeasurementRow.range_mm
+    rows = await session.execute(
+        select(
+            RangeMeasurementRow.ref_id,
+            func.count(),
+            func.avg(r),
+            func.avg(r * r),
+            func.avg(RangeMeasurementRow.residual_mm),
+        )
+        .where(*_measured_between(node_id, start_us, end_us))
+        .group_by(RangeMeasurementRow.ref_id)
+        .order_by(RangeMeasurementRow.ref_id)
+    )
+    out = []
+    for ref, n, mean, mean_sq, resid in rows.all():
+        m = float(mean)
+        out.append(
+            ReferenceRangeStats(
+                ref_id=str(ref),
+                ranges=int(n),
+                mean_mm=m,
+                sd_mm=math.sqrt(max(float(mean_sq) - m * m, 0.0)),
+                mean_pose_residual_mm=None if resid is None else float(resid),
+            )
+        )
+    return out
+
+
 async def measurements_between(
     session: AsyncSession, node_id: int, start_us: int, end_us: int
 ) -> list[RangeMeasurementRow]:
