@@ -158,6 +158,12 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="extra CSS for the page, to find where the time goes (e.g. '.trail{display:none}')",
     )
+    ap.add_argument(
+        "--js",
+        default="",
+        help="a script run in the page before measuring, to find where the time goes (e.g."
+        " 'CanvasRenderingContext2D.prototype.drawImage = () => {}' leaves out the labels)",
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         gw = Gateway(Path(tmp))
@@ -181,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 if args.css:
                     page.add_style_tag(content=args.css)
+                if args.js:
+                    page.add_script_tag(content=args.js)
                 time.sleep(3)  # warm-up: every node appears, trails fill
                 page.evaluate(MEASURE_JS)
                 t0 = time.monotonic()

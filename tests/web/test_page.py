@@ -142,16 +142,22 @@ def canvas_pixel(pg: Page, x: float, y: float) -> list[int]:
     return result
 
 
-def away_from_points(pg: Page, x: float, y: float) -> bool:
-    """(x, y) is clear of every reference and calibration point (a tap there is theirs)."""
-    near: bool = pg.evaluate(
-        """([x, y]) => [...document.querySelectorAll(".ref .halo, .cal .halo")].some((e) => {
-          const b = e.getBoundingClientRect();
-          return Math.hypot(b.x + b.width / 2 - x, b.y + b.height / 2 - y) < 24;
-        })""",
-        [x, y],
-    )
-    return not near
+STALE_GREY = [0x98, 0xA2, 0xB3, 255]  # --stale: the dot of a stopped node
+
+
+def check_markers(pg: Page, want_mm: dict[str, tuple[float, float]]) -> None:
+    """Each node drawn (by the hook and in the canvas's pixels) within a pixel of where the
+    plan's current view puts its site position."""
+    view = pg.evaluate("() => { const p = window.lips.plan; return [p.s, p.ox, p.oy]; }")
+    box = pg.locator("#plan").bounding_box()
+    assert box is not None
+    shown = drawn(pg)
+    for name, (x_mm, y_mm) in want_mm.items():
+        want = box["x"] + view[1] + view[0] * x_mm, box["y"] + view[2] - view[0] * y_mm
+        got = shown[name]["x"], shown[name]["y"]
+        assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, view, got, want)
+        # and the canvas really has the greyed dot there (not just the hook's word for it)
+        assert canvas_pixel(pg, *want) == STALE_GREY, (name, view, canvas_pixel(pg, *want))
 
 
 def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, Console]) -> None:
@@ -164,44 +170,107 @@ def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, 
         timeout=20000,
     )
     time.sleep(1.5)  # a few trail points
-    # A tap on a node on the plan follows it (one clear of the fixed points, whose tap it is).
-    pg.wait_for_function(
-        "() => Object.values(window.lips.live.drawn()).some((d) =>"
-        " ![...document.querySelectorAll('.cal .halo, .ref .halo')].some((e) => {"
-        " const b = e.getBoundingClientRect();"
-        " return Math.hypot(b.x + b.width / 2 - d.x, b.y + b.height / 2 - d.y) < 30; }))"
-    )
-    tapped = next(
-        (n, d) for n, d in drawn(pg).items() if away_from_points(pg, d["x"], d["y"])
-    )
-    pg.mouse.click(tapped[1]["x"], tapped[1]["y"])
-    frames(pg)
-    assert pg.evaluate("() => window.lips.live.following") == tapped[0]
-    assert drawn(pg)[tapped[0]]["following"]
-    pg.click("#node-list li[data-node='cart-1']")  # follow it from the list
+    shot(pg, "live-map")
+    # Following from the list: the followed node stays at the plan's centre, at any zoom.
+    pg.click("#node-list li[data-node='cart-1']")
     pg.click("#zoom-in")
     time.sleep(1.0)
     now = drawn(pg)
     assert now["cart-1"]["following"] and sum(d["following"] for d in now.values()) == 1
-    shot(pg, "live-map")
+    box = pg.locator("#plan").bounding_box()
+    assert box is not None
+    mid = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    assert abs(now["cart-1"]["x"] - mid[0]) <= 1 and abs(now["cart-1"]["y"] - mid[1]) <= 1
+    assert "following" in (pg.get_attribute("#node-list li[data-node='cart-1']", "class") or "")
+    shot(pg, "live-map-following")
     for f in streams.values():
         f.result(30)
     pg.wait_for_function("() => window.lips.live.drawn()['cart-1']?.stale === true")
+    # A tap on a node on the plan follows it; a second tap lets it go.
+    pg.click("#fit")
+    frames(pg)
+    cart2 = drawn(pg)["cart-2"]
+    pg.mouse.click(cart2["x"], cart2["y"])
+    frames(pg)
+    assert pg.evaluate("() => window.lips.live.following") == "cart-2"
+    assert drawn(pg)["cart-2"]["following"]
+    cart2 = drawn(pg)["cart-2"]
+    pg.mouse.click(cart2["x"], cart2["y"])
+    assert pg.evaluate("() => window.lips.live.following") is None
     time.sleep(0.5)  # the writer's interval: the last poses stored
-    origin = set_view(pg)
     latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
-    shown = drawn(pg)
-    stale_grey = [0x98, 0xA2, 0xB3, 255]  # --stale: every node's dot is grey by now
-    for name in walks:
-        p = latest[name]
-        assert p["x_mm"] is not None
-        got = shown[name]["x"], shown[name]["y"]
-        want = expected(origin, p["x_mm"], p["y_mm"])
-        assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, got, want)
-        # and the canvas really has the greyed dot there (not just the hook's word for it)
-        assert canvas_pixel(pg, *want) == stale_grey, (name, canvas_pixel(pg, *want))
-    assert shown["cart-1"]["badge"] == "offline"
+    want = {n: (latest[n]["x_mm"], latest[n]["y_mm"]) for n in walks}
+    assert all(x is not None for x, _ in want.values())
+    set_view(pg)
+    check_markers(pg, want)
+    assert drawn(pg)["cart-1"]["badge"] == "offline"
+    # Zoomed in 2.5 times and panned, the nodes' middle off the plan's centre.
+    xs, ys = [x for x, _ in want.values()], [y for _, y in want.values()]
+    cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
+    s2 = 2.5 * S
+    pg.evaluate(
+        "([s, cx, cy]) => { const p = window.lips.plan;"
+        " p.setView(s, 0.55 * p.width - s * cx, 0.6 * p.height + s * cy); }",
+        [s2, cx, cy],
+    )
+    frames(pg)
+    check_markers(pg, want)
     shot(pg, "live-map-stale")
+
+
+def test_markers_are_sharp_and_exact_on_a_high_dpi_screen(
+    gateway: Gateway, browser: Browser
+) -> None:
+    gateway.stream("dpi-1", gateway.add_node("dpi-1"), "static:G", 3.0).result(30)
+    time.sleep(0.5)
+    context = browser.new_context(viewport={"width": 1280, "height": 720}, device_scale_factor=2)
+    pg = context.new_page()
+    console = Console(pg)
+    try:
+        sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+        latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
+        set_view(pg)
+        size = pg.evaluate(
+            "() => { const c = document.getElementById('plan-live'),"
+            " r = c.getBoundingClientRect(); return [c.width, c.height, r.width, r.height]; }"
+        )
+        # a bitmap pixel per device pixel (the CSS box may end on a half pixel)
+        assert abs(size[0] - 2 * size[2]) <= 0.5 and abs(size[1] - 2 * size[3]) <= 0.5, size
+        check_markers(pg, {"dpi-1": (latest["dpi-1"]["x_mm"], latest["dpi-1"]["y_mm"])})
+        shot(pg, "live-map-dpr2")
+    finally:
+        context.close()
+    assert not console.errors, console.errors
+
+
+def check_live_ranges(pg: Page, gateway: Gateway) -> None:
+    """The wizard's live table and progress bar show what the run's status says (the node
+    has stopped, so the figures settle once the writer has stored its last ranges)."""
+    time.sleep(0.6)  # the writer's interval
+    run = next(
+        r for r in rest(gateway, "/sites/paper-room/calibration-runs") if r["status"] == "running"
+    )
+    point = next(p for p in run["points"] if p["point"] == run["current_point"])
+    assert point["references"], point
+    counts = {r["ref"]: r["ranges"] for r in point["references"]}
+    pg.wait_for_function(
+        "want => Object.entries(want).every(([ref, n]) =>"
+        " document.querySelector(`#cal-live tr[data-ref='${ref}'] .n`)?.textContent === String(n))",
+        arg=counts,
+    )
+    for r in point["references"]:
+        row = pg.locator(f"#cal-live tr[data-ref='{r['ref']}']")
+        assert float(row.locator(".range").inner_text()) == pytest.approx(r["range_mm"], abs=0.051)
+        assert float(row.locator(".residual").inner_text()) == pytest.approx(
+            r["residual_mm"], abs=0.051
+        )
+        assert float(row.locator(".expected").inner_text()) == pytest.approx(
+            r["expected_mm"], abs=0.051
+        )
+    bar = pg.locator(".progress[role=progressbar]")
+    target = int(bar.get_attribute("aria-valuemax") or 0)
+    assert target == 10
+    assert bar.get_attribute("aria-valuenow") == str(min(point["scans"], target))
 
 
 def test_calibration_wizard_runs_to_an_applied_result(
@@ -232,6 +301,7 @@ def test_calibration_wizard_runs_to_an_applied_result(
             "() => /^[1-9]/.test(document.querySelector('#cal-count').textContent)", timeout=5000
         )
         if point == "M":
+            check_live_ranges(pg, gateway)
             shot(pg, "wizard-collecting")
     time.sleep(0.5)  # the last ranges stored
     pg.click("#cal-finish")
@@ -245,6 +315,20 @@ def test_calibration_wizard_runs_to_an_applied_result(
     site = rest(gateway, "/sites/paper-room")
     assert site["calibration_in_force"] is not None
     assert f"#{site['calibration_in_force']}" in pg.locator("#cal-in-force").inner_text()
+    # The report: before and after per point, bias and residual per reference, as numbers.
+    for row in pg.locator("#cal-points tbody tr").all():
+        cells = row.locator("td").all_inner_texts()
+        assert float(cells[2]) >= 0 and float(cells[3]) >= 0, cells
+    for row in pg.locator("#cal-refs tbody tr").all():
+        cells = row.locator("td").all_inner_texts()
+        bias, rms = float(cells[1]), float(cells[2])  # both shown as numbers
+        assert abs(bias) < 200 and 0 <= rms < 200, cells
+    # The plan shows the applied result: every reference the calibration revised is ringed.
+    refs = rest(gateway, "/sites/paper-room/references")
+    revised = sorted(r["id"] for r in refs if r["source"] in ("calibration", "rpum"))
+    pg.wait_for_function(
+        "n => document.querySelectorAll('.ref.moved').length === n", arg=len(revised)
+    )
     shot(pg, "wizard-report")
 
 

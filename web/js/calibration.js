@@ -1,7 +1,7 @@
 // The Calibration view: the wizard over the gateway's calibration runs. Pick a node and the
 // calibration point it stands on, collect (a progress bar counts scans to the target, the
-// ranges per reference as they arrive), move it to the next point, finish, review the report
-// (before and after per point, per reference bias and residual), apply.
+// ranges and residuals per reference as they arrive), move it to the next point, finish,
+// review the report (before and after per point, per reference bias and residual), apply.
 
 import { api, paths } from "./api.js";
 import { append, replace, el, guard, attempt, say, fmt } from "./ui.js";
@@ -57,6 +57,7 @@ export function mount(box, ctx) {
   function collectStep(run) {
     stop();
     const bar = el("div", { id: "cal-progress-bar" });
+    const progress = el("div", { class: "progress", role: "progressbar", "aria-label": "scans at this point", "aria-valuemin": "0" }, bar);
     const count = el("span", { id: "cal-count" });
     const connected = el("span", { class: "badge" });
     const refsBody = el("tbody");
@@ -79,8 +80,9 @@ export function mount(box, ctx) {
     replace(body, 
       el("h3", {}, `2 · Collecting (run ${run.id})`),
       el("div", { class: "row" }, el("span", { id: "cal-current" }), connected),
-      el("div", { class: "progress" }, bar), el("div", { class: "row" }, count),
-      el("table", { class: "bars" }, el("thead", {}, el("tr", {}, el("th", {}, "reference"), el("th", {}, "ranges"), el("th"))), refsBody),
+      progress, el("div", { class: "row" }, count),
+      el("p", { class: "hint" }, "Per reference at this point: the ranges so far, their mean and spread, the distance the site gives from the point, and the residual (mean − expected: the bias the calibration will correct)."),
+      el("table", { class: "bars", id: "cal-live" }, el("thead", {}, el("tr", {}, el("th", {}, "ref"), el("th", {}, "ranges"), el("th", {}, "mean mm"), el("th", {}, "± mm"), el("th", {}, "expected mm"), el("th", {}, "residual mm"), el("th"))), refsBody),
       el("h3", {}, "Points"),
       el("table", {}, el("tbody", {}, done)),
       el("div", { class: "row" }, el("label", {}, "next point", next), move),
@@ -92,14 +94,26 @@ export function mount(box, ctx) {
       const cur = r.points.find((p) => p.point === r.current_point) ?? r.points[r.points.length - 1];
       const scans = cur?.scans ?? 0;
       bar.style.width = `${Math.min(100, (100 * scans) / target)}%`;
+      progress.setAttribute("aria-valuemax", String(target));
+      progress.setAttribute("aria-valuenow", String(Math.min(scans, target)));
       count.textContent = `${scans} / ${target} scans at ${cur?.point ?? "?"}${scans >= target ? ": enough, move the node to the next point or finish" : ""} (${r.scans} in all)`;
       body.querySelector("#cal-current").textContent = `${r.node} at point ${r.current_point}`;
       connected.textContent = r.node_connected ? "streaming" : "not streaming";
       connected.className = `badge ${r.node_connected ? "ok" : "coasting"}`;
-      const obs = cur?.observations ?? {};
-      const max = Math.max(1, ...Object.values(obs));
-      refsBody.replaceChildren(...ctx.refs.map((ref) => el("tr", {}, el("td", {}, ref.id), el("td", {}, obs[ref.id] ?? 0),
-        el("td", { class: "bar" }, el("div", { class: "b", style: `width:${(100 * (obs[ref.id] ?? 0)) / max}%` })))));
+      // One row per reference of the site (a reference not seen yet shows 0 ranges), then
+      // any measured reference the site no longer has.
+      const per = new Map((cur?.references ?? []).map((x) => [x.ref, x]));
+      const ids = [...ctx.refs.map((x) => x.id), ...[...per.keys()].filter((id) => !ctx.refs.some((x) => x.id === id))];
+      const max = Math.max(1, ...[...per.values()].map((x) => x.ranges));
+      const mm = (v) => (v === null || v === undefined ? "–" : v.toFixed(1));
+      const resClass = (v) => (v === null || v === undefined ? "" : Math.abs(v) > 50 ? "bad" : Math.abs(v) > 20 ? "warn" : "");
+      refsBody.replaceChildren(...ids.map((id) => {
+        const x = per.get(id);
+        return el("tr", { dataset: { ref: id } }, el("td", {}, id), el("td", { class: "n" }, x?.ranges ?? 0),
+          el("td", { class: "range" }, mm(x?.range_mm)), el("td", { class: "sd" }, mm(x?.range_sd_mm)),
+          el("td", { class: "expected" }, mm(x?.expected_mm)), el("td", { class: `residual ${resClass(x?.residual_mm)}` }, mm(x?.residual_mm)),
+          el("td", { class: "bar" }, el("div", { class: "b", style: `width:${(100 * (x?.ranges ?? 0)) / max}%` })));
+      }));
       done.replaceChildren(...r.points.map((p) => el("tr", {}, el("td", {}, p.point), el("td", {}, `${p.scans} scans`), el("td", { class: "hint" }, p.finished_at ? "done" : "collecting"))));
       plan.selected = `cal:${r.current_point}`;
       plan.changed();

@@ -28,6 +28,13 @@ export function ellipse95(cov) {
   return { a: Math.sqrt(CHI2_95_2DOF * l1), b: Math.sqrt(CHI2_95_2DOF * l2), angle };
 }
 
+/** A pose's quality in a few words: "ok · 3 refs · 4 mm rms" (the RMS residual of the fused
+ * ranges, where the pose has one). */
+export function qualityLine(p) {
+  const r = p.residual_rms_mm;
+  return `${p.quality} · ${p.refs_used.length} refs${r === null || r === undefined ? "" : ` · ${Math.round(r)} mm rms`}`;
+}
+
 export class LiveMap {
   constructor(plan) {
     this.plan = plan;
@@ -89,9 +96,12 @@ export class LiveMap {
       else if (m.type === "node_status") {
         const n = this._node(m.node);
         n.status = m;
-        n.state = m.state;
         n.lastSeen = Date.now();
-        this.dirty.add(n);
+        if (n.state !== m.state) {
+          n.state = m.state;
+          n.stale = this.isStale(n);
+          this.dirty.add(n); // only the state shows on the plan (greyed, "offline")
+        }
       }
     }
     if (this.dirty.size) this.plan.requestFrame();
@@ -103,6 +113,7 @@ export class LiveMap {
     const t = Date.parse(p.t);
     if (live) {
       n.poseAt = performance.now();
+      n.stale = this.isStale(n); // coloured again in this frame, not at the next look
       n.lastSeen = Date.now();
       n.times.push(t);
       if (n.times.length > 13) n.times.shift();
@@ -200,65 +211,72 @@ export class LiveMap {
     this._paint();
   }
 
-  /** The whole live layer, from the latest poses: trails, ellipses, arrows, dots, labels. */
+  /** The whole live layer, from the latest poses: trails, ellipses, arrows, dots, labels.
+   * Chromium paints a canvas in software without a GPU, so the drawing is arranged for the
+   * rasteriser: no round joins, no stroked circles (a rim is a larger filled disc, all rims
+   * one path), fills and strokes grouped, text from cached bitmaps. */
   _paint() {
     const plan = this.plan, ctx = plan.canvas.getContext("2d");
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     ctx.clearRect(0, 0, plan.canvas.width, plan.canvas.height);
     this.shown = new Map();
     if (!this.visible) return;
-    ctx.setTransform(plan.dpr, 0, 0, plan.dpr, 0, 0);
+    // CSS px of the plan to bitmap px (the device pixel ratio, corrected for rounding the
+    // bitmap to whole pixels, so a node lands on its pixel at the far edge too)
+    ctx.setTransform(plan.kx, 0, 0, plan.ky, 0, 0);
     const many = this.nodes.size > MANY;
     const order = [];
+    const w = plan.width, h = plan.height, margin = 60; // a label's reach past the edge
     for (const n of this.nodes.values()) {
       if (!n.fix) continue;
       const [x, y] = plan.toScreen(n.fix.x_mm, n.fix.y_mm);
       const following = this.following === n.name;
-      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : `${n.pose.refs_used.length} refs · ${n.pose.quality}`;
+      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : qualityLine(n.pose);
       this.shown.set(n.name, { x, y, stale: n.stale, following, badge });
-      order.push([n, x, y, following]);
+      const inView = x > -margin && y > -margin && x < w + margin && y < h + margin;
+      order.push([n, x, y, following, inView]);
     }
     order.sort((a, b) => a[3] - b[3]); // the followed node on top
     const col = (n) => (n.stale ? this.colours.stale : n.colour);
-    // trails: oldest part faintest, one path per node and fade step
+    // trails: oldest part faintest, one path per node and fade step (a trail may cross the
+    // view while its node is outside)
     ctx.lineWidth = 2;
-    ctx.lineJoin = "round";
+    ctx.lineJoin = "miter";
+    ctx.lineCap = "butt";
     const per = Math.ceil(TRAIL / TRAIL_PARTS);
+    const { s, ox, oy } = plan;
     for (let i = 0; i < TRAIL_PARTS; i++) {
       ctx.globalAlpha = 0.15 + (0.75 * (i + 1)) / TRAIL_PARTS;
       for (const [n] of order) {
         const t = n.trail, from = i * per, to = Math.min(t.length, from + per + 1);
         if (to - from < 2) continue;
         ctx.beginPath();
-        for (let k = from; k < to; k++) {
-          const sx = plan.ox + plan.s * t[k][0], sy = plan.oy - plan.s * t[k][1];
-          k === from ? ctx.moveTo(sx, sy) : ctx.lineTo(sx, sy);
-        }
+        ctx.moveTo(ox + s * t[from][0], oy - s * t[from][1]);
+        for (let k = from + 1; k < to; k++) ctx.lineTo(ox + s * t[k][0], oy - s * t[k][1]);
         ctx.strokeStyle = col(n);
         ctx.stroke();
       }
     }
-    // 95 % ellipses
+    const shownHere = order.filter((o) => o[4]);
+    // 95 % ellipses: outline only (a translucent fill per node doubles the raster work)
     ctx.lineWidth = 1;
-    for (const [n, x, y] of order) {
+    ctx.globalAlpha = 0.7;
+    for (const [n, x, y] of shownHere) {
       const cov = n.fix.cov_mm2;
       if (!cov || !cov.every((v) => v !== null)) continue;
       const { a, b, angle } = ellipse95(cov);
       if (!(a > 0)) continue;
       ctx.beginPath();
-      ctx.ellipse(x, y, Math.max(a * plan.s, 0.5), Math.max(b * plan.s, 0.5), (-angle * Math.PI) / 180, 0, 2 * Math.PI);
-      ctx.fillStyle = ctx.strokeStyle = col(n);
-      ctx.globalAlpha = 0.12;
-      ctx.fill();
-      ctx.globalAlpha = 0.6;
+      ctx.ellipse(x, y, Math.max(a * s, 0.5), Math.max(b * s, 0.5), (-angle * Math.PI) / 180, 0, 2 * Math.PI);
+      ctx.strokeStyle = col(n);
       ctx.stroke();
     }
     ctx.globalAlpha = 1;
-    // heading arrows (room bearing, CCW from +x; screen y is down)
+    // heading arrows (room bearing, CCW from +x; screen y is down), all one path
     ctx.lineWidth = 2;
     ctx.strokeStyle = this.colours.arrow;
     ctx.beginPath();
-    for (const [n, x, y] of order) {
+    for (const [n, x, y] of shownHere) {
       const hd = n.pose.heading_deg ?? n.fix.heading_deg;
       if (hd === null || hd === undefined) continue;
       const r = (hd * Math.PI) / 180, c = Math.cos(r), sn = -Math.sin(r);
@@ -270,19 +288,30 @@ export class LiveMap {
       ctx.lineTo(...tip(ARROW_PX - 6, 4));
     }
     ctx.stroke();
-    // dots, white rim (amber when followed)
-    for (const [n, x, y, following] of order) {
+    // dots on a white rim (amber when followed): the rims one filled path, then the dots
+    ctx.fillStyle = "#fff";
+    ctx.beginPath();
+    for (const [, x, y, following] of shownHere) {
+      if (following) continue;
+      ctx.moveTo(x + DOT_PX + 2, y);
+      ctx.arc(x, y, DOT_PX + 2, 0, 2 * Math.PI);
+    }
+    ctx.fill();
+    for (const [n, x, y, following] of shownHere) {
+      if (following) {
+        ctx.beginPath();
+        ctx.arc(x, y, DOT_PX + 3, 0, 2 * Math.PI);
+        ctx.fillStyle = this.colours.follow;
+        ctx.fill();
+      }
       ctx.beginPath();
       ctx.arc(x, y, DOT_PX, 0, 2 * Math.PI);
       ctx.fillStyle = col(n);
       ctx.fill();
-      ctx.lineWidth = following ? 3 : 2;
-      ctx.strokeStyle = following ? this.colours.follow : "#fff";
-      ctx.stroke();
     }
     // labels (cached bitmaps: text is the costliest thing to paint); with many nodes the
     // quality line only on the followed one
-    for (const [n, x, y, following] of order) {
+    for (const [n, x, y, following] of shownHere) {
       const d = this.shown.get(n.name);
       this._label(ctx, n.name, col(n), x + 10, y - 10);
       if (!many || following) this._label(ctx, d.badge, n.stale ? this.colours.stale : this.colours.text, x + 10, y + 20);
@@ -292,7 +321,7 @@ export class LiveMap {
   /** `text` with a white halo, its baseline's left end at (x, y), from a bitmap cache. */
   _label(ctx, text, colour, x, y) {
     const dpr = this.plan.dpr;
-    const key = `${dpr}|${colour}|${text}`;
+    const key = `${dpr}|${colour}|${text}`; // a new ratio (another screen) draws them anew
     let sp = this.sprites.get(key);
     if (!sp) {
       if (this.sprites.size > 2000) this.sprites.clear();
@@ -363,7 +392,7 @@ export class LiveMap {
     const want = {
       li: `${live ? "" : "stale"}${this.following === n.name ? " following" : ""}`,
       state: stateText, stateClass: `badge ${live ? "ok" : ""}`,
-      quality: p ? `${p.quality} · ${p.refs_used.length} refs` : "", qualityClass: `badge ${p ? p.quality : ""}`,
+      quality: p ? qualityLine(p) : "", qualityClass: `badge ${p ? p.quality : ""}`,
       where, facts,
     };
     const { li, parts, last } = item;

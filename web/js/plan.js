@@ -31,7 +31,9 @@ export class Plan {
     this.root = root;
     this.under = under;
     this.canvas = canvas;
-    this.dpr = 1;
+    this.dpr = 1; // device pixels per CSS pixel when the canvas was sized
+    this.kx = 1; // the canvas's bitmap pixels per CSS pixel, across and down
+    this.ky = 1;
     this.surface = root.parentElement; // takes the pointer events of both
     this.s = 0.1;
     this.ox = 40;
@@ -59,6 +61,17 @@ export class Plan {
       if (!this.interacted) this.fit();
       else this.changed();
     }).observe(this.surface);
+    this._watchPixelRatio();
+  }
+
+  /** Redraw when the device pixel ratio changes (browser zoom, a window moved to another
+   * screen): the canvas's bitmap is sized for one ratio. */
+  _watchPixelRatio() {
+    const dpr = window.devicePixelRatio || 1;
+    matchMedia(`(resolution: ${dpr}dppx)`).addEventListener("change", () => {
+      this.changed();
+      this._watchPixelRatio();
+    }, { once: true });
   }
 
   get width() { return this.surface.clientWidth; }
@@ -134,15 +147,21 @@ export class Plan {
     for (const render of this.layers) render(viewChanged);
   }
 
-  /** The canvas's bitmap at the plan's size times the device pixel ratio (sharp lines). */
+  /** The canvas's bitmap at the plan's size times the device pixel ratio (sharp lines on
+   * a high-DPI screen), and the scale from CSS to bitmap pixels it gives: the CSS box may be
+   * a fraction of a pixel wide, the bitmap cannot. */
   _sizeCanvas() {
     const dpr = window.devicePixelRatio || 1;
-    const w = Math.round(this.width * dpr), h = Math.round(this.height * dpr);
-    if (this.canvas.width !== w || this.canvas.height !== h || this.dpr !== dpr) {
+    const box = this.canvas.getBoundingClientRect();
+    const cw = box.width || this.width, ch = box.height || this.height;
+    const w = Math.max(1, Math.round(cw * dpr)), h = Math.max(1, Math.round(ch * dpr));
+    if (this.canvas.width !== w || this.canvas.height !== h) {
       this.canvas.width = w;
       this.canvas.height = h;
-      this.dpr = dpr;
     }
+    this.dpr = dpr;
+    this.kx = w / cw;
+    this.ky = h / ch;
   }
 
   // ------------------------------------------------------------------ static layers
@@ -336,9 +355,11 @@ export class Plan {
         root.classList.remove("panning");
         if (down && !down.moved && ev.type === "pointerup") {
           const [px, py] = this._local(ev);
-          // a reference or calibration point under the pointer goes first, then a live node
+          // Placing something, or a point under the pointer in a view that handles points
+          // (setup, calibration), is the view's tap; otherwise a live node's (following).
           const onPoint = down.target?.closest?.("[data-drag]");
-          if (onPoint || !this.tapHandler?.(px, py)) this.clickHandler?.(...this.toSite(px, py), down.target);
+          const viewFirst = this.clickHandler && (onPoint || root.classList.contains("placing"));
+          if (viewFirst || !this.tapHandler?.(px, py)) this.clickHandler?.(...this.toSite(px, py), down.target);
         }
         down = null;
       }
