@@ -164,6 +164,12 @@ def main(argv: list[str] | None = None) -> int:
         help="a script run in the page before measuring, to find where the time goes (e.g."
         " 'CanvasRenderingContext2D.prototype.drawImage = () => {}' leaves out the labels)",
     )
+    ap.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="write a Chromium trace of the measured time here (chrome://tracing, Perfetto)",
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         gw = Gateway(Path(tmp))
@@ -190,10 +196,14 @@ def main(argv: list[str] | None = None) -> int:
                 if args.js:
                     page.add_script_tag(content=args.js)
                 time.sleep(3)  # warm-up: every node appears, trails fill
+                if args.trace:
+                    browser.start_tracing(page=page, path=args.trace, screenshots=False)
                 page.evaluate(MEASURE_JS)
                 t0 = time.monotonic()
                 sent = feed.result(args.seconds + 30)
                 measured_s = time.monotonic() - t0
+                if args.trace:
+                    browser.stop_tracing()
                 b: dict[str, Any] = page.evaluate(
                     "() => { window.__bench.stop = true; return window.__bench; }"
                 )

@@ -43,18 +43,22 @@ SITE = build_scene("paper-room", seed=SEED, variant="nominal").site
 
 
 class Gateway:
-    """A running gateway with one key per role and the paper room as site ``paper-room``."""
+    """A running gateway with one key per role and the paper room as site ``paper-room``.
+
+    :meth:`stop_server` and :meth:`start_server` take it down and bring it back on the same
+    port and data folder, as a restart of the gateway does (keys, site and poses kept)."""
 
     def __init__(self, data_dir: Path) -> None:
         self._data_dir = data_dir
-        self._ready = threading.Event()
+        self._serving = threading.Event()
+        self._halted = threading.Event()
         self._error: BaseException | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self.running: Running | None = None
         self.keys: dict[Role, str] = {}
         self._thread = threading.Thread(target=self._main, name="gateway", daemon=True)
         self._thread.start()
-        self._ready.wait(30)
+        self._serving.wait(30)
         if self._error is not None:
             raise self._error
 
@@ -63,18 +67,55 @@ class Gateway:
             asyncio.run(self._serve())
         except BaseException as exc:  # reported to the test thread
             self._error = exc
-            self._ready.set()
+            self._serving.set()
+            self._halted.set()
 
     async def _serve(self) -> None:
         self.loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async with running_gateway(self._data_dir) as gw:
-            self.running = gw
-            for role in Role:
-                self.keys[role] = await gw.add_key(role, name=f"{role.name}-key")
-            await gw.add_site(SITE)
-            self._ready.set()
-            await self._stop.wait()
+        self._down = asyncio.Event()  # stop serving until _up
+        self._up = asyncio.Event()
+        port, first = 0, True
+        while True:
+            async with running_gateway(self._data_dir, port=port) as gw:
+                self.running = gw
+                port = int(gw.base.rsplit(":", 1)[1])  # a restart serves where the page looks
+                if first:
+                    for role in Role:
+                        self.keys[role] = await gw.add_key(role, name=f"{role.name}-key")
+                    await gw.add_site(SITE)
+                    first = False
+                self._halted.clear()
+                self._serving.set()
+                await _first_of(self._stop, self._down)
+            self._serving.clear()
+            self._halted.set()
+            if self._stop.is_set():
+                return
+            await _first_of(self._stop, self._up)
+            if self._stop.is_set():
+                return
+            self._down.clear()
+            self._up.clear()
+
+    def stop_server(self) -> None:
+        """Shut the gateway down (its sockets close, its port refuses); returns once it is."""
+        assert self.loop is not None
+        self.loop.call_soon_threadsafe(self._down.set)
+        if not self._halted.wait(30):
+            raise TimeoutError("the gateway did not stop")
+
+    def start_server(self) -> None:
+        """Serve again after :meth:`stop_server`, on the same port; returns once it does."""
+        assert self.loop is not None
+        self.loop.call_soon_threadsafe(self._up.set)
+        if not self._serving.wait(30):
+            raise TimeoutError("the gateway did not start again")
+
+    def publish(self, message: dict[str, Any]) -> None:
+        """Offer ``message`` to the push hub's subscribers (the page's socket), on its loop."""
+        assert self.loop is not None and self.running is not None
+        self.loop.call_soon_threadsafe(self.running.gateway.hub.publish, message)
 
     @property
     def base(self) -> str:
@@ -110,6 +151,15 @@ class Gateway:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(30)
+
+
+async def _first_of(*events: asyncio.Event) -> None:
+    waits = [asyncio.create_task(e.wait()) for e in events]
+    try:
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for w in waits:
+            w.cancel()
 
 
 def site_document() -> dict[str, Any]:

@@ -475,3 +475,163 @@ def test_a_phone_sized_viewport_shows_the_plan_above_the_panel(
     )
     assert pg.locator(".ref").count() == 3
     shot(pg, "phone")
+
+
+def site_at(pg: Page, page_x: float, page_y: float) -> tuple[float, float]:
+    """The site point (mm) under page pixel (x, y) in the plan's current view."""
+    result: list[float] = pg.evaluate(
+        """([x, y]) => { const p = window.lips.plan, r = p.surface.getBoundingClientRect();
+          return p.toSite(x - r.left, y - r.top); }""",
+        [page_x, page_y],
+    )
+    return result[0], result[1]
+
+
+def scale(pg: Page) -> float:
+    s: float = pg.evaluate("() => window.lips.plan.s")
+    return s
+
+
+def test_pan_with_the_mouse_and_zoom_with_the_wheel(
+    gateway: Gateway, page: tuple[Page, Console]
+) -> None:
+    pg, _ = page
+    sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+    origin = set_view(pg)
+    # Drag from an empty spot of the plan: the site follows the pointer exactly.
+    start = origin[0] + 700, origin[1] + 150
+    a0 = centre(pg, ".ref[data-id='A'] .halo")
+    pg.mouse.move(*start)
+    pg.mouse.down()
+    pg.mouse.move(start[0] - 120, start[1] + 60, steps=8)
+    pg.mouse.up()
+    frames(pg)
+    a1 = centre(pg, ".ref[data-id='A'] .halo")
+    assert abs(a1[0] - (a0[0] - 120)) <= 1 and abs(a1[1] - (a0[1] + 60)) <= 1, (a0, a1)
+    # The wheel zooms about the pointer: the site point under it stays under it.
+    at = origin[0] + 300, origin[1] + 250
+    pg.mouse.move(*at)
+    before, s0 = site_at(pg, *at), scale(pg)
+    pg.mouse.wheel(0, -300)  # away from the user: zoom in
+    pg.wait_for_function(f"() => window.lips.plan.s > {s0 * 1.2}")
+    frames(pg)
+    after = site_at(pg, *at)
+    assert abs(after[0] - before[0]) * scale(pg) <= 1 and abs(after[1] - before[1]) * scale(pg) <= 1
+    s1 = scale(pg)
+    pg.mouse.wheel(0, 300)
+    pg.wait_for_function(f"() => window.lips.plan.s < {s1 / 1.2}")
+    # The scale bar and the grid follow the zoom: the bar is its length at the new scale.
+    frames(pg)
+    bar = pg.locator(".scalebar")
+    assert float(bar.get_attribute("data-px") or 0) == pytest.approx(
+        scale(pg) * float(bar.get_attribute("data-mm") or 0)
+    )
+
+
+def test_pan_and_pinch_zoom_by_touch(gateway: Gateway, browser: Browser) -> None:
+    context = browser.new_context(viewport={"width": 390, "height": 844}, has_touch=True)
+    pg = context.new_page()
+    console = Console(pg)
+    try:
+        sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+        frames(pg)
+        box = pg.locator("#plan").bounding_box()
+        assert box is not None
+        cdp = context.new_cdp_session(pg)
+
+        def touch(kind: str, *points: tuple[float, float]) -> None:
+            cdp.send(
+                "Input.dispatchTouchEvent",
+                {
+                    "type": kind,
+                    "touchPoints": [{"x": x, "y": y, "id": i} for i, (x, y) in enumerate(points)],
+                },
+            )
+
+        # One finger drags the plan.
+        a0 = centre(pg, ".ref[data-id='A'] .halo")
+        x, y = box["x"] + 300, box["y"] + 100
+        touch("touchStart", (x, y))
+        for k in range(1, 9):
+            touch("touchMove", (x - 10 * k, y + 5 * k))
+        touch("touchEnd")
+        frames(pg)
+        a1 = centre(pg, ".ref[data-id='A'] .halo")
+        assert abs(a1[0] - (a0[0] - 80)) <= 1 and abs(a1[1] - (a0[1] + 40)) <= 1, (a0, a1)
+        # Two fingers spread apart zoom in about their middle, which stays on its site point.
+        mid = box["x"] + 200, box["y"] + 250
+        s0 = scale(pg)
+        under = site_at(pg, *mid)
+        touch("touchStart", (mid[0] - 40, mid[1]), (mid[0] + 40, mid[1]))
+        for k in range(1, 11):
+            touch("touchMove", (mid[0] - 40 - 8 * k, mid[1]), (mid[0] + 40 + 8 * k, mid[1]))
+        touch("touchEnd")
+        frames(pg)
+        s1 = scale(pg)
+        assert s1 / s0 == pytest.approx(240 / 80, rel=0.02)  # the fingers' distance, 80 to 240 px
+        after = site_at(pg, *mid)
+        assert abs(after[0] - under[0]) * s1 <= 1 and abs(after[1] - under[1]) * s1 <= 1
+        shot(pg, "phone-pinched")
+    finally:
+        context.close()
+    assert not console.errors, console.errors
+
+
+def test_the_page_reconnects_after_a_gateway_restart_and_says_when_data_is_stale(
+    tmp_path: Path, browser: Browser
+) -> None:
+    gw = Gateway(tmp_path)
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    pg = context.new_page()
+    console = Console(pg)
+    # While the gateway is down the browser itself logs the refused ticket request and the
+    # failed socket: expected here, and nothing else is.
+    console.allowed += ["ERR_CONNECTION_REFUSED", "WebSocket connection to"]
+    conn = "document.querySelector('#conn')"
+    try:
+        gw.stream("re-1", gw.add_node("re-1"), "loop:N,L,G,H", 4.0).result(30)
+        sign_in(pg, gw.base, gw.keys[Role.viewer])
+        pg.wait_for_function(f"() => {conn}.className === 'conn live'")
+        gw.stop_server()
+        pg.wait_for_function(f"() => {conn}.className === 'conn down'")
+        text = pg.locator("#conn").inner_text()
+        assert text.startswith("offline: ") and "retrying in" in text, text
+        assert "connection lost" in text or "gateway unreachable" in text, text
+        assert "out of date" in (pg.get_attribute("#conn", "title") or "")
+        assert drawn(pg)["re-1"]["stale"]  # everything greyed while the socket is down
+        shot(pg, "reconnecting")
+        gw.start_server()
+        # By itself, with back-off (at most 4 s between attempts) and a fresh ticket.
+        pg.wait_for_function(f"() => {conn}.className === 'conn live'", timeout=15000)
+        # The new socket carries data: a node's pose and status reach the plan ...
+        origin = set_view(pg)
+        pose = {
+            "type": "pose", "node": "re-1", "site": "paper-room", "t": "2026-12-22T08:00:00Z",
+            "revolution": 1, "x_mm": 2500.0, "y_mm": 3500.0, "heading_deg": 30.0,
+            "sigma_mm": 20.0, "cov_mm2": [400.0, 0.0, 400.0], "refs_used": ["A", "B", "C"],
+            "residual_rms_mm": 6.0, "quality": "ok",
+        }  # fmt: skip
+        gw.publish({"type": "node_status", "node": "re-1", "site": "paper-room", "state": "online"})
+        gw.publish(pose)
+        pg.wait_for_function("() => window.lips.live.drawn()['re-1']?.stale === false")
+        got, want = drawn(pg)["re-1"], expected(origin, 2500.0, 3500.0)
+        assert abs(got["x"] - want[0]) <= 1 and abs(got["y"] - want[1]) <= 1
+        assert got["badge"] == "ok · 3 refs · 6 mm rms"
+        # ... and when it falls silent while online, the page says the data is stale: the
+        # node greyed (after 2.5 s) and the connection badge (after 3 s without a message).
+        pg.wait_for_function("() => window.lips.live.drawn()['re-1'].badge === 'stale'")
+        pg.wait_for_function(f"() => {conn}.className === 'conn stale'", timeout=6000)
+        assert "no data for" in pg.locator("#conn").inner_text()
+        assert canvas_pixel(pg, *want) == STALE_GREY
+        # the list, refreshed once a second, says so too
+        pg.wait_for_function(
+            "() => document.querySelector(\"#node-list li[data-node='re-1']\")"
+            ".classList.contains('stale')"
+        )
+        state = pg.locator("#node-list li[data-node='re-1'] .badge").first.inner_text()
+        assert state == "stale", state
+        shot(pg, "stale")
+    finally:
+        context.close()
+        gw.close()
+    assert not console.errors, console.errors

@@ -239,14 +239,15 @@ export class LiveMap {
     order.sort((a, b) => a[3] - b[3]); // the followed node on top
     const col = (n) => (n.stale ? this.colours.stale : n.colour);
     // trails: oldest part faintest, one path per node and fade step (a trail may cross the
-    // view while its node is outside)
-    ctx.lineWidth = 2;
+    // view while its node is outside). One pixel wide: Skia draws those as hairlines, about
+    // three times faster than a 2 px stroke, which was two thirds of the layer's raster time.
+    ctx.lineWidth = 1;
     ctx.lineJoin = "miter";
     ctx.lineCap = "butt";
     const per = Math.ceil(TRAIL / TRAIL_PARTS);
     const { s, ox, oy } = plan;
     for (let i = 0; i < TRAIL_PARTS; i++) {
-      ctx.globalAlpha = 0.15 + (0.75 * (i + 1)) / TRAIL_PARTS;
+      ctx.globalAlpha = 0.25 + (0.75 * (i + 1)) / TRAIL_PARTS;
       for (const [n] of order) {
         const t = n.trail, from = i * per, to = Math.min(t.length, from + per + 1);
         if (to - from < 2) continue;

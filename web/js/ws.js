@@ -62,7 +62,8 @@ export class PushSocket {
     try {
       ticket = (await api.post("/ws/tickets")).ticket;
     } catch (exc) {
-      this._retry(exc.describe ? exc.describe() : String(exc));
+      // fetch() rejects with a TypeError when nothing answers (the gateway restarting)
+      this._retry(exc.describe ? exc.describe() : exc instanceof TypeError ? "gateway unreachable" : String(exc));
       return;
     }
     if (this.closed) return;
@@ -90,8 +91,8 @@ export class PushSocket {
   }
 
   _retry(detail) {
-    this._set("down", detail);
     const delay = BACKOFF_MS[Math.min(this.attempt, BACKOFF_MS.length - 1)];
+    this._set("down", `${detail}, retrying in ${delay < 1000 ? `${delay} ms` : `${delay / 1000} s`}`);
     this.attempt += 1;
     this.timer = setTimeout(() => this._connect(), delay);
   }
