@@ -6,10 +6,11 @@ straight onto its push hub (so the browser's side is measured, not the positioni
 Debian's Chromium (headless, Playwright) shows them at 1280x720 on the Map view.
 
 Printed: the frame time (from the frame's start to the end of its rendering: every
-animation-frame callback, style, layout and paint; a task posted from the frame runs after
-them), its median and p95 (target p95 < 16 ms, the 60 Hz budget), the page's own drawing
-per frame (Plan._frame), the time spent handling socket messages per second, the frame
-intervals and the poses the page received per second.
+animation-frame callback, style, layout, paint and the commit to the compositor; a task
+posted from the frame runs after them), its median and p95 (target p95 < 16 ms, the 60 Hz
+budget), the page's own drawing per frame (Plan._frame), how often the live layer's worker
+painted (it rasterises on its own thread), the time spent handling socket messages per
+second, the frame intervals and the poses the page received per second.
 
     .venv/bin/python benchmarks/browser.py [--nodes 100] [--hz 6] [--seconds 10]
 """
@@ -199,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                 if args.trace:
                     browser.start_tracing(page=page, path=args.trace, screenshots=False)
                 page.evaluate(MEASURE_JS)
+                painter0 = page.evaluate("() => window.lips.live.painter.stats()")
                 t0 = time.monotonic()
                 sent = feed.result(args.seconds + 30)
                 measured_s = time.monotonic() - t0
@@ -207,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                 b: dict[str, Any] = page.evaluate(
                     "() => { window.__bench.stop = true; return window.__bench; }"
                 )
+                painter1 = page.evaluate("() => window.lips.live.painter.stats()")
                 shown = page.evaluate("() => Object.keys(window.lips.live.drawn()).length")
                 browser.close()
         finally:
@@ -230,6 +233,15 @@ def main(argv: list[str] | None = None) -> int:
         f"  page drawing per frame (Plan._frame): median {pct(draw, 50):.2f} ms,"
         f" p95 {pct(draw, 95):.2f} ms"
     )
+    if painter1.get("offscreen"):
+        paints = painter1["paints"] - painter0["paints"]
+        print(
+            f"  live layer, in its worker: {paints / measured_s:.0f} paints/s,"
+            f" {(painter1['paintMs'] - painter0['paintMs']) / max(paints, 1):.2f} ms of drawing"
+            " calls each (its rasterising is on the worker's thread, not in the frame time)"
+        )
+    else:
+        print("  live layer painted on the page's main thread (no OffscreenCanvas)")
     print(f"  socket message handling: {b['handleMs'] / measured_s:.1f} ms per second")
     print(
         f"  frame interval: median {pct(iv, 50):.1f} ms, p95 {pct(iv, 95):.1f} ms;"

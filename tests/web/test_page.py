@@ -129,31 +129,29 @@ def drawn(pg: Page) -> dict[str, dict[str, Any]]:
 
 
 def canvas_pixel(pg: Page, x: float, y: float) -> list[int]:
-    """The live canvas's RGBA at page pixel (x, y)."""
-    result: list[int] = pg.evaluate(
-        """([x, y]) => {
-          const c = document.getElementById("plan-live"), r = c.getBoundingClientRect();
-          const k = c.width / r.width;
-          const px = Math.floor((x - r.left) * k), py = Math.floor((y - r.top) * k);
-          return [...c.getContext("2d").getImageData(px, py, 1, 1).data];
-        }""",
-        [x, y],
-    )
+    """The live canvas's RGBA at page pixel (x, y), as painted (by the layer's worker)."""
+    result: list[int] = pg.evaluate("([x, y]) => window.lips.live.pixelAt(x, y)", [x, y])
     return result
 
 
 STALE_GREY = [0x98, 0xA2, 0xB3, 255]  # --stale: the dot of a stopped node
 
 
-def check_markers(pg: Page, want_mm: dict[str, tuple[float, float]]) -> None:
-    """Each node drawn (by the hook and in the canvas's pixels) within a pixel of where the
-    plan's current view puts its site position."""
+def on_page(pg: Page, x_mm: float, y_mm: float) -> tuple[float, float]:
+    """Where the plan's current view puts site point (x, y) mm, in page pixels."""
     view = pg.evaluate("() => { const p = window.lips.plan; return [p.s, p.ox, p.oy]; }")
     box = pg.locator("#plan").bounding_box()
     assert box is not None
+    return box["x"] + view[1] + view[0] * x_mm, box["y"] + view[2] - view[0] * y_mm
+
+
+def check_markers(pg: Page, want_mm: dict[str, tuple[float, float]]) -> None:
+    """Each node drawn (by the hook and in the canvas's pixels) within a pixel of where the
+    plan's current view puts its site position."""
     shown = drawn(pg)
+    view = pg.evaluate("() => { const p = window.lips.plan; return [p.s, p.ox, p.oy]; }")
     for name, (x_mm, y_mm) in want_mm.items():
-        want = box["x"] + view[1] + view[0] * x_mm, box["y"] + view[2] - view[0] * y_mm
+        want = on_page(pg, x_mm, y_mm)
         got = shown[name]["x"], shown[name]["y"]
         assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, view, got, want)
         # and the canvas really has the greyed dot there (not just the hook's word for it)
@@ -218,26 +216,35 @@ def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, 
     shot(pg, "live-map-stale")
 
 
+@pytest.mark.parametrize("painter", ["worker", "page"])
 def test_markers_are_sharp_and_exact_on_a_high_dpi_screen(
-    gateway: Gateway, browser: Browser
+    gateway: Gateway, browser: Browser, painter: str
 ) -> None:
-    gateway.stream("dpi-1", gateway.add_node("dpi-1"), "static:G", 3.0).result(30)
+    """On a screen of 2 device pixels per CSS pixel, painted by the layer's worker and, as in
+    a browser that cannot hand a canvas to a worker, by the page itself."""
+    node = f"dpi-{painter}"
+    gateway.stream(node, gateway.add_node(node), "static:G", 3.0).result(30)
     time.sleep(0.5)
     context = browser.new_context(viewport={"width": 1280, "height": 720}, device_scale_factor=2)
+    if painter == "page":
+        context.add_init_script("delete HTMLCanvasElement.prototype.transferControlToOffscreen")
     pg = context.new_page()
     console = Console(pg)
     try:
         sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+        assert pg.evaluate("() => window.lips.plan.offscreen") == (painter == "worker")
         latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
         set_view(pg)
         size = pg.evaluate(
             "() => { const c = document.getElementById('plan-live'),"
-            " r = c.getBoundingClientRect(); return [c.width, c.height, r.width, r.height]; }"
+            " r = c.getBoundingClientRect(), p = window.lips.plan;"
+            " return [p.bitmapW, p.bitmapH, r.width, r.height, c.width, c.height]; }"
         )
+        assert size[4:] == size[:2]  # the canvas has the bitmap the plan sized for it
         # a bitmap pixel per device pixel (the CSS box may end on a half pixel)
         assert abs(size[0] - 2 * size[2]) <= 0.5 and abs(size[1] - 2 * size[3]) <= 0.5, size
-        check_markers(pg, {"dpi-1": (latest["dpi-1"]["x_mm"], latest["dpi-1"]["y_mm"])})
-        shot(pg, "live-map-dpr2")
+        check_markers(pg, {node: (latest[node]["x_mm"], latest[node]["y_mm"])})
+        shot(pg, f"live-map-dpr2-{painter}")
     finally:
         context.close()
     assert not console.errors, console.errors
@@ -604,7 +611,6 @@ def test_the_page_reconnects_after_a_gateway_restart_and_says_when_data_is_stale
         # By itself, with back-off (at most 4 s between attempts) and a fresh ticket.
         pg.wait_for_function(f"() => {conn}.className === 'conn live'", timeout=15000)
         # The new socket carries data: a node's pose and status reach the plan ...
-        origin = set_view(pg)
         pose = {
             "type": "pose", "node": "re-1", "site": "paper-room", "t": "2026-12-22T08:00:00Z",
             "revolution": 1, "x_mm": 2500.0, "y_mm": 3500.0, "heading_deg": 30.0,
@@ -614,15 +620,14 @@ def test_the_page_reconnects_after_a_gateway_restart_and_says_when_data_is_stale
         gw.publish({"type": "node_status", "node": "re-1", "site": "paper-room", "state": "online"})
         gw.publish(pose)
         pg.wait_for_function("() => window.lips.live.drawn()['re-1']?.stale === false")
-        got, want = drawn(pg)["re-1"], expected(origin, 2500.0, 3500.0)
-        assert abs(got["x"] - want[0]) <= 1 and abs(got["y"] - want[1]) <= 1
+        got = drawn(pg)["re-1"]
         assert got["badge"] == "ok · 3 refs · 6 mm rms"
         # ... and when it falls silent while online, the page says the data is stale: the
         # node greyed (after 2.5 s) and the connection badge (after 3 s without a message).
         pg.wait_for_function("() => window.lips.live.drawn()['re-1'].badge === 'stale'")
         pg.wait_for_function(f"() => {conn}.className === 'conn stale'", timeout=6000)
         assert "no data for" in pg.locator("#conn").inner_text()
-        assert canvas_pixel(pg, *want) == STALE_GREY
+        check_markers(pg, {"re-1": (2500.0, 3500.0)})  # where it was, greyed
         # the list, refreshed once a second, says so too
         pg.wait_for_function(
             "() => document.querySelector(\"#node-list li[data-node='re-1']\")"

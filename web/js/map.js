@@ -5,14 +5,11 @@
 // poses, so 100 nodes at 6 Hz cost one canvas repaint per frame and no DOM work.
 
 import { append, el, fmt, colourOf } from "./ui.js";
+import { paint, Sprites } from "./livepaint.js";
 
 export const STALE_MS = 2500; // no pose for this long: greyed (the X2 turns at ~6 Hz)
 const TRAIL = 48; // trail points kept per node (~8 s at 6 Hz)
-const TRAIL_PARTS = 4; // the trail fades in this many steps
 const CHI2_95_2DOF = 5.991; // P(chi^2_2 <= 5.991) = 0.95: the 95 % ellipse of a 2-D Gaussian
-const ARROW_PX = 20;
-const DOT_PX = 6;
-const LABEL_FONT = "11px system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif";
 const HIT_PX = 12; // a tap this close to a node's centre follows it
 // Above this many nodes only the followed node shows its quality line (a plan of 100
 // quality lines is unreadable anyway).
@@ -35,6 +32,65 @@ export function qualityLine(p) {
   return `${p.quality} · ${p.refs_used.length} refs${r === null || r === undefined ? "" : ` · ${Math.round(r)} mm rms`}`;
 }
 
+/** Paints frames on the live canvas: in a worker that owns the canvas where the browser can
+ * hand one over (OffscreenCanvas), else on the page. */
+class Painter {
+  constructor(canvas) {
+    this.worker = null;
+    this.replies = new Map();
+    this.asked = 0;
+    if (canvas.transferControlToOffscreen && typeof Worker !== "undefined") {
+      const worker = new Worker(new URL("./liveworker.js", import.meta.url), { type: "module" });
+      const off = canvas.transferControlToOffscreen();
+      worker.postMessage({ type: "init", canvas: off }, [off]);
+      worker.onmessage = (ev) => {
+        const reply = this.replies.get(ev.data.id);
+        this.replies.delete(ev.data.id);
+        reply?.(ev.data);
+      };
+      worker.onerror = (ev) => console.error(`live layer worker: ${ev.message}`);
+      this.worker = worker;
+    } else {
+      this.canvas = canvas;
+      this.ctx = canvas.getContext("2d");
+      this.sprites = new Sprites((w, h) => Object.assign(document.createElement("canvas"), { width: w, height: h }));
+    }
+  }
+
+  get offscreen() { return this.worker !== null; }
+
+  draw(frame) {
+    if (this.worker) {
+      this.worker.postMessage({ type: "frame", frame }, [frame.trail.buffer]);
+    } else {
+      if (this.canvas.width !== frame.w) this.canvas.width = frame.w;
+      if (this.canvas.height !== frame.h) this.canvas.height = frame.h;
+      paint(this.ctx, frame, this.sprites);
+    }
+  }
+
+  _ask(msg) {
+    const id = ++this.asked;
+    return new Promise((resolve) => {
+      this.replies.set(id, resolve);
+      this.worker.postMessage({ ...msg, id });
+    });
+  }
+
+  /** RGBA at bitmap pixel (x, y). */
+  async pixel(x, y) {
+    if (!this.worker) return [...this.ctx.getImageData(x, y, 1, 1).data];
+    return (await this._ask({ type: "pixel", x, y })).rgba;
+  }
+
+  /** Frames painted and the painter's own time on them (ms; the rasteriser's not included). */
+  async stats() {
+    if (!this.worker) return { offscreen: false };
+    const r = await this._ask({ type: "stats" });
+    return { offscreen: true, paints: r.paints, paintMs: r.paintMs };
+  }
+}
+
 export class LiveMap {
   constructor(plan) {
     this.plan = plan;
@@ -45,7 +101,8 @@ export class LiveMap {
     this.visible = true;
     this.onSelect = () => {};
     this.shown = new Map(); // name -> what the last frame drew (drawn(), nodeAt())
-    this.sprites = new Map(); // label bitmaps by colour and text
+    this.painter = new Painter(plan.canvas);
+    plan.offscreen = this.painter.offscreen; // the page can no longer size that canvas
     this.redraw = false;
     const css = getComputedStyle(document.documentElement);
     const v = (name, fallback) => css.getPropertyValue(name).trim() || fallback;
@@ -211,140 +268,55 @@ export class LiveMap {
     this._paint();
   }
 
-  /** The whole live layer, from the latest poses: trails, ellipses, arrows, dots, labels.
-   * Chromium paints a canvas in software without a GPU, so the drawing is arranged for the
-   * rasteriser: no round joins, no stroked circles (a rim is a larger filled disc, all rims
-   * one path), fills and strokes grouped, text from cached bitmaps. */
+  /** The whole live layer, from the latest poses: this frame's description (positions in
+   * the plan's CSS pixels) for the painter, which draws it in its worker. */
   _paint() {
-    const plan = this.plan, ctx = plan.canvas.getContext("2d");
-    ctx.setTransform(1, 0, 0, 1, 0, 0);
-    ctx.clearRect(0, 0, plan.canvas.width, plan.canvas.height);
+    const plan = this.plan;
     this.shown = new Map();
-    if (!this.visible) return;
-    // CSS px of the plan to bitmap px (the device pixel ratio, corrected for rounding the
-    // bitmap to whole pixels, so a node lands on its pixel at the far edge too)
-    ctx.setTransform(plan.kx, 0, 0, plan.ky, 0, 0);
     const many = this.nodes.size > MANY;
-    const order = [];
+    const { s, ox, oy } = plan;
     const w = plan.width, h = plan.height, margin = 60; // a label's reach past the edge
-    for (const n of this.nodes.values()) {
+    const nodes = [];
+    let points = 0;
+    if (this.visible) for (const n of this.nodes.values()) if (n.fix) points += n.trail.length;
+    const trail = new Float32Array(2 * points);
+    let at = 0;
+    for (const n of this.visible ? this.nodes.values() : []) {
       if (!n.fix) continue;
       const [x, y] = plan.toScreen(n.fix.x_mm, n.fix.y_mm);
       const following = this.following === n.name;
       const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : qualityLine(n.pose);
       this.shown.set(n.name, { x, y, stale: n.stale, following, badge });
-      const inView = x > -margin && y > -margin && x < w + margin && y < h + margin;
-      order.push([n, x, y, following, inView]);
-    }
-    order.sort((a, b) => a[3] - b[3]); // the followed node on top
-    const col = (n) => (n.stale ? this.colours.stale : n.colour);
-    // trails: oldest part faintest, one path per node and fade step (a trail may cross the
-    // view while its node is outside). One pixel wide: Skia draws those as hairlines, about
-    // three times faster than a 2 px stroke, which was two thirds of the layer's raster time.
-    ctx.lineWidth = 1;
-    ctx.lineJoin = "miter";
-    ctx.lineCap = "butt";
-    const per = Math.ceil(TRAIL / TRAIL_PARTS);
-    const { s, ox, oy } = plan;
-    for (let i = 0; i < TRAIL_PARTS; i++) {
-      ctx.globalAlpha = 0.25 + (0.75 * (i + 1)) / TRAIL_PARTS;
-      for (const [n] of order) {
-        const t = n.trail, from = i * per, to = Math.min(t.length, from + per + 1);
-        if (to - from < 2) continue;
-        ctx.beginPath();
-        ctx.moveTo(ox + s * t[from][0], oy - s * t[from][1]);
-        for (let k = from + 1; k < to; k++) ctx.lineTo(ox + s * t[k][0], oy - s * t[k][1]);
-        ctx.strokeStyle = col(n);
-        ctx.stroke();
-      }
-    }
-    const shownHere = order.filter((o) => o[4]);
-    // 95 % ellipses: outline only (a translucent fill per node doubles the raster work)
-    ctx.lineWidth = 1;
-    ctx.globalAlpha = 0.7;
-    for (const [n, x, y] of shownHere) {
+      const trailFrom = at / 2;
+      for (const [tx, ty] of n.trail) { trail[at++] = tx; trail[at++] = ty; }
+      let ell = null;
       const cov = n.fix.cov_mm2;
-      if (!cov || !cov.every((v) => v !== null)) continue;
-      const { a, b, angle } = ellipse95(cov);
-      if (!(a > 0)) continue;
-      ctx.beginPath();
-      ctx.ellipse(x, y, Math.max(a * s, 0.5), Math.max(b * s, 0.5), (-angle * Math.PI) / 180, 0, 2 * Math.PI);
-      ctx.strokeStyle = col(n);
-      ctx.stroke();
-    }
-    ctx.globalAlpha = 1;
-    // heading arrows (room bearing, CCW from +x; screen y is down), all one path
-    ctx.lineWidth = 2;
-    ctx.strokeStyle = this.colours.arrow;
-    ctx.beginPath();
-    for (const [n, x, y] of shownHere) {
-      const hd = n.pose.heading_deg ?? n.fix.heading_deg;
-      if (hd === null || hd === undefined) continue;
-      const r = (hd * Math.PI) / 180, c = Math.cos(r), sn = -Math.sin(r);
-      const tip = (along, across) => [x + c * along - sn * across, y + sn * along + c * across];
-      ctx.moveTo(x, y);
-      ctx.lineTo(...tip(ARROW_PX, 0));
-      ctx.moveTo(...tip(ARROW_PX - 6, -4));
-      ctx.lineTo(...tip(ARROW_PX, 0));
-      ctx.lineTo(...tip(ARROW_PX - 6, 4));
-    }
-    ctx.stroke();
-    // dots on a white rim (amber when followed): the rims one filled path, then the dots
-    ctx.fillStyle = "#fff";
-    ctx.beginPath();
-    for (const [, x, y, following] of shownHere) {
-      if (following) continue;
-      ctx.moveTo(x + DOT_PX + 2, y);
-      ctx.arc(x, y, DOT_PX + 2, 0, 2 * Math.PI);
-    }
-    ctx.fill();
-    for (const [n, x, y, following] of shownHere) {
-      if (following) {
-        ctx.beginPath();
-        ctx.arc(x, y, DOT_PX + 3, 0, 2 * Math.PI);
-        ctx.fillStyle = this.colours.follow;
-        ctx.fill();
+      if (cov && cov.every((v) => v !== null)) {
+        const { a, b, angle } = ellipse95(cov);
+        // screen y is down: the ellipse turns the other way
+        if (a > 0) ell = [Math.max(a * s, 0.5), Math.max(b * s, 0.5), (-angle * Math.PI) / 180];
       }
-      ctx.beginPath();
-      ctx.arc(x, y, DOT_PX, 0, 2 * Math.PI);
-      ctx.fillStyle = col(n);
-      ctx.fill();
+      const hd = n.pose.heading_deg ?? n.fix.heading_deg;
+      nodes.push({
+        x, y, colour: n.colour, stale: n.stale, following, name: n.name,
+        inView: x > -margin && y > -margin && x < w + margin && y < h + margin,
+        trailFrom, trailLen: n.trail.length, ell,
+        heading: hd === null || hd === undefined ? null : (-hd * Math.PI) / 180, // room bearing, CCW
+        // with many nodes the quality line only on the followed one (100 are unreadable)
+        badge: !many || following ? badge : null,
+      });
     }
-    // labels (cached bitmaps: text is the costliest thing to paint); with many nodes the
-    // quality line only on the followed one
-    for (const [n, x, y, following] of shownHere) {
-      const d = this.shown.get(n.name);
-      this._label(ctx, n.name, col(n), x + 10, y - 10);
-      if (!many || following) this._label(ctx, d.badge, n.stale ? this.colours.stale : this.colours.text, x + 10, y + 20);
-    }
+    nodes.sort((a, b) => a.following - b.following); // the followed node on top
+    this.painter.draw({
+      w: plan.bitmapW, h: plan.bitmapH, kx: plan.kx, ky: plan.ky, dpr: plan.dpr, s, ox, oy,
+      colours: this.colours, trail, nodes,
+    });
   }
 
-  /** `text` with a white halo, its baseline's left end at (x, y), from a bitmap cache. */
-  _label(ctx, text, colour, x, y) {
-    const dpr = this.plan.dpr;
-    const key = `${dpr}|${colour}|${text}`; // a new ratio (another screen) draws them anew
-    let sp = this.sprites.get(key);
-    if (!sp) {
-      if (this.sprites.size > 2000) this.sprites.clear();
-      const c = document.createElement("canvas");
-      let g = c.getContext("2d");
-      g.font = LABEL_FONT;
-      const wPx = Math.ceil(g.measureText(text).width + 6), hPx = 18;
-      c.width = Math.ceil(wPx * dpr); // resizing resets the context's state
-      c.height = Math.ceil(hPx * dpr);
-      g = c.getContext("2d");
-      g.scale(dpr, dpr);
-      g.font = LABEL_FONT;
-      g.lineJoin = "round";
-      g.lineWidth = 3;
-      g.strokeStyle = "#fff";
-      g.fillStyle = colour;
-      g.strokeText(text, 3, 13);
-      g.fillText(text, 3, 13);
-      sp = { c, w: wPx, h: hPx };
-      this.sprites.set(key, sp);
-    }
-    ctx.drawImage(sp.c, Math.round(x - 3), Math.round(y - 13), sp.w, sp.h);
+  /** The live canvas's RGBA at page pixel (x, y), as painted (for the browser tests). */
+  async pixelAt(x, y) {
+    const r = this.plan.canvas.getBoundingClientRect();
+    return this.painter.pixel(Math.floor((x - r.left) * this.plan.kx), Math.floor((y - r.top) * this.plan.ky));
   }
 
   /** The side panel: every node with its connection, rate, drops, firmware, last seen. */

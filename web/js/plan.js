@@ -34,6 +34,9 @@ export class Plan {
     this.dpr = 1; // device pixels per CSS pixel when the canvas was sized
     this.kx = 1; // the canvas's bitmap pixels per CSS pixel, across and down
     this.ky = 1;
+    this.bitmapW = 1; // the size the canvas's bitmap should have, px
+    this.bitmapH = 1;
+    this.offscreen = false; // a worker owns the canvas (and sizes it from bitmapW, bitmapH)
     this.surface = root.parentElement; // takes the pointer events of both
     this.s = 0.1;
     this.ox = 40;
@@ -155,10 +158,12 @@ export class Plan {
     const box = this.canvas.getBoundingClientRect();
     const cw = box.width || this.width, ch = box.height || this.height;
     const w = Math.max(1, Math.round(cw * dpr)), h = Math.max(1, Math.round(ch * dpr));
-    if (this.canvas.width !== w || this.canvas.height !== h) {
+    if (!this.offscreen && (this.canvas.width !== w || this.canvas.height !== h)) {
       this.canvas.width = w;
       this.canvas.height = h;
     }
+    this.bitmapW = w;
+    this.bitmapH = h;
     this.dpr = dpr;
     this.kx = w / cw;
     this.ky = h / ch;
