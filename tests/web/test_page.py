@@ -5,6 +5,7 @@ Every test fails on any console error or uncaught exception of the page."""
 
 from __future__ import annotations
 
+import math
 import struct
 import time
 import zlib
@@ -330,12 +331,23 @@ def test_calibration_wizard_runs_to_an_applied_result(
         cells = row.locator("td").all_inner_texts()
         bias, rms = float(cells[1]), float(cells[2])  # both shown as numbers
         assert abs(bias) < 200 and 0 <= rms < 200, cells
-    # The plan shows the applied result: every reference the calibration revised is ringed.
-    refs = rest(gateway, "/sites/paper-room/references")
-    revised = sorted(r["id"] for r in refs if r["source"] in ("calibration", "rpum"))
+    # The plan shows the applied result: the references it moves by more than 10 mm are
+    # ringed, with how far in their tooltip.
+    cal = rest(gateway, f"/sites/paper-room/calibrations/{site['calibration_in_force']}")
+    moved = {
+        r["id"]: math.hypot(r["xy"][0] - r["surveyed_xy"][0], r["xy"][1] - r["surveyed_xy"][1])
+        for r in cal["document"]["references"]
+    }
+    ringed = sorted(i for i, mm in moved.items() if mm > 10)
+    assert ringed  # the simulated room's survey is off by a few cm: the fit moves something
     pg.wait_for_function(
-        "n => document.querySelectorAll('.ref.moved').length === n", arg=len(revised)
+        "ids => [...document.querySelectorAll('.ref.moved')].map((g) => g.dataset.id).sort()"
+        ".join() === ids.join()",
+        arg=ringed,
     )
+    for i in ringed:
+        tip = pg.locator(f".ref[data-id='{i}'] title").text_content() or ""
+        assert f"moves it by {math.floor(moved[i] + 0.5)} mm" in tip, tip  # JS Math.round
     shot(pg, "wizard-report")
 
 

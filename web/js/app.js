@@ -39,9 +39,10 @@ const ctx = {
     if (ctx.site) sel.value = ctx.site.name;
     return ctx.sites;
   },
+  corrected: {}, // ref id -> {mm, calibration}: how far the calibration in force moves it
   /** Draw the site's scene: outline, references, calibration points, plan image. */
   drawScene() {
-    plan.setScene({ outline: ctx.site?.outline ?? null, refs: ctx.refs, cal: ctx.site?.calibration_points ?? [], image: ctx.site ? loadPlanImage(ctx.site.name) : null });
+    plan.setScene({ outline: ctx.site?.outline ?? null, refs: ctx.refs, cal: ctx.site?.calibration_points ?? [], image: ctx.site ? loadPlanImage(ctx.site.name) : null, corrected: ctx.corrected });
   },
 };
 window.lips = ctx; // for the browser tests and the curious
@@ -105,6 +106,7 @@ async function loadSite(name, { keepView = false } = {}) {
   ctx.site = site;
   ctx.refs = refs;
   ctx.nodes = nodes;
+  ctx.corrected = await correctedRefs(site);
   sessionStorage.setItem("lidar-ips.site", name);
   document.getElementById("site-select").value = name;
   ctx.drawScene();
@@ -116,6 +118,25 @@ async function loadSite(name, { keepView = false } = {}) {
     push.open(name);
   }
   if (!keepView || changed) show(ctx.view);
+}
+
+// A calibration that moves a reference by more than this is shown on the plan: less is
+// within what a tape survey gets wrong anyway (mm).
+const CORRECTED_MM = 10;
+
+/** The references the site's calibration in force moves (its fitted against its surveyed
+ * position), for the plan's highlight: {id: {mm, calibration}}. */
+async function correctedRefs(site) {
+  const id = site.calibration_in_force;
+  if (id === null || id === undefined) return {};
+  const cal = await attempt("Reading the calibration in force", () => api.get(paths.cal(site.name, id)));
+  const out = {};
+  for (const r of cal?.document?.references ?? []) {
+    if (!r.xy || !r.surveyed_xy) continue;
+    const mm = Math.hypot(r.xy[0] - r.surveyed_xy[0], r.xy[1] - r.surveyed_xy[1]);
+    if (mm > CORRECTED_MM) out[r.id] = { mm, calibration: id };
+  }
+  return out;
 }
 
 async function afterSignIn() {

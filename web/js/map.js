@@ -1,8 +1,9 @@
 // The live map: every node's position, heading, 95 % uncertainty ellipse, fading trail and
 // quality badge on the floor plan, from the push socket; a side panel listing the nodes.
 // Messages only update the store; drawing happens once per animation frame (Plan.requestFrame)
-// when anything changed: the whole layer is repainted on the plan's canvas from the latest
-// poses, so 100 nodes at 6 Hz cost one canvas repaint per frame and no DOM work.
+// when anything changed: the whole layer is described from the latest poses and repainted on
+// the plan's canvas (livepaint.js), by a worker that owns the canvas where the browser allows
+// it, so 100 nodes at 6 Hz cost the page one small message per frame and no DOM work.
 
 import { append, el, fmt, colourOf } from "./ui.js";
 import { paint, Sprites } from "./livepaint.js";
@@ -225,6 +226,7 @@ export class LiveMap {
   setVisible(v) {
     this.visible = v;
     this.plan.canvas.style.display = v ? "" : "none";
+    this.redraw = true; // what it shows again is now, not what it showed when hidden
     this.plan.requestFrame();
   }
 

@@ -41,7 +41,7 @@ export class Plan {
     this.s = 0.1;
     this.ox = 40;
     this.oy = 400;
-    this.scene = { outline: null, refs: [], cal: [], image: null };
+    this.scene = { outline: null, refs: [], cal: [], image: null, corrected: {} };
     this.selected = null; // "ref:A" or "cal:M"
     this.layers = [];
     this.viewDirty = true;
@@ -218,8 +218,17 @@ export class Plan {
   _ref(r) {
     const [px, py] = this.toScreen(r.x_mm, r.y_mm);
     const id = `ref:${r.id}`;
-    const moved = r.source === "rpum" || r.source === "calibration";
+    // moved by RPUM or a calibration: a revision of its own, or the calibration in force
+    const corrected = this.scene.corrected?.[r.id];
+    const moved = r.source === "rpum" || r.source === "calibration" || corrected !== undefined;
     const g = svg("g", { class: `ref${moved ? " moved" : ""}${this.selected === id ? " selected" : ""}`, "data-id": r.id, "data-x": px, "data-y": py, "data-drag": id });
+    const why = [r.source === "rpum" || r.source === "calibration" ? `revision ${r.revision} by ${r.source}` : null,
+      corrected ? `calibration #${corrected.calibration} moves it by ${Math.round(corrected.mm)} mm` : null].filter(Boolean);
+    if (why.length) {
+      const title = svg("title");
+      title.textContent = `${r.id}: ${why.join("; ")}`;
+      g.append(title);
+    }
     if (r.kind === "pole") {
       const rr = Math.max(5, (r.radius_mm ?? 25) * this.s);
       g.append(svg("circle", { class: "halo", cx: px, cy: py, r: rr + 5 }));
