@@ -166,6 +166,12 @@ def main(argv: list[str] | None = None) -> int:
         " 'CanvasRenderingContext2D.prototype.drawImage = () => {}' leaves out the labels)",
     )
     ap.add_argument(
+        "--no-worker",
+        action="store_true",
+        help="paint the live layer on the page's main thread, as in a browser without"
+        " OffscreenCanvas",
+    )
+    ap.add_argument(
         "--trace",
         type=Path,
         default=None,
@@ -182,6 +188,10 @@ def main(argv: list[str] | None = None) -> int:
                 page = browser.new_page(viewport={"width": 1280, "height": 720})
                 errors: list[str] = []
                 page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+                if args.no_worker:
+                    page.add_init_script(
+                        "delete HTMLCanvasElement.prototype.transferControlToOffscreen"
+                    )
                 page.goto(gw.base + "/")
                 page.fill("#key", gw.key)
                 page.click("#signin-form button[type=submit]")
