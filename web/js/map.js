@@ -336,7 +336,7 @@ export class LiveMap {
     fill();
     append(box, 
       el("h2", {}, "Nodes"),
-      el("p", { class: "hint" }, "Click a node to follow it; drag or zoom the plan to stop following."),
+      el("p", { class: "hint" }, "Click a node here or tap it on the plan to follow it; tap it again, drag or zoom the plan to stop."),
       list,
     );
     return fill;
@@ -367,7 +367,8 @@ export class LiveMap {
     const want = {
       li: `${live ? "" : "stale"}${this.following === n.name ? " following" : ""}`,
       state: stateText, stateClass: `badge ${live ? "ok" : ""}`,
-      quality: p ? qualityLine(p) : "", qualityClass: `badge ${p ? p.quality : ""}`,
+      // the last known quality, in grey once it is no longer live
+      quality: p ? qualityLine(p) : "", qualityClass: `badge ${p && live ? p.quality : ""}`,
       where, facts,
     };
     const { li, parts, last } = item;
