@@ -168,6 +168,7 @@ export class LiveMap {
   _pose(p, live) {
     const n = this._node(p.node);
     n.pose = p;
+    n.quality = qualityLine(p); // made once per pose, not once per frame
     const t = Date.parse(p.t);
     if (live) {
       n.poseAt = performance.now();
@@ -179,6 +180,8 @@ export class LiveMap {
     if (p.x_mm !== null && p.x_mm !== undefined) {
       n.hasFix = true;
       n.fix = p;
+      const cov = p.cov_mm2;
+      n.ellipse = cov && cov.every((v) => v !== null) ? ellipse95(cov) : null; // mm, degrees
       if (live) {
         n.trail.push([p.x_mm, p.y_mm]);
         if (n.trail.length > TRAIL) n.trail.shift();
@@ -273,8 +276,10 @@ export class LiveMap {
   /** The whole live layer, from the latest poses: this frame's description (positions in
    * the plan's CSS pixels) for the painter, which draws it in its worker. */
   _paint() {
+    // Per frame this allocates little (the frame's own objects, none per trail point): at
+    // 45 frames a second every kilobyte here is a garbage collection sooner, and a
+    // collection is a long frame.
     const plan = this.plan;
-    this.shown = new Map();
     const many = this.nodes.size > MANY;
     const { s, ox, oy } = plan;
     const w = plan.width, h = plan.height, margin = 60; // a label's reach past the edge
@@ -283,26 +288,28 @@ export class LiveMap {
     if (this.visible) for (const n of this.nodes.values()) if (n.fix) points += n.trail.length;
     const trail = new Float32Array(2 * points);
     let at = 0;
+    for (const name of this.shown.keys()) {
+      const n = this.nodes.get(name);
+      if (!this.visible || !n?.fix) this.shown.delete(name);
+    }
     for (const n of this.visible ? this.nodes.values() : []) {
       if (!n.fix) continue;
-      const [x, y] = plan.toScreen(n.fix.x_mm, n.fix.y_mm);
+      const x = ox + s * n.fix.x_mm, y = oy - s * n.fix.y_mm;
       const following = this.following === n.name;
-      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : qualityLine(n.pose);
-      this.shown.set(n.name, { x, y, stale: n.stale, following, badge });
+      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : n.quality;
+      let d = this.shown.get(n.name);
+      if (!d) this.shown.set(n.name, (d = {}));
+      d.x = x; d.y = y; d.stale = n.stale; d.following = following; d.badge = badge;
       const trailFrom = at / 2;
-      for (const [tx, ty] of n.trail) { trail[at++] = tx; trail[at++] = ty; }
-      let ell = null;
-      const cov = n.fix.cov_mm2;
-      if (cov && cov.every((v) => v !== null)) {
-        const { a, b, angle } = ellipse95(cov);
-        // screen y is down: the ellipse turns the other way
-        if (a > 0) ell = [Math.max(a * s, 0.5), Math.max(b * s, 0.5), (-angle * Math.PI) / 180];
-      }
+      for (const q of n.trail) { trail[at++] = q[0]; trail[at++] = q[1]; }
+      const e = n.ellipse;
       const hd = n.pose.heading_deg ?? n.fix.heading_deg;
       nodes.push({
         x, y, colour: n.colour, stale: n.stale, following, name: n.name,
         inView: x > -margin && y > -margin && x < w + margin && y < h + margin,
-        trailFrom, trailLen: n.trail.length, ell,
+        trailFrom, trailLen: n.trail.length,
+        // screen y is down: the ellipse and the heading turn the other way
+        ell: e && e.a > 0 ? [Math.max(e.a * s, 0.5), Math.max(e.b * s, 0.5), (-e.angle * Math.PI) / 180] : null,
         heading: hd === null || hd === undefined ? null : (-hd * Math.PI) / 180, // room bearing, CCW
         // with many nodes the quality line only on the followed one (100 are unreadable)
         badge: !many || following ? badge : null,
