@@ -38,7 +38,6 @@ from lidar_ips.storage.models import SiteRow
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["nodes"])
 
-TICK_S = 0.05
 RESUME_GRACE_S = 30.0
 
 
@@ -164,16 +163,47 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
             return False
         return True
 
-    async def ticker() -> None:
-        while True:
-            await asyncio.sleep(TICK_S)
-            if not await send(session.poll(time.time())):
-                return
+    m = gw.metrics
+    received_bytes = 0
+    c0 = session.link.counters  # a session (and its link) can outlive one connection
+    published = [c0.frames, c0.duplicates, c0.frames_lost, 0]  # what the metrics hold already
 
-    tick = asyncio.create_task(ticker())
+    def publish_counts() -> None:
+        # Counters go to the metrics once per tick, not per frame (each inc takes a lock).
+        c = session.link.counters
+        now_counts = (c.frames, c.duplicates, c.frames_lost, received_bytes)
+        for i, (metric, value) in enumerate(
+            zip(
+                (m.frames, m.duplicate_frames, m.lost_frames, m.frame_bytes),
+                now_counts,
+                strict=True,
+            )
+        ):
+            if value != published[i]:
+                metric.inc(value - published[i])
+                published[i] = value
+
+    replying: set[asyncio.Task[None]] = set()
+
+    async def send_from_tick(ev: LinkEvents) -> None:
+        try:
+            await send(ev)
+        except Exception as exc:  # the socket went meanwhile: the receive loop ends it
+            log.debug("node %s: a timer reply was not sent: %r", node_id, exc)
+
+    def on_tick(now_s: float) -> None:
+        """The gateway's ticker, every TICK_S: metrics, and what the link's timer says
+        (an ACK due by time, a close for a missing HELLO), sent from a task of its own."""
+        publish_counts()
+        ev = session.poll(now_s)
+        if ev.replies or ev.status is not None or ev.close is not None:
+            task = asyncio.create_task(send_from_tick(ev))
+            replying.add(task)
+            task.add_done_callback(replying.discard)
+
+    gw.node_ticks[me] = on_tick
     close_code: int | None = None
     close_reason = ""
-    m = gw.metrics
     try:
         while True:
             msg = await websocket.receive()
@@ -184,21 +214,12 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
             data = msg.get("bytes")
             if data is None:  # a text message: not our protocol
                 data = str(msg.get("text", "")).encode("utf-8", "replace")[:64] or b"\x00"
-            before = session.link.counters
-            frames, dups, lost = before.frames, before.duplicates, before.frames_lost
+            received_bytes += len(data)
             ev = session.receive(data, time.time())
-            c = session.link.counters
-            # Only what moved: each inc takes a lock, and this runs for every frame.
-            if c.frames != frames:
-                m.frames.inc(c.frames - frames)
-            if c.duplicates != dups:
-                m.duplicate_frames.inc(c.duplicates - dups)
-            if c.frames_lost != lost:
-                m.lost_frames.inc(c.frames_lost - lost)
-            m.frame_bytes.inc(len(data))
             for bad in ev.bad:
                 m.bad_frames.labels(kind=type(bad.error).__name__).inc()
-            if not await send(ev):
+            # Most frames need no reply: skip the send lock for them (this runs per frame).
+            if (ev.replies or ev.status is not None or ev.close is not None) and not await send(ev):
                 close_code = int(ev.close.code) if ev.close is not None else None
                 close_reason = ev.close.reason if ev.close is not None else ""
                 break
@@ -207,9 +228,11 @@ async def node_stream(websocket: WebSocket, node_id: str) -> None:
     except RuntimeError:  # the socket was closed by us (replaced, shutting down)
         pass
     finally:
-        tick.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await tick
+        gw.node_ticks.pop(me, None)
+        for task in list(replying):
+            with contextlib.suppress(Exception):
+                await task
+        publish_counts()
         session.disconnected()
         owner = gw.nodes.sockets.get(node_id) is me
         if owner:
