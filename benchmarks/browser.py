@@ -6,10 +6,11 @@ straight onto its push hub (so the browser's side is measured, not the positioni
 Debian's Chromium (headless, Playwright) shows them at 1280x720 on the Map view.
 
 Printed: the frame time (from the frame's start to the end of its rendering: every
-animation-frame callback, style, layout and paint; a task posted from the frame runs after
-them), its median and p95 (target p95 < 16 ms, the 60 Hz budget), the page's own drawing
-per frame (Plan._frame), the time spent handling socket messages per second, the frame
-intervals and the poses the page received per second.
+animation-frame callback, style, layout, paint and the commit to the compositor; a task
+posted from the frame runs after them), its median and p95 (target p95 < 16 ms, the 60 Hz
+budget), the page's own drawing per frame (Plan._frame), how often the live layer's worker
+painted (it rasterises on its own thread), the time spent handling socket messages per
+second, the frame intervals and the poses the page received per second.
 
     .venv/bin/python benchmarks/browser.py [--nodes 100] [--hz 6] [--seconds 10]
 """
@@ -158,6 +159,24 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="extra CSS for the page, to find where the time goes (e.g. '.trail{display:none}')",
     )
+    ap.add_argument(
+        "--js",
+        default="",
+        help="a script run in the page before measuring, to find where the time goes (e.g."
+        " 'CanvasRenderingContext2D.prototype.drawImage = () => {}' leaves out the labels)",
+    )
+    ap.add_argument(
+        "--no-worker",
+        action="store_true",
+        help="paint the live layer on the page's main thread, as in a browser without"
+        " OffscreenCanvas",
+    )
+    ap.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="write a Chromium trace of the measured time here (chrome://tracing, Perfetto)",
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         gw = Gateway(Path(tmp))
@@ -169,6 +188,10 @@ def main(argv: list[str] | None = None) -> int:
                 page = browser.new_page(viewport={"width": 1280, "height": 720})
                 errors: list[str] = []
                 page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+                if args.no_worker:
+                    page.add_init_script(
+                        "delete HTMLCanvasElement.prototype.transferControlToOffscreen"
+                    )
                 page.goto(gw.base + "/")
                 page.fill("#key", gw.key)
                 page.click("#signin-form button[type=submit]")
@@ -181,15 +204,23 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 if args.css:
                     page.add_style_tag(content=args.css)
+                if args.js:
+                    page.add_script_tag(content=args.js)
                 time.sleep(3)  # warm-up: every node appears, trails fill
+                if args.trace:
+                    browser.start_tracing(page=page, path=args.trace, screenshots=False)
                 page.evaluate(MEASURE_JS)
+                painter0 = page.evaluate("() => window.lips.live.painter.stats()")
                 t0 = time.monotonic()
                 sent = feed.result(args.seconds + 30)
                 measured_s = time.monotonic() - t0
+                if args.trace:
+                    browser.stop_tracing()
                 b: dict[str, Any] = page.evaluate(
                     "() => { window.__bench.stop = true; return window.__bench; }"
                 )
-                shown = page.evaluate("() => document.querySelectorAll('.node').length")
+                painter1 = page.evaluate("() => window.lips.live.painter.stats()")
+                shown = page.evaluate("() => Object.keys(window.lips.live.drawn()).length")
                 browser.close()
         finally:
             gw.close()
@@ -212,6 +243,15 @@ def main(argv: list[str] | None = None) -> int:
         f"  page drawing per frame (Plan._frame): median {pct(draw, 50):.2f} ms,"
         f" p95 {pct(draw, 95):.2f} ms"
     )
+    if painter1.get("offscreen"):
+        paints = painter1["paints"] - painter0["paints"]
+        print(
+            f"  live layer, in its worker: {paints / measured_s:.0f} paints/s,"
+            f" {(painter1['paintMs'] - painter0['paintMs']) / max(paints, 1):.2f} ms of drawing"
+            " calls each (its rasterising is on the worker's thread, not in the frame time)"
+        )
+    else:
+        print("  live layer painted on the page's main thread (no OffscreenCanvas)")
     print(f"  socket message handling: {b['handleMs'] / measured_s:.1f} ms per second")
     print(
         f"  frame interval: median {pct(iv, 50):.1f} ms, p95 {pct(iv, 95):.1f} ms;"

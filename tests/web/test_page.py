@@ -5,6 +5,7 @@ Every test fails on any console error or uncaught exception of the page."""
 
 from __future__ import annotations
 
+import math
 import struct
 import time
 import zlib
@@ -121,6 +122,43 @@ def test_a_wrong_key_is_refused_with_a_message(
     assert "401" in pg.locator("#signin-error").inner_text()
 
 
+def drawn(pg: Page) -> dict[str, dict[str, Any]]:
+    """What the live canvas drew in its last frame, per node: page x, y (px), stale,
+    following, badge (the markers are canvas pixels, not elements)."""
+    result: dict[str, dict[str, Any]] = pg.evaluate("() => window.lips.live.drawn()")
+    return result
+
+
+def canvas_pixel(pg: Page, x: float, y: float) -> list[int]:
+    """The live canvas's RGBA at page pixel (x, y), as painted (by the layer's worker)."""
+    result: list[int] = pg.evaluate("([x, y]) => window.lips.live.pixelAt(x, y)", [x, y])
+    return result
+
+
+STALE_GREY = [0x98, 0xA2, 0xB3, 255]  # --stale: the dot of a stopped node
+
+
+def on_page(pg: Page, x_mm: float, y_mm: float) -> tuple[float, float]:
+    """Where the plan's current view puts site point (x, y) mm, in page pixels."""
+    view = pg.evaluate("() => { const p = window.lips.plan; return [p.s, p.ox, p.oy]; }")
+    box = pg.locator("#plan").bounding_box()
+    assert box is not None
+    return box["x"] + view[1] + view[0] * x_mm, box["y"] + view[2] - view[0] * y_mm
+
+
+def check_markers(pg: Page, want_mm: dict[str, tuple[float, float]]) -> None:
+    """Each node drawn (by the hook and in the canvas's pixels) within a pixel of where the
+    plan's current view puts its site position."""
+    shown = drawn(pg)
+    view = pg.evaluate("() => { const p = window.lips.plan; return [p.s, p.ox, p.oy]; }")
+    for name, (x_mm, y_mm) in want_mm.items():
+        want = on_page(pg, x_mm, y_mm)
+        got = shown[name]["x"], shown[name]["y"]
+        assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, view, got, want)
+        # and the canvas really has the greyed dot there (not just the hook's word for it)
+        assert canvas_pixel(pg, *want) == STALE_GREY, (name, view, canvas_pixel(pg, *want))
+
+
 def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, Console]) -> None:
     pg, _ = page
     walks = {"cart-1": "loop:N,L,G,H", "cart-2": "loop:K,J,I,M", "cart-3": "loop:D,G,L,N,H"}
@@ -131,25 +169,116 @@ def test_live_markers_match_the_latest_pose(gateway: Gateway, page: tuple[Page, 
         timeout=20000,
     )
     time.sleep(1.5)  # a few trail points
-    pg.click("#node-list li[data-node='cart-1']")  # follow it
+    shot(pg, "live-map")
+    # Following from the list: the followed node stays at the plan's centre, at any zoom.
+    pg.click("#node-list li[data-node='cart-1']")
     pg.click("#zoom-in")
     time.sleep(1.0)
-    assert pg.locator(".node[data-node='cart-1'].following").count() == 1
-    shot(pg, "live-map")
+    now = drawn(pg)
+    assert now["cart-1"]["following"] and sum(d["following"] for d in now.values()) == 1
+    box = pg.locator("#plan").bounding_box()
+    assert box is not None
+    mid = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    assert abs(now["cart-1"]["x"] - mid[0]) <= 1 and abs(now["cart-1"]["y"] - mid[1]) <= 1
+    assert "following" in (pg.get_attribute("#node-list li[data-node='cart-1']", "class") or "")
+    shot(pg, "live-map-following")
     for f in streams.values():
         f.result(30)
-    pg.wait_for_selector(".node[data-node='cart-1'].stale")
+    pg.wait_for_function("() => window.lips.live.drawn()['cart-1']?.stale === true")
+    # A tap on a node on the plan follows it; a second tap lets it go.
+    pg.click("#fit")
+    frames(pg)
+    cart2 = drawn(pg)["cart-2"]
+    pg.mouse.click(cart2["x"], cart2["y"])
+    frames(pg)
+    assert pg.evaluate("() => window.lips.live.following") == "cart-2"
+    assert drawn(pg)["cart-2"]["following"]
+    cart2 = drawn(pg)["cart-2"]
+    pg.mouse.click(cart2["x"], cart2["y"])
+    assert pg.evaluate("() => window.lips.live.following") is None
     time.sleep(0.5)  # the writer's interval: the last poses stored
-    origin = set_view(pg)
     latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
-    for name in walks:
-        p = latest[name]
-        assert p["x_mm"] is not None
-        got = centre(pg, f".node[data-node='{name}'] .dot")
-        want = expected(origin, p["x_mm"], p["y_mm"])
-        assert abs(got[0] - want[0]) <= 1 and abs(got[1] - want[1]) <= 1, (name, got, want)
-    assert "offline" in (pg.locator(".node[data-node='cart-1'] text.q").text_content() or "")
+    want = {n: (latest[n]["x_mm"], latest[n]["y_mm"]) for n in walks}
+    assert all(x is not None for x, _ in want.values())
+    set_view(pg)
+    check_markers(pg, want)
+    assert drawn(pg)["cart-1"]["badge"] == "offline"
+    # Zoomed in 2.5 times and panned, the nodes' middle off the plan's centre.
+    xs, ys = [x for x, _ in want.values()], [y for _, y in want.values()]
+    cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
+    s2 = 2.5 * S
+    pg.evaluate(
+        "([s, cx, cy]) => { const p = window.lips.plan;"
+        " p.setView(s, 0.55 * p.width - s * cx, 0.6 * p.height + s * cy); }",
+        [s2, cx, cy],
+    )
+    frames(pg)
+    check_markers(pg, want)
     shot(pg, "live-map-stale")
+
+
+@pytest.mark.parametrize("painter", ["worker", "page"])
+def test_markers_are_sharp_and_exact_on_a_high_dpi_screen(
+    gateway: Gateway, browser: Browser, painter: str
+) -> None:
+    """On a screen of 2 device pixels per CSS pixel, painted by the layer's worker and, as in
+    a browser that cannot hand a canvas to a worker, by the page itself."""
+    node = f"dpi-{painter}"
+    gateway.stream(node, gateway.add_node(node), "static:G", 3.0).result(30)
+    time.sleep(0.5)
+    context = browser.new_context(viewport={"width": 1280, "height": 720}, device_scale_factor=2)
+    if painter == "page":
+        context.add_init_script("delete HTMLCanvasElement.prototype.transferControlToOffscreen")
+    pg = context.new_page()
+    console = Console(pg)
+    try:
+        sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+        assert pg.evaluate("() => window.lips.plan.offscreen") == (painter == "worker")
+        latest = {p["node"]: p for p in rest(gateway, "/poses/latest?site=paper-room")}
+        set_view(pg)
+        size = pg.evaluate(
+            "() => { const c = document.getElementById('plan-live'),"
+            " r = c.getBoundingClientRect(), p = window.lips.plan;"
+            " return [p.bitmapW, p.bitmapH, r.width, r.height, c.width, c.height]; }"
+        )
+        assert size[4:] == size[:2]  # the canvas has the bitmap the plan sized for it
+        # a bitmap pixel per device pixel (the CSS box may end on a half pixel)
+        assert abs(size[0] - 2 * size[2]) <= 0.5 and abs(size[1] - 2 * size[3]) <= 0.5, size
+        check_markers(pg, {node: (latest[node]["x_mm"], latest[node]["y_mm"])})
+        shot(pg, f"live-map-dpr2-{painter}")
+    finally:
+        context.close()
+    assert not console.errors, console.errors
+
+
+def check_live_ranges(pg: Page, gateway: Gateway) -> None:
+    """The wizard's live table and progress bar show what the run's status says (the node
+    has stopped, so the figures settle once the writer has stored its last ranges)."""
+    time.sleep(0.6)  # the writer's interval
+    run = next(
+        r for r in rest(gateway, "/sites/paper-room/calibration-runs") if r["status"] == "running"
+    )
+    point = next(p for p in run["points"] if p["point"] == run["current_point"])
+    assert point["references"], point
+    counts = {r["ref"]: r["ranges"] for r in point["references"]}
+    pg.wait_for_function(
+        "want => Object.entries(want).every(([ref, n]) =>"
+        " document.querySelector(`#cal-live tr[data-ref='${ref}'] .n`)?.textContent === String(n))",
+        arg=counts,
+    )
+    for r in point["references"]:
+        row = pg.locator(f"#cal-live tr[data-ref='{r['ref']}']")
+        assert float(row.locator(".range").inner_text()) == pytest.approx(r["range_mm"], abs=0.051)
+        assert float(row.locator(".residual").inner_text()) == pytest.approx(
+            r["residual_mm"], abs=0.051
+        )
+        assert float(row.locator(".expected").inner_text()) == pytest.approx(
+            r["expected_mm"], abs=0.051
+        )
+    bar = pg.locator(".progress[role=progressbar]")
+    target = int(bar.get_attribute("aria-valuemax") or 0)
+    assert target == 10
+    assert bar.get_attribute("aria-valuenow") == str(min(point["scans"], target))
 
 
 def test_calibration_wizard_runs_to_an_applied_result(
@@ -180,6 +309,7 @@ def test_calibration_wizard_runs_to_an_applied_result(
             "() => /^[1-9]/.test(document.querySelector('#cal-count').textContent)", timeout=5000
         )
         if point == "M":
+            check_live_ranges(pg, gateway)
             shot(pg, "wizard-collecting")
     time.sleep(0.5)  # the last ranges stored
     pg.click("#cal-finish")
@@ -193,6 +323,31 @@ def test_calibration_wizard_runs_to_an_applied_result(
     site = rest(gateway, "/sites/paper-room")
     assert site["calibration_in_force"] is not None
     assert f"#{site['calibration_in_force']}" in pg.locator("#cal-in-force").inner_text()
+    # The report: before and after per point, bias and residual per reference, as numbers.
+    for row in pg.locator("#cal-points tbody tr").all():
+        cells = row.locator("td").all_inner_texts()
+        assert float(cells[2]) >= 0 and float(cells[3]) >= 0, cells
+    for row in pg.locator("#cal-refs tbody tr").all():
+        cells = row.locator("td").all_inner_texts()
+        bias, rms = float(cells[1]), float(cells[2])  # both shown as numbers
+        assert abs(bias) < 200 and 0 <= rms < 200, cells
+    # The plan shows the applied result: the references it moves by more than 10 mm are
+    # ringed, with how far in their tooltip.
+    cal = rest(gateway, f"/sites/paper-room/calibrations/{site['calibration_in_force']}")
+    moved = {
+        r["id"]: math.hypot(r["xy"][0] - r["surveyed_xy"][0], r["xy"][1] - r["surveyed_xy"][1])
+        for r in cal["document"]["references"]
+    }
+    ringed = sorted(i for i, mm in moved.items() if mm > 10)
+    assert ringed  # the simulated room's survey is off by a few cm: the fit moves something
+    pg.wait_for_function(
+        "ids => [...document.querySelectorAll('.ref.moved')].map((g) => g.dataset.id).sort()"
+        ".join() === ids.join()",
+        arg=ringed,
+    )
+    for i in ringed:
+        tip = pg.locator(f".ref[data-id='{i}'] title").text_content() or ""
+        assert f"moves it by {math.floor(moved[i] + 0.5)} mm" in tip, tip  # JS Math.round
     shot(pg, "wizard-report")
 
 
@@ -339,3 +494,161 @@ def test_a_phone_sized_viewport_shows_the_plan_above_the_panel(
     )
     assert pg.locator(".ref").count() == 3
     shot(pg, "phone")
+
+
+def site_at(pg: Page, page_x: float, page_y: float) -> tuple[float, float]:
+    """The site point (mm) under page pixel (x, y) in the plan's current view."""
+    result: list[float] = pg.evaluate(
+        """([x, y]) => { const p = window.lips.plan, r = p.surface.getBoundingClientRect();
+          return p.toSite(x - r.left, y - r.top); }""",
+        [page_x, page_y],
+    )
+    return result[0], result[1]
+
+
+def scale(pg: Page) -> float:
+    s: float = pg.evaluate("() => window.lips.plan.s")
+    return s
+
+
+def test_pan_with_the_mouse_and_zoom_with_the_wheel(
+    gateway: Gateway, page: tuple[Page, Console]
+) -> None:
+    pg, _ = page
+    sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+    origin = set_view(pg)
+    # Drag from an empty spot of the plan: the site follows the pointer exactly.
+    start = origin[0] + 700, origin[1] + 150
+    a0 = centre(pg, ".ref[data-id='A'] .halo")
+    pg.mouse.move(*start)
+    pg.mouse.down()
+    pg.mouse.move(start[0] - 120, start[1] + 60, steps=8)
+    pg.mouse.up()
+    frames(pg)
+    a1 = centre(pg, ".ref[data-id='A'] .halo")
+    assert abs(a1[0] - (a0[0] - 120)) <= 1 and abs(a1[1] - (a0[1] + 60)) <= 1, (a0, a1)
+    # The wheel zooms about the pointer: the site point under it stays under it.
+    at = origin[0] + 300, origin[1] + 250
+    pg.mouse.move(*at)
+    before, s0 = site_at(pg, *at), scale(pg)
+    pg.mouse.wheel(0, -300)  # away from the user: zoom in
+    pg.wait_for_function(f"() => window.lips.plan.s > {s0 * 1.2}")
+    frames(pg)
+    after = site_at(pg, *at)
+    assert abs(after[0] - before[0]) * scale(pg) <= 1 and abs(after[1] - before[1]) * scale(pg) <= 1
+    s1 = scale(pg)
+    pg.mouse.wheel(0, 300)
+    pg.wait_for_function(f"() => window.lips.plan.s < {s1 / 1.2}")
+    # The scale bar and the grid follow the zoom: the bar is its length at the new scale.
+    frames(pg)
+    bar = pg.locator(".scalebar")
+    assert float(bar.get_attribute("data-px") or 0) == pytest.approx(
+        scale(pg) * float(bar.get_attribute("data-mm") or 0)
+    )
+
+
+def test_pan_and_pinch_zoom_by_touch(gateway: Gateway, browser: Browser) -> None:
+    context = browser.new_context(viewport={"width": 390, "height": 844}, has_touch=True)
+    pg = context.new_page()
+    console = Console(pg)
+    try:
+        sign_in(pg, gateway.base, gateway.keys[Role.viewer])
+        frames(pg)
+        box = pg.locator("#plan").bounding_box()
+        assert box is not None
+        cdp = context.new_cdp_session(pg)
+
+        def touch(kind: str, *points: tuple[float, float]) -> None:
+            cdp.send(
+                "Input.dispatchTouchEvent",
+                {
+                    "type": kind,
+                    "touchPoints": [{"x": x, "y": y, "id": i} for i, (x, y) in enumerate(points)],
+                },
+            )
+
+        # One finger drags the plan.
+        a0 = centre(pg, ".ref[data-id='A'] .halo")
+        x, y = box["x"] + 300, box["y"] + 100
+        touch("touchStart", (x, y))
+        for k in range(1, 9):
+            touch("touchMove", (x - 10 * k, y + 5 * k))
+        touch("touchEnd")
+        frames(pg)
+        a1 = centre(pg, ".ref[data-id='A'] .halo")
+        assert abs(a1[0] - (a0[0] - 80)) <= 1 and abs(a1[1] - (a0[1] + 40)) <= 1, (a0, a1)
+        # Two fingers spread apart zoom in about their middle, which stays on its site point.
+        mid = box["x"] + 200, box["y"] + 250
+        s0 = scale(pg)
+        under = site_at(pg, *mid)
+        touch("touchStart", (mid[0] - 40, mid[1]), (mid[0] + 40, mid[1]))
+        for k in range(1, 11):
+            touch("touchMove", (mid[0] - 40 - 8 * k, mid[1]), (mid[0] + 40 + 8 * k, mid[1]))
+        touch("touchEnd")
+        frames(pg)
+        s1 = scale(pg)
+        assert s1 / s0 == pytest.approx(240 / 80, rel=0.02)  # the fingers' distance, 80 to 240 px
+        after = site_at(pg, *mid)
+        assert abs(after[0] - under[0]) * s1 <= 1 and abs(after[1] - under[1]) * s1 <= 1
+        shot(pg, "phone-pinched")
+    finally:
+        context.close()
+    assert not console.errors, console.errors
+
+
+def test_the_page_reconnects_after_a_gateway_restart_and_says_when_data_is_stale(
+    tmp_path: Path, browser: Browser
+) -> None:
+    gw = Gateway(tmp_path)
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    pg = context.new_page()
+    console = Console(pg)
+    # While the gateway is down the browser itself logs the refused ticket request and the
+    # failed socket: expected here, and nothing else is.
+    console.allowed += ["ERR_CONNECTION_REFUSED", "WebSocket connection to"]
+    conn = "document.querySelector('#conn')"
+    try:
+        gw.stream("re-1", gw.add_node("re-1"), "loop:N,L,G,H", 4.0).result(30)
+        sign_in(pg, gw.base, gw.keys[Role.viewer])
+        pg.wait_for_function(f"() => {conn}.className === 'conn live'")
+        gw.stop_server()
+        pg.wait_for_function(f"() => {conn}.className === 'conn down'")
+        text = pg.locator("#conn").inner_text()
+        assert text.startswith("offline: ") and "retrying in" in text, text
+        assert "connection lost" in text or "gateway unreachable" in text, text
+        assert "out of date" in (pg.get_attribute("#conn", "title") or "")
+        assert drawn(pg)["re-1"]["stale"]  # everything greyed while the socket is down
+        shot(pg, "reconnecting")
+        gw.start_server()
+        # By itself, with back-off (at most 4 s between attempts) and a fresh ticket.
+        pg.wait_for_function(f"() => {conn}.className === 'conn live'", timeout=15000)
+        # The new socket carries data: a node's pose and status reach the plan ...
+        pose = {
+            "type": "pose", "node": "re-1", "site": "paper-room", "t": "2026-12-22T08:00:00Z",
+            "revolution": 1, "x_mm": 2500.0, "y_mm": 3500.0, "heading_deg": 30.0,
+            "sigma_mm": 20.0, "cov_mm2": [400.0, 0.0, 400.0], "refs_used": ["A", "B", "C"],
+            "residual_rms_mm": 6.0, "quality": "ok",
+        }  # fmt: skip
+        gw.publish({"type": "node_status", "node": "re-1", "site": "paper-room", "state": "online"})
+        gw.publish(pose)
+        pg.wait_for_function("() => window.lips.live.drawn()['re-1']?.stale === false")
+        got = drawn(pg)["re-1"]
+        assert got["badge"] == "ok · 3 refs · 6 mm rms"
+        # ... and when it falls silent while online, the page says the data is stale: the
+        # node greyed (after 2.5 s) and the connection badge (after 3 s without a message).
+        pg.wait_for_function("() => window.lips.live.drawn()['re-1'].badge === 'stale'")
+        pg.wait_for_function(f"() => {conn}.className === 'conn stale'", timeout=6000)
+        assert "no data for" in pg.locator("#conn").inner_text()
+        check_markers(pg, {"re-1": (2500.0, 3500.0)})  # where it was, greyed
+        # the list, refreshed once a second, says so too
+        pg.wait_for_function(
+            "() => document.querySelector(\"#node-list li[data-node='re-1']\")"
+            ".classList.contains('stale')"
+        )
+        state = pg.locator("#node-list li[data-node='re-1'] .badge").first.inner_text()
+        assert state == "stale", state
+        shot(pg, "stale")
+    finally:
+        context.close()
+        gw.close()
+    assert not console.errors, console.errors

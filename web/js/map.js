@@ -1,17 +1,19 @@
 // The live map: every node's position, heading, 95 % uncertainty ellipse, fading trail and
 // quality badge on the floor plan, from the push socket; a side panel listing the nodes.
 // Messages only update the store; drawing happens once per animation frame (Plan.requestFrame)
-// for the nodes that changed, so 100 nodes at 6 Hz cost a few element updates per frame.
+// when anything changed: the whole layer is described from the latest poses and repainted on
+// the plan's canvas (livepaint.js), by a worker that owns the canvas where the browser allows
+// it, so 100 nodes at 6 Hz cost the page one small message per frame and no DOM work.
 
-import { append, el, fmt, svg, colourOf } from "./ui.js";
+import { append, el, fmt, colourOf } from "./ui.js";
+import { paint, Sprites } from "./livepaint.js";
 
 export const STALE_MS = 2500; // no pose for this long: greyed (the X2 turns at ~6 Hz)
 const TRAIL = 48; // trail points kept per node (~8 s at 6 Hz)
-const TRAIL_PARTS = 4; // the trail fades in this many steps
 const CHI2_95_2DOF = 5.991; // P(chi^2_2 <= 5.991) = 0.95: the 95 % ellipse of a 2-D Gaussian
-const ARROW_PX = 20;
-// Above this many nodes the trails are drawn as one path per fade step (a few elements to
-// paint instead of four per node) and only the followed node shows its quality line.
+const HIT_PX = 12; // a tap this close to a node's centre follows it
+// Above this many nodes only the followed node shows its quality line (a plan of 100
+// quality lines is unreadable anyway).
 export const MANY = 16;
 
 /** Semi-axes (mm) and orientation (degrees CCW from +x) of the 95 % ellipse of cov [xx, xy, yy] (mm^2). */
@@ -24,6 +26,72 @@ export function ellipse95(cov) {
   return { a: Math.sqrt(CHI2_95_2DOF * l1), b: Math.sqrt(CHI2_95_2DOF * l2), angle };
 }
 
+/** A pose's quality in a few words: "ok · 3 refs · 4 mm rms" (the RMS residual of the fused
+ * ranges, where the pose has one). */
+export function qualityLine(p) {
+  const r = p.residual_rms_mm;
+  return `${p.quality} · ${p.refs_used.length} refs${r === null || r === undefined ? "" : ` · ${Math.round(r)} mm rms`}`;
+}
+
+/** Paints frames on the live canvas: in a worker that owns the canvas where the browser can
+ * hand one over (OffscreenCanvas), else on the page. */
+class Painter {
+  constructor(canvas) {
+    this.worker = null;
+    this.replies = new Map();
+    this.asked = 0;
+    if (canvas.transferControlToOffscreen && typeof Worker !== "undefined") {
+      const worker = new Worker(new URL("./liveworker.js", import.meta.url), { type: "module" });
+      const off = canvas.transferControlToOffscreen();
+      worker.postMessage({ type: "init", canvas: off }, [off]);
+      worker.onmessage = (ev) => {
+        const reply = this.replies.get(ev.data.id);
+        this.replies.delete(ev.data.id);
+        reply?.(ev.data);
+      };
+      worker.onerror = (ev) => console.error(`live layer worker: ${ev.message}`);
+      this.worker = worker;
+    } else {
+      this.canvas = canvas;
+      this.ctx = canvas.getContext("2d");
+      this.sprites = new Sprites((w, h) => Object.assign(document.createElement("canvas"), { width: w, height: h }));
+    }
+  }
+
+  get offscreen() { return this.worker !== null; }
+
+  draw(frame) {
+    if (this.worker) {
+      this.worker.postMessage({ type: "frame", frame }, [frame.trail.buffer]);
+    } else {
+      if (this.canvas.width !== frame.w) this.canvas.width = frame.w;
+      if (this.canvas.height !== frame.h) this.canvas.height = frame.h;
+      paint(this.ctx, frame, this.sprites);
+    }
+  }
+
+  _ask(msg) {
+    const id = ++this.asked;
+    return new Promise((resolve) => {
+      this.replies.set(id, resolve);
+      this.worker.postMessage({ ...msg, id });
+    });
+  }
+
+  /** RGBA at bitmap pixel (x, y). */
+  async pixel(x, y) {
+    if (!this.worker) return [...this.ctx.getImageData(x, y, 1, 1).data];
+    return (await this._ask({ type: "pixel", x, y })).rgba;
+  }
+
+  /** Frames painted and the painter's own time on them (ms; the rasteriser's not included). */
+  async stats() {
+    if (!this.worker) return { offscreen: false };
+    const r = await this._ask({ type: "stats" });
+    return { offscreen: true, paints: r.paints, paintMs: r.paintMs };
+  }
+}
+
 export class LiveMap {
   constructor(plan) {
     this.plan = plan;
@@ -33,7 +101,20 @@ export class LiveMap {
     this.socketLive = false;
     this.visible = true;
     this.onSelect = () => {};
+    this.shown = new Map(); // name -> what the last frame drew (drawn(), nodeAt())
+    this.painter = new Painter(plan.canvas);
+    plan.offscreen = this.painter.offscreen; // the page can no longer size that canvas
+    this.redraw = false;
+    const css = getComputedStyle(document.documentElement);
+    const v = (name, fallback) => css.getPropertyValue(name).trim() || fallback;
+    this.colours = { stale: v("--stale", "#98a2b3"), arrow: v("--fg", "#1d2430"), text: v("--fg", "#1d2430"), follow: "#ffb000" };
+    plan.tapHandler = (px, py) => {
+      const name = this.visible ? this.nodeAt(px, py) : null;
+      if (name) this.follow(this.following === name ? null : name);
+      return name !== null;
+    };
     plan.addLayer((viewChanged) => this.render(viewChanged));
+    plan.beforeFrame = () => this._recentre();
     plan.onInteract = () => { if (this.following) this.follow(null); };
     // Staleness changes with time alone: look once a second.
     setInterval(() => this._restale(), 1000);
@@ -42,16 +123,17 @@ export class LiveMap {
   _node(name) {
     let n = this.nodes.get(name);
     if (!n) {
-      n = { name, colour: colourOf(name), pose: null, poseAt: null, status: null, state: "registered", trail: [], times: [], lastSeen: null, el: null, stale: true, hasFix: false };
+      n = { name, colour: colourOf(name), pose: null, poseAt: null, status: null, state: "registered", trail: [], times: [], lastSeen: null, stale: true, hasFix: false };
       this.nodes.set(name, n);
     }
     return n;
   }
 
   clear() {
-    for (const n of this.nodes.values()) { n.el?.g.remove(); n.el?.trail.remove(); }
     this.nodes.clear();
     this.following = null;
+    this.redraw = true;
+    this.plan.requestFrame();
   }
 
   /** Registered nodes and their stored latest poses (REST), before the socket speaks. */
@@ -72,9 +154,12 @@ export class LiveMap {
       else if (m.type === "node_status") {
         const n = this._node(m.node);
         n.status = m;
-        n.state = m.state;
         n.lastSeen = Date.now();
-        this.dirty.add(n);
+        if (n.state !== m.state) {
+          n.state = m.state;
+          n.stale = this.isStale(n);
+          this.dirty.add(n); // only the state shows on the plan (greyed, "offline")
+        }
       }
     }
     if (this.dirty.size) this.plan.requestFrame();
@@ -83,9 +168,11 @@ export class LiveMap {
   _pose(p, live) {
     const n = this._node(p.node);
     n.pose = p;
+    n.quality = qualityLine(p); // made once per pose, not once per frame
     const t = Date.parse(p.t);
     if (live) {
       n.poseAt = performance.now();
+      n.stale = this.isStale(n); // coloured again in this frame, not at the next look
       n.lastSeen = Date.now();
       n.times.push(t);
       if (n.times.length > 13) n.times.shift();
@@ -93,6 +180,8 @@ export class LiveMap {
     if (p.x_mm !== null && p.x_mm !== undefined) {
       n.hasFix = true;
       n.fix = p;
+      const cov = p.cov_mm2;
+      n.ellipse = cov && cov.every((v) => v !== null) ? ellipse95(cov) : null; // mm, degrees
       if (live) {
         n.trail.push([p.x_mm, p.y_mm]);
         if (n.trail.length > TRAIL) n.trail.shift();
@@ -128,7 +217,7 @@ export class LiveMap {
 
   follow(name) {
     this.following = name;
-    for (const n of this.nodes.values()) this.dirty.add(n);
+    this.redraw = true;
     if (name) {
       const n = this.nodes.get(name);
       if (n?.fix) this.plan.centreOn(n.fix.x_mm, n.fix.y_mm);
@@ -139,133 +228,104 @@ export class LiveMap {
 
   setVisible(v) {
     this.visible = v;
-    this.plan.g.nodes.style.display = this.plan.g.trails.style.display = v ? "" : "none";
+    this.plan.canvas.style.display = v ? "" : "none";
+    this.redraw = true; // what it shows again is now, not what it showed when hidden
+    this.plan.requestFrame();
+  }
+
+  /** What the last frame drew, node by node, in page (client) pixels: {name: {x, y, stale,
+   * following, badge}}. For the browser tests (the markers are canvas pixels, not elements). */
+  drawn() {
+    const r = this.plan.canvas.getBoundingClientRect();
+    const out = {};
+    for (const [name, d] of this.shown) out[name] = { ...d, x: r.left + d.x, y: r.top + d.y };
+    return out;
+  }
+
+  /** The node drawn nearest to plan pixel (px, py), within its dot's reach, or null. */
+  nodeAt(px, py) {
+    let best = null, bestD = HIT_PX;
+    for (const [name, d] of this.shown) {
+      const dist = Math.hypot(d.x - px, d.y - py);
+      if (dist <= bestD) { best = name; bestD = dist; }
+    }
+    return best;
+  }
+
+  /** Before a frame draws: keep the followed node at the plan's centre (the view shifts in
+   * this same frame, so the site and the nodes move together). */
+  _recentre() {
+    const f = this.following && this.nodes.get(this.following);
+    if (!f?.fix || !this.dirty.has(f)) return;
+    const plan = this.plan;
+    const [px, py] = plan.toScreen(f.fix.x_mm, f.fix.y_mm);
+    if (Math.abs(px - plan.width / 2) > 0.5 || Math.abs(py - plan.height / 2) > 0.5) {
+      plan.ox += plan.width / 2 - px;
+      plan.oy += plan.height / 2 - py;
+      plan.viewDirty = true;
+    }
   }
 
   render(viewChanged) {
-    if (this.following) {
-      const f = this.nodes.get(this.following);
-      if (f?.fix && this.dirty.has(f)) {
-        const [px, py] = this.plan.toScreen(f.fix.x_mm, f.fix.y_mm);
-        if (Math.abs(px - this.plan.width / 2) > 0.5 || Math.abs(py - this.plan.height / 2) > 0.5) {
-          // recentre without a second frame: shift the view, then draw everything
-          this.plan.ox += this.plan.width / 2 - px;
-          this.plan.oy += this.plan.height / 2 - py;
-          this.plan.viewDirty = true;
-          this.plan.frameRequested || this.plan.requestFrame();
-        }
-      }
-    }
-    const many = this.nodes.size > MANY;
-    if (many !== this.many) {
-      this.many = many;
-      this.plan.g.nodes.classList.toggle("many", many);
-      for (const n of this.nodes.values()) n.el?.trail.replaceChildren();
-      this.shared?.remove();
-      this.shared = null;
-      viewChanged = true;
-    }
-    const todo = viewChanged ? this.nodes.values() : this.dirty;
-    const changed = this.dirty.size > 0 || viewChanged;
-    for (const n of todo) this._draw(n);
+    if (!viewChanged && !this.dirty.size && !this.redraw) return;
     this.dirty.clear();
-    if (many && changed) this._sharedTrails();
+    this.redraw = false;
+    this._paint();
   }
 
-  /** Every node's trail in TRAIL_PARTS paths, one per fade step (many nodes). */
-  _sharedTrails() {
-    if (!this.shared) {
-      this.shared = svg("g", { class: "trail shared", stroke: "#1f5fa8" });
-      this.sharedParts = [];
-      for (let i = 0; i < TRAIL_PARTS; i++) {
-        const p = svg("path", { "stroke-opacity": (0.1 + (0.45 * (i + 1)) / TRAIL_PARTS).toFixed(2), fill: "none" });
-        this.sharedParts.push(p);
-        this.shared.append(p);
-      }
-      this.plan.g.trails.append(this.shared);
-    }
-    const d = Array.from({ length: TRAIL_PARTS }, () => []);
-    const per = Math.ceil(TRAIL / TRAIL_PARTS);
+  /** The whole live layer, from the latest poses: this frame's description (positions in
+   * the plan's CSS pixels) for the painter, which draws it in its worker. */
+  _paint() {
+    // Per frame this allocates little (the frame's own objects, none per trail point): at
+    // 45 frames a second every kilobyte here is a garbage collection sooner, and a
+    // collection is a long frame.
     const plan = this.plan;
-    for (const n of this.nodes.values()) {
-      const t = n.trail;
-      if (t.length < 2) continue;
-      const start = Math.max(0, t.length - TRAIL);
-      for (let i = 0; i < TRAIL_PARTS; i++) {
-        const from = start + i * per, to = Math.min(t.length, from + per + 1);
-        if (to - from < 2) continue;
-        let s = "M";
-        for (let k = from; k < to; k++) {
-          const [sx, sy] = plan.toScreen(t[k][0], t[k][1]);
-          s += `${sx.toFixed(1)},${sy.toFixed(1)}${k + 1 < to ? "L" : ""}`;
-        }
-        d[i].push(s);
-      }
+    const many = this.nodes.size > MANY;
+    const { s, ox, oy } = plan;
+    const w = plan.width, h = plan.height, margin = 60; // a label's reach past the edge
+    const nodes = [];
+    let points = 0;
+    if (this.visible) for (const n of this.nodes.values()) if (n.fix) points += n.trail.length;
+    const trail = new Float32Array(2 * points);
+    let at = 0;
+    for (const name of this.shown.keys()) {
+      const n = this.nodes.get(name);
+      if (!this.visible || !n?.fix) this.shown.delete(name);
     }
-    for (let i = 0; i < TRAIL_PARTS; i++) this.sharedParts[i].setAttribute("d", d[i].join(""));
+    for (const n of this.visible ? this.nodes.values() : []) {
+      if (!n.fix) continue;
+      const x = ox + s * n.fix.x_mm, y = oy - s * n.fix.y_mm;
+      const following = this.following === n.name;
+      const badge = n.stale ? (n.state === "offline" ? "offline" : "stale") : n.quality;
+      let d = this.shown.get(n.name);
+      if (!d) this.shown.set(n.name, (d = {}));
+      d.x = x; d.y = y; d.stale = n.stale; d.following = following; d.badge = badge;
+      const trailFrom = at / 2;
+      for (const q of n.trail) { trail[at++] = q[0]; trail[at++] = q[1]; }
+      const e = n.ellipse;
+      const hd = n.pose.heading_deg ?? n.fix.heading_deg;
+      nodes.push({
+        x, y, colour: n.colour, stale: n.stale, following, name: n.name,
+        inView: x > -margin && y > -margin && x < w + margin && y < h + margin,
+        trailFrom, trailLen: n.trail.length,
+        // screen y is down: the ellipse and the heading turn the other way
+        ell: e && e.a > 0 ? [Math.max(e.a * s, 0.5), Math.max(e.b * s, 0.5), (-e.angle * Math.PI) / 180] : null,
+        heading: hd === null || hd === undefined ? null : (-hd * Math.PI) / 180, // room bearing, CCW
+        // with many nodes the quality line only on the followed one (100 are unreadable)
+        badge: !many || following ? badge : null,
+      });
+    }
+    nodes.sort((a, b) => a.following - b.following); // the followed node on top
+    this.painter.draw({
+      w: plan.bitmapW, h: plan.bitmapH, kx: plan.kx, ky: plan.ky, dpr: plan.dpr, s, ox, oy,
+      colours: this.colours, trail, nodes,
+    });
   }
 
-  _elements(n) {
-    if (n.el) return n.el;
-    const g = svg("g", { class: "node", "data-node": n.name });
-    const ell = svg("ellipse", { class: "ellipse", fill: n.colour, stroke: n.colour });
-    const arrow = svg("path", { class: "arrow", d: `M0,0 L${ARROW_PX},0 M${ARROW_PX - 6},-4 L${ARROW_PX},0 L${ARROW_PX - 6},4` });
-    const dot = svg("circle", { class: "dot", r: 6, fill: n.colour });
-    const label = svg("text", { x: 10, y: -10, fill: n.colour });
-    const badge = svg("text", { x: 10, y: 20, class: "q" });
-    g.append(ell, arrow, dot, label, badge);
-    g.addEventListener("click", () => this.follow(this.following === n.name ? null : n.name));
-    const trail = svg("g", { class: "trail", stroke: n.colour });
-    const parts = [];
-    for (let i = 0; i < TRAIL_PARTS; i++) {
-      const pl = svg("polyline", { "stroke-opacity": (0.15 + (0.75 * (i + 1)) / TRAIL_PARTS).toFixed(2) });
-      parts.push(pl);
-      trail.append(pl);
-    }
-    this.plan.g.nodes.append(g);
-    this.plan.g.trails.append(trail);
-    n.el = { g, ell, arrow, dot, label, badge, trail, parts, labelText: "", badgeText: "" };
-    return n.el;
-  }
-
-  _draw(n) {
-    if (!n.fix) return;
-    const e = this._elements(n);
-    const p = n.fix;
-    const plan = this.plan;
-    const [px, py] = plan.toScreen(p.x_mm, p.y_mm);
-    e.g.setAttribute("transform", `translate(${px.toFixed(2)} ${py.toFixed(2)})`);
-    const cls = `node${n.stale ? " stale" : ""}${this.following === n.name ? " following" : ""}`;
-    if (e.g.getAttribute("class") !== cls) e.g.setAttribute("class", cls);
-    if (p.cov_mm2 && p.cov_mm2.every((v) => v !== null)) {
-      const { a, b, angle } = ellipse95(p.cov_mm2);
-      e.ell.setAttribute("rx", (a * plan.s).toFixed(2));
-      e.ell.setAttribute("ry", (b * plan.s).toFixed(2));
-      e.ell.setAttribute("transform", `rotate(${(-angle).toFixed(1)})`);
-    } else {
-      e.ell.setAttribute("rx", 0);
-      e.ell.setAttribute("ry", 0);
-    }
-    const h = n.pose.heading_deg ?? p.heading_deg;
-    e.arrow.style.display = h === null || h === undefined ? "none" : "";
-    if (h !== null && h !== undefined) e.arrow.setAttribute("transform", `rotate(${(-h).toFixed(1)})`);
-    if (e.labelText !== n.name) { e.label.textContent = e.labelText = n.name; }
-    const q = n.stale ? (n.state === "offline" ? "offline" : "stale") : `${n.pose.refs_used.length} refs · ${n.pose.quality}`;
-    if (e.badgeText !== q) { e.badge.textContent = e.badgeText = q; }
-    if (this.many) return; // trails: _sharedTrails
-    // the trail, oldest part faintest
-    const t = n.trail;
-    const per = Math.ceil(TRAIL / TRAIL_PARTS);
-    const start = Math.max(0, t.length - TRAIL);
-    for (let i = 0; i < TRAIL_PARTS; i++) {
-      const from = start + i * per, to = Math.min(t.length, from + per + 1);
-      let pts = "";
-      for (let k = from; k < to; k++) {
-        const [sx, sy] = plan.toScreen(t[k][0], t[k][1]);
-        pts += `${sx.toFixed(1)},${sy.toFixed(1)} `;
-      }
-      e.parts[i].setAttribute("points", pts);
-    }
+  /** The live canvas's RGBA at page pixel (x, y), as painted (for the browser tests). */
+  async pixelAt(x, y) {
+    const r = this.plan.canvas.getBoundingClientRect();
+    return this.painter.pixel(Math.floor((x - r.left) * this.plan.kx), Math.floor((y - r.top) * this.plan.ky));
   }
 
   /** The side panel: every node with its connection, rate, drops, firmware, last seen. */
@@ -283,7 +343,7 @@ export class LiveMap {
     fill();
     append(box, 
       el("h2", {}, "Nodes"),
-      el("p", { class: "hint" }, "Click a node to follow it; drag or zoom the plan to stop following."),
+      el("p", { class: "hint" }, "Click a node here or tap it on the plan to follow it; tap it again, drag or zoom the plan to stop."),
       list,
     );
     return fill;
@@ -314,7 +374,8 @@ export class LiveMap {
     const want = {
       li: `${live ? "" : "stale"}${this.following === n.name ? " following" : ""}`,
       state: stateText, stateClass: `badge ${live ? "ok" : ""}`,
-      quality: p ? `${p.quality} · ${p.refs_used.length} refs` : "", qualityClass: `badge ${p ? p.quality : ""}`,
+      // the last known quality, in grey once it is no longer live
+      quality: p ? qualityLine(p) : "", qualityClass: `badge ${p && live ? p.quality : ""}`,
       where, facts,
     };
     const { li, parts, last } = item;

@@ -1,7 +1,11 @@
-// The floor plan: one SVG in screen pixels, drawn from site millimetres through the view
-// (s px/mm, site origin at screen (ox, oy), y up on the floor plan and down on the screen).
-// Everything is redrawn in screen coordinates (so markers keep their size at any zoom), at
-// most once per animation frame: layers ask with requestFrame() and render together.
+// The floor plan in screen pixels, drawn from site millimetres through the view (s px/mm,
+// site origin at screen (ox, oy), y up on the floor plan and down on the screen). Three
+// stacked surfaces: the site's SVG (outline, grid, references, calibration points; redrawn
+// on pan and zoom only, and the target of the editing gestures), a canvas for the live
+// nodes (redrawn whole in one frame: 100 moving nodes cost one bitmap, not hundreds of SVG
+// elements to restyle and repaint) and a top SVG for replay and placement marks. Everything
+// is drawn in screen coordinates (so markers keep their size at any zoom), at most once per
+// animation frame: layers ask with requestFrame() and render together.
 
 import { svg } from "./ui.js";
 
@@ -22,15 +26,22 @@ export function lengthLabel(mm) {
 }
 
 export class Plan {
-  /** `root`: the live SVG (on top); `under`: the site's SVG beneath it. */
-  constructor(root, under) {
+  /** `root`: the SVG on top; `under`: the site's SVG beneath; `canvas`: the live layer between. */
+  constructor(root, under, canvas) {
     this.root = root;
     this.under = under;
+    this.canvas = canvas;
+    this.dpr = 1; // device pixels per CSS pixel when the canvas was sized
+    this.kx = 1; // the canvas's bitmap pixels per CSS pixel, across and down
+    this.ky = 1;
+    this.bitmapW = 1; // the size the canvas's bitmap should have, px
+    this.bitmapH = 1;
+    this.offscreen = false; // a worker owns the canvas (and sizes it from bitmapW, bitmapH)
     this.surface = root.parentElement; // takes the pointer events of both
     this.s = 0.1;
     this.ox = 40;
     this.oy = 400;
-    this.scene = { outline: null, refs: [], cal: [], image: null };
+    this.scene = { outline: null, refs: [], cal: [], image: null, corrected: {} };
     this.selected = null; // "ref:A" or "cal:M"
     this.layers = [];
     this.viewDirty = true;
@@ -38,12 +49,14 @@ export class Plan {
     this.interacted = false;
     this.dragHandler = null; // {can(id), move(id, x, y), end(id, x, y)}
     this.clickHandler = null; // (x_mm, y_mm, target) => void
+    this.tapHandler = null; // (px, py) => true when the live layer took the tap (a node)
     this.onInteract = () => {};
+    this.beforeFrame = () => {}; // may move the view before this frame draws (following)
     this.g = {};
     for (const name of ["grid", "image", "outline", "axes", "cal", "refs", "hud"]) {
       this.g[name] = under.appendChild(svg("g", { class: name }));
     }
-    for (const name of ["replay", "trails", "nodes", "placement"]) {
+    for (const name of ["replay", "placement"]) {
       this.g[name] = root.appendChild(svg("g", { class: name }));
     }
     this._gestures();
@@ -51,6 +64,17 @@ export class Plan {
       if (!this.interacted) this.fit();
       else this.changed();
     }).observe(this.surface);
+    this._watchPixelRatio();
+  }
+
+  /** Redraw when the device pixel ratio changes (browser zoom, a window moved to another
+   * screen): the canvas's bitmap is sized for one ratio. */
+  _watchPixelRatio() {
+    const dpr = window.devicePixelRatio || 1;
+    matchMedia(`(resolution: ${dpr}dppx)`).addEventListener("change", () => {
+      this.changed();
+      this._watchPixelRatio();
+    }, { once: true });
   }
 
   get width() { return this.surface.clientWidth; }
@@ -119,10 +143,30 @@ export class Plan {
 
   _frame() {
     this.frameRequested = false;
+    this.beforeFrame();
     const viewChanged = this.viewDirty;
     this.viewDirty = false;
-    if (viewChanged) this._drawStatic();
+    if (viewChanged) { this._sizeCanvas(); this._drawStatic(); }
     for (const render of this.layers) render(viewChanged);
+  }
+
+  /** The canvas's bitmap at the plan's size times the device pixel ratio (sharp lines on
+   * a high-DPI screen), and the scale from CSS to bitmap pixels it gives: the CSS box may be
+   * a fraction of a pixel wide, the bitmap cannot. */
+  _sizeCanvas() {
+    const dpr = window.devicePixelRatio || 1;
+    const box = this.canvas.getBoundingClientRect();
+    const cw = box.width || this.width, ch = box.height || this.height;
+    const w = Math.max(1, Math.round(cw * dpr)), h = Math.max(1, Math.round(ch * dpr));
+    if (!this.offscreen && (this.canvas.width !== w || this.canvas.height !== h)) {
+      this.canvas.width = w;
+      this.canvas.height = h;
+    }
+    this.bitmapW = w;
+    this.bitmapH = h;
+    this.dpr = dpr;
+    this.kx = w / cw;
+    this.ky = h / ch;
   }
 
   // ------------------------------------------------------------------ static layers
@@ -174,8 +218,17 @@ export class Plan {
   _ref(r) {
     const [px, py] = this.toScreen(r.x_mm, r.y_mm);
     const id = `ref:${r.id}`;
-    const moved = r.source === "rpum" || r.source === "calibration";
+    // moved by RPUM or a calibration: a revision of its own, or the calibration in force
+    const corrected = this.scene.corrected?.[r.id];
+    const moved = r.source === "rpum" || r.source === "calibration" || corrected !== undefined;
     const g = svg("g", { class: `ref${moved ? " moved" : ""}${this.selected === id ? " selected" : ""}`, "data-id": r.id, "data-x": px, "data-y": py, "data-drag": id });
+    const why = [r.source === "rpum" || r.source === "calibration" ? `revision ${r.revision} by ${r.source}` : null,
+      corrected ? `calibration #${corrected.calibration} moves it by ${Math.round(corrected.mm)} mm` : null].filter(Boolean);
+    if (why.length) {
+      const title = svg("title");
+      title.textContent = `${r.id}: ${why.join("; ")}`;
+      g.append(title);
+    }
     if (r.kind === "pole") {
       const rr = Math.max(5, (r.radius_mm ?? 25) * this.s);
       g.append(svg("circle", { class: "halo", cx: px, cy: py, r: rr + 5 }));
@@ -315,8 +368,12 @@ export class Plan {
       if (pointers.size === 0) {
         root.classList.remove("panning");
         if (down && !down.moved && ev.type === "pointerup") {
-          const [x, y] = this.toSite(...this._local(ev));
-          this.clickHandler?.(x, y, down.target);
+          const [px, py] = this._local(ev);
+          // Placing something, or a point under the pointer in a view that handles points
+          // (setup, calibration), is the view's tap; otherwise a live node's (following).
+          const onPoint = down.target?.closest?.("[data-drag]");
+          const viewFirst = this.clickHandler && (onPoint || root.classList.contains("placing"));
+          if (viewFirst || !this.tapHandler?.(px, py)) this.clickHandler?.(...this.toSite(px, py), down.target);
         }
         down = null;
       }
