@@ -61,6 +61,26 @@ def test_core_imports_no_io_frameworks() -> None:
                     assert module not in banned, f"{path.name} imports {module}"
 
 
+def test_core_imports_numpy_numba_and_the_standard_library_only() -> None:
+    """STYLE.md: ``lidar_ips/core`` imports numpy, numba (its one compiled-kernel dependency)
+    and the standard library, besides itself and the package's exception tree."""
+    import ast
+
+    allowed = {"numpy", "numba", "lidar_ips"} | set(sys.stdlib_module_names)
+    for path in sorted((ROOT / "server" / "lidar_ips" / "core").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                assert name.split(".")[0] in allowed, f"{path.name} imports {name}"
+                if name.startswith("lidar_ips."):
+                    assert name.startswith(("lidar_ips.core", "lidar_ips.errors")), name
+
+
 def test_compose_secrets_have_no_defaults_and_its_commands_exist() -> None:
     import re
 
