@@ -13,6 +13,9 @@ COPY web ./web
 RUN pip install --no-cache-dir --no-deps . && useradd --system --create-home lidar \
     && mkdir -p /data && chown lidar /data
 USER lidar
+# The engine's compiled kernels, into the user's cache folder in the image, so a node's
+# first revolution does not pay the compilation (docs/deployment.md, Compiled kernels).
+RUN lidar-ips warmup
 # In a container the gateway listens on every interface of the container's own network;
 # publish the port on the host's loopback (docker-compose.yml) or behind a TLS proxy.
 ENV LIDAR_IPS_HOST=0.0.0.0 LIDAR_IPS_PORT=8000 LIDAR_IPS_DATA_DIR=/data

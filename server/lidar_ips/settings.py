@@ -41,12 +41,17 @@ from pydantic_settings import (
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError
 
+from lidar_ips.core._jit import CACHE_ENV
 from lidar_ips.errors import SettingsError
 from lidar_ips.protocol import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_BYTES, MIN_MAX_FRAME_BYTES
 
 ENV_PREFIX = "LIDAR_IPS_"
 CONFIG_ENV = "LIDAR_IPS_CONFIG"
 """The environment variable naming the config file when ``--config`` is not given."""
+ENVIRONMENT_ONLY = (CONFIG_ENV, CACHE_ENV)
+"""``LIDAR_IPS_*`` variables that are not settings: the config file, and the compiled
+kernels' cache folder (read by the engine when it is first imported, before any settings
+are loaded: ``lidar_ips.core._jit``)."""
 DATABASE_FILE = "lidar-ips.db"
 """The SQLite file in ``data_dir`` when ``database_url`` is not set."""
 
@@ -307,7 +312,7 @@ def _unknown_env(environ: Mapping[str, str]) -> list[str]:
     problems = []
     for key in sorted(environ):
         upper = key.upper()
-        if not upper.startswith(ENV_PREFIX) or upper == CONFIG_ENV:
+        if not upper.startswith(ENV_PREFIX) or upper in ENVIRONMENT_ONLY:
             continue
         parts = upper[len(ENV_PREFIX) :].lower().split("__")
         ok = (len(parts) == 1 and parts[0] in known_top) or (

@@ -7,12 +7,20 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from _naive_wall_motion import _huber, naive_wall_velocity
 from _scan_synth import ROOM_OUTLINE, Scene, paper_scene, synth_revolution
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lidar_ips.core.geometry import polygon_segments
-from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
+from lidar_ips.core.wall_motion import (
+    WallMotionConfig,
+    WallVelocity,
+    _gauss_jordan,
+    _huber_weights,
+    _upper_median,
+    wall_velocity,
+)
 from lidar_ips.core.x2 import Revolution
 from lidar_ips.errors import EstimationError
 
@@ -198,3 +206,104 @@ def test_config_is_validated(  # noqa: PLR0917 - hypothesis passes the fields by
     else:
         with pytest.raises(EstimationError):
             WallMotionConfig(**kw)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- the kernel
+
+
+def _oracle_case(seed: int) -> tuple[Revolution, dict[str, object]]:
+    """A seeded revolution and prediction: a pose anywhere in the paper room, walking or
+    standing, the prediction off in position, velocity, heading and rate, sometimes with
+    clutter, wall biases, a widened gate or a config off its defaults."""
+    rng = np.random.default_rng(seed)
+    _, scene = paper_scene()
+    if seed % 3 == 0:
+        scene.add_polygon("cabinet", [(5930.0, 3000.0), (5930.0, 4200.0), (5970.0, 4200.0)])
+    if seed % 4 == 1:
+        scene.bias_mm[scene.names["walls"]] = float(rng.uniform(-15.0, 15.0))
+    x, y = float(rng.uniform(900.0, 5000.0)), float(rng.uniform(900.0, 6700.0))
+    heading = float(rng.uniform(0.0, 360.0))
+    v = (float(rng.normal(0.0, 800.0)), float(rng.normal(0.0, 800.0))) if seed % 2 else (0, 0)
+    rev = synth_revolution(
+        scene, (x, y, heading), rng, t0=seed / 6.0, velocity_mm_s=(float(v[0]), float(v[1]))
+    )
+    cfg = None if seed % 5 else WallMotionConfig(irls_iterations=1 + seed % 4, gate_mm=60.0)
+    txy, half = _targets()
+    t_mid = float(0.5 * (rev.t_s[0] + rev.t_s[-1]))
+    # The synthetic revolution's pose is at t0 (its first sample); the prediction at t_mid.
+    xy_mid = np.array([x, y]) + np.array(v, dtype=float) * (t_mid - seed / 6.0)
+    kw: dict[str, object] = {
+        "t0": t_mid,
+        "xy0": xy_mid + rng.normal(0.0, 40.0, 2),
+        "v0": np.array(v, dtype=float) + rng.normal(0.0, 200.0, 2),
+        # every sixth a heading 2-3 deg off (beyond the linearised model's 1 deg)
+        "heading_deg": heading + float(rng.normal(0.0, 0.3)) + (2.5 if seed % 6 == 2 else 0),
+        "omega_deg_s": float(rng.normal(0.0, 3.0)),
+        "walls": WALLS[:3] if seed % 6 == 4 else WALLS[1:3] if seed % 8 == 7 else WALLS,
+        "target_xy": txy,
+        "target_half_mm": half,
+        "position_sigma_mm": float(rng.uniform(0.0, 60.0)),
+        "config": cfg,
+    }
+    return rev, kw
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_the_kernel_is_the_numpy_oracle(seed: int) -> None:
+    """The compiled fit gives the numpy version's result (tests/core/_naive_wall_motion.py)
+    to rounding: the same returns, walls and weights; the sums in another order."""
+    rev, kw = _oracle_case(seed)
+    got = wall_velocity(rev.t_s, rev.angle_deg, rev.distance_mm, **kw)  # type: ignore[arg-type]
+    want = naive_wall_velocity(rev.t_s, rev.angle_deg, rev.distance_mm, **kw)  # type: ignore[arg-type]
+    assert (got is None) == (want is None)
+    if got is None or want is None:
+        return
+    assert (got.n_returns, got.n_walls) == (want.n_returns, want.n_walls)
+    np.testing.assert_allclose(got.velocity_mm_s, want.velocity_mm_s, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got.cov, want.cov, rtol=1e-8, atol=1e-9)
+    for name in ("t_s", "heading_error_deg", "heading_deg", "heading_sigma_deg", "rms_mm"):
+        assert getattr(got, name) == pytest.approx(getattr(want, name), rel=1e-9, abs=1e-9), name
+
+
+def test_the_oracle_cases_reach_every_outcome() -> None:
+    """The cases above are fits of several kinds, not all None or all alike."""
+    outcomes = set()
+    for seed in range(24):
+        rev, kw = _oracle_case(seed)
+        got = naive_wall_velocity(rev.t_s, rev.angle_deg, rev.distance_mm, **kw)  # type: ignore[arg-type]
+        outcomes.add("none" if got is None else f"{got.n_walls} walls")
+    assert {"none", "2 walls", "3 walls", "4 walls"} <= outcomes, outcomes
+
+
+def test_gauss_jordan_solves_and_inverts_like_lapack() -> None:
+    rng = np.random.default_rng(11)
+    for p in (1, 2, 5, 12):
+        a = rng.normal(size=(p, p))
+        N = a @ a.T + 0.1 * np.eye(p)
+        b = rng.normal(size=p)
+        ok, x, inv = _gauss_jordan(N, b, True)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(N, b), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(inv, np.linalg.inv(N), rtol=1e-10, atol=1e-12)
+        ok, x2, none = _gauss_jordan(N, b, False)
+        assert ok and none.shape == (0, 0)
+        np.testing.assert_array_equal(x2, x)
+    # A zero pivot even after the row exchange: singular, as LAPACK reports it.
+    singular = np.array([[1.0, 2.0, 0.0], [2.0, 4.0, 0.0], [0.0, 0.0, 1.0]])
+    assert not _gauss_jordan(singular, np.ones(3), True)[0]
+    # A zero on the diagonal that a row exchange removes.
+    swap = np.array([[0.0, 1.0], [1.0, 0.0]])
+    ok, x, _ = _gauss_jordan(swap, np.array([2.0, 3.0]), False)
+    assert ok and x.tolist() == [3.0, 2.0]
+
+
+def test_median_and_huber_weights_are_the_numpy_versions() -> None:
+    rng = np.random.default_rng(12)
+    for m in (1, 2, 7, 500):
+        v = rng.normal(0.0, 3.0, m)
+        assert _upper_median(v) == float(np.partition(v, m // 2)[m // 2])
+        w0 = rng.uniform(0.1, 1.0, m)
+        z = rng.standard_t(2.0, m) * 3.0
+        out = np.empty(m)
+        _huber_weights(z, w0, out)
+        np.testing.assert_array_equal(out, _huber(z, w0))

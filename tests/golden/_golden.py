@@ -270,10 +270,21 @@ def _document_tolerance(key: str) -> tuple[float, float]:
     return (0.01, 1e-6)
 
 
+ROUNDING_COUNTS = frozenset({".solver.iterations"})
+"""Integers of a calibration document that rounding decides, compared as positive integers
+only: the Levenberg-Marquardt solver stops when a step lowers the cost by no more than
+1e-15 of it, so how many steps it takes at machine precision (costs equal to 1e-13) turns on
+the last bits of the sums. Measured when the wall fit became a kernel (issue 18): its sums
+in another order moved the first cost by 1e-12 and the joint solve took 7 steps, not 10,
+every number of the document within its tolerance."""
+
+
 def compare_documents(new: Any, old: Any, where: str = "", key: str = "") -> list[str]:
     """The differences beyond :func:`_document_tolerance` between two parsed JSON documents
-    (structure, strings, ints and booleans: equal)."""
+    (structure, strings, ints and booleans: equal, except :data:`ROUNDING_COUNTS`)."""
     at = where or "document"
+    if where in ROUNDING_COUNTS and type(new) is int and type(old) is int:
+        return [] if new > 0 else [f"{at}: {new!r}, golden {old!r}"]
     if isinstance(old, dict):
         if not isinstance(new, dict) or set(new) != set(old):
             got = sorted(new) if isinstance(new, dict) else type(new).__name__

@@ -88,3 +88,9 @@ def test_a_difference_is_reported() -> None:
     bad["references"][0]["facing_deg"] += 0.002
     bad["references"][0]["samples_used"] += 1
     assert len(compare_documents(bad, doc)) == 2
+    # The solver's step count at machine precision is rounding's, not the maths'.
+    steps = json.loads(json.dumps(doc))
+    steps["solver"]["iterations"] += 3
+    assert compare_documents(steps, doc) == []
+    steps["solver"]["iterations"] = 0
+    assert len(compare_documents(steps, doc)) == 1

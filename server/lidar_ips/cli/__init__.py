@@ -53,6 +53,7 @@ _COMMAND_MODULES = (
     "bench_cmd",
     "serve_cmd",
     "db_cmd",
+    "warmup_cmd",
 )
 
 _DEBUG_HELP = "on an error, also print the traceback"

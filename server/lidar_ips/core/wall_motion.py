@@ -36,17 +36,23 @@ inverse, times the residuals' variance factor and ``cov_scale``). Returns near a
 (within its half-width plus ``target_clearance_mm``) and near the walls' ends are not used;
 two walls at least ``min_wall_angle_deg`` apart must be seen, or nothing is reported.
 
-Pure numpy and the standard library.
+The fit is one compiled kernel (:func:`_wall_fit`, plain loops over the returns: the
+normal equations are accumulated from each return's six non-zero design entries, and the
+systems of a dozen unknowns solved by Gauss-Jordan elimination with partial pivoting), behind
+:func:`wall_velocity`, which checks the inputs and packages the result. The numpy version it
+replaced is the test suite's oracle (``tests/core/_naive_wall_motion.py``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -146,52 +152,493 @@ class WallVelocity:
     rms_mm: float
 
 
-def _design(col: npt.NDArray[np.intp], nw: int, c: F64, X: F64, w: F64) -> F64:
-    """The design matrix ``[onehot | onehot * c | X]`` of ``y = b[wall] + beta[wall] c +
-    X x``: each wall's offset ``b`` and range bias ``beta`` (a range bias moves a return off
-    its wall's line by ``beta n . u``; ``c`` (m,) is each return's ``n . u``), then the
-    velocity, heading and rate errors (``X`` (m, 4)). Solving the joint system gives exactly
-    what eliminating the walls' columns first would (Frisch-Waugh-Lovell), in a few numpy
-    calls whatever the number of walls. A wall seen at one incidence only (``c`` constant
-    under the weights ``w``) cannot separate its bias from its offset: it gets no bias
-    column (its bias is taken as 0)."""
-    m = col.shape[0]
-    s0 = np.bincount(col, w, minlength=nw)
-    wc = w * c
-    s1 = np.bincount(col, wc, minlength=nw)
-    s2 = np.bincount(col, wc * c, minlength=nw)
-    biased = s0 * s2 - s1 * s1 > 1e-9 * s0 * s2
-    nb = int(biased.sum())
-    A = np.zeros((m, nw + nb + 4))
-    rows = np.arange(m)
-    A[rows, col] = 1.0
-    if nb == nw:
-        A[rows, nw + col] = c
-    elif nb:
-        bcol = np.cumsum(biased) - 1  # bias column of each biased wall
-        mine = biased[col]
-        A[rows[mine], nw + bcol[col[mine]]] = c[mine]
-    A[:, nw + nb :] = X
-    return A
+# --------------------------------------------------------------------------- the kernel
+
+# _wall_fit's parameter vector (built once per config by _params) and its output row.
+_P_GATE, _P_SEARCH, _P_END, _P_CLEAR, _P_MIN_RET, _P_SIN_ANGLE, _P_IRLS = range(7)
+_P_COV_SCALE, _P_PRIOR_LOOSE, _P_PRIOR_TIGHT, _P_RATE_SIGMAS, _P_MAX_HEADING_DEG = range(7, 12)
+_P_SIGMA0_SQ, _P_NOISE_K = 12, 13
+_N_PARAMS = 14
+_O_T, _O_VX, _O_VY, _O_CXX, _O_CXY, _O_CYY, _O_HEAD_ERR, _O_HEAD, _O_HEAD_SD = range(9)
+_O_N_RETURNS, _O_N_WALLS, _O_RMS = 9, 10, 11
+_N_OUT = 12
 
 
-def _group_medians(values: F64, group: npt.NDArray[np.intp], groups: npt.ArrayLike, n: int) -> F64:
-    """(n,) the (upper) median of ``values`` over each group listed in ``groups`` (0 for the
-    others), by partition (np.median's own overhead is 10x)."""
-    out = np.zeros(n)
-    for j in np.asarray(groups, dtype=np.intp).tolist():
-        mine = values[group == j]
-        out[j] = float(np.partition(mine, mine.size // 2)[mine.size // 2])
-    return out
+@lru_cache(maxsize=32)
+def _params(cfg: WallMotionConfig) -> F64:
+    """``cfg`` as :func:`_wall_fit`'s parameter vector (the ``_P_*`` slots)."""
+    p = np.empty(_N_PARAMS)
+    p[_P_GATE] = cfg.gate_mm
+    p[_P_SEARCH] = cfg.search_mm
+    p[_P_END] = cfg.end_margin_mm
+    p[_P_CLEAR] = cfg.target_clearance_mm
+    p[_P_MIN_RET] = cfg.min_returns_per_wall
+    p[_P_SIN_ANGLE] = math.sin(math.radians(cfg.min_wall_angle_deg))
+    p[_P_IRLS] = cfg.irls_iterations
+    p[_P_COV_SCALE] = cfg.cov_scale
+    p[_P_PRIOR_LOOSE] = 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2
+    p[_P_PRIOR_TIGHT] = 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2
+    p[_P_RATE_SIGMAS] = cfg.rate_test_sigmas
+    p[_P_MAX_HEADING_DEG] = cfg.max_heading_error_deg
+    p[_P_SIGMA0_SQ] = cfg.noise_sigma0_mm**2
+    p[_P_NOISE_K] = cfg.noise_k_mm_per_m2
+    p.flags.writeable = False  # shared by every call with this config
+    return p
 
 
-def _huber(z: F64, w0: F64) -> F64:
-    """IRLS weights: Huber at 2 robust sigma (the median absolute z, at least 1), zero
-    beyond 5."""
-    az = np.abs(z)
-    half = az.size // 2  # the median by partition (np.median's own overhead is 10x)
-    za = az / max(1.4826 * float(np.partition(az, half)[half]), 1.0)
-    return w0 * np.where(za <= 2.0, 1.0, np.where(za <= 5.0, 2.0 / np.maximum(za, 1e-12), 0.0))
+@kernel
+def _upper_median(values: F64) -> float:
+    """The upper median of ``values`` (n,) (the element at n // 2 once sorted; what
+    ``np.partition(v, n // 2)[n // 2]`` gives, by selection: O(n), not a sort)."""
+    half = values.shape[0] // 2
+    return float(np.partition(values, half)[half])
+
+
+@kernel
+def _huber_weights(z: F64, w0: F64, out: F64) -> None:
+    """IRLS weights into ``out`` (m,): ``w0`` (m,, 1 / mm^2) times Huber's weight of the
+    normalised residual ``z`` (m,) at 2 robust sigma (1.4826 times the median absolute z,
+    at least 1), zero beyond 5 robust sigma (Huber, Robust Statistics, 1981, ch. 7)."""
+    m = z.shape[0]
+    az = np.empty(m)
+    for i in range(m):
+        az[i] = abs(z[i])
+    scale = max(1.4826 * _upper_median(az), 1.0)
+    for i in range(m):
+        za = az[i] / scale
+        if za <= 2.0:
+            out[i] = w0[i]
+        elif za <= 5.0:
+            out[i] = w0[i] * (2.0 / max(za, 1e-12))
+        else:
+            out[i] = 0.0
+
+
+@kernel
+def _gauss_jordan(N: F64, b: F64, inverse: bool) -> tuple[bool, F64, F64]:
+    """Solve ``N x = b`` for the square ``N`` (p, p) by Gauss-Jordan elimination with
+    partial pivoting (Golub and Van Loan, Matrix Computations, 4th ed., 3.2 and 3.4), and
+    ``N^-1`` when ``inverse`` (else a (0, 0) array). ``(False, ...)`` when a pivot is exactly
+    zero (LAPACK's test for a singular matrix). ``N`` and ``b`` are not changed."""
+    p = N.shape[0]
+    q = p + (p if inverse else 0) + 1
+    M = np.zeros((p, q))
+    for i in range(p):
+        for j in range(p):
+            M[i, j] = N[i, j]
+        if inverse:
+            M[i, p + i] = 1.0
+        M[i, q - 1] = b[i]
+    for col in range(p):
+        piv = col
+        big = abs(M[col, col])
+        for i in range(col + 1, p):
+            if abs(M[i, col]) > big:
+                big = abs(M[i, col])
+                piv = i
+        if big == 0.0:
+            return False, np.empty(0), np.empty((0, 0))
+        if piv != col:
+            for j in range(q):
+                M[col, j], M[piv, j] = M[piv, j], M[col, j]
+        inv_d = 1.0 / M[col, col]
+        for j in range(q):
+            M[col, j] *= inv_d
+        for i in range(p):
+            if i != col:
+                f = M[i, col]
+                if f != 0.0:
+                    for j in range(q):
+                        M[i, j] -= f * M[col, j]
+    x = M[:, q - 1].copy()
+    inv = M[:, p : 2 * p].copy() if inverse else np.empty((0, 0))
+    return True, x, inv
+
+
+@kernel
+def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_s: F64,
+    angle_deg: F64,
+    distance_mm: F64,
+    t0: float,
+    x0: float,
+    y0: float,
+    vx0: float,
+    vy0: float,
+    heading_deg: float,
+    omega_deg_s: float,
+    walls: F64,
+    target_xy: F64,
+    target_half_mm: F64,
+    position_sigma_mm: float,
+    params: F64,
+) -> tuple[bool, F64]:
+    """The wall-motion fit of one revolution (the module docstring's model and steps).
+
+    Inputs: the revolution's returns ``t_s`` (n,) s, ``angle_deg`` (n,) X2 angle, clockwise,
+    ``distance_mm`` (n,) (0: no return); the prediction at ``t0`` (s): position ``x0, y0``
+    mm, velocity ``vx0, vy0`` mm/s, heading ``heading_deg`` and rate ``omega_deg_s`` (room
+    frame, CCW); ``walls`` (e, 2, 2) outline segments, mm; ``target_xy`` (r, 2) mm and
+    ``target_half_mm`` (r,) the targets' centres and half-widths; ``position_sigma_mm``
+    widens the gate; ``params`` (:func:`_params`).
+
+    Each return at ``q_i = p(t_i) + d_i u(phi_i)``, ``phi_i = psi0 + omega (t_i - t0) -
+    a_i``, is given to the nearest wall line ``n_k . x = c_k`` within the wall's extent;
+    with ``e_i = n_k . q_i - c_k`` the weighted least squares of
+
+        e_i = b_k + beta_k (n_k . u_i) + (t_i - t0) n_k . dv + g_i dpsi
+              + g_i (t_i - t0) domega,          g_i = d_i n_k . (-sin phi_i, cos phi_i)
+
+    (weights ``1 / sigma(d)^2``, Huber IRLS) gives ``dv`` mm/s, ``dpsi`` rad and ``domega``
+    rad/s (prediction - truth). Returns ``(ok, out)``, ``out`` (12,) the ``_O_*`` slots:
+    time s, velocity mm/s, its covariance mm^2/s^2, heading error deg, the walls' heading deg
+    (not wrapped) and its sigma deg, returns and walls used, residual rms mm; ``ok`` False
+    when the walls do not determine the velocity (``out`` then NaN).
+    """
+    out = np.full(_N_OUT, np.nan)
+    min_ret = int(params[_P_MIN_RET])
+    ne = walls.shape[0]
+    n_all = t_s.shape[0]
+    # The walls' lines: unit direction (tx, ty), normal (nx, ny) = (-ty, tx), n . x = c.
+    tx = np.empty(ne)
+    ty = np.empty(ne)
+    nx = np.empty(ne)
+    ny = np.empty(ne)
+    cw = np.empty(ne)
+    length = np.empty(ne)
+    for j in range(ne):
+        sx = walls[j, 1, 0] - walls[j, 0, 0]
+        sy = walls[j, 1, 1] - walls[j, 0, 1]
+        length[j] = math.hypot(sx, sy)
+        tx[j] = sx / length[j]
+        ty[j] = sy / length[j]
+        nx[j] = -ty[j]
+        ny[j] = tx[j]
+        cw[j] = nx[j] * walls[j, 0, 0] + ny[j] * walls[j, 0, 1]
+    m = 0
+    for i in range(n_all):
+        if distance_mm[i] > 0:
+            m += 1
+    if m < 2 * min_ret:
+        return False, out
+    # Each return at the prediction: time from t0, beam direction, point, nearest wall.
+    t = np.empty(m)
+    d = np.empty(m)
+    dt = np.empty(m)
+    ux = np.empty(m)
+    uy = np.empty(m)
+    k_of = np.zeros(m, np.int64)
+    e_k = np.empty(m)
+    keep = np.zeros(m, np.bool_)
+    ntg = target_xy.shape[0]
+    clear_sq = np.empty(ntg)
+    for r in range(ntg):
+        reach = target_half_mm[r] + params[_P_CLEAR]
+        clear_sq[r] = reach * reach if reach >= 0.0 else -1.0
+    i = 0
+    for src in range(n_all):
+        if not distance_mm[src] > 0:
+            continue
+        t[i] = t_s[src]
+        d[i] = distance_mm[src]
+        dt[i] = t[i] - t0
+        phi = math.radians(heading_deg + omega_deg_s * dt[i] - angle_deg[src])
+        ux[i] = math.cos(phi)
+        uy[i] = math.sin(phi)
+        px = x0 + vx0 * dt[i] + d[i] * ux[i]
+        py = y0 + vy0 * dt[i] + d[i] * uy[i]
+        best = np.inf
+        kb = 0
+        for j in range(ne):
+            s = (px - walls[j, 0, 0]) * tx[j] + (py - walls[j, 0, 1]) * ty[j]
+            if params[_P_END] < s < length[j] - params[_P_END]:
+                ae = abs(px * nx[j] + py * ny[j] - cw[j])
+                if ae < best:
+                    best = ae
+                    kb = j
+        k_of[i] = kb
+        e_k[i] = px * nx[kb] + py * ny[kb] - cw[kb]
+        ok = best < params[_P_SEARCH]
+        for r in range(ntg):
+            # |q - target| > half-width + clearance, squared (clear_sq: -1 when negative)
+            gx = px - target_xy[r, 0]
+            gy = py - target_xy[r, 1]
+            if not gx * gx + gy * gy > clear_sq[r]:
+                ok = False
+        keep[i] = ok
+        i += 1
+    # Each wall's returns are gated around their median distance from its line, not around
+    # the line: a prediction off by decimetres (a track left behind by a start) moves a
+    # wall's returns by its error along the normal, which the wall's free offset absorbs.
+    count = np.zeros(ne, np.int64)
+    for i in range(m):
+        if keep[i]:
+            count[k_of[i]] += 1
+    centre = np.zeros(ne)
+    for j in range(ne):
+        if count[j] >= min_ret:
+            vals = np.empty(count[j])
+            n = 0
+            for i in range(m):
+                if keep[i] and k_of[i] == j:
+                    vals[n] = e_k[i]
+                    n += 1
+            centre[j] = _upper_median(vals)
+    gate = params[_P_GATE] + 3.0 * max(position_sigma_mm, 0.0)
+    count[:] = 0
+    for i in range(m):
+        if keep[i] and abs(e_k[i] - centre[k_of[i]]) < gate:
+            count[k_of[i]] += 1
+        else:
+            keep[i] = False
+    # Two walls at a useful angle, or one velocity component is not observed.
+    wall_col = np.full(ne, -1, np.int64)
+    nw = 0
+    for j in range(ne):
+        if count[j] >= min_ret:
+            wall_col[j] = nw
+            nw += 1
+    if nw < 2:
+        return False, out
+    cross = 0.0
+    for a in range(ne):
+        for b in range(ne):
+            if wall_col[a] >= 0 and wall_col[b] >= 0:
+                cross = max(cross, abs(nx[a] * ny[b] - ny[a] * nx[b]))
+    if cross < params[_P_SIN_ANGLE]:
+        return False, out
+    n = 0
+    for i in range(m):
+        if keep[i] and wall_col[k_of[i]] >= 0:
+            n += 1
+    # The selected returns: wall column, observation y = e, the motion columns X, the range
+    # bias's lever n . u, and the weight 1 / sigma(d)^2 of the extraction's noise law.
+    col = np.empty(n, np.int64)
+    y = np.empty(n)
+    X = np.empty((n, 4))
+    cinc = np.empty(n)
+    sig = np.empty(n)
+    w0 = np.empty(n)
+    ts = np.empty(n)
+    r = 0
+    for i in range(m):
+        k = k_of[i]
+        if not (keep[i] and wall_col[k] >= 0):
+            continue
+        col[r] = wall_col[k]
+        y[r] = e_k[i]
+        g = d[i] * (ny[k] * ux[i] - nx[k] * uy[i])  # n . (-sin, cos) * d
+        X[r, 0] = dt[i] * nx[k]
+        X[r, 1] = dt[i] * ny[k]
+        X[r, 2] = g
+        X[r, 3] = g * dt[i]
+        cinc[r] = nx[k] * ux[i] + ny[k] * uy[i]
+        dm = d[i] * 1e-3
+        kd = params[_P_NOISE_K] * dm * dm
+        sig[r] = math.sqrt(params[_P_SIGMA0_SQ] + kd * kd)
+        w0[r] = 1.0 / (sig[r] * sig[r])
+        ts[r] = t[i]
+        r += 1
+    # A wall seen at one incidence only (n . u constant under the weights) cannot separate
+    # its range bias from its offset: it gets no bias column (its bias is taken as 0).
+    s0 = np.zeros(nw)
+    s1 = np.zeros(nw)
+    s2 = np.zeros(nw)
+    for r in range(n):
+        wc = w0[r] * cinc[r]
+        s0[col[r]] += w0[r]
+        s1[col[r]] += wc
+        s2[col[r]] += wc * cinc[r]
+    bias_col = np.full(nw, -1, np.int64)
+    nb = 0
+    for j in range(nw):
+        if s0[j] * s2[j] - s1[j] * s1[j] > 1e-9 * s0[j] * s2[j]:
+            bias_col[j] = nw + nb
+            nb += 1
+    npar = nw + nb + 4
+    i_rate = npar - 1
+    # Priors (information, 1 / unit^2): a vanishing one on each wall's offset and bias (it
+    # keeps a wall whose returns all lost their weight from making N singular), none on the
+    # velocity and heading errors, the rate's loose at first.
+    prior = np.full(npar, _WEAK_PRIOR)
+    prior[npar - 4 :] = 0.0
+    prior[i_rate] = params[_P_PRIOR_LOOSE]
+    # Starting weights: each return against its own wall's median distance (clutter in
+    # front of a wall sits off it by its depth), so a cabinet does not pull the first fit.
+    med = np.zeros(nw)
+    for j in range(nw):
+        cnt = 0
+        for r in range(n):
+            if col[r] == j:
+                cnt += 1
+        wv = np.empty(cnt)
+        cnt = 0
+        for r in range(n):
+            if col[r] == j:
+                wv[cnt] = y[r]
+                cnt += 1
+        med[j] = _upper_median(wv)
+    z = np.empty(n)
+    for r in range(n):
+        z[r] = (y[r] - med[col[r]]) / sig[r]
+    w = np.empty(n)
+    _huber_weights(z, w0, w)
+    iters = int(params[_P_IRLS])
+    N = np.zeros((npar, npar))
+    bvec = np.zeros(npar)
+    sol = np.zeros(npar)
+    cov = np.zeros((npar, npar))
+    res = np.empty(n)
+    for it in range(iters):
+        _normal_equations(col, bias_col, cinc, X, y, w, prior, N, bvec)
+        last = it == iters - 1
+        ok, sol, inv = _gauss_jordan(N, bvec, last)
+        if not ok:
+            return False, out
+        if last:
+            cov = inv
+        else:
+            _residuals(col, bias_col, cinc, X, y, sol, w, 1, res)
+            for r in range(n):
+                z[r] = res[r] / sig[r]
+            _huber_weights(z, w0, w)
+    n_used = 0
+    for r in range(n):
+        if w[r] > 0:
+            n_used += 1
+    if n_used <= npar:
+        return False, out
+    vf = _residuals(col, bias_col, cinc, X, y, sol, w, n_used - npar, res)
+    sd_rate = math.sqrt(max(cov[i_rate, i_rate] * vf, 0.0))
+    if abs(math.degrees(sol[npar - 2])) > params[_P_MAX_HEADING_DEG]:
+        return False, out  # too far for the linearised heading (and the walls' assignment)
+    if abs(sol[i_rate]) <= params[_P_RATE_SIGMAS] * sd_rate:
+        # The prediction's rate is right within the walls' resolution: its tight prior
+        # (otherwise, a turn starting or stopping, the rate from the walls is kept).
+        N[i_rate, i_rate] += params[_P_PRIOR_TIGHT] - prior[i_rate]
+        ok, sol, cov = _gauss_jordan(N, bvec, True)
+        if not ok:
+            return False, out
+        vf = _residuals(col, bias_col, cinc, X, y, sol, w, n_used - npar, res)
+    s = vf * params[_P_COV_SCALE]
+    cxx = cov[npar - 4, npar - 4] * s
+    cxy = cov[npar - 4, npar - 3] * s
+    cyy = cov[npar - 3, npar - 3] * s
+    var_psi = cov[npar - 2, npar - 2] * s
+    if not (math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy)):
+        return False, out
+    if cxx * cyy - cxy * cxy <= 0.0:
+        return False, out
+    sw = 0.0
+    swt = 0.0
+    ss = 0.0
+    seen = np.zeros(nw, np.bool_)
+    for r in range(n):
+        sw += w[r]
+        swt += w[r] * ts[r]
+        if w[r] > 0:
+            ss += res[r] * res[r]
+            seen[col[r]] = True
+    t_c = swt / sw
+    dt_c = t_c - t0
+    dpsi = sol[npar - 2]
+    domega = sol[npar - 1]
+    out[_O_T] = t_c
+    out[_O_VX] = vx0 - sol[npar - 4]
+    out[_O_VY] = vy0 - sol[npar - 3]
+    out[_O_CXX] = cxx
+    out[_O_CXY] = cxy
+    out[_O_CYY] = cyy
+    out[_O_HEAD_ERR] = math.degrees(dpsi)
+    out[_O_HEAD] = heading_deg + omega_deg_s * dt_c - math.degrees(dpsi + domega * dt_c)
+    out[_O_HEAD_SD] = math.degrees(math.sqrt(max(var_psi, 0.0)))
+    out[_O_N_RETURNS] = n_used
+    out[_O_N_WALLS] = np.count_nonzero(seen)
+    out[_O_RMS] = math.sqrt(ss / n_used)
+    return True, out
+
+
+@kernel
+def _normal_equations(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    col: npt.NDArray[np.int64],
+    bias_col: npt.NDArray[np.int64],
+    cinc: F64,
+    X: F64,
+    y: F64,
+    w: F64,
+    prior: F64,
+    N: F64,
+    b: F64,
+) -> None:
+    """``N = A' W A + diag(prior)`` and ``b = A' W y`` into ``N`` (p, p) and ``b`` (p,) for
+    the design ``A = [onehot(col) | onehot(bias_col) * cinc | X]`` of the wall fit: each
+    return ``r`` (weight ``w[r]``, 1 / mm^2) has a 1 in its wall's offset column ``col[r]``,
+    ``cinc[r]`` (n . u) in its wall's bias column ``bias_col[col[r]]`` (-1: none) and
+    ``X[r]`` (4,) (mm/s, mm/rad, mm s/rad per unit) in the last four, the motion errors.
+    Only these entries are visited (and the upper triangle, mirrored at the end)."""
+    p = N.shape[0]
+    o = p - 4
+    N[:, :] = 0.0
+    b[:] = 0.0
+    for r in range(y.shape[0]):
+        wr = w[r]
+        if wr == 0.0:
+            continue
+        j = col[r]
+        bj = bias_col[j]
+        yr = y[r]
+        N[j, j] += wr
+        b[j] += wr * yr
+        if bj >= 0:  # j < bj < o: all in the upper triangle
+            wc = wr * cinc[r]
+            N[j, bj] += wc
+            N[bj, bj] += wc * cinc[r]
+            b[bj] += wc * yr
+            for a in range(4):
+                N[bj, o + a] += wc * X[r, a]
+        for a in range(4):
+            wx = wr * X[r, a]
+            N[j, o + a] += wx
+            b[o + a] += wx * yr
+            for c in range(a, 4):
+                N[o + a, o + c] += wx * X[r, c]
+    for i in range(p):
+        N[i, i] += prior[i]
+        for k in range(i + 1, p):
+            N[k, i] = N[i, k]
+
+
+@kernel
+def _residuals(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    col: npt.NDArray[np.int64],
+    bias_col: npt.NDArray[np.int64],
+    cinc: F64,
+    X: F64,
+    y: F64,
+    sol: F64,
+    w: F64,
+    dof: int,
+    res: F64,
+) -> float:
+    """Residuals ``res = y - A sol`` (n,) mm of the wall fit's design (see
+    :func:`_normal_equations`), and the variance factor ``max(sum w res^2 / dof, 1)`` (a
+    fit better than the noise law does not shrink the covariance)."""
+    o = sol.shape[0] - 4
+    chi2 = 0.0
+    for r in range(y.shape[0]):
+        j = col[r]
+        fit = sol[j]
+        if bias_col[j] >= 0:
+            fit += sol[bias_col[j]] * cinc[r]
+        for a in range(4):
+            fit += X[r, a] * sol[o + a]
+        res[r] = y[r] - fit
+        chi2 += w[r] * res[r] * res[r]
+    return max(chi2 / dof, 1.0)
+
+
+def _f64(x: npt.ArrayLike) -> F64:
+    return np.ascontiguousarray(x, dtype=np.float64)
 
 
 def wall_velocity(
@@ -211,158 +658,55 @@ def wall_velocity(
     config: WallMotionConfig | None = None,
 ) -> WallVelocity | None:
     """Fit one revolution's wall returns (see the module docstring); None when the walls
-    seen cannot determine the velocity. ``walls`` (e, 2, 2) segments; ``target_xy`` (n, 2)
-    and ``target_half_mm`` (n,) the targets' centres and half-widths (radii);
+    seen cannot determine the velocity. ``t_s``, ``angle_deg``, ``distance_mm`` (n,) the
+    revolution's returns (s, X2 degrees clockwise, mm; 0 mm: no return); the prediction at
+    ``t0`` s: ``xy0`` (2,) mm, ``v0`` (2,) mm/s, ``heading_deg`` and ``omega_deg_s`` (room
+    frame, CCW); ``walls`` (e, 2, 2) segments, mm; ``target_xy`` (n, 2) and
+    ``target_half_mm`` (n,) the targets' centres and half-widths (radii), mm;
     ``position_sigma_mm`` the prediction's position uncertainty, which widens the gate by
     3 sigma (a track 100 mm off must still find its walls' returns)."""
     cfg = config if config is not None else WallMotionConfig()
     if walls.shape[0] < 2 or abs(omega_deg_s) > cfg.max_rate_deg_s:
         return None
-    ok = distance_mm > 0
-    t, a, d = t_s[ok], angle_deg[ok], distance_mm[ok]
-    if t.size < 2 * cfg.min_returns_per_wall:
+    ok, out = _wall_fit(
+        _f64(t_s), _f64(angle_deg), _f64(distance_mm), float(t0), float(xy0[0]),
+        float(xy0[1]), float(v0[0]), float(v0[1]), float(heading_deg), float(omega_deg_s),
+        _f64(walls).reshape(-1, 2, 2), _f64(target_xy).reshape(-1, 2), _f64(target_half_mm),
+        float(position_sigma_mm), _params(cfg),
+    )  # fmt: skip
+    if not ok:
         return None
-    dt = t - t0
-    phi = np.radians(heading_deg + omega_deg_s * dt - a)
-    ux, uy = np.cos(phi), np.sin(phi)
-    px = xy0[0] + v0[0] * dt + d * ux
-    py = xy0[1] + v0[1] * dt + d * uy
-    p0 = walls[:, 0]
-    seg = walls[:, 1] - p0
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    tx, ty = seg[:, 0] / length, seg[:, 1] / length
-    nx, ny = -ty, tx
-    c = nx * p0[:, 0] + ny * p0[:, 1]
-    e = px[:, None] * nx + py[:, None] * ny - c  # (n, e) signed distance to each line
-    s = (px[:, None] - p0[:, 0]) * tx + (py[:, None] - p0[:, 1]) * ty
-    inside = (s > cfg.end_margin_mm) & (s < length - cfg.end_margin_mm)
-    ae = np.where(inside, np.abs(e), np.inf)
-    k_of = np.argmin(ae, axis=1)  # the nearest wall line of each return
-    rows = np.arange(t.size)
-    e_k = e[rows, k_of]
-    keep = ae[rows, k_of] < cfg.search_mm  # (inf off every wall's extent)
-    if target_xy.shape[0]:
-        gap = np.hypot(px[:, None] - target_xy[:, 0], py[:, None] - target_xy[:, 1])
-        keep &= np.all(gap > target_half_mm + cfg.target_clearance_mm, axis=1)
-    # Each wall's returns are gated around their median distance from its line, not around
-    # the line: a prediction off by decimetres (a track left behind by a start) moves a
-    # wall's returns by its error along the normal, which the wall's free offset absorbs, so
-    # the walls still measure the velocity that brings the track back.
-    wide = np.flatnonzero(keep)
-    kw = k_of[wide]
-    counted = np.bincount(kw, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
-    centre = _group_medians(e_k[wide], kw, np.flatnonzero(counted), walls.shape[0])
-    keep &= np.abs(e_k - centre[k_of]) < cfg.gate_mm + 3.0 * max(position_sigma_mm, 0.0)
-    idx = np.flatnonzero(keep)
-    k = k_of[idx]
-    enough = np.bincount(k, minlength=walls.shape[0]) >= cfg.min_returns_per_wall
-    seen = np.flatnonzero(enough)
-    # Two walls at a useful angle, or one velocity component is not observed.
-    if seen.size < 2:
-        return None
-    sx, sy = nx[seen], ny[seen]
-    cross = np.abs(sx[:, None] * sy[None, :] - sy[:, None] * sx[None, :])
-    if float(cross.max()) < math.sin(math.radians(cfg.min_wall_angle_deg)):
-        return None
-    sel = enough[k]
-    idx, k = idx[sel], k[sel]
-    col = np.searchsorted(seen, k)  # wall column of each return
-    nw = seen.size
-    dti = dt[idx]
-    nkx, nky = nx[k], ny[k]
-    uxi, uyi = ux[idx], uy[idx]
-    g = d[idx] * (nky * uxi - nkx * uyi)  # n . (-sin, cos) * d
-    y = e[idx, k]
-    X = np.empty((y.shape[0], 4))
-    np.multiply(dti, nkx, out=X[:, 0])
-    np.multiply(dti, nky, out=X[:, 1])
-    X[:, 2] = g
-    np.multiply(g, dti, out=X[:, 3])
-    cinc = nkx * uxi + nky * uyi  # n . u: the range bias's lever
-    dm = d[idx] * 1e-3
-    sig = np.sqrt(cfg.noise_sigma0_mm**2 + (cfg.noise_k_mm_per_m2 * dm * dm) ** 2)
-    w0 = 1.0 / (sig * sig)
-    # Robust weights from fits with a loose rate prior (a turn must not look like clutter),
-    # then the rate test: is the prediction's rate off (a turn starting or stopping)? Only
-    # then is the rate taken from the walls; otherwise its tight prior keeps the velocity
-    # precise (the rate and the velocity are strongly correlated in one sweep).
-    # Unknowns: the walls' offsets and biases, the velocity, heading and rate errors. Priors
-    # (information, 1 / unit^2): a vanishing one on each wall's offset and bias (only keeps
-    # a wall whose returns all lost their weight from making the system singular), none on
-    # the velocity and heading errors, and the rate's, loose or tight.
-    A = _design(col, nw, cinc, X, w0)
-    npar = A.shape[1]
-    prior = np.full(npar, _WEAK_PRIOR)
-    prior[-4:] = 0.0
-    i_rate = npar - 1
-    prior[i_rate] = 1.0 / math.radians(cfg.turn_omega_sigma_deg_s) ** 2
-    tight = 1.0 / math.radians(cfg.omega_sigma_deg_s) ** 2
-    # Starting weights: each return against its own wall's median distance (the prediction's
-    # errors move a wall's returns by tens of mm at most across one sweep, clutter in front
-    # of it by its depth), so the first fit is not pulled by a cabinet against a wall.
-    med = _group_medians(y, col, range(nw), nw)
-    w = _huber((y - med[col]) / sig, w0)
-    diag = np.arange(npar)
-    for it in range(cfg.irls_iterations):
-        Aw = A * w[:, None]
-        N = Aw.T @ A  # N = A' W A
-        b = Aw.T @ y
-        N[diag, diag] += prior
-        try:
-            if it < cfg.irls_iterations - 1:
-                sol = np.linalg.solve(N, b)
-                w = _huber((y - A @ sol) / sig, w0)
-            else:
-                cov_all = np.linalg.inv(N)
-                sol = cov_all @ b
-        except np.linalg.LinAlgError:
-            return None
-    used = w > 0
-    n_used = int(used.sum())
-    if n_used <= npar:
-        return None
-
-    def variance_factor(res: F64) -> float:
-        return max(float(w @ (res * res)) / float(n_used - npar), 1.0)
-
-    r = y - A @ sol
-    vf = variance_factor(r)
-    sd_rate = math.sqrt(max(float(cov_all[i_rate, i_rate]) * vf, 0.0))
-    x = sol[-4:]
-    if abs(math.degrees(float(x[2]))) > cfg.max_heading_error_deg:
-        return None  # too far for the linearised heading (and the walls' assignment)
-    if abs(float(x[3])) <= cfg.rate_test_sigmas * sd_rate:
-        # The prediction's rate is right within the walls' resolution: its tight prior
-        # (otherwise, a turn starting or stopping, the rate from the walls is kept).
-        N[i_rate, i_rate] += tight - prior[i_rate]
-        try:
-            cov_all = np.linalg.inv(N)
-        except np.linalg.LinAlgError:
-            return None
-        sol = cov_all @ b
-        x = sol[-4:]
-        r = y - A @ sol
-        vf = variance_factor(r)
-    s = vf * cfg.cov_scale
-    cxx, cxy, cyy = (float(v) * s for v in (cov_all[-4, -4], cov_all[-4, -3], cov_all[-3, -3]))
-    var_psi = float(cov_all[-2, -2]) * s
-    if not (math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy)):
-        return None
-    if cxx * cyy - cxy * cxy <= 0.0:
-        return None
-    cov = np.array([[cxx, cxy], [cxy, cyy]])
-    res = r[used]
-    t_c = float(w @ t[idx]) / float(w.sum())
-    dt_c = t_c - t0
-    heading_c = heading_deg + omega_deg_s * dt_c - math.degrees(float(x[2] + x[3] * dt_c))
+    cxx, cxy, cyy = float(out[_O_CXX]), float(out[_O_CXY]), float(out[_O_CYY])
     return WallVelocity(
-        t_s=t_c,
-        velocity_mm_s=np.array([v0[0] - x[0], v0[1] - x[1]]),
-        cov=cov,
-        heading_error_deg=math.degrees(float(x[2])),
-        heading_deg=heading_c % 360.0,
-        heading_sigma_deg=math.degrees(math.sqrt(max(var_psi, 0.0))),
-        n_returns=n_used,
-        n_walls=int(np.count_nonzero(np.bincount(col[used], minlength=nw))),
-        rms_mm=math.sqrt(float(res @ res) / res.size),
+        t_s=float(out[_O_T]),
+        velocity_mm_s=out[_O_VX : _O_VY + 1].copy(),
+        cov=np.array([[cxx, cxy], [cxy, cyy]]),
+        heading_error_deg=float(out[_O_HEAD_ERR]),
+        heading_deg=float(out[_O_HEAD]) % 360.0,
+        heading_sigma_deg=float(out[_O_HEAD_SD]),
+        n_returns=int(out[_O_N_RETURNS]),
+        n_walls=int(out[_O_N_WALLS]),
+        rms_mm=float(out[_O_RMS]),
     )
+
+
+@warmup_case
+def _warm_wall_velocity() -> None:
+    """A square room's sweep from its centre, standing: every kernel of the module runs."""
+    n = 720
+    angle = np.linspace(0.0, 360.0, n, endpoint=False)
+    phi = np.radians(-angle)
+    # distance from (2000, 2000) to the walls of a 4 m square along each beam
+    with np.errstate(divide="ignore"):
+        dx = np.where(np.cos(phi) != 0, 2000.0 / np.abs(np.cos(phi)), np.inf)
+        dy = np.where(np.sin(phi) != 0, 2000.0 / np.abs(np.sin(phi)), np.inf)
+    d = np.round(np.minimum(dx, dy) * 4.0) / 4.0 + np.sin(np.arange(n) * 1.7) * 2.0
+    corners = np.array([[0.0, 0.0], [4000.0, 0.0], [4000.0, 4000.0], [0.0, 4000.0]])
+    walls = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+    got = wall_velocity(
+        np.linspace(0.0, 1.0 / 6.0, n), angle, d, t0=1.0 / 12.0, xy0=np.array([2000.0, 2000.0]),
+        v0=np.zeros(2), heading_deg=0.0, omega_deg_s=0.0, walls=walls,
+        target_xy=np.array([[1000.0, 0.0]]), target_half_mm=np.array([80.0]),
+    )  # fmt: skip
+    if got is None:
+        raise AssertionError("wall_velocity warm-up: no fit of a square room's sweep")
