@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
+from _naive_extraction import naive_template_pass
 from _scan_synth import (
     ROOM_OUTLINE,
     SAMPLE_RATE_HZ,
@@ -545,3 +547,51 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
     with pytest.raises(ValueError, match="equal shapes"):
         extract_many([reqs[0], bad])
     assert extract_many([]) == []
+
+
+# --------------------------------------------------------------------------- the kernels
+
+
+def _template_inputs(monkeypatch: pytest.MonkeyPatch) -> list[tuple[object, ...]]:
+    """The arguments of every template pass of real searches: plates and poles, with and
+    without the outline (no wall behind: the background cost), one prior and a wide search
+    (several jobs in one pass)."""
+    from lidar_ips.core import extraction
+
+    calls: list[tuple[object, ...]] = []
+    kernel = extraction._template_pass
+
+    def record(*args: Any) -> tuple[Any, ...]:
+        calls.append(tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args))
+        return kernel(*args)
+
+    monkeypatch.setattr(extraction, "_template_pass", record)
+    rng = np.random.default_rng(21)
+    for kind, outline in (("plate", True), ("pole", True), ("plate", False), ("pole", False)):
+        site, scene = paper_scene(kind, outline=outline)
+        x, y = TEST_POINTS["J"]
+        rev = synth_revolution(scene, (x, y, 120.0), rng)
+        extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 120.0, 10, 0.2))
+        extract_widening(
+            rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 90.0, 10, 0.2)
+        )
+    return calls
+
+
+def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled template pass gives exactly the numpy version's sums and scores
+    (tests/core/_naive_extraction.py): the same operations in the same order."""
+    calls = _template_inputs(monkeypatch)
+    assert len(calls) >= 8
+    assert any(int(np.asarray(c[8]).shape[0]) > 1 for c in calls), "no multi-job pass"
+    assert any(bool(np.asarray(c[18]).any()) for c in calls), "no pass without a wall"
+    monkeypatch.undo()  # the kernel itself again, not the recorder
+    from lidar_ips.core.extraction import _template_pass
+
+    for args in calls:
+        got = _template_pass(*args)  # type: ignore[arg-type]
+        want = naive_template_pass(*args)  # type: ignore[arg-type]
+        for name, g, w in zip(("L", "chi_null", "on", "off"), got, want, strict=True):
+            assert g.shape == w.shape, name
+            same = (g == w) | (np.isnan(g) & np.isnan(w))
+            assert bool(same.all()), (name, g.shape, float(np.nanmax(np.abs(g - w))))

@@ -103,9 +103,10 @@ def test_warm_up_in_process_reports_every_kernel() -> None:
     else:
         assert hows <= {"compiled", "cached", "in caller"}
         assert all(k.signatures >= 1 for k in done.kernels if k.how != "in caller")
-    assert [name for name, _ in done.case_seconds] == [
-        "lidar_ips.core.wall_motion._warm_wall_velocity"
-    ]
+    assert {name for name, _ in done.case_seconds} == {
+        "lidar_ips.core.extraction._warm_template_pass",
+        "lidar_ips.core.wall_motion._warm_wall_velocity",
+    }
     assert done.total_s >= sum(s for _, s in done.case_seconds)
 
 
@@ -114,3 +115,23 @@ def test_the_cache_variable_is_not_an_unknown_gateway_setting(tmp_path: Path) ->
 
     settings = load_settings(environ={CACHE_ENV: str(tmp_path)})
     assert settings.port == 8000
+
+
+def test_after_the_warm_up_the_engine_compiles_nothing() -> None:
+    """The warm-up cases pass the argument types the engine passes: positioning a capture
+    (ours and the paper's, with a calibration) adds no signature to any kernel, so no
+    node's first revolution compiles."""
+    if os.environ.get("NUMBA_DISABLE_JIT") == "1":
+        return  # plain Python functions: nothing is compiled at all
+    sys.path.insert(0, str(ROOT / "tests" / "golden"))
+    try:
+        import _golden
+    finally:
+        sys.path.pop(0)
+    _jit.warm_up()
+    before = {name: len(d.signatures) for name, d in _jit._KERNELS.items()}
+    for case in _golden.LOCATE_CASES:
+        if case.capture == "walk" and not case.smooth:
+            assert _golden.locate(case)
+    after = {name: len(d.signatures) for name, d in _jit._KERNELS.items()}
+    assert after == before

@@ -116,6 +116,7 @@ from typing import NamedTuple, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
 from lidar_ips.core.site import Site
 
@@ -782,6 +783,170 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
     return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
 
 
+@kernel
+def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    w: F64,
+    gt: BOOL,
+    gw: BOOL,
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    row_k: npt.NDArray[np.intp],
+    block_lo: npt.NDArray[np.intp],
+    block_hi: npt.NDArray[np.intp],
+    run_at: npt.NDArray[np.intp],
+    tot_lo: npt.NDArray[np.intp],
+    tot_hi: npt.NDArray[np.intp],
+    dr: F64,
+    dr2: F64,
+    lam_t: F64,
+    lam_w: F64,
+    mu_t: F64,
+    nowall: BOOL,
+    figures: F64,
+) -> tuple[F64, F64, F64, F64]:
+    """Stage 3's template score of every candidate at every heading shift, by prefix sums.
+
+    The K returns (all jobs', sorted by candidate then bearing ``xi``) carry ``w`` (K,) 1 /
+    mm^2, the gates ``gt``/``gw`` (K,) of the target and of the wall behind, the residuals
+    ``u_t``/``u_w`` (K,) mm (measured - modelled range, sensor frame) and their slopes
+    ``g_t``/``g_w`` (K,) mm/rad in the shift. Their 15 weighted sums (target block: w, w u,
+    w u^2, out-of-gate, w g, w g^2, w g u, 1; wall block: w, w u, w u^2, out-of-gate, w g,
+    w g^2, w g u) are prefix-summed per job (rows ``row_k`` of a table with a zero row
+    starting each job's block ``[block_lo, block_hi)``), so the core of candidate c at
+    shift g (the returns with xi in [c_lo - delta, c_hi - delta]) is the difference of
+    rows ``run_at[c, 1, g]`` and ``run_at[c, 0, g]``, core plus edge band rows 3 and 2,
+    and all its returns rows ``tot_hi[c]`` and ``tot_lo[c]``.
+
+    With ``v = u - g delta`` (``dr`` (nc, G) the shift in rad, ``dr2`` its square) and the
+    offset's Gaussian prior N(mu, 1 / lambda) (ridge; ``mu_t`` (nc, G) mm, ``lam_t``,
+    ``lam_w`` (nc,) 1 / mm^2), each part's chi2 is
+
+        min_c sum w (v - c)^2 + lambda (c - mu)^2 = S_vv + lambda mu^2
+                                                  - (S_v + lambda mu)^2 / (S_w + lambda)
+
+    plus T^2 per out-of-gate return; ``L = chi2(core) + chi2(background) + band_penalty *
+    (band returns)``. "No target" (``chi_null``): every return on the wall, whose offset and
+    rotation are free (a 2x2 least squares, closed form). Without a wall behind (``nowall``)
+    the background costs ``background_cost`` per return. ``figures``: T^2, band_penalty,
+    background_cost, any_nowall. Returns ``L`` (nc, G), ``chi_null`` (nc,), and the core
+    and background sums (nc, G, 15).
+    """
+    K = w.shape[0]
+    nc, G = dr.shape
+    T2 = figures[0]
+    band_penalty = figures[1]
+    background_cost = figures[2]
+    any_nowall = figures[3] > 0.0
+    M = np.zeros((K + block_lo.shape[0], 15))
+    for i in range(K):
+        fi = row_k[i]
+        ft = 1.0 if gt[i] else 0.0
+        fw = 1.0 if gw[i] else 0.0
+        wt = w[i] * ft
+        M[fi, 0] = wt
+        M[fi, 1] = wt * u_t[i]
+        M[fi, 2] = M[fi, 1] * u_t[i]
+        M[fi, 3] = 1.0 - ft
+        M[fi, 4] = wt * g_t[i]
+        M[fi, 5] = M[fi, 4] * g_t[i]
+        M[fi, 6] = M[fi, 4] * u_t[i]
+        M[fi, 7] = 1.0
+        ww = w[i] * fw
+        M[fi, 8] = ww
+        M[fi, 9] = ww * u_w[i]
+        M[fi, 10] = M[fi, 9] * u_w[i]
+        M[fi, 11] = 1.0 - fw
+        M[fi, 12] = ww * g_w[i]
+        M[fi, 13] = M[fi, 12] * g_w[i]
+        M[fi, 14] = M[fi, 12] * u_w[i]
+    # One block of prefix sums per job, each summed on its own: a job's sums, and so its
+    # result, do not depend on the jobs scored with it.
+    for b in range(block_lo.shape[0]):
+        for r in range(block_lo[b] + 1, block_hi[b]):
+            for q in range(15):
+                M[r, q] += M[r - 1, q]
+    L = np.empty((nc, G))
+    chi_null = np.empty(nc)
+    on = np.empty((nc, G, 15))
+    off = np.empty((nc, G, 15))
+    tot = np.empty(15)
+    for c in range(nc):
+        for q in range(15):
+            tot[q] = M[tot_hi[c], q] - M[tot_lo[c], q]
+        # "No target": minimise sum w (u - c - g r)^2 + lambda c^2 over the offset c and
+        # the rotation r (unbounded: a scene turned by a wrong prior is the wall's alone).
+        a11 = tot[8] + lam_w[c]
+        a12 = tot[12]
+        a22 = tot[13]
+        b1 = tot[9]
+        b2 = tot[14]
+        det = a11 * a22 - a12 * a12
+        if det > 1e-9 * a11 * a22:
+            quad = (a22 * b1 * b1 - 2.0 * a12 * b1 * b2 + a11 * b2 * b2) / det
+        else:
+            quad = b1 * b1 / a11
+        chi_null[c] = tot[10] - quad + T2 * tot[11]
+        if any_nowall and nowall[c]:
+            chi_null[c] = background_cost * tot[7]
+        for g in range(G):
+            r0 = run_at[c, 0, g]
+            r1 = run_at[c, 1, g]
+            r2 = run_at[c, 2, g]
+            r3 = run_at[c, 3, g]
+            for q in range(15):
+                on[c, g, q] = M[r1, q] - M[r0, q]
+                off[c, g, q] = tot[q] - (M[r3, q] - M[r2, q])
+            d1 = dr[c, g]
+            d2 = dr2[c, g]
+            mu = mu_t[c, g]
+            lt = lam_t[c]
+            sv = on[c, g, 1] - d1 * on[c, g, 4] + lt * mu
+            svv = on[c, g, 2] - 2.0 * d1 * on[c, g, 6] + d2 * on[c, g, 5] + lt * mu * mu
+            chi_on = svv - sv * sv / (on[c, g, 0] + lt) + T2 * on[c, g, 3]
+            if any_nowall and nowall[c]:
+                chi_off = background_cost * off[c, g, 7]
+            else:
+                sv = off[c, g, 9] - d1 * off[c, g, 12]
+                svv = off[c, g, 10] - 2.0 * d1 * off[c, g, 14] + d2 * off[c, g, 13]
+                chi_off = svv - sv * sv / (off[c, g, 8] + lam_w[c]) + T2 * off[c, g, 11]
+            band = (M[r3, 7] - M[r2, 7]) - on[c, g, 7]
+            L[c, g] = chi_on + chi_off + band_penalty * band
+    return L, chi_null, on, off
+
+
+def _f64c(x: npt.ArrayLike) -> F64:
+    """``x`` as a contiguous float64 array (a kernel is compiled for one layout)."""
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _intc(x: npt.ArrayLike) -> npt.NDArray[np.intp]:
+    return np.ascontiguousarray(x, dtype=np.intp)
+
+
+def _boolc(x: npt.ArrayLike) -> BOOL:
+    return np.ascontiguousarray(x, dtype=np.bool_)
+
+
+@warmup_case
+def _warm_template_pass() -> None:
+    """One job of 4 returns, 2 candidates, 3 shifts (the types :func:`_score` passes)."""
+    K, nc, G = 4, 2, 3
+    ones = _f64c(np.ones(K))
+    gates = _boolc(np.ones(K, dtype=np.bool_))
+    run_at = _intc(np.tile(np.array([0, 2, 0, 4])[None, :, None], (nc, 1, G)))
+    dr = _f64c(np.tile(np.radians([-1.0, 0.0, 1.0]), (nc, 1)))
+    L, chi_null, _, _ = _template_pass(
+        ones, gates, gates, ones, ones, ones, ones, _intc(np.arange(1, K + 1)),
+        _intc([0]), _intc([K + 1]), run_at, _intc([0, 0]), _intc([K, K]), dr, dr * dr,
+        _f64c([1.0, 1.0]), _f64c([1.0, 1.0]), _f64c(np.zeros((nc, G))),
+        _boolc(np.zeros(nc, dtype=np.bool_)), _f64c([9.0, 1.0, 1.0, 0.0]),
+    )  # fmt: skip
+    if L.shape != (nc, G) or not np.isfinite(chi_null).all():
+        raise AssertionError("template warm-up: unexpected result")
+
+
 def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
     k_sig = cfg.gate_sigmas
@@ -877,74 +1042,31 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
     run_at = key.searchsorted(bounds[:, :, None] - delta[:, None, :])  # (nc, 4, G) run ends
     T2 = cfg.truncation_sigmas**2
-    lam_tc = Pm[:, _LAMT, None]
-    lam_wc = Pm[:, _LAMW, None]
     mu_t = Pm[:, _CURV, None] * dr2  # pole: the offset's prior mean a delta^2 (0 for plates)
     nowall = np.isnan(Pm[:, _PW])
     any_nowall = bool(nowall.any())
 
+    # The kernel's inputs, contiguous (delta may be a broadcast view of one grid).
+    run_jc = run_at + jc[:, None, None]
+    tot_lo, tot_hi = begins + jc, ends + jc
+    block_lo = np.array([lo for lo, _ in blocks], dtype=np.intp)
+    block_hi = np.array([hi for _, hi in blocks], dtype=np.intp)
+    dr_c, dr2_c, mu_c = _f64c(dr), _f64c(dr2), _f64c(mu_t)
+    lam_t, lam_w = _f64c(Pm[:, _LAMT]), _f64c(Pm[:, _LAMW])
+    figures = np.array([T2, cfg.band_penalty, cfg.background_cost, float(any_nowall)])
+
+    w_c, u_t_c, g_t_c = _f64c(w), _f64c(u_t), _f64c(g_t)
+    u_w_c, g_w_c = _f64c(u_w), _f64c(g_w)
+    row_k_c, run_c = _intc(row_k), _intc(run_jc)
+    tot_lo, tot_hi = _intc(tot_lo), _intc(tot_hi)
+
     def template(gt: BOOL, gw: BOOL) -> tuple[F64, F64, F64, F64]:
         """L (nc, G), chi2 of "no target" (nc,), core sums and background sums (nc, G, 15)."""
-        # Prefix sums (row 0 = 0), target block: w, w u, w u^2, out-of-gate, w g, w g^2,
-        # w g u, 1; wall block: w, w u, w u^2, out-of-gate, w g, w g^2, w g u.
-        B = np.empty((K, 15))
-        wt = w * gt
-        B[:, 0] = wt
-        np.multiply(wt, u_t, out=B[:, 1])
-        np.multiply(B[:, 1], u_t, out=B[:, 2])
-        B[:, 3] = ~gt
-        np.multiply(wt, g_t, out=B[:, 4])
-        np.multiply(B[:, 4], g_t, out=B[:, 5])
-        np.multiply(B[:, 4], u_t, out=B[:, 6])
-        B[:, 7] = 1.0
-        np.multiply(w, gw, out=B[:, 8])
-        np.multiply(B[:, 8], u_w, out=B[:, 9])
-        np.multiply(B[:, 9], u_w, out=B[:, 10])
-        B[:, 11] = ~gw
-        np.multiply(B[:, 8], g_w, out=B[:, 12])
-        np.multiply(B[:, 12], g_w, out=B[:, 13])
-        np.multiply(B[:, 12], u_w, out=B[:, 14])
-        # One block of prefix sums per job (a zero row, then its returns), each summed on its
-        # own: a job's sums, and so its result, do not depend on the jobs scored with it.
-        M = np.zeros((K + n_jobs, 15))
-        M[row_k] = B
-        for lo, hi in blocks:
-            np.cumsum(M[lo:hi], axis=0, out=M[lo:hi])
-        Mi = M[run_at + jc[:, None, None]]  # (nc, 4, G, 15)
-        on = Mi[:, 1] - Mi[:, 0]  # core
-        inner = Mi[:, 3] - Mi[:, 2]  # core + band
-        tot = M[ends + jc] - M[begins + jc]  # (nc, 15)
-        off = tot[:, None, :] - inner
-        # chi2 of v = u - g delta about the best offset c, which has a Gaussian prior
-        # N(mu, 1 / lambda) (ridge): min_c sum w (v - c)^2 + lambda (c - mu)^2 = S_vv +
-        # lambda mu^2 - (S_v + lambda mu)^2 / (S_w + lambda). The offset is the position
-        # error along the line of sight plus the surface bias (target) or the outline's
-        # survey error (wall): an offset far from the prediction pays for itself.
-        # Out-of-gate returns and returns in the edge band cost T^2.
-        sv = on[..., 1] - dr * on[..., 4] + lam_tc * mu_t
-        svv = on[..., 2] - 2.0 * dr * on[..., 6] + dr2 * on[..., 5] + lam_tc * mu_t * mu_t
-        chi_on = svv - sv * sv / (on[..., 0] + lam_tc) + T2 * on[..., 3]
-        sv = off[..., 9] - dr * off[..., 12]
-        svv = off[..., 10] - 2.0 * dr * off[..., 14] + dr2 * off[..., 13]
-        chi_off = svv - sv * sv / (off[..., 8] + lam_wc) + T2 * off[..., 11]
-        # "No target": every return on the wall, whose offset *and rotation* are free (the
-        # rotation unbounded, so a scene turned by a wrong prior is explained by the wall
-        # alone and gives no spurious evidence): minimise sum w (u - c - g r)^2 + lambda c^2.
-        a11 = tot[:, 8] + Pm[:, _LAMW]
-        a12, a22 = tot[:, 12], tot[:, 13]
-        b1, b2 = tot[:, 9], tot[:, 14]
-        det = a11 * a22 - a12 * a12
-        good = det > 1e-9 * a11 * a22
-        det = np.where(good, det, 1.0)
-        quad = np.where(
-            good, (a22 * b1 * b1 - 2.0 * a12 * b1 * b2 + a11 * b2 * b2) / det, b1 * b1 / a11
-        )
-        chi_null = tot[:, 10] - quad + T2 * tot[:, 11]
-        if any_nowall:
-            chi_off = np.where(nowall[:, None], cfg.background_cost * off[..., 7], chi_off)
-            chi_null = np.where(nowall, cfg.background_cost * tot[:, 7], chi_null)
-        L = chi_on + chi_off + cfg.band_penalty * (inner[..., 7] - on[..., 7])
-        return L, chi_null, on, off
+        return _template_pass(
+            w_c, _boolc(gt), _boolc(gw), u_t_c, g_t_c, u_w_c, g_w_c, row_k_c, block_lo,
+            block_hi, run_c, tot_lo, tot_hi, dr_c, dr2_c, lam_t, lam_w, mu_c, _boolc(nowall),
+            figures,
+        )  # fmt: skip
 
     rows_i = np.arange(nc)
     beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9

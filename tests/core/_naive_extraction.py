@@ -1,0 +1,87 @@
+"""The numpy version of ``lidar_ips.core.extraction._template_pass`` of 0.4.2 (the template
+pass of ``_score``, whole-array numpy with a gather of every candidate's prefix sums), kept
+as the oracle the compiled kernel is compared against (tests/core/test_extraction.py). Same
+arguments and results as the kernel; its docstring has the equations."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+BOOL = npt.NDArray[np.bool_]
+INT = npt.NDArray[np.intp]
+
+
+def naive_template_pass(  # noqa: PLR0917 - the kernel's positional arguments
+    w: F64,
+    gt: BOOL,
+    gw: BOOL,
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    row_k: INT,
+    block_lo: INT,
+    block_hi: INT,
+    run_at: INT,
+    tot_lo: INT,
+    tot_hi: INT,
+    dr: F64,
+    dr2: F64,
+    lam_t: F64,
+    lam_w: F64,
+    mu_t: F64,
+    nowall: BOOL,
+    figures: F64,
+) -> tuple[F64, F64, F64, F64]:
+    T2, band_penalty, background_cost = (float(x) for x in figures[:3])
+    K = w.shape[0]
+    B = np.empty((K, 15))
+    wt = w * gt
+    B[:, 0] = wt
+    np.multiply(wt, u_t, out=B[:, 1])
+    np.multiply(B[:, 1], u_t, out=B[:, 2])
+    B[:, 3] = ~gt
+    np.multiply(wt, g_t, out=B[:, 4])
+    np.multiply(B[:, 4], g_t, out=B[:, 5])
+    np.multiply(B[:, 4], u_t, out=B[:, 6])
+    B[:, 7] = 1.0
+    np.multiply(w, gw, out=B[:, 8])
+    np.multiply(B[:, 8], u_w, out=B[:, 9])
+    np.multiply(B[:, 9], u_w, out=B[:, 10])
+    B[:, 11] = ~gw
+    np.multiply(B[:, 8], g_w, out=B[:, 12])
+    np.multiply(B[:, 12], g_w, out=B[:, 13])
+    np.multiply(B[:, 12], u_w, out=B[:, 14])
+    M = np.zeros((K + block_lo.shape[0], 15))
+    M[row_k] = B
+    for lo, hi in zip(block_lo.tolist(), block_hi.tolist(), strict=True):
+        np.cumsum(M[lo:hi], axis=0, out=M[lo:hi])
+    Mi = M[run_at]  # (nc, 4, G, 15)
+    on = Mi[:, 1] - Mi[:, 0]
+    inner = Mi[:, 3] - Mi[:, 2]
+    tot = M[tot_hi] - M[tot_lo]
+    off = tot[:, None, :] - inner
+    lam_tc, lam_wc = lam_t[:, None], lam_w[:, None]
+    sv = on[..., 1] - dr * on[..., 4] + lam_tc * mu_t
+    svv = on[..., 2] - 2.0 * dr * on[..., 6] + dr2 * on[..., 5] + lam_tc * mu_t * mu_t
+    chi_on = svv - sv * sv / (on[..., 0] + lam_tc) + T2 * on[..., 3]
+    sv = off[..., 9] - dr * off[..., 12]
+    svv = off[..., 10] - 2.0 * dr * off[..., 14] + dr2 * off[..., 13]
+    chi_off = svv - sv * sv / (off[..., 8] + lam_wc) + T2 * off[..., 11]
+    a11 = tot[:, 8] + lam_w
+    a12, a22 = tot[:, 12], tot[:, 13]
+    b1, b2 = tot[:, 9], tot[:, 14]
+    det = a11 * a22 - a12 * a12
+    good = det > 1e-9 * a11 * a22
+    det = np.where(good, det, 1.0)
+    quad = np.where(
+        good, (a22 * b1 * b1 - 2.0 * a12 * b1 * b2 + a11 * b2 * b2) / det, b1 * b1 / a11
+    )
+    chi_null = tot[:, 10] - quad + T2 * tot[:, 11]
+    if nowall.any():
+        chi_off = np.where(nowall[:, None], background_cost * off[..., 7], chi_off)
+        chi_null = np.where(nowall, background_cost * tot[:, 7], chi_null)
+    L = chi_on + chi_off + band_penalty * (inner[..., 7] - on[..., 7])
+    return L, chi_null, on, off
