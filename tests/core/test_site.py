@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from _naive_polygon import meeting_pairs, overlapping_adjacent
+from _naive_polygon import meeting_pairs, naive_distance_outside_polygon, overlapping_adjacent
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -197,6 +197,24 @@ def test_distance_outside_a_rectangle_matches_the_closed_form() -> None:
     points = rng.uniform(-3000, 9000, size=(2000, 2))
     got = distance_outside_polygon(points, ROOM)
     np.testing.assert_allclose(got, _rect_distance(points, 0, 0, 5970, 7647), atol=1e-9)
+
+
+@pytest.mark.parametrize("polygon", ["room", "l-shape", "random"])
+def test_the_distance_kernel_is_the_numpy_oracle(polygon: str) -> None:
+    """Bit for bit: the same operations per point and edge as the numpy version
+    (tests/core/_naive_polygon.py), points inside, outside, on edges and vertices."""
+    rng = np.random.default_rng(31)
+    if polygon == "random":  # a star-shaped polygon of 9 vertices (simple)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 9))
+        rad = rng.uniform(1000, 4000, 9)
+        verts = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+    else:
+        verts = np.asarray(ROOM if polygon == "room" else L_SHAPE, dtype=float)
+    span = float(np.abs(verts).max()) * 1.5
+    points = np.concatenate([rng.uniform(-span, span, size=(3000, 2)), verts, verts[:3] * 0.5])
+    got = distance_outside_polygon(points, verts)
+    np.testing.assert_array_equal(got, naive_distance_outside_polygon(points, verts))
+    assert (got == 0).any() and (got > 0).any()
 
 
 def test_points_on_the_boundary_and_vertices_are_not_outside() -> None:

@@ -44,7 +44,11 @@ logger = logging.getLogger(__name__)
 CACHE_ENV = "LIDAR_IPS_CACHE_DIR"
 """The environment variable naming the kernels' cache folder."""
 
-KERNEL_MODULES: tuple[str, ...] = ("lidar_ips.core.extraction", "lidar_ips.core.wall_motion")
+KERNEL_MODULES: tuple[str, ...] = (
+    "lidar_ips.core.extraction",
+    "lidar_ips.core.site",
+    "lidar_ips.core.wall_motion",
+)
 """Every core module that declares kernels (a test checks the list against the sources)."""
 
 F = TypeVar("F", bound=Callable[..., Any])

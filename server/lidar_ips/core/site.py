@@ -20,6 +20,8 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
+
 F64 = npt.NDArray[np.float64]
 
 ReferenceKind = Literal["plate", "pole"]
@@ -297,34 +299,52 @@ def distance_outside_polygon(points: npt.ArrayLike, vertices: npt.ArrayLike) -> 
     in C*, 7.4); outside points get their Euclidean distance to the nearest edge, points
     on the boundary get 0 (within rounding), whatever the crossing test says about them.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
-    # Blocks of points x edges bounded (a few temporaries of ~1M float64 each).
-    chunk = max(1, (1 << 20) // max(v.shape[0], 1))
-    if p.shape[0] > chunk:
-        return np.concatenate(
-            [distance_outside_polygon(p[s : s + chunk], v) for s in range(0, p.shape[0], chunk)]
-        )
-    a = v[None, :, :]
-    b = np.roll(v, -1, axis=0)[None, :, :]
-    px = p[:, 0:1]
-    py = p[:, 1:2]
-    ay, by = a[..., 1], b[..., 1]
-    straddles = (ay > py) != (by > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # x of the edge where it crosses the horizontal line through the point
-        x_cross = a[..., 0] + (py - ay) * (b[..., 0] - a[..., 0]) / (by - ay)
-    crossings = np.count_nonzero(straddles & (px < x_cross), axis=1)
-    inside = (crossings % 2) == 1
-    # Distance to segment a-b: project onto the edge, clamp to [0, 1] (edges have length > 0
-    # in a simple polygon; the guard keeps degenerate input finite).
-    d = b - a
-    dd = np.einsum("...k,...k->...", d, d)
-    rel = p[:, None, :] - a
-    t = np.clip(np.einsum("...k,...k->...", rel, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    nearest = a + t[..., None] * d
-    dist = np.sqrt(np.min(np.sum((p[:, None, :] - nearest) ** 2, axis=2), axis=1))
-    return np.where(inside, 0.0, dist)
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 2)
+    out = np.empty(p.shape[0])
+    _distance_outside(p, v, out)
+    return out
+
+
+@kernel
+def _distance_outside(p: F64, v: F64, out: F64) -> None:
+    """:func:`distance_outside_polygon` of the points ``p`` (m, 2) for the polygon ``v``
+    (n, 2) into ``out`` (m,), same unit: 0 when the point is inside by the even-odd rule
+    (edges a-b that straddle the point's horizontal line and cross it to the right,
+    ``x = a_x + (p_y - a_y) (b_x - a_x) / (b_y - a_y)``), else ``min over edges |p - (a +
+    t (b - a))|`` with ``t = clip((p - a) . (b - a) / |b - a|^2, 0, 1)`` (a degenerate edge,
+    ``|b - a| = 0``, divides by 1 instead)."""
+    n = v.shape[0]
+    for i in range(p.shape[0]):
+        px = p[i, 0]
+        py = p[i, 1]
+        crossings = 0
+        best = np.inf
+        for k in range(n):
+            ax = v[k, 0]
+            ay = v[k, 1]
+            bx = v[(k + 1) % n, 0]
+            by = v[(k + 1) % n, 1]
+            if (ay > py) != (by > py) and px < ax + (py - ay) * (bx - ax) / (by - ay):
+                crossings += 1
+            dx = bx - ax
+            dy = by - ay
+            dd = dx * dx + dy * dy
+            t = ((px - ax) * dx + (py - ay) * dy) / (dd if dd > 0 else 1.0)
+            t = min(max(t, 0.0), 1.0)
+            ex = px - (ax + t * dx)
+            ey = py - (ay + t * dy)
+            best = min(best, ex * ex + ey * ey)
+        out[i] = 0.0 if crossings % 2 == 1 else math.sqrt(best)
+
+
+@warmup_case
+def _warm_distance_outside() -> None:
+    """A point inside and one outside a square (the types the engine passes)."""
+    square = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+    got = distance_outside_polygon([[0.5, 0.5], [2.0, 0.5]], square)
+    if got.tolist() != [0.0, 1.0]:
+        raise AssertionError(f"distance_outside_polygon warm-up: {got}")
 
 
 def point_set_width(points: Sequence[Point]) -> float:
