@@ -79,6 +79,18 @@ def test_upload_refusals(tmp_path: Path) -> None:
     asyncio.run(main())
 
 
+async def _scanned(api: Rest, url: str, point: str, timeout_s: float = 20.0) -> dict[str, Any]:
+    """The run's status once ``point`` has a scan: the engine works behind the socket, and
+    on a busy machine its last revolutions can come seconds after the stream ends."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        live: dict[str, Any] = await api.ok("GET", url, Role.viewer)
+        if any(p["point"] == point and p["scans"] > 0 for p in live["points"]):
+            return live
+        assert time.monotonic() < deadline, f"no scan at {point} in {timeout_s} s: {live}"
+        await asyncio.sleep(0.1)
+
+
 async def _stand(api: Rest, token: str, cap: Capture, up: NodeUplink) -> None:
     """Stream ``cap`` at its own pace (a node standing on a point): the poses' gateway times
     then fall inside the point's window, as they do for a real node."""
@@ -124,7 +136,7 @@ def test_calibration_run(tmp_path: Path) -> None:
             await _stand(
                 api, token, _capture("static:M", seconds=3.0, seed=2), NodeUplink(boot_id=1)
             )
-            live = await api.ok("GET", url, Role.viewer)
+            live = await _scanned(api, url, "M")
             m = live["points"][0]
             assert (
                 m["point"] == "M" and m["scans"] > 0 and set(m["observations"]) <= {"A", "B", "C"}
@@ -151,6 +163,7 @@ def test_calibration_run(tmp_path: Path) -> None:
                 await api.ok("POST", f"{url}/point", Role.operator, json={"point": point})
                 cap = _capture(f"static:{point}", seconds=3.0, seed=2)
                 await _stand(api, token, cap, NodeUplink(boot_id=boot))
+                await _scanned(api, url, point)
             done = await api.call("POST", f"{url}/finish", Role.operator, json={"method": "joint"})
             body = done.json()
             assert done.status_code == 200, body

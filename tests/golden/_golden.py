@@ -184,7 +184,10 @@ def calibration_document(method: Literal["joint", "paper"]) -> dict[str, Any]:
         sys.stderr = stderr
     cal = calibrate(site, point_caps, walk_caps, method=method)
     # The same text calibrate_cmd writes, read back: what a golden file compares with.
-    parsed: dict[str, Any] = json.loads(json.dumps(cal.to_document(), allow_nan=False))
+    # Capture paths relative to this folder, so the goldens hold wherever the clone is.
+    text = json.dumps(cal.to_document(), allow_nan=False)
+    text = text.replace(json.dumps(str(CAPTURES))[1:-1], "captures")
+    parsed: dict[str, Any] = json.loads(text)
     return parsed
 
 
