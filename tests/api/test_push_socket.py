@@ -60,3 +60,29 @@ def test_the_hub_closing_sends_what_is_pending_then_closes_with_1001(tmp_path: P
                 assert [m["node"] for m in got] == ["b"]
 
     asyncio.run(main())
+
+
+def test_changes_in_quick_succession_go_out_as_one_list(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with running_gateway(tmp_path) as gw:
+            key = await gw.add_key(Role.viewer)
+            hub = gw.gateway.hub
+            headers = {"Authorization": f"Bearer {key}"}
+            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
+                await _until(lambda: hub.subscribers == 1)
+                hub.publish({"type": "pose", "site": "s", "node": "first", "x_mm": 0.0})
+                first = json.loads(await ws.recv())
+                assert isinstance(first, dict) and first["node"] == "first"  # at once, alone
+                for i in range(20):  # one by one, the loop free between them, in ~5 ms
+                    hub.publish({"type": "pose", "site": "s", "node": f"n{i}", "x_mm": 1.0})
+                    await asyncio.sleep(0.00025)
+                seen: list[str] = []
+                messages = 0
+                while len(seen) < 20:
+                    data = json.loads(await asyncio.wait_for(ws.recv(), 2))
+                    seen += [m["node"] for m in (data if isinstance(data, list) else [data])]
+                    messages += 1
+                assert seen == [f"n{i}" for i in range(20)]
+                assert messages <= 10, messages  # batched by the push interval, not 20 sends
+
+    asyncio.run(main())

@@ -40,6 +40,9 @@ router = APIRouter(tags=["live"])
 
 #: WebSocket close codes of the push socket
 CLOSE_UNAUTHORIZED = 4401
+PUSH_INTERVAL_S = 0.01
+"""A subscriber gets at most one message per this interval (a JSON list when several things
+changed): 100 messages a second, under a browser's 60 frames, whatever the fleet's size."""
 
 
 class TicketOut(BaseModel):
@@ -112,6 +115,10 @@ async def poses_socket(websocket: WebSocket) -> None:
                 continue
             text = json.dumps(batch[0] if len(batch) == 1 else batch, separators=(",", ":"))
             await websocket.send_text(text)
+            # At most one message per PUSH_INTERVAL_S: what comes meanwhile goes out as one
+            # batch (a WebSocket send costs far more than a pose in it). The first message
+            # after a quiet spell still goes at once.
+            await asyncio.sleep(PUSH_INTERVAL_S)
     except Exception as exc:  # the client went away mid-send
         log.debug("push subscriber gone: %r", exc)
     finally:
