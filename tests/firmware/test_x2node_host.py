@@ -1,27 +1,35 @@
 """x2node-host (the firmware core on POSIX, firmware/esp32/host) against the real gateway.
 
 A simulated capture streams through the C++ core and its hand-written WebSocket client to a
-gateway on a real socket and poses arrive; the gateway is stopped (1012, after acknowledging
-what it took) and restarted mid-stream and the node reconnects and resumes where the new
-gateway's record says, nothing lost or stored twice; a link cut mid-stream by a proxy (no
-close, frames in flight lost) makes the node resend them, again nothing lost or stored
-twice; a wrong token is refused and the node backs off instead of hammering. The binary is
-built by the firmware step of scripts/test (cmake); the fixture builds it when missing.
+gateway on a real socket and poses arrive, from a file and from a simulated X2 writing in
+real time to a pty (socat's pair: ``x2node-host --serial`` reads the other end); the
+gateway is stopped (1012, after acknowledging what it took) and restarted mid-stream and
+the node reconnects and resumes where the new gateway's record says, nothing lost or
+stored twice; a link cut mid-stream by a proxy (no close, frames in flight lost) makes the
+node resend them, again nothing lost or stored twice; a wrong token is refused and the
+node backs off instead of hammering. The binary is built by the firmware step of
+scripts/test (cmake); the fixture builds it when missing.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import shutil
 import socket
 import struct
 import subprocess
+import sys
+import time
 from functools import cache
 from pathlib import Path
+
+import pytest
 
 from api._gateway import Running, running_gateway
 from api.test_live_path import SCENE, _capture, _offline
 from lidar_ips.sim.x2_emulator import Capture
+from lidar_ips.site_document import load_site
 from lidar_ips.storage import repository as repo
 
 REPO = Path(__file__).resolve().parents[2]
@@ -106,6 +114,58 @@ def test_a_capture_streamed_by_x2node_host_gives_the_offline_poses(tmp_path: Pat
     assert lost == 0
     assert len(revolutions) == len(set(revolutions))
     assert set(revolutions) == set(_offline(cap))
+
+
+def test_an_x2_on_a_pty_streamed_by_x2node_host_is_positioned(tmp_path: Path) -> None:
+    """``lidar-ips sim --serial`` plays the X2 in real time into one end of a pty pair;
+    ``x2node-host --serial`` reads the other end (stamping each read by the clock rule, as
+    the ESP32 does) and streams to the gateway, which positions the node."""
+    socat = shutil.which("socat")
+    if socat is None:  # scripts/setup installs it (docs/deployment.md, System packages)
+        pytest.fail("socat is missing: run scripts/setup as root")
+    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
+    pair = subprocess.Popen(
+        [socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+        stderr=subprocess.DEVNULL,
+    )
+    sim = [sys.executable, "-m", "lidar_ips.cli", "sim", "--scene", "paper-room", "--seed",
+           "7", "--node", "cart-1", "--path", "static:M"]  # fmt: skip
+    site_path = tmp_path / "site.json"
+    subprocess.run(
+        [*sim, "--seconds", "0.2", "-o", str(tmp_path / "x.x2t"), "--site-out", str(site_path)],
+        check=True,
+        capture_output=True,
+    )
+    site = load_site(site_path)
+    for _ in range(200):
+        if a.exists() and b.exists():
+            break
+        time.sleep(0.02)
+
+    async def main() -> tuple[int, bytes, list[int]]:
+        async with running_gateway(tmp_path) as gw:
+            await gw.add_site(site)
+            token = await gw.add_node("cart-1", site.name)
+            node = await asyncio.create_subprocess_exec(
+                str(_binary()), "--gateway", gw.ws, "--node", "cart-1", "--token", token,
+                "--serial", str(b), "--seconds", "6", "--final-ack-timeout", "10",
+                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            x2 = await asyncio.create_subprocess_exec(
+                *sim, "--seconds", "5", "--serial", str(a), stderr=asyncio.subprocess.DEVNULL
+            )
+            await asyncio.wait_for(x2.wait(), 30)
+            _, err = await asyncio.wait_for(node.communicate(), 60)
+            return node.returncode or 0, err, await _revolutions(gw)
+
+    try:
+        code, err, revolutions = asyncio.run(main())
+    finally:
+        pair.kill()
+    assert code == 0, err
+    # 5 s at 6 Hz, the first ~2 s acquiring: fixes from the live stream, each stored once
+    assert len(revolutions) >= 10, (revolutions, err)
+    assert len(revolutions) == len(set(revolutions))
 
 
 def test_a_gateway_restarted_mid_stream_gets_everything_once(tmp_path: Path) -> None:
