@@ -33,6 +33,15 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "seeded"))
 PG_ADMIN_URL = os.environ.get("TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the engine's kernels into the cache folder once, before any test: the
+    gateways and commands the tests start as subprocesses then load them instead of each
+    compiling on its first revolution (seconds each on a cold cache: a fresh CI machine)."""
+    from lidar_ips.core._jit import warm_up
+
+    warm_up()
+
+
 async def _execute(url: str, *statements: str) -> None:
     """Run statements outside a transaction (CREATE DATABASE cannot run inside one)."""
     async_url = make_url(url).set(drivername="postgresql+asyncpg")

@@ -126,6 +126,8 @@ def test_serve_with_a_simulated_node_stops_on_sigterm_with_every_pose_written(
         proc.kill()
     assert proc.returncode == 0, err
     assert "every accepted pose was written" in err
+    # The kernels were made ready before the gateway listened (the suite warmed the cache).
+    assert re.search(r"engine kernels ready in [0-9.]+ s \(0 compiled", err), err
     poses = _poses_by_node(tmp_path)
     assert poses["sim-1"] >= 20
 

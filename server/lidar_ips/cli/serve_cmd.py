@@ -296,6 +296,8 @@ def _run(settings: Any, plan: Plan, seconds_: float | None, banner: Callable[[st
 
     state: dict[str, Any] = {}
     attach = _attach(plan, state)
+    if settings.engine == "positioning":
+        _warm_up_kernels()
     try:
         import uvloop
 
@@ -310,6 +312,21 @@ def _run(settings: Any, plan: Plan, seconds_: float | None, banner: Callable[[st
         return 130
     print("lidar-ips: stopped; every accepted pose was written", file=sys.stderr)
     return EXIT_OK
+
+
+def _warm_up_kernels() -> None:
+    """Compile (or load from the cache) the engine's kernels before the first node's
+    revolution, which would otherwise pay it (seconds on a cold cache, docs/deployment.md)."""
+    from lidar_ips.core._jit import warm_up
+
+    done = warm_up()
+    compiled = sum(k.how == "compiled" for k in done.kernels)
+    log.info(
+        "engine kernels ready in %.2f s (%d compiled, cache folder %s)",
+        done.total_s,
+        compiled,
+        done.cache_dir,
+    )
 
 
 # --------------------------------------------------------------------------- commands
