@@ -299,9 +299,12 @@ def test_gauss_jordan_solves_and_inverts_like_lapack() -> None:
 
 def test_median_and_huber_weights_are_the_numpy_versions() -> None:
     rng = np.random.default_rng(12)
-    for m in (1, 2, 7, 500):
+    for m in (1, 2, 3, 7, 8, 500, 501):
         v = rng.normal(0.0, 3.0, m)
         assert _upper_median(v) == float(np.partition(v, m // 2)[m // 2])
+        ties = np.round(v)  # repeated values, a sorted and a reversed input
+        for t in (ties, np.sort(ties), np.sort(ties)[::-1].copy(), np.zeros(m)):
+            assert _upper_median(t) == float(np.partition(t, m // 2)[m // 2])
         w0 = rng.uniform(0.1, 1.0, m)
         z = rng.standard_t(2.0, m) * 3.0
         out = np.empty(m)

@@ -188,10 +188,34 @@ def _params(cfg: WallMotionConfig) -> F64:
 
 @kernel
 def _upper_median(values: F64) -> float:
-    """The upper median of ``values`` (n,) (the element at n // 2 once sorted; what
-    ``np.partition(v, n // 2)[n // 2]`` gives, by selection: O(n), not a sort)."""
-    half = values.shape[0] // 2
-    return float(np.partition(values, half)[half])
+    """The upper median of ``values`` (n,), n >= 1: the element at n // 2 once sorted (what
+    ``np.partition(v, n // 2)[n // 2]`` gives), by Hoare's selection on a copy (Hoare,
+    "Algorithm 65: Find", CACM 4(7), 1961): O(n), and a tenth of the compilation time of
+    numba's ``np.partition``."""
+    a = values.copy()
+    k = a.shape[0] // 2
+    lo = 0
+    hi = a.shape[0] - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return float(a[k])
 
 
 @kernel
@@ -484,6 +508,8 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     w = np.empty(n)
     _huber_weights(z, w0, w)
     iters = int(params[_P_IRLS])
+    # (a variable, not the constant True: one compiled _gauss_jordan for every call)
+    with_inverse = iters >= 1
     N = np.zeros((npar, npar))
     bvec = np.zeros(npar)
     sol = np.zeros(npar)
@@ -498,7 +524,7 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
         if last:
             cov = inv
         else:
-            _residuals(col, bias_col, cinc, X, y, sol, w, 1, res)
+            _residuals(col, bias_col, cinc, X, y, sol, w, 1.0, res)
             for r in range(n):
                 z[r] = res[r] / sig[r]
             _huber_weights(z, w0, w)
@@ -508,7 +534,7 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
             n_used += 1
     if n_used <= npar:
         return False, out
-    vf = _residuals(col, bias_col, cinc, X, y, sol, w, n_used - npar, res)
+    vf = _residuals(col, bias_col, cinc, X, y, sol, w, float(n_used - npar), res)
     sd_rate = math.sqrt(max(cov[i_rate, i_rate] * vf, 0.0))
     if abs(math.degrees(sol[npar - 2])) > params[_P_MAX_HEADING_DEG]:
         return False, out  # too far for the linearised heading (and the walls' assignment)
@@ -516,10 +542,10 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
         # The prediction's rate is right within the walls' resolution: its tight prior
         # (otherwise, a turn starting or stopping, the rate from the walls is kept).
         N[i_rate, i_rate] += params[_P_PRIOR_TIGHT] - prior[i_rate]
-        ok, sol, cov = _gauss_jordan(N, bvec, True)
+        ok, sol, cov = _gauss_jordan(N, bvec, with_inverse)
         if not ok:
             return False, out
-        vf = _residuals(col, bias_col, cinc, X, y, sol, w, n_used - npar, res)
+        vf = _residuals(col, bias_col, cinc, X, y, sol, w, float(n_used - npar), res)
     s = vf * params[_P_COV_SCALE]
     cxx = cov[npar - 4, npar - 4] * s
     cxy = cov[npar - 4, npar - 3] * s
@@ -617,7 +643,7 @@ def _residuals(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     y: F64,
     sol: F64,
     w: F64,
-    dof: int,
+    dof: float,
     res: F64,
 ) -> float:
     """Residuals ``res = y - A sol`` (n,) mm of the wall fit's design (see
