@@ -1,12 +1,31 @@
-"""The numpy version of ``lidar_ips.core.extraction._template_pass`` of 0.4.2 (the template
-pass of ``_score``, whole-array numpy with a gather of every candidate's prefix sums), kept
-as the oracle the compiled kernel is compared against (tests/core/test_extraction.py). Same
-arguments and results as the kernel; its docstring has the equations."""
+"""The numpy versions of ``lidar_ips.core.extraction._template_pass`` and
+``_template_search`` of 0.4.2 (stage 3 of ``_score``: the template pass, whole-array numpy
+with a gather of every candidate's prefix sums, then the robust re-score and the posterior
+over the grid), kept as the oracles the compiled kernels are compared against
+(tests/core/test_extraction.py). Same arguments and results as the kernels; their
+docstrings have the equations."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
+
+from lidar_ips.core.extraction import (  # the candidates' parameter columns
+    _BHI,
+    _BLO,
+    _CHI,
+    _CLO,
+    _CURV,
+    _LAMT,
+    _LAMW,
+    _RATE,
+    _SIGA,
+    _SIGT,
+    _STEP,
+    _WIDTH,
+)
 
 F64 = npt.NDArray[np.float64]
 BOOL = npt.NDArray[np.bool_]
@@ -85,3 +104,86 @@ def naive_template_pass(  # noqa: PLR0917 - the kernel's positional arguments
         chi_null = np.where(nowall, background_cost * tot[:, 7], chi_null)
     L = chi_on + chi_off + band_penalty * (inner[..., 7] - on[..., 7])
     return L, chi_null, on, off
+
+
+def naive_template_search(  # noqa: PLR0917 - the kernel's positional arguments
+    w: F64,
+    gt: BOOL,
+    gw: BOOL,
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    row_k: INT,
+    block_lo: INT,
+    block_hi: INT,
+    run_at: INT,
+    tot_lo: INT,
+    tot_hi: INT,
+    dr: F64,
+    dr2: F64,
+    lam_t: F64,
+    lam_w: F64,
+    mu_t: F64,
+    nowall: BOOL,
+    figures: F64,
+    xi: F64,
+    gid: INT,
+    Pm: F64,
+    delta: F64,
+    beyond: BOOL,
+    prior_pen: F64,
+    search_figures: F64,
+) -> tuple[BOOL, BOOL, F64, F64, INT, F64, F64, F64, F64, F64, F64, F64]:
+    """``extraction._template_search`` as 0.4.2's ``_score`` wrote it (numpy over the
+    candidates and the grid)."""
+    nc = delta.shape[0]
+    rows_i = np.arange(nc)
+    Pk = Pm[gid]
+    trunc, rate_hz = float(search_figures[0]), float(search_figures[1])
+    step_c, rate_c = Pm[:, _STEP], Pm[:, _RATE]
+
+    def template(gt: BOOL, gw: BOOL) -> tuple[F64, F64, F64, F64]:
+        return naive_template_pass(
+            w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
+            tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
+        )  # fmt: skip
+
+    L, chi_null, on, off = template(gt, gw)
+    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
+    jstar = logp.argmax(axis=1)
+    drs = dr[rows_i, jstar]
+    ds = delta[rows_i, jstar][gid]
+    on_j = on[rows_i, jstar]
+    off_j = off[rows_i, jstar]
+    c_t = (on_j[:, 1] - drs * on_j[:, 4] + Pm[:, _LAMT] * Pm[:, _CURV] * drs * drs) / (
+        on_j[:, 0] + Pm[:, _LAMT]
+    )
+    c_w = (off_j[:, 9] - drs * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
+    in_core = (xi >= Pk[:, _CLO] - ds) & (xi < Pk[:, _CHI] - ds)
+    in_band = ~in_core & (xi >= Pk[:, _BLO] - ds) & (xi < Pk[:, _BHI] - ds)
+    drk = drs[gid]
+    lim = trunc * Pk[:, _SIGT]
+    bad_t = in_core & gt & (np.abs(u_t - g_t * drk - c_t[gid]) > lim)
+    bad_w = ~in_core & ~in_band & gw & (np.abs(u_w - g_w * drk - c_w[gid]) > lim)
+    bad = bad_t | bad_w
+    if bad.any():
+        gt = gt & ~bad
+        gw = gw & ~bad
+        L, chi_null, on, off = template(gt, gw)
+    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
+    jstar = logp.argmax(axis=1)
+    lbest = logp[rows_i, jstar]
+    ev = chi_null - L[rows_i, jstar]
+    post = np.exp(logp - lbest[:, None])
+    post /= post.cumsum(axis=1)[:, -1:]
+    d_hat = (post * delta).cumsum(axis=1)[:, -1]
+    m2 = (post * (delta * delta)).cumsum(axis=1)[:, -1]
+    s_hat = np.sqrt(np.maximum(m2 - d_hat * d_hat, (step_c * step_c) / 12.0))
+    beam_floor_c = rate_c / rate_hz / math.sqrt(24.0)
+    s_hat = np.minimum(np.maximum(s_hat, beam_floor_c), Pm[:, _SIGA])
+    d_star = delta[rows_i, jstar]
+    far = np.abs(delta - d_star[:, None]) > Pm[:, _WIDTH, None]
+    second = np.where(far, logp, -np.inf).max(axis=1)
+    on_b, off_b = on[rows_i, jstar], off[rows_i, jstar]
+    return gt, gw, on_b, off_b, jstar, ev, lbest, post, d_hat, s_hat, d_star, second

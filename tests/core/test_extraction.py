@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _naive_extraction import naive_template_pass
+from _naive_extraction import naive_template_pass, naive_template_search
 from _scan_synth import (
     ROOM_OUTLINE,
     SAMPLE_RATE_HZ,
@@ -552,20 +552,21 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
 # --------------------------------------------------------------------------- the kernels
 
 
-def _template_inputs(monkeypatch: pytest.MonkeyPatch) -> list[tuple[object, ...]]:
-    """The arguments of every template pass of real searches: plates and poles, with and
-    without the outline (no wall behind: the background cost), one prior and a wide search
-    (several jobs in one pass)."""
+def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[object, ...]]:
+    """The arguments of every call of the kernel ``name`` in real searches: plates and
+    poles, with and without the outline (no wall behind: the background cost), one prior
+    and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
     calls: list[tuple[object, ...]] = []
-    kernel = extraction._template_pass
+    kernel = getattr(extraction, name)
 
     def record(*args: Any) -> tuple[Any, ...]:
         calls.append(tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args))
-        return kernel(*args)
+        out: tuple[Any, ...] = kernel(*args)
+        return out
 
-    monkeypatch.setattr(extraction, "_template_pass", record)
+    monkeypatch.setattr(extraction, name, record)
     rng = np.random.default_rng(21)
     for kind, outline in (("plate", True), ("pole", True), ("plate", False), ("pole", False)):
         site, scene = paper_scene(kind, outline=outline)
@@ -581,13 +582,20 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch) -> list[tuple[object, ...]
 def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
     """The compiled template pass gives exactly the numpy version's sums and scores
     (tests/core/_naive_extraction.py): the same operations in the same order."""
-    calls = _template_inputs(monkeypatch)
+    searches = _template_inputs(monkeypatch, "_template_search")
+    monkeypatch.undo()  # the kernels themselves again, not the recorder
+    from lidar_ips.core.extraction import _template_pass, _template_search
+
+    # The template pass's arguments are the search's first 20, with the search's gates
+    # before and after its outliers left (its two passes).
+    calls = []
+    for search in searches:
+        calls.append(search[:20])
+        gt, gw = _template_search(*search)[:2]  # type: ignore[arg-type]
+        calls.append((search[0], gt, gw, *search[3:20]))
     assert len(calls) >= 8
     assert any(int(np.asarray(c[8]).shape[0]) > 1 for c in calls), "no multi-job pass"
     assert any(bool(np.asarray(c[18]).any()) for c in calls), "no pass without a wall"
-    monkeypatch.undo()  # the kernel itself again, not the recorder
-    from lidar_ips.core.extraction import _template_pass
-
     for args in calls:
         got = _template_pass(*args)  # type: ignore[arg-type]
         want = naive_template_pass(*args)  # type: ignore[arg-type]
@@ -595,3 +603,33 @@ def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch
             assert g.shape == w.shape, name
             same = (g == w) | (np.isnan(g) & np.isnan(w))
             assert bool(same.all()), (name, g.shape, float(np.nanmax(np.abs(g - w))))
+
+
+def test_the_template_search_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled search (outliers out, template again, posterior over the grid) gives
+    the numpy version's results: the gates, best cells and sums exactly, the posterior's
+    figures to rounding (numba's exp and numpy's differ in the last bit)."""
+    calls = _template_inputs(monkeypatch, "_template_search")
+    assert len(calls) >= 8
+    assert any(int(np.asarray(c[8]).shape[0]) > 1 for c in calls), "no multi-job search"
+    monkeypatch.undo()
+    from lidar_ips.core.extraction import _template_search
+
+    outliers = 0
+    for args in calls:
+        got = _template_search(*args)  # type: ignore[arg-type]
+        want = naive_template_search(*args)  # type: ignore[arg-type]
+        outliers += int((np.asarray(args[1]) != got[0]).sum())
+        names = ("gt", "gw", "on", "off", "jstar", "ev", "lbest", "post", "d_hat", "s_hat",
+                 "d_star", "second")  # fmt: skip
+        for name, g, w in zip(names, got, want, strict=True):
+            assert g.shape == w.shape, name
+            if name in ("post", "d_hat", "s_hat"):
+                np.testing.assert_allclose(
+                    np.asarray(g, dtype=float), np.asarray(w, dtype=float), rtol=1e-13,
+                    atol=1e-15, err_msg=name,
+                )  # fmt: skip
+            else:
+                same = (g == w) | (np.isnan(g) & np.isnan(w))
+                assert bool(same.all()), name
+    assert outliers > 0, "no search dropped an outlier: the re-score is not exercised"

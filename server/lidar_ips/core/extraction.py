@@ -916,6 +916,171 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     return L, chi_null, on, off
 
 
+@kernel
+def _argmax(a: F64) -> int:
+    """``np.argmax`` of ``a`` (G,): the first maximum, or the first NaN if any."""
+    best = a[0]
+    j = 0
+    if math.isnan(best):
+        return 0
+    for g in range(1, a.shape[0]):
+        v = a[g]
+        if math.isnan(v):
+            return g
+        if v > best:
+            best = v
+            j = g
+    return j
+
+
+@kernel
+def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    w: F64,
+    gt: BOOL,
+    gw: BOOL,
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    row_k: npt.NDArray[np.intp],
+    block_lo: npt.NDArray[np.intp],
+    block_hi: npt.NDArray[np.intp],
+    run_at: npt.NDArray[np.intp],
+    tot_lo: npt.NDArray[np.intp],
+    tot_hi: npt.NDArray[np.intp],
+    dr: F64,
+    dr2: F64,
+    lam_t: F64,
+    lam_w: F64,
+    mu_t: F64,
+    nowall: BOOL,
+    figures: F64,
+    xi: F64,
+    gid: npt.NDArray[np.intp],
+    Pm: F64,
+    delta: F64,
+    beyond: BOOL,
+    prior_pen: F64,
+    search_figures: F64,
+) -> tuple[BOOL, BOOL, F64, F64, npt.NDArray[np.intp], F64, F64, F64, F64, F64, F64, F64]:
+    """Stage 3: the template search of every candidate over its grid of heading shifts.
+
+    The first 20 arguments are :func:`_template_pass`'s; ``xi`` (K,) deg each return's
+    bearing from its candidate's predicted centre, ``gid`` (K,) its candidate, ``Pm`` (nc,
+    _NPAR) the candidates' parameter rows, ``delta`` (nc, G) the shifts in deg (``dr`` in
+    rad), ``beyond`` (nc, G) cells outside the search, ``prior_pen`` (nc, G) the shift
+    prior's ``((delta + d_off) / sigma_a)^2``; ``search_figures``: the truncation in sigmas
+    T and the X2's sample rate (Hz).
+
+    The log posterior of each shift is ``-(L + prior_pen) / 2`` (-inf beyond the search);
+    at the best shift, the offset of the target ``c_t = (S_u - dr S_gu + lambda a dr^2) /
+    (S_w + lambda)`` and of the wall ``c_w`` give each return's residual, and returns more
+    than T sigma off (core: the target; outside core and band: the wall) leave the gates:
+    the template is scored again without them (a truncated quadratic). Then the posterior
+    ``p = exp(logp - max) / sum`` over the grid (sums in grid order) gives the shift's mean
+    ``d_hat`` and spread ``s_hat = sqrt(max(var, step^2 / 12))``, floored at the beam
+    interval ``rate / f_s / sqrt(24)`` and capped at the prior's sigma_a (deg), and the
+    best log posterior farther than the target's width from the best (``second``).
+
+    Returns the gates ``gt``, ``gw`` (K,) after the outliers left, the core and background
+    sums at the best shift (nc, 15) each, the best cell ``jstar`` (nc,), the evidence
+    ``chi_null - L`` and the best log posterior (nc,), the posterior (nc, G), ``d_hat``,
+    ``s_hat``, the best shift ``d_star`` (deg) and ``second`` (nc,).
+    """
+    nc, G = delta.shape
+    K = xi.shape[0]
+    trunc = search_figures[0]
+    L, chi_null, on, off = _template_pass(
+        w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo, tot_hi,
+        dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
+    )  # fmt: skip
+    logp = np.empty((nc, G))
+    jstar = np.empty(nc, np.intp)
+    for c in range(nc):
+        for g in range(G):
+            logp[c, g] = -np.inf if beyond[c, g] else -0.5 * (L[c, g] + prior_pen[c, g])
+        jstar[c] = _argmax(logp[c])
+    c_t = np.empty(nc)
+    c_w = np.empty(nc)
+    for c in range(nc):
+        j = jstar[c]
+        drs = dr[c, j]
+        lt = Pm[c, _LAMT]
+        c_t[c] = (on[c, j, 1] - drs * on[c, j, 4] + lt * Pm[c, _CURV] * drs * drs) / (
+            on[c, j, 0] + lt
+        )
+        c_w[c] = (off[c, j, 9] - drs * off[c, j, 12]) / (off[c, j, 8] + Pm[c, _LAMW])
+    gt2 = gt.copy()
+    gw2 = gw.copy()
+    any_bad = False
+    for i in range(K):
+        c = gid[i]
+        ds = delta[c, jstar[c]]
+        drk = dr[c, jstar[c]]
+        in_core = (xi[i] >= Pm[c, _CLO] - ds) and (xi[i] < Pm[c, _CHI] - ds)
+        in_band = (not in_core) and (xi[i] >= Pm[c, _BLO] - ds) and (xi[i] < Pm[c, _BHI] - ds)
+        lim = trunc * Pm[c, _SIGT]
+        bad_t = in_core and gt[i] and abs(u_t[i] - g_t[i] * drk - c_t[c]) > lim
+        bad_w = (
+            (not in_core) and (not in_band) and gw[i]
+            and abs(u_w[i] - g_w[i] * drk - c_w[c]) > lim
+        )  # fmt: skip
+        if bad_t or bad_w:
+            gt2[i] = False
+            gw2[i] = False
+            any_bad = True
+    if any_bad:
+        L, chi_null, on, off = _template_pass(
+            w, gt2, gw2, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
+            tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
+        )  # fmt: skip
+        for c in range(nc):
+            for g in range(G):
+                logp[c, g] = -np.inf if beyond[c, g] else -0.5 * (L[c, g] + prior_pen[c, g])
+            jstar[c] = _argmax(logp[c])
+    on_j = np.empty((nc, 15))
+    off_j = np.empty((nc, 15))
+    ev = np.empty(nc)
+    lbest = np.empty(nc)
+    post = np.empty((nc, G))
+    d_hat = np.empty(nc)
+    s_hat = np.empty(nc)
+    d_star = np.empty(nc)
+    second = np.empty(nc)
+    for c in range(nc):
+        j = jstar[c]
+        for q in range(15):
+            on_j[c, q] = on[c, j, q]
+            off_j[c, q] = off[c, j, q]
+        lbest[c] = logp[c, j]
+        ev[c] = chi_null[c] - L[c, j]
+        total = 0.0
+        for g in range(G):
+            post[c, g] = np.exp(logp[c, g] - lbest[c])
+            total += post[c, g]
+        mean = 0.0
+        m2 = 0.0
+        for g in range(G):
+            post[c, g] /= total
+            mean += post[c, g] * delta[c, g]
+            m2 += post[c, g] * (delta[c, g] * delta[c, g])
+        d_hat[c] = mean
+        step = Pm[c, _STEP]
+        spread = math.sqrt(max(m2 - mean * mean, (step * step) / 12.0))
+        beam_floor = Pm[c, _RATE] / search_figures[1] / math.sqrt(24.0)
+        s_hat[c] = min(max(spread, beam_floor), Pm[c, _SIGA])
+        d_star[c] = delta[c, j]
+        sec = -np.inf
+        for g in range(G):
+            v = logp[c, g] if abs(delta[c, g] - d_star[c]) > Pm[c, _WIDTH] else -np.inf
+            if math.isnan(v):
+                sec = v
+                break
+            sec = max(sec, v)
+        second[c] = sec
+    return gt2, gw2, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second
+
+
 def _f64c(x: npt.ArrayLike) -> F64:
     """``x`` as a contiguous float64 array (a kernel is compiled for one layout)."""
     return np.ascontiguousarray(x, dtype=np.float64)
@@ -931,7 +1096,8 @@ def _boolc(x: npt.ArrayLike) -> BOOL:
 
 @warmup_case
 def _warm_template_pass() -> None:
-    """One job of 4 returns, 2 candidates, 3 shifts (the types :func:`_score` passes)."""
+    """One job of 4 returns, 2 candidates, 3 shifts, through the template pass and the
+    search (the types :func:`_score` passes)."""
     K, nc, G = 4, 2, 3
     ones = _f64c(np.ones(K))
     gates = _boolc(np.ones(K, dtype=np.bool_))
@@ -945,6 +1111,21 @@ def _warm_template_pass() -> None:
     )  # fmt: skip
     if L.shape != (nc, G) or not np.isfinite(chi_null).all():
         raise AssertionError("template warm-up: unexpected result")
+    Pm = np.zeros((nc, _RATE + 2))
+    Pm[:, [_CLO, _BLO]] = -1.0
+    Pm[:, [_CHI, _BHI, _LAMT, _LAMW, _SIGA, _WIDTH, _STEP, _SIGT]] = 1.0
+    Pm[:, _RATE] = 2160.0
+    delta = _f64c(np.tile([-1.0, 0.0, 1.0], (nc, 1)))
+    got = _template_search(
+        ones, gates, gates, ones, ones, ones, ones, _intc(np.arange(1, K + 1)),
+        _intc([0]), _intc([K + 1]), run_at, _intc([0, 0]), _intc([K, K]), dr, dr * dr,
+        _f64c([1.0, 1.0]), _f64c([1.0, 1.0]), _f64c(np.zeros((nc, G))),
+        _boolc(np.zeros(nc, dtype=np.bool_)), _f64c([9.0, 1.0, 1.0, 0.0]),
+        _f64c(np.zeros(K)), _intc([0, 0, 1, 1]), _f64c(Pm), delta,
+        _boolc(np.zeros((nc, G), dtype=np.bool_)), _f64c(delta * delta), _f64c([3.0, 3000.0]),
+    )  # fmt: skip
+    if got[7].shape != (nc, G):
+        raise AssertionError("template search warm-up: unexpected result")
 
 
 def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
@@ -981,7 +1162,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     ends = np.cumsum(counts)
     begins = ends - counts
     counts_l = counts.tolist()
-    step_c, half_c, d_off_c, rate_c = Pm[:, _STEP], Pm[:, _HALF], Pm[:, _DOFF], Pm[:, _RATE]
+    step_c, half_c, d_off_c = Pm[:, _STEP], Pm[:, _HALF], Pm[:, _DOFF]
     grids = {(p.step, p.half) for p in preps}
     cells: BOOL | None = None  # cells of each job's own grid (None: one grid for all)
     if len(grids) == 1:
@@ -1054,76 +1235,33 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     dr_c, dr2_c, mu_c = _f64c(dr), _f64c(dr2), _f64c(mu_t)
     lam_t, lam_w = _f64c(Pm[:, _LAMT]), _f64c(Pm[:, _LAMW])
     figures = np.array([T2, cfg.band_penalty, cfg.background_cost, float(any_nowall)])
+    search_figures = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
 
     w_c, u_t_c, g_t_c = _f64c(w), _f64c(u_t), _f64c(g_t)
     u_w_c, g_w_c = _f64c(u_w), _f64c(g_w)
     row_k_c, run_c = _intc(row_k), _intc(run_jc)
     tot_lo, tot_hi = _intc(tot_lo), _intc(tot_hi)
 
-    def template(gt: BOOL, gw: BOOL) -> tuple[F64, F64, F64, F64]:
-        """L (nc, G), chi2 of "no target" (nc,), core sums and background sums (nc, G, 15)."""
-        return _template_pass(
-            w_c, _boolc(gt), _boolc(gw), u_t_c, g_t_c, u_w_c, g_w_c, row_k_c, block_lo,
-            block_hi, run_c, tot_lo, tot_hi, dr_c, dr2_c, lam_t, lam_w, mu_c, _boolc(nowall),
-            figures,
-        )  # fmt: skip
-
     rows_i = np.arange(nc)
     beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9
     if cells is not None:
         beyond |= ~cells
     prior_pen = ((delta + d_off_c[:, None]) / Pm[:, _SIGA, None]) ** 2
-    L, chi_null, on, off = template(gt, gw)
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
-    # pixel, a person): re-score with them at the constant cost T^2 (a truncated quadratic,
-    # which plain prefix sums cannot express in one pass).
-    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
-    jstar = logp.argmax(axis=1)
-    drs = dr[rows_i, jstar]
-    ds = delta[rows_i, jstar][gid]
-    on_j = on[rows_i, jstar]
-    off_j = off[rows_i, jstar]
-    c_t = (on_j[:, 1] - drs * on_j[:, 4] + Pm[:, _LAMT] * Pm[:, _CURV] * drs * drs) / (
-        on_j[:, 0] + Pm[:, _LAMT]
-    )
-    c_w = (off_j[:, 9] - drs * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
-    in_core = (xi >= Pk[:, _CLO] - ds) & (xi < Pk[:, _CHI] - ds)
-    in_band = ~in_core & (xi >= Pk[:, _BLO] - ds) & (xi < Pk[:, _BHI] - ds)
-    drk = drs[gid]
-    lim = cfg.truncation_sigmas * Pk[:, _SIGT]
-    bad_t = in_core & gt & (np.abs(u_t - g_t * drk - c_t[gid]) > lim)
-    bad_w = ~in_core & ~in_band & gw & (np.abs(u_w - g_w * drk - c_w[gid]) > lim)
-    bad = bad_t | bad_w
-    if bad.any():
-        gt = gt & ~bad
-        gw = gw & ~bad
-        L, chi_null, on, off = template(gt, gw)
-    # Gaussian prior on delta (sigma_a); cells beyond U are outside the search.
-    logp = np.where(beyond, -np.inf, -0.5 * (L + prior_pen))
-    jstar = logp.argmax(axis=1)
-    lbest = logp[rows_i, jstar]
-    ev = chi_null - L[rows_i, jstar]
-    post = np.exp(logp - lbest[:, None])
-    # Sums over the grid as running sums (sequential): the padding cells (0) then leave a
-    # job's figures exactly as they are alone.
-    post /= post.cumsum(axis=1)[:, -1:]
-    d_hat = (post * delta).cumsum(axis=1)[:, -1]
-    m2 = (post * (delta * delta)).cumsum(axis=1)[:, -1]
-    s_hat = np.sqrt(np.maximum(m2 - d_hat * d_hat, (step_c * step_c) / 12.0))
-    # The template locates each edge only within a beam interval (uniform over the beam
-    # spacing b): the centre, the mean of two edges, is good to b / sqrt(24) at best (0.15 deg
-    # at 6 Hz), however sharp the posterior; never claim more than the prior either.
-    beam_floor_c = rate_c / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
-    s_hat = np.minimum(np.maximum(s_hat, beam_floor_c), Pm[:, _SIGA])
-    # A second location nearly as good as the best, farther than the target's own width.
-    d_star = delta[rows_i, jstar]
-    far = np.abs(delta - d_star[:, None]) > Pm[:, _WIDTH, None]
-    second = np.where(far, logp, -np.inf).max(axis=1)
+    # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
+    # which plain prefix sums cannot express in one pass); then the posterior over the grid.
+    gt, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
+        _template_search(
+            w_c, _boolc(gt), _boolc(gw), u_t_c, g_t_c, u_w_c, g_w_c, row_k_c, block_lo,
+            block_hi, run_c, tot_lo, tot_hi, dr_c, dr2_c, lam_t, lam_w, mu_c, _boolc(nowall),
+            figures, _f64c(xi), _intc(gid), _f64c(Pm), _f64c(delta), _boolc(beyond),
+            _f64c(prior_pen), search_figures,
+        )
+    )  # fmt: skip
     # Does the background match the map? The share of background returns (at the best shift)
     # that fit the wall behind the target; a wrong prior rotates the whole scene away.
     # A wrong prior rotates the whole scene away: the wall is then far from where the prior
     # puts it (its offset beyond k sigma) or fits few of the background returns.
-    off_j = off[rows_i, jstar]
     wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
     drj = dr[rows_i, jstar]
     c_wall = (off_j[:, 9] - drj * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
@@ -1184,7 +1322,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
         # 3 sigma, and better than the wall) are on it too: the posterior may hesitate between
         # equivalent shifts that move an edge return into the band.
         ds = d_star[gid] * (math.pi / 180.0)
-        on_best = on[rows_i, jstar]  # (nc, 15)
+        on_best = on_j  # (nc, 15) at the best shift
         drs = d_star * (math.pi / 180.0)
         lam = Pm[:, _LAMT]
         c_best = (on_best[:, 1] - drs * on_best[:, 4] + lam * Pm[:, _CURV] * drs * drs) / (
