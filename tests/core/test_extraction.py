@@ -579,6 +579,7 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
     return calls
 
 
+@pytest.mark.kernel
 def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
     """The compiled template pass gives exactly the numpy version's sums and scores
     (tests/core/_naive_extraction.py): the same operations in the same order."""
@@ -605,6 +606,7 @@ def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch
             assert bool(same.all()), (name, g.shape, float(np.nanmax(np.abs(g - w))))
 
 
+@pytest.mark.kernel
 def test_the_template_search_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
     """The compiled search (outliers out, template again, posterior over the grid) gives
     the numpy version's results: the gates, best cells and sums exactly, the posterior's

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from lidar_ips.core import _jit
 from lidar_ips.core._jit import CACHE_ENV, KERNEL_MODULES, cache_dir
 
@@ -92,6 +94,7 @@ def test_an_unwritable_cache_folder_falls_back_to_the_temporary_folder(tmp_path:
     assert fallback.is_dir()
 
 
+@pytest.mark.kernel
 def test_warm_up_in_process_reports_every_kernel() -> None:
     done = _jit.warm_up()
     names = {k.name for k in done.kernels}

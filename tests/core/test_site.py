@@ -192,6 +192,7 @@ def _rect_distance(p: np.ndarray, x0: float, y0: float, x1: float, y1: float) ->
     return dist
 
 
+@pytest.mark.kernel
 def test_distance_outside_a_rectangle_matches_the_closed_form() -> None:
     rng = np.random.default_rng(3)
     points = rng.uniform(-3000, 9000, size=(2000, 2))
@@ -199,6 +200,7 @@ def test_distance_outside_a_rectangle_matches_the_closed_form() -> None:
     np.testing.assert_allclose(got, _rect_distance(points, 0, 0, 5970, 7647), atol=1e-9)
 
 
+@pytest.mark.kernel
 @pytest.mark.parametrize("polygon", ["room", "l-shape", "random"])
 def test_the_distance_kernel_is_the_numpy_oracle(polygon: str) -> None:
     """Bit for bit: the same operations per point and edge as the numpy version

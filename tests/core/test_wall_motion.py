@@ -24,6 +24,9 @@ from lidar_ips.core.wall_motion import (
 from lidar_ips.core.x2 import Revolution
 from lidar_ips.errors import EstimationError
 
+# The whole module tests the wall fit's kernel (scripts/test runs it in plain Python too).
+pytestmark = pytest.mark.kernel
+
 WALLS = polygon_segments(np.array(ROOM_OUTLINE))
 HEADING = 30.0
 
