@@ -89,6 +89,7 @@ from lidar_ips.protocol import (
     decode_gateway_message,
     decode_node_message,
     field_offsets,
+    ring_start_indices,
 )
 from lidar_ips.sim.scenes import build_scene
 from lidar_ips.sim.trajectories import parse_path
@@ -140,16 +141,6 @@ class Replay:
     rings: list[tuple[int, ...]]
 
 
-def _ring_starts(payload: bytes) -> tuple[int, ...]:
-    out, i, k = [], 0, 0
-    while i + 4 <= len(payload):
-        if payload[i + 2] & 1:  # CT bit 0: the packet starts a revolution
-            out.append(k)
-        i += 10 + 2 * payload[i + 3]
-        k += 1
-    return tuple(out)
-
-
 def make_replays(
     seconds: float, n: int = CAPTURES, flush_after_us: int = DEFAULT_FLUSH_AFTER_US
 ) -> list[Replay]:
@@ -177,7 +168,7 @@ def make_replays(
             r.send_us.append(send)
             r.stamp_us.append(msg.node_clock_us)
             r.frames.append(f)
-            r.rings.append(_ring_starts(msg.payload))
+            r.rings.append(tuple(ring_start_indices(msg.payload)))
         out.append(r)
     return out
 

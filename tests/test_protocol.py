@@ -364,3 +364,11 @@ def test_check_payload_says_whether_a_ring_start_packet_is_in_the_frame() -> Non
     assert check_payload(start, 1) is True
     # CT bits 7..1 without bit 0 (a frequency field on an ordinary packet) is no ring start
     assert check_payload(encode_packet(0x3C, 0x0101, 0x0201, [1000]), 1) is False
+
+
+def test_ring_start_indices_walk_the_packets_and_stop_at_bytes_that_are_not_one() -> None:
+    ring, data = ring_start_packet(10.0, 6.0), encode_packet(0x00, 3, 7, [1, 2, 3])
+    payload = ring + data + data + ring + data
+    assert protocol.ring_start_indices(payload) == [0, 3]
+    assert protocol.ring_start_indices(data + ring + b"\x00junk" + ring) == [1]
+    assert protocol.ring_start_indices(b"") == []

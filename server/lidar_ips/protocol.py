@@ -906,6 +906,21 @@ def walk_payload(payload: bytes) -> tuple[int, bool]:
     return n, ring
 
 
+def ring_start_indices(payload: bytes) -> list[int]:
+    """The indices of the ring-start packets (CT bit 0) among the X2 packets back to back
+    in ``payload``, walking their headers by LSN; the walk stops at the first byte that is
+    not a packet header (a payload :func:`walk_payload` would refuse: whatever came before
+    it counts)."""
+    out: list[int] = []
+    at = k = 0
+    while at + 4 <= len(payload) and payload[at] == 0xAA and payload[at + 1] == 0x55:
+        if payload[at + 2] & 1:
+            out.append(k)
+        at += X2_PACKET_HEADER_BYTES + 2 * payload[at + 3]
+        k += 1
+    return out
+
+
 def check_payload(payload: bytes, packet_count: int | None) -> bool:
     """Check that ``payload`` is ``packet_count`` whole X2 packets back to back (any number
     when None: a DATA_COMPACT frame states none); True when one of them is a ring start.

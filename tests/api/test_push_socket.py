@@ -5,17 +5,18 @@ pending has gone out."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
-from websockets.asyncio.client import connect
+from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from lidar_ips.credentials import Role
 
-from ._gateway import running_gateway
+from ._gateway import Running, running_gateway
 
 
 async def _until(cond: Callable[[], bool], timeout: float = 5.0) -> None:
@@ -25,14 +26,21 @@ async def _until(cond: Callable[[], bool], timeout: float = 5.0) -> None:
         await asyncio.sleep(0.01)
 
 
+@contextlib.asynccontextmanager
+async def _subscribed(gw: Running) -> AsyncIterator[ClientConnection]:
+    """A viewer's push socket, once the hub has it as a subscriber."""
+    key = await gw.add_key(Role.viewer)
+    headers = {"Authorization": f"Bearer {key}"}
+    async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
+        await _until(lambda: gw.gateway.hub.subscribers == 1)
+        yield ws
+
+
 def test_a_subscriber_that_leaves_is_unsubscribed(tmp_path: Path) -> None:
     async def main() -> None:
         async with running_gateway(tmp_path) as gw:
-            key = await gw.add_key(Role.viewer)
             hub = gw.gateway.hub
-            headers = {"Authorization": f"Bearer {key}"}
-            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
-                await _until(lambda: hub.subscribers == 1)
+            async with _subscribed(gw) as ws:
                 hub.publish({"type": "pose", "site": "s", "node": "a", "x_mm": 1.0})
                 assert json.loads(await ws.recv())["node"] == "a"
             await _until(lambda: hub.subscribers == 0)
@@ -43,11 +51,8 @@ def test_a_subscriber_that_leaves_is_unsubscribed(tmp_path: Path) -> None:
 def test_the_hub_closing_sends_what_is_pending_then_closes_with_1001(tmp_path: Path) -> None:
     async def main() -> None:
         async with running_gateway(tmp_path) as gw:
-            key = await gw.add_key(Role.viewer)
             hub = gw.gateway.hub
-            headers = {"Authorization": f"Bearer {key}"}
-            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
-                await _until(lambda: hub.subscribers == 1)
+            async with _subscribed(gw) as ws:
                 hub.publish({"type": "pose", "site": "s", "node": "b", "x_mm": 2.0})
                 hub.close()
                 got: list[dict[str, object]] = []
@@ -65,11 +70,8 @@ def test_the_hub_closing_sends_what_is_pending_then_closes_with_1001(tmp_path: P
 def test_changes_in_quick_succession_go_out_as_one_list(tmp_path: Path) -> None:
     async def main() -> None:
         async with running_gateway(tmp_path) as gw:
-            key = await gw.add_key(Role.viewer)
             hub = gw.gateway.hub
-            headers = {"Authorization": f"Bearer {key}"}
-            async with connect(f"{gw.ws}/api/v1/ws/poses", additional_headers=headers) as ws:
-                await _until(lambda: hub.subscribers == 1)
+            async with _subscribed(gw) as ws:
                 hub.publish({"type": "pose", "site": "s", "node": "first", "x_mm": 0.0})
                 first = json.loads(await ws.recv())
                 assert isinstance(first, dict) and first["node"] == "first"  # at once, alone

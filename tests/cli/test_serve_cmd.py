@@ -20,6 +20,7 @@ from lidar_ips.cli import main
 from lidar_ips.credentials import matches
 from lidar_ips.storage import repository as repo
 from lidar_ips.storage.database import create_engine, session_maker
+from pty_pair import socat_pty_pair
 
 BANNER = re.compile(r"gateway on (http://127\.0\.0\.1:\d+)")
 
@@ -168,21 +169,7 @@ def test_serve_refuses_bad_settings_in_one_line(tmp_path: Path) -> None:
 def test_serve_attaches_an_x2_on_a_serial_port_as_a_node(tmp_path: Path) -> None:
     """``serve --serial PORT --node ID``: a simulated X2 writes to one end of a socat pty
     pair in real time, the gateway reads the other end and positions it."""
-    import shutil
-
-    socat = shutil.which("socat")
-    if socat is None:  # scripts/setup installs it (docs/deployment.md, System packages)
-        pytest.fail("socat is missing: run scripts/setup as root")
-    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
-    pair = subprocess.Popen(
-        [socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(200):
-            if a.exists() and b.exists():
-                break
-            time.sleep(0.02)
+    with socat_pty_pair(tmp_path) as (a, b):
         site = tmp_path / "site.json"
         sim = [sys.executable, "-m", "lidar_ips.cli", "sim", "--scene", "paper-room", "--seed",
                "7", "--path", "static:M"]  # fmt: skip
@@ -203,5 +190,3 @@ def test_serve_attaches_an_x2_on_a_serial_port_as_a_node(tmp_path: Path) -> None
             proc.kill()
         assert proc.returncode == 0, err
         assert _poses_by_node(tmp_path / "data")["cart-1"] >= 20
-    finally:
-        pair.kill()

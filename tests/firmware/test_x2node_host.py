@@ -15,22 +15,19 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import shutil
 import socket
 import struct
 import subprocess
 import sys
-import time
 from functools import cache
 from pathlib import Path
-
-import pytest
 
 from api._gateway import Running, running_gateway
 from api.test_live_path import SCENE, _capture, _offline
 from lidar_ips.sim.x2_emulator import Capture
 from lidar_ips.site_document import load_site
 from lidar_ips.storage import repository as repo
+from pty_pair import socat_pty_pair
 
 REPO = Path(__file__).resolve().parents[2]
 BUILD = REPO / "build" / "firmware"
@@ -120,14 +117,6 @@ def test_an_x2_on_a_pty_streamed_by_x2node_host_is_positioned(tmp_path: Path) ->
     """``lidar-ips sim --serial`` plays the X2 in real time into one end of a pty pair;
     ``x2node-host --serial`` reads the other end (stamping each read by the clock rule, as
     the ESP32 does) and streams to the gateway, which positions the node."""
-    socat = shutil.which("socat")
-    if socat is None:  # scripts/setup installs it (docs/deployment.md, System packages)
-        pytest.fail("socat is missing: run scripts/setup as root")
-    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
-    pair = subprocess.Popen(
-        [socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
-        stderr=subprocess.DEVNULL,
-    )
     sim = [sys.executable, "-m", "lidar_ips.cli", "sim", "--scene", "paper-room", "--seed",
            "7", "--node", "cart-1", "--path", "static:M"]  # fmt: skip
     site_path = tmp_path / "site.json"
@@ -137,12 +126,8 @@ def test_an_x2_on_a_pty_streamed_by_x2node_host_is_positioned(tmp_path: Path) ->
         capture_output=True,
     )
     site = load_site(site_path)
-    for _ in range(200):
-        if a.exists() and b.exists():
-            break
-        time.sleep(0.02)
 
-    async def main() -> tuple[int, bytes, list[int]]:
+    async def main(a: Path, b: Path) -> tuple[int, bytes, list[int]]:
         async with running_gateway(tmp_path) as gw:
             await gw.add_site(site)
             token = await gw.add_node("cart-1", site.name)
@@ -158,10 +143,8 @@ def test_an_x2_on_a_pty_streamed_by_x2node_host_is_positioned(tmp_path: Path) ->
             _, err = await asyncio.wait_for(node.communicate(), 60)
             return node.returncode or 0, err, await _revolutions(gw)
 
-    try:
-        code, err, revolutions = asyncio.run(main())
-    finally:
-        pair.kill()
+    with socat_pty_pair(tmp_path) as (a, b):
+        code, err, revolutions = asyncio.run(main(a, b))
     assert code == 0, err
     # 5 s at 6 Hz, the first ~2 s acquiring: fixes from the live stream, each stored once
     assert len(revolutions) >= 10, (revolutions, err)

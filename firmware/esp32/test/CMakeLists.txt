@@ -91,6 +91,7 @@ if(RV_GCC AND RV_SIZE AND QEMU_RV32)
     COMMAND ${RV_GCC} ${RV_FLAGS} -I${CORE}/include -I${GEN} -I${CMAKE_CURRENT_SOURCE_DIR}
             ${CMAKE_CURRENT_SOURCE_DIR}/rv32_runner.cpp ${CORE_SRC} ${RV_LINK} -o ${RV_ELF}
     DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/rv32_runner.cpp ${CMAKE_CURRENT_SOURCE_DIR}/bench_scenario.h
+            ${CMAKE_CURRENT_SOURCE_DIR}/golden_encode.h
             ${CORE_SRC} ${GEN}/golden_vectors.h
     COMMENT "rv32imc: core + test runner")
   # The core alone at -Os, for its code and static RAM size.

@@ -7,6 +7,7 @@
 #include <string.h>
 
 #include "bench_scenario.h"
+#include "golden_encode.h"
 #include "golden_vectors.h"
 #include "x2node/framer.h"
 #include "x2node/messages.h"
@@ -66,53 +67,8 @@ static void test_encoder() {
   static uint8_t out[2100];
   for (const auto& v : golden::kNodeFrames) {
     const char* what = v.name;
-    size_t n = 0;
-    if (v.kind == golden::kData) {
-      x2node::DataHeader h{};
-      h.seq = static_cast<uint32_t>(v.f[0]);
-      h.node_clock_us = v.f[1];
-      h.packet_count = static_cast<uint16_t>(v.f[2]);
-      h.dropped_packets = static_cast<uint16_t>(v.f[3]);
-      h.uart_errors = static_cast<uint16_t>(v.f[4]);
-      h.flags = static_cast<uint8_t>(v.f[5]);
-      h.payload_len = static_cast<uint16_t>(v.payload_len);
-      x2node::encode_data_header(out, h);
-      memcpy(out + 28, v.payload, v.payload_len);
-      n = 28 + v.payload_len;
-    } else if (v.kind == golden::kDataCompact) {
-      x2node::DataHeader h{};
-      h.seq = static_cast<uint32_t>(v.f[0]);
-      h.node_clock_us = v.f[1];
-      h.dropped_packets = static_cast<uint16_t>(v.f[2]);
-      h.uart_errors = static_cast<uint16_t>(v.f[3]);
-      h.flags = static_cast<uint8_t>(v.f[4]);
-      h.payload_len = static_cast<uint16_t>(v.payload_len);
-      const size_t head = x2node::compact_header_bytes(h);
-      x2node::encode_compact_data_header(out, h);
-      memcpy(out + head, v.payload, v.payload_len);
-      n = head + v.payload_len;
-    } else if (v.kind == golden::kHello) {
-      n = x2node::encode_hello(out, static_cast<uint32_t>(v.f[0]), static_cast<uint32_t>(v.f[1]),
-                               static_cast<uint32_t>(v.f[2]));
-    } else if (v.kind == golden::kStatus) {
-      x2node::Status s{};
-      s.node_clock_us = v.f[0];
-      s.uptime_s = static_cast<uint32_t>(v.f[1]);
-      s.free_heap_bytes = static_cast<uint32_t>(v.f[2]);
-      s.min_free_heap_bytes = static_cast<uint32_t>(v.f[3]);
-      s.uart_overruns = static_cast<uint32_t>(v.f[4]);
-      s.uart_errors = static_cast<uint32_t>(v.f[5]);
-      s.dropped_packets = static_cast<uint32_t>(v.f[6]);
-      s.ring_dropped_frames = static_cast<uint32_t>(v.f[7]);
-      s.reconnects = static_cast<uint32_t>(v.f[8]);
-      s.ring_frames = static_cast<uint16_t>(v.f[9]);
-      s.scan_freq_centihz = static_cast<uint16_t>(v.f[10]);
-      s.motor_duty_permille = static_cast<uint16_t>(v.f[11]);
-      s.rssi_dbm = static_cast<int8_t>(v.f[12] & 0xFF);
-      s.reset_reason = static_cast<uint8_t>(v.f[13]);
-      s.firmware_version = v.text;
-      n = x2node::encode_status(out, s);
-    } else {
+    const size_t n = golden::encode_node_frame(v, out);
+    if (n == 0) {
       x2node::GatewayMessage m;
       CHECK(x2node::decode_gateway_message(v.bytes, v.len, m) == 0);
       continue;

@@ -5,6 +5,7 @@
 
 #include <vector>
 
+#include "golden_encode.h"
 #include "golden_vectors.h"
 #include "x2node/messages.h"
 
@@ -15,55 +16,8 @@ TEST_CASE("encoding the golden frames' fields gives their bytes exactly") {
   for (const auto& v : golden::kNodeFrames) {
     CAPTURE(v.name);
     std::vector<uint8_t> out(v.len + 64, 0xEE);
-    size_t n = 0;
-    if (v.kind == golden::kData) {
-      DataHeader h{};
-      h.seq = static_cast<uint32_t>(v.f[0]);
-      h.node_clock_us = v.f[1];
-      h.packet_count = static_cast<uint16_t>(v.f[2]);
-      h.dropped_packets = static_cast<uint16_t>(v.f[3]);
-      h.uart_errors = static_cast<uint16_t>(v.f[4]);
-      h.flags = static_cast<uint8_t>(v.f[5]);
-      h.payload_len = static_cast<uint16_t>(v.payload_len);
-      encode_data_header(out.data(), h);
-      memcpy(out.data() + 28, v.payload, v.payload_len);
-      n = 28 + v.payload_len;
-    } else if (v.kind == golden::kDataCompact) {
-      DataHeader h{};
-      h.seq = static_cast<uint32_t>(v.f[0]);
-      h.node_clock_us = v.f[1];
-      h.dropped_packets = static_cast<uint16_t>(v.f[2]);
-      h.uart_errors = static_cast<uint16_t>(v.f[3]);
-      h.flags = static_cast<uint8_t>(v.f[4]);
-      h.payload_len = static_cast<uint16_t>(v.payload_len);
-      const size_t head = compact_header_bytes(h);
-      encode_compact_data_header(out.data(), h);
-      memcpy(out.data() + head, v.payload, v.payload_len);
-      n = head + v.payload_len;
-    } else if (v.kind == golden::kStatus) {
-      Status s{};
-      s.node_clock_us = v.f[0];
-      s.uptime_s = static_cast<uint32_t>(v.f[1]);
-      s.free_heap_bytes = static_cast<uint32_t>(v.f[2]);
-      s.min_free_heap_bytes = static_cast<uint32_t>(v.f[3]);
-      s.uart_overruns = static_cast<uint32_t>(v.f[4]);
-      s.uart_errors = static_cast<uint32_t>(v.f[5]);
-      s.dropped_packets = static_cast<uint32_t>(v.f[6]);
-      s.ring_dropped_frames = static_cast<uint32_t>(v.f[7]);
-      s.reconnects = static_cast<uint32_t>(v.f[8]);
-      s.ring_frames = static_cast<uint16_t>(v.f[9]);
-      s.scan_freq_centihz = static_cast<uint16_t>(v.f[10]);
-      s.motor_duty_permille = static_cast<uint16_t>(v.f[11]);
-      s.rssi_dbm = static_cast<int8_t>(v.f[12] & 0xFF);
-      s.reset_reason = static_cast<uint8_t>(v.f[13]);
-      s.firmware_version = v.text;
-      n = encode_status(out.data(), s);
-    } else if (v.kind == golden::kHello) {
-      n = encode_hello(out.data(), static_cast<uint32_t>(v.f[0]), static_cast<uint32_t>(v.f[1]),
-                       static_cast<uint32_t>(v.f[2]));
-    } else {
-      continue;  // gateway -> node: decoded below
-    }
+    const size_t n = golden::encode_node_frame(v, out.data());
+    if (n == 0) continue;  // gateway -> node: decoded below
     ++encoded;
     REQUIRE(n == v.len);
     CHECK(memcmp(out.data(), v.bytes, n) == 0);

@@ -50,6 +50,7 @@ from lidar_ips.core.engine import PoseRecord, PositioningEngine
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.errors import LidarIpsError
+from lidar_ips.protocol import ring_start_indices
 
 log = logging.getLogger(__name__)
 
@@ -122,19 +123,6 @@ NULL_REFS_OBSERVED = 3
 """References a :class:`NullProcessor` pose observes (one measurement row each)."""
 
 
-def _ring_start_packets(data: bytes) -> list[bool]:
-    """One entry per ring-start packet of ``data`` (whole X2 packets back to back, as
-    :func:`~lidar_ips.protocol.check_payload` let in): True for the chunk's first packet.
-    Stops at the first byte that is not a packet header (a payload the link could not walk)."""
-    out: list[bool] = []
-    at = 0
-    while at + 4 <= len(data) and data[at] == 0xAA and data[at + 1] == 0x55:
-        if data[at + 2] & 1:
-            out.append(at == 0)
-        at += 10 + 2 * data[at + 3]
-    return out
-
-
 class NullProcessor(NodeProcessor):
     """A stand-in for a node's decoder and engine (the ``engine = "none"`` setting), a
     benchmark aid: ``benchmarks/load.py`` runs the same load with it to measure what the
@@ -160,8 +148,8 @@ class NullProcessor(NodeProcessor):
         for data, t_us in chunks:
             if not data:
                 continue
-            for first in _ring_start_packets(data):
-                if self._started or not first:
+            for k in ring_start_indices(data):
+                if self._started or k > 0:
                     poses.append(self._pose(0 if t_us is None else t_us))
             self._started = True
         return poses, DecodeStats()
