@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from lidar_ips.core.x2 import (
     MAX_LSN,
+    MAX_SAMPLE_GAP_S,
     MIN_REVOLUTION_SAMPLES,
     SAMPLE_RATE_HZ,
     DecodeStats,
@@ -510,6 +511,37 @@ def test_revolutions_do_not_depend_on_chunking() -> None:
     # (the leading partial's closing ring is not its own frequency).
     reported = [r.reported_freq_hz for r in whole]
     assert np.array_equal(reported, [np.nan, np.nan, 6.1, np.nan, np.nan], equal_nan=True)
+
+
+def test_a_pause_closes_the_open_revolution() -> None:
+    """A stream that pauses for longer than MAX_SAMPLE_GAP_S mid-revolution (a node that
+    rebooted, a cable out and back) closes the open revolution at the pause: no revolution
+    joins samples from both sides, and the next complete one starts at the next ring start."""
+    five = [4000] * 5
+    records = [
+        (0, ring(0.0) + ordinary(1.0, 5.0, five)),
+        (10_000, ordinary(6.0, 10.0, five)),
+        (3_010_000, ordinary(200.0, 204.0, five)),  # 3 s later (placed on, until confirmed)
+        (3_020_000, ring(0.0) + ordinary(1.0, 5.0, five)),
+        (3_030_000, ring(6.0) + ordinary(7.0, 11.0, five)),
+    ]
+    for pieces in (1, 3):  # the same however the records are cut
+        dec = StreamDecoder()
+        asm = RevolutionAssembler(min_samples=1)
+        revs = []
+        for t, d in records:
+            step = -(-len(d) // pieces)
+            for j in range(0, len(d), step):
+                revs += asm.push(dec.feed(d[j : j + step], t if j == 0 else None))
+        assert dec.stats.time_gaps == 1
+        revs += asm.push(dec.finish()) + asm.finish()
+        assert [(r.index, r.complete, r.t_s.size) for r in revs] == [
+            (0, False, 16),
+            (1, True, 6),
+            (2, False, 6),
+        ]  # fmt: skip (before the pause closed it, revolution 0 was "complete", 3 s long)
+        assert revs[0].t_s[-1] < 0.1 and revs[1].t_s[0] > 3.0
+        assert all(np.diff(r.t_s).max(initial=0) <= MAX_SAMPLE_GAP_S for r in revs)
 
 
 # --------------------------------------------------------------------------- properties

@@ -13,6 +13,7 @@ from lidar_ips.ingest.engine_pool import (
     HOLD_MAX_S,
     NULL_ENGINE_STATE,
     NULL_REFS_OBSERVED,
+    STREAM_BREAK,
     Chunk,
     EnginePool,
     JobResult,
@@ -192,6 +193,20 @@ def test_a_stream_break_flushes_the_tail_and_a_state_comes_with_the_next_result(
     assert len(states) == 1 and states[0]["revolutions"] > 5
     poses = [p for r in results for p in r.poses]
     assert sum(p.has_fix for p in poses) >= len(poses) - 4  # acquisition, then a fix each
+
+
+def test_a_stream_break_closes_the_revolution_in_flight() -> None:
+    """The revolution open at a break ends there (incomplete) instead of joining the next
+    stream's samples (a rebooted node's first revolution would otherwise span the reboot and
+    the engine would track across it)."""
+    recs: list[Chunk] = [(payload, t) for t, payload in _capture("static:M", 2.0, 1).records]
+    k = len(recs) // 2
+    whole, broken = NodeProcessor(_engine()), NodeProcessor(_engine())
+    whole.process(recs)
+    whole.finish()
+    broken.process([*recs[:k], STREAM_BREAK, *recs[k:]])
+    broken.finish()
+    assert broken.engine.revolutions == whole.engine.revolutions + 1
 
 
 def _packets(*ring: bool) -> bytes:

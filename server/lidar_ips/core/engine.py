@@ -454,21 +454,21 @@ class PositioningEngine:
 
     def feed(self, batch: PacketBatch) -> list[PoseRecord]:
         """Decoded packets in stream order -> the poses of the revolutions they complete."""
-        out: list[PoseRecord] = []
-        for rev in self._assembler.push(batch):
-            rec = self.process_revolution(rev)
-            if rec is not None:
-                out.append(rec)
-        return out
+        return self._positioned(self._assembler.push(batch))
+
+    def break_stream(self) -> list[PoseRecord]:
+        """The node's stream ended and a new one follows (a reboot, a new connection's
+        stream): the revolution in flight closes here instead of joining the next stream's
+        samples; the engine goes on (a pause longer than :data:`MAX_TRACK_GAP_S` then
+        re-acquires)."""
+        return self._positioned(self._assembler.break_stream())
 
     def finish(self) -> list[PoseRecord]:
         """Flush the revolution in flight (end of a capture)."""
-        out: list[PoseRecord] = []
-        for rev in self._assembler.finish():
-            rec = self.process_revolution(rev)
-            if rec is not None:
-                out.append(rec)
-        return out
+        return self._positioned(self._assembler.finish())
+
+    def _positioned(self, revs: list[Revolution]) -> list[PoseRecord]:
+        return [rec for rec in map(self.process_revolution, revs) if rec is not None]
 
     def process_revolution(self, rev: Revolution) -> PoseRecord | None:
         """One revolution -> its pose (None for an empty revolution)."""

@@ -906,6 +906,13 @@ MAX_REVOLUTION_SAMPLES = 3000
 A revolution reaching it (its ring starts lost or never sent) is closed there, incomplete,
 and counted (``split_revolutions``), so that the work per revolution stays bounded."""
 
+MAX_SAMPLE_GAP_S = 0.5
+"""Longest pause (s) between two consecutive samples inside one revolution: two turns at the
+X2's slowest ~4 Hz. A longer pause (a stream that stopped and resumed, a node that rebooted)
+closes the open revolution there, incomplete: a revolution spanning it would join scans taken
+seconds and metres apart, and the engine would track across the pause instead of noticing it
+(a calibration run's node carried from one mark to the next did exactly that)."""
+
 
 @dataclass
 class RevolutionAssembler:
@@ -926,6 +933,7 @@ class RevolutionAssembler:
     _t_start: float = math.nan
     _index: int = 0
     _ordinary: int = 0  # ordinary samples in the open revolution
+    _t_last: float = math.nan  # time of the last sample pushed (NaN before any)
 
     def to_state(self) -> dict[str, Any]:
         """JSON-safe state: the revolution in flight (its packets) and the counters."""
@@ -935,6 +943,7 @@ class RevolutionAssembler:
             "t_start": None if math.isnan(self._t_start) else self._t_start,
             "index": self._index,
             "ordinary": self._ordinary,
+            "t_last": None if math.isnan(self._t_last) else self._t_last,
             "open": {
                 name: getattr(open_rev, name).tolist() for name in PacketBatch.__dataclass_fields__
             },
@@ -952,13 +961,43 @@ class RevolutionAssembler:
         asm._t_start = math.nan if t is None else float(t)
         asm._index = int(state["index"])
         asm._ordinary = int(state.get("ordinary", 0))
+        t_last = state.get("t_last")  # absent in checkpoints before 0.5
+        asm._t_last = math.nan if t_last is None else float(t_last)
         return asm
 
     def push(self, batch: PacketBatch) -> list[Revolution]:
+        """Decoded packets in stream order -> the revolutions they close; a pause longer
+        than :data:`MAX_SAMPLE_GAP_S` before a packet closes the open revolution first."""
         out: list[Revolution] = []
-        n = batch.n_packets
-        if n == 0:
+        if batch.n_packets == 0:
             return out
+        if batch.n_samples == 0:
+            self._push(batch, out)
+            return out
+        t = batch.t_s
+        jumps = np.flatnonzero(np.diff(t, prepend=self._t_last) > MAX_SAMPLE_GAP_S)
+        # A jump falls on a packet's first sample (a packet's samples are evenly spaced).
+        cuts = np.searchsorted(batch.first_sample, jumps, side="right") - 1
+        self._t_last = float(t[-1])
+        a = 0
+        for c in np.unique(cuts).tolist():
+            if c > a:
+                self._push(batch.select_packets(a, c), out)
+            out += self.break_stream()
+            a = c
+        self._push(batch if a == 0 else batch.select_packets(a, batch.n_packets), out)
+        return out
+
+    def break_stream(self) -> list[Revolution]:
+        """The stream paused or ended and goes on: the open revolution (if it holds samples)
+        closes, incomplete, and the next one starts at the next ring start."""
+        rev = self._close(closing_t=math.nan, reported=math.nan, complete=False)
+        self._started = False
+        self._t_start = math.nan
+        return [rev] if rev is not None else []
+
+    def _push(self, batch: PacketBatch, out: list[Revolution]) -> None:
+        n = batch.n_packets
         cum = np.zeros(n + 1, np.int64)
         np.cumsum(np.where(batch.ring_start, 0, batch.lsn), out=cum[1:])
         prev = 0
@@ -979,7 +1018,6 @@ class RevolutionAssembler:
             self._started = True
             self._t_start = t_ring
         self._append(batch, cum, prev, n, out)
-        return out
 
     def _append(self, batch: PacketBatch, cum: I64, a: int, b: int, out: list[Revolution]) -> None:
         """Packets ``a:b`` (a ring start only at ``a``) into the open revolution, closing it

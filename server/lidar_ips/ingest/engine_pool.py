@@ -97,7 +97,7 @@ class NodeProcessor:
             if i > start:
                 poses += self.engine.feed(self.decoder.feed_many(chunks[start:i]))
             if i < len(chunks):  # a real break, not the end of this job
-                poses += self.engine.feed(self.decoder.finish())
+                poses += self.engine.feed(self.decoder.finish()) + self.engine.break_stream()
                 self.decoder = _continued(self.decoder)
             start = i + 1
         return poses, _stats_delta(self.decoder.stats, before)
