@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, replace
@@ -329,6 +330,53 @@ def test_state_round_trip_continues_the_track() -> None:
             assert r1.x_mm == pytest.approx(r2.x_mm, abs=1e-9)
             assert r1.y_mm == pytest.approx(r2.y_mm, abs=1e-9)
             assert r1.refs_used == r2.refs_used
+
+
+def _exact(r: PoseRecord) -> tuple[object, ...]:
+    """Everything a pose publishes, as bits (NaN compared as equal)."""
+    nums = np.array([r.t_s, r.x_mm, r.y_mm, r.heading_deg, r.sigma_mm, r.residual_rms_mm])
+    return (
+        nums.tobytes(), np.asarray(r.cov).tobytes(), r.refs_used, r.quality, r.revolution,
+        r.statuses, tuple(dataclasses.astuple(o) for o in r.observations).__repr__(),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("path", "seconds", "revs"),
+    [
+        ("static:M", 3.0, range(1, 16)),  # every moment of the acquisition
+        ("turn:M;rate=90", 3.0, range(1, 16)),  # acquiring while turning (the turn prior)
+        ("static:M", 7.0, range(26, 30)),  # re-acquiring after a pause (the reacquire prior)
+    ],
+)
+def test_a_state_taken_at_any_revolution_continues_exactly(
+    path: str, seconds: float, revs: range
+) -> None:
+    """The gateway checkpoints engines at any moment: mid-acquisition (the revolutions
+    gathered for the scan match, the match's prior), mid-turn and mid-re-acquisition. A state
+    taken there and restored into a fresh engine gives the same poses to the last bit."""
+    scene = _scene()
+    batch = _batch(_capture(scene, path, seconds))
+    if seconds == 7.0:  # a 2.5 s pause after 4 s: the engine re-acquires around its last fix
+        t = batch.t_s.copy()
+        t[batch.first_sample[np.searchsorted(t[batch.first_sample], 4.0)] :] += 2.5
+        batch = replace(batch, t_s=t)
+    cfg = EngineConfig(use_ec=False)
+    whole = PositioningEngine(scene.site, "cart-1", config=cfg)
+    ref = [_exact(r) for r in whole.feed(batch) + whole.finish()]
+    if seconds == 7.0:
+        assert any("re-acquiring" in e for e in whole.events), whole.events
+    if path.startswith("turn"):
+        assert any("while turning" in e for e in whole.events), whole.events
+    rings = np.flatnonzero(batch.ring_start)
+    for k in revs:
+        split = int(rings[k]) + 3  # inside a revolution
+        first = PositioningEngine(scene.site, "cart-1", config=cfg)
+        got = first.feed(batch.select_packets(0, split))
+        state = json.loads(json.dumps(first.to_state()))
+        second = PositioningEngine.from_state(state, scene.site, config=cfg)
+        got += second.feed(batch.select_packets(split, batch.n_packets)) + second.finish()
+        assert [_exact(r) for r in got] == ref, f"state taken in revolution {k}"
 
 
 def test_paper_method_runs_as_published_without_calibration() -> None:

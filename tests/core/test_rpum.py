@@ -32,6 +32,7 @@ from lidar_ips.core.rpum import (
     chi2_sf,
 )
 from lidar_ips.core.site import ReferencePoint, Site
+from lidar_ips.core.trilateration import linear_trilateration, linear_trilateration_or_nan
 from lidar_ips.errors import EstimationError
 
 F = np.ndarray
@@ -449,3 +450,25 @@ def test_bad_inputs_raise_estimation_errors() -> None:
         assert chi2_quantile(k) == pytest.approx(q, abs=2e-3)
     assert chi2_quantile(4) == pytest.approx(33.377, abs=2e-3)  # exp(-x/2)(1 + x/2) = 1e-6
     assert chi2_sf(chi2_quantile(5), 5) == pytest.approx(1e-6, rel=1e-6)
+
+
+def test_the_paper_linear_fix_is_the_engine_s_with_more_than_three_references() -> None:
+    """RPUM's linear solution is trilateration.linear_trilateration's, also with four noisy
+    ranges (a private copy subtracted the last circle instead of the first: the two agree only
+    with exactly three references)."""
+    rng = np.random.default_rng(7)
+    refs = np.array([[0.0, 0.0], [6000.0, 0.0], [6000.0, 5000.0], [0.0, 5000.0]])
+    truth = np.array([2500.0, 1800.0])
+    ranges = np.hypot(*(truth - refs).T) + rng.normal(0.0, 20.0, 4)
+    rp = PaperRPUM(refs, None, alpha=1.0, update_references=False, position_calibration=False)
+    fix, info = rp.step(ranges, 0.0)
+    assert info.used == (0, 1, 2, 3)
+    np.testing.assert_allclose(fix, linear_trilateration(refs, ranges), rtol=0, atol=1e-9)
+    # Subtracting the last circle is a different least-squares problem with four ranges.
+    last = refs[-1]
+    a = 2.0 * (last - refs[:-1])
+    b = ranges[:-1] ** 2 - ranges[-1] ** 2 - np.sum(refs[:-1] ** 2, axis=1) + last @ last
+    other = np.linalg.lstsq(a, b, rcond=None)[0]
+    assert float(np.hypot(*(other - fix))) > 0.01
+    collinear = np.array([[0.0, 0.0], [1000.0, 0.0], [2000.0, 0.0]])
+    assert np.isnan(linear_trilateration_or_nan(collinear, np.array([1.0, 2.0, 3.0]))).all()

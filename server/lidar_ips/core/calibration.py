@@ -81,8 +81,10 @@ Two methods produce one :class:`Calibration`:
 in information form; :func:`solve_linearised_batch` solves it as one dense stacked least
 squares. They agree to rounding (the equivalence test in tests/core/test_calibration.py).
 
-The small trilateration solvers here (``_trilaterate_linear``, ``_trilaterate_gn``) are private
-helpers for initial poses and reports; the engine's solver lives in ``core/trilateration.py``.
+The paper's linear fix is ``core/trilateration.py``'s (one implementation for the engine,
+the calibration and RPUM: it subtracts the first circle from the others; a private copy here
+subtracted the last, which agrees only with exactly three references). ``_trilaterate_gn`` is
+a private helper for initial poses and reports.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ import numpy.typing as npt
 from lidar_ips.core import limits
 from lidar_ips.core.observations import RangeObservation
 from lidar_ips.core.site import ReferenceKind, Site
+from lidar_ips.core.trilateration import linear_trilateration_or_nan
 from lidar_ips.errors import CalibrationError, CalibrationMismatchError
 
 F64 = npt.NDArray[np.float64]
@@ -244,25 +247,6 @@ def parameter_names(site: Site) -> tuple[str, ...]:
 # --------------------------------------------------------------------------------------------
 
 
-def _trilaterate_linear(ref_xy: F64, ranges: F64) -> F64:
-    """The paper's linear solution (§2.3, eqs. 5-7): subtract the last circle from the others.
-
-    ``(x - p_i)^2 = r_i^2`` minus the last one gives
-    ``2 (p_m - p_i)^T x = r_i^2 - r_m^2 - |p_i|^2 + |p_m|^2`` (linear in x), solved by least
-    squares. ``ref_xy``: (m, 2), ``ranges``: (m,), m >= 3. Returns (2,), NaN if degenerate.
-    """
-    m = ranges.shape[0]
-    if m < 3:
-        return np.full(2, np.nan)
-    pm = ref_xy[-1]
-    A = 2.0 * (pm[None, :] - ref_xy[:-1])
-    rhs = ranges[:-1] ** 2 - ranges[-1] ** 2 - np.sum(ref_xy[:-1] ** 2, axis=1) + pm @ pm
-    sol, _, rank, _ = np.linalg.lstsq(A, rhs, rcond=None)
-    if rank < 2:
-        return np.full(2, np.nan)
-    return np.asarray(sol, dtype=np.float64)
-
-
 def _trilaterate_gn(
     ref_xy: F64,
     ranges: F64,
@@ -287,7 +271,11 @@ def _trilaterate_gn(
     if offsets_t is not None and velocity is not None:
         shift = offsets_t[:, None] * velocity[None, :]
     if x0 is None or not np.all(np.isfinite(x0)):
-        x = _trilaterate_linear(ref_xy - shift, ranges) if m >= 3 else np.mean(ref_xy, axis=0)
+        x = (
+            linear_trilateration_or_nan(ref_xy - shift, ranges)
+            if m >= 3
+            else np.mean(ref_xy, axis=0)
+        )
         if not np.all(np.isfinite(x)):
             return np.full(2, np.nan)
     else:
@@ -458,7 +446,7 @@ class PaperEC:
             for row in table:
                 ok = np.isfinite(row)
                 if int(np.sum(ok)) >= 3:
-                    fx = _trilaterate_linear(ref_xy[ok], row[ok])
+                    fx = linear_trilateration_or_nan(ref_xy[ok], row[ok])
                     if np.all(np.isfinite(fx)):
                         fixes.append(fx)
             poff = np.mean(fixes, axis=0) - pc.xy if fixes else np.zeros(2)
@@ -875,9 +863,9 @@ class Calibration:
             return np.full(2, np.nan)
         ref = self.ref_xy()
         if self.method == "paper":
-            raw = _trilaterate_linear(ref[ok], r[ok])
+            raw = linear_trilateration_or_nan(ref[ok], r[ok])
             corr = self.correct_ranges(r, raw)
-            fix = _trilaterate_linear(ref[ok], corr[ok])
+            fix = linear_trilateration_or_nan(ref[ok], corr[ok])
             return np.asarray(fix - self.position_offset(fix), dtype=np.float64)
         xy = _trilaterate_gn(ref[ok], self.correct_ranges(r, np.zeros(2) if x0 is None else x0)[ok])
         for _ in range(3):  # the field depends (smoothly, weakly) on where we are
@@ -2159,7 +2147,7 @@ def _point_reports(
         before = math.nan
         after = math.nan
         if int(np.sum(ok)) >= 3:
-            fx = _trilaterate_linear(survey[ok], mean[ok])
+            fx = linear_trilateration_or_nan(survey[ok], mean[ok])
             before = float(np.hypot(*(fx - pc.xy)))
             if cal_for_after is not None:
                 fa = cal_for_after.locate_static(mean, x0=fx)

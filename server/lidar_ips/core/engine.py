@@ -1431,6 +1431,21 @@ class PositioningEngine:
             "check_strikes": self._check_strikes,
             "assembler": self._assembler.to_state(),
             "updater": None if self._updater is None else self._updater.to_state(),
+            # Acquisition: the revolutions gathered for the scan match, the priors it
+            # searches with, and when it may match again (a state taken mid-acquisition or
+            # mid-turn continues exactly).
+            "pending_revolutions": [r.to_state() for r in self._pending_revs],
+            "reacquire_prior": _prior_state(self._reacquire),
+            "scan_prior": _prior_state(self._scan_prior),
+            "turn_prior": None
+            if self._turn_prior is None
+            else [_prior_state(self._turn_prior[0]), self._turn_prior[1]],
+            "next_localise_t": _finite_or_none(self._next_localise_t),
+            "next_turn_localise_t": _finite_or_none(self._next_turn_localise_t),
+            "last_statuses": [
+                [st.ref_index, st.used, st.reason, st.detail] for st in self._last_statuses
+            ],
+            "rejected_poses": self.rejected_poses,
         }
 
     @classmethod
@@ -1481,7 +1496,42 @@ class PositioningEngine:
         if state.get("updater") is not None:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
+        # Absent in states before 0.5 (an acquisition then starts its gathering afresh).
+        eng._pending_revs = [Revolution.from_state(r) for r in state.get("pending_revolutions", [])]
+        eng._reacquire = _prior_from_state(state.get("reacquire_prior"))
+        eng._scan_prior = _prior_from_state(state.get("scan_prior"))
+        turn = state.get("turn_prior")
+        if turn is not None:
+            prior = _prior_from_state(turn[0])
+            if prior is None:
+                raise EstimationError("engine state: a turn prior without its pose")
+            eng._turn_prior = (prior, float(turn[1]))
+        eng._next_localise_t = _float_or(state.get("next_localise_t"), -math.inf)
+        eng._next_turn_localise_t = _float_or(state.get("next_turn_localise_t"), -math.inf)
+        eng._last_statuses = tuple(
+            ReferenceStatus(int(i), bool(used), None if why is None else RejectReason(why), str(d))
+            for i, used, why, d in state.get("last_statuses", [])
+        )
+        eng.rejected_poses = int(state.get("rejected_poses", 0))
         return eng
+
+
+def _prior_state(p: PosePrior | None) -> list[float] | None:
+    if p is None:
+        return None
+    return [p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg]
+
+
+def _prior_from_state(v: Sequence[float] | None) -> PosePrior | None:
+    return None if v is None else PosePrior(*(float(x) for x in v))
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _float_or(v: float | None, default: float) -> float:
+    return default if v is None else float(v)
 
 
 _TURN_REVOLUTIONS = 4

@@ -93,8 +93,8 @@ from lidar_ips.core.calibration import (
     Calibration,
     PaperEC,
     ResidualField,
-    _trilaterate_linear,
 )
+from lidar_ips.core.trilateration import linear_trilateration_or_nan
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -250,12 +250,12 @@ class PaperRPUM:
         if self.ec is not None:
             where = self._prev
             if where is None or not np.all(np.isfinite(where)):
-                where = _trilaterate_linear(self._p[idx], self._ema[idx])
+                where = linear_trilateration_or_nan(self._p[idx], self._ema[idx])
             if np.all(np.isfinite(where)):
                 region = self.ec.region(where)
                 d = self._ema - self.ec.offsets_mm[region]
         # Step 3: linear trilateration, then position calibration of the fix's region
-        raw = _trilaterate_linear(self._p[idx], d[idx])
+        raw = linear_trilateration_or_nan(self._p[idx], d[idx])
         if not np.all(np.isfinite(raw)):
             return nan2, RpumInfo(
                 t_s, False, raw, region, used, np.full(self.n_refs, np.nan), self._shift()

@@ -179,6 +179,16 @@ def linear_trilateration(
     return out
 
 
+def linear_trilateration_or_nan(ref_xy: F64, ranges_mm: F64) -> F64:
+    """:func:`linear_trilateration`, NaN (2,) instead of an error for a set it cannot solve
+    (fewer than three references, a non-finite range, collinear references): for the
+    calibration's and RPUM's loops over many subsets, where such a set is skipped."""
+    try:
+        return linear_trilateration(ref_xy, ranges_mm)
+    except EstimationError:
+        return np.full(2, np.nan)
+
+
 # --------------------------------------------------------------------------- bounds
 
 

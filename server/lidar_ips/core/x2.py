@@ -883,6 +883,35 @@ class Revolution:
     reported_freq_hz: float
     measured_freq_hz: float
 
+    def to_state(self) -> dict[str, Any]:
+        """JSON-safe and exact (floats round-trip through JSON by their repr)."""
+        nan = math.isnan
+        return {
+            "index": self.index,
+            "complete": self.complete,
+            "t_start_s": None if nan(self.t_start_s) else self.t_start_s,
+            "t_s": self.t_s.tolist(),
+            "angle_deg": self.angle_deg.tolist(),
+            "distance_mm": self.distance_mm.tolist(),
+            "reported_freq_hz": None if nan(self.reported_freq_hz) else self.reported_freq_hz,
+            "measured_freq_hz": None if nan(self.measured_freq_hz) else self.measured_freq_hz,
+        }
+
+    @classmethod
+    def from_state(cls, d: dict[str, Any]) -> Revolution:
+        def num(v: Any) -> float:
+            return math.nan if v is None else float(v)
+
+        t = np.asarray(d["t_s"], np.float64)
+        angle = np.asarray(d["angle_deg"], np.float64)
+        dist = np.asarray(d["distance_mm"], np.float64)
+        if not t.ndim == angle.ndim == dist.ndim == 1 or not t.size == angle.size == dist.size:
+            raise ValueError("a revolution's sample arrays differ in length")
+        return cls(
+            int(d["index"]), bool(d["complete"]), num(d["t_start_s"]), t, angle, dist,
+            num(d["reported_freq_hz"]), num(d["measured_freq_hz"]),
+        )  # fmt: skip
+
     @property
     def valid(self) -> BOOL:
         return self.distance_mm > 0
