@@ -20,9 +20,10 @@ from lidar_ips.core.calibration import (
     WalkEpoch,
     calibrate,
 )
-from lidar_ips.core.engine import ENGINE_EXTRACTION, EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import ENGINE_EXTRACTION, EngineConfig, PositioningEngine
 from lidar_ips.core.extraction import PosePrior, ReferenceMap, extract_widening
 from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler
 from lidar_ips.errors import CalibrationError

@@ -18,12 +18,12 @@ from hypothesis import strategies as st
 from lidar_ips.core.engine import (
     EngineBatchError,
     EngineConfig,
-    PoseRecord,
     PositioningEngine,
     _deskewed,
     process_revolutions,
 )
 from lidar_ips.core.extraction import serve
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.site import NodeConfig, Site
 from lidar_ips.core.wall_motion import WallMotionConfig
 from lidar_ips.core.x2 import PacketBatch, Revolution, RevolutionAssembler, StreamDecoder

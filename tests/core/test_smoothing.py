@@ -12,9 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine, Quality
+from lidar_ips.core.engine import EngineConfig, PositioningEngine
 from lidar_ips.core.metrics import along_cross_track
 from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.poses import PoseRecord, Quality
 from lidar_ips.core.smoothing import _fuse, _segments, smooth_track
 from lidar_ips.core.tracking import Tracker
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder

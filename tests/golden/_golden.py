@@ -33,7 +33,8 @@ from typing import Any, Literal
 
 from lidar_ips.calibration_document import calibration_for_site, load_calibration
 from lidar_ips.core.calibration import calibrate
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import EngineConfig, PositioningEngine
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.ingest.replay import Replay
 from lidar_ips.site_document import load_site
 

@@ -6,7 +6,8 @@ import asyncio
 import threading
 from functools import cache
 
-from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.engine import PositioningEngine
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.ingest.engine_pool import (
     HOLD_MAX_BYTES,

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from lidar_ips.core.capture import Record, decode_records, encode_records
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import EngineConfig, PositioningEngine
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.site import Site
 from lidar_ips.core.x2 import MIN_REVOLUTION_SAMPLES, encode_packet, ring_start_packet
 from lidar_ips.errors import NoPacketsError

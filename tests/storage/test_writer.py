@@ -10,8 +10,8 @@ import pytest
 from _storage_db import Sessions, run_db
 from sqlalchemy import func, select
 
-from lidar_ips.core.engine import PoseRecord
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.errors import StorageError
 from lidar_ips.storage import migrate
 from lidar_ips.storage import repository as repo

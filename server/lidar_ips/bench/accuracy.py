@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration, calibrate
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import EngineConfig, PositioningEngine
 from lidar_ips.core.metrics import (
     ErrorSummary,
     along_cross_track,
@@ -39,6 +39,7 @@ from lidar_ips.core.metrics import (
     errors_mm,
     summarise,
 )
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.site import Site
 from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm
 from lidar_ips.core.x2 import PacketBatch, StreamDecoder

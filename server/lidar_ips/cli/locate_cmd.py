@@ -22,7 +22,8 @@ from lidar_ips.cli.args import (
     progress,
 )
 from lidar_ips.core.calibration import Calibration
-from lidar_ips.core.engine import EngineConfig, PoseRecord, PositioningEngine
+from lidar_ips.core.engine import EngineConfig, PositioningEngine
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.errors import UsageError
 from lidar_ips.ingest.replay import Replay
 from lidar_ips.outputs import STDIO_PATH, OutputSet, check_outputs

@@ -60,6 +60,7 @@ from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
 from lidar_ips.core.limits import MIN_REFERENCE_POINTS
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
+from lidar_ips.core.poses import PoseRecord, Quality
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site, distance_outside_polygon
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
@@ -79,12 +80,6 @@ F64 = npt.NDArray[np.float64]
 
 Method = Literal["ours", "paper"]
 STATE_VERSION = 1
-
-Quality = Literal["ok", "degraded", "coasting", "acquiring", "reinit"]
-"""``ok``: >= 3 references fused this revolution; ``degraded``: 1-2 (the track carries the
-rest); ``coasting``: none (pure prediction); ``acquiring``: no fix yet (x, y NaN);
-``reinit``: this revolution (re)started the track."""
-
 
 SITE_MARGIN_MM = 500.0
 """How far outside the site's outline a published pose may lie (mm): the outline is traced
@@ -252,38 +247,6 @@ class EngineConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise EstimationError(f"EngineConfig.{name} must be an integer >= 1, got {v!r}")
-
-
-@dataclass(frozen=True)
-class PoseRecord:
-    """One published pose. ``cov`` (2, 2) mm^2; ``sigma_mm`` the 1-sigma semi-major axis;
-    ``refs_used`` reference ids fused this revolution; ``residual_rms_mm`` RMS of the range
-    innovations (ours) or trilateration residuals (paper); ``statuses`` why other references
-    were not used."""
-
-    t_s: float
-    x_mm: float
-    y_mm: float
-    heading_deg: float
-    sigma_mm: float
-    cov: F64
-    refs_used: tuple[str, ...]
-    residual_rms_mm: float
-    quality: Quality
-    revolution: int
-    statuses: tuple[ReferenceStatus, ...] = ()
-    observations: tuple[RangeObservation, ...] = ()
-    """The raw (uncorrected) observations fused this revolution (calibration uses them)."""
-    velocity: WallVelocity | None = None
-    """The velocity measured from the walls and fused this revolution (the smoother fuses it
-    too), or None."""
-    smoothed: bool = False
-    """True for a pose of the offline smoother (:meth:`PositioningEngine.smooth`), which used
-    data after ``t_s`` too: not what a live engine could have published at ``t_s``."""
-
-    @property
-    def has_fix(self) -> bool:
-        return math.isfinite(self.x_mm) and math.isfinite(self.y_mm)
 
 
 def _nan_cov() -> F64:

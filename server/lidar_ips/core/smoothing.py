@@ -35,16 +35,13 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.tracking import Tracker, TrackerConfig
-
-if TYPE_CHECKING:  # the engine imports this module (PositioningEngine.range_model)
-    from lidar_ips.core.engine import PoseRecord
 
 F64 = npt.NDArray[np.float64]
 

@@ -46,8 +46,9 @@ import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.capture import RecordClock
-from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.engine import PositioningEngine
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.x2 import DecodeStats, StreamDecoder
 from lidar_ips.errors import LidarIpsError
 from lidar_ips.protocol import ring_start_indices

@@ -39,7 +39,8 @@ import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.capture import encode_record
-from lidar_ips.core.engine import PoseRecord, PositioningEngine
+from lidar_ips.core.engine import PositioningEngine
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.site import Site
 from lidar_ips.errors import EstimationError
 from lidar_ips.ingest.clock import ClockFit

@@ -253,7 +253,7 @@ class ApiKeyRow(Base):
 
 
 class PoseRow(Base):
-    """One published pose per revolution (``lidar_ips.core.engine.PoseRecord``).
+    """One published pose per revolution (``lidar_ips.core.poses.PoseRecord``).
 
     ``t_us``: gateway time, µs since the epoch (UTC); ``node_t_s`` the node clock's.
     Position NULL while acquiring. ``cov_*``: the 2 x 2 position covariance, mm².
@@ -281,7 +281,7 @@ class PoseRow(Base):
     residual_rms_mm: Mapped[float | None] = mapped_column(Float)
     refs_used: Mapped[list[Any]] = mapped_column(JSON)
     quality: Mapped[str] = mapped_column(String(16))
-    """ok, degraded, coasting, acquiring or reinit (``lidar_ips.core.engine.Quality``)."""
+    """ok, degraded, coasting, acquiring or reinit (``lidar_ips.core.poses.Quality``)."""
 
 
 class RangeMeasurementRow(Base):

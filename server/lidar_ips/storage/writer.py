@@ -48,7 +48,7 @@ import numpy.typing as npt
 from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
-from lidar_ips.core.engine import PoseRecord
+from lidar_ips.core.poses import PoseRecord
 from lidar_ips.errors import StorageError
 from lidar_ips.storage.models import Base, PoseRow, RangeMeasurementRow, utcnow
 from lidar_ips.storage.repository import checkpoint_upsert, finite_or_none
