@@ -1,18 +1,29 @@
 """Tests of lidar_ips.core.rpum: the paper's RPUM and our observable online updater.
 
-Synthetic installations as in tests/core/test_calibration.py (research/accuracy.md §1 noise
-law, survey N(0, 30), C bias U(20, 60), +-3 mm marks), generated here so the file stands alone.
+The installations come from tests/core/_installation.py (research/accuracy.md §1's draw), as
+the calibration's tests do.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from _installation import (
+    MARKS,
+    REV_S,
+    BiasFn,
+    F,
+    Truth,
+    loop_path,
+    make_site,
+    make_truth,
+    measure,
+    point_captures,
+    standing,
+)
 
 from lidar_ips.core.calibration import (
     Calibration,
@@ -31,72 +42,12 @@ from lidar_ips.core.rpum import (
     chi2_quantile,
     chi2_sf,
 )
-from lidar_ips.core.site import ReferencePoint, Site
+from lidar_ips.core.site import Site
 from lidar_ips.core.trilateration import linear_trilateration, linear_trilateration_or_nan
 from lidar_ips.errors import EstimationError
 
-F = np.ndarray
-SURVEY = {"A": (0.0, 1406.0), "B": (2536.0, 7647.0), "C": (5970.0, 1406.0)}
 FOURTH = {"E": (0.0, 4300.0)}  # accuracy.md §2: the best 4th spot, left wall
-MARKS = {"N": (1764.0, 3035.0), "L": (3394.0, 3092.0), "G": (3352.0, 4433.0), "H": (1748.0, 4411.0)}
-REV_S = 1.0 / 6.0
 B_MOVE = np.array([30.0, -40.0])  # 50 mm
-
-
-@dataclass
-class Truth:
-    ref_xy: F
-    bias: F
-    scale: float
-
-
-BiasFn = Callable[[int, F], float]
-
-
-def standing(xy: F) -> Callable[[float], F]:
-    """The trajectory of a node standing still at ``xy``."""
-    return lambda t: xy
-
-
-def make_site(extra: dict[str, tuple[float, float]] | None = None) -> Site:
-    refs = dict(SURVEY)
-    refs.update(extra or {})
-    return Site("room209", tuple(ReferencePoint(k, x, y) for k, (x, y) in refs.items()))
-
-
-def make_truth(site: Site, rng: np.random.Generator) -> Truth:
-    n = len(site.reference_points)
-    bias = rng.uniform(-10.0, 10.0, n)
-    bias[2] = rng.uniform(20.0, 60.0)
-    return Truth(site.ref_xy() + rng.normal(0.0, 30.0, (n, 2)), bias, float(rng.normal(0, 0.002)))
-
-
-def measure(
-    truth: Truth,
-    pos: Callable[[float], F],
-    t0: float,
-    n_rev: int,
-    rng: np.random.Generator,
-    *,
-    bias_fn: BiasFn | None = None,
-    noise: bool = True,
-) -> list[list[RangeObservation]]:
-    n = truth.ref_xy.shape[0]
-    revs = []
-    for k in range(n_rev):
-        obs = []
-        for i in range(n):
-            dx, dy = truth.ref_xy[i] - np.array([2600.0, 3700.0])
-            t = t0 + (k + (math.atan2(dy, dx) / (2 * math.pi)) % 1.0) * REV_S
-            x = pos(t)
-            d = float(np.hypot(*(x - truth.ref_xy[i])))
-            sg = math.sqrt(4.0 + (0.5 * (d / 1000.0) ** 2) ** 2)
-            r = (1.0 + truth.scale) * d + truth.bias[i] + (bias_fn(i, x) if bias_fn else 0.0)
-            if noise:
-                r = round((r + rng.normal(0.0, sg)) * 4.0) / 4.0
-            obs.append(RangeObservation(i, t, r, 0.0, sg, 0.5, 5, 1.0))
-        revs.append(obs)
-    return revs
 
 
 def captures(
@@ -106,43 +57,7 @@ def captures(
     n_rev: int = 18,
     bias_fn: BiasFn | None = None,
 ) -> list[PointCapture]:
-    out = []
-    for j, (pid, mk) in enumerate(marks.items()):
-        xy = np.array(mk) + rng.normal(0.0, 3.0, 2)
-        revs = measure(truth, standing(xy), 10.0 * j, n_rev, rng, bias_fn=bias_fn)
-        out.append(PointCapture(pid, mk[0], mk[1], tuple(o for r in revs for o in r)))
-    return out
-
-
-def loop(speed: float = 1000.0) -> tuple[Callable[[float], F], float]:
-    """Rectangle 1500..3650 x 2800..4650 with 400 mm corner radius, constant speed."""
-    x0, x1, y0, y1, rad = 1500.0, 3650.0, 2800.0, 4650.0, 400.0
-    lx, ly, arc = x1 - x0 - 2 * rad, y1 - y0 - 2 * rad, math.pi * rad / 2
-    segs: list[tuple[str, tuple[float, float], float, float, float]] = [
-        ("L", (x0 + rad, y0), 1.0, 0.0, lx),
-        ("A", (x1 - rad, y0 + rad), -math.pi / 2, 0.0, arc),
-        ("L", (x1, y0 + rad), 0.0, 1.0, ly),
-        ("A", (x1 - rad, y1 - rad), 0.0, 0.0, arc),
-        ("L", (x1 - rad, y1), -1.0, 0.0, lx),
-        ("A", (x0 + rad, y1 - rad), math.pi / 2, 0.0, arc),
-        ("L", (x0, y1 - rad), 0.0, -1.0, ly),
-        ("A", (x0 + rad, y0 + rad), math.pi, 0.0, arc),
-    ]
-    perimeter = 2 * lx + 2 * ly + 4 * arc
-
-    def pos(t: float) -> F:
-        s = (t * speed) % perimeter
-        for kind, (ax, ay), p, q, length in segs:
-            if s <= length:
-                if kind == "L":
-                    return np.array([ax + p * s, ay + q * s])
-                return np.array(
-                    [ax + rad * math.cos(p + s / rad), ay + rad * math.sin(p + s / rad)]
-                )
-            s -= length
-        return np.array([x0 + rad, y0])
-
-    return pos, perimeter / speed
+    return point_captures(truth, rng, n_rev=n_rev, marks=marks, bias_fn=bias_fn)[0]
 
 
 def calibrated(
@@ -151,7 +66,7 @@ def calibrated(
     rng = np.random.default_rng(seed)
     site = make_site(extra)
     truth = make_truth(site, rng)
-    pos, period = loop()
+    pos, period = loop_path()
     revs = measure(truth, lambda t: pos(t - 100.0), 100.0, int(period / REV_S), rng)
     walk = WalkCapture(tuple(WalkEpoch(tuple(r)) for r in revs))
     return site, truth, calibrate(site, captures(truth, rng), [walk])
@@ -194,7 +109,7 @@ def run_walk(
 ) -> list[tuple[int, ReferenceEvent]]:
     """Walk ``loops`` loops at 1 m/s feeding the updater (and optionally the paper's RPUM)."""
     rng = np.random.default_rng(1000 + seed)
-    pos, period = loop()
+    pos, period = loop_path()
     events = []
     for k, obs in enumerate(
         measure(truth, lambda t: pos(t - 500.0), 500.0, int(loops * period / REV_S), rng)
@@ -317,7 +232,7 @@ def test_paper_rpum_moving_average_update_moves_references_without_observing_the
         truth.ref_xy[2] += [-40.0, 30.0]
         on = PaperRPUM(site.ref_xy(), None, alpha=1.0, window=10)
         off = PaperRPUM(site.ref_xy(), None, alpha=1.0, update_references=False)
-        pos, period = loop(300.0)
+        pos, period = loop_path(300.0)
         for obs in measure(truth, pos, 0.0, int(2 * period / REV_S), rng):
             r = np.array([o.range_mm for o in obs])
             t = float(np.mean([o.t_s for o in obs]))
