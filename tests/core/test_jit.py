@@ -106,11 +106,9 @@ def test_warm_up_in_process_reports_every_kernel() -> None:
     else:
         assert hows <= {"compiled", "cached", "in caller"}
         assert all(k.signatures >= 1 for k in done.kernels if k.how != "in caller")
-    assert {name for name, _ in done.case_seconds} == {
-        "lidar_ips.core.extraction._warm_template_pass",
-        "lidar_ips.core.site._warm_distance_outside",
-        "lidar_ips.core.wall_motion._warm_wall_velocity",
-    }
+    # Every kernel module has a warm-up case, and every kernel was compiled by one.
+    assert {name.rsplit(".", 1)[0] for name, _ in done.case_seconds} == set(_jit.KERNEL_MODULES)
+    assert "lidar_ips.core.consistency._warm" in {name for name, _ in done.case_seconds}
     assert done.total_s >= sum(s for _, s in done.case_seconds)
 
 

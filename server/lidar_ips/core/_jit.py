@@ -45,6 +45,7 @@ CACHE_ENV = "LIDAR_IPS_CACHE_DIR"
 """The environment variable naming the kernels' cache folder."""
 
 KERNEL_MODULES: tuple[str, ...] = (
+    "lidar_ips.core.consistency",
     "lidar_ips.core.extraction",
     "lidar_ips.core.site",
     "lidar_ips.core.wall_motion",

@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration
+from lidar_ips.core.consistency import bearing_scores, range_scores
 from lidar_ips.core.extraction import (
     DEFAULT_CONFIG as DEFAULT_EXTRACTION,
 )
@@ -1106,16 +1107,11 @@ class PositioningEngine:
     def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one range to drop, or None (all consistent).
 
-        Linearised at the walking model's prediction ``x0`` (cov ``P0``, scaled by
-        ``consistency_prior_scale``^2) at the mean observation time
-        ``t0``, each range de-skewed by the predicted velocity ``v``: ``r_i ~ h_i(x0 + v dt_i)
-        + H_i (x - x0)``, noise ``R_i = sigma_i^2 + dt_i^2 H_i V H_i'`` (``V`` the velocity
-        covariance). Leave-one-out: the fix from the prior and the other ranges,
-        ``A_i = P0^-1 + sum_{j != i} H_j' H_j / R_j``, ``dx_i = A_i^-1 sum_{j != i} H_j' nu_j /
-        R_j``, predicts range ``i`` with residual ``e_i = nu_i - H_i dx_i`` and variance
-        ``R_i + H_i A_i^-1 H_i'``; ``z_i^2`` is the chi-square drop from removing ``i``
-        (Kay 1993, ch. 8). With three ranges and the prior there are three redundant
-        equations, so one wrong surface is singled out even when the prior is loose.
+        Linearised at the walking model's prediction (its covariance scaled by
+        ``consistency_prior_scale``^2) at the mean observation time, each range de-skewed by
+        the predicted velocity; leave-one-out scores :func:`consistency.range_scores`. With
+        three ranges and the prior there are three redundant equations, so one wrong
+        surface is singled out even when the prior is loose.
         """
         n = len(obs)
         if n < 3:
@@ -1124,69 +1120,40 @@ class PositioningEngine:
         t0 = max(sum(o.t_s for o in obs) / n, tr.time_s)
         # The walking model: the stationary one dominates the mixture until a start is seen.
         m4, p4 = tr.predict_model(t0, _WALKING)
-        xy0 = m4[:2]
-        v = m4[2:]
-        p0 = p4[:2, :2]
-        vc = p4[2:, 2:]
-        dt = np.array([o.t_s - t0 for o in obs])
-        idx = [o.ref_index for o in obs]
-        pos = xy0[None, :] + dt[:, None] * v[None, :]
-        d = pos - ref[idx]
-        h = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)
-        H = d / h[:, None]
-        rng = np.array([self._correct(o, pos[k]) for k, o in enumerate(obs)])
-        nu = rng - h
-        sig = np.array([o.sigma_mm for o in obs])
+        x0, y0, vx, vy = (float(v) for v in m4)
+        dt, dx, dy, rng = [], [], [], []
+        for o in obs:
+            t = o.t_s - t0
+            pos = np.array([x0 + t * vx, y0 + t * vy])
+            dt.append(t)
+            dx.append(pos[0] - ref[o.ref_index, 0])
+            dy.append(pos[1] - ref[o.ref_index, 1])
+            rng.append(self._correct(o, pos))
         # Without the calibration the surveyed points are off by ~30 mm: ranges disagree by
         # that much with every revolution, which is the map, not a wrong surface.
         map_var = 0.0 if self.config.use_ec else self.config.survey_sigma_mm**2
-        R = sig**2 + map_var + dt**2 * np.einsum("ni,ij,nj->n", H, vc, H)
         k2 = self.config.consistency_prior_scale**2
-        q11, q12, q22 = float(p0[0, 0]) * k2, float(p0[0, 1]) * k2, float(p0[1, 1]) * k2
-        qdet = q11 * q22 - q12 * q12
-        if not qdet > 0.0:
+        z = range_scores(
+            np.array(dt), np.array(dx), np.array(dy), np.array(rng),
+            np.array([o.sigma_mm for o in obs]), map_var,
+            float(p4[2, 2]), float(p4[2, 3]), float(p4[3, 3]),
+            float(p4[0, 0]) * k2, float(p4[0, 1]) * k2, float(p4[1, 1]) * k2,
+        )  # fmt: skip
+        if z.size == 0:
             return None
-        info0 = np.array([[q22 / qdet, -q12 / qdet], [-q12 / qdet, q11 / qdet]])
-        w = H / R[:, None]
-        info_all = info0 + H.T @ w
-        b_all = w.T @ nu
-        # Leave-one-out with closed-form 2 x 2 inverses (numpy's inv costs ~10 us a call).
-        a11, a12, a22 = float(info_all[0, 0]), float(info_all[0, 1]), float(info_all[1, 1])
-        b1, b2 = float(b_all[0]), float(b_all[1])
-        z = np.zeros(n)
-        for i in range(n):
-            hx, hy = float(H[i, 0]), float(H[i, 1])
-            wx, wy = float(w[i, 0]), float(w[i, 1])
-            c11, c12, c22 = a11 - hx * wx, a12 - hx * wy, a22 - hy * wy
-            det = c11 * c22 - c12 * c12
-            if not det > 0.0:
-                return None
-            e1, e2 = b1 - wx * float(nu[i]), b2 - wy * float(nu[i])
-            dx = (c22 * e1 - c12 * e2) / det
-            dy = (c11 * e2 - c12 * e1) / det
-            res = float(nu[i]) - (hx * dx + hy * dy)
-            var = float(R[i]) + (c22 * hx * hx - 2.0 * c12 * hx * hy + c11 * hy * hy) / det
-            z[i] = abs(res) / math.sqrt(var)
         worst = int(np.argmax(z))
         return worst if z[worst] > self.config.consistency_z else None
 
     def _inconsistent_bearing(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
         """Index in ``obs`` of the one bearing not to fuse, or None (all consistent).
 
-        Each bearing ``a_i`` (X2 angle) measures the heading at its time: its innovation
-        ``nu_i = a_i + beta_i - psi(t_i)`` (``beta_i`` the room bearing of reference ``i``
-        from the predicted position at ``t_i``; ``psi(t) = psi + omega (t - t0)`` the
-        predicted heading), noise ``s_i = (scale sigma_i)^2 + g_i P g_i'`` (the position's
-        consider noise, as the tracker fuses it). The revolution's bearings share one error
-        of the heading and of its rate, ``x = (d_psi, d_omega)``, with the tracker's
-        covariance of them as the prior: ``nu_i = h_i x + e_i``, ``h_i = (1, t_i - t0)``.
-        Leave-one-out, as for the ranges (:meth:`_inconsistent`): ``A_i = P^-1 + sum_{j != i}
-        h_j' h_j / s_j``, ``x_i = A_i^-1 sum_{j != i} h_j' nu_j / s_j``, ``z_i = |nu_i - h_i
-        x_i| / sqrt(s_i + h_i A_i^-1 h_i')``. A single bearing off by a degree (a plate of two
-        returns picked beside its edge under a prior lagging in a start) otherwise went into
-        the heading filter's turning model as a turn: traced on harness seed 144, the heading
-        then swung by 2 deg and the track lost a reference for two revolutions, 124 mm off. A
-        real turn moves every bearing alike, along ``h_i``."""
+        Each bearing measures the heading at its time; the revolution's bearings share one
+        error of the heading and of its rate, with the tracker's covariance of them as the
+        prior; leave-one-out scores :func:`consistency.bearing_scores`. A single bearing off
+        by a degree (a plate of two returns picked beside its edge under a prior lagging in
+        a start) otherwise went into the heading filter's turning model as a turn: traced on
+        harness seed 144, the heading then swung by 2 deg and the track lost a reference for
+        two revolutions, 124 mm off. A real turn moves every bearing alike."""
         cfg = self.config
         cand = [k for k, o in enumerate(obs) if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg]
         if len(cand) < 2:
@@ -1197,44 +1164,27 @@ class PositioningEngine:
         if hm is None:
             return None
         psi0, omega, ppp, ppw, pww = hm
-        det = ppp * pww - ppw * ppw
-        if not det > 0.0:
-            return None
         e = tr.predict(t0)
-        cxx, cxy, cyy = float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1])
-        # Information of the prior and of all the bearings, 2 x 2 symmetric: (i11, i12, i22).
-        i11, i12, i22 = pww / det, -ppw / det, ppp / det
-        b1 = b2 = 0.0
-        rows: list[tuple[float, float, float]] = []  # (nu, dt, 1 / s)
+        ex, ey = float(e.xy[0]), float(e.xy[1])
+        evx, evy = float(e.velocity_mm_s[0]), float(e.velocity_mm_s[1])
+        dt, dx, dy, angle, sigma = [], [], [], [], []
         for k in cand:
             o = obs[k]
-            dt = o.t_s - t0
-            dx = float(ref[o.ref_index, 0] - e.xy[0] - e.velocity_mm_s[0] * dt)
-            dy = float(ref[o.ref_index, 1] - e.xy[1] - e.velocity_mm_s[1] * dt)
-            d2 = max(dx * dx + dy * dy, 1.0)
-            gx, gy = dy / d2, -dx / d2
-            sig = math.radians(o.sigma_angle_deg * cfg.bearing_sigma_scale)
-            w = 1.0 / (sig * sig + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy)
-            nu = math.remainder(
-                math.radians(o.x2_angle_deg) + math.atan2(dy, dx) - psi0 - omega * dt, math.tau
-            )
-            rows.append((nu, dt, w))
-            i11, i12, i22 = i11 + w, i12 + w * dt, i22 + w * dt * dt
-            b1, b2 = b1 + w * nu, b2 + w * dt * nu
-        worst, z_worst = -1, 0.0
-        for j, (nu, dt, w) in enumerate(rows):
-            a11, a12, a22 = i11 - w, i12 - w * dt, i22 - w * dt * dt
-            da = a11 * a22 - a12 * a12
-            if not da > 0.0:
-                return None
-            c1, c2 = b1 - w * nu, b2 - w * dt * nu
-            x1 = (a22 * c1 - a12 * c2) / da
-            x2 = (a11 * c2 - a12 * c1) / da
-            var = 1.0 / w + (a22 - 2.0 * a12 * dt + a11 * dt * dt) / da
-            z = abs(nu - x1 - dt * x2) / math.sqrt(var)
-            if z > z_worst:
-                worst, z_worst = j, z
-        return cand[worst] if z_worst > cfg.bearing_consistency_z else None
+            t = o.t_s - t0
+            dt.append(t)
+            dx.append(float(ref[o.ref_index, 0]) - ex - evx * t)
+            dy.append(float(ref[o.ref_index, 1]) - ey - evy * t)
+            angle.append(math.radians(o.x2_angle_deg))
+            sigma.append(math.radians(o.sigma_angle_deg * cfg.bearing_sigma_scale))
+        z = bearing_scores(
+            np.array(dt), np.array(dx), np.array(dy), np.array(angle), np.array(sigma),
+            float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1]),
+            psi0, omega, ppp, ppw, pww,
+        )  # fmt: skip
+        if z.size == 0:
+            return None
+        worst = int(np.argmax(z))
+        return cand[worst] if z[worst] > cfg.bearing_consistency_z else None
 
     # ------------------------------------------------------------------ paper
 
