@@ -7,11 +7,14 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
+from _naive_localisation import naive_nearest, naive_refine
 from _scan_synth import TEST_POINTS, paper_scene, synth_revolutions
 
 from lidar_ips.core.extraction import PosePrior
 from lidar_ips.core.localisation import (
     LocalisationConfig,
+    _refine,
+    _WallIndex,
     estimate_heading,
     localise,
     rotation_rate,
@@ -175,3 +178,59 @@ def test_rotation_rate_without_returns_is_unknown() -> None:
     empty = Revolution(0, True, 0.0, np.zeros(0), np.zeros(0), np.zeros(0), 6.0, 6.0)
     later = Revolution(1, True, 0.2, np.array([0.2]), np.array([10.0]), np.array([0.0]), 6.0, 6.0)
     assert rotation_rate(empty, later) is None
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+def _l_room() -> np.ndarray:
+    """An L-shaped room (6 walls), mm."""
+    c = np.array([[0, 0], [6000, 0], [6000, 3000], [3000, 3000], [3000, 5000], [0, 5000]], float)
+    return np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+
+
+@pytest.mark.kernel
+def test_nearest_wall_kernel_matches_the_numpy_oracle() -> None:
+    walls = _l_room()
+    index = _WallIndex.build(walls)
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-1500.0, 7500.0, (4000, 2))
+    pts[:6] = walls[:, 0]  # on the corners: equal distances to two walls
+    dist, vec, wall = index.nearest(pts)
+    want = naive_nearest(index, pts)
+    np.testing.assert_allclose(dist, want[0], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(vec, want[1], rtol=1e-12, atol=1e-9)
+    assert np.array_equal(wall, want[2])
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize("seed", range(6))
+def test_refinement_kernel_matches_the_numpy_oracle(seed: int) -> None:
+    """Returns of the L room from a pose, refined from a start 80 mm and 2 deg off."""
+    walls = _l_room()
+    index = _WallIndex.build(walls)
+    rng = np.random.default_rng(seed)
+    x, y, th = 1500.0 + rng.uniform(-300, 300), 1500.0 + rng.uniform(-300, 300), 0.3
+    # Ray-cast 400 beams to the walls (plus noise and a few clutter returns).
+    phi = np.linspace(0.0, 2.0 * math.pi, 400, endpoint=False)
+    d = np.full(phi.size, np.inf)
+    for (ax, ay), (bx, by) in walls:
+        ex, ey = bx - ax, by - ay
+        ux, uy = np.cos(phi), np.sin(phi)
+        den = ux * ey - uy * ex
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((ax - x) * ey - (ay - y) * ex) / den
+            s = ((ax - x) * uy - (ay - y) * ux) / den
+        hit = (t > 0) & (s >= 0) & (s <= 1)
+        d = np.where(hit, np.minimum(d, t), d)
+    d += rng.normal(0.0, 5.0, d.size)
+    d[rng.choice(d.size, 20, replace=False)] *= 0.6  # clutter in front of the walls
+    q = np.stack([d * np.cos(phi - th), d * np.sin(phi - th)], axis=1)
+    start = (x + 60.0, y - 50.0, th + math.radians(2.0))
+    cfg = LocalisationConfig()
+    got = _refine(q, walls, start[0], start[1], math.degrees(start[2]), cfg=cfg)
+    taus = [300.0, 200.0, 120.0, cfg.fine_tau_mm, cfg.fine_tau_mm, cfg.fine_tau_mm]
+    wx, wy, wth, _ = naive_refine(index, q, *start, taus, cfg.wall_sigma_mm)
+    assert got.x == pytest.approx(wx, abs=1e-6) and got.y == pytest.approx(wy, abs=1e-6)
+    assert got.heading_deg == pytest.approx(math.degrees(wth) % 360.0, abs=1e-7)
+    assert math.hypot(got.x - x, got.y - y) < 5.0  # and it found the pose

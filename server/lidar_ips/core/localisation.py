@@ -51,6 +51,7 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.core.extraction import (
     ExtractionConfig,
     PosePrior,
@@ -277,21 +278,66 @@ class _WallIndex:
 
     def nearest(self, points: F64) -> tuple[F64, F64, npt.NDArray[np.intp]]:
         """Per point (m, 2): distance (m,), vector from its nearest wall point (m, 2), wall
-        index (m,); exact within ``_INDEX_REACH_MM``."""
-        nx, ny = self.shape
-        i = np.floor((points[:, 0] - self.origin[0]) / _INDEX_CELL_MM)
-        j = np.floor((points[:, 1] - self.origin[1]) / _INDEX_CELL_MM)
-        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-        c = np.where(inside, i * ny + j, nx * ny).astype(np.intp)
-        cand = self.table[c]  # (m, K)
-        rel = points[:, None, :] - self.a[cand]
-        ec = self.e[cand]
-        t = np.clip(np.einsum("mkj,mkj->mk", rel, ec) / self.ee[cand], 0.0, 1.0)
-        diff = rel - t[..., None] * ec
-        d2 = np.einsum("mkj,mkj->mk", diff, diff)
-        k = np.argmin(d2, axis=1)
-        rows = np.arange(points.shape[0])
-        return np.sqrt(d2[rows, k]), diff[rows, k], cand[rows, k]
+        index (m,); exact within ``_INDEX_REACH_MM`` (:func:`_nearest_walls`)."""
+        m = points.shape[0]
+        dist, vec, wall = np.empty(m), np.empty((m, 2)), np.empty(m, np.intp)
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        _nearest_walls(pts, *self.origin, *self.shape, self.table, self.a, self.e, self.ee,
+                       dist, vec, wall)  # fmt: skip
+        return dist, vec, wall
+
+
+@kernel
+def _nearest_walls(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    points: F64,
+    ox: float,
+    oy: float,
+    nx: int,
+    ny: int,
+    table: npt.NDArray[np.intp],
+    a: F64,
+    e: F64,
+    ee: F64,
+    dist: F64,
+    vec: F64,
+    wall: npt.NDArray[np.intp],
+) -> None:
+    """For each point ``p`` (m, 2), room frame, mm: the nearest of the walls listed in its
+    cell of ``table`` (cells of ``_INDEX_CELL_MM`` from ``(ox, oy)``, ``nx`` by ``ny``; the
+    last row for points outside). Wall ``k`` is the segment ``a_k + t e_k``, ``t`` in [0, 1]
+    (``ee_k = |e_k|^2``); the closest point is at ``t = clip((p - a_k) . e_k / ee_k, 0, 1)``.
+    Writes the distance ``dist`` (m,), the vector from that point to ``p`` ``vec`` (m, 2) and
+    the wall's index ``wall`` (m,) (the first of equal distances)."""
+    width = table.shape[1]
+    for n in range(points.shape[0]):
+        px = points[n, 0]
+        py = points[n, 1]
+        i = math.floor((px - ox) / _INDEX_CELL_MM)
+        j = math.floor((py - oy) / _INDEX_CELL_MM)
+        c = nx * ny
+        if 0 <= i < nx and 0 <= j < ny:
+            c = i * ny + j
+        best = np.inf
+        bx = by = 0.0
+        bk = table[c, 0]
+        for col in range(width):
+            k = table[c, col]
+            rx = px - a[k, 0]
+            ry = py - a[k, 1]
+            t = (rx * e[k, 0] + ry * e[k, 1]) / ee[k]
+            t = min(max(t, 0.0), 1.0)
+            dx = rx - t * e[k, 0]
+            dy = ry - t * e[k, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best = d2
+                bx = dx
+                by = dy
+                bk = k
+        dist[n] = math.sqrt(best)
+        vec[n, 0] = bx
+        vec[n, 1] = by
+        wall[n] = bk
 
 
 _INDEX_CACHE: dict[bytes, _WallIndex] = {}
@@ -477,6 +523,11 @@ class _Refined:
     cov: F64
 
 
+_REFINE_TAUS_MM = (300.0, 200.0, 120.0)
+"""The first rejection distances of :func:`_refine`'s annealing (then ``fine_tau_mm``)."""
+_REFINE_ITERATIONS = 14
+
+
 def _refine(
     q: F64,
     walls: F64,
@@ -487,41 +538,19 @@ def _refine(
     cfg: LocalisationConfig,
     fixed_xy: bool = False,
 ) -> _Refined:
-    """Robust point-to-wall Gauss-Newton over (x, y, heading) (or heading only)."""
+    """Robust point-to-wall Gauss-Newton over (x, y, heading) (or heading only):
+    :func:`_refine_pose`, then the fit's chi-square, rms and covariance."""
     index = _wall_index(walls)
-    e = index.e
-    ee = index.ee
-    th = math.radians(heading_deg)
     sw = cfg.wall_sigma_mm
-    taus = [300.0, 200.0, 120.0, cfg.fine_tau_mm, cfg.fine_tau_mm, cfg.fine_tau_mm]
-    H = np.eye(3)
-    r = np.zeros(q.shape[0])
-    w = np.zeros(q.shape[0])
-    for it in range(14):
-        tau = taus[min(it, len(taus) - 1)]
-        c, s = math.cos(th), math.sin(th)
-        rx = c * q[:, 0] - s * q[:, 1]
-        ry = s * q[:, 0] + c * q[:, 1]
-        p = np.stack([x + rx, y + ry], axis=1)
-        # Nearest wall of each return among the walls near it (exact within the widest tau).
-        r, vec, j = index.nearest(p)
-        # Gradient of the distance: along vec; on the wall itself, the wall's normal.
-        ej = e[j]
-        nrm = np.stack([-ej[:, 1], ej[:, 0]], axis=1) / np.sqrt(ee[j])[:, None]
-        nrm *= np.sign(np.einsum("ij,ij->i", nrm, vec) + 1e-300)[:, None]
-        g = np.where((r > 1e-9)[:, None], vec / np.maximum(r, 1e-12)[:, None], nrm)
-        J = np.stack([g[:, 0], g[:, 1], (-ry * g[:, 0] + rx * g[:, 1])], axis=1)
-        # Huber weights (k = 1.5 sigma), returns beyond tau rejected (targets, clutter).
-        w = np.where(r > tau, 0.0, np.minimum(1.0, 1.5 * sw / np.maximum(r, 1e-9)))
-        Jw = J * w[:, None]
-        H = Jw.T @ J + np.diag([1e-9, 1e-9, 1e-3])
-        grad = Jw.T @ r
-        step = np.array([0.0, 0.0, -grad[2] / H[2, 2]]) if fixed_xy else -np.linalg.solve(H, grad)
-        x += float(step[0])
-        y += float(step[1])
-        th += float(step[2])
-        if it >= len(taus) and abs(step[0]) < 0.05 and abs(step[1]) < 0.05 and abs(step[2]) < 1e-6:
-            break
+    taus = np.array([*_REFINE_TAUS_MM, *(cfg.fine_tau_mm,) * 3])
+    pose = np.array([x, y, math.radians(heading_deg)])
+    H = np.empty((3, 3))
+    r = np.empty(q.shape[0])
+    w = np.empty(q.shape[0])
+    qc = np.ascontiguousarray(q, dtype=np.float64)
+    _refine_pose(qc, pose, taus, sw, fixed_xy, *index.origin, *index.shape, index.table,
+                 index.a, index.e, index.ee, H, r, w)  # fmt: skip
+    x, y, th = (float(v) for v in pose)
     used = w > 0
     n_used = max(int(np.count_nonzero(used)), 1)
     chi2 = float(np.sum(np.minimum(r / sw, cfg.fine_tau_mm / sw) ** 2))
@@ -536,6 +565,125 @@ def _refine(
     to_deg = np.diag([1.0, 1.0, 180.0 / math.pi])
     cov = to_deg @ cov @ to_deg
     return _Refined(x, y, math.degrees(th) % 360.0, chi2, rms, n_used / q.shape[0], cov)
+
+
+@kernel
+def _refine_pose(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    q: F64,
+    pose: F64,
+    taus: F64,
+    sw: float,
+    fixed_xy: bool,
+    ox: float,
+    oy: float,
+    nx: int,
+    ny: int,
+    table: npt.NDArray[np.intp],
+    a: F64,
+    e: F64,
+    ee: F64,
+    H: F64,
+    r: F64,
+    w: F64,
+) -> None:
+    """Gauss-Newton on point-to-wall distances (Censi, ICRA 2008), in place on ``pose``.
+
+    ``q`` (m, 2): returns in the sensor frame (mm); ``pose`` (3,): x, y (mm, room frame) and
+    heading (rad), updated. Each iteration rotates the returns by the heading, finds each
+    one's nearest wall (:func:`_nearest_walls`: distance ``r_i``, gradient ``g_i`` along the
+    vector from the wall, the wall's normal on the wall itself), and solves ``H dx = -J' W r``
+    with ``J_i = (g_x, g_y, -ry g_x + rx g_y)``, Huber weights ``w_i = min(1, 1.5 sw / r_i)``
+    and 0 beyond the iteration's ``tau`` (``taus``, then its last; returns at targets and
+    clutter), ``H = J' W J + diag(1e-9, 1e-9, 1e-3)`` (a 3x3 solve by elimination with
+    partial pivoting). ``fixed_xy``: the heading only, ``dth = -grad_3 / H_33``. Stops after
+    :data:`_REFINE_ITERATIONS`, or once past the annealing when the step is below 0.05 mm and
+    1e-6 rad. Leaves the last iteration's ``H`` (3, 3), distances ``r`` and weights ``w``.
+    """
+    m = q.shape[0]
+    n_taus = taus.size
+    dist = np.empty(m)
+    vec = np.empty((m, 2))
+    wall = np.empty(m, np.intp)
+    pts = np.empty((m, 2))
+    rx = np.empty(m)
+    ry = np.empty(m)
+    M = np.empty((3, 4))
+    for it in range(_REFINE_ITERATIONS):
+        tau = taus[min(it, n_taus - 1)]
+        c = math.cos(pose[2])
+        s = math.sin(pose[2])
+        for i in range(m):
+            rx[i] = c * q[i, 0] - s * q[i, 1]
+            ry[i] = s * q[i, 0] + c * q[i, 1]
+            pts[i, 0] = pose[0] + rx[i]
+            pts[i, 1] = pose[1] + ry[i]
+        _nearest_walls(pts, ox, oy, nx, ny, table, a, e, ee, dist, vec, wall)
+        for u in range(3):
+            for v in range(3):
+                H[u, v] = 0.0
+        g1 = g2 = g3 = 0.0
+        for i in range(m):
+            ri = dist[i]
+            r[i] = ri
+            if ri > 1e-9:
+                gx = vec[i, 0] / max(ri, 1e-12)
+                gy = vec[i, 1] / max(ri, 1e-12)
+            else:  # on the wall: its normal, towards the point's side
+                k = wall[i]
+                ln = math.sqrt(ee[k])
+                gx = -e[k, 1] / ln
+                gy = e[k, 0] / ln
+                if gx * vec[i, 0] + gy * vec[i, 1] + 1e-300 < 0.0:
+                    gx = -gx
+                    gy = -gy
+            wi = 0.0 if ri > tau else min(1.0, 1.5 * sw / max(ri, 1e-9))
+            w[i] = wi
+            j3 = -ry[i] * gx + rx[i] * gy
+            H[0, 0] += wi * gx * gx
+            H[0, 1] += wi * gx * gy
+            H[0, 2] += wi * gx * j3
+            H[1, 1] += wi * gy * gy
+            H[1, 2] += wi * gy * j3
+            H[2, 2] += wi * j3 * j3
+            g1 += wi * gx * ri
+            g2 += wi * gy * ri
+            g3 += wi * j3 * ri
+        H[1, 0] = H[0, 1]
+        H[2, 0] = H[0, 2]
+        H[2, 1] = H[1, 2]
+        H[0, 0] += 1e-9
+        H[1, 1] += 1e-9
+        H[2, 2] += 1e-3
+        if fixed_xy:
+            s0 = s1 = 0.0
+            s2 = -g3 / H[2, 2]
+        else:
+            for u in range(3):
+                for v in range(3):
+                    M[u, v] = H[u, v]
+            M[0, 3] = -g1
+            M[1, 3] = -g2
+            M[2, 3] = -g3
+            for col in range(3):  # elimination with partial pivoting
+                piv = col
+                for u in range(col + 1, 3):
+                    if abs(M[u, col]) > abs(M[piv, col]):
+                        piv = u
+                if piv != col:
+                    for v in range(4):
+                        M[col, v], M[piv, v] = M[piv, v], M[col, v]
+                for u in range(col + 1, 3):
+                    f = M[u, col] / M[col, col]
+                    for v in range(col, 4):
+                        M[u, v] -= f * M[col, v]
+            s2 = M[2, 3] / M[2, 2]
+            s1 = (M[1, 3] - M[1, 2] * s2) / M[1, 1]
+            s0 = (M[0, 3] - M[0, 1] * s1 - M[0, 2] * s2) / M[0, 0]
+        pose[0] += s0
+        pose[1] += s1
+        pose[2] += s2
+        if it >= n_taus and abs(s0) < 0.05 and abs(s1) < 0.05 and abs(s2) < 1e-6:
+            break
 
 
 def _evidence(
@@ -935,3 +1083,18 @@ def rotation_rate(
     # omega = D rho / (360 + D) (D / T alone reads 4 % high at 90 deg/s, 10 % at 200).
     d_deg = step * ROTATION_BIN_DEG
     return d_deg * 360.0 / ((t_cur - t_prev) * (360.0 + d_deg))
+
+
+@warmup_case
+def _warm_refine() -> None:
+    """A 4 m square room seen from near its centre: the refinement (both kinds) and the wall
+    index's nearest-wall query run, so both kernels are compiled."""
+    corners = np.array([[0.0, 0.0], [4000.0, 0.0], [4000.0, 4000.0], [0.0, 4000.0]])
+    walls = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+    phi = np.linspace(0.0, 2.0 * math.pi, 90, endpoint=False)
+    d = np.minimum(2000.0 / np.maximum(np.abs(np.cos(phi)), 1e-9),
+                   2000.0 / np.maximum(np.abs(np.sin(phi)), 1e-9))  # fmt: skip
+    q = np.stack([d * np.cos(phi), d * np.sin(phi)], axis=1)
+    cfg = LocalisationConfig()
+    _refine(q, walls, 2030.0, 1980.0, 1.0, cfg=cfg)
+    _refine(q, walls, 2000.0, 2000.0, 1.0, cfg=cfg, fixed_xy=True)
