@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lidar_ips.core._jit import warm_up
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.engine import EngineConfig, PositioningEngine, process_revolutions
 from lidar_ips.core.site import Site
@@ -242,6 +243,7 @@ def main() -> None:
     args = ap.parse_args()
     runs = 1 if args.quick else 3
     print(f"load average {os.getloadavg()[0]:.2f} (2 cores; other jobs inflate the figures)")
+    warm_up()  # kernels loaded (or compiled) before anything is timed
     scene = build_scene("paper-room", seed=0)
     per_revolution(scene, runs)
     decode(scene, runs)
