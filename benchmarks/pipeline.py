@@ -101,18 +101,29 @@ def per_revolution(scene: Scene, runs: int) -> None:
 
 
 def decode(scene: Scene, runs: int) -> None:
+    """One revolution's records per call, as the gateway's pool decodes a node's job (its
+    frames up to a ring start), and a whole capture in one ``feed_many`` (``locate``)."""
     cap = _capture(scene, WALKING, 10.0, seed=1)
     n_rev = len(_revolutions(cap))
     records = [(p, t) for t, p in cap.records]
-    best = np.inf
+    per_rev = max(1, round(len(records) / n_rev))
+    jobs = [records[i : i + per_rev] for i in range(0, len(records), per_rev)]
+    best_job = best_all = np.inf
     for _ in range(runs * 2):
+        dec = StreamDecoder()
+        t0 = time.thread_time()
+        for job in jobs:
+            dec.feed_many(job)
+        dec.finish()
+        best_job = min(best_job, time.thread_time() - t0)
         dec = StreamDecoder()
         t0 = time.thread_time()
         dec.feed_many(records)
         dec.finish()
-        best = min(best, time.thread_time() - t0)
-    print(f"2. decode: {best / n_rev * 1e6:.1f} us per revolution ({n_rev} revolutions, "
-          f"best of {runs * 2}); target <= 25 us")  # fmt: skip
+        best_all = min(best_all, time.thread_time() - t0)
+    print(f"2. decode per revolution: {best_job / len(jobs) * 1e6:.1f} us a call of one "
+          f"revolution's {per_rev} records (the gateway's jobs), {best_all / n_rev * 1e6:.1f} us "
+          f"in one call over the capture; target <= 25 us")  # fmt: skip
 
 
 def memory(scene: Scene) -> None:

@@ -46,6 +46,7 @@ from lidar_ips.core.x2 import (
 )
 from lidar_ips.errors import NoPacketsError, ProtocolError
 
+pytestmark = pytest.mark.kernel  # the decoder is kernels: also run in plain Python
 VECTORS_DIR = Path(__file__).parents[1] / "vectors"
 ANGLE_TOL_DEG = 1e-6  # the JSON rounds angles to 6 decimals
 

@@ -50,6 +50,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.localisation",
     "lidar_ips.core.site",
     "lidar_ips.core.wall_motion",
+    "lidar_ips.core.x2",
 )
 """Every core module that declares kernels (a test checks the list against the sources)."""
 

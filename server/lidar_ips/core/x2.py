@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.core.capture import RecordClock
 from lidar_ips.errors import NoPacketsError, ProtocolError
 
@@ -298,62 +299,15 @@ _CT = np.arange(256)
 _RING_BY_CT: BOOL = (_CT & 1).astype(bool)
 _FREQ_BY_CT: F64 = np.where(_RING_BY_CT & (_CT > 1), (_CT >> 1) / 10.0, np.nan)
 """CT -> reported scan frequency in Hz: CT>>1 / 10 on ring-start packets, NaN if 0 or none."""
-_LSN_OK: BOOL = (_CT >= 1) & (_CT <= MAX_LSN)
-_STEP_DIVISOR: F64 = np.where(_CT > 1, _CT - 1.0, np.inf)
-"""LSN -> LSN - 1; inf for LSN <= 1 so the step of a one-sample packet is 0 (its angle is FSA)."""
 _OUT_OF_RANGE_WORD: BOOL = np.zeros(65536, bool)
 _OUT_OF_RANGE_WORD[1 : round(RATED_MIN_MM * 4)] = True
 _OUT_OF_RANGE_WORD[round(RATED_MAX_MM * 4) + 1 :] = True
 """Distance word -> a return outside the rated 120..8000 mm (kept, counted)."""
 del _CT
 
-_PAD = bytes(128)
-"""Zero bytes appended to every working buffer, more than a packet (90 bytes): the gathers a
-header candidate makes (its header and checksum words) then stay in bounds unmasked."""
-_BLOCK_BYTES = 65536
+_BLOCK_BYTES = 32768
 """Feeds are decoded in blocks of at most this many new bytes, so temporaries stay small
 (fresh multi-megabyte arrays cost a page fault per 4 KiB; measured slower above ~128 KiB)."""
-_INDEX = np.arange((_BLOCK_BYTES + len(_PAD)) // 2 + 1, dtype=np.int64)
-"""0, 1, 2, ... longer than the samples of any block (sliced, never recomputed)."""
-_BELOW_360 = math.nextafter(360.0, 0.0)
-_HEADER_WORDS = np.arange(4, dtype=np.int64)
-_NONE = np.zeros(0, np.int64)
-
-
-def _wrap_360(angle: F64) -> None:
-    """Reduce angles into [0, 360) in place, with exactly the values of ``np.mod``.
-
-    Subtracting 360 (a multiple of the ulp) from ``a >= 360`` is exact, so repeated steps
-    give ``a - 360 k`` like ``fmod``; for ``a < 0`` the additions are exact until the last,
-    which rounds as ``np.mod`` does and may round a tiny negative up to 360.0 (clamped to
-    the double below). In-spec packets give angles in [-8, 810): at most two steps, and the
-    masks cost a third of ``np.mod`` because nearly every angle is already in range.
-    """
-    while True:
-        hi = angle >= 360.0
-        if not hi.any():
-            break
-        np.subtract(angle, 360.0, out=angle, where=hi)
-    lo = angle < 0.0
-    if lo.any():
-        neg = lo
-        while neg.any():
-            np.add(angle, 360.0, out=angle, where=neg)
-            neg = angle < 0.0
-        np.minimum(angle, _BELOW_360, out=angle, where=lo)
-
-
-def _word_table(arr: U8) -> tuple[U16, int]:
-    """Every little-endian 16-bit word of ``arr``, split by parity: ``(words, half)``.
-
-    The word starting at byte ``p`` is ``words[(p >> 1) + (p & 1) * half]``; a packet's
-    words all share its start's parity, so they are consecutive entries of ``words``.
-    """
-    le16 = np.dtype("<u2")
-    even = arr[: arr.size // 2 * 2].view(le16)
-    odd = arr[1 : 1 + (arr.size - 1) // 2 * 2].view(le16)
-    words: U16 = np.concatenate((even, odd))
-    return words, int(even.size)
 
 
 @dataclass(frozen=True)
@@ -362,200 +316,241 @@ class _Located:
 
     starts: I64
     lsn: I64
-    word0: I64  # index into the word table of each packet's first word (its AA 55)
-    head: U16  # (n_p, 4) header words: PH, CT | LSN << 8, FSA, LSA
     n_samples: int
     consumed: int
 
 
 @dataclass(frozen=True)
 class _Buffer:
-    """One working buffer: the kept tail plus new bytes, then ``_PAD`` zero bytes."""
+    """One working buffer: the kept tail plus new bytes."""
 
     blob: bytes
-    n: int  # bytes of data (without the padding)
+    n: int  # bytes of data
     arr: U8  # the same bytes as uint8, read-only view
-    words: U16  # word table, see _word_table
-    half: int
 
     @staticmethod
     def of(tail: bytes, data: bytes | bytearray | memoryview) -> _Buffer:
-        blob = b"".join((tail, data, _PAD))
-        arr = np.frombuffer(blob, np.uint8)
-        words, half = _word_table(arr)
-        return _Buffer(blob, len(blob) - len(_PAD), arr, words, half)
+        blob = b"".join((tail, data)) if tail else bytes(data)
+        return _Buffer(blob, len(blob), np.frombuffer(blob, np.uint8))
 
 
-def _locate(buf: _Buffer, final: bool, st: DecodeStats) -> _Located:
-    """Find the scan packets among the first ``buf.n`` bytes of the buffer.
+# Slots of the counters :func:`_scan_packets` returns.
+_C_LSN, _C_CHECKBIT, _C_CHECKSUM, _C_TRUNCATED, _C_INFO, _C_STOP, _N_COUNTERS = range(7)
 
-    Every ``AA 55`` is a candidate; it is rejected as soon as what it claims is known to be
-    wrong, in the order LSN (0 or > 40), check bits (bit 0 of bytes 4 and 6), checksum; it
-    is *pending* while the bytes a test needs have not arrived. Valid candidates are
-    accepted in stream order, each at or after the end of the previous one; a candidate
-    strictly inside an accepted packet is sample data (neither decoded nor counted). This
-    equals the sequential rule "on a rejection resume one byte after the AA".
 
-    Decoding stops (``consumed``) at the first pending candidate that is not data, or
-    before a final lone ``AA``/``A5`` that may start a header, unless ``final``: then
-    pending candidates are truncated packets. Counters of the decided part go into ``st``.
+@kernel
+def _scan_packets(arr: U8, final: bool) -> tuple[I64, I64, I64]:
+    """Find the scan packets among the bytes ``arr`` (the sequential rule of the SDK note).
+
+    Every ``AA 55`` is a candidate, unless it lies strictly inside a packet already
+    accepted (sample data: neither decoded nor counted). A candidate is rejected as soon as
+    what it claims is known to be wrong, in the order LSN (0 or > 40, byte 3), check bits
+    (bit 0 of bytes 4 and 6), checksum (the XOR of all its little-endian 16-bit words,
+    CS included, is 0); it is *pending* while the bytes a test needs have not arrived. A
+    rejection resumes one byte after the ``AA``. Decoding stops at the first pending
+    candidate, or before a final lone ``AA``/``A5`` that may start a header, unless
+    ``final``: then pending candidates are truncated packets and the scan goes on.
+
+    Returns ``(starts, lsn, counters)``: the accepted packets' byte offsets and sample
+    counts, and the ``_C_*`` counters (LSN, check-bit and checksum errors, truncated
+    packets, info frames: ``A5 5A`` before the stop outside accepted packets) with the stop
+    (bytes decided) in ``_C_STOP``.
     """
-    arr, n, words, half = buf.arr, buf.n, buf.words, buf.half
-    if n >= 2:
-        hits = np.flatnonzero(arr[: n - 1] == 0xAA)
-        cand = hits[arr[hits + 1] == 0x55]
-    else:
-        cand = _NONE
-    k = int(cand.size)
+    n = arr.size
+    starts = np.empty(n // PACKET_HEADER_BYTES + 1, np.int64)
+    lsns = np.empty(n // PACKET_HEADER_BYTES + 1, np.int64)
+    counters = np.zeros(_N_COUNTERS, np.int64)
+    n_acc = 0
+    acc_end = 0  # end of the last accepted packet: candidates before it are its data
     stop = n
-    if k == 0:
-        vs = ve = vl = vw = _NONE
-        head = np.zeros((0, 4), np.uint16)
-    else:
-        w0 = cand >> 1
-        w0 += (cand & 1) * half
-        head = words[w0[:, None] + _HEADER_WORDS]
-        lsn = (head[:, 1] >> 8).astype(np.int64)
+    c = 0
+    while c + 1 < n:
+        if arr[c] != 0xAA or arr[c + 1] != 0x55 or c < acc_end:
+            c += 1
+            continue
+        r = n - c
+        lsn = int(arr[c + 3]) if r > 3 else 0
         length = 2 * lsn + PACKET_HEADER_BYTES
-        fits = length <= n - cand
-        lsn_ok = _LSN_OK[lsn]
-        bits_ok = (head[:, 2] & head[:, 3] & 1).astype(bool)
-        cs_ok = _checksums_ok(words, w0, lsn)
-        valid = fits & lsn_ok & bits_ok & cs_ok
-        n_valid = int(np.count_nonzero(valid))
-        last_only = n_valid == k - 1 and not valid[-1]
-        if n_valid == k:
-            vs, vl, vw, vlen = cand, lsn, w0, length
-        elif last_only:
-            vs, vl, vw, vlen, head = cand[:-1], lsn[:-1], w0[:-1], length[:-1], head[:-1]
-        else:
-            vs, vl, vw, vlen, head = cand[valid], lsn[valid], w0[valid], length[valid], head[valid]
-        ve = vs + vlen
-        if vs.size > 1 and (vs[1:] < ve[:-1]).any():
-            # Sequential acceptance; only when a valid candidate lies inside another.
-            keep = np.zeros(vs.size, bool)
-            pos = -1
-            for i, (s_i, e_i) in enumerate(zip(vs.tolist(), ve.tolist(), strict=True)):
-                if s_i >= pos:
-                    keep[i] = True
-                    pos = e_i
-            vs, ve, vl, vw, head = vs[keep], ve[keep], vl[keep], vw[keep], head[keep]
-        if last_only:
-            # Usually the packet cut by the end of the chunk: classify it alone.
-            c, r, ln = int(cand[-1]), n - int(cand[-1]), int(lsn[-1])
-            ok_l = bool(lsn_ok[-1])
-            ok_b = bool(bits_ok[-1])
-            inside = bool(ve.size) and int(vs[-1]) < c < int(ve[-1])
-            if not inside:
-                if r > 3 and not ok_l:
-                    st.lsn_errors += 1
-                elif r > 6 and not ok_b:
-                    st.checkbit_errors += 1
-                elif r >= 2 * ln + PACKET_HEADER_BYTES:
-                    st.checksum_errors += 1
-                elif final:
-                    st.truncated_packets += 1
-                else:
-                    stop = c
-        elif n_valid != k:
-            known_lsn = n - cand > 3
-            bad_lsn = known_lsn & ~lsn_ok
-            bad_bits = (n - cand > 6) & lsn_ok & ~bits_ok
-            bad_cs = fits & lsn_ok & bits_ok & ~cs_ok
-            pending = ~(valid | bad_lsn | bad_bits | bad_cs)
-            free = ~_covered(vs, ve, cand)
-            if not final:
-                fp = np.flatnonzero(pending & free)
-                if fp.size:
-                    stop = int(cand[fp[0]])
-            decided = free & (cand < stop)
-            st.lsn_errors += int(np.count_nonzero(bad_lsn & decided))
-            st.checkbit_errors += int(np.count_nonzero(bad_bits & decided))
-            st.checksum_errors += int(np.count_nonzero(bad_cs & decided))
-            if final:
-                st.truncated_packets += int(np.count_nonzero(pending & decided))
-            if stop < n:
-                keep_acc = vs < stop
-                vs, ve, vl, vw, head = (
-                    vs[keep_acc],
-                    ve[keep_acc],
-                    vl[keep_acc],
-                    vw[keep_acc],
-                    head[keep_acc],
-                )
-    if (
-        stop == n
-        and n
-        and not final
-        and arr[n - 1] in (0xAA, 0xA5)
-        and not (ve.size and int(ve[-1]) == n)
-    ):
+        lsn_ok = 1 <= lsn <= MAX_LSN
+        if r > 3 and not lsn_ok:
+            counters[_C_LSN] += 1
+            c += 1
+            continue
+        if r > 6 and not (arr[c + 4] & arr[c + 6] & 1):
+            counters[_C_CHECKBIT] += 1
+            c += 1
+            continue
+        if length <= r:
+            lo = 0
+            hi = 0
+            for k in range(c, c + length, 2):
+                lo ^= arr[k]
+                hi ^= arr[k + 1]
+            if lo == 0 and hi == 0:
+                starts[n_acc] = c
+                lsns[n_acc] = lsn
+                n_acc += 1
+                acc_end = c + length
+                c = acc_end
+                continue
+            counters[_C_CHECKSUM] += 1
+            c += 1
+            continue
+        if final:
+            counters[_C_TRUNCATED] += 1
+            c += 1
+            continue
+        stop = c
+        break
+    lone = n > 0 and (arr[n - 1] == 0xAA or arr[n - 1] == 0xA5) and not (n_acc and acc_end == n)
+    if stop == n and not final and lone:
         stop = n - 1  # may be the first byte of an AA 55 or A5 5A split by the chunking
-    m = int(vl.sum())
-    st.bytes_skipped += stop - PACKET_HEADER_BYTES * int(vs.size) - 2 * m
-    info = _info_positions(buf, stop)
-    if info.size:
-        st.info_frames += int(np.count_nonzero(~_covered(vs, ve, info)))
-    return _Located(vs, vl, vw, head, m, stop)
+    # Info frames (A5 5A) in the decided part, outside the accepted packets.
+    j = 0
+    for i in range(stop):
+        if arr[i] == 0xA5 and i + 1 < n and arr[i + 1] == 0x5A:
+            while j < n_acc and starts[j] + 2 * lsns[j] + PACKET_HEADER_BYTES <= i:
+                j += 1
+            if not (j < n_acc and starts[j] < i):
+                counters[_C_INFO] += 1
+    counters[_C_STOP] = stop
+    return starts[:n_acc].copy(), lsns[:n_acc].copy(), counters
 
 
-_FIND_BELOW = 4096
-"""Buffers up to this size look for ``A5 5A`` with ``bytes.find`` (fewer calls), larger ones
-with numpy (``bytes.find`` of a two-byte needle costs ~1 ns per byte here)."""
+# Slots of the per-batch counters :func:`_decode_packets` returns.
+_D_RING, _D_VALID, _D_OUT_OF_RANGE, _D_WRAP, _D_K, _N_DECODE = range(6)
 
 
-def _info_positions(buf: _Buffer, stop: int) -> I64:
-    """Offsets ``i < stop`` of every ``A5 5A`` (response/info frame header) in the buffer."""
-    blob, arr = buf.blob, buf.arr
-    if stop <= _FIND_BELOW:
-        j = blob.find(INFO_HEADER, 0, stop + 1)
-        if j < 0:
-            return _NONE
-        found = []
-        while j >= 0:
-            found.append(j)
-            j = blob.find(INFO_HEADER, j + 2, stop + 1)
-        return np.array(found, np.int64)
-    a5 = np.flatnonzero(arr[:stop] == 0xA5)
-    res: I64 = a5[arr[a5 + 1] == 0x5A]
-    return res
+@kernel
+def _decode_packets(  # noqa: PLR0917 - a kernel's arguments are positional
+    arr: U8,
+    starts: I64,
+    lsn: I64,
+    base: int,
+    k0: int,
+    anchor: F64,
+    rate: float,
+    rec_off: I64,
+    rec_t: F64,
+    applied: BOOL,
+    field_deg: F64,
+    correction_by_word: F64,
+    freq_by_ct: F64,
+    out_of_range_word: BOOL,
+) -> tuple[I64, U8, F64, F64, BOOL, F64, I64, I64, F64, F64, F64, I64]:
+    """Fields, angles, distances and times of the accepted packets (byte ``starts`` in
+    ``arr``, stream offset ``base`` + start, ``lsn`` samples each).
 
+    Angles: first level ``A_i = FSA + i * diff / (LSN - 1)``, ``diff = LSA - FSA (+360 if
+    < 0)``, the step 0 for a one-sample packet; second level ``+ AngCorrect(d_i)`` (the
+    table by raw word); then into [0, 360) with exactly the values of ``np.mod``
+    (subtracting 360 is exact; adding it rounds as ``np.mod`` does and a tiny negative may
+    round up to 360.0, clamped to the double below). Distances: the raw word / 4 (mm).
 
-def _checksums_ok(words: U16, w0: I64, lsn: I64) -> BOOL:
-    """Whether each candidate's CS field matches (meaningful where its words are present).
+    Times: ordinary sample ``k`` (counted over the stream from ``k0`` at this batch) is at
+    ``t_a + (k - k_a) / rate`` where ``(t_a, k_a)`` is the latest anchor (``anchor``
+    carried in): a record's timestamp, set at the first packet that starts in the record
+    (at or after its offset ``rec_off``, before the next record's; records sorted). Ring-start
+    packets occupy no sample slot (their samples take the time of the next ordinary one).
+    Records that anchor here are marked in ``applied``, and ``anchor`` is updated, in place.
 
-    CS is right iff the XOR of all the packet's words, CS included, is 0 (section 1.6 of the
-    note: CS = XOR of the other words). ``reduceat`` over (start, end) pairs of the word
-    table XORs every span in one call; spans are put in table order first so the pieces
-    reduced between spans stay short (unsorted, they could span half the table each).
+    Returns ``(offset, ct, fsa_deg, lsa_deg, ring_start, freq_hz, first_sample, packet,
+    angle_deg, distance_mm, t_s, counters)`` with the ``_D_*`` counters (ring starts, valid
+    and out-of-range samples, implausible steps, and the sample count carried out).
     """
-    end = w0 + np.minimum(lsn, MAX_LSN)
-    end += PACKET_HEADER_BYTES // 2
-    order = None
-    starts = w0
-    if w0.size > 1 and not (w0[1:] >= w0[:-1]).all():
-        order = np.argsort(w0, kind="stable")
-        starts, end = w0[order], end[order]
-    bounds = np.empty(2 * starts.size, np.int64)
-    bounds[0::2] = starts
-    bounds[1::2] = end
-    xor = np.bitwise_xor.reduceat(words, bounds)[0::2]
-    ok: BOOL = xor == 0
-    if order is not None:
-        unsorted = np.empty_like(ok)
-        unsorted[order] = ok
-        ok = unsorted
-    return ok
-
-
-def _covered(vs: I64, ve: I64, points: I64) -> BOOL:
-    """Which points lie strictly inside an accepted packet (``vs < p < ve``)."""
-    if vs.size == 0 or points.size == 0:
-        return np.zeros(points.size, bool)
-    j = np.searchsorted(vs, points, side="right") - 1
-    jj = np.maximum(j, 0)
-    res: BOOL = (j >= 0) & (points < ve[jj]) & (points != vs[jj])
-    return res
+    n_p = starts.size
+    offset = np.empty(n_p, np.int64)
+    ct = np.empty(n_p, np.uint8)
+    fsa = np.empty(n_p)
+    lsa = np.empty(n_p)
+    ring = np.empty(n_p, np.bool_)
+    freq = np.empty(n_p)
+    first = np.empty(n_p, np.int64)
+    step = np.empty(n_p)
+    k_before = np.empty(n_p, np.int64)
+    counters = np.zeros(_N_DECODE, np.int64)
+    m = 0
+    k = k0
+    for p in range(n_p):
+        c = starts[p]
+        offset[p] = base + c
+        ct[p] = arr[c + 2]
+        fsa[p] = field_deg[int(arr[c + 4]) | (int(arr[c + 5]) << 8)]
+        lsa[p] = field_deg[int(arr[c + 6]) | (int(arr[c + 7]) << 8)]
+        ring[p] = (ct[p] & 1) == 1
+        freq[p] = freq_by_ct[ct[p]]
+        first[p] = m
+        m += lsn[p]
+        diff = lsa[p] - fsa[p]
+        if diff < 0.0:
+            diff += 360.0
+        step[p] = diff / (lsn[p] - 1.0) if lsn[p] > 1 else 0.0
+        if abs(step[p]) > MAX_PLAUSIBLE_STEP_DEG:
+            counters[_D_WRAP] += 1
+        k_before[p] = k
+        if ring[p]:
+            counters[_D_RING] += 1
+        else:
+            k += lsn[p]
+    counters[_D_K] = k
+    # Each record's first packet; the anchors in stream order (two records never anchor at
+    # one packet).
+    n_r = rec_off.size
+    anchor_at = np.empty(n_r, np.int64)
+    anchor_time = np.empty(n_r)
+    n_a = 0
+    p = 0
+    for i in range(n_r):
+        while p < n_p and offset[p] < rec_off[i]:
+            p += 1
+        if p >= n_p:
+            break  # later records start later still
+        if not applied[i] and (i + 1 == n_r or offset[p] < rec_off[i + 1]):
+            applied[i] = True
+            anchor_at[n_a] = p
+            anchor_time[n_a] = rec_t[i]
+            n_a += 1
+    t_packet = np.empty(n_p)
+    at = anchor[0]
+    ak = int(anchor[1])
+    a = 0
+    for p in range(n_p):
+        if a < n_a and anchor_at[a] == p:
+            at = anchor_time[a]
+            ak = k_before[p]
+            a += 1
+        t_packet[p] = (k_before[p] - ak) / rate + at
+    anchor[0] = at
+    anchor[1] = ak
+    angle = np.empty(m)
+    dist = np.empty(m)
+    packet = np.empty(m, np.int64)
+    t_s = np.empty(m)
+    below = 359.99999999999994  # math.nextafter(360.0, 0.0)
+    dt = 1.0 / rate
+    j = 0
+    for p in range(n_p):
+        b = starts[p] + PACKET_HEADER_BYTES
+        t_step = 0.0 if ring[p] else dt
+        for i in range(lsn[p]):
+            raw = int(arr[b + 2 * i]) | (int(arr[b + 2 * i + 1]) << 8)
+            x = step[p] * i + fsa[p] + correction_by_word[raw]
+            while x >= 360.0:
+                x -= 360.0
+            if x < 0.0:
+                while x < 0.0:
+                    x += 360.0
+                x = min(x, below)
+            angle[j] = x
+            dist[j] = raw * 0.25
+            if raw != 0:
+                counters[_D_VALID] += 1
+            if out_of_range_word[raw]:
+                counters[_D_OUT_OF_RANGE] += 1
+            packet[j] = p
+            t_s[j] = t_step * i + t_packet[p]
+            j += 1
+    return offset, ct, fsa, lsa, ring, freq, first, packet, angle, dist, t_s, counters
 
 
 @dataclass
@@ -666,115 +661,65 @@ class StreamDecoder:
 
     def _process(self, data: bytes | bytearray | memoryview, final: bool) -> PacketBatch:
         buf = _Buffer.of(self._tail, data)
-        loc = _locate(buf, final, self.stats)
+        loc = self._locate(buf, final)
         base = self._tail_offset
-        batch = self._decode(buf.words, loc, base) if loc.starts.size else PacketBatch.empty()
+        batch = self._decode(buf.arr, loc, base) if loc.starts.size else PacketBatch.empty()
         self._tail = buf.blob[loc.consumed : buf.n]
         self._tail_offset = base + loc.consumed
         if self._records:
             self._prune_records(self._tail_offset)
         return batch
 
-    def _decode(self, words: U16, loc: _Located, base: int) -> PacketBatch:
-        """Fields, angles, distances and times of the accepted packets; updates counters.
-
-        First level: ``A_i = FSA + i * diff / (LSN - 1)``, ``diff = LSA - FSA (+360 if < 0)``;
-        second level: ``+ AngCorrect(d_i)`` (table by raw word), then into [0, 360).
-        """
+    def _locate(self, buf: _Buffer, final: bool) -> _Located:
+        """:func:`_scan_packets` over the buffer; its counters into ``stats``."""
+        starts, lsn, c = _scan_packets(buf.arr, final)
         st = self.stats
-        lsn = loc.lsn
-        n_p, m = int(lsn.size), loc.n_samples
-        head = loc.head
-        ct = (head[:, 1] & 0xFF).astype(np.uint8)
-        fsa = _FIELD_DEG[head[:, 2]]
-        lsa = _FIELD_DEG[head[:, 3]]
-        diff = lsa - fsa
-        diff += np.where(diff < 0.0, 360.0, 0.0)  # crosses 0 deg (SDK-doc rule, once)
-        step = diff / _STEP_DIVISOR[lsn]
-        cum = np.cumsum(lsn)
-        first = cum - lsn
-        ar = _INDEX[:m] if m <= _INDEX.size else np.arange(m, dtype=np.int64)
-        i_in = ar - np.repeat(first, lsn)
-        raw = words[np.repeat(loc.word0 + (PACKET_HEADER_BYTES // 2), lsn) + i_in]
-        angle = np.repeat(step, lsn)
-        angle *= i_in
-        angle += np.repeat(fsa, lsn)
-        angle += _CORRECTION_BY_WORD[raw]
-        _wrap_360(angle)
-        ring = _RING_BY_CT[ct]
-        offsets = loc.starts + base
-        t_packet, t_step = self._packet_times(offsets, ring, lsn)
-        t_s = np.repeat(t_step, lsn)
-        t_s *= i_in
-        t_s += np.repeat(t_packet, lsn)
+        st.lsn_errors += int(c[_C_LSN])
+        st.checkbit_errors += int(c[_C_CHECKBIT])
+        st.checksum_errors += int(c[_C_CHECKSUM])
+        st.truncated_packets += int(c[_C_TRUNCATED])
+        st.info_frames += int(c[_C_INFO])
+        stop = int(c[_C_STOP])
+        m = int(lsn.sum())
+        st.bytes_skipped += stop - PACKET_HEADER_BYTES * int(starts.size) - 2 * m
+        return _Located(starts, lsn, m, stop)
 
-        st.packets += n_p
-        st.ring_starts += int(np.count_nonzero(ring))
-        st.samples += m
-        st.valid_samples += int(np.count_nonzero(raw))
-        st.out_of_range_samples += int(np.count_nonzero(_OUT_OF_RANGE_WORD[raw]))
-        st.wrap_anomalies += int(np.count_nonzero(np.abs(step) > MAX_PLAUSIBLE_STEP_DEG))
+    def _decode(self, arr: U8, loc: _Located, base: int) -> PacketBatch:
+        """The accepted packets as a batch (:func:`_decode_packets`); updates counters and
+        the record anchors."""
+        recs = self._records
+        applied = np.array([r.applied for r in recs], np.bool_)
+        anchor = np.array([self._anchor_t, float(self._anchor_k)])
+        out = _decode_packets(
+            arr, loc.starts, loc.lsn, base, self._k, anchor, self.sample_rate_hz,
+            np.array([r.offset for r in recs], np.int64), np.array([r.t_s for r in recs]),
+            applied, _FIELD_DEG, _CORRECTION_BY_WORD, _FREQ_BY_CT, _OUT_OF_RANGE_WORD,
+        )  # fmt: skip
+        offset, ct, fsa, lsa, ring, freq, first, packet, angle, dist, t_s, c = out
+        for i in np.flatnonzero(applied).tolist():
+            recs[i].applied = True
+        self._anchor_t, self._anchor_k, self._k = float(anchor[0]), int(anchor[1]), int(c[_D_K])
+        st = self.stats
+        st.packets += int(loc.lsn.size)
+        st.ring_starts += int(c[_D_RING])
+        st.samples += loc.n_samples
+        st.valid_samples += int(c[_D_VALID])
+        st.out_of_range_samples += int(c[_D_OUT_OF_RANGE])
+        st.wrap_anomalies += int(c[_D_WRAP])
         return PacketBatch(
-            offset=offsets,
+            offset=offset,
             ct=ct,
-            lsn=lsn,
+            lsn=loc.lsn,
             fsa_deg=fsa,
             lsa_deg=lsa,
             ring_start=ring,
-            freq_hz=_FREQ_BY_CT[ct],
+            freq_hz=freq,
             first_sample=first,
-            packet=np.repeat(_INDEX[:n_p], lsn),
+            packet=packet,
             angle_deg=angle,
-            distance_mm=raw * 0.25,
+            distance_mm=dist,
             t_s=t_s,
         )
-
-    def _packet_times(self, offsets: I64, ring: BOOL, lsn: I64) -> tuple[F64, F64]:
-        """Time of each packet's first sample and the step between its samples (s).
-
-        Ordinary sample ``k`` (counted over the stream) is at ``t_a + (k - k_a) / rate``
-        where ``(t_a, k_a)`` is the latest anchor: a record's timestamp, set at the first
-        packet that starts in the record. Ring-start packets occupy no sample slot (step 0,
-        the time of the next ordinary sample).
-        """
-        n_p = int(offsets.size)
-        ordinary = np.where(ring, 0, lsn)
-        k_before = np.cumsum(ordinary)
-        k_before -= ordinary
-        k_before += self._k
-        rate = self.sample_rate_hz
-        anchors: list[tuple[int, float, int]] = []
-        recs = self._records
-        if recs:
-            rec_off = [r.offset for r in recs]
-            # First packet starting at or after each record's start.
-            first_p = np.searchsorted(offsets, rec_off, side="left").tolist()
-            for i, rec in enumerate(recs):
-                p = first_p[i]
-                if p >= n_p:
-                    break  # later records start later still
-                if rec.applied:
-                    continue
-                if i + 1 == len(recs) or int(offsets[p]) < rec_off[i + 1]:
-                    rec.applied = True
-                    anchors.append((p, rec.t_s, int(k_before[p])))
-        at, ak = self._anchor_t, self._anchor_k
-        if not anchors:
-            t_packet = (k_before - ak) / rate
-            t_packet += at
-        else:
-            t_packet = np.empty(n_p, np.float64)
-            lo = 0
-            for p, t_a, k_a in [*anchors, (n_p, math.nan, 0)]:
-                if p > lo:
-                    seg = (k_before[lo:p] - ak) / rate
-                    seg += at
-                    t_packet[lo:p] = seg
-                at, ak, lo = t_a, k_a, p
-            self._anchor_t, self._anchor_k = anchors[-1][1], anchors[-1][2]
-        self._k = int(k_before[-1] + ordinary[-1])
-        t_step = np.where(ring, 0.0, 1.0 / rate)
-        return t_packet, t_step
 
     def _prune_records(self, consumed: int) -> None:
         """Drop records no future packet can start in (all before ``consumed``)."""
@@ -1095,3 +1040,19 @@ class RevolutionAssembler:
         )
         self._index += 1
         return rev
+
+
+@warmup_case
+def _warm_decoder() -> None:
+    """A ring start, a packet of 40 samples and a damaged one, fed in two pieces (the
+    second cut inside a packet) and finished: both decoder kernels run."""
+    data = (
+        ring_start_packet(0.0, 6.0)
+        + encode_packet(0x00, angle_to_raw(1.0), angle_to_raw(20.0), [4000] * 40)
+        + b"\xaa\x55\x00\x05garbage"
+        + encode_packet(0x00, angle_to_raw(21.0), angle_to_raw(25.0), [4000] * 5)
+    )
+    dec = StreamDecoder()
+    dec.feed(data[:-7], 0)
+    dec.feed(data[-7:], 20_000)
+    dec.finish()
