@@ -16,6 +16,7 @@ from lidar_ips.core.geometry import (
     bearing_deg,
     cast_rays,
     distance_to_surfaces,
+    heading_from_bearings,
     mod360_deg,
     plate_segment,
     point_circle_distance,
@@ -23,7 +24,9 @@ from lidar_ips.core.geometry import (
     polygon_segments,
     room_to_sensor,
     segment_normals,
+    semi_major_mm,
     sensor_to_room,
+    sym2_eigenvalues,
     wrap_deg,
 )
 from lidar_ips.core.x2 import x2_to_room_bearing_deg
@@ -200,3 +203,23 @@ def test_mod360_stays_below_360_where_np_mod_rounds_up() -> None:
 def test_wrap_and_bearing() -> None:
     np.testing.assert_allclose(wrap_deg([180.0, -180.0, 370.0, -10.0]), [-180, -180, 10, -10])
     np.testing.assert_allclose(bearing_deg([0, 0], [[1, 1], [-1, 0], [0, -1]]), [45, 180, 270])
+
+
+@given(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6))
+def test_sym2_eigenvalues_are_numpy_s(a: float, b: float, c: float) -> None:
+    lo, hi = sym2_eigenvalues(a, b, c)
+    want = np.linalg.eigvalsh(np.array([[a, b], [b, c]]))
+    np.testing.assert_allclose([lo, hi], want, rtol=1e-9, atol=1e-6)
+    cov = np.array([[abs(a), 0.0], [0.0, abs(c)]])
+    assert semi_major_mm(cov) == pytest.approx(math.sqrt(max(abs(a), abs(c))))
+
+
+def test_heading_from_bearings_averages_on_the_circle() -> None:
+    """A node at the origin heading 10 deg sees a reference at room bearing b at X2 angle
+    10 - b; two references at headings 359 and 1 deg average to 0, not 180."""
+    refs = np.array([[1000.0, 0.0], [0.0, 1000.0]])
+    xy = np.zeros(2)
+    assert heading_from_bearings(refs, xy, [0, 1], [10.0, 10.0 - 90.0], 0.0) == pytest.approx(10.0)
+    got = heading_from_bearings(refs, xy, [0, 1], [359.0, 1.0 - 90.0], 0.0)
+    assert min(got, 360.0 - got) == pytest.approx(0.0, abs=1e-9)
+    assert heading_from_bearings(refs, xy, [], [], 42.0) == 42.0

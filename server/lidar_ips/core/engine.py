@@ -44,6 +44,7 @@ import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.consistency import bearing_scores, range_scores
+from lidar_ips.core.deskew import deskewed
 from lidar_ips.core.extraction import (
     DEFAULT_CONFIG as DEFAULT_EXTRACTION,
 )
@@ -57,7 +58,7 @@ from lidar_ips.core.extraction import (
     serve,
     widening_steps,
 )
-from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
+from lidar_ips.core.geometry import heading_from_bearings, semi_major_mm
 from lidar_ips.core.limits import MIN_REFERENCE_POINTS
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
@@ -560,12 +561,12 @@ class PositioningEngine:
         if self.site.outline is None:
             return None
         t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        cur = _deskewed(rev, t0, omega_deg_s=omega)
+        cur = deskewed(rev, t0, omega_deg_s=omega)
         t_now = float(rev.t_s[-1])
         if t_now >= self._next_turn_localise_t:
             self._next_turn_localise_t = t_now + cfg.localisation_interval_s
             older = self._pending_revs[-(_TURN_REVOLUTIONS - 1) :]
-            recent = [*(_deskewed(r, t0, omega_deg_s=omega) for r in older), cur]
+            recent = [*(deskewed(r, t0, omega_deg_s=omega) for r in older), cur]
             try:
                 loc = localise(recent, self.site, heading_deg=None)
             except EstimationError as exc:
@@ -790,7 +791,7 @@ class PositioningEngine:
             # fix1 holds near its observations' mean time: move it to the middle.
             t1 = float(np.mean([o.t_s for o in obs1]))
             xy1 = fix1.xy + motion.velocity_mm_s * (t_mid - t1)
-            rev = _deskewed(rev, t_mid, heading_deg=heading1, velocity_mm_s=motion.velocity_mm_s)
+            rev = deskewed(rev, t_mid, heading_deg=heading1, velocity_mm_s=motion.velocity_mm_s)
         tight = PosePrior(
             float(xy1[0]),
             float(xy1[1]),
@@ -835,23 +836,20 @@ class PositioningEngine:
         if wv is None:
             return None
         speed = float(np.hypot(*wv.velocity_mm_s))
-        if speed < self.config.acquire_moving_mm_s or speed < 3.0 * _semi_major(wv.cov):
+        if speed < self.config.acquire_moving_mm_s or speed < 3.0 * semi_major_mm(wv.cov):
             return None
         return wv
 
     def _heading_from_bearings(
         self, xy: F64, obs: Sequence[RangeObservation], fallback: float
     ) -> float:
-        """Heading (deg) from measured X2 angles: psi = a_i + room bearing of ref i."""
-        ref = self._ref_xy()
-        vals = []
-        for o in obs:
-            if o.sigma_angle_deg <= self.config.bearing_sigma_max_deg:
-                d = ref[o.ref_index] - xy
-                vals.append(math.radians(o.x2_angle_deg) + math.atan2(d[1], d[0]))
-        if not vals:
-            return fallback
-        return math.degrees(math.atan2(np.mean(np.sin(vals)), np.mean(np.cos(vals)))) % 360.0
+        """Heading (deg) from the X2 angles of the observations precise enough
+        (``bearing_sigma_max_deg``): :func:`geometry.heading_from_bearings`."""
+        good = [o for o in obs if o.sigma_angle_deg <= self.config.bearing_sigma_max_deg]
+        return heading_from_bearings(
+            self._ref_xy(), xy, [o.ref_index for o in good], [o.x2_angle_deg for o in good],
+            fallback,
+        )  # fmt: skip
 
     def _track(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         cfg = self.config
@@ -1238,7 +1236,7 @@ class PositioningEngine:
             x_mm=float(xy[0]),
             y_mm=float(xy[1]),
             heading_deg=heading,
-            sigma_mm=_semi_major(cov),
+            sigma_mm=semi_major_mm(cov),
             cov=cov,
             refs_used=tuple(self._ids[i] for i in idx),
             residual_rms_mm=rms,
@@ -1287,7 +1285,7 @@ class PositioningEngine:
             x_mm=float(est.xy[0]),
             y_mm=float(est.xy[1]),
             heading_deg=float(heading),
-            sigma_mm=_semi_major(cov),
+            sigma_mm=semi_major_mm(cov),
             cov=cov,
             refs_used=tuple(self._ids[o.ref_index] for o in used),
             residual_rms_mm=rms,
@@ -1449,40 +1447,6 @@ def _float_or(v: float | None, default: float) -> float:
 
 _TURN_REVOLUTIONS = 4
 """Revolutions a turning node is localised from (its rate is assumed constant over them)."""
-
-
-def _deskewed(
-    rev: Revolution,
-    t0: float,
-    *,
-    omega_deg_s: float = 0.0,
-    heading_deg: float = 0.0,
-    velocity_mm_s: F64 | None = None,
-) -> Revolution:
-    """``rev`` as a still node at its pose of ``t0`` would have seen it. Turning at
-    ``omega_deg_s``: X2 angles ``a - omega (t - t0)`` (room bearing ``heading(t) - a`` with
-    ``heading(t) = heading(t0) + omega (t - t0)``). Moving at ``velocity_mm_s`` (room frame)
-    with ``heading_deg`` at ``t0``: return ``i`` lies at ``p(t0) + v (t_i - t0) + d_i
-    u(phi_i)`` (``phi_i`` its room bearing), so it is re-expressed as the range and X2 angle
-    of ``r_i = v (t_i - t0) + d_i u(phi_i)``. Angles deg in [0, 360); no-returns (distance 0)
-    stay so."""
-    a = mod360_deg(rev.angle_deg - omega_deg_s * (rev.t_s - t0))
-    if velocity_mm_s is None:
-        return replace(rev, angle_deg=a)
-    ok = rev.distance_mm > 0
-    dt = rev.t_s - t0
-    seen = sensor_to_room(
-        a, rev.distance_mm, velocity_mm_s[0] * dt, velocity_mm_s[1] * dt, heading_deg
-    )
-    a_new, d_new = room_to_sensor(seen, 0.0, 0.0, heading_deg)
-    return replace(rev, angle_deg=np.where(ok, a_new, a), distance_mm=np.where(ok, d_new, 0.0))
-
-
-def _semi_major(cov: F64) -> float:
-    """1-sigma semi-major axis (mm) of a (2, 2) covariance: the square root of its larger
-    eigenvalue, ``tr / 2 + sqrt(((a - c) / 2)^2 + b^2)``, in closed form."""
-    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
-    return math.sqrt(max(0.5 * (a + c) + math.hypot(0.5 * (a - c), b), 0.0))
 
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:

@@ -20,6 +20,7 @@ extraction stage can use the same functions to predict where a reference should 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Final
 
@@ -364,3 +365,34 @@ def room_to_sensor(
     b = np.degrees(np.arctan2(dy, dx))
     a = mod360_deg(np.asarray(heading_deg, dtype=np.float64) - b)
     return a, np.asarray(np.hypot(dx, dy), dtype=np.float64)
+
+
+def sym2_eigenvalues(a: float, b: float, c: float) -> tuple[float, float]:
+    """Eigenvalues ``(smaller, larger)`` of the symmetric 2x2 ``[[a, b], [b, c]]``, in closed
+    form: ``tr / 2 -+ sqrt(((a - c) / 2)^2 + b^2)``."""
+    half_tr = 0.5 * (a + c)
+    rad = math.hypot(0.5 * (a - c), b)
+    return half_tr - rad, half_tr + rad
+
+
+def semi_major_mm(cov: F64) -> float:
+    """1-sigma semi-major axis (mm) of a (2, 2) covariance (mm^2): the square root of its
+    larger eigenvalue (:func:`sym2_eigenvalues`), 0 for a degenerate one."""
+    big = sym2_eigenvalues(float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1]))[1]
+    return math.sqrt(max(big, 0.0))
+
+
+def heading_from_bearings(
+    ref_xy: F64, xy: F64, ref_index: list[int], x2_angle_deg: list[float], fallback: float
+) -> float:
+    """Heading (deg, in [0, 360)) from the X2 angles ``a_i`` at which references
+    ``ref_index`` (rows of ``ref_xy``, room frame mm) were seen from ``xy``: each gives
+    ``psi_i = a_i + beta_i`` (``beta_i`` the room bearing of the reference), averaged on the
+    circle; ``fallback`` when there is none."""
+    if not ref_index:
+        return fallback
+    vals = []
+    for i, a in zip(ref_index, x2_angle_deg, strict=True):
+        d = ref_xy[i] - xy
+        vals.append(math.radians(a) + math.atan2(d[1], d[0]))
+    return math.degrees(math.atan2(np.mean(np.sin(vals)), np.mean(np.cos(vals)))) % 360.0

@@ -31,6 +31,7 @@ from statistics import NormalDist
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core.geometry import sym2_eigenvalues
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -120,10 +121,8 @@ def _linear_system(p: F64, max_condition: float) -> tuple[F64, F64]:
     a = 2.0 * q  # (n-1, 2)
     ata = a.T @ a
     a00, a01, a11 = float(ata[0, 0]), float(ata[0, 1]), float(ata[1, 1])
-    half_tr = 0.5 * (a00 + a11)
-    rad = math.hypot(0.5 * (a00 - a11), a01)
-    lmin = half_tr - rad
-    cond = math.sqrt((half_tr + rad) / lmin) if lmin > 0.0 else math.inf
+    lmin, lmax = sym2_eigenvalues(a00, a01, a11)
+    cond = math.sqrt(lmax / lmin) if lmin > 0.0 else math.inf
     if not cond <= max_condition:
         raise EstimationError(
             f"degenerate reference geometry: the {p.shape[0]} reference points are (nearly) "
@@ -311,9 +310,7 @@ class _Solve:
 def _inv2(a: F64, max_condition: float, what: str) -> F64:
     """Inverse of a symmetric 2x2 with a conditioning check (closed form: no LAPACK call)."""
     a00, a01, a11 = float(a[0, 0]), float(a[0, 1]), float(a[1, 1])
-    half_tr = 0.5 * (a00 + a11)
-    rad = math.hypot(0.5 * (a00 - a11), a01)
-    lmax, lmin = half_tr + rad, half_tr - rad
+    lmin, lmax = sym2_eigenvalues(a00, a01, a11)
     if not (lmin > 0.0 and lmax / lmin <= max_condition * max_condition):
         raise EstimationError(
             f"{what}: the normal matrix is singular or ill-conditioned (eigenvalues "
