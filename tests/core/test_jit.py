@@ -109,6 +109,7 @@ def test_warm_up_in_process_reports_every_kernel() -> None:
     assert {name for name, _ in done.case_seconds} == {
         "lidar_ips.core.extraction._warm_template_pass",
         "lidar_ips.core.site._warm_distance_outside",
+        "lidar_ips.core.tracking._warm_tracker",
         "lidar_ips.core.wall_motion._warm_wall_velocity",
     }
     assert done.total_s >= sum(s for _, s in done.case_seconds)

@@ -722,18 +722,29 @@ def test_transition_matrix_is_the_markov_exponential() -> None:
 # --------------------------------------------------------------------------- numerics
 
 
-def cov4(c: list[float]) -> np.ndarray:
+def cov4(c: np.ndarray) -> np.ndarray:
     xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
     return np.array([[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]])
 
 
-def random_state(rng: np.random.Generator) -> tuple[list[float], list[float]]:
+def random_state(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A model's mean (4,) and the 10 unique entries (10,) of a random covariance."""
     a = rng.normal(size=(4, 4)) * [10.0, 10.0, 100.0, 100.0]
     p = a @ a.T + np.eye(4)
     m = np.array([2500.0, 3500.0, 700.0, -300.0]) + rng.normal(0.0, 50.0, 4)
-    return list(m), [p[i, j] for i, j in zip(*np.triu_indices(4), strict=True)]
+    return m, p[np.triu_indices(4)]
 
 
+def predicted_cv(  # noqa: PLR0917 - the kernel's arguments
+    m: np.ndarray, p: np.ndarray, dt: float, q: float, cross: float = 1.0, v0_2: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``_predict_cv`` (in place) on copies."""
+    m2, p2 = m.copy(), p.copy()
+    _predict_cv(m2, p2, dt, q, cross, v0_2)
+    return m2, p2
+
+
+@pytest.mark.kernel
 def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
     rng = np.random.default_rng(9)
     for _ in range(20):
@@ -746,7 +757,7 @@ def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
         qm = np.zeros((4, 4))
         qm[np.ix_([0, 2], [0, 2])] = qb
         qm[np.ix_([1, 3], [1, 3])] = qb
-        m2, p2 = _predict_cv(m, p, dt, q)
+        m2, p2 = predicted_cv(m, p, dt, q)
         np.testing.assert_allclose(m2, f @ m, rtol=1e-14)
         np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
         # Scalar range update: S = H P H' + R, K = P H' / S, x += K nu, P -= K S K'.
@@ -758,11 +769,13 @@ def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
         k = pm @ hm.T / s_ref
         assert s == pytest.approx(s_ref, rel=1e-13) and nu == pytest.approx(7.0, abs=1e-9)
         assert az == pytest.approx(abs(nu) / math.sqrt(s_ref), rel=1e-13)
-        m3, p3 = _scalar_apply(m2, p2, a0, a1, a2, a3, s, nu)
-        np.testing.assert_allclose(m3, np.asarray(m2) + k[:, 0] * nu, rtol=1e-13)
+        m3, p3 = m2.copy(), p2.copy()
+        _scalar_apply(m3, p3, a0, a1, a2, a3, s, nu)
+        np.testing.assert_allclose(m3, m2 + k[:, 0] * nu, rtol=1e-13)
         np.testing.assert_allclose(cov4(p3), pm - k @ k.T * s_ref, rtol=1e-10, atol=1e-8)
 
 
+@pytest.mark.kernel
 def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
     """Q = Qt (x) Qs, Qs = q (c I + (1 - c) u u'), c = 1 - w (1 - ratio), w = s^2/(s^2+v0^2):
     along the velocity the density is q, across it q c; standing still it is isotropic."""
@@ -785,7 +798,7 @@ def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
         qm = np.array([[qt[ti[i], ti[j]] * qs[si[i], si[j]] for j in range(4)] for i in range(4)])
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        _, p2 = _predict_cv(m, p, dt, q, ratio, v0 * v0)
+        _, p2 = predicted_cv(m, p, dt, q, ratio, v0 * v0)
         np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
         dq = cov4(p2) - f @ cov4(p) @ f.T
         vel_block = dq[2:, 2:] / dt
@@ -799,11 +812,15 @@ def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
             np.testing.assert_allclose(vel_block, q * np.eye(2), rtol=1e-9)
 
 
+@pytest.mark.kernel
 def test_moment_match_equals_mixture_moments() -> None:
     rng = np.random.default_rng(10)
     states = [random_state(rng) for _ in range(3)]
     w = [0.2, 0.5, 0.3]
-    mean, c = _moment_match(w, [s[0] for s in states], [s[1] for s in states])
+    mean, c = np.empty(4), np.empty(10)
+    _moment_match(
+        np.array(w), np.array([s[0] for s in states]), np.array([s[1] for s in states]), mean, c
+    )
     ms = np.array([s[0] for s in states])
     ref_mean = np.asarray(w) @ ms
     ref_cov = sum(
@@ -817,6 +834,7 @@ def test_moment_match_equals_mixture_moments() -> None:
 # --------------------------------------------------------------------------- velocity
 
 
+@pytest.mark.kernel
 def test_velocity_update_equals_matrix_kalman_filter() -> None:
     rng = np.random.default_rng(21)
     h = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -830,13 +848,14 @@ def test_velocity_update_equals_matrix_kalman_filter() -> None:
         )
         pm = cov4(p)
         s_ref = h @ pm @ h.T + r
-        nu = z - h @ np.array(m)
+        nu = z - h @ m
         np.testing.assert_allclose([[s11, s12], [s12, s22]], s_ref, rtol=1e-13)
         assert det == pytest.approx(np.linalg.det(s_ref), rel=1e-10)
         assert d2 == pytest.approx(float(nu @ np.linalg.solve(s_ref, nu)), rel=1e-10)
-        m2, p2 = _velocity_apply(m, p, s11, s12, s22, det, nx, ny)
+        m2, p2 = m.copy(), p.copy()
+        _velocity_apply(m2, p2, s11, s12, s22, det, nx, ny)
         k = pm @ h.T @ np.linalg.inv(s_ref)
-        np.testing.assert_allclose(m2, np.array(m) + k @ nu, rtol=1e-12)
+        np.testing.assert_allclose(m2, m + k @ nu, rtol=1e-12)
         np.testing.assert_allclose(cov4(p2), pm - k @ h @ pm, rtol=1e-9, atol=1e-7)
 
 

@@ -47,6 +47,7 @@ CACHE_ENV = "LIDAR_IPS_CACHE_DIR"
 KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.extraction",
     "lidar_ips.core.site",
+    "lidar_ips.core.tracking",
     "lidar_ips.core.wall_motion",
 )
 """Every core module that declares kernels (a test checks the list against the sources)."""

@@ -102,6 +102,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
@@ -118,14 +119,6 @@ _MU_FLOOR = 1e-300  # keeps every mode probability > 0 (a zero would never come 
 def _valid_mode_probabilities(mu: Sequence[float]) -> bool:
     """One positive probability per model, summing to 1."""
     return len(mu) == _N_MODELS and all(p > 0.0 for p in mu) and abs(sum(mu) - 1.0) <= 1e-9
-
-
-def _wrap(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    a = math.fmod(a + math.pi, _TWO_PI)
-    if a <= 0.0:
-        a += _TWO_PI
-    return a - math.pi
 
 
 # --------------------------------------------------------------------------- configuration
@@ -345,6 +338,8 @@ class UpdateStatus(StrEnum):
 _ACCEPTED = UpdateStatus.ACCEPTED.value
 _INFLATED = UpdateStatus.INFLATED.value
 _REJECTED_GATE = UpdateStatus.REJECTED_GATE.value
+_DID_STATUS = (UpdateStatus.ACCEPTED, UpdateStatus.INFLATED)
+"""The status of an update kernel's ``did`` (accepted or inflated; a gate is handled apart)."""
 
 
 class UpdateResult(NamedTuple):
@@ -416,22 +411,85 @@ class TrackerStats:
 
 # --------------------------------------------------------------------------- model maths
 #
-# A 4x4 symmetric covariance over [x, y, u=vx, v=vy] is a list of its 10 unique entries in
-# the order  xx xy xu xv yy yu yv uu uv vv.
+# The compiled kernels of the filter (plain loops over plain float64 arrays; see
+# lidar_ips.core._jit). A tracker's state is five arrays: the model means ``m`` (4, 4), one
+# row ``[x, y, vx, vy]`` (mm, mm/s, room frame) per model in MODEL_NAMES order; their
+# covariances ``p`` (4, 10), each row the 10 unique entries of a symmetric 4x4 in the order
+# xx xy xu xv yy yu yv uu uv vv (u = vx, v = vy); the mode probabilities ``mu`` (4,); the
+# heading models ``h`` (2, 5), rows ``[psi, omega, Ppp, Ppw, Pww]`` (rad, rad/s; steady,
+# turning); and their probabilities ``hmu`` (2,). The configuration reaches the kernels as
+# the parameter vector of :func:`_params` (the ``_P_*`` slots).
+
+_P_Q = 0  # 4 slots: stationary q (mm^2/s), then the CV models' q (mm^2/s^3)
+_P_CROSS = 4  # 4 slots: cross-track over along-track noise density per model
+_P_V0_2, _P_V_VAR, _P_GATE, _P_HUBER_K, _P_ONE_EPS = 8, 9, 10, 11, 12
+_P_FLOOR_RANGE, _P_FLOOR_VELOCITY, _P_VELOCITY_GATE = 13, 14, 15
+_P_OMEGA_Q = 16  # 2 slots: steady, turning (rad^2/s^3)
+_P_HEADING_RATES = 18  # 2 slots: steady -> turning, turning -> steady (1/s)
+_N_PARAMS = 20
+
+# What an update kernel did (its first output); the Tracker maps it to an UpdateStatus.
+_DID_ACCEPT, _DID_INFLATE, _DID_GATE = 0, 1, 2
 
 
-def _predict_cv(  # noqa: PLR0917 - positional: runs 4x per range, 40x per second
-    m: list[float], p: list[float], dt: float, q: float, cross: float = 1.0, v0_2: float = 1.0
-) -> tuple[list[float], ...]:
-    """CV prediction: ``x' = F x``, ``P' = F P F' + Q`` written out per entry.
+@functools.lru_cache(maxsize=32)
+def _params(cfg: TrackerConfig) -> F64:
+    """``cfg`` as the kernels' parameter vector (the ``_P_*`` slots); read-only, shared."""
+    par = np.empty(_N_PARAMS)
+    par[_P_Q : _P_Q + 4] = (
+        cfg.stationary_q_mm2_s,
+        cfg.near_static_q_mm2_s3,
+        cfg.walking_q_mm2_s3,
+        cfg.manoeuvre_q_mm2_s3,
+    )
+    par[_P_CROSS : _P_CROSS + 4] = (
+        1.0,
+        1.0,
+        cfg.walking_cross_q_ratio,
+        cfg.manoeuvre_cross_q_ratio,
+    )
+    par[_P_V0_2] = cfg.anisotropy_speed_mm_s**2
+    par[_P_V_VAR] = cfg.stationary_velocity_sigma_mm_s**2
+    par[_P_GATE] = cfg.gate_sigma
+    par[_P_HUBER_K] = cfg.huber_k
+    par[_P_ONE_EPS] = 1.0 - cfg.outlier_probability
+    par[_P_FLOOR_RANGE] = cfg.outlier_probability / cfg.outlier_span_mm
+    par[_P_FLOOR_VELOCITY] = cfg.outlier_probability / cfg.outlier_span_mm_s**2
+    # The velocity gate on the Mahalanobis distance: the square root of the 2-dof
+    # chi-square at the range gate's two-sided tail probability (exp(-x / 2) = p).
+    par[_P_VELOCITY_GATE] = math.sqrt(-2.0 * math.log(math.erfc(cfg.gate_sigma / math.sqrt(2.0))))
+    par[_P_OMEGA_Q : _P_OMEGA_Q + 2] = (cfg.omega_q_steady_rad2_s3, cfg.omega_q_rad2_s3)
+    par[_P_HEADING_RATES : _P_HEADING_RATES + 2] = cfg.heading_switch_rates_hz
+    par.flags.writeable = False
+    return par
+
+
+@kernel
+def _wrap(a: float) -> float:
+    """Angle ``a`` (rad) wrapped to (-pi, pi]."""
+    a = np.fmod(a + math.pi, _TWO_PI)
+    if a <= 0.0:
+        a += _TWO_PI
+    return float(a - math.pi)
+
+
+@kernel
+def _predict_cv(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, dt: float, q: float, cross: float, v0_2: float
+) -> None:
+    """CV prediction of one model in place, ``m`` (4,) and ``p`` (10,) (mm, mm/s, room
+    frame) by ``dt`` (s): ``x' = F x``, ``P' = F P F' + Q`` written out per entry.
 
     ``Q = Qt (x) Qs`` with ``Qt = [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` and the spatial spectral
-    density ``Qs = q (u u' + c (I - u u'))``: ``u`` the unit vector of the model's velocity,
-    ``c = 1 - w (1 - cross)`` with ``w = s^2 / (s^2 + v0^2)`` at speed ``s``, so the
-    cross-track density is ``cross`` times the along-track one when moving and the noise is
-    isotropic when standing (``cross = 1``: isotropic always)."""
-    x, y, u, v = m
-    pxx, pxy, pxu, pxv, pyy, pyu, pyv, puu, puv, pvv = p
+    density ``Qs = q (u u' + c (I - u u'))`` (``q`` mm^2/s^3): ``u`` the unit vector of the
+    model's velocity, ``c = 1 - w (1 - cross)`` with ``w = s^2 / (s^2 + v0^2)`` at speed
+    ``s`` (``v0_2 = v0^2``, mm^2/s^2), so the cross-track density is ``cross`` times the
+    along-track one when moving and the noise is isotropic when standing (``cross = 1``:
+    isotropic always)."""
+    x, y, u, v = m[0], m[1], m[2], m[3]
+    pxx, pxy, pxu, pxv, pyy, pyu, pyv, puu, puv, pvv = (
+        p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
+    )  # fmt: skip
     dt2 = dt * dt
     if cross == 1.0:
         sxx = syy = q
@@ -446,38 +504,193 @@ def _predict_cv(  # noqa: PLR0917 - positional: runs 4x per range, 40x per secon
         sxy = k * u * v
     h2 = 0.5 * dt2
     h3 = dt2 * dt / 3.0
-    return (
-        [x + dt * u, y + dt * v, u, v],
-        [
-            pxx + dt * (2.0 * pxu) + dt2 * puu + sxx * h3,
-            pxy + dt * (pxv + pyu) + dt2 * puv + sxy * h3,
-            pxu + dt * puu + sxx * h2,
-            pxv + dt * puv + sxy * h2,
-            pyy + dt * (2.0 * pyv) + dt2 * pvv + syy * h3,
-            pyu + dt * puv + sxy * h2,
-            pyv + dt * pvv + syy * h2,
-            puu + sxx * dt,
-            puv + sxy * dt,
-            pvv + syy * dt,
-        ],
-    )
+    m[0] = x + dt * u
+    m[1] = y + dt * v
+    p[0] = pxx + dt * (2.0 * pxu) + dt2 * puu + sxx * h3
+    p[1] = pxy + dt * (pxv + pyu) + dt2 * puv + sxy * h3
+    p[2] = pxu + dt * puu + sxx * h2
+    p[3] = pxv + dt * puv + sxy * h2
+    p[4] = pyy + dt * (2.0 * pyv) + dt2 * pvv + syy * h3
+    p[5] = pyu + dt * puv + sxy * h2
+    p[6] = pyv + dt * pvv + syy * h2
+    p[7] = puu + sxx * dt
+    p[8] = puv + sxy * dt
+    p[9] = pvv + syy * dt
 
 
-def _predict_stationary(
-    m: list[float], p: list[float], dt: float, q_pos: float, v_var: float
-) -> tuple[list[float], ...]:
-    """Stationary prediction: ``F = [[I, 0], [0, 0]]``, ``Q = diag(q dt, q dt, v_var, v_var)``."""
+@kernel
+def _predict_stationary(m: F64, p: F64, dt: float, q_pos: float, v_var: float) -> None:
+    """Stationary prediction of one model in place, ``m`` (4,) and ``p`` (10,) by ``dt``
+    (s): ``F = [[I, 0], [0, 0]]``, ``Q = diag(q dt, q dt, v_var, v_var)`` (``q_pos``
+    mm^2/s, ``v_var`` mm^2/s^2)."""
     qd = q_pos * dt
-    return (
-        [m[0], m[1], 0.0, 0.0],
-        [p[0] + qd, p[1], 0.0, 0.0, p[4] + qd, 0.0, 0.0, v_var, 0.0, v_var],
-    )
+    m[2] = 0.0
+    m[3] = 0.0
+    p[0] += qd
+    p[4] += qd
+    p[2] = p[3] = p[5] = p[6] = p[8] = 0.0
+    p[7] = p[9] = v_var
 
 
-def _range_innovation(  # noqa: PLR0917 - positional: this runs 3x per range, 40x per second
-    m: list[float], p: list[float], rx: float, ry: float, r: float, rr: float
+@kernel
+def _predict_model(m: F64, p: F64, model: int, dt: float, par: F64) -> None:
+    """Model ``model`` (MODEL_NAMES index) predicted in place by ``dt`` (s): ``m`` (4,),
+    ``p`` (10,); stationary for model 0, CV with its own noise for the others."""
+    if model == 0:
+        _predict_stationary(m, p, dt, par[_P_Q], par[_P_V_VAR])
+    else:
+        _predict_cv(m, p, dt, par[_P_Q + model], par[_P_CROSS + model], par[_P_V0_2])
+
+
+@kernel
+def _moment_match(w: F64, ms: F64, ps: F64, out_m: F64, out_p: F64) -> None:
+    """Moments of a Gaussian mixture into ``out_m`` (4,) and ``out_p`` (10,): weights ``w``
+    (n,) summing to 1, means ``ms`` (n, 4), covariances ``ps`` (n, 10);
+    ``m = sum w_i m_i``, ``P = sum w_i (P_i + d_i d_i')`` with ``d_i = m_i - m``."""
+    n = w.shape[0]
+    x = y = u = v = 0.0
+    for i in range(n):
+        wi = w[i]
+        x += wi * ms[i, 0]
+        y += wi * ms[i, 1]
+        u += wi * ms[i, 2]
+        v += wi * ms[i, 3]
+    out_m[0] = x
+    out_m[1] = y
+    out_m[2] = u
+    out_m[3] = v
+    for k in range(10):
+        out_p[k] = 0.0
+    for i in range(n):
+        wi = w[i]
+        ax, ay, au, av = ms[i, 0] - x, ms[i, 1] - y, ms[i, 2] - u, ms[i, 3] - v
+        bx, by, bu, bv = wi * ax, wi * ay, wi * au, wi * av
+        out_p[0] += wi * ps[i, 0] + bx * ax
+        out_p[1] += wi * ps[i, 1] + bx * ay
+        out_p[2] += wi * ps[i, 2] + bx * au
+        out_p[3] += wi * ps[i, 3] + bx * av
+        out_p[4] += wi * ps[i, 4] + by * ay
+        out_p[5] += wi * ps[i, 5] + by * au
+        out_p[6] += wi * ps[i, 6] + by * av
+        out_p[7] += wi * ps[i, 7] + bu * au
+        out_p[8] += wi * ps[i, 8] + bu * av
+        out_p[9] += wi * ps[i, 9] + bv * av
+
+
+@kernel
+def _advance_models(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, mu: F64, pi: F64, mix: bool, dt: float, par: F64
+) -> None:
+    """One step of the translation IMM in place (``m`` (4, 4), ``p`` (4, 10), ``mu`` (4,)):
+    when ``mix``, the interaction with the mode transition matrix ``pi`` (4, 4),
+    ``c_j = sum_i Pi_ij mu_i``, ``w_ij = Pi_ij mu_i / c_j``, mixed initial conditions by
+    moment matching, ``mu_j = c_j / sum c`` (Bar-Shalom et al. 2001, section 11.6.6); then
+    every model predicted by ``dt`` (s, >= 0)."""
+    n = mu.shape[0]
+    if mix:
+        c = np.zeros(n)
+        for j in range(n):
+            for i in range(n):
+                c[j] += pi[i, j] * mu[i]
+        new_m = np.empty((n, 4))
+        new_p = np.empty((n, 10))
+        w = np.empty(n)
+        for j in range(n):
+            for i in range(n):
+                w[i] = pi[i, j] * mu[i] / c[j]
+            _moment_match(w, m, p, new_m[j], new_p[j])
+        m[:] = new_m
+        p[:] = new_p
+        total = 0.0
+        for j in range(n):
+            total += c[j]
+        for j in range(n):
+            mu[j] = c[j] / total
+    for j in range(n):
+        _predict_model(m[j], p[j], j, dt, par)
+
+
+@kernel
+def _pose(m: F64, p: F64, mu: F64, dt: float, par: F64) -> tuple[F64, float]:
+    """The IMM's combined estimate predicted by ``dt`` (s, >= 0), the state unchanged:
+    ``(out, sigma)`` with ``out`` (12,) = ``[x, y, Pxx, Pxy, Pxy, Pyy, vx, vy, Puu, Puv,
+    Puv, Pvv]`` (mm, mm/s, room frame: the mean and the 2x2 blocks row by row) and
+    ``sigma`` the semi-major axis of the 1-sigma position ellipse (mm),
+    ``sqrt(l_max)``, ``l_max = (Pxx + Pyy) / 2 + hypot((Pxx - Pyy) / 2, Pxy)``."""
+    ms = m.copy()
+    ps = p.copy()
+    if dt > 0.0:
+        for j in range(mu.shape[0]):
+            _predict_model(ms[j], ps[j], j, dt, par)
+    cm = np.empty(4)
+    c = np.empty(10)
+    _moment_match(mu, ms, ps, cm, c)
+    cxx, cxy, cyy = c[0], c[1], c[4]
+    lmax = 0.5 * (cxx + cyy) + math.hypot(0.5 * (cxx - cyy), cxy)
+    out = np.empty(12)
+    out[0] = cm[0]
+    out[1] = cm[1]
+    out[2] = cxx
+    out[3] = out[4] = cxy
+    out[5] = cyy
+    out[6] = cm[2]
+    out[7] = cm[3]
+    out[8] = c[7]
+    out[9] = out[10] = c[8]
+    out[11] = c[9]
+    return out, math.sqrt(max(float(lmax), 0.0))
+
+
+@kernel
+def _robust_reweight(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    mu: F64, dist: F64, lik: F64, gate: float, k: float, one_eps: float, floor: float, f: F64
+) -> tuple[int, float]:
+    """The gate, Huber inflation and mode reweighting shared by the range and velocity
+    updates: ``(did, weight)``.
+
+    ``dist`` (n,): each model's normalised innovation (``|z|`` of a range, the Mahalanobis
+    distance of a velocity); ``lik`` (n,): its Gaussian density. Rejected (``_DID_GATE``,
+    nothing changed) when ``dist > gate`` for every model: the most lenient credible model
+    decides. Otherwise ``f`` (n,) receives each model's variance inflation (Huber 1964):
+    ``S' = S f`` with ``f = dist / k`` above ``k``, else 1; ``mu`` (n,) becomes the posterior
+    with the contaminated-Gaussian likelihood ``(1 - eps) N + floor`` (uninflated ``S``;
+    ``one_eps = 1 - eps``, ``floor = eps / L``), each at least :data:`_MU_FLOOR`. ``weight``
+    is the Huber weight ``min(1, k / dist)`` of the most probable prior model, and ``did``
+    is ``_DID_INFLATE`` when it is below 1."""
+    n = mu.shape[0]
+    dmin = dist[0]
+    best = 0
+    for j in range(1, n):
+        dmin = min(dmin, dist[j])
+        if mu[j] > mu[best]:
+            best = j
+    if dmin > gate:
+        return _DID_GATE, 0.0
+    did = _DID_ACCEPT
+    weight = 1.0
+    total = 0.0
+    for j in range(n):
+        mu[j] = mu[j] * (one_eps * lik[j] + floor)
+        total += mu[j]
+        f[j] = 1.0
+        if dist[j] > k:
+            f[j] = dist[j] / k
+            if j == best:
+                did = _DID_INFLATE
+                weight = k / dist[j]
+    inv_total = 1.0 / total
+    for j in range(n):
+        mu[j] = max(mu[j] * inv_total, _MU_FLOOR)
+    return did, weight
+
+
+@kernel
+def _range_innovation(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, rx: float, ry: float, r: float, rr: float
 ) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """Range innovation of one model: ``(PH'_0..3, S, sqrt S, nu, |z|, h)``.
+    """Range innovation of one model (``m`` (4,), ``p`` (10,)) for the range ``r`` (mm,
+    variance ``rr`` mm^2) to the reference at ``(rx, ry)`` (mm, room frame):
+    ``(PH'_0..3, S, sqrt S, nu, |z|, h)``.
 
     ``h = |p - ref|``, ``H = [(x - rx)/h, (y - ry)/h, 0, 0]``, ``S = H P H' + R``,
     ``nu = r - h``, ``z = nu / sqrt(S)``. On top of the reference (h ~ 0) H is 0: no
@@ -501,46 +714,82 @@ def _range_innovation(  # noqa: PLR0917 - positional: this runs 3x per range, 40
     return a0, a1, a2, a3, s, sq, nu, abs(nu) / sq, h
 
 
-def _scalar_apply(  # noqa: PLR0917 - positional: this runs 3x per range, 40x per second
-    m: list[float],
-    p: list[float],
-    a0: float,
-    a1: float,
-    a2: float,
-    a3: float,
-    s: float,
-    nu: float,
-) -> tuple[list[float], list[float]]:
-    """Scalar Kalman update given ``a = P H'`` and the (possibly inflated) ``S``:
-    ``K = a / S``, ``x += K nu``, ``P -= a a' / S`` (no matrix inverse)."""
+@kernel
+def _scalar_apply(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, a0: float, a1: float, a2: float, a3: float, s: float, nu: float
+) -> None:
+    """Scalar Kalman update of one model in place (``m`` (4,), ``p`` (10,)) given
+    ``a = P H'`` and the (possibly inflated) ``S``: ``K = a / S``, ``x += K nu``,
+    ``P -= a a' / S`` (no matrix inverse)."""
     inv = 1.0 / s
     g = nu * inv
     b0 = a0 * inv
     b1 = a1 * inv
     b2 = a2 * inv
     b3 = a3 * inv
-    return (
-        [m[0] + a0 * g, m[1] + a1 * g, m[2] + a2 * g, m[3] + a3 * g],
-        [
-            p[0] - a0 * b0,
-            p[1] - a0 * b1,
-            p[2] - a0 * b2,
-            p[3] - a0 * b3,
-            p[4] - a1 * b1,
-            p[5] - a1 * b2,
-            p[6] - a1 * b3,
-            p[7] - a2 * b2,
-            p[8] - a2 * b3,
-            p[9] - a3 * b3,
-        ],
+    m[0] += a0 * g
+    m[1] += a1 * g
+    m[2] += a2 * g
+    m[3] += a3 * g
+    p[0] -= a0 * b0
+    p[1] -= a0 * b1
+    p[2] -= a0 * b2
+    p[3] -= a0 * b3
+    p[4] -= a1 * b1
+    p[5] -= a1 * b2
+    p[6] -= a1 * b3
+    p[7] -= a2 * b2
+    p[8] -= a2 * b3
+    p[9] -= a3 * b3
+
+
+@kernel
+def _range_update(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, mu: F64, rx: float, ry: float, r: float, rr: float, par: F64
+) -> tuple[int, float, float, float, float]:
+    """Fuse the range ``r`` (mm, variance ``rr``) to the reference at ``(rx, ry)`` (mm) into
+    every model (state in place; module docstring, "Range update"): ``(did, innovation,
+    nis, weight, zmin)``. ``innovation = r - sum mu_j h_j`` (mm) and ``nis`` its square over
+    the mixture's predicted variance ``sum mu_j (S_j + h_j^2) - (sum mu_j h_j)^2``, both
+    with the prior ``mu``; ``zmin`` the smallest ``|z|`` over the models."""
+    n = mu.shape[0]
+    pre = np.empty((n, 9))
+    dist = np.empty(n)
+    lik = np.empty(n)
+    h_mix = 0.0
+    h2_mix = 0.0
+    for j in range(n):
+        a0, a1, a2, a3, s, sq, nu, az, h = _range_innovation(m[j], p[j], rx, ry, r, rr)
+        pre[j, 0], pre[j, 1], pre[j, 2], pre[j, 3] = a0, a1, a2, a3
+        pre[j, 4], pre[j, 6] = s, nu
+        dist[j] = az
+        lik[j] = math.exp(-0.5 * az * az) / (_SQRT_2PI * sq)
+        # Moments of the mixture's predicted range: sum mu_j h_j and sum mu_j (S_j + h_j^2).
+        h_mix += mu[j] * h
+        h2_mix += mu[j] * (s + h * h)
+    zmin = dist.min()
+    innov = r - h_mix
+    nis = innov * innov / max(h2_mix - h_mix * h_mix, 1e-300)
+    f = np.empty(n)
+    did, weight = _robust_reweight(
+        mu, dist, lik, par[_P_GATE], par[_P_HUBER_K], par[_P_ONE_EPS], par[_P_FLOOR_RANGE], f
     )
+    if did != _DID_GATE:
+        for j in range(n):
+            _scalar_apply(
+                m[j], p[j], pre[j, 0], pre[j, 1], pre[j, 2], pre[j, 3], pre[j, 4] * f[j], pre[j, 6]
+            )
+    return did, float(innov), float(nis), float(weight), float(zmin)
 
 
-def _velocity_innovation(  # noqa: PLR0917 - positional, like the range's
-    m: list[float], p: list[float], zx: float, zy: float, r11: float, r12: float, r22: float
+@kernel
+def _velocity_innovation(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, zx: float, zy: float, r11: float, r12: float, r22: float
 ) -> tuple[float, float, float, float, float, float, float]:
-    """Velocity innovation of one model: ``(S11, S12, S22, det S, nu_x, nu_y, d^2)`` with
-    ``H = [0 I]``, ``S = P_vv + R``, ``nu = z - v``, ``d^2 = nu' S^-1 nu``."""
+    """Velocity innovation of one model (``m`` (4,), ``p`` (10,)) for the measured velocity
+    ``(zx, zy)`` (mm/s) of covariance ``[[r11, r12], [r12, r22]]``: ``(S11, S12, S22,
+    det S, nu_x, nu_y, d^2)`` with ``H = [0 I]``, ``S = P_vv + R``, ``nu = z - v``,
+    ``d^2 = nu' S^-1 nu`` (the closed-form 2x2 inverse)."""
     s11, s12, s22 = p[7] + r11, p[8] + r12, p[9] + r22
     det = s11 * s22 - s12 * s12
     nu_x, nu_y = zx - m[2], zy - m[3]
@@ -548,55 +797,267 @@ def _velocity_innovation(  # noqa: PLR0917 - positional, like the range's
     return s11, s12, s22, det, nu_x, nu_y, d2
 
 
-def _velocity_apply(  # noqa: PLR0917 - positional, like _scalar_apply
-    m: list[float],
-    p: list[float],
+@kernel
+def _velocity_apply(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64,
+    p: F64,
     s11: float,
     s12: float,
     s22: float,
     det: float,
     nu_x: float,
     nu_y: float,
-) -> tuple[list[float], list[float]]:
-    """Kalman update on the velocity given the (possibly inflated) ``S``: ``C = P H'`` (the
-    u and v columns of ``P``), ``K = C S^-1``, ``x += K nu``, ``P -= K C'``."""
+) -> None:
+    """Kalman update of one model's velocity in place (``m`` (4,), ``p`` (10,)) given the
+    (possibly inflated) ``S`` and its determinant: ``C = P H'`` (the u and v columns of
+    ``P``), ``K = C S^-1``, ``x += K nu``, ``P -= K C'``."""
     i11, i12, i22 = s22 / det, -s12 / det, s11 / det
     cu = (p[2], p[5], p[7], p[8])  # P[:, u] over rows x, y, u, v
     cv = (p[3], p[6], p[8], p[9])  # P[:, v]
-    ka = [cu[i] * i11 + cv[i] * i12 for i in range(4)]
-    kb = [cu[i] * i12 + cv[i] * i22 for i in range(4)]
-    mn = [m[i] + ka[i] * nu_x + kb[i] * nu_y for i in range(4)]
-    pairs = ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3))
-    pn = [p[n] - (ka[a] * cu[b] + kb[a] * cv[b]) for n, (a, b) in enumerate(pairs)]
-    return mn, pn
+    ka = np.empty(4)
+    kb = np.empty(4)
+    for i in range(4):
+        ka[i] = cu[i] * i11 + cv[i] * i12
+        kb[i] = cu[i] * i12 + cv[i] * i22
+    for i in range(4):
+        m[i] = m[i] + ka[i] * nu_x + kb[i] * nu_y
+    n = 0
+    for a in range(4):
+        for b in range(a, 4):
+            p[n] = p[n] - (ka[a] * cu[b] + kb[a] * cv[b])
+            n += 1
 
 
-def _moment_match(
-    w: list[float], ms: list[list[float]], ps: list[list[float]]
-) -> tuple[list[float], list[float]]:
-    """Moments of a Gaussian mixture (weights ``w`` summing to 1):
-    ``m = sum w_i m_i``, ``P = sum w_i (P_i + d_i d_i')`` with ``d_i = m_i - m``."""
-    x = y = u = v = 0.0
-    for wi, mi in zip(w, ms, strict=True):
-        x += wi * mi[0]
-        y += wi * mi[1]
-        u += wi * mi[2]
-        v += wi * mi[3]
-    out = [0.0] * 10
-    for wi, mi, pi in zip(w, ms, ps, strict=True):
-        ax, ay, au, av = mi[0] - x, mi[1] - y, mi[2] - u, mi[3] - v
-        bx, by, bu, bv = wi * ax, wi * ay, wi * au, wi * av
-        out[0] += wi * pi[0] + bx * ax
-        out[1] += wi * pi[1] + bx * ay
-        out[2] += wi * pi[2] + bx * au
-        out[3] += wi * pi[3] + bx * av
-        out[4] += wi * pi[4] + by * ay
-        out[5] += wi * pi[5] + by * au
-        out[6] += wi * pi[6] + by * av
-        out[7] += wi * pi[7] + bu * au
-        out[8] += wi * pi[8] + bu * av
-        out[9] += wi * pi[9] + bv * av
-    return [x, y, u, v], out
+@kernel
+def _velocity_update(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64,
+    p: F64,
+    mu: F64,
+    zx: float,
+    zy: float,
+    r11: float,
+    r12: float,
+    r22: float,
+    par: F64,
+) -> tuple[int, float, float, float]:
+    """Fuse the measured velocity ``(zx, zy)`` (mm/s, room frame) of covariance
+    ``[[r11, r12], [r12, r22]]`` into every model (state in place; linear, ``H = [0 I]``):
+    ``(did, d_min, d2_min, weight)`` with ``d_min`` the smallest Mahalanobis distance over
+    the models and ``d2_min`` the smallest square (gated at the range gate's tail
+    probability, Huber-inflated above k)."""
+    n = mu.shape[0]
+    pre = np.empty((n, 6))
+    d2s = np.empty(n)
+    dist = np.empty(n)
+    lik = np.empty(n)
+    for j in range(n):
+        s11, s12, s22, det, nu_x, nu_y, d2 = _velocity_innovation(m[j], p[j], zx, zy, r11, r12, r22)
+        pre[j, 0], pre[j, 1], pre[j, 2], pre[j, 3], pre[j, 4], pre[j, 5] = (
+            s11, s12, s22, det, nu_x, nu_y
+        )  # fmt: skip
+        d2s[j] = d2
+        dist[j] = math.sqrt(max(d2, 0.0))
+        lik[j] = math.exp(-0.5 * d2) / (_TWO_PI * math.sqrt(det))
+    d_min = dist.min()
+    d2_min = d2s.min()
+    f = np.empty(n)
+    did, weight = _robust_reweight(
+        mu,
+        dist,
+        lik,
+        par[_P_VELOCITY_GATE],
+        par[_P_HUBER_K],
+        par[_P_ONE_EPS],
+        par[_P_FLOOR_VELOCITY],
+        f,
+    )
+    if did != _DID_GATE:
+        for j in range(n):
+            fj = f[j]  # Huber on the Mahalanobis distance: S' = S d / k
+            _velocity_apply(
+                m[j],
+                p[j],
+                pre[j, 0] * fj,
+                pre[j, 1] * fj,
+                pre[j, 2] * fj,
+                pre[j, 3] * fj * fj,
+                pre[j, 4],
+                pre[j, 5],
+            )
+    return did, float(d_min), float(d2_min), float(weight)
+
+
+@kernel
+def _heading_pi(dt: float, a: float, b: float) -> tuple[float, float, float, float]:
+    """Two-state Markov transition probabilities over ``dt`` (s): (P00, P01, P10, P11).
+
+    Generator ``[[-a, a], [b, -b]]`` (a: steady -> turning, b: back, 1/s), closed form
+    ``P = (1 / s) [[b + a e, a (1 - e)], [b (1 - e), a + b e]]``, ``s = a + b``,
+    ``e = exp(-s dt)``.
+    """
+    sab = a + b
+    e = math.exp(-sab * dt) if dt > 0.0 else 1.0
+    return (b + a * e) / sab, a * (1.0 - e) / sab, b * (1.0 - e) / sab, (a + b * e) / sab
+
+
+@kernel
+def _predict_heading_model(h: F64, dt: float, q: float, out: F64) -> None:
+    """Constant-rate prediction of one heading model ``h`` (5,) ``[psi, omega, Ppp, Ppw,
+    Pww]`` (rad, rad/s) by ``dt`` (s) into ``out`` (5,), white angular acceleration ``q``
+    (rad^2/s^3): ``F = [[1, dt], [0, 1]]``, ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``."""
+    psi, om, pp, pw, ww = h[0], h[1], h[2], h[3], h[4]
+    if dt <= 0.0:
+        out[:] = h
+        return
+    q1 = q * dt
+    q2 = 0.5 * q1 * dt
+    q3 = q2 * dt * (2.0 / 3.0)
+    out[0] = _wrap(psi + dt * om)
+    out[1] = om
+    out[2] = pp + dt * (2.0 * pw + dt * ww) + q3
+    out[3] = pw + dt * ww + q2
+    out[4] = ww + q1
+
+
+@kernel
+def _mix_heading(w0: float, w1: float, hs: F64, out: F64) -> None:
+    """Moments of a two-component heading mixture (weights ``w0``, ``w1``; components
+    ``hs`` (2, 5)) into ``out`` (5,), angles taken relative to the first component."""
+    d = _wrap(hs[1, 0] - hs[0, 0])
+    dpsi = w1 * d
+    om = w0 * hs[0, 1] + w1 * hs[1, 1]
+    a0, b0 = -dpsi, hs[0, 1] - om
+    a1, b1 = d - dpsi, hs[1, 1] - om
+    out[0] = _wrap(hs[0, 0] + dpsi)
+    out[1] = om
+    out[2] = w0 * (hs[0, 2] + a0 * a0) + w1 * (hs[1, 2] + a1 * a1)
+    out[3] = w0 * (hs[0, 3] + a0 * b0) + w1 * (hs[1, 3] + a1 * b1)
+    out[4] = w0 * (hs[0, 4] + b0 * b0) + w1 * (hs[1, 4] + b1 * b1)
+
+
+@kernel
+def _heading_predict(h: F64, hmu: F64, dt: float, par: F64) -> F64:
+    """The heading mixture (models ``h`` (2, 5), probabilities ``hmu`` (2,)) predicted by
+    ``dt`` (s), the state unchanged: ``[psi, omega, Ppp, Ppw, Pww]`` (5,) (rad, rad/s)."""
+    p00, _, p10, _ = _heading_pi(dt, par[_P_HEADING_RATES], par[_P_HEADING_RATES + 1])
+    c0 = hmu[0] * p00 + hmu[1] * p10
+    preds = np.empty((2, 5))
+    for j in range(2):
+        _predict_heading_model(h[j], dt, par[_P_OMEGA_Q + j], preds[j])
+    out = np.empty(5)
+    _mix_heading(c0, 1.0 - c0, preds, out)
+    return out
+
+
+@kernel
+def _heading_update(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    h: F64, hmu: F64, dt: float, psi_meas: float, rr: float, par: F64
+) -> tuple[int, float, float, float, float]:
+    """The heading IMM's cycle for a heading measurement ``psi_meas`` (rad, room frame) of
+    variance ``rr`` (rad^2) taken ``dt`` (s, >= 0) after the heading's clock, state
+    (``h`` (2, 5), ``hmu`` (2,)) in place: mix with the two-state chain, predict, update,
+    reweight. ``(did, innovation, nis, weight, az_min)``: the mixture's innovation (rad,
+    wrapped) and its NIS, the Huber weight of the most probable model after the update,
+    the smallest ``|z|`` over the models. Gated (``_DID_GATE``) when every model's ``|z|``
+    exceeds the gate: then the prediction is kept (the clock advances)."""
+    p00, p01, p10, p11 = _heading_pi(dt, par[_P_HEADING_RATES], par[_P_HEADING_RATES + 1])
+    mu0, mu1 = hmu[0], hmu[1]
+    c0 = mu0 * p00 + mu1 * p10
+    c1 = mu0 * p01 + mu1 * p11
+    mixed = np.empty((2, 5))
+    if c0 > 0.0:
+        _mix_heading(mu0 * p00 / c0, mu1 * p10 / c0, h, mixed[0])
+    else:
+        mixed[0] = h[0]
+    if c1 > 0.0:
+        _mix_heading(mu0 * p01 / c1, mu1 * p11 / c1, h, mixed[1])
+    else:
+        mixed[1] = h[1]
+    preds = np.empty((2, 5))
+    nus = np.empty(2)
+    ss = np.empty(2)
+    azs = np.empty(2)
+    for j in range(2):
+        _predict_heading_model(mixed[j], dt, par[_P_OMEGA_Q + j], preds[j])
+        nus[j] = _wrap(psi_meas - preds[j, 0])
+        ss[j] = preds[j, 2] + rr
+        azs[j] = abs(nus[j]) / math.sqrt(ss[j])
+    # Mixture innovation and its variance (for the statistics and the result).
+    hm = np.empty(5)
+    _mix_heading(c0, c1, preds, hm)
+    nu_mix = _wrap(psi_meas - hm[0])
+    d1 = _wrap(preds[1, 0] - preds[0, 0])
+    s_mix = c0 * ss[0] + c1 * ss[1] + c0 * c1 * d1 * d1
+    nis = nu_mix * nu_mix / s_mix
+    az_min = min(azs[0], azs[1])
+    if az_min > par[_P_GATE]:
+        h[:] = preds
+        hmu[0] = c0
+        hmu[1] = c1
+        return _DID_GATE, nu_mix, float(nis), 0.0, float(az_min)
+    k = par[_P_HUBER_K]
+    lik = np.empty(2)
+    weights = np.ones(2)
+    for j in range(2):
+        psi, om, pp, pw, ww = preds[j, 0], preds[j, 1], preds[j, 2], preds[j, 3], preds[j, 4]
+        nu, sj, az = nus[j], ss[j], azs[j]
+        lik[j] = math.exp(-0.5 * az * az) / (_SQRT_2PI * math.sqrt(sj))
+        if az > k:
+            sj *= az / k
+            weights[j] = k / az
+        k0 = pp / sj
+        k1 = pw / sj
+        h[j, 0] = _wrap(psi + k0 * nu)
+        h[j, 1] = om + k1 * nu
+        h[j, 2] = pp - pp * k0
+        h[j, 3] = pw - pp * k1
+        h[j, 4] = ww - pw * k1
+    w0, w1 = c0 * lik[0], c1 * lik[1]
+    tot = w0 + w1
+    if tot > 0.0 and math.isfinite(tot):
+        hmu[0] = max(w0 / tot, _MU_FLOOR)
+        hmu[1] = max(w1 / tot, _MU_FLOOR)
+    else:
+        hmu[0] = c0
+        hmu[1] = c1
+    weight = weights[0] if hmu[0] >= hmu[1] else weights[1]
+    did = _DID_INFLATE if weight < 1.0 else _DID_ACCEPT
+    return did, nu_mix, float(nis), float(weight), float(az_min)
+
+
+@kernel
+def _bearing_geometry(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64, p: F64, mu: F64, rx: float, ry: float, var_a: float
+) -> tuple[float, float, float]:
+    """The room bearing of the reference at ``(rx, ry)`` (mm) from the IMM's combined
+    position, and its variance as a consider parameter: ``(d2, beta, R)`` with ``d2`` the
+    squared distance (mm^2), ``beta = atan2(ry - y, rx - x)`` (rad) and
+    ``R = var_a + g' P_xy g``, ``g = (dy, -dx) / d^2`` (``var_a``: the angle's own variance,
+    rad^2; ``P_xy`` the mixture's position covariance, model spread included)."""
+    n = mu.shape[0]
+    x = 0.0
+    y = 0.0
+    for j in range(n):
+        x += mu[j] * m[j, 0]
+    for j in range(n):
+        y += mu[j] * m[j, 1]
+    cxx = cxy = cyy = 0.0
+    for j in range(n):
+        dx = m[j, 0] - x
+        dy = m[j, 1] - y
+        cxx += mu[j] * (p[j, 0] + dx * dx)
+        cxy += mu[j] * (p[j, 1] + dx * dy)
+        cyy += mu[j] * (p[j, 4] + dy * dy)
+    ddx = rx - x
+    ddy = ry - y
+    d2 = ddx * ddx + ddy * ddy
+    if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
+        return float(d2), 0.0, 0.0
+    # Consider noise: d(beta)/d(x, y) = (ddy, -ddx) / d^2.
+    gx = ddy / d2
+    gy = -ddx / d2
+    rr = var_a + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy
+    return float(d2), math.atan2(ddy, ddx), float(rr)
 
 
 def _expm(a: F64) -> F64:
@@ -615,21 +1076,27 @@ def _expm(a: F64) -> F64:
 
 
 @functools.lru_cache(maxsize=4096)
-def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> list[list[float]]:
-    """``expm(G dt)`` of the mode-switch generator ``G`` (``rates`` off the diagonal, rows
-    summing to 0) over ``dt_ms`` milliseconds, rows renormalised. Read-only: shared."""
+def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
+    """``expm(G dt)`` (4, 4) of the mode-switch generator ``G`` (``rates`` off the diagonal,
+    rows summing to 0) over ``dt_ms`` milliseconds, rows renormalised. Read-only: shared."""
     gen = np.array(rates, dtype=np.float64)
     np.fill_diagonal(gen, 0.0)
     np.fill_diagonal(gen, -gen.sum(axis=1))
     mat = _expm(gen * (dt_ms / 1000.0))
     mat = np.clip(mat, 0.0, None)
     mat /= mat.sum(axis=1, keepdims=True)
-    out: list[list[float]] = mat.tolist()
-    return out
+    mat.flags.writeable = False
+    return mat
 
 
-def _cov4_to_array(c: list[float]) -> F64:
-    xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
+_NO_MIX = np.eye(_N_MODELS)
+"""The transition matrix argument of an advance without mixing (not read)."""
+_NO_MIX.flags.writeable = False
+
+
+def _cov4_to_array(c: F64) -> F64:
+    """The (4, 4) covariance of its 10 unique entries (10,)."""
+    xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c.tolist()
     return np.array(
         [[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]],
         dtype=np.float64,
@@ -652,46 +1119,30 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config if config is not None else TrackerConfig()
         cfg = self.config
-        self._q = (
-            cfg.stationary_q_mm2_s,
-            cfg.near_static_q_mm2_s3,
-            cfg.walking_q_mm2_s3,
-            cfg.manoeuvre_q_mm2_s3,
-        )
+        self._par = _params(cfg)
         self._v_var = cfg.stationary_velocity_sigma_mm_s**2
-        self._cross = (1.0, 1.0, cfg.walking_cross_q_ratio, cfg.manoeuvre_cross_q_ratio)
-        self._v0_2 = cfg.anisotropy_speed_mm_s**2
         self._rates = tuple(tuple(float(v) for v in row) for row in cfg.mode_switch_rates_hz)
         # Hot-path copies of the configuration (attribute chains cost at 40 updates/s/node).
-        self._gate = cfg.gate_sigma
-        self._huber_k = cfg.huber_k
-        self._one_minus_eps = 1.0 - cfg.outlier_probability
         self._div_z = cfg.divergence_z
         self._nis_alpha = cfg.nis_ema_alpha
         self._ooo_tol = cfg.out_of_order_tolerance_s
         self._mix_interval = cfg.mix_interval_s
-        self._omega_q = (cfg.omega_q_steady_rad2_s3, cfg.omega_q_rad2_s3)
-        self._h_rates = cfg.heading_switch_rates_hz
-        self._lik_floor_range = cfg.outlier_probability / cfg.outlier_span_mm
         self._initialised = False
         self._t = 0.0
         self._t_mix = 0.0
-        self._m: list[list[float]] = [[0.0] * 4 for _ in range(_N_MODELS)]
-        self._p: list[list[float]] = [[0.0] * 10 for _ in range(_N_MODELS)]
-        self._mu: list[float] = list(cfg.initial_mode_probabilities)
+        # The kernels' state arrays (see "model maths"): means, covariances and probabilities
+        # of the translation models, the heading models and theirs.
+        self._m = np.zeros((_N_MODELS, 4))
+        self._p = np.zeros((_N_MODELS, 10))
+        self._mu = np.array(cfg.initial_mode_probabilities, dtype=np.float64)
         self._heading_known = False
         self._t_head = 0.0
-        # Heading models (steady, turning), each [psi, omega, Ppp, Ppw, Pww], and their
-        # probabilities.
-        self._h: list[list[float]] = [[0.0] * 5 for _ in range(2)]
-        self._hmu: list[float] = [0.5, 0.5]
+        self._h = np.zeros((2, 5))
+        self._hmu = np.array([0.5, 0.5])
         self._range_counts = {s.value: 0 for s in UpdateStatus}
         self._bearing_counts = {s.value: 0 for s in UpdateStatus}
         self._velocity_counts = {s.value: 0 for s in UpdateStatus}
         self._heading_counts = {s.value: 0 for s in UpdateStatus}
-        # 2-dof chi-square at the range gate's two-sided tail probability: exp(-x / 2) = p.
-        self._velocity_gate2 = -2.0 * math.log(math.erfc(cfg.gate_sigma / math.sqrt(2.0)))
-        self._lik_floor_velocity = cfg.outlier_probability / cfg.outlier_span_mm_s**2
         self._range_nis_sum = 0.0
         self._range_nis_n = 0
         self._range_nis_ema = 1.0
@@ -769,7 +1220,7 @@ class Tracker:
                 self._m[j] = [float(x[0]), float(x[1]), float(v[0]), float(v[1])]
                 uu, uv, vv = float(vc[0, 0]), float(vc[0, 1]), float(vc[1, 1])
             self._p[j] = [pos[0], pos[1], 0.0, 0.0, pos[2], 0.0, 0.0, uu, uv, vv]
-        self._mu = [float(p) for p in mu]
+        self._mu = np.array([float(p) for p in mu], dtype=np.float64)
         self._t = t
         self._t_mix = t
         self._t_head = t
@@ -804,7 +1255,7 @@ class Tracker:
 
     @property
     def mode_probabilities(self) -> tuple[float, ...]:
-        return tuple(self._mu)
+        return tuple(self._mu.tolist())
 
     @property
     def needs_reinit(self) -> bool:
@@ -837,8 +1288,9 @@ class Tracker:
 
     # ------------------------------------------------------------------ time
 
-    def _transition(self, dt: float) -> list[list[float]]:
-        """``Pi = expm(G dt)``, ``Pi[i][j] = P(model j at the end | model i at the start)``.
+    def _transition(self, dt: float) -> F64:
+        """``Pi = expm(G dt)`` (4, 4), ``Pi[i][j] = P(model j at the end | model i at the
+        start)``.
 
         Cached by whole milliseconds of ``dt`` (mixing intervals repeat; a millisecond changes
         switching probabilities by < 0.1 % of themselves), across trackers: every node of a
@@ -846,41 +1298,20 @@ class Tracker:
         """
         return _transition_matrix(self._rates, round(dt * 1000.0))
 
-    def _mix(self, dt: float) -> None:
-        """IMM interaction: ``c_j = sum_i Pi_ij mu_i``, ``w_ij = Pi_ij mu_i / c_j``, mixed
-        initial conditions by moment matching (Bar-Shalom et al. 2001, section 11.6.6)."""
-        pi = self._transition(dt)
-        mu = self._mu
-        ms, ps = self._m, self._p
-        new_m: list[list[float]] = []
-        new_p: list[list[float]] = []
-        n = _N_MODELS
-        c = [sum(pi[i][j] * mu[i] for i in range(n)) for j in range(n)]
-        for j in range(n):
-            cj = c[j]
-            w = [pi[i][j] * mu[i] / cj for i in range(n)]
-            mj, pj = _moment_match(w, ms, ps)
-            new_m.append(mj)
-            new_p.append(pj)
-        self._m, self._p = new_m, new_p
-        total = sum(c)
-        self._mu = [cj / total for cj in c]
-
     def _advance(self, t: float) -> None:
-        """Mix if a cycle has elapsed, then predict every model to ``t`` (>= filter time)."""
-        mixed = False
-        if t - self._t_mix >= self._mix_interval:
-            self._mix(t - self._t_mix)
-            self._t_mix = t
-            mixed = True
+        """Mix if a cycle has elapsed (:func:`_advance_models`), then predict every model to
+        ``t`` (>= filter time)."""
         dt = t - self._t
-        if dt <= 0.0 and not mixed:
+        if t - self._t_mix >= self._mix_interval:
+            _advance_models(
+                self._m, self._p, self._mu, self._transition(t - self._t_mix), True,
+                max(dt, 0.0), self._par,
+            )  # fmt: skip
+            self._t_mix = t
+        elif dt > 0.0:
+            _advance_models(self._m, self._p, self._mu, _NO_MIX, False, dt, self._par)
+        else:
             return
-        dt = max(dt, 0.0)
-        m, p, q = self._m, self._p, self._q
-        m[0], p[0] = _predict_stationary(m[0], p[0], dt, q[0], self._v_var)
-        for j in range(1, _N_MODELS):
-            m[j], p[j] = _predict_cv(m[j], p[j], dt, q[j], self._cross[j], self._v0_2)
         self._t = max(self._t, t)
 
     def _admit(
@@ -928,41 +1359,15 @@ class Tracker:
         if reason is not None:
             return UpdateResult(reason)
         self._advance(t)
-        rr = sig * sig
-        mu = self._mu
-        ms, ps = self._m, self._p
-        # Per model: line of sight, P H', S, innovation (all before deciding anything).
-        pre = [_range_innovation(ms[j], ps[j], rx, ry, r, rr) for j in range(_N_MODELS)]
-        zmin = min(i[7] for i in pre)
-        # Moments of the mixture's predicted range: sum mu_j h_j and sum mu_j (S_j + h_j^2).
-        h_mix = sum(mu[j] * pre[j][8] for j in range(_N_MODELS))
-        h2_mix = sum(mu[j] * (pre[j][4] + pre[j][8] * pre[j][8]) for j in range(_N_MODELS))
-        innov = r - h_mix
-        nis = innov * innov / max(h2_mix - h_mix * h_mix, 1e-300)
-        if zmin > self._gate:
+        did, innov, nis, weight, zmin = _range_update(
+            self._m, self._p, self._mu, rx, ry, r, sig * sig, self._par
+        )
+        if did == _DID_GATE:
             counts[_REJECTED_GATE] += 1
             self._bad_ranges += 1
             return UpdateResult(UpdateStatus.REJECTED_GATE, innov, nis, 0.0)
-        k = self._huber_k
-        one_eps = self._one_minus_eps
-        floor = self._lik_floor_range
-        best = max(range(_N_MODELS), key=mu.__getitem__)
-        inflated = False
-        weight = 1.0
-        new_mu = [0.0] * _N_MODELS
-        for j in range(_N_MODELS):
-            a0, a1, a2, a3, s, sq, nu, az, _ = pre[j]
-            # Contaminated-Gaussian likelihood of this model (uses the un-inflated S).
-            new_mu[j] = mu[j] * (one_eps * math.exp(-0.5 * az * az) / (_SQRT_2PI * sq) + floor)
-            if az > k:  # Huber: S' = S |z| / k  (R' = S' - H P H')
-                s *= az / k
-                if j == best:
-                    inflated = True
-                    weight = k / az
-            ms[j], ps[j] = _scalar_apply(ms[j], ps[j], a0, a1, a2, a3, s, nu)
-        inv_total = 1.0 / sum(new_mu)
-        self._mu = [max(v * inv_total, _MU_FLOOR) for v in new_mu]
-        counts[_INFLATED if inflated else _ACCEPTED] += 1
+        status = _DID_STATUS[did]
+        counts[status.value] += 1
         self._range_nis_sum += nis
         self._range_nis_n += 1
         self._range_nis_ema += self._nis_alpha * (nis - self._range_nis_ema)
@@ -970,9 +1375,7 @@ class Tracker:
             self._bad_ranges += 1
         else:
             self._bad_ranges = 0
-        return UpdateResult(
-            UpdateStatus.INFLATED if inflated else UpdateStatus.ACCEPTED, innov, nis, weight
-        )
+        return UpdateResult(status, innov, nis, weight)
 
     def update_velocity(
         self, t_s: float, velocity_mm_s: npt.ArrayLike, cov: npt.ArrayLike
@@ -1003,40 +1406,12 @@ class Tracker:
         if reason is not None:
             return UpdateResult(reason)
         self._advance(t)
-        mu = self._mu
-        ms, ps = self._m, self._p
-        pre = [_velocity_innovation(ms[j], ps[j], zx, zy, r11, r12, r22) for j in range(_N_MODELS)]
-        d2min = min(i[6] for i in pre)
-        d_min = math.sqrt(max(d2min, 0.0))
-        if d2min > self._velocity_gate2:
-            counts[_REJECTED_GATE] += 1
-            return UpdateResult(UpdateStatus.REJECTED_GATE, d_min, d2min, 0.0)
-        k = self._huber_k
-        one_eps = self._one_minus_eps
-        floor = self._lik_floor_velocity
-        best = max(range(_N_MODELS), key=mu.__getitem__)
-        inflated = False
-        weight = 1.0
-        new_mu = [0.0] * _N_MODELS
-        for j in range(_N_MODELS):
-            s11, s12, s22, det, nu_x, nu_y, d2 = pre[j]
-            # Contaminated-Gaussian likelihood of this model (uses the un-inflated S).
-            lik = math.exp(-0.5 * d2) / (_TWO_PI * math.sqrt(det))
-            new_mu[j] = mu[j] * (one_eps * lik + floor)
-            dj = math.sqrt(max(d2, 0.0))
-            if dj > k:  # Huber on the Mahalanobis distance: S' = S d / k
-                f = dj / k
-                s11, s12, s22, det = s11 * f, s12 * f, s22 * f, det * f * f
-                if j == best:
-                    inflated = True
-                    weight = k / dj
-            ms[j], ps[j] = _velocity_apply(ms[j], ps[j], s11, s12, s22, det, nu_x, nu_y)
-        inv_total = 1.0 / sum(new_mu)
-        self._mu = [max(v * inv_total, _MU_FLOOR) for v in new_mu]
-        counts[_INFLATED if inflated else _ACCEPTED] += 1
-        return UpdateResult(
-            UpdateStatus.INFLATED if inflated else UpdateStatus.ACCEPTED, d_min, d2min, weight
+        did, d_min, d2_min, weight = _velocity_update(
+            self._m, self._p, self._mu, zx, zy, r11, r12, r22, self._par
         )
+        status = UpdateStatus.REJECTED_GATE if did == _DID_GATE else _DID_STATUS[did]
+        counts[status.value] += 1
+        return UpdateResult(status, d_min, d2_min, weight)
 
     # ------------------------------------------------------------------ heading
 
@@ -1045,67 +1420,14 @@ class Tracker:
         +- the configured initial rate sigma; equal model probabilities (a new heading says
         nothing about turning)."""
         ww = math.radians(self.config.initial_omega_sigma_deg_s) ** 2
-        self._h = [[psi, omega, var, 0.0, ww], [psi, omega, var, 0.0, ww]]
-        self._hmu = [0.5, 0.5]
-
-    def _heading_pi(self, dt: float) -> tuple[float, float, float, float]:
-        """Two-state Markov transition probabilities over ``dt``: (P00, P01, P10, P11).
-
-        Generator ``[[-a, a], [b, -b]]`` (a: steady -> turning, b: back), closed form
-        ``P = (1 / s) [[b + a e, a (1 - e)], [b (1 - e), a + b e]]``, ``e = exp(-s dt)``.
-        """
-        a, b = self._h_rates
-        sab = a + b
-        e = math.exp(-sab * dt) if dt > 0.0 else 1.0
-        return (b + a * e) / sab, a * (1.0 - e) / sab, b * (1.0 - e) / sab, (a + b * e) / sab
-
-    @staticmethod
-    def _predict_heading_model(h: list[float], dt: float, q: float) -> list[float]:
-        """Constant-rate prediction of one heading model by ``dt`` with white angular
-        acceleration ``q``: ``F = [[1, dt], [0, 1]]``, ``Q = q [[dt^3/3, dt^2/2], [dt^2/2,
-        dt]]``."""
-        psi, om, pp, pw, ww = h
-        if dt <= 0.0:
-            return [psi, om, pp, pw, ww]
-        q1 = q * dt
-        q2 = 0.5 * q1 * dt
-        q3 = q2 * dt * (2.0 / 3.0)
-        return [
-            _wrap(psi + dt * om),
-            om,
-            pp + dt * (2.0 * pw + dt * ww) + q3,
-            pw + dt * ww + q2,
-            ww + q1,
-        ]
-
-    @staticmethod
-    def _mix_heading(w: tuple[float, float], hs: Sequence[list[float]]) -> list[float]:
-        """Moments of a two-component heading mixture (angles relative to the first)."""
-        w0, w1 = w
-        h0, h1 = hs
-        d = _wrap(h1[0] - h0[0])
-        dpsi = w1 * d
-        psi = _wrap(h0[0] + dpsi)
-        om = w0 * h0[1] + w1 * h1[1]
-        a0, b0 = -dpsi, h0[1] - om
-        a1, b1 = d - dpsi, h1[1] - om
-        return [
-            psi,
-            om,
-            w0 * (h0[2] + a0 * a0) + w1 * (h1[2] + a1 * a1),
-            w0 * (h0[3] + a0 * b0) + w1 * (h1[3] + a1 * b1),
-            w0 * (h0[4] + b0 * b0) + w1 * (h1[4] + b1 * b1),
-        ]
+        self._h = np.array([[psi, omega, var, 0.0, ww], [psi, omega, var, 0.0, ww]])
+        self._hmu = np.array([0.5, 0.5])
 
     def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
-        """The heading mixture predicted to ``t``: (psi, omega, Ppp, Ppw, Pww)."""
-        dt = t - self._t_head
-        p00, _, p10, _ = self._heading_pi(dt)
-        mu0, mu1 = self._hmu
-        c0 = mu0 * p00 + mu1 * p10
-        preds = [self._predict_heading_model(self._h[j], dt, self._omega_q[j]) for j in range(2)]
-        psi, om, pp, pw, ww = self._mix_heading((c0, 1.0 - c0), preds)
-        return psi, om, pp, pw, ww
+        """The heading mixture predicted to ``t`` (>= the heading's clock): (psi, omega, Ppp,
+        Ppw, Pww) (rad, rad/s)."""
+        h = _heading_predict(self._h, self._hmu, t - self._t_head, self._par).tolist()
+        return h[0], h[1], h[2], h[3], h[4]
 
     def heading_moments(self, t_s: float) -> tuple[float, float, float, float, float] | None:
         """The heading mixture predicted to ``t_s`` (not before the heading's own clock), in
@@ -1114,22 +1436,6 @@ class Tracker:
         if not self._heading_known:
             return None
         return self._predict_heading(max(float(t_s), self._t_head))
-
-    def _position_moments(self) -> tuple[float, float, float, float, float]:
-        """Combined position mean and covariance at the filter time: (x, y, Pxx, Pxy, Pyy)."""
-        mu = self._mu
-        ms, ps = self._m, self._p
-        x = sum(mu[j] * ms[j][0] for j in range(_N_MODELS))
-        y = sum(mu[j] * ms[j][1] for j in range(_N_MODELS))
-        cxx = cxy = cyy = 0.0
-        for j in range(_N_MODELS):
-            dx = ms[j][0] - x
-            dy = ms[j][1] - y
-            pj = ps[j]
-            cxx += mu[j] * (pj[0] + dx * dx)
-            cxy += mu[j] * (pj[1] + dx * dy)
-            cyy += mu[j] * (pj[4] + dy * dy)
-        return x, y, cxx, cxy, cyy
 
     def update_bearing(
         self,
@@ -1151,18 +1457,10 @@ class Tracker:
         if reason is not None:
             return UpdateResult(reason)
         self._advance(t)
-        x, y, cxx, cxy, cyy = self._position_moments()
-        ddx = rx - x
-        ddy = ry - y
-        d2 = ddx * ddx + ddy * ddy
+        d2, beta, rr = _bearing_geometry(self._m, self._p, self._mu, rx, ry, math.radians(sig) ** 2)
         if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
             counts[UpdateStatus.REJECTED_INVALID.value] += 1
             return UpdateResult(UpdateStatus.REJECTED_INVALID)
-        beta = math.atan2(ddy, ddx)
-        # Consider noise: d(beta)/d(x, y) = (ddy, -ddx) / d^2.
-        gx = ddy / d2
-        gy = -ddx / d2
-        rr = math.radians(sig) ** 2 + gx * gx * cxx + 2.0 * gx * gy * cxy + gy * gy * cyy
         return self._fuse_heading(t, _wrap(math.radians(a_meas) + beta), rr, counts)
 
     def update_heading(self, t_s: float, heading_deg: float, sigma_deg: float) -> UpdateResult:
@@ -1194,67 +1492,21 @@ class Tracker:
             self._heading_known = True
             counts[UpdateStatus.ACCEPTED.value] += 1
             return UpdateResult(UpdateStatus.ACCEPTED, 0.0, 0.0, 1.0)
-        # Two-model IMM on the heading (steady / turning): mix, predict, update, reweight.
-        dt = t_eff - self._t_head
-        p00, p01, p10, p11 = self._heading_pi(dt)
-        mu0, mu1 = self._hmu
-        c0 = mu0 * p00 + mu1 * p10
-        c1 = mu0 * p01 + mu1 * p11
-        hs = self._h
-        mixed = (
-            self._mix_heading((mu0 * p00 / c0, mu1 * p10 / c0), hs) if c0 > 0.0 else hs[0],
-            self._mix_heading((mu0 * p01 / c1, mu1 * p11 / c1), hs) if c1 > 0.0 else hs[1],
+        did, nu, nis, weight, az_min = _heading_update(
+            self._h, self._hmu, t_eff - self._t_head, psi_meas, rr, self._par
         )
-        preds = [self._predict_heading_model(mixed[j], dt, self._omega_q[j]) for j in range(2)]
         self._t_head = t_eff
-        nus = [_wrap(psi_meas - h[0]) for h in preds]
-        ss = [h[2] + rr for h in preds]
-        azs = [abs(nu) / math.sqrt(sj) for nu, sj in zip(nus, ss, strict=True)]
-        # Mixture innovation and its variance (for the statistics and the result).
-        hm = self._mix_heading((c0, c1), preds)
-        nu_mix = _wrap(psi_meas - hm[0])
-        d1 = _wrap(preds[1][0] - preds[0][0])
-        s_mix = c0 * ss[0] + c1 * ss[1] + c0 * c1 * d1 * d1
-        nis = nu_mix * nu_mix / s_mix
-        innov_deg = math.degrees(nu_mix)
-        if min(azs) > self._gate:
-            # Keep the prediction (clock advanced, so later predictions stay consistent).
-            self._h = preds
-            self._hmu = [c0, c1]
+        innov_deg = math.degrees(nu)
+        if did == _DID_GATE:
             counts[_REJECTED_GATE] += 1
             self._bad_bearings += 1
             return UpdateResult(UpdateStatus.REJECTED_GATE, innov_deg, nis, 0.0)
-        k = self._huber_k
-        lik = [0.0, 0.0]
-        weights = [1.0, 1.0]
-        new: list[list[float]] = []
-        for j in range(2):
-            psi, om, pp, pw, ww = preds[j]
-            nu, sj, az = nus[j], ss[j], azs[j]
-            lik[j] = math.exp(-0.5 * az * az) / (_SQRT_2PI * math.sqrt(sj))
-            if az > k:
-                sj *= az / k
-                weights[j] = k / az
-            k0 = pp / sj
-            k1 = pw / sj
-            new.append(
-                [_wrap(psi + k0 * nu), om + k1 * nu, pp - pp * k0, pw - pp * k1, ww - pw * k1]
-            )
-        w0, w1 = c0 * lik[0], c1 * lik[1]
-        tot = w0 + w1
-        if tot > 0.0 and math.isfinite(tot):
-            self._hmu = [max(w0 / tot, _MU_FLOOR), max(w1 / tot, _MU_FLOOR)]
-        else:
-            self._hmu = [c0, c1]
-        self._h = new
-        best = 0 if self._hmu[0] >= self._hmu[1] else 1
-        weight = weights[best]
-        status = UpdateStatus.INFLATED if weight < 1.0 else UpdateStatus.ACCEPTED
+        status = _DID_STATUS[did]
         counts[status.value] += 1
         self._bearing_nis_sum += nis
         self._bearing_nis_n += 1
         self._bearing_nis_ema += self._nis_alpha * (nis - self._bearing_nis_ema)
-        if min(azs) > self._div_z:
+        if az_min > self._div_z:
             self._bad_bearings += 1
         else:
             self._bad_bearings = 0
@@ -1275,18 +1527,7 @@ class Tracker:
             raise EstimationError("predict: t_s must be finite")
         if t < self._t - self._ooo_tol:
             raise EstimationError(f"predict: t_s {t:.6f} is before the filter time {self._t:.6f}")
-        dt = max(t - self._t, 0.0)
-        q = self._q
-        ms = [m[:] for m in self._m]
-        ps = [p[:] for p in self._p]
-        if dt > 0.0:
-            ms[0], ps[0] = _predict_stationary(ms[0], ps[0], dt, q[0], self._v_var)
-            for j in range(1, _N_MODELS):
-                ms[j], ps[j] = _predict_cv(ms[j], ps[j], dt, q[j], self._cross[j], self._v0_2)
-        m, c = _moment_match(self._mu, ms, ps)
-        cxx, cxy, cyy = c[0], c[1], c[4]
-        half_tr = 0.5 * (cxx + cyy)
-        lmax = half_tr + math.hypot(0.5 * (cxx - cyy), cxy)
+        out, sigma = _pose(self._m, self._p, self._mu, max(t - self._t, 0.0), self._par)
         heading_deg: float | None = None
         heading_sigma: float | None = None
         omega: float | None = None
@@ -1295,20 +1536,18 @@ class Tracker:
             heading_deg = math.degrees(psi) % 360.0
             heading_sigma = math.degrees(math.sqrt(max(pp, 0.0)))
             omega = math.degrees(om)
-        # One array, four views: np.array calls dominate the cost of a 4-state output.
-        out = np.array([m[0], m[1], cxx, cxy, cxy, cyy, m[2], m[3], c[7], c[8], c[8], c[9]])
         out.flags.writeable = False  # the views below share it; a PoseEstimate is a value
         return PoseEstimate(
             t_s=max(t, self._t),
             xy=out[0:2],
             cov=out[2:6].reshape(2, 2),
-            sigma_mm=math.sqrt(max(lmax, 0.0)),
+            sigma_mm=sigma,
             velocity_mm_s=out[6:8],
             velocity_cov=out[8:12].reshape(2, 2),
             heading_deg=heading_deg,
             heading_sigma_deg=heading_sigma,
             omega_deg_s=omega,
-            mode_probabilities=tuple(self._mu),
+            mode_probabilities=tuple(self._mu.tolist()),
         )
 
     def predict_model(self, t_s: float, model: int) -> tuple[F64, F64]:
@@ -1320,22 +1559,16 @@ class Tracker:
             raise EstimationError("predict_model: the tracker is not initialised")
         if not 0 <= model < _N_MODELS:
             raise EstimationError(f"predict_model: model must be 0..{_N_MODELS - 1}, got {model}")
-        dt = max(float(t_s) - self._t, 0.0)
-        m, p = self._m[model][:], self._p[model][:]
+        m, p = self._m[model].copy(), self._p[model].copy()
+        dt = float(t_s) - self._t
         if dt > 0.0:
-            if model == 0:
-                m, p = _predict_stationary(m, p, dt, self._q[0], self._v_var)
-            else:
-                m, p = _predict_cv(m, p, dt, self._q[model], self._cross[model], self._v0_2)
-        return np.array(m, dtype=np.float64), _cov4_to_array(p)
+            _predict_model(m, p, model, dt, self._par)
+        return m, _cov4_to_array(p)
 
     def model_states(self) -> list[tuple[F64, F64]]:
         """Per model (``MODEL_NAMES`` order): mean (4,) ``[x, y, vx, vy]`` and covariance (4, 4)
         at the filter time (for diagnostics and tests)."""
-        return [
-            (np.array(m, dtype=np.float64), _cov4_to_array(p))
-            for m, p in zip(self._m, self._p, strict=True)
-        ]
+        return [(m.copy(), _cov4_to_array(p)) for m, p in zip(self._m, self._p, strict=True)]
 
     # ------------------------------------------------------------------ state
 
@@ -1350,14 +1583,14 @@ class Tracker:
             "initialised": int(self._initialised),
             "t": self._t,
             "t_mix": self._t_mix,
-            "models": [list(m) for m in self._m],
-            "covariances": [list(p) for p in self._p],
-            "mode_probabilities": list(self._mu),
+            "models": self._m.tolist(),
+            "covariances": self._p.tolist(),
+            "mode_probabilities": self._mu.tolist(),
             "heading": {
                 "known": int(self._heading_known),
                 "t": self._t_head,
-                "models": [list(h) for h in self._h],
-                "mode_probabilities": list(self._hmu),
+                "models": self._h.tolist(),
+                "mode_probabilities": self._hmu.tolist(),
             },
             "stats": {
                 "range_counts": dict(self._range_counts),
@@ -1397,7 +1630,7 @@ class Tracker:
                 raise EstimationError(f"tracker state: covariances must be {_N_MODELS} x 10")
             if len(mu) != _N_MODELS:
                 raise EstimationError(f"tracker state: {_N_MODELS} mode probabilities expected")
-            tr._m, tr._p, tr._mu = models, covs, mu
+            tr._m, tr._p, tr._mu = np.array(models), np.array(covs), np.array(mu)
             hd = d["heading"]
             tr._heading_known = bool(hd["known"])
             tr._t_head = float(hd["t"])
@@ -1405,7 +1638,7 @@ class Tracker:
             hmu = [float(v) for v in hd["mode_probabilities"]]
             if len(hms) != 2 or any(len(h) != 5 for h in hms) or len(hmu) != 2:
                 raise EstimationError("tracker state: heading needs 2 models of 5 and 2 weights")
-            tr._h, tr._hmu = hms, hmu
+            tr._h, tr._hmu = np.array(hms), np.array(hmu)
             st = d["stats"]
             for src, dst in (
                 (st["range_counts"], tr._range_counts),
@@ -1429,3 +1662,23 @@ class Tracker:
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise EstimationError(f"invalid tracker state: {exc!r}") from exc
         return tr
+
+
+# --------------------------------------------------------------------------- warm-up
+
+
+@warmup_case
+def _warm_tracker() -> None:
+    """A walking node's first second: every update kind, a mixing, every output (so every
+    kernel of the module runs with the engine's argument types)."""
+    tr = Tracker()
+    tr.initialise(0.0, [2000.0, 2000.0], np.eye(2) * 100.0, 30.0, 2.0)
+    for k in range(8):
+        t = 0.05 * (k + 1)
+        tr.update_range(t, (0.0, 1406.0), 2085.0 + 10.0 * k, 8.0)
+        tr.update_bearing(t, (0.0, 1406.0), 46.0, 0.3)
+    tr.update_velocity(0.4, np.array([200.0, 0.0]), np.eye(2) * 400.0)
+    tr.update_heading(0.4, 30.0, 0.5)
+    tr.predict(0.45)
+    tr.predict_model(0.45, 2)
+    tr.heading_moments(0.45)
