@@ -16,6 +16,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
+from _naive_tracking import NaiveTracker
+from _naive_tracking import wrap as _wrap_naive
 
 from lidar_ips.core.tracking import (
     MODEL_NAMES,
@@ -935,3 +937,86 @@ def test_a_heading_measurement_is_a_bearing_without_the_position_term() -> None:
     assert 30.5 < float(eb.heading_deg or 0.0) <= 31.0  # pulled most of the way to 31
     assert b.to_state()["stats"]["heading_counts"]["accepted"] == 1
     assert b.update_heading(0.3, math.nan, 0.5).status is UpdateStatus.REJECTED_INVALID
+
+
+# --------------------------------------------------------------------------- the kernels
+
+
+def _start_walk_turn(t: float) -> tuple[np.ndarray, float]:
+    """Standing 1 s at (2600, 3700), then a 1.5 m/s^2 start to 1.4 m/s along +x, turning
+    at 15 deg/s from the start on."""
+    tm = max(t - 1.0, 0.0)
+    t_acc = 1400.0 / 1500.0
+    s = 750.0 * tm * tm if tm < t_acc else 750.0 * t_acc**2 + 1400.0 * (tm - t_acc)
+    return np.array([2600.0 + s, 3700.0]), 40.0 + 15.0 * tm
+
+
+@pytest.mark.kernel
+def test_kernels_equal_the_naive_filter_step_by_step() -> None:
+    """The compiled filter against the plain-Python one of 0.4.2 (tests/core/_naive_tracking.py):
+    a standing node that starts walking and turns, 5 % corrupted ranges, a few gross
+    bearings and velocities; after every update the state and the result agree, and every
+    branch (gated, inflated, accepted; mixing) is taken."""
+    rng = np.random.default_rng(31)
+    obs = corrupt(observe(_start_walk_turn, 4.0, rng), rng, 0.05)
+    tr = Tracker()
+    xy0, cov0 = first_fix(obs)
+    t0 = 1.0 / REV_HZ
+    tr.initialise(t0, xy0, cov0 + np.eye(2) * 100.0, 40.0, 3.0)
+    naive = NaiveTracker(tr.to_state())
+    seen: dict[str, set[str]] = {"range": set(), "bearing": set(), "velocity": set()}
+
+    def same(res: Any, ref: tuple[str, float, float, float], kind: str) -> None:
+        assert res.status.value == ref[0]
+        np.testing.assert_allclose(res[1:], ref[1:], rtol=1e-9, atol=1e-12)
+        seen[kind].add(ref[0])
+        np.testing.assert_allclose(tr._m, naive.m, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(tr._p, naive.p, rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(tr._mu, naive.mu, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(tr._h, naive.h, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(tr._hmu, naive.hmu, rtol=1e-9, atol=1e-15)
+
+    rest = [o for o in obs if o.t > t0]
+    j = 0
+    for k in range(2, round(4.0 * REV_HZ) + 1):
+        te = k / REV_HZ
+        while j < len(rest) and rest[j].t <= te:
+            o = rest[j]
+            rx, ry = (float(v) for v in REFS[o.ref])
+            same(
+                tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm),
+                naive.update_range(o.t, rx, ry, o.range_mm, o.sigma_mm),
+                "range",
+            )
+            a = o.x2_angle_deg + (25.0 if j % 17 == 5 else 0.0)  # a gross bearing now and then
+            same(
+                tr.update_bearing(o.t, REFS[o.ref], a, SIGMA_DEG),
+                naive.update_bearing(o.t, rx, ry, a, SIGMA_DEG),
+                "bearing",
+            )
+            j += 1
+        xa, _ = _start_walk_turn(te - 0.05)
+        xb, hd = _start_walk_turn(te + 0.05)
+        v = (xb - xa) / 0.1 + rng.normal(0.0, 30.0, 2) + (3000.0 if k % 7 == 3 else 0.0)
+        r = np.array([[900.0, 150.0], [150.0, 1600.0]])
+        same(tr.update_velocity(te, v, r), naive.update_velocity(te, v, r), "velocity")
+        psi = math.radians(hd + rng.normal(0.0, 0.5))
+        res = tr.update_heading(te, math.degrees(psi), 0.5)
+        ref = naive.fuse_heading(te, _wrap_naive(psi), math.radians(0.5) ** 2)
+        same(res, ref, "bearing")
+        t_out = te + 0.02
+        pose = tr.predict(t_out)
+        mean, cov = naive.predict(t_out)
+        np.testing.assert_allclose(pose.xy, mean[:2], rtol=1e-12)
+        np.testing.assert_allclose(pose.velocity_mm_s, mean[2:], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(pose.cov, cov4(np.array(cov))[:2, :2], rtol=1e-9)
+        np.testing.assert_allclose(pose.velocity_cov, cov4(np.array(cov))[2:, 2:], rtol=1e-9)
+        hm = naive.predict_heading(t_out)
+        assert pose.heading_deg == pytest.approx(math.degrees(hm[0]) % 360.0, abs=1e-9)
+        assert pose.omega_deg_s == pytest.approx(math.degrees(hm[1]), rel=1e-9, abs=1e-12)
+        m2, p2 = tr.predict_model(t_out, 2)
+        np.testing.assert_allclose(m2, naive.predict_model(t_out, 2)[0], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(p2, cov4(np.array(naive.predict_model(t_out, 2)[1])), rtol=1e-9)
+    assert seen["range"] == {"accepted", "inflated", "rejected_gate"}
+    assert seen["bearing"] >= {"accepted", "inflated", "rejected_gate"}
+    assert seen["velocity"] >= {"accepted", "rejected_gate"}
