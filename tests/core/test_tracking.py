@@ -710,6 +710,7 @@ def test_config_validation() -> None:
         Tracker().initialise(0.0, [0.0, 0.0], -np.eye(2))
 
 
+@pytest.mark.kernel
 def test_transition_matrix_is_the_markov_exponential() -> None:
     tr = Tracker()
     gen = np.array(TrackerConfig().mode_switch_rates_hz)

@@ -611,37 +611,6 @@ def _advance_models(  # noqa: PLR0917 - a kernel's arguments are positional (num
 
 
 @kernel
-def _pose(m: F64, p: F64, mu: F64, dt: float, par: F64) -> tuple[F64, float]:
-    """The IMM's combined estimate predicted by ``dt`` (s, >= 0), the state unchanged:
-    ``(out, sigma)`` with ``out`` (12,) = ``[x, y, Pxx, Pxy, Pxy, Pyy, vx, vy, Puu, Puv,
-    Puv, Pvv]`` (mm, mm/s, room frame: the mean and the 2x2 blocks row by row) and
-    ``sigma`` the semi-major axis of the 1-sigma position ellipse (mm),
-    ``sqrt(l_max)``, ``l_max = (Pxx + Pyy) / 2 + hypot((Pxx - Pyy) / 2, Pxy)``."""
-    ms = m.copy()
-    ps = p.copy()
-    if dt > 0.0:
-        for j in range(mu.shape[0]):
-            _predict_model(ms[j], ps[j], j, dt, par)
-    cm = np.empty(4)
-    c = np.empty(10)
-    _moment_match(mu, ms, ps, cm, c)
-    cxx, cxy, cyy = c[0], c[1], c[4]
-    lmax = 0.5 * (cxx + cyy) + math.hypot(0.5 * (cxx - cyy), cxy)
-    out = np.empty(12)
-    out[0] = cm[0]
-    out[1] = cm[1]
-    out[2] = cxx
-    out[3] = out[4] = cxy
-    out[5] = cyy
-    out[6] = cm[2]
-    out[7] = cm[3]
-    out[8] = c[7]
-    out[9] = out[10] = c[8]
-    out[11] = c[9]
-    return out, math.sqrt(max(float(lmax), 0.0))
-
-
-@kernel
 def _robust_reweight(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     mu: F64, dist: F64, lik: F64, gate: float, k: float, one_eps: float, floor: float, f: F64
 ) -> tuple[int, float]:
@@ -1060,31 +1029,124 @@ def _bearing_geometry(  # noqa: PLR0917 - a kernel's arguments are positional (n
     return float(d2), math.atan2(ddy, ddx), float(rr)
 
 
+@kernel
+def _pose(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    m: F64,
+    p: F64,
+    mu: F64,
+    dt: float,
+    heading: bool,
+    h: F64,
+    hmu: F64,
+    dt_head: float,
+    par: F64,
+) -> tuple[F64, float]:
+    """The filter's combined estimate predicted by ``dt`` (s, >= 0) and, when ``heading``,
+    the heading's by ``dt_head`` (s, >= 0), the state unchanged: ``(out, sigma)``.
+
+    ``out`` (15,) = ``[x, y, Pxx, Pxy, Pxy, Pyy, vx, vy, Puu, Puv, Puv, Pvv, psi, omega,
+    Ppp]`` (mm, mm/s, room frame: the translation mixture's mean and 2x2 blocks row by row;
+    rad, rad/s: the heading mixture's, NaN without ``heading``); ``sigma`` the semi-major
+    axis of the 1-sigma position ellipse (mm), ``sqrt(l_max)``,
+    ``l_max = (Pxx + Pyy) / 2 + hypot((Pxx - Pyy) / 2, Pxy)``."""
+    ms = m.copy()
+    ps = p.copy()
+    if dt > 0.0:
+        for j in range(mu.shape[0]):
+            _predict_model(ms[j], ps[j], j, dt, par)
+    cm = np.empty(4)
+    c = np.empty(10)
+    _moment_match(mu, ms, ps, cm, c)
+    cxx, cxy, cyy = c[0], c[1], c[4]
+    lmax = 0.5 * (cxx + cyy) + math.hypot(0.5 * (cxx - cyy), cxy)
+    out = np.empty(15)
+    out[0] = cm[0]
+    out[1] = cm[1]
+    out[2] = cxx
+    out[3] = out[4] = cxy
+    out[5] = cyy
+    out[6] = cm[2]
+    out[7] = cm[3]
+    out[8] = c[7]
+    out[9] = out[10] = c[8]
+    out[11] = c[9]
+    out[12] = out[13] = out[14] = math.nan
+    if heading:
+        hm = _heading_predict(h, hmu, dt_head, par)
+        out[12] = hm[0]
+        out[13] = hm[1]
+        out[14] = hm[2]
+    return out, math.sqrt(max(float(lmax), 0.0))
+
+
+@kernel
 def _expm(a: F64) -> F64:
-    """Matrix exponential by scaling and squaring with a degree-12 Taylor series (3x3 use)."""
-    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    """Matrix exponential of the square ``a`` (n, n) by scaling and squaring with a
+    degree-12 Taylor series (Moler and Van Loan, "Nineteen dubious ways to compute the
+    exponential of a matrix", SIAM Review 45(1), 2003, method 3): ``a`` scaled by ``2^-s``
+    to an infinity norm <= 0.5, ``sum_k (a / 2^s)^k / k!``, squared ``s`` times."""
+    n = a.shape[0]
+    norm = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += abs(a[i, j])
+        norm = max(norm, row)
     s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
     b = a / (2.0**s)
-    term = np.eye(a.shape[0])
-    out = term.copy()
+    term = np.eye(n)
+    out = np.eye(n)
+    nxt = np.empty((n, n))
     for k in range(1, 13):
-        term = term @ b / k
-        out = out + term
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += term[i, m] * b[m, j]
+                nxt[i, j] = acc / k
+        term[:] = nxt
+        out += term
     for _ in range(s):
-        out = out @ out
-    return np.asarray(out, dtype=np.float64)
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += out[i, m] * out[m, j]
+                nxt[i, j] = acc
+        out[:] = nxt
+    return out
+
+
+@kernel
+def _markov_transition(rates: F64, dt: float) -> F64:
+    """``Pi = expm(G dt)`` (n, n) of the continuous-time Markov chain with switching rates
+    ``rates`` (n, n, 1/s, off the diagonal; the diagonal is ignored) over ``dt`` (s):
+    ``G_ij = rates_ij`` (i != j), ``G_ii = -sum_j!=i rates_ij``; rounding's negative entries
+    clipped to 0 and the rows renormalised to sum to 1."""
+    n = rates.shape[0]
+    gen = np.empty((n, n))
+    for i in range(n):
+        total = 0.0
+        for j in range(n):
+            gen[i, j] = rates[i, j] if i != j else 0.0
+            total += gen[i, j]
+        gen[i, i] = -total
+    mat = _expm(gen * dt)
+    for i in range(n):
+        total = 0.0
+        for j in range(n):
+            mat[i, j] = max(mat[i, j], 0.0)
+            total += mat[i, j]
+        for j in range(n):
+            mat[i, j] /= total
+    return mat
 
 
 @functools.lru_cache(maxsize=4096)
 def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
-    """``expm(G dt)`` (4, 4) of the mode-switch generator ``G`` (``rates`` off the diagonal,
-    rows summing to 0) over ``dt_ms`` milliseconds, rows renormalised. Read-only: shared."""
-    gen = np.array(rates, dtype=np.float64)
-    np.fill_diagonal(gen, 0.0)
-    np.fill_diagonal(gen, -gen.sum(axis=1))
-    mat = _expm(gen * (dt_ms / 1000.0))
-    mat = np.clip(mat, 0.0, None)
-    mat /= mat.sum(axis=1, keepdims=True)
+    """:func:`_markov_transition` (4, 4) of the mode-switch ``rates`` over ``dt_ms``
+    milliseconds. Read-only: shared by every tracker with these rates."""
+    mat = _markov_transition(np.array(rates, dtype=np.float64), dt_ms / 1000.0)
     mat.flags.writeable = False
     return mat
 
@@ -1527,12 +1589,16 @@ class Tracker:
             raise EstimationError("predict: t_s must be finite")
         if t < self._t - self._ooo_tol:
             raise EstimationError(f"predict: t_s {t:.6f} is before the filter time {self._t:.6f}")
-        out, sigma = _pose(self._m, self._p, self._mu, max(t - self._t, 0.0), self._par)
+        known = self._heading_known
+        out, sigma = _pose(
+            self._m, self._p, self._mu, max(t - self._t, 0.0),
+            known, self._h, self._hmu, max(t - self._t_head, 0.0), self._par,
+        )  # fmt: skip
         heading_deg: float | None = None
         heading_sigma: float | None = None
         omega: float | None = None
-        if self._heading_known:
-            psi, om, pp, _, _ = self._predict_heading(max(t, self._t_head))
+        if known:
+            psi, om, pp = out[12:15].tolist()
             heading_deg = math.degrees(psi) % 360.0
             heading_sigma = math.degrees(math.sqrt(max(pp, 0.0)))
             omega = math.degrees(om)
