@@ -6,8 +6,12 @@ revolution feeds the tracker ~3-4 range updates, as many bearing updates and one
 in the paper's room (references A, B, C plus a 4th on the left wall), with ranges and
 bearings at the times the beam of a 6 Hz X2 crosses each reference, then times
 
-* ``update_range`` alone, ``update_bearing`` alone, ``predict`` alone (us per call),
+* ``update_range`` alone, ``update_bearing`` alone, ``update_velocity`` alone, ``predict``
+  alone (us per call),
 * one revolution = n range + n bearing updates + 1 predict (us per revolution),
+* an engine's revolution: n range + n bearing updates, the walls' velocity and heading,
+  one ``predict_model`` and 7 ``predict`` (what ``PositioningEngine`` calls while
+  tracking a walker; us per revolution),
 * ``solve_position`` (weighted Gauss-Newton, n references) and ``linear_trilateration_batch``
   per fix, for comparison.
 
@@ -62,6 +66,12 @@ def build(revolutions: int, seed: int = 1) -> list[list[Obs]]:
     return out
 
 
+def velocity(k: int) -> np.ndarray:
+    """The walker's velocity (mm/s) at the end of revolution ``k`` (1.4 m/s back and forth)."""
+    phase = (1400.0 * (k + 1) / REV_HZ / 3000.0) % 2.0
+    return np.array([1400.0 if phase < 1.0 else -1400.0, 0.0])
+
+
 def best_of(repeat: int, fn: Callable[[], None]) -> float:
     best = math.inf
     for _ in range(repeat):
@@ -101,6 +111,12 @@ def main() -> None:
             for t, i, _, _, a in rev:
                 tr.update_bearing(t, refs[i], a, 0.25)
 
+    def velocities() -> None:
+        tr = fresh()
+        r = np.eye(2) * 900.0
+        for k, rev in enumerate(revs):
+            tr.update_velocity(rev[-1][0], velocity(k), r)
+
     tr_pred = fresh()
     for rev in revs[:10]:
         for t, i, r, s, _ in rev:
@@ -119,6 +135,23 @@ def main() -> None:
                 tr.update_bearing(t, refs[i], a, 0.25)
             tr.predict((k + 1) / REV_HZ)
 
+    def engine() -> None:
+        tr = fresh()
+        r = np.eye(2) * 900.0
+        for k, rev in enumerate(revs):
+            t_end = (k + 1) / REV_HZ
+            tr.predict(max(rev[0][0], tr.time_s))
+            for t, *_ in rev:
+                tr.predict(max(t, tr.time_s))
+            for t, i, rg, s, a in rev:
+                tr.update_range(t, refs[i], rg, s)
+                tr.update_bearing(t, refs[i], a, 0.25)
+            tr.predict(t_end)
+            tr.update_velocity(t_end, velocity(k), r)
+            tr.update_heading(t_end, HEADING_DEG, 0.5)
+            tr.predict_model(t_end, 2)
+            tr.predict(t_end)
+
     ranges = np.array([[o[2] for o in sorted(rev, key=lambda o: o[1])] for rev in revs])
     sigmas = np.array([[o[3] for o in sorted(rev, key=lambda o: o[1])] for rev in revs])
     n_gn = min(n_rev, 1000)
@@ -133,16 +166,20 @@ def main() -> None:
     rep = args.repeat
     t_r = best_of(rep, ranges_only) / n_obs * 1e6
     t_b = best_of(rep, bearings_only) / n_obs * 1e6
+    t_v = best_of(rep, velocities) / n_rev * 1e6
     t_p = best_of(rep, predicts) / n_rev * 1e6
     t_f = best_of(rep, full) / n_rev * 1e6
+    t_e = best_of(rep, engine) / n_rev * 1e6
     t_gn = best_of(rep, gn) / n_gn * 1e6
     t_lin = best_of(rep, batch) / n_rev * 1e6
     per = len(REFS)
     print(f"tracker, {n_rev} revolutions x {per} references, best of {rep}")
     print(f"  update_range          {t_r:8.2f} us/update")
     print(f"  update_bearing        {t_b:8.2f} us/update")
+    print(f"  update_velocity       {t_v:8.2f} us/update")
     print(f"  predict               {t_p:8.2f} us/call")
     print(f"  revolution ({per} range + {per} bearing + predict) {t_f:8.2f} us/revolution")
+    print(f"  engine's revolution (+ velocity, heading, 7 predict) {t_e:8.2f} us/revolution")
     print(f"solve_position (weighted GN, {per} refs)   {t_gn:8.2f} us/fix")
     print(f"linear_trilateration_batch              {t_lin:8.3f} us/fix")
 

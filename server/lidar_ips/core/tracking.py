@@ -83,11 +83,14 @@ bias-prone (sample spacing 0.72 degrees, angle correction); keeping them out of 
 keeps the position estimate honest and the update cheap. The price is a covariance that
 ignores the (weak) position-heading correlation.
 
-Performance: per-update maths are unrolled plain-float code over the 10 unique entries of
-each 4x4 covariance (numpy's per-call overhead on 4x4 arrays exceeds the arithmetic), see
-``benchmarks/tracking.py``.
-
-Everything is pure Python and numpy (for the transition matrix and outputs only).
+Performance: the maths are compiled kernels (:mod:`lidar_ips.core._jit`; "model maths"
+below) over the state's plain float64 arrays, one kernel call per update, per IMM step
+(mixing and prediction) and per published pose: numpy's per-call overhead on 4x4 arrays
+exceeds the arithmetic, and so did the same maths as plain Python floats (a revolution of
+4 ranges, 4 bearings and a pose: ~400 -> ~60 us, ``benchmarks/tracking.py``). The gate,
+Huber inflation and mode reweighting of the range and velocity updates are one kernel
+(:func:`_robust_reweight`). ``tests/core/_naive_tracking.py`` keeps the plain-Python filter
+as the kernels' oracle.
 """
 
 from __future__ import annotations
