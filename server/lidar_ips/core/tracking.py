@@ -468,6 +468,15 @@ def _params(cfg: TrackerConfig) -> F64:
 
 
 @kernel
+def _copy_into(src: F64, dst: F64) -> None:
+    """``dst[:] = src`` for two 2-D arrays of one shape, as a loop (numba compiles a slice
+    assignment's broadcasting in seconds, the loop in a fraction)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@kernel
 def _wrap(a: float) -> float:
     """Angle ``a`` (rad) wrapped to (-pi, pi]."""
     a = np.fmod(a + math.pi, _TWO_PI)
@@ -602,8 +611,8 @@ def _advance_models(  # noqa: PLR0917 - a kernel's arguments are positional (num
             for i in range(n):
                 w[i] = pi[i, j] * mu[i] / c[j]
             _moment_match(w, m, p, new_m[j], new_p[j])
-        m[:] = new_m
-        p[:] = new_p
+        _copy_into(new_m, m)
+        _copy_into(new_p, p)
         total = 0.0
         for j in range(n):
             total += c[j]
@@ -730,16 +739,17 @@ def _range_update(  # noqa: PLR0917 - a kernel's arguments are positional (numba
     lik = np.empty(n)
     h_mix = 0.0
     h2_mix = 0.0
+    zmin = 0.0
     for j in range(n):
         a0, a1, a2, a3, s, sq, nu, az, h = _range_innovation(m[j], p[j], rx, ry, r, rr)
         pre[j, 0], pre[j, 1], pre[j, 2], pre[j, 3] = a0, a1, a2, a3
         pre[j, 4], pre[j, 6] = s, nu
         dist[j] = az
+        zmin = az if j == 0 else min(zmin, az)
         lik[j] = math.exp(-0.5 * az * az) / (_SQRT_2PI * sq)
         # Moments of the mixture's predicted range: sum mu_j h_j and sum mu_j (S_j + h_j^2).
         h_mix += mu[j] * h
         h2_mix += mu[j] * (s + h * h)
-    zmin = dist.min()
     innov = r - h_mix
     nis = innov * innov / max(h2_mix - h_mix * h_mix, 1e-300)
     f = np.empty(n)
@@ -818,8 +828,8 @@ def _velocity_update(  # noqa: PLR0917 - a kernel's arguments are positional (nu
     the models and ``d2_min`` the smallest square (gated at the range gate's tail
     probability, Huber-inflated above k)."""
     n = mu.shape[0]
+    d_min = d2_min = 0.0
     pre = np.empty((n, 6))
-    d2s = np.empty(n)
     dist = np.empty(n)
     lik = np.empty(n)
     for j in range(n):
@@ -827,11 +837,10 @@ def _velocity_update(  # noqa: PLR0917 - a kernel's arguments are positional (nu
         pre[j, 0], pre[j, 1], pre[j, 2], pre[j, 3], pre[j, 4], pre[j, 5] = (
             s11, s12, s22, det, nu_x, nu_y
         )  # fmt: skip
-        d2s[j] = d2
         dist[j] = math.sqrt(max(d2, 0.0))
+        d_min = dist[j] if j == 0 else min(d_min, dist[j])
+        d2_min = d2 if j == 0 else min(d2_min, d2)
         lik[j] = math.exp(-0.5 * d2) / (_TWO_PI * math.sqrt(det))
-    d_min = dist.min()
-    d2_min = d2s.min()
     f = np.empty(n)
     did, weight = _robust_reweight(
         mu,
@@ -879,7 +888,8 @@ def _predict_heading_model(h: F64, dt: float, q: float, out: F64) -> None:
     (rad^2/s^3): ``F = [[1, dt], [0, 1]]``, ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``."""
     psi, om, pp, pw, ww = h[0], h[1], h[2], h[3], h[4]
     if dt <= 0.0:
-        out[:] = h
+        for i in range(5):
+            out[i] = h[i]
         return
     q1 = q * dt
     q2 = 0.5 * q1 * dt
@@ -940,11 +950,11 @@ def _heading_update(  # noqa: PLR0917 - a kernel's arguments are positional (num
     if c0 > 0.0:
         _mix_heading(mu0 * p00 / c0, mu1 * p10 / c0, h, mixed[0])
     else:
-        mixed[0] = h[0]
+        _copy_into(h[0:1], mixed[0:1])
     if c1 > 0.0:
         _mix_heading(mu0 * p01 / c1, mu1 * p11 / c1, h, mixed[1])
     else:
-        mixed[1] = h[1]
+        _copy_into(h[1:2], mixed[1:2])
     preds = np.empty((2, 5))
     nus = np.empty(2)
     ss = np.empty(2)
@@ -963,7 +973,7 @@ def _heading_update(  # noqa: PLR0917 - a kernel's arguments are positional (num
     nis = nu_mix * nu_mix / s_mix
     az_min = min(azs[0], azs[1])
     if az_min > par[_P_GATE]:
-        h[:] = preds
+        _copy_into(preds, h)
         hmu[0] = c0
         hmu[1] = c1
         return _DID_GATE, nu_mix, float(nis), 0.0, float(az_min)
@@ -1052,8 +1062,10 @@ def _pose(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     rad, rad/s: the heading mixture's, NaN without ``heading``); ``sigma`` the semi-major
     axis of the 1-sigma position ellipse (mm), ``sqrt(l_max)``,
     ``l_max = (Pxx + Pyy) / 2 + hypot((Pxx - Pyy) / 2, Pxy)``."""
-    ms = m.copy()
-    ps = p.copy()
+    ms = np.empty((mu.shape[0], 4))
+    ps = np.empty((mu.shape[0], 10))
+    _copy_into(m, ms)
+    _copy_into(p, ps)
     if dt > 0.0:
         for j in range(mu.shape[0]):
             _predict_model(ms[j], ps[j], j, dt, par)
@@ -1096,7 +1108,11 @@ def _expm(a: F64) -> F64:
             row += abs(a[i, j])
         norm = max(norm, row)
     s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
-    b = a / (2.0**s)
+    scale = 2.0**s
+    b = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            b[i, j] = a[i, j] / scale
     term = np.eye(n)
     out = np.eye(n)
     nxt = np.empty((n, n))
@@ -1107,8 +1123,10 @@ def _expm(a: F64) -> F64:
                 for m in range(n):
                     acc += term[i, m] * b[m, j]
                 nxt[i, j] = acc / k
-        term[:] = nxt
-        out += term
+        for i in range(n):
+            for j in range(n):
+                term[i, j] = nxt[i, j]
+                out[i, j] += nxt[i, j]
     for _ in range(s):
         for i in range(n):
             for j in range(n):
@@ -1116,7 +1134,7 @@ def _expm(a: F64) -> F64:
                 for m in range(n):
                     acc += out[i, m] * out[m, j]
                 nxt[i, j] = acc
-        out[:] = nxt
+        _copy_into(nxt, out)
     return out
 
 
@@ -1134,7 +1152,10 @@ def _markov_transition(rates: F64, dt: float) -> F64:
             gen[i, j] = rates[i, j] if i != j else 0.0
             total += gen[i, j]
         gen[i, i] = -total
-    mat = _expm(gen * dt)
+    for i in range(n):
+        for j in range(n):
+            gen[i, j] *= dt
+    mat = _expm(gen)
     for i in range(n):
         total = 0.0
         for j in range(n):
