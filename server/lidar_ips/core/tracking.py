@@ -86,8 +86,9 @@ ignores the (weak) position-heading correlation.
 Performance: the maths are compiled kernels (:mod:`lidar_ips.core._jit`; "model maths"
 below) over the state's plain float64 arrays, one kernel call per update, per IMM step
 (mixing and prediction) and per published pose: numpy's per-call overhead on 4x4 arrays
-exceeds the arithmetic, and so did the same maths as plain Python floats (a revolution of
-4 ranges, 4 bearings and a pose: ~400 -> ~60 us, ``benchmarks/tracking.py``). The gate,
+exceeds the arithmetic, and so does the interpreter's on the same maths in Python floats
+(0.4.2; a revolution of 4 ranges, 4 bearings and a pose: 260-400 -> 50-65 us,
+``benchmarks/tracking.py``). The gate,
 Huber inflation and mode reweighting of the range and velocity updates are one kernel
 (:func:`_robust_reweight`). ``tests/core/_naive_tracking.py`` keeps the plain-Python filter
 as the kernels' oracle.
