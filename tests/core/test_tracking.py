@@ -16,6 +16,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
+from _naive_tracking import NaiveTracker
+from _naive_tracking import wrap as _wrap_naive
 
 from lidar_ips.core.tracking import (
     MODEL_NAMES,
@@ -708,6 +710,7 @@ def test_config_validation() -> None:
         Tracker().initialise(0.0, [0.0, 0.0], -np.eye(2))
 
 
+@pytest.mark.kernel
 def test_transition_matrix_is_the_markov_exponential() -> None:
     tr = Tracker()
     gen = np.array(TrackerConfig().mode_switch_rates_hz)
@@ -722,18 +725,29 @@ def test_transition_matrix_is_the_markov_exponential() -> None:
 # --------------------------------------------------------------------------- numerics
 
 
-def cov4(c: list[float]) -> np.ndarray:
+def cov4(c: np.ndarray) -> np.ndarray:
     xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c
     return np.array([[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]])
 
 
-def random_state(rng: np.random.Generator) -> tuple[list[float], list[float]]:
+def random_state(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A model's mean (4,) and the 10 unique entries (10,) of a random covariance."""
     a = rng.normal(size=(4, 4)) * [10.0, 10.0, 100.0, 100.0]
     p = a @ a.T + np.eye(4)
     m = np.array([2500.0, 3500.0, 700.0, -300.0]) + rng.normal(0.0, 50.0, 4)
-    return list(m), [p[i, j] for i, j in zip(*np.triu_indices(4), strict=True)]
+    return m, p[np.triu_indices(4)]
 
 
+def predicted_cv(  # noqa: PLR0917 - the kernel's arguments
+    m: np.ndarray, p: np.ndarray, dt: float, q: float, cross: float = 1.0, v0_2: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``_predict_cv`` (in place) on copies."""
+    m2, p2 = m.copy(), p.copy()
+    _predict_cv(m2, p2, dt, q, cross, v0_2)
+    return m2, p2
+
+
+@pytest.mark.kernel
 def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
     rng = np.random.default_rng(9)
     for _ in range(20):
@@ -746,7 +760,7 @@ def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
         qm = np.zeros((4, 4))
         qm[np.ix_([0, 2], [0, 2])] = qb
         qm[np.ix_([1, 3], [1, 3])] = qb
-        m2, p2 = _predict_cv(m, p, dt, q)
+        m2, p2 = predicted_cv(m, p, dt, q)
         np.testing.assert_allclose(m2, f @ m, rtol=1e-14)
         np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
         # Scalar range update: S = H P H' + R, K = P H' / S, x += K nu, P -= K S K'.
@@ -758,11 +772,13 @@ def test_unrolled_maths_equal_matrix_kalman_filter() -> None:
         k = pm @ hm.T / s_ref
         assert s == pytest.approx(s_ref, rel=1e-13) and nu == pytest.approx(7.0, abs=1e-9)
         assert az == pytest.approx(abs(nu) / math.sqrt(s_ref), rel=1e-13)
-        m3, p3 = _scalar_apply(m2, p2, a0, a1, a2, a3, s, nu)
-        np.testing.assert_allclose(m3, np.asarray(m2) + k[:, 0] * nu, rtol=1e-13)
+        m3, p3 = m2.copy(), p2.copy()
+        _scalar_apply(m3, p3, a0, a1, a2, a3, s, nu)
+        np.testing.assert_allclose(m3, m2 + k[:, 0] * nu, rtol=1e-13)
         np.testing.assert_allclose(cov4(p3), pm - k @ k.T * s_ref, rtol=1e-10, atol=1e-8)
 
 
+@pytest.mark.kernel
 def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
     """Q = Qt (x) Qs, Qs = q (c I + (1 - c) u u'), c = 1 - w (1 - ratio), w = s^2/(s^2+v0^2):
     along the velocity the density is q, across it q c; standing still it is isotropic."""
@@ -785,7 +801,7 @@ def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
         qm = np.array([[qt[ti[i], ti[j]] * qs[si[i], si[j]] for j in range(4)] for i in range(4)])
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        _, p2 = _predict_cv(m, p, dt, q, ratio, v0 * v0)
+        _, p2 = predicted_cv(m, p, dt, q, ratio, v0 * v0)
         np.testing.assert_allclose(cov4(p2), f @ cov4(p) @ f.T + qm, rtol=1e-12, atol=1e-9)
         dq = cov4(p2) - f @ cov4(p) @ f.T
         vel_block = dq[2:, 2:] / dt
@@ -799,11 +815,15 @@ def test_direction_dependent_process_noise_is_the_kronecker_product() -> None:
             np.testing.assert_allclose(vel_block, q * np.eye(2), rtol=1e-9)
 
 
+@pytest.mark.kernel
 def test_moment_match_equals_mixture_moments() -> None:
     rng = np.random.default_rng(10)
     states = [random_state(rng) for _ in range(3)]
     w = [0.2, 0.5, 0.3]
-    mean, c = _moment_match(w, [s[0] for s in states], [s[1] for s in states])
+    mean, c = np.empty(4), np.empty(10)
+    _moment_match(
+        np.array(w), np.array([s[0] for s in states]), np.array([s[1] for s in states]), mean, c
+    )
     ms = np.array([s[0] for s in states])
     ref_mean = np.asarray(w) @ ms
     ref_cov = sum(
@@ -817,6 +837,7 @@ def test_moment_match_equals_mixture_moments() -> None:
 # --------------------------------------------------------------------------- velocity
 
 
+@pytest.mark.kernel
 def test_velocity_update_equals_matrix_kalman_filter() -> None:
     rng = np.random.default_rng(21)
     h = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -830,13 +851,14 @@ def test_velocity_update_equals_matrix_kalman_filter() -> None:
         )
         pm = cov4(p)
         s_ref = h @ pm @ h.T + r
-        nu = z - h @ np.array(m)
+        nu = z - h @ m
         np.testing.assert_allclose([[s11, s12], [s12, s22]], s_ref, rtol=1e-13)
         assert det == pytest.approx(np.linalg.det(s_ref), rel=1e-10)
         assert d2 == pytest.approx(float(nu @ np.linalg.solve(s_ref, nu)), rel=1e-10)
-        m2, p2 = _velocity_apply(m, p, s11, s12, s22, det, nx, ny)
+        m2, p2 = m.copy(), p.copy()
+        _velocity_apply(m2, p2, s11, s12, s22, det, nx, ny)
         k = pm @ h.T @ np.linalg.inv(s_ref)
-        np.testing.assert_allclose(m2, np.array(m) + k @ nu, rtol=1e-12)
+        np.testing.assert_allclose(m2, m + k @ nu, rtol=1e-12)
         np.testing.assert_allclose(cov4(p2), pm - k @ h @ pm, rtol=1e-9, atol=1e-7)
 
 
@@ -916,3 +938,86 @@ def test_a_heading_measurement_is_a_bearing_without_the_position_term() -> None:
     assert 30.5 < float(eb.heading_deg or 0.0) <= 31.0  # pulled most of the way to 31
     assert b.to_state()["stats"]["heading_counts"]["accepted"] == 1
     assert b.update_heading(0.3, math.nan, 0.5).status is UpdateStatus.REJECTED_INVALID
+
+
+# --------------------------------------------------------------------------- the kernels
+
+
+def _start_walk_turn(t: float) -> tuple[np.ndarray, float]:
+    """Standing 1 s at (2600, 3700), then a 1.5 m/s^2 start to 1.4 m/s along +x, turning
+    at 15 deg/s from the start on."""
+    tm = max(t - 1.0, 0.0)
+    t_acc = 1400.0 / 1500.0
+    s = 750.0 * tm * tm if tm < t_acc else 750.0 * t_acc**2 + 1400.0 * (tm - t_acc)
+    return np.array([2600.0 + s, 3700.0]), 40.0 + 15.0 * tm
+
+
+@pytest.mark.kernel
+def test_kernels_equal_the_naive_filter_step_by_step() -> None:
+    """The compiled filter against the plain-Python one of 0.4.2 (tests/core/_naive_tracking.py):
+    a standing node that starts walking and turns, 5 % corrupted ranges, a few gross
+    bearings and velocities; after every update the state and the result agree, and every
+    branch (gated, inflated, accepted; mixing) is taken."""
+    rng = np.random.default_rng(31)
+    obs = corrupt(observe(_start_walk_turn, 4.0, rng), rng, 0.05)
+    tr = Tracker()
+    xy0, cov0 = first_fix(obs)
+    t0 = 1.0 / REV_HZ
+    tr.initialise(t0, xy0, cov0 + np.eye(2) * 100.0, 40.0, 3.0)
+    naive = NaiveTracker(tr.to_state())
+    seen: dict[str, set[str]] = {"range": set(), "bearing": set(), "velocity": set()}
+
+    def same(res: Any, ref: tuple[str, float, float, float], kind: str) -> None:
+        assert res.status.value == ref[0]
+        np.testing.assert_allclose(res[1:], ref[1:], rtol=1e-9, atol=1e-12)
+        seen[kind].add(ref[0])
+        np.testing.assert_allclose(tr._m, naive.m, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(tr._p, naive.p, rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(tr._mu, naive.mu, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(tr._h, naive.h, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(tr._hmu, naive.hmu, rtol=1e-9, atol=1e-15)
+
+    rest = [o for o in obs if o.t > t0]
+    j = 0
+    for k in range(2, round(4.0 * REV_HZ) + 1):
+        te = k / REV_HZ
+        while j < len(rest) and rest[j].t <= te:
+            o = rest[j]
+            rx, ry = (float(v) for v in REFS[o.ref])
+            same(
+                tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm),
+                naive.update_range(o.t, rx, ry, o.range_mm, o.sigma_mm),
+                "range",
+            )
+            a = o.x2_angle_deg + (25.0 if j % 17 == 5 else 0.0)  # a gross bearing now and then
+            same(
+                tr.update_bearing(o.t, REFS[o.ref], a, SIGMA_DEG),
+                naive.update_bearing(o.t, rx, ry, a, SIGMA_DEG),
+                "bearing",
+            )
+            j += 1
+        xa, _ = _start_walk_turn(te - 0.05)
+        xb, hd = _start_walk_turn(te + 0.05)
+        v = (xb - xa) / 0.1 + rng.normal(0.0, 30.0, 2) + (3000.0 if k % 7 == 3 else 0.0)
+        r = np.array([[900.0, 150.0], [150.0, 1600.0]])
+        same(tr.update_velocity(te, v, r), naive.update_velocity(te, v, r), "velocity")
+        psi = math.radians(hd + rng.normal(0.0, 0.5))
+        res = tr.update_heading(te, math.degrees(psi), 0.5)
+        ref = naive.fuse_heading(te, _wrap_naive(psi), math.radians(0.5) ** 2)
+        same(res, ref, "bearing")
+        t_out = te + 0.02
+        pose = tr.predict(t_out)
+        mean, cov = naive.predict(t_out)
+        np.testing.assert_allclose(pose.xy, mean[:2], rtol=1e-12)
+        np.testing.assert_allclose(pose.velocity_mm_s, mean[2:], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(pose.cov, cov4(np.array(cov))[:2, :2], rtol=1e-9)
+        np.testing.assert_allclose(pose.velocity_cov, cov4(np.array(cov))[2:, 2:], rtol=1e-9)
+        hm = naive.predict_heading(t_out)
+        assert pose.heading_deg == pytest.approx(math.degrees(hm[0]) % 360.0, abs=1e-9)
+        assert pose.omega_deg_s == pytest.approx(math.degrees(hm[1]), rel=1e-9, abs=1e-12)
+        m2, p2 = tr.predict_model(t_out, 2)
+        np.testing.assert_allclose(m2, naive.predict_model(t_out, 2)[0], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(p2, cov4(np.array(naive.predict_model(t_out, 2)[1])), rtol=1e-9)
+    assert seen["range"] == {"accepted", "inflated", "rejected_gate"}
+    assert seen["bearing"] >= {"accepted", "inflated", "rejected_gate"}
+    assert seen["velocity"] >= {"accepted", "rejected_gate"}

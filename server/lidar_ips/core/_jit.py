@@ -49,6 +49,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.extraction",
     "lidar_ips.core.localisation",
     "lidar_ips.core.site",
+    "lidar_ips.core.tracking",
     "lidar_ips.core.wall_motion",
     "lidar_ips.core.x2",
 )
