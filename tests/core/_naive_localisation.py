@@ -1,5 +1,5 @@
-"""0.4.2's numpy nearest-wall query and point-to-wall Gauss-Newton: the oracles of the
-localisation kernels (tests/core/test_localisation.py)."""
+"""0.4.2's numpy nearest-wall query, point-to-wall Gauss-Newton and coarse score map: the
+oracles of the localisation kernels (tests/core/test_localisation.py)."""
 
 from __future__ import annotations
 
@@ -54,3 +54,26 @@ def naive_refine(  # noqa: PLR0917 - the kernel's arguments
         if it >= len(taus) and abs(step[0]) < 0.05 and abs(step[1]) < 0.05 and abs(step[2]) < 1e-6:
             break
     return x, y, th, H
+
+
+def naive_scores(  # noqa: PLR0917 - the kernel's arguments
+    q: F, headings: F, C: F, cell: float, i0: int, j0: int, step: int, ni: int, nj: int
+) -> F:
+    """0.4.2's score map of the coarse search: (h, ni, nj) float32, one strided slice of the
+    field ``C`` added per return (1.0 where the slice leaves the field), then / m."""
+    nx, ny = C.shape
+    scores = np.empty((headings.size, ni, nj), dtype=np.float32)
+    i_stop = i0 + step * (ni - 1) + 1
+    j_stop = j0 + step * (nj - 1) + 1
+    for hk, hdg in enumerate(headings.tolist()):
+        c, s = math.cos(math.radians(hdg)), math.sin(math.radians(hdg))
+        dx = np.rint((c * q[:, 0] - s * q[:, 1]) / cell).astype(np.intp).tolist()
+        dy = np.rint((s * q[:, 0] + c * q[:, 1]) / cell).astype(np.intp).tolist()
+        acc = np.zeros((ni, nj), dtype=np.float32)
+        for a, b in zip(dx, dy, strict=True):
+            if i0 + a >= 0 and i_stop + a <= nx and j0 + b >= 0 and j_stop + b <= ny:
+                acc += C[i0 + a : i_stop + a : step, j0 + b : j_stop + b : step]
+            else:
+                acc += 1.0
+        scores[hk] = acc / q.shape[0]
+    return scores

@@ -7,12 +7,14 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
-from _naive_localisation import naive_nearest, naive_refine
+from _naive_localisation import naive_nearest, naive_refine, naive_scores
 from _scan_synth import TEST_POINTS, paper_scene, synth_revolutions
 
 from lidar_ips.core.extraction import PosePrior
 from lidar_ips.core.localisation import (
     LocalisationConfig,
+    _Field,
+    _grid_scores,
     _refine,
     _WallIndex,
     estimate_heading,
@@ -234,3 +236,25 @@ def test_refinement_kernel_matches_the_numpy_oracle(seed: int) -> None:
     assert got.x == pytest.approx(wx, abs=1e-6) and got.y == pytest.approx(wy, abs=1e-6)
     assert got.heading_deg == pytest.approx(math.degrees(wth) % 360.0, abs=1e-7)
     assert math.hypot(got.x - x, got.y - y) < 5.0  # and it found the pose
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize("step", [1, 2, 3])
+def test_score_map_kernel_matches_the_numpy_oracle(step: int) -> None:
+    """The coarse search's score map, to the bit: a random field, returns of which some fall
+    off it at some headings."""
+    rng = np.random.default_rng(step)
+    nx, ny, cell = 83, 71, 50.0
+    field = _Field(rng.random((nx, ny), dtype=np.float32), (0.0, 0.0), cell)
+    ni, nj = (nx // 2 - 1) // step, (ny // 2 - 1) // step
+    i0, j0 = nx // 4, ny // 4
+    phi = rng.uniform(0.0, 2.0 * math.pi, 90)
+    d = rng.uniform(100.0, 1200.0, phi.size)
+    d[::9] = 2500.0  # 50 cells: off the field at every heading
+    q = np.stack([d * np.cos(phi), d * np.sin(phi)], axis=1)
+    headings = np.arange(0.0, 360.0, 7.0)
+    cs = np.array([[math.cos(math.radians(h)), math.sin(math.radians(h))] for h in headings])
+    got = np.empty((headings.size, ni, nj), dtype=np.float32)
+    _grid_scores(q, cs, field.parts(step), cell, i0, j0, step, nx, ny, got)
+    want = naive_scores(q, headings, field.cost, cell, i0, j0, step, ni, nj)
+    assert np.array_equal(got, want)

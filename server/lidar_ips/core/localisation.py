@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -379,11 +379,31 @@ def _even_subsample(n: int, k: int) -> npt.NDArray[np.intp]:
 
 @dataclass(frozen=True, eq=False)
 class _Field:
-    """Truncated squared wall distance on a grid: ``cost[i, j]`` at ``origin + cell (i, j)``."""
+    """Truncated squared wall distance on a grid: ``cost[i, j]`` at ``origin + cell (i, j)``.
+
+    :meth:`parts` splits it by the residues of ``(i, j)`` modulo a step, so that a strided
+    slice of ``cost`` is a contiguous block of one part (what :func:`_grid_scores` reads).
+    """
 
     cost: npt.NDArray[np.float32]
     origin: tuple[float, float]
     cell: float
+    _parts: dict[int, npt.NDArray[np.float32]] = field(default_factory=dict)
+
+    def parts(self, step: int) -> npt.NDArray[np.float32]:
+        """``(step, step, ceil(nx / step), ceil(ny / step))``: ``parts[p, r, u, v] = cost[p +
+        step u, r + step v]`` (1.0, the off-field cost, where that is beyond ``cost``);
+        computed once per step."""
+        got = self._parts.get(step)
+        if got is None:
+            nx, ny = self.cost.shape
+            got = np.ones((step, step, -(-nx // step), -(-ny // step)), dtype=np.float32)
+            for p in range(step):
+                for r in range(step):
+                    sub = self.cost[p::step, r::step]
+                    got[p, r, : sub.shape[0], : sub.shape[1]] = sub
+            self._parts[step] = got
+        return got
 
 
 _FIELD_CACHE: dict[tuple[bytes, float, float], tuple[float, _Field]] = {}
@@ -449,8 +469,7 @@ def _coarse(
     cell = cfg.position_step_mm / step_cells
     reach = float(np.max(np.hypot(q[:, 0], q[:, 1]))) + 2 * cell
     field = _likelihood_field(walls, reach, cell, cfg.coarse_tau_mm)
-    C = field.cost
-    nx, ny = C.shape
+    nx, ny = field.cost.shape
     ox, oy = field.origin
     vlo = walls.reshape(-1, 2).min(axis=0)
     vhi = walls.reshape(-1, 2).max(axis=0)
@@ -467,21 +486,14 @@ def _coarse(
     if not np.any(inside):
         raise EstimationError("no candidate position inside the outline")
     inside_m = inside.reshape(pi.size, pj.size)
-    n_pts = q.shape[0]
     scores = np.empty((headings.size, pi.size, pj.size), dtype=np.float32)
-    i_stop = i0 + step_cells * (pi.size - 1) + 1
-    j_stop = j0 + step_cells * (pj.size - 1) + 1
-    for hk, hdg in enumerate(headings.tolist()):
-        c, s = math.cos(math.radians(hdg)), math.sin(math.radians(hdg))
-        dx = np.rint((c * q[:, 0] - s * q[:, 1]) / cell).astype(np.intp).tolist()
-        dy = np.rint((s * q[:, 0] + c * q[:, 1]) / cell).astype(np.intp).tolist()
-        acc = np.zeros((pi.size, pj.size), dtype=np.float32)
-        for a, b in zip(dx, dy, strict=True):
-            if i0 + a >= 0 and i_stop + a <= nx and j0 + b >= 0 and j_stop + b <= ny:
-                acc += C[i0 + a : i_stop + a : step_cells, j0 + b : j_stop + b : step_cells]
-            else:  # the return falls off the field: maximal cost
-                acc += 1.0
-        scores[hk] = acc / n_pts
+    # cos and sin as Python computes them (the grid's rounding must not move by an ulp)
+    cs = np.array(
+        [[math.cos(math.radians(h)), math.sin(math.radians(h))] for h in headings.tolist()]
+    )
+    qc = np.ascontiguousarray(q, dtype=np.float64)
+    _grid_scores(qc, cs.reshape(-1, 2), field.parts(step_cells), cell, i0, j0, step_cells, nx, ny,
+                 scores)  # fmt: skip
     scores[:, ~inside_m] = np.inf
     flat = scores.ravel()
     k = min(flat.size, 4000)
@@ -503,6 +515,69 @@ def _coarse(
             if len(out) >= cfg.n_candidates:
                 break
     return out
+
+
+@kernel
+def _grid_scores(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    q: F64,
+    cs: F64,
+    parts: npt.NDArray[np.float32],
+    cell: float,
+    i0: int,
+    j0: int,
+    step: int,
+    nx: int,
+    ny: int,
+    scores: npt.NDArray[np.float32],
+) -> None:
+    """The correlative scan match's score map (Olson, ICRA 2009): the mean likelihood-field
+    cost of the returns at every pose of the grid.
+
+    ``q`` (m, 2): returns in the sensor frame (mm); ``cs`` (h, 2): cos and sin of each heading
+    of the grid; ``parts``: the field ``C`` (``nx`` by ``ny`` cells of ``cell`` mm) split by
+    :meth:`_Field.parts` for ``step``. Grid position ``(i, j)`` is field cell ``(i0 + step i,
+    j0 + step j)``. Return ``n`` at heading ``k`` falls ``(a, b) = rint(R_k q_n / cell)`` cells
+    from the node, so it adds the strided slice ``C[i0 + a + step i, j0 + b + step j]`` to
+    the map, or 1.0 (the maximal cost) everywhere when that slice leaves the field. Writes
+    ``scores[k, i, j]`` (h, ni, nj), float32: the sum over the returns in their order, divided
+    by ``m`` (the float32 arithmetic of the numpy sum it replaced, to the bit).
+    """
+    n_h, ni, nj = scores.shape
+    m = q.shape[0]
+    one = np.float32(1.0)
+    n_pts = np.float32(m)
+    i_span = step * (ni - 1) + 1
+    j_span = step * (nj - 1) + 1
+    for hk in range(n_h):
+        c = cs[hk, 0]
+        s = cs[hk, 1]
+        acc = scores[hk]
+        for i in range(ni):
+            for j in range(nj):
+                acc[i, j] = 0.0
+        for n in range(m):
+            a = int(np.rint((c * q[n, 0] - s * q[n, 1]) / cell))
+            b = int(np.rint((s * q[n, 0] + c * q[n, 1]) / cell))
+            ia = i0 + a
+            jb = j0 + b
+            if ia >= 0 and ia + i_span <= nx and jb >= 0 and jb + j_span <= ny:
+                part = parts[ia % step, jb % step]
+                u0 = ia // step
+                v0 = jb // step
+                for i in range(ni):
+                    row = part[u0 + i, v0 : v0 + nj]
+                    out = acc[i]
+                    for j in range(nj):
+                        out[j] += row[j]
+            else:  # the return falls off the field: maximal cost
+                for i in range(ni):
+                    out = acc[i]
+                    for j in range(nj):
+                        out[j] += one
+        for i in range(ni):
+            out = acc[i]
+            for j in range(nj):
+                out[j] = out[j] / n_pts
 
 
 def _wrap180(x: float) -> float:
@@ -1098,3 +1173,13 @@ def _warm_refine() -> None:
     cfg = LocalisationConfig()
     _refine(q, walls, 2030.0, 1980.0, 1.0, cfg=cfg)
     _refine(q, walls, 2000.0, 2000.0, 1.0, cfg=cfg, fixed_xy=True)
+
+
+@warmup_case
+def _warm_coarse() -> None:
+    """The coarse search over a 4 m square room at four headings: the score-map kernel runs."""
+    corners = np.array([[0.0, 0.0], [4000.0, 0.0], [4000.0, 4000.0], [0.0, 4000.0]])
+    walls = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+    phi = np.linspace(0.0, 2.0 * math.pi, 90, endpoint=False)
+    q = np.stack([1500.0 * np.cos(phi), 1500.0 * np.sin(phi)], axis=1)
+    _coarse(q, np.array([0.0, 90.0, 180.0, 270.0]), walls, LocalisationConfig())
