@@ -391,17 +391,18 @@ class _Field:
     _parts: dict[int, npt.NDArray[np.float32]] = field(default_factory=dict)
 
     def parts(self, step: int) -> npt.NDArray[np.float32]:
-        """``(step, step, ceil(nx / step), ceil(ny / step))``: ``parts[p, r, u, v] = cost[p +
-        step u, r + step v]`` (1.0, the off-field cost, where that is beyond ``cost``);
-        computed once per step."""
+        """``(step^2 + 1, ceil(nx / step), ceil(ny / step))``: ``parts[p step + r, u, v] =
+        cost[p + step u, r + step v]`` (1.0, the off-field cost, where that is beyond
+        ``cost``), and a last part of 1.0 everywhere (for the returns that fall off the
+        field); computed once per step."""
         got = self._parts.get(step)
         if got is None:
             nx, ny = self.cost.shape
-            got = np.ones((step, step, -(-nx // step), -(-ny // step)), dtype=np.float32)
+            got = np.ones((step * step + 1, -(-nx // step), -(-ny // step)), dtype=np.float32)
             for p in range(step):
                 for r in range(step):
                     sub = self.cost[p::step, r::step]
-                    got[p, r, : sub.shape[0], : sub.shape[1]] = sub
+                    got[p * step + r, : sub.shape[0], : sub.shape[1]] = sub
             self._parts[step] = got
         return got
 
@@ -538,44 +539,54 @@ def _grid_scores(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     :meth:`_Field.parts` for ``step``. Grid position ``(i, j)`` is field cell ``(i0 + step i,
     j0 + step j)``. Return ``n`` at heading ``k`` falls ``(a, b) = rint(R_k q_n / cell)`` cells
     from the node, so it adds the strided slice ``C[i0 + a + step i, j0 + b + step j]`` to
-    the map, or 1.0 (the maximal cost) everywhere when that slice leaves the field. Writes
-    ``scores[k, i, j]`` (h, ni, nj), float32: the sum over the returns in their order, divided
-    by ``m`` (the float32 arithmetic of the numpy sum it replaced, to the bit).
+    the map (a contiguous block of one part), or 1.0 (the maximal cost; the last part)
+    everywhere when that slice leaves the field. Writes ``scores[k, i, j]`` (h, ni, nj),
+    float32: the sum over the returns in their order, divided by ``m`` (the float32
+    arithmetic of the numpy sum it replaced, to the bit). A row of the map takes four returns
+    per pass over it (memory traffic, not arithmetic, bounds the loop).
     """
     n_h, ni, nj = scores.shape
     m = q.shape[0]
-    one = np.float32(1.0)
     n_pts = np.float32(m)
+    ones = parts.shape[0] - 1
     i_span = step * (ni - 1) + 1
     j_span = step * (nj - 1) + 1
+    plane = np.empty(m, np.intp)
+    u = np.empty(m, np.intp)
+    v = np.empty(m, np.intp)
     for hk in range(n_h):
         c = cs[hk, 0]
         s = cs[hk, 1]
-        acc = scores[hk]
-        for i in range(ni):
-            for j in range(nj):
-                acc[i, j] = 0.0
-        for n in range(m):
-            a = int(np.rint((c * q[n, 0] - s * q[n, 1]) / cell))
-            b = int(np.rint((s * q[n, 0] + c * q[n, 1]) / cell))
-            ia = i0 + a
-            jb = j0 + b
+        for n in range(m):  # each return's block of the field
+            ia = i0 + int(np.rint((c * q[n, 0] - s * q[n, 1]) / cell))
+            jb = j0 + int(np.rint((s * q[n, 0] + c * q[n, 1]) / cell))
             if ia >= 0 and ia + i_span <= nx and jb >= 0 and jb + j_span <= ny:
-                part = parts[ia % step, jb % step]
-                u0 = ia // step
-                v0 = jb // step
-                for i in range(ni):
-                    row = part[u0 + i, v0 : v0 + nj]
-                    out = acc[i]
-                    for j in range(nj):
-                        out[j] += row[j]
+                plane[n] = (ia % step) * step + jb % step
+                u[n] = ia // step
+                v[n] = jb // step
             else:  # the return falls off the field: maximal cost
-                for i in range(ni):
-                    out = acc[i]
-                    for j in range(nj):
-                        out[j] += one
-        for i in range(ni):
+                plane[n] = ones
+                u[n] = 0
+                v[n] = 0
+        acc = scores[hk]
+        for i in range(ni):  # a row of the map stays in cache over all the returns
             out = acc[i]
+            for j in range(nj):
+                out[j] = 0.0
+            n = 0
+            while n + 4 <= m:  # four returns per pass, added in their order
+                r0 = parts[plane[n], u[n] + i, v[n] : v[n] + nj]
+                r1 = parts[plane[n + 1], u[n + 1] + i, v[n + 1] : v[n + 1] + nj]
+                r2 = parts[plane[n + 2], u[n + 2] + i, v[n + 2] : v[n + 2] + nj]
+                r3 = parts[plane[n + 3], u[n + 3] + i, v[n + 3] : v[n + 3] + nj]
+                for j in range(nj):
+                    out[j] = out[j] + r0[j] + r1[j] + r2[j] + r3[j]
+                n += 4
+            while n < m:
+                r0 = parts[plane[n], u[n] + i, v[n] : v[n] + nj]
+                for j in range(nj):
+                    out[j] += r0[j]
+                n += 1
             for j in range(nj):
                 out[j] = out[j] / n_pts
 
