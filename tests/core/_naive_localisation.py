@@ -77,3 +77,31 @@ def naive_scores(  # noqa: PLR0917 - the kernel's arguments
                 acc += 1.0
         scores[hk] = acc / q.shape[0]
     return scores
+
+
+def naive_field(walls: F, pad: float, cell: float, tau: float) -> F:
+    """0.4.2's likelihood field: ``min(d^2 / tau^2, 1)`` (float32) on the grid covering the
+    walls plus ``pad`` (rounded up to whole metres), one numpy block per wall piece."""
+    pad = 1000.0 * math.ceil(pad / 1000.0)
+    lo = walls.reshape(-1, 2).min(axis=0) - pad
+    hi = walls.reshape(-1, 2).max(axis=0) + pad
+    nx = math.ceil((hi[0] - lo[0]) / cell) + 1
+    ny = math.ceil((hi[1] - lo[1]) / cell) + 1
+    d2 = np.full((nx, ny), tau * tau)
+    for (x0, y0), (x1, y1) in walls.tolist():
+        n_pieces = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / (2.0 * tau)))
+        for k in range(n_pieces):
+            ax, ay = x0 + (x1 - x0) * k / n_pieces, y0 + (y1 - y0) * k / n_pieces
+            bx, by = x0 + (x1 - x0) * (k + 1) / n_pieces, y0 + (y1 - y0) * (k + 1) / n_pieces
+            i0 = max(0, math.floor((min(ax, bx) - tau - lo[0]) / cell))
+            i1 = min(nx, math.ceil((max(ax, bx) + tau - lo[0]) / cell) + 1)
+            j0 = max(0, math.floor((min(ay, by) - tau - lo[1]) / cell))
+            j1 = min(ny, math.ceil((max(ay, by) + tau - lo[1]) / cell) + 1)
+            gx = (lo[0] + cell * np.arange(i0, i1))[:, None]
+            gy = (lo[1] + cell * np.arange(j0, j1))[None, :]
+            ex, ey = bx - ax, by - ay
+            ee = max(ex * ex + ey * ey, 1e-12)
+            t = np.clip(((gx - ax) * ex + (gy - ay) * ey) / ee, 0.0, 1.0)
+            dx, dy = gx - ax - t * ex, gy - ay - t * ey
+            np.minimum(d2[i0:i1, j0:j1], dx * dx + dy * dy, out=d2[i0:i1, j0:j1])
+    return np.minimum(d2 / (tau * tau), 1.0).astype(np.float32)

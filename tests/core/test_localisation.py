@@ -7,7 +7,7 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
-from _naive_localisation import naive_nearest, naive_refine, naive_scores
+from _naive_localisation import naive_field, naive_nearest, naive_refine, naive_scores
 from _scan_synth import TEST_POINTS, paper_scene, synth_revolutions
 
 from lidar_ips.core.extraction import PosePrior
@@ -15,6 +15,7 @@ from lidar_ips.core.localisation import (
     LocalisationConfig,
     _Field,
     _grid_scores,
+    _likelihood_field,
     _refine,
     _WallIndex,
     estimate_heading,
@@ -258,3 +259,25 @@ def test_score_map_kernel_matches_the_numpy_oracle(step: int) -> None:
     _grid_scores(q, cs, field.parts(step), cell, i0, j0, step, nx, ny, got)
     want = naive_scores(q, headings, field.cost, cell, i0, j0, step, ni, nj)
     assert np.array_equal(got, want)
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize("room", ["L", "polygon"])
+def test_likelihood_field_kernel_matches_the_numpy_oracle(
+    room: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The field, to the bit: the L room's walls along the axes, and a 60-vertex polygon's
+    oblique ones (cut into pieces)."""
+    if room == "L":
+        walls = _l_room()
+    else:
+        rng = np.random.default_rng(5)
+        phi = np.sort(rng.uniform(0.0, 2.0 * math.pi, 60))
+        r = rng.uniform(2000.0, 4000.0, phi.size)
+        c = np.stack([r * np.cos(phi) + 123.4, r * np.sin(phi) - 56.7], axis=1)
+        walls = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+    monkeypatch.setattr("lidar_ips.core.localisation._FIELD_CACHE", {})
+    got = _likelihood_field(walls, 1500.0, 50.0, 150.0)
+    want = naive_field(walls, 1500.0, 50.0, 150.0)
+    assert got.cost.dtype == np.float32 and np.array_equal(got.cost, want)
+    assert got.origin == tuple(walls.reshape(-1, 2).min(axis=0) - 2000.0)

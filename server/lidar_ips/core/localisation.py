@@ -418,9 +418,10 @@ def _likelihood_field(walls: F64, pad: float, cell: float, tau: float) -> _Field
     """The truncated squared wall distance on a grid covering the walls plus ``pad`` mm.
 
     Cached per site (``_FIELD_CACHE``); a cached field with at least ``pad`` is reused. Built
-    piece by piece: a wall affects only the cells within ``tau`` of it, so each wall (cut
-    into pieces at most ``2 tau`` long) updates the cells of its box grown by ``tau``; the
-    cost is linear in the outline's length and vertices, not (cells x walls).
+    piece by piece (:func:`_wall_cost`): a wall affects only the cells within ``tau`` of
+    it, so each wall (cut into pieces at most ``2 tau`` long) updates the cells of its box
+    grown by ``tau``; the cost is linear in the outline's length and vertices, not (cells x
+    walls).
     """
     key = (np.ascontiguousarray(walls, dtype=np.float64).tobytes(), float(cell), float(tau))
     hit = _FIELD_CACHE.get(key)
@@ -431,29 +432,70 @@ def _likelihood_field(walls: F64, pad: float, cell: float, tau: float) -> _Field
     hi = walls.reshape(-1, 2).max(axis=0) + pad
     nx = math.ceil((hi[0] - lo[0]) / cell) + 1
     ny = math.ceil((hi[1] - lo[1]) / cell) + 1
-    d2 = np.full((nx, ny), tau * tau)
-    for (x0, y0), (x1, y1) in walls.tolist():
-        n_pieces = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / (2.0 * tau)))
-        for k in range(n_pieces):
-            ax, ay = x0 + (x1 - x0) * k / n_pieces, y0 + (y1 - y0) * k / n_pieces
-            bx, by = x0 + (x1 - x0) * (k + 1) / n_pieces, y0 + (y1 - y0) * (k + 1) / n_pieces
-            i0 = max(0, math.floor((min(ax, bx) - tau - lo[0]) / cell))
-            i1 = min(nx, math.ceil((max(ax, bx) + tau - lo[0]) / cell) + 1)
-            j0 = max(0, math.floor((min(ay, by) - tau - lo[1]) / cell))
-            j1 = min(ny, math.ceil((max(ay, by) + tau - lo[1]) / cell) + 1)
-            gx = (lo[0] + cell * np.arange(i0, i1))[:, None]
-            gy = (lo[1] + cell * np.arange(j0, j1))[None, :]
-            ex, ey = bx - ax, by - ay
-            ee = max(ex * ex + ey * ey, 1e-12)
-            t = np.clip(((gx - ax) * ex + (gy - ay) * ey) / ee, 0.0, 1.0)
-            dx, dy = gx - ax - t * ex, gy - ay - t * ey
-            np.minimum(d2[i0:i1, j0:j1], dx * dx + dy * dy, out=d2[i0:i1, j0:j1])
-    cost = np.minimum(d2 / (tau * tau), 1.0)
-    field = _Field(cost.astype(np.float32), (float(lo[0]), float(lo[1])), cell)
+    pieces = [
+        max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / (2.0 * tau)))
+        for (x0, y0), (x1, y1) in walls.tolist()
+    ]
+    cost = np.empty((nx, ny), dtype=np.float32)
+    wc = np.ascontiguousarray(walls, dtype=np.float64).reshape(-1, 4)
+    _wall_cost(wc, np.array(pieces, dtype=np.intp), float(lo[0]), float(lo[1]), cell, tau,
+               cost)  # fmt: skip
+    field = _Field(cost, (float(lo[0]), float(lo[1])), cell)
     if len(_FIELD_CACHE) >= _FIELD_CACHE_SIZE:
         del _FIELD_CACHE[next(iter(_FIELD_CACHE))]
     _FIELD_CACHE[key] = (pad, field)
     return field
+
+
+@kernel
+def _wall_cost(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    walls: F64,
+    pieces: npt.NDArray[np.intp],
+    lox: float,
+    loy: float,
+    cell: float,
+    tau: float,
+    cost: npt.NDArray[np.float32],
+) -> None:
+    """The likelihood field: ``min(d^2 / tau^2, 1)``, ``d`` the distance from each grid
+    point to the nearest wall.
+
+    ``walls`` (e, 4): ``x0, y0, x1, y1`` (mm, room frame); wall ``w`` is cut into
+    ``pieces[w]`` equal pieces, each of which updates only the grid points of its box grown
+    by ``tau`` (the rest are farther than ``tau``). Grid point ``(i, j)`` is at ``(lox + cell
+    i, loy + cell j)``; its distance to the piece ``a + t e`` is at ``t = clip((g - a) . e /
+    |e|^2, 0, 1)``. Writes ``cost`` (nx, ny), float32 (rounded from the float64 distance).
+    """
+    nx, ny = cost.shape
+    d2 = np.empty((nx, ny))
+    for i in range(nx):
+        for j in range(ny):
+            d2[i, j] = tau * tau
+    for w in range(walls.shape[0]):
+        x0, y0, x1, y1 = walls[w, 0], walls[w, 1], walls[w, 2], walls[w, 3]
+        n = pieces[w]
+        for k in range(n):
+            ax, ay = x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n
+            bx, by = x0 + (x1 - x0) * (k + 1) / n, y0 + (y1 - y0) * (k + 1) / n
+            i0 = max(0, math.floor((min(ax, bx) - tau - lox) / cell))
+            i1 = min(nx, math.ceil((max(ax, bx) + tau - lox) / cell) + 1)
+            j0 = max(0, math.floor((min(ay, by) - tau - loy) / cell))
+            j1 = min(ny, math.ceil((max(ay, by) + tau - loy) / cell) + 1)
+            ex, ey = bx - ax, by - ay
+            ee = max(ex * ex + ey * ey, 1e-12)
+            for i in range(i0, i1):
+                gx = lox + cell * i
+                for j in range(j0, j1):
+                    gy = loy + cell * j
+                    t = min(max(((gx - ax) * ex + (gy - ay) * ey) / ee, 0.0), 1.0)
+                    dx = gx - ax - t * ex
+                    dy = gy - ay - t * ey
+                    d = dx * dx + dy * dy
+                    d2[i, j] = min(d2[i, j], d)
+    tt = tau * tau
+    for i in range(nx):
+        for j in range(ny):
+            cost[i, j] = min(d2[i, j] / tt, 1.0)
 
 
 # --------------------------------------------------------------------------- coarse search
