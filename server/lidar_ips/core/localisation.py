@@ -14,7 +14,8 @@ slowly):
    tau)^2 / tau^2``, scores a subsample of returns (~90) at every position of a 100 mm grid
    inside the outline and every heading of a 2 degree grid (or a few degrees around a
    known heading). Each return adds a shifted slice of the field to the score map, so one
-   heading costs ~90 array additions.
+   heading costs ~90 array additions (:func:`_grid_scores`, a kernel: ~12 ms for the paper
+   room's 180 headings by 61 x 77 positions, 74 ms in numpy).
 2. **Refinement** of the best distinct candidates by robust Gauss-Newton on point-to-wall
    distances (ICP with point-to-line residuals, Censi, "An ICP variant using a
    point-to-line metric", ICRA 2008), annealing the rejection distance 300 -> 60 mm.
@@ -585,7 +586,7 @@ def _grid_scores(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     everywhere when that slice leaves the field. Writes ``scores[k, i, j]`` (h, ni, nj),
     float32: the sum over the returns in their order, divided by ``m`` (the float32
     arithmetic of the numpy sum it replaced, to the bit). A row of the map takes four returns
-    per pass over it (memory traffic, not arithmetic, bounds the loop).
+    per pass over it (a quarter of the loads and stores of the map itself).
     """
     n_h, ni, nj = scores.shape
     m = q.shape[0]
