@@ -62,12 +62,13 @@ from lidar_ips.core.geometry import heading_from_bearings, semi_major_mm
 from lidar_ips.core.limits import MIN_REFERENCE_POINTS
 from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
+from lidar_ips.core.paper import PaperPipeline
 from lidar_ips.core.poses import PoseRecord, Quality
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site, distance_outside_polygon
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
-from lidar_ips.core.trilateration import Fix, crlb_cov, range_sigma_mm, solve_position
+from lidar_ips.core.trilateration import Fix, solve_position
 from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
 from lidar_ips.core.x2 import (
     RATED_MAX_MM,
@@ -306,15 +307,19 @@ class PositioningEngine:
         self._updater: OnlineReferenceUpdater | None = None
         if cfg.method == "ours" and cfg.use_rpum and cfg.use_ec and cal.covariance is not None:
             self._updater = OnlineReferenceUpdater.from_calibration(cal)
-        self._paper: PaperRPUM | None = None
+        self._paper: PaperPipeline | None = None
         if cfg.method == "paper":
-            self._paper = PaperRPUM(
+            rpum = PaperRPUM(
                 site.ref_xy(),
                 cal.paper_ec if cfg.use_ec else None,
                 alpha=cfg.paper_alpha if cfg.use_rpum else 1.0,
                 update_references=cfg.use_rpum,
                 position_calibration=cfg.use_ec,
             )
+            self._paper = PaperPipeline(
+                rpum, self._ids, cfg.extraction, update_references=cfg.use_rpum,
+                bearing_sigma_max_deg=cfg.bearing_sigma_max_deg,
+            )  # fmt: skip
         # Ours with EC searches the plates with their calibrated facings (the paper's
         # method and an uncalibrated engine with the surveyed ones).
         facing = cal.facing_deg() if cfg.method == "ours" and cfg.use_ec else None
@@ -327,7 +332,6 @@ class PositioningEngine:
         self._pending_revs: list[Revolution] = []
         self._reacquire: PosePrior | None = None
         self._misses = [0] * len(site.reference_points)
-        self._paper_step = np.zeros(2)
         self._weak_revs = 0
         self._check_strikes = 0
         self._scan_prior: PosePrior | None = None
@@ -1187,8 +1191,9 @@ class PositioningEngine:
     # ------------------------------------------------------------------ paper
 
     def _paper_revolution(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
+        """The paper's pipeline (:mod:`lidar_ips.core.paper`) after this engine's
+        acquisition of its first fix."""
         assert self._paper is not None
-        cfg = self.config
         t_end = float(rev.t_s[-1])
         if self._last_fix is None:
             found = yield from self._acquisition(rev)
@@ -1197,54 +1202,13 @@ class PositioningEngine:
             self._last_fix = found[0].xy.copy()
             self._last_heading = found[3]
         heading = self._last_heading if self._last_heading is not None else 0.0
-        # The paper has no motion model; for *finding* the targets (not for the fix) the
-        # previous fix moved on by the last fix-to-fix step is the prior, with a window for a
-        # walk's change of pace; wider only when that misses.
-        guess = self._last_fix + self._paper_step
-        prior = PosePrior(float(guess[0]), float(guess[1]), heading, 60.0, 1.0)
-        obs, statuses = yield ExtractionRequest(
-            rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
-        )
-        if len(obs) < 3:
-            obs, statuses = yield from widening_steps(
-                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
-                config=cfg.extraction, scales=(1.0, 3.0),
-            )  # fmt: skip
-        ranges = np.full(len(self._ids), np.nan)
-        for o in obs:
-            ranges[o.ref_index] = o.range_mm
-        xy, info = self._paper.step(ranges, t_end)
-        if not info.ok or not np.all(np.isfinite(xy)):
-            return self._no_fix(rev, t_end, tuple(statuses))
-        new_fix = np.asarray(xy, np.float64).copy()
-        step = new_fix - self._last_fix
-        self._paper_step = step if float(np.hypot(*step)) < 500.0 else np.zeros(2)
-        self._last_fix = new_fix
-        if cfg.use_rpum:
+        out = yield from self._paper.revolution(rev, self._rmap, self._last_fix, heading)
+        if out.record is None:
+            return self._no_fix(rev, t_end, out.statuses)
+        self._last_fix, self._last_heading = out.fix, out.heading_deg
+        if self.config.use_rpum:
             self._rmap = self._rmap.with_ref_xy(self._paper.ref_xy())
-        used = [o for o in obs if o.ref_index in info.used]
-        ref = self._paper.ref_xy()
-        idx = [o.ref_index for o in used]
-        sig = range_sigma_mm(np.hypot(*(ref[idx] - xy[None, :]).T))
-        cov = crlb_cov(ref[idx], xy, sig)
-        heading = self._heading_from_bearings(xy, used, prior.heading_deg)
-        self._last_heading = heading
-        res = info.residuals_mm[np.isfinite(info.residuals_mm)]
-        rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
-        return PoseRecord(
-            t_s=t_end,
-            x_mm=float(xy[0]),
-            y_mm=float(xy[1]),
-            heading_deg=heading,
-            sigma_mm=semi_major_mm(cov),
-            cov=cov,
-            refs_used=tuple(self._ids[i] for i in idx),
-            residual_rms_mm=rms,
-            quality="ok" if len(used) >= 3 else "degraded",
-            revolution=rev.index,
-            statuses=tuple(statuses),
-            observations=tuple(used),
-        )
+        return out.record
 
     # ------------------------------------------------------------------ output
 
