@@ -1,9 +1,10 @@
-"""The numpy versions of ``lidar_ips.core.extraction._template_pass`` and
-``_template_search`` of 0.4.2 (stage 3 of ``_score``: the template pass, whole-array numpy
-with a gather of every candidate's prefix sums, then the robust re-score and the posterior
-over the grid), kept as the oracles the compiled kernels are compared against
-(tests/core/test_extraction.py). Same arguments and results as the kernels; their
-docstrings have the equations."""
+"""The numpy and plain-Python versions of ``lidar_ips.core.extraction``'s kernels as 0.4.2
+had them, kept as the oracles the compiled kernels are compared against
+(tests/core/test_extraction.py): ``_template_pass`` and ``_template_search`` (stage 3 of
+``_score``: the template pass, whole-array numpy with a gather of every candidate's prefix
+sums, then the robust re-score and the posterior over the grid) and ``_fit_targets`` (the
+per-target gate, seed and line / circle fits, in plain Python over lists). Same arguments
+and results as the kernels; their docstrings have the equations."""
 
 from __future__ import annotations
 
@@ -17,9 +18,16 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _BLO,
     _CHI,
     _CLO,
+    _COSA,
     _CURV,
+    _D,
+    _DCOSNU,
+    _GATE,
     _LAMT,
     _LAMW,
+    _NUR,
+    _POLE,
+    _R,
     _RATE,
     _SIGA,
     _SIGT,
@@ -187,3 +195,266 @@ def naive_template_search(  # noqa: PLR0917 - the kernel's positional arguments
     second = np.where(far, logp, -np.inf).max(axis=1)
     on_b, off_b = on[rows_i, jstar], off[rows_i, jstar]
     return gt, gw, on_b, off_b, jstar, ev, lbest, post, d_hat, s_hat, d_star, second
+
+
+def naive_fit_targets(  # noqa: PLR0917 - the kernel's positional arguments
+    sel: BOOL,
+    gid: INT,
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    d_hat: F64,
+    s_hat: F64,
+    fit_figures: F64,
+) -> tuple[F64, INT]:
+    """``_fit_targets`` as 0.4.2's ``_score`` did it: the selected returns as numpy arrays,
+    then per target in plain Python (lists of tuples) the gate, the seed and the fit."""
+    nc = Pm.shape[0]
+    k_sig, noise_k, noise_c = (float(v) for v in fit_figures[:3])
+    sig_m2, rej_k, hub_k = (float(v) for v in fit_figures[5:8])
+    n_it = int(fit_figures[8])
+    si = np.flatnonzero(sel)
+    sg = gid[si].tolist()
+    xr = xi * (math.pi / 180.0)
+    Xs = xr[si] + d_hat[gid[si]] * (math.pi / 180.0)  # beam angle from the corrected centre
+    sd = d[si]
+    sd_m = sd * 1e-3
+    s_sig = np.sqrt((noise_k * sd_m * sd_m) ** 2 + noise_c)
+    sd_l, sig_l = sd.tolist(), s_sig.tolist()
+    gk_l = (Pm[gid[si], _GATE] + k_sig * s_sig).tolist()
+    X_l, xi_l, t_l = Xs.tolist(), xi[si].tolist(), t[si].tolist()
+    d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
+    members: list[list[int]] = [[] for _ in range(nc)]
+    for j, g in enumerate(sg):
+        members[g].append(j)
+    fits = np.full((nc, 8), np.nan)
+    counts = np.zeros((nc, 5), dtype=np.intp)
+    for c in range(nc):
+        row = Pm[c].tolist()
+        rate = row[_RATE]
+        beam_floor = rate / float(fit_figures[9]) / math.sqrt(24.0)
+        is_pole = row[_POLE] > 0
+        D, R = row[_D], row[_R]
+        nu = row[_NUR]
+        cnu, snu = math.cos(nu), math.sin(nu)
+        good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
+        n_near_c = 0
+        for j in members[c]:
+            X = X_l[j]
+            if is_pole:
+                sX = D * math.sin(X)
+                rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
+            else:
+                rho = row[_DCOSNU] / math.cos(X - nu)
+            e = sd_l[j] - rho
+            if e < -gk_l[j]:
+                n_near_c += 1
+            elif e <= gk_l[j]:
+                good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
+        counts[c, :3] = (len(members[c]), len(good), n_near_c)
+        need = fit_figures[4] if is_pole else fit_figures[3]
+        if len(good) < need:
+            continue
+        es = [g[0] for g in good]
+        s_min = min(g[1] for g in good)
+        if max(es) - min(es) <= 3.0 * s_min:
+            wts = [1.0] * len(good)
+        else:
+            best_j, best_s = 0, -1.0
+            for j, (e, s_, _, X, _) in enumerate(good):
+                score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
+                if score > best_s:
+                    best_j, best_s = j, score
+            e0, s0_ = good[best_j][0], good[best_j][1]
+            wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
+        if is_pole:
+            e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
+            sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
+            fit = _fit_pole(
+                good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
+            )
+        else:
+            fit = _fit_plate(
+                good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
+                rej=rej_k, hub=hub_k, iters=n_it,
+            )  # fmt: skip
+        rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc, turn, var_turn = fit
+        if is_pole:
+            var_turn = -1.0  # not a face: not measured
+        fits[c] = (rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn)
+        counts[c, 3:] = (n_used, n_rej)
+    return fits, counts
+
+
+_Fit = tuple[float, float, float, float, float, int, int, float, float, float]
+"""Range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t; the
+face's turn from its returns alone (rad, CCW; plates) and its variance (-1: not measured)."""
+
+
+def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> list[float]:
+    return [
+        0.0 if w == 0.0 or abs(zz) > rej else min(1.0, hub / max(abs(zz), 1e-12))
+        for zz, w in zip(z, wts, strict=True)
+    ]
+
+
+def _fit_plate(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    *,
+    D: float,
+    cnu: float,
+    snu: float,
+    cos_a: float,
+    sig_m2: float,
+    rej: float,
+    hub: float,
+    iters: int,
+) -> _Fit:
+    """Face line ``o = c + m tau`` in the plate frame, slope prior ``m ~ N(0, sig_m2)``.
+
+    Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor frame,
+    ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted LS
+    (IRLS: Huber weights, hard rejection), then the line of sight (1, 0) meets the line at
+    ``D + c / (cos nu + m sin nu)``.
+    """
+    o_l: list[float] = []
+    tau_l: list[float] = []
+    so_l: list[float] = []
+    for _, s, dd, X, _ in good:
+        px = dd * math.cos(X) - D
+        py = dd * math.sin(X)
+        o_l.append(px * cnu + py * snu)
+        tau_l.append(py * cnu - px * snu)
+        so_l.append(s * cos_a if s * cos_a > 1e-3 else 1e-3)
+    c = m = 0.0
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    z: list[float] = []
+    for it in range(iters):
+        h11 = h12 = h22 = b1 = b2 = 0.0
+        for o, tau, so, w in zip(o_l, tau_l, so_l, wts, strict=True):
+            if w:
+                ww = w / (so * so)
+                h11 += ww
+                h12 += ww * tau
+                h22 += ww * tau * tau
+                b1 += ww * o
+                b2 += ww * tau * o
+        h22 += 1.0 / sig_m2
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
+        c = (h22 * b1 - h12 * b2) / det
+        m = (h11 * b2 - h12 * b1) / det
+        z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
+        if it == iters - 1 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+            break
+        wts = _irls_weights(z, wts, rej, hub)
+    den = cnu + m * snu
+    rng = D + c / den
+    # The slope from the returns alone (the prior's information removed): the face turned by
+    # -atan(m) from the predicted one (tau runs along the normal turned +90 deg), its
+    # variance the slope's (h11 / det of the data-only normal matrix) through d atan.
+    h22d = h22 - 1.0 / sig_m2
+    det_d = h11 * h22d - h12 * h12
+    turn, var_turn = 0.0, -1.0
+    if det_d > 1e-12 * h11 * h22d:
+        m_d = (h11 * b2 - h12 * b1) / det_d
+        g = 1.0 / (1.0 + m_d * m_d)
+        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
+    return _fit_stats(
+        good, wts, z, so_l, rng=rng, var=h22 / det / (den * den), sig_ang=math.nan, psi=0.0,
+        to_range=1.0 / cos_a, turn=turn, var_turn=var_turn,
+    )  # fmt: skip
+
+
+def _fit_pole(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    *,
+    D0: float,
+    R: float,
+    sig_psi: float,
+    rej: float,
+    hub: float,
+    iters: int,
+) -> _Fit:
+    """Circle of radius R, centre (Dc, psi) in polar form of the corrected sensor frame.
+
+    Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``, ``th = X - psi``, with
+    the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior; IRLS weights as for plates.
+    """
+    Dc, psi = D0, 0.0
+    sig_psi = max(sig_psi, 1e-6)
+    lam = 1.0 / (sig_psi * sig_psi)
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    r_l: list[float] = []
+    s_l = [s for _, s, *_ in good]
+    for it in range(iters + 1):
+        h11 = h12 = h22 = g1 = g2 = 0.0
+        r_l = []
+        for (_, s, dd, X, _), w in zip(good, wts, strict=True):
+            th = X - psi
+            sth, cth = math.sin(th), math.cos(th)
+            q = math.sqrt(max(R * R - (Dc * sth) ** 2, (0.1 * R) ** 2))
+            r = dd - (Dc * cth - q)
+            r_l.append(r)
+            if w:
+                jd = cth + Dc * sth * sth / q  # d rho / d Dc
+                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
+                ww = w / (s * s)
+                h11 += ww * jd * jd
+                h12 += ww * jd * jp
+                h22 += ww * jp * jp
+                g1 += ww * jd * r
+                g2 += ww * jp * r
+        h22 += lam
+        g2 -= lam * psi
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
+        d1 = (h22 * g1 - h12 * g2) / det
+        d2 = (h11 * g2 - h12 * g1) / det
+        Dc += d1
+        psi += d2
+        z = [r / s for r, s in zip(r_l, s_l, strict=True)]
+        if it < iters and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
+            wts = _irls_weights(z, wts, rej, hub)
+        elif abs(d1) < 0.05:
+            break
+    return _fit_stats(
+        good, wts, z, s_l, rng=Dc, var=h22 / det, sig_ang=math.degrees(math.sqrt(h11 / det)),
+        psi=psi, to_range=1.0,
+    )  # fmt: skip
+
+
+def _fit_stats(
+    good: list[tuple[float, float, float, float, float]],
+    wts: list[float],
+    z: list[float],
+    scale: list[float],
+    *,
+    rng: float,
+    var: float,
+    sig_ang: float,
+    psi: float,
+    to_range: float,
+    turn: float = 0.0,
+    var_turn: float = -1.0,
+) -> _Fit:
+    """Inflate the variances by chi2/dof when the residuals exceed the noise law."""
+    neff = sum(wts)
+    n_used = sum(1 for w in wts if w > 0)
+    chi2 = sum(w * zz * zz for w, zz in zip(wts, z, strict=True))
+    dof = neff - 2.0
+    if dof > 0.5:
+        var *= max(1.0, chi2 / dof)
+        var_turn *= max(1.0, chi2 / dof)
+    rms = to_range * math.sqrt(
+        sum(w * (zz * s) ** 2 for w, zz, s in zip(wts, z, scale, strict=True)) / max(neff, 1e-12)
+    )
+    tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
+    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)

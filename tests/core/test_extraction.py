@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _naive_extraction import naive_template_pass, naive_template_search
+from _naive_extraction import naive_fit_targets, naive_template_pass, naive_template_search
 from _scan_synth import (
     ROOM_OUTLINE,
     SAMPLE_RATE_HZ,
@@ -21,6 +21,7 @@ from _scan_synth import (
 )
 
 from lidar_ips.core.extraction import (
+    _POLE,
     ExtractionConfig,
     ExtractionRequest,
     PosePrior,
@@ -635,3 +636,44 @@ def test_the_template_search_kernel_is_the_numpy_oracle(monkeypatch: pytest.Monk
                 same = (g == w) | (np.isnan(g) & np.isnan(w))
                 assert bool(same.all()), name
     assert outliers > 0, "no search dropped an outlier: the re-score is not exercised"
+
+
+def _same(got: np.ndarray, want: np.ndarray) -> bool:
+    return bool(((got == want) | (np.isnan(got) & np.isnan(want))).all())
+
+
+@pytest.mark.kernel
+def test_the_fit_kernel_is_the_python_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled gate, seed and fits (plate line, pole circle, IRLS) give exactly 0.4.2's
+    plain-Python fits (tests/core/_naive_extraction.py), on the selections of real searches
+    and on the same candidates with every return selected and seeded random ranges: a
+    second surface, outliers, returns out of the gate."""
+    calls = _template_inputs(monkeypatch, "_fit_targets")
+    monkeypatch.undo()
+    from lidar_ips.core.extraction import _fit_targets
+
+    rng = np.random.default_rng(5)
+    cases = list(calls)
+    for args in calls:
+        sel, gid, xi, t, d = (np.asarray(a) for a in args[:5])
+        # Ranges moved by up to +-3 noise sigmas, a share by a second surface (+-60 mm) or
+        # by far (out of the gate, nearer than the target).
+        jump = rng.choice(
+            [0.0, 60.0, -60.0, -400.0, 400.0], size=d.shape, p=[0.6, 0.1, 0.1, 0.1, 0.1]
+        )
+        moved = d + rng.normal(0.0, 6.0, size=d.shape) + jump
+        cases.append((np.ones_like(sel), gid, xi, t, moved, *args[5:]))
+    assert len(cases) >= 16
+    n_rej = n_near = n_poles = 0
+    for args in cases:
+        got = _fit_targets(*args)  # type: ignore[arg-type]
+        want = naive_fit_targets(*args)  # type: ignore[arg-type]
+        for name, g, w in zip(("fits", "counts"), got, want, strict=True):
+            assert g.shape == w.shape, name
+            assert _same(g, w), (name, g, w)
+        n_near += int(got[1][:, 2].sum())
+        n_rej += int(got[1][:, 4].sum())
+        n_poles += int((np.asarray(args[5])[:, _POLE] > 0).sum())
+    assert n_near > 0, "no return nearer than the gate"
+    assert n_rej > 0, "no fit rejected a return: the seed and IRLS are not exercised"
+    assert n_poles > 0, "no pole fitted"

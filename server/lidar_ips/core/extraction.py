@@ -1128,6 +1128,422 @@ def _warm_template_pass() -> None:
         raise AssertionError("template search warm-up: unexpected result")
 
 
+@kernel
+def _irls_weight(z: float, w: float, rej: float, hub: float) -> float:
+    """The IRLS weight of a return of standardised residual ``z`` (dimensionless) whose
+    weight was ``w``: 0 when it is out (``w = 0``) or beyond ``rej`` sigma (hard rejection),
+    else Huber's ``min(1, hub / |z|)``."""
+    if w == 0.0 or abs(z) > rej:
+        return 0.0
+    return min(1.0, hub / max(abs(z), 1e-12))
+
+
+@kernel
+def _fit_stats(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    wts: F64, z: F64, scale: F64, tc: F64, var: float, var_turn: float, to_range: float
+) -> tuple[float, float, float, float, int]:
+    """A fit's figures from its n returns' robust weights ``wts``, standardised residuals
+    ``z`` (dimensionless), noise ``scale`` (mm, along the fit's residual) and centre times
+    ``tc`` (s): the variances ``var`` (range, mm^2) and ``var_turn`` (rad^2) inflated by
+    ``max(1, chi2 / dof)`` (``chi2 = sum w z^2``, ``dof = sum w - 2``) when ``dof > 0.5``;
+    the weighted RMS residual ``to_range sqrt(sum w (z scale)^2 / sum w)`` (mm along the
+    beam); the mean time of the used returns. Returns var, var_turn, rms, t, n used."""
+    n = wts.shape[0]
+    neff = 0.0
+    chi2 = 0.0
+    ss = 0.0
+    t_sum = 0.0
+    n_used = 0
+    for j in range(n):
+        neff += wts[j]
+        chi2 += wts[j] * z[j] * z[j]
+        zs = z[j] * scale[j]
+        ss += wts[j] * (zs * zs)
+        if wts[j] > 0:
+            n_used += 1
+            t_sum += tc[j]
+    dof = neff - 2.0
+    if dof > 0.5:
+        var *= max(1.0, chi2 / dof)
+        var_turn *= max(1.0, chi2 / dof)
+    rms = to_range * math.sqrt(ss / max(neff, 1e-12))
+    return var, var_turn, rms, t_sum / max(n_used, 1), n_used
+
+
+@kernel
+def _fit_plate(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sig: F64,
+    dd: F64,
+    X: F64,
+    tc: F64,
+    wts: F64,
+    D: float,
+    nu: float,
+    cos_a: float,
+    sig_m2: float,
+    rej: float,
+    hub: float,
+    iters: int,
+    out: F64,
+) -> int:
+    """Face line ``o = c + m tau`` of a plate through its n returns, into ``out`` (see
+    :func:`_fit_targets`); returns the number of returns used.
+
+    Returns: noise ``sig`` (mm), range ``dd`` (mm), beam angle ``X`` (rad) from the
+    corrected centre bearing, centre times ``tc`` (s), start weights ``wts`` (changed in
+    place). Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor
+    frame (mm), ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted
+    least squares with the slope prior ``m ~ N(0, sig_m2)``, the 2x2 normal equations solved
+    in closed form::
+
+        [S_w + 0       S_wt          ] [c]   [S_wo ]
+        [S_wt          S_wtt + 1/sig_m2] [m] = [S_wto]
+
+    (IRLS: Huber weights, hard rejection, at most ``iters`` passes); the line of sight (1, 0)
+    meets the line at ``D + c / (cos nu + m sin nu)``. The face's turn from the returns
+    alone (the prior's information removed) is ``-atan(m_d)``, its variance the slope's
+    (``S_w / det``) through d atan.
+    """
+    n = sig.shape[0]
+    cnu = math.cos(nu)
+    snu = math.sin(nu)
+    o = np.empty(n)
+    tau = np.empty(n)
+    so = np.empty(n)
+    z = np.zeros(n)
+    for j in range(n):
+        px = dd[j] * math.cos(X[j]) - D
+        py = dd[j] * math.sin(X[j])
+        o[j] = px * cnu + py * snu
+        tau[j] = py * cnu - px * snu
+        so[j] = sig[j] * cos_a if sig[j] * cos_a > 1e-3 else 1e-3
+    c = 0.0
+    m = 0.0
+    h11 = h12 = h22 = b1 = b2 = 0.0
+    det = math.inf
+    for it in range(iters):
+        h11 = h12 = h22 = b1 = b2 = 0.0
+        for j in range(n):
+            if wts[j] != 0.0:
+                ww = wts[j] / (so[j] * so[j])
+                h11 += ww
+                h12 += ww * tau[j]
+                h22 += ww * tau[j] * tau[j]
+                b1 += ww * o[j]
+                b2 += ww * tau[j] * o[j]
+        h22 += 1.0 / sig_m2
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            _fit_failed(out)
+            return 0
+        c = (h22 * b1 - h12 * b2) / det
+        m = (h11 * b2 - h12 * b1) / det
+        large = False
+        for j in range(n):
+            z[j] = (o[j] - c - m * tau[j]) / so[j]
+            if wts[j] != 0.0 and abs(z[j]) > rej:
+                large = True
+        if it == iters - 1 or not large:
+            break
+        for j in range(n):
+            wts[j] = _irls_weight(z[j], wts[j], rej, hub)
+    den = cnu + m * snu
+    h22d = h22 - 1.0 / sig_m2
+    det_d = h11 * h22d - h12 * h12
+    turn, var_turn = 0.0, -1.0
+    if det_d > 1e-12 * h11 * h22d:
+        m_d = (h11 * b2 - h12 * b1) / det_d
+        g = 1.0 / (1.0 + m_d * m_d)
+        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
+    var, var_turn, rms, t, n_used = _fit_stats(
+        wts, z, so, tc, h22 / det / (den * den), var_turn, 1.0 / cos_a
+    )
+    out[0] = D + c / den
+    out[1] = var
+    out[2] = math.nan
+    out[3] = 0.0
+    out[4] = rms
+    out[5] = t
+    out[6] = turn
+    out[7] = var_turn
+    return n_used
+
+
+@kernel
+def _fit_pole(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sig: F64,
+    dd: F64,
+    X: F64,
+    tc: F64,
+    wts: F64,
+    D0: float,
+    R: float,
+    sig_psi: float,
+    rej: float,
+    hub: float,
+    iters: int,
+    out: F64,
+) -> int:
+    """Circle of radius ``R`` (mm) through a pole's n returns, into ``out`` (see
+    :func:`_fit_targets`); returns the number of returns used. Arguments as
+    :func:`_fit_plate`'s.
+
+    Centre ``(Dc, psi)`` (mm, rad) in polar form of the corrected sensor frame, started at
+    ``(D0, 0)``. Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``,
+    ``th = X - psi``, with the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior (the
+    2x2 step in closed form); IRLS weights as for plates, at most ``iters + 1`` steps, done
+    when the range moves less than 0.05 mm. The bearing's std is ``sqrt(H11 / det)``.
+    """
+    n = sig.shape[0]
+    Dc = D0
+    psi = 0.0
+    sig_psi = max(sig_psi, 1e-6)
+    lam = 1.0 / (sig_psi * sig_psi)
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    r = np.empty(n)
+    z = np.zeros(n)
+    q_min = (0.1 * R) * (0.1 * R)
+    for it in range(iters + 1):
+        h11 = h12 = h22 = g1 = g2 = 0.0
+        for j in range(n):
+            th = X[j] - psi
+            sth = math.sin(th)
+            cth = math.cos(th)
+            ds = Dc * sth
+            q = math.sqrt(max(R * R - ds * ds, q_min))
+            r[j] = dd[j] - (Dc * cth - q)
+            if wts[j] != 0.0:
+                jd = cth + Dc * sth * sth / q  # d rho / d Dc
+                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
+                ww = wts[j] / (sig[j] * sig[j])
+                h11 += ww * jd * jd
+                h12 += ww * jd * jp
+                h22 += ww * jp * jp
+                g1 += ww * jd * r[j]
+                g2 += ww * jp * r[j]
+        h22 += lam
+        g2 -= lam * psi
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            _fit_failed(out)
+            return 0
+        d1 = (h22 * g1 - h12 * g2) / det
+        d2 = (h11 * g2 - h12 * g1) / det
+        Dc += d1
+        psi += d2
+        large = False
+        for j in range(n):
+            z[j] = r[j] / sig[j]
+            if wts[j] != 0.0 and abs(z[j]) > rej:
+                large = True
+        if it < iters and large:
+            for j in range(n):
+                wts[j] = _irls_weight(z[j], wts[j], rej, hub)
+        elif abs(d1) < 0.05:
+            break
+    var, _, rms, t, n_used = _fit_stats(wts, z, sig, tc, h22 / det, -1.0, 1.0)
+    out[0] = Dc
+    out[1] = var
+    out[2] = math.degrees(math.sqrt(h11 / det))
+    out[3] = psi
+    out[4] = rms
+    out[5] = t
+    out[6] = 0.0
+    out[7] = -1.0
+    return n_used
+
+
+@kernel
+def _fit_failed(out: F64) -> None:
+    """A fit whose normal matrix is singular: no range, infinite variance."""
+    out[0] = math.nan
+    out[1] = math.inf
+    out[2] = math.nan
+    out[3] = 0.0
+    out[4] = math.nan
+    out[5] = math.nan
+    out[6] = 0.0
+    out[7] = -1.0
+
+
+@kernel
+def _fit_targets(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sel: BOOL,
+    gid: npt.NDArray[np.intp],
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    d_hat: F64,
+    s_hat: F64,
+    fit_figures: F64,
+) -> tuple[F64, npt.NDArray[np.intp]]:
+    """Stage 6: gate, seed and fit each candidate's selected returns.
+
+    ``sel`` (K,) the selected returns, ``gid`` (K,) their candidates (sorted), ``xi`` (K,)
+    deg bearing from the predicted centre, ``t`` (K,) s, ``d`` (K,) mm; ``Pm`` (nc, _NPAR)
+    the candidates' rows, ``d_hat``, ``s_hat`` (nc,) deg the template's posterior mean and
+    std of the heading correction. ``fit_figures``: gate_sigmas k, noise_k_mm_per_m2,
+    noise_sigma0^2 + surface_sigma^2 (mm^2), min_samples_plate, min_samples_pole, the slope
+    prior's variance ``tan(facing_sigma)^2``, reject_sigmas, huber_k, irls_iterations, the
+    X2's sample rate (Hz).
+
+    Per return: its noise ``sigma(d) = sqrt((k_n d_m^2)^2 + s0^2 + surface^2)`` (mm), its
+    beam angle ``X = xi + d_hat`` (rad) from the corrected centre, its residual
+    ``e = d - rho(X)`` to the target (plate: ``rho = D cos nu / cos(X - nu)``; pole:
+    ``rho = D cos X - sqrt(R^2 - D^2 sin^2 X)``) and the time the beam pointed at the centre
+    ``t + (xi + d_hat) / rate``. Returns with ``e < -gate`` (``gate = gate_range + k sigma``)
+    are nearer than the target; those within the gate are fitted (:func:`_fit_plate`,
+    :func:`_fit_pole`) from a mode-seeking seed: when their residuals spread over more than
+    3 sigma, the return with most others within 3 sigma of it (ties: nearest the centre)
+    starts the fit, and only returns within 3 sigma of it count. The pole fit starts at
+    ``D + mean(e)`` with the bearing's prior ``max(2 s_hat, 4 b / sqrt(24))`` (``b`` the beam
+    spacing, deg).
+
+    Returns per candidate ``fits`` (nc, 8): range (mm), range variance (mm^2), sigma_angle
+    (deg; poles), psi (rad), rms (mm), t (s), the face's turn (rad, CCW; plates) and its
+    variance (rad^2; -1: not measured), NaN when not fitted; and ``counts`` (nc, 5): returns
+    selected, in the gate, nearer than the gate, used and rejected by the fit.
+    """
+    K = gid.shape[0]
+    nc = Pm.shape[0]
+    k_sig = fit_figures[0]
+    noise_k = fit_figures[1]
+    noise_c = fit_figures[2]
+    rej = fit_figures[6]
+    hub = fit_figures[7]
+    iters = int(fit_figures[8])
+    fits = np.full((nc, 8), np.nan)
+    counts = np.zeros((nc, 5), np.intp)
+    e = np.empty(K)
+    sig = np.empty(K)
+    dd = np.empty(K)
+    X = np.empty(K)
+    tc = np.empty(K)
+    wts = np.empty(K)
+    i = 0
+    for c in range(nc):
+        lo = i
+        while i < K and gid[i] == c:
+            i += 1
+        is_pole = Pm[c, _POLE] > 0
+        D = Pm[c, _D]
+        R = Pm[c, _R]
+        nu = Pm[c, _NUR]
+        rate = Pm[c, _RATE]
+        n = 0
+        n_near = 0
+        n_sel = 0
+        for k in range(lo, i):
+            if not sel[k]:
+                continue
+            n_sel += 1
+            Xk = xi[k] * (math.pi / 180.0) + d_hat[c] * (math.pi / 180.0)
+            if is_pole:
+                sX = D * math.sin(Xk)
+                rho = D * math.cos(Xk) - math.sqrt(max(R * R - sX * sX, 0.0))
+            else:
+                rho = Pm[c, _DCOSNU] / math.cos(Xk - nu)
+            d_m = d[k] * 1e-3
+            nk = noise_k * d_m * d_m
+            s = math.sqrt(nk * nk + noise_c)
+            gk = Pm[c, _GATE] + k_sig * s
+            ek = d[k] - rho
+            if ek < -gk:
+                n_near += 1
+            elif ek <= gk:
+                e[n] = ek
+                sig[n] = s
+                dd[n] = d[k]
+                X[n] = Xk
+                tc[n] = t[k] + (xi[k] + d_hat[c]) / rate
+                n += 1
+        counts[c, 0] = n_sel
+        counts[c, 1] = n
+        counts[c, 2] = n_near
+        need = fit_figures[4] if is_pole else fit_figures[3]
+        if n < need:
+            continue
+        _seed_weights(e[:n], sig[:n], X[:n], wts[:n])
+        if is_pole:
+            e_sum = 0.0
+            w_sum = 0.0
+            for j in range(n):
+                e_sum += e[j] * wts[j]
+                w_sum += wts[j]
+            # The template saw the same returns: a looser prior on the bearing, so the arc
+            # decides where it can (double counting would pull the fit off the returns).
+            beam_floor = rate / fit_figures[9] / math.sqrt(24.0)
+            sig_psi = math.radians(max(2.0 * s_hat[c], 4.0 * beam_floor))
+            n_used = _fit_pole(
+                sig[:n], dd[:n], X[:n], tc[:n], wts[:n], D + e_sum / w_sum, R, sig_psi,
+                rej, hub, iters, fits[c],
+            )  # fmt: skip
+        else:
+            n_used = _fit_plate(
+                sig[:n], dd[:n], X[:n], tc[:n], wts[:n], D, nu, Pm[c, _COSA], fit_figures[5],
+                rej, hub, iters, fits[c],
+            )  # fmt: skip
+        counts[c, 3] = n_used
+        counts[c, 4] = n - n_used
+    return fits, counts
+
+
+@kernel
+def _seed_weights(e: F64, sig: F64, X: F64, wts: F64) -> None:
+    """The fit's start weights ``wts`` (n,) of returns with residuals ``e`` (mm), noise
+    ``sig`` (mm) and beam angles ``X`` (rad): all 1 when the residuals span at most 3 sigma
+    (``sigma`` the smallest); else 1 for the returns within ``3 max(sigma, sigma_seed)`` of
+    the seed, the return with most others within 3 of its sigma (less 1e-3 |X| to prefer
+    the one nearest the centre), 0 for the others (a second surface in the gate)."""
+    n = e.shape[0]
+    e_min = e[0]
+    e_max = e[0]
+    s_min = sig[0]
+    for j in range(1, n):
+        e_min = min(e_min, e[j])
+        e_max = max(e_max, e[j])
+        s_min = min(s_min, sig[j])
+    if e_max - e_min <= 3.0 * s_min:
+        wts[:] = 1.0
+        return
+    best_j = 0
+    best_s = -1.0
+    for j in range(n):
+        score = 0.0
+        for j2 in range(n):
+            if abs(e[j] - e[j2]) <= 3.0 * sig[j]:
+                score += 1.0
+        score -= abs(X[j]) * 1e-3
+        if score > best_s:
+            best_j = j
+            best_s = score
+    e0 = e[best_j]
+    s0 = sig[best_j]
+    for j in range(n):
+        wts[j] = 1.0 if abs(e[j] - e0) <= 3.0 * max(sig[j], s0) else 0.0
+
+
+@warmup_case
+def _warm_fit_targets() -> None:
+    """A plate and a pole of three returns each through the fits (the types :func:`_score`
+    passes)."""
+    Pm = np.zeros((2, _JOB + 1))
+    Pm[:, [_D, _GATE, _COSA, _RATE]] = (1000.0, 100.0, 1.0, 2160.0)
+    Pm[0, [_NUR, _DCOSNU]] = (math.pi, -1000.0)
+    Pm[1, [_POLE, _R]] = (1.0, 30.0)
+    figures = _f64c([3.0, 0.5, 5.0, 1.0, 1.0, 0.0077, 4.0, 1.5, 3.0, X2_SAMPLE_RATE_HZ])
+    fits, counts = _fit_targets(
+        _boolc(np.ones(6, dtype=np.bool_)), _intc([0, 0, 0, 1, 1, 1]),
+        _f64c([-0.5, 0.0, 0.5] * 2), _f64c(np.arange(6) / X2_SAMPLE_RATE_HZ),
+        _f64c([1000.0, 1001.0, 999.0, 970.0, 971.0, 970.5]), _f64c(Pm), _f64c([0.0, 0.0]),
+        _f64c([0.1, 0.1]), figures,
+    )  # fmt: skip
+    if not np.isfinite(fits[:, 0]).all() or counts[:, 3].tolist() != [3, 3]:
+        raise AssertionError("fit warm-up: unexpected result")
+
+
 def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
     k_sig = cfg.gate_sigmas
@@ -1339,25 +1755,19 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
             & (~gw | (z_t < z_w))
         )
 
-    # ---- 5. per target, in plain Python (a handful of returns each): gate, seed, fit
-    si = np.flatnonzero(sel)
-    sg = gid[si].tolist()
-    Xs = xr[si] + d_hat[gid[si]] * (math.pi / 180.0)  # beam angle from the corrected centre
-    sd = d[si]
-    sd_m = sd * 1e-3
-    s_sig = np.sqrt(
-        (cfg.noise_k_mm_per_m2 * sd_m * sd_m) ** 2
-        + (cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2)
-    )
-    sd_l, sig_l = sd.tolist(), s_sig.tolist()
-    gk_l = (Pk[si, _GATE] + k_sig * s_sig).tolist()
-    X_l, xi_l, t_l = Xs.tolist(), xi[si].tolist(), t[si].tolist()
+    # ---- 5-6. per target: gate, seed and fit (a kernel), then the checks on the fit
+    fit_figures = np.array(
+        [k_sig, cfg.noise_k_mm_per_m2, cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2,
+         float(cfg.min_samples_plate), float(cfg.min_samples_pole),
+         math.tan(math.radians(cfg.facing_sigma_deg)) ** 2, cfg.reject_sigmas, cfg.huber_k,
+         float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
+    )  # fmt: skip
+    fits, fit_counts = _fit_targets(
+        _boolc(sel), _intc(gid), _f64c(xi), _f64c(t), _f64c(d), _f64c(Pm), d_hat, s_hat,
+        fit_figures,
+    )  # fmt: skip
+    fits_l, fit_counts_l = fits.tolist(), fit_counts.tolist()
     d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
-    members: list[list[int]] = [[] for _ in range(nc)]
-    for j, g in enumerate(sg):
-        members[g].append(j)
-    sig_m2 = math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
-    rej_k, hub_k, n_it = cfg.reject_sigmas, cfg.huber_k, cfg.irls_iterations
     for jb, (p, f) in enumerate(zip(preps, first, strict=False)):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
          out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
@@ -1406,30 +1816,14 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 )
                 continue
             is_pole = row[_POLE] > 0
-            D, R = row[_D], row[_R]
-            nu = row[_NUR]
-            cnu, snu = math.cos(nu), math.sin(nu)
-            # Residual to the target at the corrected bearing; split by the gate.
-            good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
-            n_near_c = 0
-            for j in members[c]:
-                X = X_l[j]
-                if is_pole:
-                    sX = D * math.sin(X)
-                    rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
-                else:
-                    rho = row[_DCOSNU] / math.cos(X - nu)
-                e = sd_l[j] - rho
-                if e < -gk_l[j]:
-                    n_near_c += 1
-                elif e <= gk_l[j]:
-                    good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
+            D = row[_D]
+            n_sel, n_good, n_near_c, n_used, n_rej = fit_counts_l[c]
             need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-            if len(good) < need:
+            if n_good < need:
                 if n_near_c:
                     reason[pos] = RejectReason.OCCLUDED
                     detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-                elif not members[c]:
+                elif not n_sel:
                     reason[pos] = RejectReason.AMBIGUOUS
                     detail[pos] = (
                         f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
@@ -1437,36 +1831,9 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                     )
                 else:
                     reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                    detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
+                    detail[pos] = f"{n_good} return(s) on the target, {need} needed"
                 continue
-            # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
-            # second surface inside the gate cannot drag the start. Usually all agree.
-            es = [g[0] for g in good]
-            s_min = min(g[1] for g in good)
-            if max(es) - min(es) <= 3.0 * s_min:
-                wts = [1.0] * len(good)
-            else:
-                best_j, best_s = 0, -1.0
-                for j, (e, s_, _, X, _) in enumerate(good):
-                    score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
-                    if score > best_s:
-                        best_j, best_s = j, score
-                e0, s0_ = good[best_j][0], good[best_j][1]
-                wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
-            if is_pole:
-                e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
-                # The template saw the same returns: a looser prior on the bearing, so the arc
-                # decides where it can (double counting would pull the fit off the returns).
-                sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
-                fit = _fit_pole(
-                    good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
-                )
-            else:
-                fit = _fit_plate(
-                    good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
-                    rej=rej_k, hub=hub_k, iters=n_it,
-                )  # fmt: skip
-            rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc, turn, var_turn = fit
+            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = fits_l[c]
             if n_used <= 1:
                 var_rng *= cfg.single_return_inflation**2
             if is_pole:
@@ -1503,181 +1870,8 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 out_rms[pos] = rms
                 if not is_pole and var_turn > 0.0:
                     # The face's normal, predicted at beta + nu, turned by the fit.
-                    out_facing[pos] = (row[_BETA] + math.degrees(nu + turn)) % 360.0
+                    out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
                     out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
-
-
-_Fit = tuple[float, float, float, float, float, int, int, float, float, float]
-"""Range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t; the
-face's turn from its returns alone (rad, CCW; plates) and its variance (-1: not measured)."""
-
-
-def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> list[float]:
-    return [
-        0.0 if w == 0.0 or abs(zz) > rej else min(1.0, hub / max(abs(zz), 1e-12))
-        for zz, w in zip(z, wts, strict=True)
-    ]
-
-
-def _fit_plate(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    *,
-    D: float,
-    cnu: float,
-    snu: float,
-    cos_a: float,
-    sig_m2: float,
-    rej: float,
-    hub: float,
-    iters: int,
-) -> _Fit:
-    """Face line ``o = c + m tau`` in the plate frame, slope prior ``m ~ N(0, sig_m2)``.
-
-    Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor frame,
-    ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted LS
-    (IRLS: Huber weights, hard rejection), then the line of sight (1, 0) meets the line at
-    ``D + c / (cos nu + m sin nu)``.
-    """
-    o_l: list[float] = []
-    tau_l: list[float] = []
-    so_l: list[float] = []
-    for _, s, dd, X, _ in good:
-        px = dd * math.cos(X) - D
-        py = dd * math.sin(X)
-        o_l.append(px * cnu + py * snu)
-        tau_l.append(py * cnu - px * snu)
-        so_l.append(s * cos_a if s * cos_a > 1e-3 else 1e-3)
-    c = m = 0.0
-    h11 = h12 = h22 = 0.0
-    det = math.inf
-    z: list[float] = []
-    for it in range(iters):
-        h11 = h12 = h22 = b1 = b2 = 0.0
-        for o, tau, so, w in zip(o_l, tau_l, so_l, wts, strict=True):
-            if w:
-                ww = w / (so * so)
-                h11 += ww
-                h12 += ww * tau
-                h22 += ww * tau * tau
-                b1 += ww * o
-                b2 += ww * tau * o
-        h22 += 1.0 / sig_m2
-        det = h11 * h22 - h12 * h12
-        if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
-        c = (h22 * b1 - h12 * b2) / det
-        m = (h11 * b2 - h12 * b1) / det
-        z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
-        if it == iters - 1 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
-            break
-        wts = _irls_weights(z, wts, rej, hub)
-    den = cnu + m * snu
-    rng = D + c / den
-    # The slope from the returns alone (the prior's information removed): the face turned by
-    # -atan(m) from the predicted one (tau runs along the normal turned +90 deg), its
-    # variance the slope's (h11 / det of the data-only normal matrix) through d atan.
-    h22d = h22 - 1.0 / sig_m2
-    det_d = h11 * h22d - h12 * h12
-    turn, var_turn = 0.0, -1.0
-    if det_d > 1e-12 * h11 * h22d:
-        m_d = (h11 * b2 - h12 * b1) / det_d
-        g = 1.0 / (1.0 + m_d * m_d)
-        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
-    return _fit_stats(
-        good, wts, z, so_l, rng=rng, var=h22 / det / (den * den), sig_ang=math.nan, psi=0.0,
-        to_range=1.0 / cos_a, turn=turn, var_turn=var_turn,
-    )  # fmt: skip
-
-
-def _fit_pole(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    *,
-    D0: float,
-    R: float,
-    sig_psi: float,
-    rej: float,
-    hub: float,
-    iters: int,
-) -> _Fit:
-    """Circle of radius R, centre (Dc, psi) in polar form of the corrected sensor frame.
-
-    Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``, ``th = X - psi``, with
-    the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior; IRLS weights as for plates.
-    """
-    Dc, psi = D0, 0.0
-    sig_psi = max(sig_psi, 1e-6)
-    lam = 1.0 / (sig_psi * sig_psi)
-    h11 = h12 = h22 = 0.0
-    det = math.inf
-    r_l: list[float] = []
-    s_l = [s for _, s, *_ in good]
-    for it in range(iters + 1):
-        h11 = h12 = h22 = g1 = g2 = 0.0
-        r_l = []
-        for (_, s, dd, X, _), w in zip(good, wts, strict=True):
-            th = X - psi
-            sth, cth = math.sin(th), math.cos(th)
-            q = math.sqrt(max(R * R - (Dc * sth) ** 2, (0.1 * R) ** 2))
-            r = dd - (Dc * cth - q)
-            r_l.append(r)
-            if w:
-                jd = cth + Dc * sth * sth / q  # d rho / d Dc
-                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
-                ww = w / (s * s)
-                h11 += ww * jd * jd
-                h12 += ww * jd * jp
-                h22 += ww * jp * jp
-                g1 += ww * jd * r
-                g2 += ww * jp * r
-        h22 += lam
-        g2 -= lam * psi
-        det = h11 * h22 - h12 * h12
-        if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
-        d1 = (h22 * g1 - h12 * g2) / det
-        d2 = (h11 * g2 - h12 * g1) / det
-        Dc += d1
-        psi += d2
-        z = [r / s for r, s in zip(r_l, s_l, strict=True)]
-        if it < iters and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
-            wts = _irls_weights(z, wts, rej, hub)
-        elif abs(d1) < 0.05:
-            break
-    return _fit_stats(
-        good, wts, z, s_l, rng=Dc, var=h22 / det, sig_ang=math.degrees(math.sqrt(h11 / det)),
-        psi=psi, to_range=1.0,
-    )  # fmt: skip
-
-
-def _fit_stats(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    z: list[float],
-    scale: list[float],
-    *,
-    rng: float,
-    var: float,
-    sig_ang: float,
-    psi: float,
-    to_range: float,
-    turn: float = 0.0,
-    var_turn: float = -1.0,
-) -> _Fit:
-    """Inflate the variances by chi2/dof when the residuals exceed the noise law."""
-    neff = sum(wts)
-    n_used = sum(1 for w in wts if w > 0)
-    chi2 = sum(w * zz * zz for w, zz in zip(wts, z, strict=True))
-    dof = neff - 2.0
-    if dof > 0.5:
-        var *= max(1.0, chi2 / dof)
-        var_turn *= max(1.0, chi2 / dof)
-    rms = to_range * math.sqrt(
-        sum(w * (zz * s) ** 2 for w, zz, s in zip(wts, z, scale, strict=True)) / max(neff, 1e-12)
-    )
-    tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
-    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
