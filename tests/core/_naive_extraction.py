@@ -2,8 +2,10 @@
 had them, kept as the oracles the compiled kernels are compared against
 (tests/core/test_extraction.py): ``_template_pass`` and ``_template_search`` (stage 3 of
 ``_score``: the template pass, whole-array numpy with a gather of every candidate's prefix
-sums, then the robust re-score and the posterior over the grid) and ``_fit_targets`` (the
-per-target gate, seed and line / circle fits, in plain Python over lists). Same arguments
+sums, then the robust re-score and the posterior over the grid), ``_residuals`` and
+``_grid_runs`` (the template's inputs), ``_scene_checks`` and ``_select`` (stages 4-5,
+whole-array numpy), and ``_fit_targets`` (the per-target gate, seed and line / circle fits,
+in plain Python over lists). Same arguments
 and results as the kernels; their docstrings have the equations."""
 
 from __future__ import annotations
@@ -22,17 +24,26 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _CURV,
     _D,
     _DCOSNU,
+    _DMR,
+    _DOFF,
     _GATE,
+    _GATEK,
+    _HALF,
+    _JOB,
     _LAMT,
     _LAMW,
     _NUR,
+    _NUWR,
     _POLE,
+    _PW,
     _R,
     _RATE,
     _SIGA,
     _SIGT,
     _STEP,
+    _U,
     _WIDTH,
+    _WT,
 )
 
 F64 = npt.NDArray[np.float64]
@@ -195,6 +206,138 @@ def naive_template_search(  # noqa: PLR0917 - the kernel's positional arguments
     second = np.where(far, logp, -np.inf).max(axis=1)
     on_b, off_b = on[rows_i, jstar], off[rows_i, jstar]
     return gt, gw, on_b, off_b, jstar, ev, lbest, post, d_hat, s_hat, d_star, second
+
+
+def naive_residuals(
+    xi: F64, d: F64, gid: INT, Pm: F64
+) -> tuple[F64, F64, F64, F64, F64, BOOL, BOOL]:
+    """``_residuals`` as 0.4.2's ``_score`` did it: whole-array numpy over a per-return copy
+    of the candidates' rows."""
+    Pk = Pm[gid]
+    xr = xi * (math.pi / 180.0)
+    a_t = xr - Pk[:, _NUR]
+    rho_t = Pk[:, _DCOSNU] / np.cos(a_t)
+    u_t = d - rho_t
+    g_t = rho_t * np.tan(a_t)
+    pole_k = Pk[:, _POLE] > 0
+    u_t = np.where(pole_k, d - Pk[:, _DMR] - Pk[:, _CURV] * xr * xr, u_t)
+    g_t = np.where(pole_k, 2.0 * Pk[:, _CURV] * xr, g_t)
+    a_w = xr - Pk[:, _NUWR]
+    rho_w = Pk[:, _PW] / np.cos(a_w)
+    u_w = d - rho_w
+    g_w = rho_w * np.tan(a_w)
+    w = Pk[:, _WT]
+    gk = Pk[:, _GATEK]
+    Ur = Pk[:, _U] * (math.pi / 180.0)
+    gt = np.abs(u_t) <= gk + np.abs(g_t) * Ur + Pk[:, _CURV] * Ur * Ur
+    gw = np.abs(u_w) <= gk + np.abs(g_w) * Ur
+    return u_t, g_t, np.where(gw, u_w, 0.0), np.where(gw, g_w, 0.0), w, gt, gw
+
+
+def naive_grid_runs(
+    key: F64, Pm: F64, delta: F64, cells: BOOL
+) -> tuple[INT, F64, F64, F64, BOOL, F64]:
+    """``_grid_runs`` as 0.4.2's ``_score`` did it (``np.searchsorted`` of every bound)."""
+    nc = Pm.shape[0]
+    dr = delta * (math.pi / 180.0)
+    dr2 = dr * dr
+    bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
+    run_at = key.searchsorted(bounds[:, :, None] - delta[:, None, :])  # (nc, 4, G)
+    run_at = run_at + Pm[:, _JOB].astype(np.intp)[:, None, None]
+    mu_t = Pm[:, _CURV, None] * dr2
+    beyond = (np.abs(delta) > Pm[:, _U, None] + 1e-9) | ~cells
+    prior_pen = ((delta + Pm[:, _DOFF, None]) / Pm[:, _SIGA, None]) ** 2
+    return run_at, dr, dr2, mu_t, beyond, prior_pen
+
+
+def naive_scene_checks(  # noqa: PLR0917 - the kernel's positional arguments
+    off_j: F64,
+    dr_j: F64,
+    ev: F64,
+    xi: F64,
+    u_t: F64,
+    gid: INT,
+    Pm: F64,
+    check_figures: F64,
+) -> tuple[F64, F64, BOOL, BOOL, F64]:
+    """``_scene_checks`` as 0.4.2's ``_score`` did it (whole-array numpy, bincounts)."""
+    nc = Pm.shape[0]
+    k_sig, min_wall_fit, evidence_min = (float(v) for v in check_figures)
+    Pk = Pm[gid]
+    wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
+    c_wall = (off_j[:, 9] - dr_j * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
+    a11 = off_j[:, 8] + Pm[:, _LAMW]
+    det_w = a11 * off_j[:, 13] - off_j[:, 12] ** 2
+    ok_w = det_w > 1e-12 * a11 * np.maximum(off_j[:, 13], 1e-300)
+    det_w = np.where(ok_w, det_w, 1.0)
+    d_wall = np.where(ok_w, (a11 * off_j[:, 14] - off_j[:, 12] * off_j[:, 9]) / det_w, 0.0)
+    sd_wall = np.where(ok_w, np.sqrt(np.maximum(a11 / det_w, 0.0)), np.inf)
+    rotated = np.abs(d_wall) > Pm[:, _U] * (math.pi / 180.0) + k_sig * sd_wall
+    mismatch = ~np.isnan(Pm[:, _PW]) & (off_j[:, 7] >= 3)
+    mismatch &= (
+        (wall_fit < min_wall_fit) | (np.abs(c_wall) * np.sqrt(Pm[:, _LAMW]) > k_sig) | rotated
+    )
+    sure = (xi >= Pk[:, _CLO] + Pk[:, _U]) & (xi <= Pk[:, _CHI] - Pk[:, _U])
+    near_k = (
+        (xi >= Pk[:, _CLO] - Pk[:, _U]) & (xi <= Pk[:, _CHI] + Pk[:, _U]) & (u_t < -Pk[:, _GATEK])
+    )
+    n_near = np.bincount(gid, weights=near_k, minlength=nc)
+    occluded = (ev < evidence_min) & (
+        n_near >= np.maximum(1.0, 0.5 * np.bincount(gid, weights=sure | near_k, minlength=nc))
+    )
+    mismatch &= ~occluded
+    return wall_fit, c_wall, mismatch, occluded, n_near
+
+
+def naive_select(  # noqa: PLR0917 - the kernel's positional arguments
+    post: F64,
+    on_j: F64,
+    c_wall: F64,
+    d_star: F64,
+    detected: BOOL,
+    suspect: BOOL,
+    xi: F64,
+    gid: INT,
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    gw: BOOL,
+    Pm: F64,
+    select_probability: float,
+) -> BOOL:
+    """``_select`` as 0.4.2's ``_score`` did it (the posterior's CDF by ``cumsum``)."""
+    nc, G = post.shape
+    Pk = Pm[gid]
+    F = np.zeros((nc, G + 1))
+    post.cumsum(axis=1, out=F[:, 1:])
+    inv_step_k = (1.0 / Pm[:, _STEP])[gid]
+    half_k = Pm[:, _HALF][gid]
+    hi_x = (Pk[:, _CHI] - xi) * inv_step_k + (half_k + 1 + 1e-9)
+    lo_x = (Pk[:, _CLO] - xi) * inv_step_k + (half_k - 1e-9)
+    j_hi = np.minimum(np.maximum(hi_x, 0.0), G).astype(np.intp)
+    j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
+    sel = (F[gid, j_hi] - F[gid, j_lo]) >= select_probability
+    if suspect.any():
+        sel &= detected[gid] | ~suspect[gid]
+    if detected.any():
+        ds = d_star[gid] * (math.pi / 180.0)
+        drs = d_star * (math.pi / 180.0)
+        lam = Pm[:, _LAMT]
+        c_best = (on_j[:, 1] - drs * on_j[:, 4] + lam * Pm[:, _CURV] * drs * drs) / (
+            on_j[:, 0] + lam
+        )
+        z_t = np.abs(u_t - g_t * ds - c_best[gid])
+        z_w = np.abs(u_w - g_w * ds - c_wall[gid])
+        ds_deg = d_star[gid]
+        sel |= (
+            detected[gid]
+            & (xi >= Pk[:, _BLO] - ds_deg)
+            & (xi <= Pk[:, _BHI] - ds_deg)
+            & (z_t <= 3.0 * Pk[:, _SIGT])
+            & (~gw | (z_t < z_w))
+        )
+    return sel
 
 
 def naive_fit_targets(  # noqa: PLR0917 - the kernel's positional arguments

@@ -7,7 +7,15 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _naive_extraction import naive_fit_targets, naive_template_pass, naive_template_search
+from _naive_extraction import (
+    naive_fit_targets,
+    naive_grid_runs,
+    naive_residuals,
+    naive_scene_checks,
+    naive_select,
+    naive_template_pass,
+    naive_template_search,
+)
 from _scan_synth import (
     ROOM_OUTLINE,
     SAMPLE_RATE_HZ,
@@ -677,3 +685,62 @@ def test_the_fit_kernel_is_the_python_oracle(monkeypatch: pytest.MonkeyPatch) ->
     assert n_near > 0, "no return nearer than the gate"
     assert n_rej > 0, "no fit rejected a return: the seed and IRLS are not exercised"
     assert n_poles > 0, "no pole fitted"
+
+
+def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tuple[Any, ...]:
+    """``args`` of kernel ``name`` with seeded random changes the searches rarely make."""
+    a = list(args)
+    if name == "_residuals":  # ranges anywhere near the targets and walls
+        a[1] = a[1] + rng.normal(0.0, 80.0, size=a[1].shape)
+    elif name == "_grid_runs":  # shifts off the grid, cells off the job's grid
+        a[2] = a[2] + rng.normal(0.0, 0.5, size=a[2].shape)
+        a[3] = rng.random(a[3].shape) < 0.8
+    elif name == "_scene_checks":  # any evidence, residuals, background sums
+        a[0] = a[0] * rng.uniform(0.0, 2.0, size=a[0].shape)
+        a[2] = rng.normal(0.0, 20.0, size=a[2].shape)
+        a[4] = a[4] + rng.normal(0.0, 100.0, size=a[4].shape)
+    else:  # _select: any posterior, best shift, detection and suspicion
+        post = rng.random(a[0].shape) ** 8
+        a[0] = post / post.sum(axis=1, keepdims=True)
+        a[3] = a[3] + rng.normal(0.0, 0.3, size=a[3].shape)
+        a[4] = rng.random(a[4].shape) < 0.5
+        a[5] = rng.random(a[5].shape) < 0.5
+    return tuple(np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x for x in a)
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize(
+    ("name", "oracle"),
+    [
+        ("_residuals", naive_residuals),
+        ("_grid_runs", naive_grid_runs),
+        ("_scene_checks", naive_scene_checks),
+        ("_select", naive_select),
+    ],
+)
+def test_the_stage_kernels_are_the_numpy_oracles(
+    monkeypatch: pytest.MonkeyPatch, name: str, oracle: Any
+) -> None:
+    """The template's inputs, the scene checks and the selection give exactly 0.4.2's
+    whole-array numpy (tests/core/_naive_extraction.py), on the arguments of real searches
+    and on the same with seeded random changes."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, name)
+    monkeypatch.undo()
+    kernel = getattr(extraction, name)
+    rng = np.random.default_rng(8)
+    cases = calls + [_perturbed(name, c, rng) for c in calls for _ in range(3)]
+    assert len(calls) >= 8
+    flips = 0
+    for args in cases:
+        got = kernel(*args)
+        want = oracle(*args)
+        got, want = (got, want) if isinstance(got, tuple) else ((got,), (want,))
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert g.shape == w.shape, (name, k)
+            assert g.dtype == w.dtype, (name, k)
+            assert _same(np.asarray(g), np.asarray(w)), (name, k)
+        flips += sum(int(np.asarray(g).dtype == np.bool_ and np.asarray(g).any()) for g in got)
+    if name != "_grid_runs":
+        assert flips > 0, "no flag ever set: the branches are not exercised"

@@ -108,6 +108,7 @@ def test_warm_up_in_process_reports_every_kernel() -> None:
         assert all(k.signatures >= 1 for k in done.kernels if k.how != "in caller")
     assert {name for name, _ in done.case_seconds} == {
         "lidar_ips.core.extraction._warm_fit_targets",
+        "lidar_ips.core.extraction._warm_stages",
         "lidar_ips.core.extraction._warm_template_pass",
         "lidar_ips.core.site._warm_distance_outside",
         "lidar_ips.core.wall_motion._warm_wall_velocity",

@@ -1544,12 +1544,331 @@ def _warm_fit_targets() -> None:
         raise AssertionError("fit warm-up: unexpected result")
 
 
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
-    k_sig = cfg.gate_sigmas
-    # Candidates of all jobs in one table (job j's candidate c is row first[j] + c), with
-    # the job's own figures in extra columns; each job keeps its own grid, padded to the
-    # longest one with cells outside the search.
+@kernel
+def _residuals(
+    xi: F64, d: F64, gid: npt.NDArray[np.intp], Pm: F64
+) -> tuple[F64, F64, F64, F64, F64, BOOL, BOOL]:
+    """Stage 3's per-return inputs: each return's residual to its target and to the wall
+    behind, their slopes in the heading shift, its weight and its gates.
+
+    ``xi`` (K,) deg bearing from the candidate's predicted centre, ``d`` (K,) mm range,
+    ``gid`` (K,) candidate, ``Pm`` (nc, _NPAR) the candidates' rows. With ``X = xi`` in rad,
+    the target's range along the beam and its slope ``g = d rho / d xi`` (mm / rad), so that
+    a shift delta changes the residual ``u = d - rho`` to first order by ``-g delta``:
+
+    * plate: ``rho = D cos(nu) / cos(X - nu)``, ``g = rho tan(X - nu)``;
+    * pole: ``rho ~ D - R + a X^2``, ``g = 2 a X`` (exact up to the constant ``a delta^2``,
+      the mean of the offset's prior);
+    * the wall behind: ``rho_w = p_w / cos(X - nu_w)``, ``g_w = rho_w tan(X - nu_w)``.
+
+    Gates allow for the largest shift searched ``U``: target ``|u| <= gate_k + |g| U + a
+    U^2``, wall ``|u_w| <= gate_k + |g_w| U`` (NaN without a wall, and grazing rays, fail;
+    their ``u_w``, ``g_w`` are 0). Weight ``w = 1 / sigma(D)^2`` (1 / mm^2): the target's
+    noise (returns in one window differ by a few %). Returns ``u_t``, ``g_t``, ``u_w``,
+    ``g_w``, ``w`` (K,) and the gates ``gt``, ``gw`` (K,).
+    """
+    K = xi.shape[0]
+    u_t = np.empty(K)
+    g_t = np.empty(K)
+    u_w = np.empty(K)
+    g_w = np.empty(K)
+    w = np.empty(K)
+    gt = np.empty(K, np.bool_)
+    gw = np.empty(K, np.bool_)
+    for i in range(K):
+        c = gid[i]
+        xr = xi[i] * (math.pi / 180.0)
+        curv = Pm[c, _CURV]
+        if Pm[c, _POLE] > 0:
+            u = d[i] - Pm[c, _DMR] - curv * xr * xr
+            g = 2.0 * curv * xr
+        else:
+            a_t = xr - Pm[c, _NUR]
+            rho = Pm[c, _DCOSNU] / math.cos(a_t)
+            u = d[i] - rho
+            g = rho * math.tan(a_t)
+        a_w = xr - Pm[c, _NUWR]
+        rho_w = Pm[c, _PW] / math.cos(a_w)
+        uw = d[i] - rho_w
+        gwi = rho_w * math.tan(a_w)
+        gk = Pm[c, _GATEK]
+        Ur = Pm[c, _U] * (math.pi / 180.0)
+        u_t[i] = u
+        g_t[i] = g
+        w[i] = Pm[c, _WT]
+        gt[i] = abs(u) <= gk + abs(g) * Ur + curv * Ur * Ur
+        gw[i] = abs(uw) <= gk + abs(gwi) * Ur
+        u_w[i] = uw if gw[i] else 0.0
+        g_w[i] = gwi if gw[i] else 0.0
+    return u_t, g_t, u_w, g_w, w, gt, gw
+
+
+@kernel
+def _grid_runs(
+    key: F64, Pm: F64, delta: F64, cells: BOOL
+) -> tuple[npt.NDArray[np.intp], F64, F64, F64, BOOL, F64]:
+    """Stage 3's per-shift inputs: where each candidate's core and edge band begin and end
+    at each heading shift, and the shift's prior.
+
+    ``key`` (K,) ``1000 c + xi`` of the returns (sorted: by candidate, then bearing, deg),
+    ``Pm`` (nc, _NPAR) the candidates' rows, ``delta`` (nc, G) deg the shifts of each
+    candidate's job, ``cells`` (nc, G) the cells on that job's own grid. At shift delta the
+    core holds the returns with ``xi`` in ``[c_lo - delta, c_hi - delta)``, core and band
+    ``[b_lo - delta, b_hi - delta)``: contiguous runs, whose ends are found by binary search
+    (``np.searchsorted``, left) and moved by the job's index (each job's prefix sums start
+    with a zero row). Returns ``run_at`` (nc, 4, G), ``dr`` (nc, G) the shift in rad and
+    ``dr2`` its square, ``mu_t`` (nc, G) the pole's offset prior mean ``a dr^2`` (mm; 0 for
+    plates), ``beyond`` (nc, G) cells outside the search (``|delta| > U``, or off the job's
+    grid) and ``prior_pen`` (nc, G) the shift prior's ``((delta + d_off) / sigma_a)^2``.
+    """
+    nc, G = delta.shape
+    K = key.shape[0]
+    run_at = np.empty((nc, 4, G), np.intp)
+    dr = np.empty((nc, G))
+    dr2 = np.empty((nc, G))
+    mu_t = np.empty((nc, G))
+    beyond = np.empty((nc, G), np.bool_)
+    prior_pen = np.empty((nc, G))
+    for c in range(nc):
+        job = int(Pm[c, _JOB])
+        for q in range(4):
+            bound = Pm[c, _CLO + q] + c * 1000.0
+            for g in range(G):
+                v = bound - delta[c, g]
+                lo = 0
+                hi = K
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if key[mid] < v:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                run_at[c, q, g] = lo + job
+        for g in range(G):
+            dg = delta[c, g]
+            r = dg * (math.pi / 180.0)
+            dr[c, g] = r
+            dr2[c, g] = r * r
+            mu_t[c, g] = Pm[c, _CURV] * (r * r)
+            beyond[c, g] = abs(dg) > Pm[c, _U] + 1e-9 or not cells[c, g]
+            pen = (dg + Pm[c, _DOFF]) / Pm[c, _SIGA]
+            prior_pen[c, g] = pen * pen
+    return run_at, dr, dr2, mu_t, beyond, prior_pen
+
+
+@kernel
+def _scene_checks(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    off_j: F64,
+    dr_j: F64,
+    ev: F64,
+    xi: F64,
+    u_t: F64,
+    gid: npt.NDArray[np.intp],
+    Pm: F64,
+    check_figures: F64,
+) -> tuple[F64, F64, BOOL, BOOL, F64]:
+    """Stage 5's checks of each candidate's scene at its best shift.
+
+    ``off_j`` (nc, 15) the background sums at the best shift (see :func:`_template_pass`),
+    ``dr_j`` (nc,) rad that shift, ``ev`` (nc,) the evidence; ``xi``, ``u_t``, ``gid`` (K,)
+    the returns' bearings (deg), target residuals (mm) and candidates; ``check_figures``:
+    gate_sigmas k, min_wall_fit, evidence_min.
+
+    A wrong prior rotates the whole scene away: the wall then fits few background returns
+    (``wall_fit``, the share of background weight in the wall's gate, below min_wall_fit),
+    lies off its predicted offset (``c_w = (S_u - dr S_gu) / (S_w + lambda_w)`` beyond k
+    sigma of its prior), or its residual trend implies a rotation outside the search (``v =
+    u - g delta_w - c`` by least squares over the background returns, 2x2 normal equations
+    from the same sums, ``|delta_w| > U + k sd``): ``mismatch`` (with 3 background returns
+    or more, a wall behind). ``occluded``: no detection (evidence below evidence_min), and
+    at least one and half of the returns where the target must be (its core whatever the
+    shift) are nearer than it beyond the gate: something stands in front (not a sign of a
+    wrong prior). Returns ``wall_fit``, ``c_w`` (mm), ``mismatch``, ``occluded`` and the
+    number of nearer returns (nc,).
+    """
+    nc = Pm.shape[0]
+    k_sig = check_figures[0]
+    min_wall_fit = check_figures[1]
+    evidence_min = check_figures[2]
+    n_near = np.zeros(nc)
+    n_where = np.zeros(nc)
+    for i in range(xi.shape[0]):
+        c = gid[i]
+        U = Pm[c, _U]
+        sure = xi[i] >= Pm[c, _CLO] + U and xi[i] <= Pm[c, _CHI] - U
+        near = xi[i] >= Pm[c, _CLO] - U and xi[i] <= Pm[c, _CHI] + U and u_t[i] < -Pm[c, _GATEK]
+        if near:
+            n_near[c] += 1.0
+        if sure or near:
+            n_where[c] += 1.0
+    wall_fit = np.empty(nc)
+    c_wall = np.empty(nc)
+    mismatch = np.empty(nc, np.bool_)
+    occluded = np.empty(nc, np.bool_)
+    for c in range(nc):
+        s7 = off_j[c, 7]
+        s8 = off_j[c, 8]
+        s9 = off_j[c, 9]
+        s12 = off_j[c, 12]
+        s13 = off_j[c, 13]
+        s14 = off_j[c, 14]
+        lam_w = Pm[c, _LAMW]
+        wall_fit[c] = s8 / (Pm[c, _WT] * max(s7, 1.0))
+        c_wall[c] = (s9 - dr_j[c] * s12) / (s8 + lam_w)
+        a11 = s8 + lam_w
+        det_w = a11 * s13 - s12 * s12
+        if det_w > 1e-12 * a11 * max(s13, 1e-300):
+            d_wall = (a11 * s14 - s12 * s9) / det_w
+            sd_wall = math.sqrt(max(a11 / det_w, 0.0))
+        else:
+            d_wall = 0.0
+            sd_wall = math.inf
+        rotated = abs(d_wall) > Pm[c, _U] * (math.pi / 180.0) + k_sig * sd_wall
+        occluded[c] = ev[c] < evidence_min and n_near[c] >= max(1.0, 0.5 * n_where[c])
+        mismatch[c] = (
+            not math.isnan(Pm[c, _PW])
+            and s7 >= 3
+            and (wall_fit[c] < min_wall_fit or abs(c_wall[c]) * math.sqrt(lam_w) > k_sig or rotated)
+            and not occluded[c]
+        )
+    return wall_fit, c_wall, mismatch, occluded, n_near
+
+
+@kernel
+def _select(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    post: F64,
+    on_j: F64,
+    c_wall: F64,
+    d_star: F64,
+    detected: BOOL,
+    suspect: BOOL,
+    xi: F64,
+    gid: npt.NDArray[np.intp],
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    gw: BOOL,
+    Pm: F64,
+    select_probability: float,
+) -> BOOL:
+    """Stage 4: the returns each candidate's fit uses.
+
+    ``post`` (nc, G) the posterior over each candidate's grid of shifts, ``on_j`` (nc, 15)
+    the core sums at the best shift ``d_star`` (nc,) deg, ``c_wall`` (nc,) mm the wall's
+    offset there, ``detected`` (nc,) evidence at least evidence_min, ``suspect`` (nc,) the
+    candidate's prior is suspect (another target of its job does not match the map); the
+    returns' ``xi`` (deg), ``gid``, residuals ``u_t``, ``u_w`` (mm), slopes ``g_t``, ``g_w``
+    (mm / rad) and wall gate ``gw`` (K,).
+
+    A return is selected when the posterior probability that it lies on the core is at
+    least ``select_probability``: the posterior's CDF ``F`` over the grid between the cells
+    that put the return's ``xi`` at the core's ends, ``j_hi = floor((c_hi - xi) / step +
+    half + 1)``, ``j_lo = ceil((c_lo - xi) / step + half)``. A suspect prior selects only
+    for detected candidates. With evidence, the best shift's core and band returns that fit
+    the target (``|u - g d* - c_t| <= 3 sigma``, ``c_t = (S_u - d* S_gu + lambda a d*^2) /
+    (S_w + lambda)``) better than the wall are selected too: the posterior may hesitate
+    between equivalent shifts that move an edge return into the band. Returns ``sel`` (K,).
+    """
+    nc, G = post.shape
+    K = xi.shape[0]
+    F = np.zeros((nc, G + 1))
+    for c in range(nc):
+        acc = 0.0
+        for g in range(G):
+            acc += post[c, g]
+            F[c, g + 1] = acc
+    c_best = np.empty(nc)
+    for c in range(nc):
+        drs = d_star[c] * (math.pi / 180.0)
+        lam = Pm[c, _LAMT]
+        c_best[c] = (on_j[c, 1] - drs * on_j[c, 4] + lam * Pm[c, _CURV] * drs * drs) / (
+            on_j[c, 0] + lam
+        )
+    sel = np.empty(K, np.bool_)
+    for i in range(K):
+        c = gid[i]
+        inv_step = 1.0 / Pm[c, _STEP]
+        half = Pm[c, _HALF]
+        hi_x = (Pm[c, _CHI] - xi[i]) * inv_step + (half + 1 + 1e-9)
+        lo_x = (Pm[c, _CLO] - xi[i]) * inv_step + (half - 1e-9)
+        j_hi = int(min(max(hi_x, 0.0), G))
+        j_lo = int(min(max(math.ceil(lo_x), 0.0), G))
+        s = (F[c, j_hi] - F[c, j_lo]) >= select_probability
+        if suspect[c] and not detected[c]:
+            s = False
+        if not s and detected[c]:
+            ds_deg = d_star[c]
+            ds = ds_deg * (math.pi / 180.0)
+            z_t = abs(u_t[i] - g_t[i] * ds - c_best[c])
+            z_w = abs(u_w[i] - g_w[i] * ds - c_wall[c])
+            s = (
+                xi[i] >= Pm[c, _BLO] - ds_deg
+                and xi[i] <= Pm[c, _BHI] - ds_deg
+                and z_t <= 3.0 * Pm[c, _SIGT]
+                and (not gw[i] or z_t < z_w)
+            )
+        sel[i] = s
+    return sel
+
+
+@warmup_case
+def _warm_stages() -> None:
+    """Two candidates (a plate, a pole) of two returns each through the template's inputs,
+    the scene checks and the selection (the types :func:`_score` passes)."""
+    nc, G = 2, 3
+    Pm = np.zeros((nc, _JOB + 1))
+    Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATEK, _WT, _LAMT, _LAMW, _STEP, _HALF]] = (
+        1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 100.0, 0.25, 1e-3, 1e-3, 0.05, 1.0,
+    )  # fmt: skip
+    Pm[0, [_NUR, _DCOSNU, _PW, _NUWR]] = (math.pi, -1000.0, 1100.0, 0.0)
+    Pm[1, [_POLE, _R, _DMR, _CURV, _PW]] = (1.0, 30.0, 970.0, 1e4, math.nan)
+    gid = _intc([0, 0, 1, 1])
+    xi = _f64c([-0.2, 0.2, -0.2, 0.2])
+    u_t, g_t, u_w, g_w, _, _, gw = _residuals(xi, _f64c([1000.0, 1001.0, 970.0, 971.0]), gid, Pm)
+    delta = _f64c(np.tile([-0.05, 0.0, 0.05], (nc, 1)))
+    _, dr, _, _, _, _ = _grid_runs(
+        gid * 1000.0 + xi, Pm, delta, _boolc(np.ones((nc, G), dtype=np.bool_))
+    )
+    off_j = _f64c(np.ones((nc, 15)))
+    ev = _f64c([20.0, 0.0])
+    _, c_wall, _, _, _ = _scene_checks(
+        off_j, _f64c(dr[:, 1]), ev, xi, u_t, gid, Pm, _f64c([3.0, 0.4, 10.0])
+    )
+    sel = _select(
+        _f64c(np.full((nc, G), 1.0 / G)), off_j, c_wall, _f64c([0.0, 0.0]),
+        _boolc([True, False]), _boolc([False, False]), xi, gid, u_t, g_t, u_w, g_w, gw, Pm,
+        0.9,
+    )  # fmt: skip
+    if sel.shape != (4,):
+        raise AssertionError("stage warm-up: unexpected result")
+
+
+class _Batch(NamedTuple):
+    """The candidates and returns of several jobs stacked for one template pass."""
+
+    rows: list[list[float]]  # per candidate, its parameter row (stage 1)
+    first: list[int]  # job j's candidate c is row first[j] + c
+    Pm: F64  # (nc, _NPAR) the rows, with the job's grid, offset, rate and index
+    gid: npt.NDArray[np.intp]  # (K,) each return's candidate, sorted by (gid, xi)
+    xi: F64  # (K,) deg from the candidate's predicted centre bearing
+    t: F64  # (K,) s
+    d: F64  # (K,) mm
+    counts: list[int]  # (nc,) returns per candidate
+    delta: F64  # (nc, G) deg the heading shifts of each candidate's job (padded)
+    cells: BOOL  # (nc, G) the cells on the job's own grid
+    row_k: npt.NDArray[np.intp]  # (K,) each return's row in the prefix sums
+    block_lo: npt.NDArray[np.intp]  # (jobs,) each job's block of prefix sums
+    block_hi: npt.NDArray[np.intp]
+    tot_lo: npt.NDArray[np.intp]  # (nc,) each candidate's run of prefix sums
+    tot_hi: npt.NDArray[np.intp]
+
+
+def _batch(preps: Sequence[_Prep]) -> _Batch:
+    """Candidates of all jobs in one table, with the job's own figures in extra columns;
+    each job keeps its own grid, padded to the longest one with cells outside the search,
+    and its own block of prefix sums (a zero row, then its returns: see
+    :func:`_template_pass`)."""
     n_jobs = len(preps)
     n_of = [len(p.cand) for p in preps]
     k_of = [p.gid.shape[0] for p in preps]
@@ -1573,247 +1892,191 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
         t = np.concatenate([p.t for p in preps])
         d = np.concatenate([p.d for p in preps])
     K = gid.shape[0]
-    key = gid * 1000.0 + xi  # sorted: each job's returns are sorted by (gid, xi)
     counts = np.bincount(gid, minlength=nc)
     ends = np.cumsum(counts)
-    begins = ends - counts
-    counts_l = counts.tolist()
-    step_c, half_c, d_off_c = Pm[:, _STEP], Pm[:, _HALF], Pm[:, _DOFF]
-    grids = {(p.step, p.half) for p in preps}
-    cells: BOOL | None = None  # cells of each job's own grid (None: one grid for all)
-    if len(grids) == 1:
-        step, half = next(iter(grids))
-        grid = step * np.arange(-half, half + 1, dtype=np.float64)
-        delta = np.broadcast_to(grid, (nc, 2 * half + 1))
-    else:
-        G = 2 * max(p.half for p in preps) + 1
-        delta = np.empty((nc, G))
-        cells = np.zeros((nc, G), dtype=np.bool_)
-        for p, f, n in zip(preps, first, n_of, strict=False):
-            g = 2 * p.half + 1
-            delta[f : f + n, :g] = p.step * np.arange(-p.half, p.half + 1, dtype=np.float64)
-            delta[f : f + n, g:] = p.step * p.half
-            cells[f : f + n, :g] = True
-    G = delta.shape[1]
+    G = 2 * max(p.half for p in preps) + 1
+    delta = np.empty((nc, G))
+    cells = np.zeros((nc, G), dtype=np.bool_)
+    for p, f, n in zip(preps, first, n_of, strict=False):
+        g = 2 * p.half + 1
+        delta[f : f + n, :g] = p.step * np.arange(-p.half, p.half + 1, dtype=np.float64)
+        delta[f : f + n, g:] = p.step * p.half
+        cells[f : f + n, :g] = True
     jc = Pm[:, _JOB].astype(np.intp)  # job of each candidate
-    # Prefix sums: one block per job, a zero row then its returns (see template()).
     row_k = np.arange(1, K + 1) if n_jobs == 1 else np.arange(1, K + 1) + jc[gid]
     starts = list(accumulate(k_of, initial=0))
     blocks = [(s + j, s + j + k + 1) for j, (s, k) in enumerate(zip(starts, k_of, strict=False))]
+    return _Batch(
+        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d), counts.tolist(), delta,
+        cells, _intc(row_k), _intc([lo for lo, _ in blocks]), _intc([hi for _, hi in blocks]),
+        _intc(ends - counts + jc), _intc(ends + jc),
+    )  # fmt: skip
 
-    # ---- 3. template posterior over the heading correction delta (deg), by prefix sums
-    Pk = Pm[gid]  # (K, _NPAR) per-return copy of its target's parameters
-    xr = xi * (math.pi / 180.0)
-    any_pole = bool((Pm[:, _POLE] > 0).any())
-    # Target range along each beam and its slope g = d rho / d xi (mm / rad), so that a
-    # shift delta changes the residual to first order by -g delta (plate: rho = D cos(nu) /
-    # cos(xi - nu), g = rho tan(xi - nu); pole: rho ~ D - R + a xi^2, g = 2 a xi, exact up
-    # to the constant a delta^2, handled as the mean of the offset's prior).
-    a_t = xr - Pk[:, _NUR]
-    rho_t = Pk[:, _DCOSNU] / np.cos(a_t)
-    u_t = d - rho_t
-    g_t = rho_t * np.tan(a_t)
-    if any_pole:
-        pole_k = Pk[:, _POLE] > 0
-        u_t = np.where(pole_k, d - Pk[:, _DMR] - Pk[:, _CURV] * xr * xr, u_t)
-        g_t = np.where(pole_k, 2.0 * Pk[:, _CURV] * xr, g_t)
-    # Background: the wall behind, rho_w = p_w / cos(xi - nu_w) (NaN without a wall).
-    a_w = xr - Pk[:, _NUWR]
-    rho_w = Pk[:, _PW] / np.cos(a_w)
-    u_w = d - rho_w
-    g_w = rho_w * np.tan(a_w)
-    # Noise of the template: the target's sigma(D) (returns in one window differ by a few %).
-    # Gates allow for the largest shift searched (|g| U, and a U^2 for poles).
-    w = Pk[:, _WT]
-    gk = Pk[:, _GATEK]
-    Ur = Pk[:, _U] * (math.pi / 180.0)
-    gt = np.abs(u_t) <= gk + np.abs(g_t) * Ur + Pk[:, _CURV] * Ur * Ur
-    gw = np.abs(u_w) <= gk + np.abs(g_w) * Ur  # NaN (no wall) and grazing rays fail
-    u_w = np.where(gw, u_w, 0.0)
-    g_w = np.where(gw, g_w, 0.0)
 
-    dr = delta * (math.pi / 180.0)
-    dr2 = dr * dr
-    # Returns are sorted by (candidate, xi): at shift delta a target's core holds the returns
-    # with xi in [c_lo - delta, c_hi - delta], a contiguous run found by binary search.
-    bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
-    run_at = key.searchsorted(bounds[:, :, None] - delta[:, None, :])  # (nc, 4, G) run ends
-    T2 = cfg.truncation_sigmas**2
-    mu_t = Pm[:, _CURV, None] * dr2  # pole: the offset's prior mean a delta^2 (0 for plates)
-    nowall = np.isnan(Pm[:, _PW])
-    any_nowall = bool(nowall.any())
+class _Search(NamedTuple):
+    """Stage 3's results (see :func:`_template_search`) and the residuals they came from."""
 
-    # The kernel's inputs, contiguous (delta may be a broadcast view of one grid).
-    run_jc = run_at + jc[:, None, None]
-    tot_lo, tot_hi = begins + jc, ends + jc
-    block_lo = np.array([lo for lo, _ in blocks], dtype=np.intp)
-    block_hi = np.array([hi for _, hi in blocks], dtype=np.intp)
-    dr_c, dr2_c, mu_c = _f64c(dr), _f64c(dr2), _f64c(mu_t)
-    lam_t, lam_w = _f64c(Pm[:, _LAMT]), _f64c(Pm[:, _LAMW])
-    figures = np.array([T2, cfg.band_penalty, cfg.background_cost, float(any_nowall)])
+    u_t: F64  # (K,) mm, residual to the target
+    g_t: F64  # (K,) mm / rad, its slope in the shift
+    u_w: F64  # (K,) mm, residual to the wall behind (0 out of its gate)
+    g_w: F64
+    gw: BOOL  # (K,) the wall's gate after the outliers left
+    on_j: F64  # (nc, 15) the core sums at the best shift
+    off_j: F64  # (nc, 15) the background sums at the best shift
+    dr_j: F64  # (nc,) rad, the best shift
+    ev: F64  # (nc,) evidence
+    lbest: F64  # (nc,) best log posterior
+    post: F64  # (nc, G) posterior over the grid
+    d_hat: F64  # (nc,) deg, posterior mean of the shift
+    s_hat: F64  # (nc,) deg, its std
+    d_star: F64  # (nc,) deg, the best shift
+    second: F64  # (nc,) the best log posterior farther than the target's width
+
+
+def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
+    """Stage 3: the template posterior over the heading correction delta (deg), by prefix
+    sums (kernels :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`)."""
+    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(b.xi, b.d, b.gid, b.Pm)
+    key = b.gid * 1000.0 + b.xi  # sorted: each job's returns are sorted by (gid, xi)
+    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, b.Pm, b.delta, b.cells)
+    nowall = np.isnan(b.Pm[:, _PW])
+    figures = np.array(
+        [cfg.truncation_sigmas**2, cfg.band_penalty, cfg.background_cost, float(nowall.any())]
+    )
     search_figures = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
-
-    w_c, u_t_c, g_t_c = _f64c(w), _f64c(u_t), _f64c(g_t)
-    u_w_c, g_w_c = _f64c(u_w), _f64c(g_w)
-    row_k_c, run_c = _intc(row_k), _intc(run_jc)
-    tot_lo, tot_hi = _intc(tot_lo), _intc(tot_hi)
-
-    rows_i = np.arange(nc)
-    beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9
-    if cells is not None:
-        beyond |= ~cells
-    prior_pen = ((delta + d_off_c[:, None]) / Pm[:, _SIGA, None]) ** 2
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass); then the posterior over the grid.
-    gt, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
+    _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
         _template_search(
-            w_c, _boolc(gt), _boolc(gw), u_t_c, g_t_c, u_w_c, g_w_c, row_k_c, block_lo,
-            block_hi, run_c, tot_lo, tot_hi, dr_c, dr2_c, lam_t, lam_w, mu_c, _boolc(nowall),
-            figures, _f64c(xi), _intc(gid), _f64c(Pm), _f64c(delta), _boolc(beyond),
-            _f64c(prior_pen), search_figures,
+            w, gt, gw, u_t, g_t, u_w, g_w, b.row_k, b.block_lo, b.block_hi, run_at, b.tot_lo,
+            b.tot_hi, dr, dr2, _f64c(b.Pm[:, _LAMT]), _f64c(b.Pm[:, _LAMW]), mu_t, nowall,
+            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, search_figures,
         )
     )  # fmt: skip
-    # Does the background match the map? The share of background returns (at the best shift)
-    # that fit the wall behind the target; a wrong prior rotates the whole scene away.
-    # A wrong prior rotates the whole scene away: the wall is then far from where the prior
-    # puts it (its offset beyond k sigma) or fits few of the background returns.
-    wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
-    drj = dr[rows_i, jstar]
-    c_wall = (off_j[:, 9] - drj * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
-    # The wall's residual trend across the window measures the rotation itself:
-    # v = u - g delta_w - c by least squares over the background returns (2 x 2 normal
-    # equations from the same sums). A rotation well outside the search means a wrong prior.
-    a11 = off_j[:, 8] + Pm[:, _LAMW]
-    det_w = a11 * off_j[:, 13] - off_j[:, 12] ** 2
-    ok_w = det_w > 1e-12 * a11 * np.maximum(off_j[:, 13], 1e-300)
-    det_w = np.where(ok_w, det_w, 1.0)
-    d_wall = np.where(ok_w, (a11 * off_j[:, 14] - off_j[:, 12] * off_j[:, 9]) / det_w, 0.0)
-    sd_wall = np.where(ok_w, np.sqrt(np.maximum(a11 / det_w, 0.0)), np.inf)
-    rotated = np.abs(d_wall) > Pm[:, _U] * (math.pi / 180.0) + k_sig * sd_wall
-    mismatch = ~nowall & (off_j[:, 7] >= 3)
-    mismatch &= (
-        (wall_fit < cfg.min_wall_fit) | (np.abs(c_wall) * np.sqrt(Pm[:, _LAMW]) > k_sig) | rotated
+    dr_j = dr[np.arange(dr.shape[0]), jstar]
+    return _Search(
+        u_t, g_t, u_w, g_w, gw, on_j, off_j, dr_j, ev, lbest, post, d_hat, s_hat, d_star, second
     )
-    # Occlusion: returns where the target must be (its core whatever the shift) that are
-    # nearer than it beyond the gate, with no detection: something stands in front. Not a
-    # sign of a wrong prior, so it does not make the others suspect.
-    sure = (xi >= Pk[:, _CLO] + Pk[:, _U]) & (xi <= Pk[:, _CHI] - Pk[:, _U])
-    near_k = (xi >= Pk[:, _CLO] - Pk[:, _U]) & (xi <= Pk[:, _CHI] + Pk[:, _U]) & (u_t < -gk)
-    n_near = np.bincount(gid, weights=near_k, minlength=nc)
-    occluded = (ev < cfg.evidence_min) & (
-        n_near >= np.maximum(1.0, 0.5 * np.bincount(gid, weights=sure | near_k, minlength=nc))
-    )
-    mismatch &= ~occluded
-    ev_l, lbest_l, second_l = ev.tolist(), lbest.tolist(), second.tolist()
-    mismatch_l, wall_fit_l, c_wall_l = mismatch.tolist(), wall_fit.tolist(), c_wall.tolist()
-    occluded_l, n_near_l = occluded.tolist(), n_near.tolist()
 
-    # ---- 4. selection: returns in the core with posterior probability >= select_probability
-    # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
-    # the edges); without it, it is the prior, and returns are selected purely by where the
-    # target is predicted to be.
-    F = np.zeros((nc, G + 1))
-    post.cumsum(axis=1, out=F[:, 1:])
-    inv_step_k = (1.0 / step_c)[gid]
-    half_k = half_c[gid]
-    hi_x = (Pk[:, _CHI] - xi) * inv_step_k + (half_k + 1 + 1e-9)
-    lo_x = (Pk[:, _CLO] - xi) * inv_step_k + (half_k - 1e-9)
-    j_hi = np.minimum(np.maximum(hi_x, 0.0), G).astype(np.intp)
-    j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
-    sel = (F[gid, j_hi] - F[gid, j_lo]) >= cfg.select_probability
-    detected = ev >= cfg.evidence_min
+
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
+    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
+    b = _batch(preps)
+    s = _search(b, cfg)
+    # ---- 5. checks: does the scene match the map; is the target occluded
+    check_figures = np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min])
+    wall_fit, c_wall, mismatch, occluded, n_near = _scene_checks(
+        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, check_figures
+    )
+    mismatch_l = mismatch.tolist()
     # A heading error moves every target: when one target's scene does not match the map,
     # the prior is suspect for all, and none is selected by its predicted location alone.
     # Per-reference priors are judged one by one (as if searched separately): measured on
     # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
     suspect_l = [
-        p.coupled and bool(mismatch[f : f + n].any())
-        for p, f, n in zip(preps, first, n_of, strict=False)
+        p.coupled and any(mismatch_l[f : f + len(p.cand)])
+        for p, f in zip(preps, b.first, strict=False)
     ]
-    if any(suspect_l):
-        sel &= detected[gid] | ~np.repeat(suspect_l, n_of)[gid]
-    if detected.any():
-        # With evidence, the best shift's core and band returns that fit the target (within
-        # 3 sigma, and better than the wall) are on it too: the posterior may hesitate between
-        # equivalent shifts that move an edge return into the band.
-        ds = d_star[gid] * (math.pi / 180.0)
-        on_best = on_j  # (nc, 15) at the best shift
-        drs = d_star * (math.pi / 180.0)
-        lam = Pm[:, _LAMT]
-        c_best = (on_best[:, 1] - drs * on_best[:, 4] + lam * Pm[:, _CURV] * drs * drs) / (
-            on_best[:, 0] + lam
-        )
-        z_t = np.abs(u_t - g_t * ds - c_best[gid])
-        z_w = np.abs(u_w - g_w * ds - c_wall[gid])
-        ds_deg = d_star[gid]
-        sel |= (
-            detected[gid]
-            & (xi >= Pk[:, _BLO] - ds_deg)
-            & (xi <= Pk[:, _BHI] - ds_deg)
-            & (z_t <= 3.0 * Pk[:, _SIGT])
-            & (~gw | (z_t < z_w))
-        )
-
-    # ---- 5-6. per target: gate, seed and fit (a kernel), then the checks on the fit
+    # ---- 4. selection: returns in the core with posterior probability >= select_probability
+    # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
+    # the edges); without it, it is the prior, and returns are selected purely by where the
+    # target is predicted to be.
+    suspect = np.repeat(suspect_l, [len(p.cand) for p in preps])
+    sel = _select(
+        s.post, s.on_j, c_wall, s.d_star, s.ev >= cfg.evidence_min, suspect, b.xi, b.gid,
+        s.u_t, s.g_t, s.u_w, s.g_w, s.gw, b.Pm, cfg.select_probability,
+    )  # fmt: skip
+    # ---- 6. per target: gate, seed and fit
     fit_figures = np.array(
-        [k_sig, cfg.noise_k_mm_per_m2, cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2,
-         float(cfg.min_samples_plate), float(cfg.min_samples_pole),
-         math.tan(math.radians(cfg.facing_sigma_deg)) ** 2, cfg.reject_sigmas, cfg.huber_k,
-         float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
+        [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
+         cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
+         float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
+         cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
     )  # fmt: skip
-    fits, fit_counts = _fit_targets(
-        _boolc(sel), _intc(gid), _f64c(xi), _f64c(t), _f64c(d), _f64c(Pm), d_hat, s_hat,
-        fit_figures,
+    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fit_figures)
+    checks = _Checks(
+        s.ev.tolist(), (s.lbest - s.second).tolist(), occluded.tolist(), n_near.tolist(),
+        mismatch_l, wall_fit.tolist(), c_wall.tolist(), suspect_l,
     )  # fmt: skip
+    _decide(preps, b, checks, s.d_hat.tolist(), s.s_hat.tolist(), fits, fit_counts, cfg)
+
+
+class _Checks(NamedTuple):
+    """Per candidate, as lists: what stages 3-5 found (see :func:`_scene_checks`)."""
+
+    ev: list[float]
+    gap: list[float]  # best log posterior minus the best farther than the target's width
+    occluded: list[bool]
+    n_near: list[float]
+    mismatch: list[bool]
+    wall_fit: list[float]
+    c_wall: list[float]
+    suspect: list[bool]  # per job
+
+
+def _rejection(
+    ck: _Checks, c: int, jb: int, U: float, cfg: ExtractionConfig
+) -> tuple[RejectReason, str] | None:
+    """Why candidate ``c`` (of job ``jb``, search half-width ``U`` deg) is not fitted, from
+    its template and scene checks; None when it goes on to the fit."""
+    ev = ck.ev[c]
+    if ev >= cfg.evidence_min and ck.gap[c] < cfg.ambiguity_margin:
+        return RejectReason.AMBIGUOUS, (
+            f"two candidate locations within the +-{U:.2f} deg search "
+            f"(posterior gap {ck.gap[c]:.1f})"
+        )
+    if ev <= -cfg.evidence_min:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"the returns where the target is predicted fit its wall better "
+            f"(evidence {ev:.1f}): it is not there"
+        )
+    if ck.occluded[c]:
+        return RejectReason.OCCLUDED, (
+            f"{int(ck.n_near[c])} return(s) where the target must be are nearer than it"
+        )
+    if ck.suspect[jb] and not ck.mismatch[c] and ev < cfg.evidence_min:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
+            f"suspect (another target's scene does not match the map)"
+        )
+    if ck.mismatch[c]:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"the scene around the target does not match the map ({ck.wall_fit[c]:.0%} of "
+            f"the background returns fit its wall, {ck.c_wall[c]:+.0f} mm off): the prior "
+            f"is off"
+        )
+    return None
+
+
+def _decide(  # noqa: PLR0917 - the stages' results, in order
+    preps: Sequence[_Prep],
+    b: _Batch,
+    ck: _Checks,
+    d_hat_l: list[float],
+    s_hat_l: list[float],
+    fits: F64,
+    fit_counts: npt.NDArray[np.intp],
+    cfg: ExtractionConfig,
+) -> None:
+    """Per target, the verdict of the checks and the fit, into its job's raw."""
+    k_sig = cfg.gate_sigmas
     fits_l, fit_counts_l = fits.tolist(), fit_counts.tolist()
-    d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
-    for jb, (p, f) in enumerate(zip(preps, first, strict=False)):
+    for jb, (p, f) in enumerate(zip(preps, b.first, strict=False)):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
          out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
-        h, rate, d_off, suspect = p.h, p.rate, p.d_off, suspect_l[jb]
+        h, rate, d_off = p.h, p.rate, p.d_off
         beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
         for c in range(f, f + len(p.cand)):
-            if counts_l[c] == 0:
+            if b.counts[c] == 0:
                 continue
             pos = p.cand[c - f]
-            row = rows[c]
-            evidence[pos] = ev_l[c]
+            row = b.rows[c]
+            evidence[pos] = ck.ev[c]
             U = row[_U]
-            if ev_l[c] >= cfg.evidence_min and lbest_l[c] - second_l[c] < cfg.ambiguity_margin:
-                reason[pos] = RejectReason.AMBIGUOUS
-                detail[pos] = (
-                    f"two candidate locations within the +-{U:.2f} deg search "
-                    f"(posterior gap {lbest_l[c] - second_l[c]:.1f})"
-                )
-                continue
-            if ev_l[c] <= -cfg.evidence_min:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"the returns where the target is predicted fit its wall better "
-                    f"(evidence {ev_l[c]:.1f}): it is not there"
-                )
-                continue
-            if occluded_l[c]:
-                reason[pos] = RejectReason.OCCLUDED
-                detail[pos] = (
-                    f"{int(n_near_l[c])} return(s) where the target must be are nearer than it"
-                )
-                continue
-            if suspect and not mismatch_l[c] and ev_l[c] < cfg.evidence_min:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"not distinguishable from its wall (evidence {ev_l[c]:.1f}) and the prior is "
-                    f"suspect (another target's scene does not match the map)"
-                )
-                continue
-            if mismatch_l[c]:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"the scene around the target does not match the map ({wall_fit_l[c]:.0%} of "
-                    f"the background returns fit its wall, {c_wall_l[c]:+.0f} mm off): the prior "
-                    f"is off"
-                )
+            why = _rejection(ck, c, jb, U, cfg)
+            if why is not None:
+                reason[pos], detail[pos] = why
                 continue
             is_pole = row[_POLE] > 0
             D = row[_D]
@@ -1826,7 +2089,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 elif not n_sel:
                     reason[pos] = RejectReason.AMBIGUOUS
                     detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
+                        f"location too uncertain to select returns (evidence {ck.ev[c]:.1f}, "
                         f"search +-{U:.2f} deg)"
                     )
                 else:
@@ -1865,7 +2128,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 out_sig_a[pos] = sig_ang
                 dtot = d_off + d_hat_l[c]
                 out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
+                out_score[pos] = 0.5 * ck.ev[c] - 0.5 * (dtot / row[_SIGA]) ** 2
                 out_n[pos] = n_used
                 out_rms[pos] = rms
                 if not is_pole and var_turn > 0.0:
