@@ -3,7 +3,8 @@ had them, kept as the oracles the compiled kernels are compared against
 (tests/core/test_extraction.py): ``_template_pass`` and ``_template_search`` (stage 3 of
 ``_score``: the template pass, whole-array numpy with a gather of every candidate's prefix
 sums, then the robust re-score and the posterior over the grid), ``_residuals`` and
-``_grid_runs`` (the template's inputs), ``_scene_checks`` and ``_select`` (stages 4-5,
+``_grid_runs`` (the template's inputs), ``_window`` (stage 2: bin tables, numpy lookups and
+a sort), ``_scene_checks`` and ``_select`` (stages 4-5,
 whole-array numpy), and ``_fit_targets`` (the per-target gate, seed and line / circle fits,
 in plain Python over lists). Same arguments
 and results as the kernels; their docstrings have the equations."""
@@ -338,6 +339,62 @@ def naive_select(  # noqa: PLR0917 - the kernel's positional arguments
             & (~gw | (z_t < z_w))
         )
     return sel
+
+
+def naive_window(  # noqa: PLR0917 - the kernel's positional arguments
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    h: float,
+    beta: F64,
+    pieces: INT,
+    split: BOOL,
+    rate: float,
+) -> tuple[INT, F64, F64, F64, INT]:
+    """``_window`` as 0.4.2's ``_prepare`` did it: bin tables (a layer per set of
+    candidates whose bins do not overlap), whole-array numpy lookups and a stable argsort."""
+    nc = beta.shape[0]
+    n_bins = 720
+    phi = (h - a_all) % 360.0
+    bins = (phi * 2).astype(np.intp)
+    tables: list[INT] = []
+    spans: list[list[tuple[int, int]]] = []
+    for c in range(nc):
+        p = pieces[c].tolist()
+        mine = [(p[0], p[1])] + ([(p[2], p[3])] if p[3] > p[2] else [])
+        free = (
+            k
+            for k, occupied in enumerate(spans)
+            if all(q1 <= p0 or q0 >= p1 for p0, p1 in mine for q0, q1 in occupied)
+        )
+        layer = next(free, len(tables))
+        if layer == len(tables):
+            tables.append(np.full(n_bins + 1, -1, dtype=np.intp))
+            spans.append([])
+        for p0, p1 in mine:
+            tables[layer][p0:p1] = c
+        spans[layer].extend(mine)
+    for table in tables:
+        table[n_bins] = table[0]
+    ok = d_all > 0
+    parts = [(np.flatnonzero((tb[bins] >= 0) & ok), tb) for tb in tables]
+    idx = np.concatenate([p for p, _ in parts])
+    gid = np.concatenate([tb[bins[p]] for p, tb in parts])
+    xi = phi[idx] - beta[gid]
+    xi = (xi + 180.0) % 360.0 - 180.0
+    key = gid * 1000.0 + xi
+    order = key.argsort(kind="stable")
+    idx, gid, xi = idx[order], gid[order], xi[order]
+    t = t_all[idx]
+    keep = np.ones(idx.shape[0], dtype=np.bool_)
+    tc0 = t + xi / rate
+    for c in np.flatnonzero(split):
+        mine_k = np.flatnonzero(gid == c)
+        if mine_k.size:
+            ref_t = tc0[mine_k[np.argmin(np.abs(xi[mine_k]))]]
+            keep[mine_k] = np.abs(tc0[mine_k] - ref_t) < 0.25 * 360.0 / rate
+    idx, gid, xi, t = idx[keep], gid[keep], xi[keep], t[keep]
+    return gid, xi, t, d_all[idx], np.bincount(gid, minlength=nc)
 
 
 def naive_fit_targets(  # noqa: PLR0917 - the kernel's positional arguments

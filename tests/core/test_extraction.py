@@ -15,6 +15,7 @@ from _naive_extraction import (
     naive_select,
     naive_template_pass,
     naive_template_search,
+    naive_window,
 )
 from _scan_synth import (
     ROOM_OUTLINE,
@@ -699,6 +700,17 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
         a[0] = a[0] * rng.uniform(0.0, 2.0, size=a[0].shape)
         a[2] = rng.normal(0.0, 20.0, size=a[2].shape)
         a[4] = a[4] + rng.normal(0.0, 100.0, size=a[4].shape)
+    elif name == "_window":  # any heading, windows anywhere (across 0/360), split or not
+        a[3] = float(rng.uniform(0.0, 360.0))
+        b0 = rng.integers(0, 720, size=a[5].shape[0])
+        width = rng.integers(1, 60, size=b0.shape)
+        b1 = b0 + width
+        over = b1 > 720
+        a[5] = np.stack(
+            [b0, np.minimum(b1, 720), np.zeros_like(b0), np.where(over, b1 - 720, 0)], axis=1
+        ).astype(np.intp)
+        a[4] = (b0 + width / 2) / 2.0 + rng.normal(0.0, 1.0, size=b0.shape)
+        a[6] = rng.random(b0.shape) < 0.5
     else:  # _select: any posterior, best shift, detection and suspicion
         post = rng.random(a[0].shape) ** 8
         a[0] = post / post.sum(axis=1, keepdims=True)
@@ -712,6 +724,7 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
 @pytest.mark.parametrize(
     ("name", "oracle"),
     [
+        ("_window", naive_window),
         ("_residuals", naive_residuals),
         ("_grid_runs", naive_grid_runs),
         ("_scene_checks", naive_scene_checks),
@@ -742,5 +755,7 @@ def test_the_stage_kernels_are_the_numpy_oracles(
             assert g.dtype == w.dtype, (name, k)
             assert _same(np.asarray(g), np.asarray(w)), (name, k)
         flips += sum(int(np.asarray(g).dtype == np.bool_ and np.asarray(g).any()) for g in got)
-    if name != "_grid_runs":
+    if name == "_window":
+        assert any(bool(c[6].any()) and bool(c[5][:, 3].any()) for c in cases), "no wrap, split"
+    elif name != "_grid_runs":
         assert flips > 0, "no flag ever set: the branches are not exercised"

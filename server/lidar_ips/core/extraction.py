@@ -585,39 +585,75 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
     t_all, a_all, d_all, rmap, prior, search_scale, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
+    raw = _blank_raw(refs)
+    if not refs or t_all.size == 0:
+        for i in range(len(refs)):
+            raw.reason[i] = RejectReason.TOO_FEW_SAMPLES
+            raw.detail[i] = "no returns in the search window"
+        return raw, None
+    h = pri[0].heading_deg
+    rows, cand, split = _predict(raw, rmap, pri, h, float(a_all[0]), cfg, search_scale, chunk)
+    nc = len(cand)
+    if nc == 0:
+        return raw, None
+    # ---- 2. windows: the returns whose room bearing (at heading h) lies in a candidate's
+    # bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and bearing
+    rate = _rotation_rate(t_all, a_all)
+    pieces = _intc([_bin_pieces(r, cfg.context_deg) for r in rows])
+    is_split = np.zeros(nc, dtype=np.bool_)
+    is_split[split] = True
+    beta = _f64c([r[_BETA] for r in rows])
+    gid, xi, t, d, counts = _window(
+        _f64c(t_all), _f64c(a_all), _f64c(d_all), h, beta, pieces, is_split, rate
+    )
+    for c, n_c in enumerate(counts.tolist()):
+        if n_c == 0:
+            raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
+            raw.detail[cand[c]] = "no returns in the search window"
+    if gid.shape[0] == 0:
+        return raw, None
+    step, n_half = _grid(max(r[_U] for r in rows), cfg)
+    d_off = chunk[0] if chunk is not None else 0.0
     coupled = isinstance(prior, PosePrior)
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+
+
+def _blank_raw(refs: list[int]) -> _Raw:
+    """A raw for ``refs`` with nothing found yet."""
     n = len(refs)
     nan = math.nan
-    used = [False] * n
-    reason: list[RejectReason | None] = [None] * n
-    detail = [""] * n
-    evidence = [nan] * n
-    out_range, out_angle, out_t = [nan] * n, [nan] * n, [nan] * n
-    out_sigma, out_sig_a, out_rms = [nan] * n, [nan] * n, [nan] * n
-    out_n = [0] * n
-    out_score, out_delta = [-math.inf] * n, [nan] * n
-    raw = _Raw(
-        refs, used, reason, detail, evidence, out_range, out_angle, out_t,
-        out_sigma, out_sig_a, out_n, out_rms, out_score, out_delta, [nan] * n, [nan] * n,
+    return _Raw(
+        refs, [False] * n, [None] * n, [""] * n, [nan] * n, [nan] * n, [nan] * n, [nan] * n,
+        [nan] * n, [nan] * n, [0] * n, [nan] * n, [-math.inf] * n, [nan] * n, [nan] * n,
+        [nan] * n,
     )  # fmt: skip
-    d_off = chunk[0] if chunk is not None else 0.0
-    if n == 0 or t_all.size == 0:
-        for i in range(n):
-            reason[i] = RejectReason.TOO_FEW_SAMPLES
-            detail[i] = "no returns in the search window"
-        return raw, None
 
-    # ---- 1. prediction, per reference (scalar maths: faster than numpy for 3-4 targets)
+
+def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
+    raw: _Raw,
+    rmap: ReferenceMap,
+    pri: list[PosePrior],
+    h: float,
+    a_first: float,
+    cfg: ExtractionConfig,
+    search_scale: float,
+    chunk: tuple[float, float] | None,
+) -> tuple[list[list[float]], list[int], list[int]]:
+    """Stage 1, per reference (scalar maths: faster than numpy for 3-4 targets): the
+    candidates' parameter rows (columns ``_D`` ...  ``_LAMW``), the position in ``refs`` of
+    each, and the candidates whose window holds the revolution boundary (X2 angle
+    ``a_first``, deg). References not visible get their reason in ``raw``. Bearings are
+    moved to the heading ``h`` the returns are binned at (see :func:`_run`)."""
     k_sig = cfg.gate_sigmas
-    h = pri[0].heading_deg
     cos_max = math.cos(math.radians(cfg.max_incidence_deg))
-    a_first = float(a_all[0])
+    nan = math.nan
+    reason, detail = raw.reason, raw.detail
     last: PosePrior | None = None
     ref_rows = rmap.rows
     rows: list[list[float]] = []
     cand: list[int] = []  # position in ``refs`` of each candidate row
     split: list[int] = []  # candidate rows whose window holds the revolution boundary
-    for pos, i in enumerate(refs):
+    for pos, i in enumerate(raw.refs):
         p = pri[pos]
         if p is not last:
             last = p
@@ -696,91 +732,128 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
         if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
             split.append(len(cand))
         cand.append(pos)
-    nc = len(cand)
-    if nc == 0:
-        return raw, None
-    Pm = np.array(rows, dtype=np.float64)
+    return rows, cand, split
 
-    # ---- 2. windows: a bin table over room bearing (0.5 deg bins), wrap-safe at 0/360
-    phi = (h - a_all) % 360.0  # room bearing of each return at the prior heading
-    bins = (phi * _BIN_PER_DEG).astype(np.intp)
-    tables: list[npt.NDArray[np.intp]] = []
-    spans: list[list[tuple[int, int]]] = []  # occupied bin ranges per table
-    for c in range(nc):
-        row = rows[c]
-        ctx = row[_U] + cfg.context_deg
-        b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
-        b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
-        if b1 - b0 >= _N_BINS:
-            pieces = [(0, _N_BINS)]
-        else:
-            b0 %= _N_BINS
-            b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
-            pieces = [(b0, b1)] if b1 <= _N_BINS else [(b0, _N_BINS), (0, b1 - _N_BINS)]
-        free = (
-            k
-            for k, occupied in enumerate(spans)
-            if all(q1 <= p0 or q0 >= p1 for p0, p1 in pieces for q0, q1 in occupied)
-        )
-        layer = next(free, len(tables))
-        if layer == len(tables):  # overlaps every table so far (two targets at similar bearings)
-            tables.append(np.full(_N_BINS + 1, -1, dtype=np.intp))
-            spans.append([])
-        for p0, p1 in pieces:
-            tables[layer][p0:p1] = c
-        spans[layer].extend(pieces)
-    for table in tables:
-        table[_N_BINS] = table[0]  # phi rounded up to exactly 360
-    ok = d_all > 0
-    if len(tables) == 1:
-        gid_all = tables[0][bins]
-        idx = np.flatnonzero((gid_all >= 0) & ok)
-        gid = gid_all[idx]
-    else:
-        parts = [(np.flatnonzero((tb[bins] >= 0) & ok), tb) for tb in tables]
-        idx = np.concatenate([p for p, _ in parts])
-        gid = np.concatenate([tb[bins[p]] for p, tb in parts])
-    xi = phi[idx] - Pm[gid, _BETA]
-    xi = (xi + 180.0) % 360.0 - 180.0  # offset from the predicted centre bearing, deg
-    key = gid * 1000.0 + xi
-    order = key.argsort(kind="stable")
-    idx, gid, xi, key = idx[order], gid[order], xi[order], key[order]
 
-    # Rotation rate: X2 angles grow with time; 500 samples per revolution at 6 Hz.
+def _rotation_rate(t_all: F64, a_all: F64) -> float:
+    """The X2's rotation rate (deg/s) over a revolution: X2 angles grow with time (500
+    samples per revolution at 6 Hz); the nominal rate when it is too short to tell."""
     span_t = float(t_all[-1] - t_all[0])
-    rate = NOMINAL_RATE_DEG_S
     if t_all.size > 100 and span_t > 0:
-        r_meas = ((float(a_all[-1]) - a_first) % 360.0) / span_t
+        r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
         if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
-            rate = r_meas
-    t = t_all[idx]
-    if split:
-        # A window holding the revolution boundary has returns from both ends of the
-        # revolution, 1/f apart: keep the sweep of the return nearest the predicted centre.
-        keep = np.ones(idx.shape[0], dtype=np.bool_)
-        tc0 = t + xi / rate
-        for c in split:
-            mine = np.flatnonzero(gid == c)
-            if mine.size:
-                ref_t = tc0[mine[np.argmin(np.abs(xi[mine]))]]
-                keep[mine] = np.abs(tc0[mine] - ref_t) < 0.25 * 360.0 / rate
-        idx, gid, xi, key, t = idx[keep], gid[keep], xi[keep], key[keep], t[keep]
-    d = d_all[idx]
-    counts_l = np.bincount(gid, minlength=nc).tolist()
-    for c in range(nc):
-        if counts_l[c] == 0:
-            reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
-            detail[cand[c]] = "no returns in the search window"
-    if idx.shape[0] == 0:
-        return raw, None
-    # The grid of heading corrections: over the widest window of the job.
-    Umax = max(r[_U] for r in rows)
+            return r_meas
+    return NOMINAL_RATE_DEG_S
+
+
+def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
+    """The 0.5-degree bins of room bearing a candidate's window covers: its extent widened
+    by the search ``U`` and ``context_deg`` each side, as one or two ranges ``[b0, b1)`` of
+    bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the second empty otherwise)."""
+    ctx = row[_U] + context_deg
+    b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
+    b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    if b1 - b0 >= _N_BINS:
+        return 0, _N_BINS, 0, 0
+    b0 %= _N_BINS
+    b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
+    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+
+
+def _grid(u_max: float, cfg: ExtractionConfig) -> tuple[float, int]:
+    """The job's grid of heading corrections over its widest window ``u_max`` (deg): the
+    step (deg) and the cells each side of 0 (at most ``max_grid`` cells in all)."""
     step = cfg.grid_step_deg
-    n_half = 0 if Umax < step / 2 else math.ceil(Umax / step)
+    n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
     if 2 * n_half + 1 > cfg.max_grid:
         n_half = (cfg.max_grid - 1) // 2
-        step = Umax / n_half
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+        step = u_max / n_half
+    return step, n_half
+
+
+@kernel
+def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    h: float,
+    beta: F64,
+    pieces: npt.NDArray[np.intp],
+    split: BOOL,
+    rate: float,
+) -> tuple[npt.NDArray[np.intp], F64, F64, F64, npt.NDArray[np.intp]]:
+    """Stage 2: each candidate's returns, sorted by candidate and bearing.
+
+    ``t_all``, ``a_all``, ``d_all`` (m,) the revolution (s, X2 angle deg clockwise, mm; 0 =
+    no return); ``h`` deg the heading the returns are binned at; ``beta`` (nc,) deg each
+    candidate's predicted centre bearing (room frame, at ``h``); ``pieces`` (nc, 4) its bins
+    ``[b0, b1)`` and ``[b2, b3)`` (see :func:`_bin_pieces`); ``split`` (nc,) its window
+    holds the revolution boundary; ``rate`` deg/s the rotation rate.
+
+    A return at X2 angle ``a`` lies at room bearing ``phi = (h - a) mod 360``, in bin
+    ``floor(2 phi)`` (bin 720, phi rounded up to 360, is bin 0), at ``xi = phi - beta``
+    (wrapped to [-180, 180)) from the candidate's centre. A window holding the revolution
+    boundary has returns from both ends of the revolution, 1/f apart: only those within a
+    quarter turn of the return nearest the centre are kept, by their time at the centre
+    ``t + xi / rate``. Returns ``gid``, ``xi`` (deg), ``t`` (s), ``d`` (mm) (K,) sorted by
+    ``1000 gid + xi`` (stable), and the returns per candidate (nc,).
+    """
+    m = a_all.shape[0]
+    nc = beta.shape[0]
+    phi = np.empty(m)
+    bins = np.empty(m, np.intp)
+    for i in range(m):
+        phi[i] = (h - a_all[i]) % 360.0
+        b = int(phi[i] * 2.0)
+        bins[i] = 0 if b == 720 else b
+    idx = np.empty(m * nc, np.intp)
+    gid = np.empty(m * nc, np.intp)
+    xi = np.empty(m * nc)
+    key = np.empty(m * nc)
+    n = 0
+    for c in range(nc):
+        for i in range(m):
+            b = bins[i]
+            if d_all[i] > 0 and (
+                (pieces[c, 0] <= b < pieces[c, 1]) or (pieces[c, 2] <= b < pieces[c, 3])
+            ):
+                x = phi[i] - beta[c]
+                x = (x + 180.0) % 360.0 - 180.0
+                idx[n] = i
+                gid[n] = c
+                xi[n] = x
+                key[n] = c * 1000.0 + x
+                n += 1
+    order = np.argsort(key[:n], kind="mergesort")
+    gid_s = np.empty(n, np.intp)
+    xi_s = np.empty(n)
+    t_s = np.empty(n)
+    d_s = np.empty(n)
+    counts = np.zeros(nc, np.intp)
+    kept = 0
+    k = 0
+    while k < n:
+        c = gid[order[k]]
+        end = k
+        while end < n and gid[order[end]] == c:
+            end += 1
+        near = k  # the return nearest the centre (the first, in sorted order, of equals)
+        for j in range(k + 1, end):
+            if abs(xi[order[j]]) < abs(xi[order[near]]):
+                near = j
+        ref_t = t_all[idx[order[near]]] + xi[order[near]] / rate
+        for j in range(k, end):
+            o = order[j]
+            if split[c] and not abs(t_all[idx[o]] + xi[o] / rate - ref_t) < 0.25 * 360.0 / rate:
+                continue
+            gid_s[kept] = c
+            xi_s[kept] = xi[o]
+            t_s[kept] = t_all[idx[o]]
+            d_s[kept] = d_all[idx[o]]
+            counts[c] += 1
+            kept += 1
+        k = end
+    return gid_s[:kept], xi_s[:kept], t_s[:kept], d_s[:kept], counts
 
 
 @kernel
@@ -1614,8 +1687,9 @@ def _grid_runs(
     ``Pm`` (nc, _NPAR) the candidates' rows, ``delta`` (nc, G) deg the shifts of each
     candidate's job, ``cells`` (nc, G) the cells on that job's own grid. At shift delta the
     core holds the returns with ``xi`` in ``[c_lo - delta, c_hi - delta)``, core and band
-    ``[b_lo - delta, b_hi - delta)``: contiguous runs, whose ends are found by binary search
-    (``np.searchsorted``, left) and moved by the job's index (each job's prefix sums start
+    ``[b_lo - delta, b_hi - delta)``: contiguous runs, whose ends are ``np.searchsorted``'s
+    (left; a binary search at the first shift, then a walk from shift to shift, since the
+    ends move by a few returns) moved by the job's index (each job's prefix sums start
     with a zero row). Returns ``run_at`` (nc, 4, G), ``dr`` (nc, G) the shift in rad and
     ``dr2`` its square, ``mu_t`` (nc, G) the pole's offset prior mean ``a dr^2`` (mm; 0 for
     plates), ``beyond`` (nc, G) cells outside the search (``|delta| > U``, or off the job's
@@ -1633,16 +1707,22 @@ def _grid_runs(
         job = int(Pm[c, _JOB])
         for q in range(4):
             bound = Pm[c, _CLO + q] + c * 1000.0
+            lo = 0
+            hi = K
+            v = bound - delta[c, 0]
+            while lo < hi:  # binary search at the first shift
+                mid = (lo + hi) // 2
+                if key[mid] < v:
+                    lo = mid + 1
+                else:
+                    hi = mid
             for g in range(G):
+                # then a walk from the previous shift's end: the grid grows, the bound falls
                 v = bound - delta[c, g]
-                lo = 0
-                hi = K
-                while lo < hi:
-                    mid = (lo + hi) // 2
-                    if key[mid] < v:
-                        lo = mid + 1
-                    else:
-                        hi = mid
+                while lo > 0 and key[lo - 1] >= v:
+                    lo -= 1
+                while lo < K and key[lo] < v:
+                    lo += 1
                 run_at[c, q, g] = lo + job
         for g in range(G):
             dg = delta[c, g]
@@ -1814,8 +1894,9 @@ def _select(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 
 @warmup_case
 def _warm_stages() -> None:
-    """Two candidates (a plate, a pole) of two returns each through the template's inputs,
-    the scene checks and the selection (the types :func:`_score` passes)."""
+    """A revolution through the windows; two candidates (a plate, a pole) of two returns
+    each through the template's inputs, the scene checks and the selection (the types
+    :func:`_prepare` and :func:`_score` pass)."""
     nc, G = 2, 3
     Pm = np.zeros((nc, _JOB + 1))
     Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATEK, _WT, _LAMT, _LAMW, _STEP, _HALF]] = (
@@ -1823,6 +1904,14 @@ def _warm_stages() -> None:
     )  # fmt: skip
     Pm[0, [_NUR, _DCOSNU, _PW, _NUWR]] = (math.pi, -1000.0, 1100.0, 0.0)
     Pm[1, [_POLE, _R, _DMR, _CURV, _PW]] = (1.0, 30.0, 970.0, 1e4, math.nan)
+    a = _f64c(np.arange(0.0, 360.0, 0.72))
+    _, _, _, _, counts = _window(
+        _f64c(np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ), a, _f64c(np.full(a.shape, 1000.0)),
+        0.0, _f64c([0.0, 90.0]), _intc([[718, 720, 0, 2], [178, 182, 0, 0]]),
+        _boolc([True, False]), NOMINAL_RATE_DEG_S,
+    )  # fmt: skip
+    if counts.tolist() != [2, 3]:  # the split window keeps the sweep at the centre
+        raise AssertionError("window warm-up: unexpected result")
     gid = _intc([0, 0, 1, 1])
     xi = _f64c([-0.2, 0.2, -0.2, 0.2])
     u_t, g_t, u_w, g_w, _, _, gw = _residuals(xi, _f64c([1000.0, 1001.0, 970.0, 971.0]), gid, Pm)
