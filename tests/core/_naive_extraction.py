@@ -4,7 +4,7 @@ had them, kept as the oracles the compiled kernels are compared against
 ``_score``: the template pass, whole-array numpy with a gather of every candidate's prefix
 sums, then the robust re-score and the posterior over the grid), ``_residuals`` and
 ``_grid_runs`` (the template's inputs), ``_window`` (stage 2: bin tables, numpy lookups and
-a sort), ``_scene_checks`` and ``_select`` (stages 4-5,
+a sort), ``_layout`` (the tables' layout), ``_scene_checks`` and ``_select`` (stages 4-5,
 whole-array numpy), and ``_fit_targets`` (the per-target gate, seed and line / circle fits,
 in plain Python over lists). Same arguments
 and results as the kernels; their docstrings have the equations."""
@@ -395,6 +395,29 @@ def naive_window(  # noqa: PLR0917 - the kernel's positional arguments
             keep[mine_k] = np.abs(tc0[mine_k] - ref_t) < 0.25 * 360.0 / rate
     idx, gid, xi, t = idx[keep], gid[keep], xi[keep], t[keep]
     return gid, xi, t, d_all[idx], np.bincount(gid, minlength=nc)
+
+
+def naive_layout(gid: INT, Pm: F64, k_of: INT) -> tuple[INT, F64, BOOL, INT, INT, INT, INT, INT]:
+    """``_layout`` as 0.4.2's ``_score`` did it (bincount, cumsum, a grid per job)."""
+    nc = Pm.shape[0]
+    K = gid.shape[0]
+    jc = Pm[:, _JOB].astype(np.intp)
+    counts = np.bincount(gid, minlength=nc)
+    ends = np.cumsum(counts)
+    halves = Pm[:, _HALF].astype(np.intp)
+    G = 2 * int(halves.max()) + 1
+    delta = np.empty((nc, G))
+    cells = np.zeros((nc, G), dtype=np.bool_)
+    for c in range(nc):
+        step, half = float(Pm[c, _STEP]), int(halves[c])
+        g = 2 * half + 1
+        delta[c, :g] = step * np.arange(-half, half + 1, dtype=np.float64)
+        delta[c, g:] = step * half
+        cells[c, :g] = True
+    row_k = np.arange(1, K + 1) + jc[gid]
+    starts = np.concatenate([[0], np.cumsum(k_of)])[:-1]
+    block_lo = starts + np.arange(k_of.shape[0])
+    return counts, delta, cells, row_k, block_lo, block_lo + k_of + 1, ends - counts + jc, ends + jc
 
 
 def naive_fit_targets(  # noqa: PLR0917 - the kernel's positional arguments

@@ -10,6 +10,7 @@ import pytest
 from _naive_extraction import (
     naive_fit_targets,
     naive_grid_runs,
+    naive_layout,
     naive_residuals,
     naive_scene_checks,
     naive_select,
@@ -30,7 +31,10 @@ from _scan_synth import (
 )
 
 from lidar_ips.core.extraction import (
+    _HALF,
+    _JOB,
     _POLE,
+    _STEP,
     ExtractionConfig,
     ExtractionRequest,
     PosePrior,
@@ -700,6 +704,12 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
         a[0] = a[0] * rng.uniform(0.0, 2.0, size=a[0].shape)
         a[2] = rng.normal(0.0, 20.0, size=a[2].shape)
         a[4] = a[4] + rng.normal(0.0, 100.0, size=a[4].shape)
+    elif name == "_layout":  # grids of any step and size per job
+        job = a[1][:, _JOB].astype(np.intp)
+        n_jobs = int(job.max()) + 1
+        a[1] = a[1].copy()
+        a[1][:, _STEP] = rng.uniform(0.01, 0.2, size=n_jobs)[job]
+        a[1][:, _HALF] = rng.integers(0, 30, size=n_jobs)[job].astype(np.float64)
     elif name == "_window":  # any heading, windows anywhere (across 0/360), split or not
         a[3] = float(rng.uniform(0.0, 360.0))
         b0 = rng.integers(0, 720, size=a[5].shape[0])
@@ -725,6 +735,7 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
     ("name", "oracle"),
     [
         ("_window", naive_window),
+        ("_layout", naive_layout),
         ("_residuals", naive_residuals),
         ("_grid_runs", naive_grid_runs),
         ("_scene_checks", naive_scene_checks),
@@ -757,5 +768,5 @@ def test_the_stage_kernels_are_the_numpy_oracles(
         flips += sum(int(np.asarray(g).dtype == np.bool_ and np.asarray(g).any()) for g in got)
     if name == "_window":
         assert any(bool(c[6].any()) and bool(c[5][:, 3].any()) for c in cases), "no wrap, split"
-    elif name != "_grid_runs":
+    elif name not in ("_grid_runs", "_layout"):
         assert flips > 0, "no flag ever set: the branches are not exercised"

@@ -1895,8 +1895,8 @@ def _select(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 @warmup_case
 def _warm_stages() -> None:
     """A revolution through the windows; two candidates (a plate, a pole) of two returns
-    each through the template's inputs, the scene checks and the selection (the types
-    :func:`_prepare` and :func:`_score` pass)."""
+    each through the tables' layout, the template's inputs, the scene checks and the
+    selection (the types :func:`_prepare` and :func:`_score` pass)."""
     nc, G = 2, 3
     Pm = np.zeros((nc, _JOB + 1))
     Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATEK, _WT, _LAMT, _LAMW, _STEP, _HALF]] = (
@@ -1914,6 +1914,8 @@ def _warm_stages() -> None:
         raise AssertionError("window warm-up: unexpected result")
     gid = _intc([0, 0, 1, 1])
     xi = _f64c([-0.2, 0.2, -0.2, 0.2])
+    if _layout(gid, Pm, _intc([4]))[1].shape != (nc, G):
+        raise AssertionError("layout warm-up: unexpected result")
     u_t, g_t, u_w, g_w, _, _, gw = _residuals(xi, _f64c([1000.0, 1001.0, 970.0, 971.0]), gid, Pm)
     delta = _f64c(np.tile([-0.05, 0.0, 0.05], (nc, 1)))
     _, dr, _, _, _, _ = _grid_runs(
@@ -1962,7 +1964,6 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
     n_of = [len(p.cand) for p in preps]
     k_of = [p.gid.shape[0] for p in preps]
     first = list(accumulate(n_of, initial=0))
-    nc = first[-1]
     rows = [r for p in preps for r in p.rows]
     Pm = np.array(
         [
@@ -1980,26 +1981,70 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
         xi = np.concatenate([p.xi for p in preps])
         t = np.concatenate([p.t for p in preps])
         d = np.concatenate([p.d for p in preps])
-    K = gid.shape[0]
-    counts = np.bincount(gid, minlength=nc)
-    ends = np.cumsum(counts)
-    G = 2 * max(p.half for p in preps) + 1
-    delta = np.empty((nc, G))
-    cells = np.zeros((nc, G), dtype=np.bool_)
-    for p, f, n in zip(preps, first, n_of, strict=False):
-        g = 2 * p.half + 1
-        delta[f : f + n, :g] = p.step * np.arange(-p.half, p.half + 1, dtype=np.float64)
-        delta[f : f + n, g:] = p.step * p.half
-        cells[f : f + n, :g] = True
-    jc = Pm[:, _JOB].astype(np.intp)  # job of each candidate
-    row_k = np.arange(1, K + 1) if n_jobs == 1 else np.arange(1, K + 1) + jc[gid]
-    starts = list(accumulate(k_of, initial=0))
-    blocks = [(s + j, s + j + k + 1) for j, (s, k) in enumerate(zip(starts, k_of, strict=False))]
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(
+        _intc(gid), Pm, _intc(k_of)
+    )
     return _Batch(
         rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d), counts.tolist(), delta,
-        cells, _intc(row_k), _intc([lo for lo, _ in blocks]), _intc([hi for _, hi in blocks]),
-        _intc(ends - counts + jc), _intc(ends + jc),
+        cells, row_k, block_lo, block_hi, tot_lo, tot_hi,
     )  # fmt: skip
+
+
+@kernel
+def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> tuple[
+    npt.NDArray[np.intp], F64, BOOL, npt.NDArray[np.intp], npt.NDArray[np.intp],
+    npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp],
+]:  # fmt: skip
+    """Where a batch's candidates and returns lie in the template's tables.
+
+    ``gid`` (K,) each return's candidate (sorted), ``Pm`` (nc, _NPAR) the candidates' rows
+    (their job's grid step ``_STEP`` deg, half-width ``_HALF`` cells and index ``_JOB``),
+    ``k_of`` (jobs,) each job's returns. The prefix sums hold one block per job, a zero row
+    then its returns, so job j's block is ``[start_j + j, start_j + j + k_j + 1)`` and a
+    return's row is its index + 1 + its job; a candidate's returns are the rows ``(tot_lo,
+    tot_hi]``. Each candidate's shifts are its job's grid ``step (g - half)`` deg, padded to
+    the longest grid with its last shift, the padding outside the job's ``cells``. Returns
+    the returns per candidate (nc,), ``delta`` (nc, G), ``cells`` (nc, G), ``row_k`` (K,),
+    ``block_lo``, ``block_hi`` (jobs,), ``tot_lo``, ``tot_hi`` (nc,).
+    """
+    K = gid.shape[0]
+    nc = Pm.shape[0]
+    n_jobs = k_of.shape[0]
+    counts = np.zeros(nc, np.intp)
+    for i in range(K):
+        counts[gid[i]] += 1
+    tot_lo = np.empty(nc, np.intp)
+    tot_hi = np.empty(nc, np.intp)
+    end = 0
+    G = 1
+    for c in range(nc):
+        job = int(Pm[c, _JOB])
+        tot_lo[c] = end + job
+        end += counts[c]
+        tot_hi[c] = end + job
+        G = max(G, 2 * int(Pm[c, _HALF]) + 1)
+    row_k = np.empty(K, np.intp)
+    for i in range(K):
+        row_k[i] = i + 1 + int(Pm[gid[i], _JOB])
+    block_lo = np.empty(n_jobs, np.intp)
+    block_hi = np.empty(n_jobs, np.intp)
+    start = 0
+    for j in range(n_jobs):
+        block_lo[j] = start + j
+        block_hi[j] = start + j + k_of[j] + 1
+        start += k_of[j]
+    delta = np.empty((nc, G))
+    cells = np.zeros((nc, G), np.bool_)
+    for c in range(nc):
+        step = Pm[c, _STEP]
+        half = int(Pm[c, _HALF])
+        for g in range(G):
+            if g < 2 * half + 1:
+                delta[c, g] = step * float(g - half)
+                cells[c, g] = True
+            else:
+                delta[c, g] = step * float(half)
+    return counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi
 
 
 class _Search(NamedTuple):
