@@ -49,7 +49,7 @@ Per reference, per revolution (:func:`extract`):
    so, no other target is taken by its predicted location alone that revolution. Strong
    evidence at two distinct shifts is ``ambiguous``; evidence below ``-evidence_min`` says
    the target is not there.
-6. **Fit** (plain Python, a handful of returns per target). Plate: the face line
+6. **Fit** (a kernel, a handful of returns per target). Plate: the face line
    ``o = c + m tau`` in the plate's frame by weighted least squares with a Gaussian prior
    on the slope (orientation near the surveyed ``facing_deg``), so one return already gives
    the line (perpendicular offset along the known normal); IRLS (Huber, hard rejection at
@@ -59,6 +59,14 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
+**The code.** :func:`_prepare` runs stages 1-2 per job (:func:`_predict` per reference in
+plain Python, then the kernel :func:`_window`); :func:`_score` runs stages 3-6 over a batch
+of jobs as a handful of kernels (:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`,
+:func:`_template_search`, :func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`),
+then :func:`_decide` turns their figures into observations and reasons. Every kernel's
+docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
+the numpy and plain-Python code they replaced as the oracles of their unit tests.
+
 **Wide searches.** The first-order shift model holds for a couple of degrees. When ``U``
 exceeds ``search_chunk_deg`` (a loose prior, ``search_scale``) the template runs around
 trial headings ``search_chunk_deg`` apart; per target the detection with the best
@@ -67,9 +75,10 @@ trial headings ``search_chunk_deg`` apart; per target the detection with the bes
 
 **Batches.** :func:`extract_many` scores many extractions at once (a wide search's chunks,
 references searched with their own priors, other nodes' revolutions): their candidates share
-one template pass, since the pass's ~150 numpy operations, not the returns, dominate a
-revolution's cost. Each job keeps its own prefix sums and its own grid of shifts (padded, the
-padding outside the search), so every result is bit for bit what the job gives alone.
+one template pass, since the pass's fixed cost per call (its kernel calls and the Python
+around them), not the returns, dominates a revolution's cost. Each job keeps its own prefix
+sums and its own grid of shifts (padded, the padding outside the search), so every result is
+bit for bit what the job gives alone.
 :func:`serve` runs computations that yield extraction requests (the engine's revolutions) and
 serves each round of their requests with one :func:`extract_many` call.
 
@@ -565,8 +574,8 @@ class _Prep(NamedTuple):
 
 def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
     """:func:`_run` for several jobs at once (chunks of a wide search, references with their
-    own priors, other nodes' revolutions): the template's numpy work is done once over all
-    their candidates, since its per-call cost, not the returns, dominates a revolution.
+    own priors, other nodes' revolutions): the template's kernels run once over all their
+    candidates, since their per-call cost, not the returns, dominates a revolution.
     Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
     raws: list[_Raw] = []
     preps: list[_Prep] = []
@@ -675,30 +684,16 @@ def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
         D = max(math.hypot(dx, dy), 1e-6)
         beta = math.degrees(math.atan2(dy, dx))
         if is_pole:
-            half = math.degrees(math.asin(min(R / D, 1.0)))
-            e_lo, e_hi = -half, half
-            nu, cos_nu, cos_a = 180.0, -1.0, 1.0
-            m = math.degrees(cfg.edge_margin_mm / D)
-            # rho(X) ~ D - R + a X^2 near the centre: a = (D^2 / R - D) / 2 (mm / rad^2).
-            curv = (D * D / R - D) / 2.0
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, cfg.edge_margin_mm)
         else:
-            curv = 0.0
-            if math.isnan(f):
-                f = beta + 180.0
-            nu = _wrap180f(f - beta)  # face normal relative to the line of sight
-            cos_nu = math.cos(math.radians(nu))
-            cos_a = -cos_nu  # cos(incidence)
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
+                dx, dy, D, beta, f, hw, cfg.edge_margin_mm
+            )
             if cos_a < cos_max:
                 reason[pos] = RejectReason.NOT_VISIBLE
                 inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
                 detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
                 continue
-            fr = math.radians(f)
-            tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
-            x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
-            x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
-            e_lo, e_hi = min(x1, x2), max(x1, x2)
-            m = math.degrees(cfg.edge_margin_mm * cos_a / D)
         surface = D - R
         if surface > cfg.max_range_mm or surface < cfg.min_range_mm:
             reason[pos] = RejectReason.NOT_VISIBLE
@@ -733,6 +728,38 @@ def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
             split.append(len(cand))
         cand.append(pos)
     return rows, cand, split
+
+
+_Extent = tuple[float, float, float, float, float, float, float]
+"""A target seen from the node: its edges' bearings ``e_lo``, ``e_hi`` from the line of
+sight (deg), its face normal relative to the line of sight ``nu`` (deg), ``cos nu``, the
+cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / rad^2)."""
+
+
+def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
+    """A pole of radius ``R`` at range ``D`` (mm): edges at ``+-asin(R / D)``; near the
+    centre ``rho(X) ~ D - R + a X^2`` with ``a = (D^2 / R - D) / 2``."""
+    half = math.degrees(math.asin(min(R / D, 1.0)))
+    return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
+
+
+def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
+    dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
+) -> _Extent:
+    """A plate of half width ``hw`` (mm) whose centre lies at ``(dx, dy)`` (mm, room frame,
+    from the node; range ``D``, bearing ``beta`` deg), facing ``facing`` deg (NaN: the
+    node): its edges' bearings, and the margin shrunk by the incidence."""
+    if math.isnan(facing):
+        facing = beta + 180.0
+    nu = _wrap180f(facing - beta)
+    cos_nu = math.cos(math.radians(nu))
+    cos_a = -cos_nu  # cos(incidence)
+    fr = math.radians(facing)
+    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
+    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    m = math.degrees(margin_mm * cos_a / D)
+    return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
 
 
 def _rotation_rate(t_all: F64, a_all: F64) -> float:
@@ -2525,7 +2552,7 @@ def extract_many(
 ) -> list[tuple[list[RangeObservation], list[ReferenceStatus]]]:
     """:func:`extract` of every request (the revolutions of many nodes, say), in order.
 
-    The template's numpy work runs once over the candidates of all requests that share a
+    The template's kernels run once over the candidates of all requests that share a
     config: its per-call cost, not the number of returns, dominates a revolution, so a
     gateway serving many nodes pays it once per batch. Each result is exactly the one
     :func:`extract` gives for that request alone (every job's sums are kept apart).
