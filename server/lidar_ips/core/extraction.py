@@ -116,6 +116,7 @@ centre is kept. Input must be at most one revolution.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -1962,6 +1963,34 @@ def _warm_stages() -> None:
         raise AssertionError("stage warm-up: unexpected result")
 
 
+class _Figures(NamedTuple):
+    """A config's figures as the kernels take them (built once per config)."""
+
+    template: F64  # _template_pass: T^2, band_penalty, background_cost, any_nowall = 0
+    template_nowall: F64  # the same with any_nowall = 1
+    search: F64  # _template_search: T, the X2's sample rate (Hz)
+    checks: F64  # _scene_checks
+    fits: F64  # _fit_targets
+
+
+@functools.lru_cache(maxsize=16)
+def _figures(cfg: ExtractionConfig) -> _Figures:
+    """The kernels' figures of ``cfg`` (see each kernel's docstring)."""
+    t2 = cfg.truncation_sigmas**2
+    return _Figures(
+        np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0]),
+        np.array([t2, cfg.band_penalty, cfg.background_cost, 1.0]),
+        np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ]),
+        np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min]),
+        np.array(
+            [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
+             cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
+             float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
+             cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
+        ),
+    )  # fmt: skip
+
+
 class _Batch(NamedTuple):
     """The candidates and returns of several jobs stacked for one template pass."""
 
@@ -2101,10 +2130,8 @@ def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
     key = b.gid * 1000.0 + b.xi  # sorted: each job's returns are sorted by (gid, xi)
     run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, b.Pm, b.delta, b.cells)
     nowall = np.isnan(b.Pm[:, _PW])
-    figures = np.array(
-        [cfg.truncation_sigmas**2, cfg.band_penalty, cfg.background_cost, float(nowall.any())]
-    )
-    search_figures = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
+    fig = _figures(cfg)
+    figures = fig.template_nowall if nowall.any() else fig.template
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass); then the posterior over the grid.
@@ -2112,7 +2139,7 @@ def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
         _template_search(
             w, gt, gw, u_t, g_t, u_w, g_w, b.row_k, b.block_lo, b.block_hi, run_at, b.tot_lo,
             b.tot_hi, dr, dr2, _f64c(b.Pm[:, _LAMT]), _f64c(b.Pm[:, _LAMW]), mu_t, nowall,
-            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, search_figures,
+            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, fig.search,
         )
     )  # fmt: skip
     dr_j = dr[np.arange(dr.shape[0]), jstar]
@@ -2126,9 +2153,9 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     b = _batch(preps)
     s = _search(b, cfg)
     # ---- 5. checks: does the scene match the map; is the target occluded
-    check_figures = np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min])
+    fig = _figures(cfg)
     wall_fit, c_wall, mismatch, occluded, n_near = _scene_checks(
-        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, check_figures
+        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, fig.checks
     )
     mismatch_l = mismatch.tolist()
     # A heading error moves every target: when one target's scene does not match the map,
@@ -2149,13 +2176,7 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
         s.u_t, s.g_t, s.u_w, s.g_w, s.gw, b.Pm, cfg.select_probability,
     )  # fmt: skip
     # ---- 6. per target: gate, seed and fit
-    fit_figures = np.array(
-        [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
-         cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
-         float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
-         cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
-    )  # fmt: skip
-    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fit_figures)
+    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fig.fits)
     checks = _Checks(
         s.ev.tolist(), (s.lbest - s.second).tolist(), occluded.tolist(), n_near.tolist(),
         mismatch_l, wall_fit.tolist(), c_wall.tolist(), suspect_l,
