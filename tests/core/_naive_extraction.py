@@ -6,8 +6,10 @@ sums, then the robust re-score and the posterior over the grid), ``_residuals`` 
 ``_grid_runs`` (the template's inputs), ``_window`` (stage 2: bin tables, numpy lookups and
 a sort), ``_layout`` (the tables' layout), ``_scene_checks`` and ``_select`` (stages 4-5,
 whole-array numpy), and ``_fit_targets`` (the per-target gate, seed and line / circle fits,
-in plain Python over lists). Same arguments
-and results as the kernels; their docstrings have the equations."""
+in plain Python over lists). Same arguments and results as the kernels (but
+``naive_template_pass`` returns the core and background sums at every cell, (nc, G, 15)
+each, where the kernel returns its prefix sums, read at a cell by ``_sums_at``); the
+kernels' docstrings have the equations."""
 
 from __future__ import annotations
 

@@ -595,11 +595,12 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
 
 @pytest.mark.kernel
 def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The compiled template pass gives exactly the numpy version's sums and scores
-    (tests/core/_naive_extraction.py): the same operations in the same order."""
+    """The compiled template pass gives exactly the numpy version's scores, and its prefix
+    sums the numpy version's sums at every cell (tests/core/_naive_extraction.py): the same
+    operations in the same order."""
     searches = _template_inputs(monkeypatch, "_template_search")
     monkeypatch.undo()  # the kernels themselves again, not the recorder
-    from lidar_ips.core.extraction import _template_pass, _template_search
+    from lidar_ips.core.extraction import _sums_at, _template_pass, _template_search
 
     # The template pass's arguments are the search's first 20, with the search's gates
     # before and after its outliers left (its two passes).
@@ -612,8 +613,15 @@ def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch
     assert any(int(np.asarray(c[8]).shape[0]) > 1 for c in calls), "no multi-job pass"
     assert any(bool(np.asarray(c[18]).any()) for c in calls), "no pass without a wall"
     for args in calls:
-        got = _template_pass(*args)  # type: ignore[arg-type]
+        L, chi_null, M = _template_pass(*args)  # type: ignore[arg-type]
+        # The core and background sums at every cell, from the pass's prefix sums.
+        run_at, tot_lo, tot_hi = (np.asarray(a) for a in args[10:13])
+        nc, _, G = run_at.shape
+        cells = [_sums_at(M, run_at, tot_lo, tot_hi, np.full(nc, g, np.intp)) for g in range(G)]
+        on = np.stack([c[0] for c in cells], axis=1)
+        off = np.stack([c[1] for c in cells], axis=1)
         want = naive_template_pass(*args)  # type: ignore[arg-type]
+        got = (L, chi_null, on, off)
         for name, g, w in zip(("L", "chi_null", "on", "off"), got, want, strict=True):
             assert g.shape == w.shape, name
             same = (g == w) | (np.isnan(g) & np.isnan(w))

@@ -906,7 +906,7 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     mu_t: F64,
     nowall: BOOL,
     figures: F64,
-) -> tuple[F64, F64, F64, F64]:
+) -> tuple[F64, F64, F64]:
     """Stage 3's template score of every candidate at every heading shift, by prefix sums.
 
     The K returns (all jobs', sorted by candidate then bearing ``xi``) carry ``w`` (K,) 1 /
@@ -931,8 +931,8 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     (band returns)``. "No target" (``chi_null``): every return on the wall, whose offset and
     rotation are free (a 2x2 least squares, closed form). Without a wall behind (``nowall``)
     the background costs ``background_cost`` per return. ``figures``: T^2, band_penalty,
-    background_cost, any_nowall. Returns ``L`` (nc, G), ``chi_null`` (nc,), and the core
-    and background sums (nc, G, 15).
+    background_cost, any_nowall. Returns ``L`` (nc, G), ``chi_null`` (nc,), and the prefix
+    sums ``M`` (rows, 15) (:func:`_sums_at` takes the core and background sums at a cell).
     """
     K = w.shape[0]
     nc, G = dr.shape
@@ -970,9 +970,9 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
                 M[r, q] += M[r - 1, q]
     L = np.empty((nc, G))
     chi_null = np.empty(nc)
-    on = np.empty((nc, G, 15))
-    off = np.empty((nc, G, 15))
     tot = np.empty(15)
+    on = np.empty(15)
+    off = np.empty(15)
     for c in range(nc):
         for q in range(15):
             tot[q] = M[tot_hi[c], q] - M[tot_lo[c], q]
@@ -996,25 +996,52 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
             r1 = run_at[c, 1, g]
             r2 = run_at[c, 2, g]
             r3 = run_at[c, 3, g]
-            for q in range(15):
-                on[c, g, q] = M[r1, q] - M[r0, q]
-                off[c, g, q] = tot[q] - (M[r3, q] - M[r2, q])
+            # The core's target sums (columns 0-7) and the background's wall sums (7-14).
+            for q in range(8):
+                on[q] = M[r1, q] - M[r0, q]
+            for q in range(7, 15):
+                off[q] = tot[q] - (M[r3, q] - M[r2, q])
             d1 = dr[c, g]
             d2 = dr2[c, g]
             mu = mu_t[c, g]
             lt = lam_t[c]
-            sv = on[c, g, 1] - d1 * on[c, g, 4] + lt * mu
-            svv = on[c, g, 2] - 2.0 * d1 * on[c, g, 6] + d2 * on[c, g, 5] + lt * mu * mu
-            chi_on = svv - sv * sv / (on[c, g, 0] + lt) + T2 * on[c, g, 3]
+            sv = on[1] - d1 * on[4] + lt * mu
+            svv = on[2] - 2.0 * d1 * on[6] + d2 * on[5] + lt * mu * mu
+            chi_on = svv - sv * sv / (on[0] + lt) + T2 * on[3]
             if any_nowall and nowall[c]:
-                chi_off = background_cost * off[c, g, 7]
+                chi_off = background_cost * off[7]
             else:
-                sv = off[c, g, 9] - d1 * off[c, g, 12]
-                svv = off[c, g, 10] - 2.0 * d1 * off[c, g, 14] + d2 * off[c, g, 13]
-                chi_off = svv - sv * sv / (off[c, g, 8] + lam_w[c]) + T2 * off[c, g, 11]
-            band = (M[r3, 7] - M[r2, 7]) - on[c, g, 7]
+                sv = off[9] - d1 * off[12]
+                svv = off[10] - 2.0 * d1 * off[14] + d2 * off[13]
+                chi_off = svv - sv * sv / (off[8] + lam_w[c]) + T2 * off[11]
+            band = (M[r3, 7] - M[r2, 7]) - on[7]
             L[c, g] = chi_on + chi_off + band_penalty * band
-    return L, chi_null, on, off
+    return L, chi_null, M
+
+
+@kernel
+def _sums_at(
+    M: F64, run_at: npt.NDArray[np.intp], tot_lo: npt.NDArray[np.intp],
+    tot_hi: npt.NDArray[np.intp], jstar: npt.NDArray[np.intp],
+) -> tuple[F64, F64]:  # fmt: skip
+    """The core's and the background's 15 sums (nc, 15) each at each candidate's cell
+    ``jstar`` (nc,), from :func:`_template_pass`'s prefix sums ``M`` and runs: the core is
+    rows ``run_at[c, 1]`` minus ``run_at[c, 0]``, the background all the candidate's
+    returns (``tot_hi`` minus ``tot_lo``) minus core and band (``run_at[c, 3]`` minus
+    ``run_at[c, 2]``)."""
+    nc = jstar.shape[0]
+    on = np.empty((nc, 15))
+    off = np.empty((nc, 15))
+    for c in range(nc):
+        j = jstar[c]
+        r0 = run_at[c, 0, j]
+        r1 = run_at[c, 1, j]
+        r2 = run_at[c, 2, j]
+        r3 = run_at[c, 3, j]
+        for q in range(15):
+            on[c, q] = M[r1, q] - M[r0, q]
+            off[c, q] = (M[tot_hi[c], q] - M[tot_lo[c], q]) - (M[r3, q] - M[r2, q])
+    return on, off
 
 
 @kernel
@@ -1091,7 +1118,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
     nc, G = delta.shape
     K = xi.shape[0]
     trunc = search_figures[0]
-    L, chi_null, on, off = _template_pass(
+    L, chi_null, M = _template_pass(
         w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo, tot_hi,
         dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
     )  # fmt: skip
@@ -1103,14 +1130,13 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
         jstar[c] = _argmax(logp[c])
     c_t = np.empty(nc)
     c_w = np.empty(nc)
+    on_j, off_j = _sums_at(M, run_at, tot_lo, tot_hi, jstar)
     for c in range(nc):
         j = jstar[c]
         drs = dr[c, j]
         lt = Pm[c, _LAMT]
-        c_t[c] = (on[c, j, 1] - drs * on[c, j, 4] + lt * Pm[c, _CURV] * drs * drs) / (
-            on[c, j, 0] + lt
-        )
-        c_w[c] = (off[c, j, 9] - drs * off[c, j, 12]) / (off[c, j, 8] + Pm[c, _LAMW])
+        c_t[c] = (on_j[c, 1] - drs * on_j[c, 4] + lt * Pm[c, _CURV] * drs * drs) / (on_j[c, 0] + lt)
+        c_w[c] = (off_j[c, 9] - drs * off_j[c, 12]) / (off_j[c, 8] + Pm[c, _LAMW])
     gt2 = gt.copy()
     gw2 = gw.copy()
     any_bad = False
@@ -1131,7 +1157,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
             gw2[i] = False
             any_bad = True
     if any_bad:
-        L, chi_null, on, off = _template_pass(
+        L, chi_null, M = _template_pass(
             w, gt2, gw2, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
             tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
         )  # fmt: skip
@@ -1139,8 +1165,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
             for g in range(G):
                 logp[c, g] = -np.inf if beyond[c, g] else -0.5 * (L[c, g] + prior_pen[c, g])
             jstar[c] = _argmax(logp[c])
-    on_j = np.empty((nc, 15))
-    off_j = np.empty((nc, 15))
+        on_j, off_j = _sums_at(M, run_at, tot_lo, tot_hi, jstar)
     ev = np.empty(nc)
     lbest = np.empty(nc)
     post = np.empty((nc, G))
@@ -1150,9 +1175,6 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
     second = np.empty(nc)
     for c in range(nc):
         j = jstar[c]
-        for q in range(15):
-            on_j[c, q] = on[c, j, q]
-            off_j[c, q] = off[c, j, q]
         lbest[c] = logp[c, j]
         ev[c] = chi_null[c] - L[c, j]
         total = 0.0
@@ -1204,7 +1226,7 @@ def _warm_template_pass() -> None:
     gates = _boolc(np.ones(K, dtype=np.bool_))
     run_at = _intc(np.tile(np.array([0, 2, 0, 4])[None, :, None], (nc, 1, G)))
     dr = _f64c(np.tile(np.radians([-1.0, 0.0, 1.0]), (nc, 1)))
-    L, chi_null, _, _ = _template_pass(
+    L, chi_null, _ = _template_pass(
         ones, gates, gates, ones, ones, ones, ones, _intc(np.arange(1, K + 1)),
         _intc([0]), _intc([K + 1]), run_at, _intc([0, 0]), _intc([K, K]), dr, dr * dr,
         _f64c([1.0, 1.0]), _f64c([1.0, 1.0]), _f64c(np.zeros((nc, G))),
