@@ -7,7 +7,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _naive_extraction import naive_template_pass, naive_template_search
+from _naive_extraction import (
+    naive_fit_targets,
+    naive_grid_runs,
+    naive_layout,
+    naive_residuals,
+    naive_scene_checks,
+    naive_select,
+    naive_template_pass,
+    naive_template_search,
+    naive_window,
+)
 from _scan_synth import (
     ROOM_OUTLINE,
     SAMPLE_RATE_HZ,
@@ -21,6 +31,10 @@ from _scan_synth import (
 )
 
 from lidar_ips.core.extraction import (
+    _HALF,
+    _JOB,
+    _POLE,
+    _STEP,
     ExtractionConfig,
     ExtractionRequest,
     PosePrior,
@@ -581,11 +595,12 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
 
 @pytest.mark.kernel
 def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The compiled template pass gives exactly the numpy version's sums and scores
-    (tests/core/_naive_extraction.py): the same operations in the same order."""
+    """The compiled template pass gives exactly the numpy version's scores, and its prefix
+    sums the numpy version's sums at every cell (tests/core/_naive_extraction.py): the same
+    operations in the same order."""
     searches = _template_inputs(monkeypatch, "_template_search")
     monkeypatch.undo()  # the kernels themselves again, not the recorder
-    from lidar_ips.core.extraction import _template_pass, _template_search
+    from lidar_ips.core.extraction import _sums_at, _template_pass, _template_search
 
     # The template pass's arguments are the search's first 20, with the search's gates
     # before and after its outliers left (its two passes).
@@ -598,8 +613,15 @@ def test_the_template_kernel_is_the_numpy_oracle(monkeypatch: pytest.MonkeyPatch
     assert any(int(np.asarray(c[8]).shape[0]) > 1 for c in calls), "no multi-job pass"
     assert any(bool(np.asarray(c[18]).any()) for c in calls), "no pass without a wall"
     for args in calls:
-        got = _template_pass(*args)  # type: ignore[arg-type]
+        L, chi_null, M = _template_pass(*args)  # type: ignore[arg-type]
+        # The core and background sums at every cell, from the pass's prefix sums.
+        run_at, tot_lo, tot_hi = (np.asarray(a) for a in args[10:13])
+        nc, _, G = run_at.shape
+        cells = [_sums_at(M, run_at, tot_lo, tot_hi, np.full(nc, g, np.intp)) for g in range(G)]
+        on = np.stack([c[0] for c in cells], axis=1)
+        off = np.stack([c[1] for c in cells], axis=1)
         want = naive_template_pass(*args)  # type: ignore[arg-type]
+        got = (L, chi_null, on, off)
         for name, g, w in zip(("L", "chi_null", "on", "off"), got, want, strict=True):
             assert g.shape == w.shape, name
             same = (g == w) | (np.isnan(g) & np.isnan(w))
@@ -635,3 +657,124 @@ def test_the_template_search_kernel_is_the_numpy_oracle(monkeypatch: pytest.Monk
                 same = (g == w) | (np.isnan(g) & np.isnan(w))
                 assert bool(same.all()), name
     assert outliers > 0, "no search dropped an outlier: the re-score is not exercised"
+
+
+def _same(got: np.ndarray, want: np.ndarray) -> bool:
+    return bool(((got == want) | (np.isnan(got) & np.isnan(want))).all())
+
+
+@pytest.mark.kernel
+def test_the_fit_kernel_is_the_python_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled gate, seed and fits (plate line, pole circle, IRLS) give exactly 0.4.2's
+    plain-Python fits (tests/core/_naive_extraction.py), on the selections of real searches
+    and on the same candidates with every return selected and seeded random ranges: a
+    second surface, outliers, returns out of the gate."""
+    calls = _template_inputs(monkeypatch, "_fit_targets")
+    monkeypatch.undo()
+    from lidar_ips.core.extraction import _fit_targets
+
+    rng = np.random.default_rng(5)
+    cases = list(calls)
+    for args in calls:
+        sel, gid, xi, t, d = (np.asarray(a) for a in args[:5])
+        # Ranges moved by up to +-3 noise sigmas, a share by a second surface (+-60 mm) or
+        # by far (out of the gate, nearer than the target).
+        jump = rng.choice(
+            [0.0, 60.0, -60.0, -400.0, 400.0], size=d.shape, p=[0.6, 0.1, 0.1, 0.1, 0.1]
+        )
+        moved = d + rng.normal(0.0, 6.0, size=d.shape) + jump
+        cases.append((np.ones_like(sel), gid, xi, t, moved, *args[5:]))
+    assert len(cases) >= 16
+    n_rej = n_near = n_poles = 0
+    for args in cases:
+        got = _fit_targets(*args)  # type: ignore[arg-type]
+        want = naive_fit_targets(*args)  # type: ignore[arg-type]
+        for name, g, w in zip(("fits", "counts"), got, want, strict=True):
+            assert g.shape == w.shape, name
+            assert _same(g, w), (name, g, w)
+        n_near += int(got[1][:, 2].sum())
+        n_rej += int(got[1][:, 4].sum())
+        n_poles += int((np.asarray(args[5])[:, _POLE] > 0).sum())
+    assert n_near > 0, "no return nearer than the gate"
+    assert n_rej > 0, "no fit rejected a return: the seed and IRLS are not exercised"
+    assert n_poles > 0, "no pole fitted"
+
+
+def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tuple[Any, ...]:
+    """``args`` of kernel ``name`` with seeded random changes the searches rarely make."""
+    a = list(args)
+    if name == "_residuals":  # ranges anywhere near the targets and walls
+        a[1] = a[1] + rng.normal(0.0, 80.0, size=a[1].shape)
+    elif name == "_grid_runs":  # shifts off the grid, cells off the job's grid
+        a[2] = a[2] + rng.normal(0.0, 0.5, size=a[2].shape)
+        a[3] = rng.random(a[3].shape) < 0.8
+    elif name == "_scene_checks":  # any evidence, residuals, background sums
+        a[0] = a[0] * rng.uniform(0.0, 2.0, size=a[0].shape)
+        a[2] = rng.normal(0.0, 20.0, size=a[2].shape)
+        a[4] = a[4] + rng.normal(0.0, 100.0, size=a[4].shape)
+    elif name == "_layout":  # grids of any step and size per job
+        job = a[1][:, _JOB].astype(np.intp)
+        n_jobs = int(job.max()) + 1
+        a[1] = a[1].copy()
+        a[1][:, _STEP] = rng.uniform(0.01, 0.2, size=n_jobs)[job]
+        a[1][:, _HALF] = rng.integers(0, 30, size=n_jobs)[job].astype(np.float64)
+    elif name == "_window":  # any heading, windows anywhere (across 0/360), split or not
+        a[3] = float(rng.uniform(0.0, 360.0))
+        b0 = rng.integers(0, 720, size=a[5].shape[0])
+        width = rng.integers(1, 60, size=b0.shape)
+        b1 = b0 + width
+        over = b1 > 720
+        a[5] = np.stack(
+            [b0, np.minimum(b1, 720), np.zeros_like(b0), np.where(over, b1 - 720, 0)], axis=1
+        ).astype(np.intp)
+        a[4] = (b0 + width / 2) / 2.0 + rng.normal(0.0, 1.0, size=b0.shape)
+        a[6] = rng.random(b0.shape) < 0.5
+    else:  # _select: any posterior, best shift, detection and suspicion
+        post = rng.random(a[0].shape) ** 8
+        a[0] = post / post.sum(axis=1, keepdims=True)
+        a[3] = a[3] + rng.normal(0.0, 0.3, size=a[3].shape)
+        a[4] = rng.random(a[4].shape) < 0.5
+        a[5] = rng.random(a[5].shape) < 0.5
+    return tuple(np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x for x in a)
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize(
+    ("name", "oracle"),
+    [
+        ("_window", naive_window),
+        ("_layout", naive_layout),
+        ("_residuals", naive_residuals),
+        ("_grid_runs", naive_grid_runs),
+        ("_scene_checks", naive_scene_checks),
+        ("_select", naive_select),
+    ],
+)
+def test_the_stage_kernels_are_the_numpy_oracles(
+    monkeypatch: pytest.MonkeyPatch, name: str, oracle: Any
+) -> None:
+    """The template's inputs, the scene checks and the selection give exactly 0.4.2's
+    whole-array numpy (tests/core/_naive_extraction.py), on the arguments of real searches
+    and on the same with seeded random changes."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, name)
+    monkeypatch.undo()
+    kernel = getattr(extraction, name)
+    rng = np.random.default_rng(8)
+    cases = calls + [_perturbed(name, c, rng) for c in calls for _ in range(3)]
+    assert len(calls) >= 8
+    flips = 0
+    for args in cases:
+        got = kernel(*args)
+        want = oracle(*args)
+        got, want = (got, want) if isinstance(got, tuple) else ((got,), (want,))
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert g.shape == w.shape, (name, k)
+            assert g.dtype == w.dtype, (name, k)
+            assert _same(np.asarray(g), np.asarray(w)), (name, k)
+        flips += sum(int(np.asarray(g).dtype == np.bool_ and np.asarray(g).any()) for g in got)
+    if name == "_window":
+        assert any(bool(c[6].any()) and bool(c[5][:, 3].any()) for c in cases), "no wrap, split"
+    elif name not in ("_grid_runs", "_layout"):
+        assert flips > 0, "no flag ever set: the branches are not exercised"

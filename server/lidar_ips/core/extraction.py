@@ -49,7 +49,7 @@ Per reference, per revolution (:func:`extract`):
    so, no other target is taken by its predicted location alone that revolution. Strong
    evidence at two distinct shifts is ``ambiguous``; evidence below ``-evidence_min`` says
    the target is not there.
-6. **Fit** (plain Python, a handful of returns per target). Plate: the face line
+6. **Fit** (a kernel, a handful of returns per target). Plate: the face line
    ``o = c + m tau`` in the plate's frame by weighted least squares with a Gaussian prior
    on the slope (orientation near the surveyed ``facing_deg``), so one return already gives
    the line (perpendicular offset along the known normal); IRLS (Huber, hard rejection at
@@ -59,6 +59,14 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
+**The code.** :func:`_prepare` runs stages 1-2 per job (:func:`_predict` per reference in
+plain Python, then the kernel :func:`_window`); :func:`_score` runs stages 3-6 over a batch
+of jobs as a handful of kernels (:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`,
+:func:`_template_search`, :func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`),
+then :func:`_decide` turns their figures into observations and reasons. Every kernel's
+docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
+the numpy and plain-Python code they replaced as the oracles of their unit tests.
+
 **Wide searches.** The first-order shift model holds for a couple of degrees. When ``U``
 exceeds ``search_chunk_deg`` (a loose prior, ``search_scale``) the template runs around
 trial headings ``search_chunk_deg`` apart; per target the detection with the best
@@ -67,9 +75,10 @@ trial headings ``search_chunk_deg`` apart; per target the detection with the bes
 
 **Batches.** :func:`extract_many` scores many extractions at once (a wide search's chunks,
 references searched with their own priors, other nodes' revolutions): their candidates share
-one template pass, since the pass's ~150 numpy operations, not the returns, dominate a
-revolution's cost. Each job keeps its own prefix sums and its own grid of shifts (padded, the
-padding outside the search), so every result is bit for bit what the job gives alone.
+one template pass, since the pass's fixed cost per call (its kernel calls and the Python
+around them), not the returns, dominates a revolution's cost. Each job keeps its own prefix
+sums and its own grid of shifts (padded, the padding outside the search), so every result is
+bit for bit what the job gives alone.
 :func:`serve` runs computations that yield extraction requests (the engine's revolutions) and
 serves each round of their requests with one :func:`extract_many` call.
 
@@ -107,6 +116,7 @@ centre is kept. Input must be at most one revolution.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -565,8 +575,8 @@ class _Prep(NamedTuple):
 
 def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
     """:func:`_run` for several jobs at once (chunks of a wide search, references with their
-    own priors, other nodes' revolutions): the template's numpy work is done once over all
-    their candidates, since its per-call cost, not the returns, dominates a revolution.
+    own priors, other nodes' revolutions): the template's kernels run once over all their
+    candidates, since their per-call cost, not the returns, dominates a revolution.
     Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
     raws: list[_Raw] = []
     preps: list[_Prep] = []
@@ -585,39 +595,75 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
     t_all, a_all, d_all, rmap, prior, search_scale, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
+    raw = _blank_raw(refs)
+    if not refs or t_all.size == 0:
+        for i in range(len(refs)):
+            raw.reason[i] = RejectReason.TOO_FEW_SAMPLES
+            raw.detail[i] = "no returns in the search window"
+        return raw, None
+    h = pri[0].heading_deg
+    rows, cand, split = _predict(raw, rmap, pri, h, float(a_all[0]), cfg, search_scale, chunk)
+    nc = len(cand)
+    if nc == 0:
+        return raw, None
+    # ---- 2. windows: the returns whose room bearing (at heading h) lies in a candidate's
+    # bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and bearing
+    rate = _rotation_rate(t_all, a_all)
+    pieces = _intc([_bin_pieces(r, cfg.context_deg) for r in rows])
+    is_split = np.zeros(nc, dtype=np.bool_)
+    is_split[split] = True
+    beta = _f64c([r[_BETA] for r in rows])
+    gid, xi, t, d, counts = _window(
+        _f64c(t_all), _f64c(a_all), _f64c(d_all), h, beta, pieces, is_split, rate
+    )
+    for c, n_c in enumerate(counts.tolist()):
+        if n_c == 0:
+            raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
+            raw.detail[cand[c]] = "no returns in the search window"
+    if gid.shape[0] == 0:
+        return raw, None
+    step, n_half = _grid(max(r[_U] for r in rows), cfg)
+    d_off = chunk[0] if chunk is not None else 0.0
     coupled = isinstance(prior, PosePrior)
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+
+
+def _blank_raw(refs: list[int]) -> _Raw:
+    """A raw for ``refs`` with nothing found yet."""
     n = len(refs)
     nan = math.nan
-    used = [False] * n
-    reason: list[RejectReason | None] = [None] * n
-    detail = [""] * n
-    evidence = [nan] * n
-    out_range, out_angle, out_t = [nan] * n, [nan] * n, [nan] * n
-    out_sigma, out_sig_a, out_rms = [nan] * n, [nan] * n, [nan] * n
-    out_n = [0] * n
-    out_score, out_delta = [-math.inf] * n, [nan] * n
-    raw = _Raw(
-        refs, used, reason, detail, evidence, out_range, out_angle, out_t,
-        out_sigma, out_sig_a, out_n, out_rms, out_score, out_delta, [nan] * n, [nan] * n,
+    return _Raw(
+        refs, [False] * n, [None] * n, [""] * n, [nan] * n, [nan] * n, [nan] * n, [nan] * n,
+        [nan] * n, [nan] * n, [0] * n, [nan] * n, [-math.inf] * n, [nan] * n, [nan] * n,
+        [nan] * n,
     )  # fmt: skip
-    d_off = chunk[0] if chunk is not None else 0.0
-    if n == 0 or t_all.size == 0:
-        for i in range(n):
-            reason[i] = RejectReason.TOO_FEW_SAMPLES
-            detail[i] = "no returns in the search window"
-        return raw, None
 
-    # ---- 1. prediction, per reference (scalar maths: faster than numpy for 3-4 targets)
+
+def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
+    raw: _Raw,
+    rmap: ReferenceMap,
+    pri: list[PosePrior],
+    h: float,
+    a_first: float,
+    cfg: ExtractionConfig,
+    search_scale: float,
+    chunk: tuple[float, float] | None,
+) -> tuple[list[list[float]], list[int], list[int]]:
+    """Stage 1, per reference (scalar maths: faster than numpy for 3-4 targets): the
+    candidates' parameter rows (columns ``_D`` ...  ``_LAMW``), the position in ``refs`` of
+    each, and the candidates whose window holds the revolution boundary (X2 angle
+    ``a_first``, deg). References not visible get their reason in ``raw``. Bearings are
+    moved to the heading ``h`` the returns are binned at (see :func:`_run`)."""
     k_sig = cfg.gate_sigmas
-    h = pri[0].heading_deg
     cos_max = math.cos(math.radians(cfg.max_incidence_deg))
-    a_first = float(a_all[0])
+    nan = math.nan
+    reason, detail = raw.reason, raw.detail
     last: PosePrior | None = None
     ref_rows = rmap.rows
     rows: list[list[float]] = []
     cand: list[int] = []  # position in ``refs`` of each candidate row
     split: list[int] = []  # candidate rows whose window holds the revolution boundary
-    for pos, i in enumerate(refs):
+    for pos, i in enumerate(raw.refs):
         p = pri[pos]
         if p is not last:
             last = p
@@ -639,30 +685,16 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
         D = max(math.hypot(dx, dy), 1e-6)
         beta = math.degrees(math.atan2(dy, dx))
         if is_pole:
-            half = math.degrees(math.asin(min(R / D, 1.0)))
-            e_lo, e_hi = -half, half
-            nu, cos_nu, cos_a = 180.0, -1.0, 1.0
-            m = math.degrees(cfg.edge_margin_mm / D)
-            # rho(X) ~ D - R + a X^2 near the centre: a = (D^2 / R - D) / 2 (mm / rad^2).
-            curv = (D * D / R - D) / 2.0
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, cfg.edge_margin_mm)
         else:
-            curv = 0.0
-            if math.isnan(f):
-                f = beta + 180.0
-            nu = _wrap180f(f - beta)  # face normal relative to the line of sight
-            cos_nu = math.cos(math.radians(nu))
-            cos_a = -cos_nu  # cos(incidence)
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
+                dx, dy, D, beta, f, hw, cfg.edge_margin_mm
+            )
             if cos_a < cos_max:
                 reason[pos] = RejectReason.NOT_VISIBLE
                 inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
                 detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
                 continue
-            fr = math.radians(f)
-            tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
-            x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
-            x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
-            e_lo, e_hi = min(x1, x2), max(x1, x2)
-            m = math.degrees(cfg.edge_margin_mm * cos_a / D)
         surface = D - R
         if surface > cfg.max_range_mm or surface < cfg.min_range_mm:
             reason[pos] = RejectReason.NOT_VISIBLE
@@ -696,91 +728,160 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
         if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
             split.append(len(cand))
         cand.append(pos)
-    nc = len(cand)
-    if nc == 0:
-        return raw, None
-    Pm = np.array(rows, dtype=np.float64)
+    return rows, cand, split
 
-    # ---- 2. windows: a bin table over room bearing (0.5 deg bins), wrap-safe at 0/360
-    phi = (h - a_all) % 360.0  # room bearing of each return at the prior heading
-    bins = (phi * _BIN_PER_DEG).astype(np.intp)
-    tables: list[npt.NDArray[np.intp]] = []
-    spans: list[list[tuple[int, int]]] = []  # occupied bin ranges per table
-    for c in range(nc):
-        row = rows[c]
-        ctx = row[_U] + cfg.context_deg
-        b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
-        b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
-        if b1 - b0 >= _N_BINS:
-            pieces = [(0, _N_BINS)]
-        else:
-            b0 %= _N_BINS
-            b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
-            pieces = [(b0, b1)] if b1 <= _N_BINS else [(b0, _N_BINS), (0, b1 - _N_BINS)]
-        free = (
-            k
-            for k, occupied in enumerate(spans)
-            if all(q1 <= p0 or q0 >= p1 for p0, p1 in pieces for q0, q1 in occupied)
-        )
-        layer = next(free, len(tables))
-        if layer == len(tables):  # overlaps every table so far (two targets at similar bearings)
-            tables.append(np.full(_N_BINS + 1, -1, dtype=np.intp))
-            spans.append([])
-        for p0, p1 in pieces:
-            tables[layer][p0:p1] = c
-        spans[layer].extend(pieces)
-    for table in tables:
-        table[_N_BINS] = table[0]  # phi rounded up to exactly 360
-    ok = d_all > 0
-    if len(tables) == 1:
-        gid_all = tables[0][bins]
-        idx = np.flatnonzero((gid_all >= 0) & ok)
-        gid = gid_all[idx]
-    else:
-        parts = [(np.flatnonzero((tb[bins] >= 0) & ok), tb) for tb in tables]
-        idx = np.concatenate([p for p, _ in parts])
-        gid = np.concatenate([tb[bins[p]] for p, tb in parts])
-    xi = phi[idx] - Pm[gid, _BETA]
-    xi = (xi + 180.0) % 360.0 - 180.0  # offset from the predicted centre bearing, deg
-    key = gid * 1000.0 + xi
-    order = key.argsort(kind="stable")
-    idx, gid, xi, key = idx[order], gid[order], xi[order], key[order]
 
-    # Rotation rate: X2 angles grow with time; 500 samples per revolution at 6 Hz.
+_Extent = tuple[float, float, float, float, float, float, float]
+"""A target seen from the node: its edges' bearings ``e_lo``, ``e_hi`` from the line of
+sight (deg), its face normal relative to the line of sight ``nu`` (deg), ``cos nu``, the
+cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / rad^2)."""
+
+
+def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
+    """A pole of radius ``R`` at range ``D`` (mm): edges at ``+-asin(R / D)``; near the
+    centre ``rho(X) ~ D - R + a X^2`` with ``a = (D^2 / R - D) / 2``."""
+    half = math.degrees(math.asin(min(R / D, 1.0)))
+    return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
+
+
+def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
+    dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
+) -> _Extent:
+    """A plate of half width ``hw`` (mm) whose centre lies at ``(dx, dy)`` (mm, room frame,
+    from the node; range ``D``, bearing ``beta`` deg), facing ``facing`` deg (NaN: the
+    node): its edges' bearings, and the margin shrunk by the incidence."""
+    if math.isnan(facing):
+        facing = beta + 180.0
+    nu = _wrap180f(facing - beta)
+    cos_nu = math.cos(math.radians(nu))
+    cos_a = -cos_nu  # cos(incidence)
+    fr = math.radians(facing)
+    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
+    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    m = math.degrees(margin_mm * cos_a / D)
+    return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
+
+
+def _rotation_rate(t_all: F64, a_all: F64) -> float:
+    """The X2's rotation rate (deg/s) over a revolution: X2 angles grow with time (500
+    samples per revolution at 6 Hz); the nominal rate when it is too short to tell."""
     span_t = float(t_all[-1] - t_all[0])
-    rate = NOMINAL_RATE_DEG_S
     if t_all.size > 100 and span_t > 0:
-        r_meas = ((float(a_all[-1]) - a_first) % 360.0) / span_t
+        r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
         if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
-            rate = r_meas
-    t = t_all[idx]
-    if split:
-        # A window holding the revolution boundary has returns from both ends of the
-        # revolution, 1/f apart: keep the sweep of the return nearest the predicted centre.
-        keep = np.ones(idx.shape[0], dtype=np.bool_)
-        tc0 = t + xi / rate
-        for c in split:
-            mine = np.flatnonzero(gid == c)
-            if mine.size:
-                ref_t = tc0[mine[np.argmin(np.abs(xi[mine]))]]
-                keep[mine] = np.abs(tc0[mine] - ref_t) < 0.25 * 360.0 / rate
-        idx, gid, xi, key, t = idx[keep], gid[keep], xi[keep], key[keep], t[keep]
-    d = d_all[idx]
-    counts_l = np.bincount(gid, minlength=nc).tolist()
-    for c in range(nc):
-        if counts_l[c] == 0:
-            reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
-            detail[cand[c]] = "no returns in the search window"
-    if idx.shape[0] == 0:
-        return raw, None
-    # The grid of heading corrections: over the widest window of the job.
-    Umax = max(r[_U] for r in rows)
+            return r_meas
+    return NOMINAL_RATE_DEG_S
+
+
+def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
+    """The 0.5-degree bins of room bearing a candidate's window covers: its extent widened
+    by the search ``U`` and ``context_deg`` each side, as one or two ranges ``[b0, b1)`` of
+    bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the second empty otherwise)."""
+    ctx = row[_U] + context_deg
+    b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
+    b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    if b1 - b0 >= _N_BINS:
+        return 0, _N_BINS, 0, 0
+    b0 %= _N_BINS
+    b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
+    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+
+
+def _grid(u_max: float, cfg: ExtractionConfig) -> tuple[float, int]:
+    """The job's grid of heading corrections over its widest window ``u_max`` (deg): the
+    step (deg) and the cells each side of 0 (at most ``max_grid`` cells in all)."""
     step = cfg.grid_step_deg
-    n_half = 0 if Umax < step / 2 else math.ceil(Umax / step)
+    n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
     if 2 * n_half + 1 > cfg.max_grid:
         n_half = (cfg.max_grid - 1) // 2
-        step = Umax / n_half
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+        step = u_max / n_half
+    return step, n_half
+
+
+@kernel
+def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    h: float,
+    beta: F64,
+    pieces: npt.NDArray[np.intp],
+    split: BOOL,
+    rate: float,
+) -> tuple[npt.NDArray[np.intp], F64, F64, F64, npt.NDArray[np.intp]]:
+    """Stage 2: each candidate's returns, sorted by candidate and bearing.
+
+    ``t_all``, ``a_all``, ``d_all`` (m,) the revolution (s, X2 angle deg clockwise, mm; 0 =
+    no return); ``h`` deg the heading the returns are binned at; ``beta`` (nc,) deg each
+    candidate's predicted centre bearing (room frame, at ``h``); ``pieces`` (nc, 4) its bins
+    ``[b0, b1)`` and ``[b2, b3)`` (see :func:`_bin_pieces`); ``split`` (nc,) its window
+    holds the revolution boundary; ``rate`` deg/s the rotation rate.
+
+    A return at X2 angle ``a`` lies at room bearing ``phi = (h - a) mod 360``, in bin
+    ``floor(2 phi)`` (bin 720, phi rounded up to 360, is bin 0), at ``xi = phi - beta``
+    (wrapped to [-180, 180)) from the candidate's centre. A window holding the revolution
+    boundary has returns from both ends of the revolution, 1/f apart: only those within a
+    quarter turn of the return nearest the centre are kept, by their time at the centre
+    ``t + xi / rate``. Returns ``gid``, ``xi`` (deg), ``t`` (s), ``d`` (mm) (K,) sorted by
+    ``1000 gid + xi`` (stable), and the returns per candidate (nc,).
+    """
+    m = a_all.shape[0]
+    nc = beta.shape[0]
+    phi = np.empty(m)
+    bins = np.empty(m, np.intp)
+    for i in range(m):
+        phi[i] = (h - a_all[i]) % 360.0
+        b = int(phi[i] * 2.0)
+        bins[i] = 0 if b == 720 else b
+    idx = np.empty(m * nc, np.intp)
+    gid = np.empty(m * nc, np.intp)
+    xi = np.empty(m * nc)
+    key = np.empty(m * nc)
+    n = 0
+    for c in range(nc):
+        for i in range(m):
+            b = bins[i]
+            if d_all[i] > 0 and (
+                (pieces[c, 0] <= b < pieces[c, 1]) or (pieces[c, 2] <= b < pieces[c, 3])
+            ):
+                x = phi[i] - beta[c]
+                x = (x + 180.0) % 360.0 - 180.0
+                idx[n] = i
+                gid[n] = c
+                xi[n] = x
+                key[n] = c * 1000.0 + x
+                n += 1
+    order = np.argsort(key[:n], kind="mergesort")
+    gid_s = np.empty(n, np.intp)
+    xi_s = np.empty(n)
+    t_s = np.empty(n)
+    d_s = np.empty(n)
+    counts = np.zeros(nc, np.intp)
+    kept = 0
+    k = 0
+    while k < n:
+        c = gid[order[k]]
+        end = k
+        while end < n and gid[order[end]] == c:
+            end += 1
+        near = k  # the return nearest the centre (the first, in sorted order, of equals)
+        for j in range(k + 1, end):
+            if abs(xi[order[j]]) < abs(xi[order[near]]):
+                near = j
+        ref_t = t_all[idx[order[near]]] + xi[order[near]] / rate
+        for j in range(k, end):
+            o = order[j]
+            if split[c] and not abs(t_all[idx[o]] + xi[o] / rate - ref_t) < 0.25 * 360.0 / rate:
+                continue
+            gid_s[kept] = c
+            xi_s[kept] = xi[o]
+            t_s[kept] = t_all[idx[o]]
+            d_s[kept] = d_all[idx[o]]
+            counts[c] += 1
+            kept += 1
+        k = end
+    return gid_s[:kept], xi_s[:kept], t_s[:kept], d_s[:kept], counts
 
 
 @kernel
@@ -805,7 +906,7 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     mu_t: F64,
     nowall: BOOL,
     figures: F64,
-) -> tuple[F64, F64, F64, F64]:
+) -> tuple[F64, F64, F64]:
     """Stage 3's template score of every candidate at every heading shift, by prefix sums.
 
     The K returns (all jobs', sorted by candidate then bearing ``xi``) carry ``w`` (K,) 1 /
@@ -830,8 +931,8 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     (band returns)``. "No target" (``chi_null``): every return on the wall, whose offset and
     rotation are free (a 2x2 least squares, closed form). Without a wall behind (``nowall``)
     the background costs ``background_cost`` per return. ``figures``: T^2, band_penalty,
-    background_cost, any_nowall. Returns ``L`` (nc, G), ``chi_null`` (nc,), and the core
-    and background sums (nc, G, 15).
+    background_cost, any_nowall. Returns ``L`` (nc, G), ``chi_null`` (nc,), and the prefix
+    sums ``M`` (rows, 15) (:func:`_sums_at` takes the core and background sums at a cell).
     """
     K = w.shape[0]
     nc, G = dr.shape
@@ -869,9 +970,9 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
                 M[r, q] += M[r - 1, q]
     L = np.empty((nc, G))
     chi_null = np.empty(nc)
-    on = np.empty((nc, G, 15))
-    off = np.empty((nc, G, 15))
     tot = np.empty(15)
+    on = np.empty(15)
+    off = np.empty(15)
     for c in range(nc):
         for q in range(15):
             tot[q] = M[tot_hi[c], q] - M[tot_lo[c], q]
@@ -895,25 +996,52 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
             r1 = run_at[c, 1, g]
             r2 = run_at[c, 2, g]
             r3 = run_at[c, 3, g]
-            for q in range(15):
-                on[c, g, q] = M[r1, q] - M[r0, q]
-                off[c, g, q] = tot[q] - (M[r3, q] - M[r2, q])
+            # The core's target sums (columns 0-7) and the background's wall sums (7-14).
+            for q in range(8):
+                on[q] = M[r1, q] - M[r0, q]
+            for q in range(7, 15):
+                off[q] = tot[q] - (M[r3, q] - M[r2, q])
             d1 = dr[c, g]
             d2 = dr2[c, g]
             mu = mu_t[c, g]
             lt = lam_t[c]
-            sv = on[c, g, 1] - d1 * on[c, g, 4] + lt * mu
-            svv = on[c, g, 2] - 2.0 * d1 * on[c, g, 6] + d2 * on[c, g, 5] + lt * mu * mu
-            chi_on = svv - sv * sv / (on[c, g, 0] + lt) + T2 * on[c, g, 3]
+            sv = on[1] - d1 * on[4] + lt * mu
+            svv = on[2] - 2.0 * d1 * on[6] + d2 * on[5] + lt * mu * mu
+            chi_on = svv - sv * sv / (on[0] + lt) + T2 * on[3]
             if any_nowall and nowall[c]:
-                chi_off = background_cost * off[c, g, 7]
+                chi_off = background_cost * off[7]
             else:
-                sv = off[c, g, 9] - d1 * off[c, g, 12]
-                svv = off[c, g, 10] - 2.0 * d1 * off[c, g, 14] + d2 * off[c, g, 13]
-                chi_off = svv - sv * sv / (off[c, g, 8] + lam_w[c]) + T2 * off[c, g, 11]
-            band = (M[r3, 7] - M[r2, 7]) - on[c, g, 7]
+                sv = off[9] - d1 * off[12]
+                svv = off[10] - 2.0 * d1 * off[14] + d2 * off[13]
+                chi_off = svv - sv * sv / (off[8] + lam_w[c]) + T2 * off[11]
+            band = (M[r3, 7] - M[r2, 7]) - on[7]
             L[c, g] = chi_on + chi_off + band_penalty * band
-    return L, chi_null, on, off
+    return L, chi_null, M
+
+
+@kernel
+def _sums_at(
+    M: F64, run_at: npt.NDArray[np.intp], tot_lo: npt.NDArray[np.intp],
+    tot_hi: npt.NDArray[np.intp], jstar: npt.NDArray[np.intp],
+) -> tuple[F64, F64]:  # fmt: skip
+    """The core's and the background's 15 sums (nc, 15) each at each candidate's cell
+    ``jstar`` (nc,), from :func:`_template_pass`'s prefix sums ``M`` and runs: the core is
+    rows ``run_at[c, 1]`` minus ``run_at[c, 0]``, the background all the candidate's
+    returns (``tot_hi`` minus ``tot_lo``) minus core and band (``run_at[c, 3]`` minus
+    ``run_at[c, 2]``)."""
+    nc = jstar.shape[0]
+    on = np.empty((nc, 15))
+    off = np.empty((nc, 15))
+    for c in range(nc):
+        j = jstar[c]
+        r0 = run_at[c, 0, j]
+        r1 = run_at[c, 1, j]
+        r2 = run_at[c, 2, j]
+        r3 = run_at[c, 3, j]
+        for q in range(15):
+            on[c, q] = M[r1, q] - M[r0, q]
+            off[c, q] = (M[tot_hi[c], q] - M[tot_lo[c], q]) - (M[r3, q] - M[r2, q])
+    return on, off
 
 
 @kernel
@@ -990,7 +1118,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
     nc, G = delta.shape
     K = xi.shape[0]
     trunc = search_figures[0]
-    L, chi_null, on, off = _template_pass(
+    L, chi_null, M = _template_pass(
         w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo, tot_hi,
         dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
     )  # fmt: skip
@@ -1002,14 +1130,13 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
         jstar[c] = _argmax(logp[c])
     c_t = np.empty(nc)
     c_w = np.empty(nc)
+    on_j, off_j = _sums_at(M, run_at, tot_lo, tot_hi, jstar)
     for c in range(nc):
         j = jstar[c]
         drs = dr[c, j]
         lt = Pm[c, _LAMT]
-        c_t[c] = (on[c, j, 1] - drs * on[c, j, 4] + lt * Pm[c, _CURV] * drs * drs) / (
-            on[c, j, 0] + lt
-        )
-        c_w[c] = (off[c, j, 9] - drs * off[c, j, 12]) / (off[c, j, 8] + Pm[c, _LAMW])
+        c_t[c] = (on_j[c, 1] - drs * on_j[c, 4] + lt * Pm[c, _CURV] * drs * drs) / (on_j[c, 0] + lt)
+        c_w[c] = (off_j[c, 9] - drs * off_j[c, 12]) / (off_j[c, 8] + Pm[c, _LAMW])
     gt2 = gt.copy()
     gw2 = gw.copy()
     any_bad = False
@@ -1030,7 +1157,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
             gw2[i] = False
             any_bad = True
     if any_bad:
-        L, chi_null, on, off = _template_pass(
+        L, chi_null, M = _template_pass(
             w, gt2, gw2, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
             tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, figures,
         )  # fmt: skip
@@ -1038,8 +1165,7 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
             for g in range(G):
                 logp[c, g] = -np.inf if beyond[c, g] else -0.5 * (L[c, g] + prior_pen[c, g])
             jstar[c] = _argmax(logp[c])
-    on_j = np.empty((nc, 15))
-    off_j = np.empty((nc, 15))
+        on_j, off_j = _sums_at(M, run_at, tot_lo, tot_hi, jstar)
     ev = np.empty(nc)
     lbest = np.empty(nc)
     post = np.empty((nc, G))
@@ -1049,9 +1175,6 @@ def _template_search(  # noqa: PLR0917 - a kernel's arguments are positional (nu
     second = np.empty(nc)
     for c in range(nc):
         j = jstar[c]
-        for q in range(15):
-            on_j[c, q] = on[c, j, q]
-            off_j[c, q] = off[c, j, q]
         lbest[c] = logp[c, j]
         ev[c] = chi_null[c] - L[c, j]
         total = 0.0
@@ -1103,7 +1226,7 @@ def _warm_template_pass() -> None:
     gates = _boolc(np.ones(K, dtype=np.bool_))
     run_at = _intc(np.tile(np.array([0, 2, 0, 4])[None, :, None], (nc, 1, G)))
     dr = _f64c(np.tile(np.radians([-1.0, 0.0, 1.0]), (nc, 1)))
-    L, chi_null, _, _ = _template_pass(
+    L, chi_null, _ = _template_pass(
         ones, gates, gates, ones, ones, ones, ones, _intc(np.arange(1, K + 1)),
         _intc([0]), _intc([K + 1]), run_at, _intc([0, 0]), _intc([K, K]), dr, dr * dr,
         _f64c([1.0, 1.0]), _f64c([1.0, 1.0]), _f64c(np.zeros((nc, G))),
@@ -1128,17 +1251,797 @@ def _warm_template_pass() -> None:
         raise AssertionError("template search warm-up: unexpected result")
 
 
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
-    k_sig = cfg.gate_sigmas
-    # Candidates of all jobs in one table (job j's candidate c is row first[j] + c), with
-    # the job's own figures in extra columns; each job keeps its own grid, padded to the
-    # longest one with cells outside the search.
+@kernel
+def _irls_weight(z: float, w: float, rej: float, hub: float) -> float:
+    """The IRLS weight of a return of standardised residual ``z`` (dimensionless) whose
+    weight was ``w``: 0 when it is out (``w = 0``) or beyond ``rej`` sigma (hard rejection),
+    else Huber's ``min(1, hub / |z|)``."""
+    if w == 0.0 or abs(z) > rej:
+        return 0.0
+    return min(1.0, hub / max(abs(z), 1e-12))
+
+
+@kernel
+def _fit_stats(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    wts: F64, z: F64, scale: F64, tc: F64, var: float, var_turn: float, to_range: float
+) -> tuple[float, float, float, float, int]:
+    """A fit's figures from its n returns' robust weights ``wts``, standardised residuals
+    ``z`` (dimensionless), noise ``scale`` (mm, along the fit's residual) and centre times
+    ``tc`` (s): the variances ``var`` (range, mm^2) and ``var_turn`` (rad^2) inflated by
+    ``max(1, chi2 / dof)`` (``chi2 = sum w z^2``, ``dof = sum w - 2``) when ``dof > 0.5``;
+    the weighted RMS residual ``to_range sqrt(sum w (z scale)^2 / sum w)`` (mm along the
+    beam); the mean time of the used returns. Returns var, var_turn, rms, t, n used."""
+    n = wts.shape[0]
+    neff = 0.0
+    chi2 = 0.0
+    ss = 0.0
+    t_sum = 0.0
+    n_used = 0
+    for j in range(n):
+        neff += wts[j]
+        chi2 += wts[j] * z[j] * z[j]
+        zs = z[j] * scale[j]
+        ss += wts[j] * (zs * zs)
+        if wts[j] > 0:
+            n_used += 1
+            t_sum += tc[j]
+    dof = neff - 2.0
+    if dof > 0.5:
+        var *= max(1.0, chi2 / dof)
+        var_turn *= max(1.0, chi2 / dof)
+    rms = to_range * math.sqrt(ss / max(neff, 1e-12))
+    return var, var_turn, rms, t_sum / max(n_used, 1), n_used
+
+
+@kernel
+def _fit_plate(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sig: F64,
+    dd: F64,
+    X: F64,
+    tc: F64,
+    wts: F64,
+    D: float,
+    nu: float,
+    cos_a: float,
+    sig_m2: float,
+    rej: float,
+    hub: float,
+    iters: int,
+    out: F64,
+) -> int:
+    """Face line ``o = c + m tau`` of a plate through its n returns, into ``out`` (see
+    :func:`_fit_targets`); returns the number of returns used.
+
+    Returns: noise ``sig`` (mm), range ``dd`` (mm), beam angle ``X`` (rad) from the
+    corrected centre bearing, centre times ``tc`` (s), start weights ``wts`` (changed in
+    place). Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor
+    frame (mm), ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted
+    least squares with the slope prior ``m ~ N(0, sig_m2)``, the 2x2 normal equations solved
+    in closed form::
+
+        [S_w + 0       S_wt          ] [c]   [S_wo ]
+        [S_wt          S_wtt + 1/sig_m2] [m] = [S_wto]
+
+    (IRLS: Huber weights, hard rejection, at most ``iters`` passes); the line of sight (1, 0)
+    meets the line at ``D + c / (cos nu + m sin nu)``. The face's turn from the returns
+    alone (the prior's information removed) is ``-atan(m_d)``, its variance the slope's
+    (``S_w / det``) through d atan.
+    """
+    n = sig.shape[0]
+    cnu = math.cos(nu)
+    snu = math.sin(nu)
+    o = np.empty(n)
+    tau = np.empty(n)
+    so = np.empty(n)
+    z = np.zeros(n)
+    for j in range(n):
+        px = dd[j] * math.cos(X[j]) - D
+        py = dd[j] * math.sin(X[j])
+        o[j] = px * cnu + py * snu
+        tau[j] = py * cnu - px * snu
+        so[j] = sig[j] * cos_a if sig[j] * cos_a > 1e-3 else 1e-3
+    c = 0.0
+    m = 0.0
+    h11 = h12 = h22 = b1 = b2 = 0.0
+    det = math.inf
+    for it in range(iters):
+        h11 = h12 = h22 = b1 = b2 = 0.0
+        for j in range(n):
+            if wts[j] != 0.0:
+                ww = wts[j] / (so[j] * so[j])
+                h11 += ww
+                h12 += ww * tau[j]
+                h22 += ww * tau[j] * tau[j]
+                b1 += ww * o[j]
+                b2 += ww * tau[j] * o[j]
+        h22 += 1.0 / sig_m2
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            _fit_failed(out)
+            return 0
+        c = (h22 * b1 - h12 * b2) / det
+        m = (h11 * b2 - h12 * b1) / det
+        large = False
+        for j in range(n):
+            z[j] = (o[j] - c - m * tau[j]) / so[j]
+            if wts[j] != 0.0 and abs(z[j]) > rej:
+                large = True
+        if it == iters - 1 or not large:
+            break
+        for j in range(n):
+            wts[j] = _irls_weight(z[j], wts[j], rej, hub)
+    den = cnu + m * snu
+    h22d = h22 - 1.0 / sig_m2
+    det_d = h11 * h22d - h12 * h12
+    turn, var_turn = 0.0, -1.0
+    if det_d > 1e-12 * h11 * h22d:
+        m_d = (h11 * b2 - h12 * b1) / det_d
+        g = 1.0 / (1.0 + m_d * m_d)
+        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
+    var, var_turn, rms, t, n_used = _fit_stats(
+        wts, z, so, tc, h22 / det / (den * den), var_turn, 1.0 / cos_a
+    )
+    out[0] = D + c / den
+    out[1] = var
+    out[2] = math.nan
+    out[3] = 0.0
+    out[4] = rms
+    out[5] = t
+    out[6] = turn
+    out[7] = var_turn
+    return n_used
+
+
+@kernel
+def _fit_pole(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sig: F64,
+    dd: F64,
+    X: F64,
+    tc: F64,
+    wts: F64,
+    D0: float,
+    R: float,
+    sig_psi: float,
+    rej: float,
+    hub: float,
+    iters: int,
+    out: F64,
+) -> int:
+    """Circle of radius ``R`` (mm) through a pole's n returns, into ``out`` (see
+    :func:`_fit_targets`); returns the number of returns used. Arguments as
+    :func:`_fit_plate`'s.
+
+    Centre ``(Dc, psi)`` (mm, rad) in polar form of the corrected sensor frame, started at
+    ``(D0, 0)``. Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``,
+    ``th = X - psi``, with the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior (the
+    2x2 step in closed form); IRLS weights as for plates, at most ``iters + 1`` steps, done
+    when the range moves less than 0.05 mm. The bearing's std is ``sqrt(H11 / det)``.
+    """
+    n = sig.shape[0]
+    Dc = D0
+    psi = 0.0
+    sig_psi = max(sig_psi, 1e-6)
+    lam = 1.0 / (sig_psi * sig_psi)
+    h11 = h12 = h22 = 0.0
+    det = math.inf
+    r = np.empty(n)
+    z = np.zeros(n)
+    q_min = (0.1 * R) * (0.1 * R)
+    for it in range(iters + 1):
+        h11 = h12 = h22 = g1 = g2 = 0.0
+        for j in range(n):
+            th = X[j] - psi
+            sth = math.sin(th)
+            cth = math.cos(th)
+            ds = Dc * sth
+            q = math.sqrt(max(R * R - ds * ds, q_min))
+            r[j] = dd[j] - (Dc * cth - q)
+            if wts[j] != 0.0:
+                jd = cth + Dc * sth * sth / q  # d rho / d Dc
+                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
+                ww = wts[j] / (sig[j] * sig[j])
+                h11 += ww * jd * jd
+                h12 += ww * jd * jp
+                h22 += ww * jp * jp
+                g1 += ww * jd * r[j]
+                g2 += ww * jp * r[j]
+        h22 += lam
+        g2 -= lam * psi
+        det = h11 * h22 - h12 * h12
+        if det <= 0:
+            _fit_failed(out)
+            return 0
+        d1 = (h22 * g1 - h12 * g2) / det
+        d2 = (h11 * g2 - h12 * g1) / det
+        Dc += d1
+        psi += d2
+        large = False
+        for j in range(n):
+            z[j] = r[j] / sig[j]
+            if wts[j] != 0.0 and abs(z[j]) > rej:
+                large = True
+        if it < iters and large:
+            for j in range(n):
+                wts[j] = _irls_weight(z[j], wts[j], rej, hub)
+        elif abs(d1) < 0.05:
+            break
+    var, _, rms, t, n_used = _fit_stats(wts, z, sig, tc, h22 / det, -1.0, 1.0)
+    out[0] = Dc
+    out[1] = var
+    out[2] = math.degrees(math.sqrt(h11 / det))
+    out[3] = psi
+    out[4] = rms
+    out[5] = t
+    out[6] = 0.0
+    out[7] = -1.0
+    return n_used
+
+
+@kernel
+def _fit_failed(out: F64) -> None:
+    """A fit whose normal matrix is singular: no range, infinite variance."""
+    out[0] = math.nan
+    out[1] = math.inf
+    out[2] = math.nan
+    out[3] = 0.0
+    out[4] = math.nan
+    out[5] = math.nan
+    out[6] = 0.0
+    out[7] = -1.0
+
+
+@kernel
+def _fit_targets(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    sel: BOOL,
+    gid: npt.NDArray[np.intp],
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    d_hat: F64,
+    s_hat: F64,
+    fit_figures: F64,
+) -> tuple[F64, npt.NDArray[np.intp]]:
+    """Stage 6: gate, seed and fit each candidate's selected returns.
+
+    ``sel`` (K,) the selected returns, ``gid`` (K,) their candidates (sorted), ``xi`` (K,)
+    deg bearing from the predicted centre, ``t`` (K,) s, ``d`` (K,) mm; ``Pm`` (nc, _NPAR)
+    the candidates' rows, ``d_hat``, ``s_hat`` (nc,) deg the template's posterior mean and
+    std of the heading correction. ``fit_figures``: gate_sigmas k, noise_k_mm_per_m2,
+    noise_sigma0^2 + surface_sigma^2 (mm^2), min_samples_plate, min_samples_pole, the slope
+    prior's variance ``tan(facing_sigma)^2``, reject_sigmas, huber_k, irls_iterations, the
+    X2's sample rate (Hz).
+
+    Per return: its noise ``sigma(d) = sqrt((k_n d_m^2)^2 + s0^2 + surface^2)`` (mm), its
+    beam angle ``X = xi + d_hat`` (rad) from the corrected centre, its residual
+    ``e = d - rho(X)`` to the target (plate: ``rho = D cos nu / cos(X - nu)``; pole:
+    ``rho = D cos X - sqrt(R^2 - D^2 sin^2 X)``) and the time the beam pointed at the centre
+    ``t + (xi + d_hat) / rate``. Returns with ``e < -gate`` (``gate = gate_range + k sigma``)
+    are nearer than the target; those within the gate are fitted (:func:`_fit_plate`,
+    :func:`_fit_pole`) from a mode-seeking seed: when their residuals spread over more than
+    3 sigma, the return with most others within 3 sigma of it (ties: nearest the centre)
+    starts the fit, and only returns within 3 sigma of it count. The pole fit starts at
+    ``D + mean(e)`` with the bearing's prior ``max(2 s_hat, 4 b / sqrt(24))`` (``b`` the beam
+    spacing, deg).
+
+    Returns per candidate ``fits`` (nc, 8): range (mm), range variance (mm^2), sigma_angle
+    (deg; poles), psi (rad), rms (mm), t (s), the face's turn (rad, CCW; plates) and its
+    variance (rad^2; -1: not measured), NaN when not fitted; and ``counts`` (nc, 5): returns
+    selected, in the gate, nearer than the gate, used and rejected by the fit.
+    """
+    K = gid.shape[0]
+    nc = Pm.shape[0]
+    k_sig = fit_figures[0]
+    noise_k = fit_figures[1]
+    noise_c = fit_figures[2]
+    rej = fit_figures[6]
+    hub = fit_figures[7]
+    iters = int(fit_figures[8])
+    fits = np.full((nc, 8), np.nan)
+    counts = np.zeros((nc, 5), np.intp)
+    e = np.empty(K)
+    sig = np.empty(K)
+    dd = np.empty(K)
+    X = np.empty(K)
+    tc = np.empty(K)
+    wts = np.empty(K)
+    i = 0
+    for c in range(nc):
+        lo = i
+        while i < K and gid[i] == c:
+            i += 1
+        is_pole = Pm[c, _POLE] > 0
+        D = Pm[c, _D]
+        R = Pm[c, _R]
+        nu = Pm[c, _NUR]
+        rate = Pm[c, _RATE]
+        n = 0
+        n_near = 0
+        n_sel = 0
+        for k in range(lo, i):
+            if not sel[k]:
+                continue
+            n_sel += 1
+            Xk = xi[k] * (math.pi / 180.0) + d_hat[c] * (math.pi / 180.0)
+            if is_pole:
+                sX = D * math.sin(Xk)
+                rho = D * math.cos(Xk) - math.sqrt(max(R * R - sX * sX, 0.0))
+            else:
+                rho = Pm[c, _DCOSNU] / math.cos(Xk - nu)
+            d_m = d[k] * 1e-3
+            nk = noise_k * d_m * d_m
+            s = math.sqrt(nk * nk + noise_c)
+            gk = Pm[c, _GATE] + k_sig * s
+            ek = d[k] - rho
+            if ek < -gk:
+                n_near += 1
+            elif ek <= gk:
+                e[n] = ek
+                sig[n] = s
+                dd[n] = d[k]
+                X[n] = Xk
+                tc[n] = t[k] + (xi[k] + d_hat[c]) / rate
+                n += 1
+        counts[c, 0] = n_sel
+        counts[c, 1] = n
+        counts[c, 2] = n_near
+        need = fit_figures[4] if is_pole else fit_figures[3]
+        if n < need:
+            continue
+        _seed_weights(e[:n], sig[:n], X[:n], wts[:n])
+        if is_pole:
+            e_sum = 0.0
+            w_sum = 0.0
+            for j in range(n):
+                e_sum += e[j] * wts[j]
+                w_sum += wts[j]
+            # The template saw the same returns: a looser prior on the bearing, so the arc
+            # decides where it can (double counting would pull the fit off the returns).
+            beam_floor = rate / fit_figures[9] / math.sqrt(24.0)
+            sig_psi = math.radians(max(2.0 * s_hat[c], 4.0 * beam_floor))
+            n_used = _fit_pole(
+                sig[:n], dd[:n], X[:n], tc[:n], wts[:n], D + e_sum / w_sum, R, sig_psi,
+                rej, hub, iters, fits[c],
+            )  # fmt: skip
+        else:
+            n_used = _fit_plate(
+                sig[:n], dd[:n], X[:n], tc[:n], wts[:n], D, nu, Pm[c, _COSA], fit_figures[5],
+                rej, hub, iters, fits[c],
+            )  # fmt: skip
+        counts[c, 3] = n_used
+        counts[c, 4] = n - n_used
+    return fits, counts
+
+
+@kernel
+def _seed_weights(e: F64, sig: F64, X: F64, wts: F64) -> None:
+    """The fit's start weights ``wts`` (n,) of returns with residuals ``e`` (mm), noise
+    ``sig`` (mm) and beam angles ``X`` (rad): all 1 when the residuals span at most 3 sigma
+    (``sigma`` the smallest); else 1 for the returns within ``3 max(sigma, sigma_seed)`` of
+    the seed, the return with most others within 3 of its sigma (less 1e-3 |X| to prefer
+    the one nearest the centre), 0 for the others (a second surface in the gate)."""
+    n = e.shape[0]
+    e_min = e[0]
+    e_max = e[0]
+    s_min = sig[0]
+    for j in range(1, n):
+        e_min = min(e_min, e[j])
+        e_max = max(e_max, e[j])
+        s_min = min(s_min, sig[j])
+    if e_max - e_min <= 3.0 * s_min:
+        wts[:] = 1.0
+        return
+    best_j = 0
+    best_s = -1.0
+    for j in range(n):
+        score = 0.0
+        for j2 in range(n):
+            if abs(e[j] - e[j2]) <= 3.0 * sig[j]:
+                score += 1.0
+        score -= abs(X[j]) * 1e-3
+        if score > best_s:
+            best_j = j
+            best_s = score
+    e0 = e[best_j]
+    s0 = sig[best_j]
+    for j in range(n):
+        wts[j] = 1.0 if abs(e[j] - e0) <= 3.0 * max(sig[j], s0) else 0.0
+
+
+@warmup_case
+def _warm_fit_targets() -> None:
+    """A plate and a pole of three returns each through the fits (the types :func:`_score`
+    passes)."""
+    Pm = np.zeros((2, _JOB + 1))
+    Pm[:, [_D, _GATE, _COSA, _RATE]] = (1000.0, 100.0, 1.0, 2160.0)
+    Pm[0, [_NUR, _DCOSNU]] = (math.pi, -1000.0)
+    Pm[1, [_POLE, _R]] = (1.0, 30.0)
+    figures = _f64c([3.0, 0.5, 5.0, 1.0, 1.0, 0.0077, 4.0, 1.5, 3.0, X2_SAMPLE_RATE_HZ])
+    fits, counts = _fit_targets(
+        _boolc(np.ones(6, dtype=np.bool_)), _intc([0, 0, 0, 1, 1, 1]),
+        _f64c([-0.5, 0.0, 0.5] * 2), _f64c(np.arange(6) / X2_SAMPLE_RATE_HZ),
+        _f64c([1000.0, 1001.0, 999.0, 970.0, 971.0, 970.5]), _f64c(Pm), _f64c([0.0, 0.0]),
+        _f64c([0.1, 0.1]), figures,
+    )  # fmt: skip
+    if not np.isfinite(fits[:, 0]).all() or counts[:, 3].tolist() != [3, 3]:
+        raise AssertionError("fit warm-up: unexpected result")
+
+
+@kernel
+def _residuals(
+    xi: F64, d: F64, gid: npt.NDArray[np.intp], Pm: F64
+) -> tuple[F64, F64, F64, F64, F64, BOOL, BOOL]:
+    """Stage 3's per-return inputs: each return's residual to its target and to the wall
+    behind, their slopes in the heading shift, its weight and its gates.
+
+    ``xi`` (K,) deg bearing from the candidate's predicted centre, ``d`` (K,) mm range,
+    ``gid`` (K,) candidate, ``Pm`` (nc, _NPAR) the candidates' rows. With ``X = xi`` in rad,
+    the target's range along the beam and its slope ``g = d rho / d xi`` (mm / rad), so that
+    a shift delta changes the residual ``u = d - rho`` to first order by ``-g delta``:
+
+    * plate: ``rho = D cos(nu) / cos(X - nu)``, ``g = rho tan(X - nu)``;
+    * pole: ``rho ~ D - R + a X^2``, ``g = 2 a X`` (exact up to the constant ``a delta^2``,
+      the mean of the offset's prior);
+    * the wall behind: ``rho_w = p_w / cos(X - nu_w)``, ``g_w = rho_w tan(X - nu_w)``.
+
+    Gates allow for the largest shift searched ``U``: target ``|u| <= gate_k + |g| U + a
+    U^2``, wall ``|u_w| <= gate_k + |g_w| U`` (NaN without a wall, and grazing rays, fail;
+    their ``u_w``, ``g_w`` are 0). Weight ``w = 1 / sigma(D)^2`` (1 / mm^2): the target's
+    noise (returns in one window differ by a few %). Returns ``u_t``, ``g_t``, ``u_w``,
+    ``g_w``, ``w`` (K,) and the gates ``gt``, ``gw`` (K,).
+    """
+    K = xi.shape[0]
+    u_t = np.empty(K)
+    g_t = np.empty(K)
+    u_w = np.empty(K)
+    g_w = np.empty(K)
+    w = np.empty(K)
+    gt = np.empty(K, np.bool_)
+    gw = np.empty(K, np.bool_)
+    for i in range(K):
+        c = gid[i]
+        xr = xi[i] * (math.pi / 180.0)
+        curv = Pm[c, _CURV]
+        if Pm[c, _POLE] > 0:
+            u = d[i] - Pm[c, _DMR] - curv * xr * xr
+            g = 2.0 * curv * xr
+        else:
+            a_t = xr - Pm[c, _NUR]
+            rho = Pm[c, _DCOSNU] / math.cos(a_t)
+            u = d[i] - rho
+            g = rho * math.tan(a_t)
+        a_w = xr - Pm[c, _NUWR]
+        rho_w = Pm[c, _PW] / math.cos(a_w)
+        uw = d[i] - rho_w
+        gwi = rho_w * math.tan(a_w)
+        gk = Pm[c, _GATEK]
+        Ur = Pm[c, _U] * (math.pi / 180.0)
+        u_t[i] = u
+        g_t[i] = g
+        w[i] = Pm[c, _WT]
+        gt[i] = abs(u) <= gk + abs(g) * Ur + curv * Ur * Ur
+        gw[i] = abs(uw) <= gk + abs(gwi) * Ur
+        u_w[i] = uw if gw[i] else 0.0
+        g_w[i] = gwi if gw[i] else 0.0
+    return u_t, g_t, u_w, g_w, w, gt, gw
+
+
+@kernel
+def _grid_runs(
+    key: F64, Pm: F64, delta: F64, cells: BOOL
+) -> tuple[npt.NDArray[np.intp], F64, F64, F64, BOOL, F64]:
+    """Stage 3's per-shift inputs: where each candidate's core and edge band begin and end
+    at each heading shift, and the shift's prior.
+
+    ``key`` (K,) ``1000 c + xi`` of the returns (sorted: by candidate, then bearing, deg),
+    ``Pm`` (nc, _NPAR) the candidates' rows, ``delta`` (nc, G) deg the shifts of each
+    candidate's job, ``cells`` (nc, G) the cells on that job's own grid. At shift delta the
+    core holds the returns with ``xi`` in ``[c_lo - delta, c_hi - delta)``, core and band
+    ``[b_lo - delta, b_hi - delta)``: contiguous runs, whose ends are ``np.searchsorted``'s
+    (left; a binary search at the first shift, then a walk from shift to shift, since the
+    ends move by a few returns) moved by the job's index (each job's prefix sums start
+    with a zero row). Returns ``run_at`` (nc, 4, G), ``dr`` (nc, G) the shift in rad and
+    ``dr2`` its square, ``mu_t`` (nc, G) the pole's offset prior mean ``a dr^2`` (mm; 0 for
+    plates), ``beyond`` (nc, G) cells outside the search (``|delta| > U``, or off the job's
+    grid) and ``prior_pen`` (nc, G) the shift prior's ``((delta + d_off) / sigma_a)^2``.
+    """
+    nc, G = delta.shape
+    K = key.shape[0]
+    run_at = np.empty((nc, 4, G), np.intp)
+    dr = np.empty((nc, G))
+    dr2 = np.empty((nc, G))
+    mu_t = np.empty((nc, G))
+    beyond = np.empty((nc, G), np.bool_)
+    prior_pen = np.empty((nc, G))
+    for c in range(nc):
+        job = int(Pm[c, _JOB])
+        for q in range(4):
+            bound = Pm[c, _CLO + q] + c * 1000.0
+            lo = 0
+            hi = K
+            v = bound - delta[c, 0]
+            while lo < hi:  # binary search at the first shift
+                mid = (lo + hi) // 2
+                if key[mid] < v:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            for g in range(G):
+                # then a walk from the previous shift's end: the grid grows, the bound falls
+                v = bound - delta[c, g]
+                while lo > 0 and key[lo - 1] >= v:
+                    lo -= 1
+                while lo < K and key[lo] < v:
+                    lo += 1
+                run_at[c, q, g] = lo + job
+        for g in range(G):
+            dg = delta[c, g]
+            r = dg * (math.pi / 180.0)
+            dr[c, g] = r
+            dr2[c, g] = r * r
+            mu_t[c, g] = Pm[c, _CURV] * (r * r)
+            beyond[c, g] = abs(dg) > Pm[c, _U] + 1e-9 or not cells[c, g]
+            pen = (dg + Pm[c, _DOFF]) / Pm[c, _SIGA]
+            prior_pen[c, g] = pen * pen
+    return run_at, dr, dr2, mu_t, beyond, prior_pen
+
+
+@kernel
+def _scene_checks(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    off_j: F64,
+    dr_j: F64,
+    ev: F64,
+    xi: F64,
+    u_t: F64,
+    gid: npt.NDArray[np.intp],
+    Pm: F64,
+    check_figures: F64,
+) -> tuple[F64, F64, BOOL, BOOL, F64]:
+    """Stage 5's checks of each candidate's scene at its best shift.
+
+    ``off_j`` (nc, 15) the background sums at the best shift (see :func:`_template_pass`),
+    ``dr_j`` (nc,) rad that shift, ``ev`` (nc,) the evidence; ``xi``, ``u_t``, ``gid`` (K,)
+    the returns' bearings (deg), target residuals (mm) and candidates; ``check_figures``:
+    gate_sigmas k, min_wall_fit, evidence_min.
+
+    A wrong prior rotates the whole scene away: the wall then fits few background returns
+    (``wall_fit``, the share of background weight in the wall's gate, below min_wall_fit),
+    lies off its predicted offset (``c_w = (S_u - dr S_gu) / (S_w + lambda_w)`` beyond k
+    sigma of its prior), or its residual trend implies a rotation outside the search (``v =
+    u - g delta_w - c`` by least squares over the background returns, 2x2 normal equations
+    from the same sums, ``|delta_w| > U + k sd``): ``mismatch`` (with 3 background returns
+    or more, a wall behind). ``occluded``: no detection (evidence below evidence_min), and
+    at least one and half of the returns where the target must be (its core whatever the
+    shift) are nearer than it beyond the gate: something stands in front (not a sign of a
+    wrong prior). Returns ``wall_fit``, ``c_w`` (mm), ``mismatch``, ``occluded`` and the
+    number of nearer returns (nc,).
+    """
+    nc = Pm.shape[0]
+    k_sig = check_figures[0]
+    min_wall_fit = check_figures[1]
+    evidence_min = check_figures[2]
+    n_near = np.zeros(nc)
+    n_where = np.zeros(nc)
+    for i in range(xi.shape[0]):
+        c = gid[i]
+        U = Pm[c, _U]
+        sure = xi[i] >= Pm[c, _CLO] + U and xi[i] <= Pm[c, _CHI] - U
+        near = xi[i] >= Pm[c, _CLO] - U and xi[i] <= Pm[c, _CHI] + U and u_t[i] < -Pm[c, _GATEK]
+        if near:
+            n_near[c] += 1.0
+        if sure or near:
+            n_where[c] += 1.0
+    wall_fit = np.empty(nc)
+    c_wall = np.empty(nc)
+    mismatch = np.empty(nc, np.bool_)
+    occluded = np.empty(nc, np.bool_)
+    for c in range(nc):
+        s7 = off_j[c, 7]
+        s8 = off_j[c, 8]
+        s9 = off_j[c, 9]
+        s12 = off_j[c, 12]
+        s13 = off_j[c, 13]
+        s14 = off_j[c, 14]
+        lam_w = Pm[c, _LAMW]
+        wall_fit[c] = s8 / (Pm[c, _WT] * max(s7, 1.0))
+        c_wall[c] = (s9 - dr_j[c] * s12) / (s8 + lam_w)
+        a11 = s8 + lam_w
+        det_w = a11 * s13 - s12 * s12
+        if det_w > 1e-12 * a11 * max(s13, 1e-300):
+            d_wall = (a11 * s14 - s12 * s9) / det_w
+            sd_wall = math.sqrt(max(a11 / det_w, 0.0))
+        else:
+            d_wall = 0.0
+            sd_wall = math.inf
+        rotated = abs(d_wall) > Pm[c, _U] * (math.pi / 180.0) + k_sig * sd_wall
+        occluded[c] = ev[c] < evidence_min and n_near[c] >= max(1.0, 0.5 * n_where[c])
+        mismatch[c] = (
+            not math.isnan(Pm[c, _PW])
+            and s7 >= 3
+            and (wall_fit[c] < min_wall_fit or abs(c_wall[c]) * math.sqrt(lam_w) > k_sig or rotated)
+            and not occluded[c]
+        )
+    return wall_fit, c_wall, mismatch, occluded, n_near
+
+
+@kernel
+def _select(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    post: F64,
+    on_j: F64,
+    c_wall: F64,
+    d_star: F64,
+    detected: BOOL,
+    suspect: BOOL,
+    xi: F64,
+    gid: npt.NDArray[np.intp],
+    u_t: F64,
+    g_t: F64,
+    u_w: F64,
+    g_w: F64,
+    gw: BOOL,
+    Pm: F64,
+    select_probability: float,
+) -> BOOL:
+    """Stage 4: the returns each candidate's fit uses.
+
+    ``post`` (nc, G) the posterior over each candidate's grid of shifts, ``on_j`` (nc, 15)
+    the core sums at the best shift ``d_star`` (nc,) deg, ``c_wall`` (nc,) mm the wall's
+    offset there, ``detected`` (nc,) evidence at least evidence_min, ``suspect`` (nc,) the
+    candidate's prior is suspect (another target of its job does not match the map); the
+    returns' ``xi`` (deg), ``gid``, residuals ``u_t``, ``u_w`` (mm), slopes ``g_t``, ``g_w``
+    (mm / rad) and wall gate ``gw`` (K,).
+
+    A return is selected when the posterior probability that it lies on the core is at
+    least ``select_probability``: the posterior's CDF ``F`` over the grid between the cells
+    that put the return's ``xi`` at the core's ends, ``j_hi = floor((c_hi - xi) / step +
+    half + 1)``, ``j_lo = ceil((c_lo - xi) / step + half)``. A suspect prior selects only
+    for detected candidates. With evidence, the best shift's core and band returns that fit
+    the target (``|u - g d* - c_t| <= 3 sigma``, ``c_t = (S_u - d* S_gu + lambda a d*^2) /
+    (S_w + lambda)``) better than the wall are selected too: the posterior may hesitate
+    between equivalent shifts that move an edge return into the band. Returns ``sel`` (K,).
+    """
+    nc, G = post.shape
+    K = xi.shape[0]
+    F = np.zeros((nc, G + 1))
+    for c in range(nc):
+        acc = 0.0
+        for g in range(G):
+            acc += post[c, g]
+            F[c, g + 1] = acc
+    c_best = np.empty(nc)
+    for c in range(nc):
+        drs = d_star[c] * (math.pi / 180.0)
+        lam = Pm[c, _LAMT]
+        c_best[c] = (on_j[c, 1] - drs * on_j[c, 4] + lam * Pm[c, _CURV] * drs * drs) / (
+            on_j[c, 0] + lam
+        )
+    sel = np.empty(K, np.bool_)
+    for i in range(K):
+        c = gid[i]
+        inv_step = 1.0 / Pm[c, _STEP]
+        half = Pm[c, _HALF]
+        hi_x = (Pm[c, _CHI] - xi[i]) * inv_step + (half + 1 + 1e-9)
+        lo_x = (Pm[c, _CLO] - xi[i]) * inv_step + (half - 1e-9)
+        j_hi = int(min(max(hi_x, 0.0), G))
+        j_lo = int(min(max(math.ceil(lo_x), 0.0), G))
+        s = (F[c, j_hi] - F[c, j_lo]) >= select_probability
+        if suspect[c] and not detected[c]:
+            s = False
+        if not s and detected[c]:
+            ds_deg = d_star[c]
+            ds = ds_deg * (math.pi / 180.0)
+            z_t = abs(u_t[i] - g_t[i] * ds - c_best[c])
+            z_w = abs(u_w[i] - g_w[i] * ds - c_wall[c])
+            s = (
+                xi[i] >= Pm[c, _BLO] - ds_deg
+                and xi[i] <= Pm[c, _BHI] - ds_deg
+                and z_t <= 3.0 * Pm[c, _SIGT]
+                and (not gw[i] or z_t < z_w)
+            )
+        sel[i] = s
+    return sel
+
+
+@warmup_case
+def _warm_stages() -> None:
+    """A revolution through the windows; two candidates (a plate, a pole) of two returns
+    each through the tables' layout, the template's inputs, the scene checks and the
+    selection (the types :func:`_prepare` and :func:`_score` pass)."""
+    nc, G = 2, 3
+    Pm = np.zeros((nc, _JOB + 1))
+    Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATEK, _WT, _LAMT, _LAMW, _STEP, _HALF]] = (
+        1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 100.0, 0.25, 1e-3, 1e-3, 0.05, 1.0,
+    )  # fmt: skip
+    Pm[0, [_NUR, _DCOSNU, _PW, _NUWR]] = (math.pi, -1000.0, 1100.0, 0.0)
+    Pm[1, [_POLE, _R, _DMR, _CURV, _PW]] = (1.0, 30.0, 970.0, 1e4, math.nan)
+    a = _f64c(np.arange(0.0, 360.0, 0.72))
+    _, _, _, _, counts = _window(
+        _f64c(np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ), a, _f64c(np.full(a.shape, 1000.0)),
+        0.0, _f64c([0.0, 90.0]), _intc([[718, 720, 0, 2], [178, 182, 0, 0]]),
+        _boolc([True, False]), NOMINAL_RATE_DEG_S,
+    )  # fmt: skip
+    if counts.tolist() != [2, 3]:  # the split window keeps the sweep at the centre
+        raise AssertionError("window warm-up: unexpected result")
+    gid = _intc([0, 0, 1, 1])
+    xi = _f64c([-0.2, 0.2, -0.2, 0.2])
+    if _layout(gid, Pm, _intc([4]))[1].shape != (nc, G):
+        raise AssertionError("layout warm-up: unexpected result")
+    u_t, g_t, u_w, g_w, _, _, gw = _residuals(xi, _f64c([1000.0, 1001.0, 970.0, 971.0]), gid, Pm)
+    delta = _f64c(np.tile([-0.05, 0.0, 0.05], (nc, 1)))
+    _, dr, _, _, _, _ = _grid_runs(
+        gid * 1000.0 + xi, Pm, delta, _boolc(np.ones((nc, G), dtype=np.bool_))
+    )
+    off_j = _f64c(np.ones((nc, 15)))
+    ev = _f64c([20.0, 0.0])
+    _, c_wall, _, _, _ = _scene_checks(
+        off_j, _f64c(dr[:, 1]), ev, xi, u_t, gid, Pm, _f64c([3.0, 0.4, 10.0])
+    )
+    sel = _select(
+        _f64c(np.full((nc, G), 1.0 / G)), off_j, c_wall, _f64c([0.0, 0.0]),
+        _boolc([True, False]), _boolc([False, False]), xi, gid, u_t, g_t, u_w, g_w, gw, Pm,
+        0.9,
+    )  # fmt: skip
+    if sel.shape != (4,):
+        raise AssertionError("stage warm-up: unexpected result")
+
+
+class _Figures(NamedTuple):
+    """A config's figures as the kernels take them (built once per config)."""
+
+    template: F64  # _template_pass: T^2, band_penalty, background_cost, any_nowall = 0
+    template_nowall: F64  # the same with any_nowall = 1
+    search: F64  # _template_search: T, the X2's sample rate (Hz)
+    checks: F64  # _scene_checks
+    fits: F64  # _fit_targets
+
+
+@functools.lru_cache(maxsize=16)
+def _figures(cfg: ExtractionConfig) -> _Figures:
+    """The kernels' figures of ``cfg`` (see each kernel's docstring)."""
+    t2 = cfg.truncation_sigmas**2
+    return _Figures(
+        np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0]),
+        np.array([t2, cfg.band_penalty, cfg.background_cost, 1.0]),
+        np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ]),
+        np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min]),
+        np.array(
+            [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
+             cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
+             float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
+             cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
+        ),
+    )  # fmt: skip
+
+
+class _Batch(NamedTuple):
+    """The candidates and returns of several jobs stacked for one template pass."""
+
+    rows: list[list[float]]  # per candidate, its parameter row (stage 1)
+    first: list[int]  # job j's candidate c is row first[j] + c
+    Pm: F64  # (nc, _NPAR) the rows, with the job's grid, offset, rate and index
+    gid: npt.NDArray[np.intp]  # (K,) each return's candidate, sorted by (gid, xi)
+    xi: F64  # (K,) deg from the candidate's predicted centre bearing
+    t: F64  # (K,) s
+    d: F64  # (K,) mm
+    counts: list[int]  # (nc,) returns per candidate
+    delta: F64  # (nc, G) deg the heading shifts of each candidate's job (padded)
+    cells: BOOL  # (nc, G) the cells on the job's own grid
+    row_k: npt.NDArray[np.intp]  # (K,) each return's row in the prefix sums
+    block_lo: npt.NDArray[np.intp]  # (jobs,) each job's block of prefix sums
+    block_hi: npt.NDArray[np.intp]
+    tot_lo: npt.NDArray[np.intp]  # (nc,) each candidate's run of prefix sums
+    tot_hi: npt.NDArray[np.intp]
+
+
+def _batch(preps: Sequence[_Prep]) -> _Batch:
+    """Candidates of all jobs in one table, with the job's own figures in extra columns;
+    each job keeps its own grid, padded to the longest one with cells outside the search,
+    and its own block of prefix sums (a zero row, then its returns: see
+    :func:`_template_pass`)."""
     n_jobs = len(preps)
     n_of = [len(p.cand) for p in preps]
     k_of = [p.gid.shape[0] for p in preps]
     first = list(accumulate(n_of, initial=0))
-    nc = first[-1]
     rows = [r for p in preps for r in p.rows]
     Pm = np.array(
         [
@@ -1156,317 +2059,248 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
         xi = np.concatenate([p.xi for p in preps])
         t = np.concatenate([p.t for p in preps])
         d = np.concatenate([p.d for p in preps])
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(
+        _intc(gid), Pm, _intc(k_of)
+    )
+    return _Batch(
+        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d), counts.tolist(), delta,
+        cells, row_k, block_lo, block_hi, tot_lo, tot_hi,
+    )  # fmt: skip
+
+
+@kernel
+def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> tuple[
+    npt.NDArray[np.intp], F64, BOOL, npt.NDArray[np.intp], npt.NDArray[np.intp],
+    npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp],
+]:  # fmt: skip
+    """Where a batch's candidates and returns lie in the template's tables.
+
+    ``gid`` (K,) each return's candidate (sorted), ``Pm`` (nc, _NPAR) the candidates' rows
+    (their job's grid step ``_STEP`` deg, half-width ``_HALF`` cells and index ``_JOB``),
+    ``k_of`` (jobs,) each job's returns. The prefix sums hold one block per job, a zero row
+    then its returns, so job j's block is ``[start_j + j, start_j + j + k_j + 1)`` and a
+    return's row is its index + 1 + its job; a candidate's returns are the rows ``(tot_lo,
+    tot_hi]``. Each candidate's shifts are its job's grid ``step (g - half)`` deg, padded to
+    the longest grid with its last shift, the padding outside the job's ``cells``. Returns
+    the returns per candidate (nc,), ``delta`` (nc, G), ``cells`` (nc, G), ``row_k`` (K,),
+    ``block_lo``, ``block_hi`` (jobs,), ``tot_lo``, ``tot_hi`` (nc,).
+    """
     K = gid.shape[0]
-    key = gid * 1000.0 + xi  # sorted: each job's returns are sorted by (gid, xi)
-    counts = np.bincount(gid, minlength=nc)
-    ends = np.cumsum(counts)
-    begins = ends - counts
-    counts_l = counts.tolist()
-    step_c, half_c, d_off_c = Pm[:, _STEP], Pm[:, _HALF], Pm[:, _DOFF]
-    grids = {(p.step, p.half) for p in preps}
-    cells: BOOL | None = None  # cells of each job's own grid (None: one grid for all)
-    if len(grids) == 1:
-        step, half = next(iter(grids))
-        grid = step * np.arange(-half, half + 1, dtype=np.float64)
-        delta = np.broadcast_to(grid, (nc, 2 * half + 1))
-    else:
-        G = 2 * max(p.half for p in preps) + 1
-        delta = np.empty((nc, G))
-        cells = np.zeros((nc, G), dtype=np.bool_)
-        for p, f, n in zip(preps, first, n_of, strict=False):
-            g = 2 * p.half + 1
-            delta[f : f + n, :g] = p.step * np.arange(-p.half, p.half + 1, dtype=np.float64)
-            delta[f : f + n, g:] = p.step * p.half
-            cells[f : f + n, :g] = True
-    G = delta.shape[1]
-    jc = Pm[:, _JOB].astype(np.intp)  # job of each candidate
-    # Prefix sums: one block per job, a zero row then its returns (see template()).
-    row_k = np.arange(1, K + 1) if n_jobs == 1 else np.arange(1, K + 1) + jc[gid]
-    starts = list(accumulate(k_of, initial=0))
-    blocks = [(s + j, s + j + k + 1) for j, (s, k) in enumerate(zip(starts, k_of, strict=False))]
+    nc = Pm.shape[0]
+    n_jobs = k_of.shape[0]
+    counts = np.zeros(nc, np.intp)
+    for i in range(K):
+        counts[gid[i]] += 1
+    tot_lo = np.empty(nc, np.intp)
+    tot_hi = np.empty(nc, np.intp)
+    end = 0
+    G = 1
+    for c in range(nc):
+        job = int(Pm[c, _JOB])
+        tot_lo[c] = end + job
+        end += counts[c]
+        tot_hi[c] = end + job
+        G = max(G, 2 * int(Pm[c, _HALF]) + 1)
+    row_k = np.empty(K, np.intp)
+    for i in range(K):
+        row_k[i] = i + 1 + int(Pm[gid[i], _JOB])
+    block_lo = np.empty(n_jobs, np.intp)
+    block_hi = np.empty(n_jobs, np.intp)
+    start = 0
+    for j in range(n_jobs):
+        block_lo[j] = start + j
+        block_hi[j] = start + j + k_of[j] + 1
+        start += k_of[j]
+    delta = np.empty((nc, G))
+    cells = np.zeros((nc, G), np.bool_)
+    for c in range(nc):
+        step = Pm[c, _STEP]
+        half = int(Pm[c, _HALF])
+        for g in range(G):
+            if g < 2 * half + 1:
+                delta[c, g] = step * float(g - half)
+                cells[c, g] = True
+            else:
+                delta[c, g] = step * float(half)
+    return counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi
 
-    # ---- 3. template posterior over the heading correction delta (deg), by prefix sums
-    Pk = Pm[gid]  # (K, _NPAR) per-return copy of its target's parameters
-    xr = xi * (math.pi / 180.0)
-    any_pole = bool((Pm[:, _POLE] > 0).any())
-    # Target range along each beam and its slope g = d rho / d xi (mm / rad), so that a
-    # shift delta changes the residual to first order by -g delta (plate: rho = D cos(nu) /
-    # cos(xi - nu), g = rho tan(xi - nu); pole: rho ~ D - R + a xi^2, g = 2 a xi, exact up
-    # to the constant a delta^2, handled as the mean of the offset's prior).
-    a_t = xr - Pk[:, _NUR]
-    rho_t = Pk[:, _DCOSNU] / np.cos(a_t)
-    u_t = d - rho_t
-    g_t = rho_t * np.tan(a_t)
-    if any_pole:
-        pole_k = Pk[:, _POLE] > 0
-        u_t = np.where(pole_k, d - Pk[:, _DMR] - Pk[:, _CURV] * xr * xr, u_t)
-        g_t = np.where(pole_k, 2.0 * Pk[:, _CURV] * xr, g_t)
-    # Background: the wall behind, rho_w = p_w / cos(xi - nu_w) (NaN without a wall).
-    a_w = xr - Pk[:, _NUWR]
-    rho_w = Pk[:, _PW] / np.cos(a_w)
-    u_w = d - rho_w
-    g_w = rho_w * np.tan(a_w)
-    # Noise of the template: the target's sigma(D) (returns in one window differ by a few %).
-    # Gates allow for the largest shift searched (|g| U, and a U^2 for poles).
-    w = Pk[:, _WT]
-    gk = Pk[:, _GATEK]
-    Ur = Pk[:, _U] * (math.pi / 180.0)
-    gt = np.abs(u_t) <= gk + np.abs(g_t) * Ur + Pk[:, _CURV] * Ur * Ur
-    gw = np.abs(u_w) <= gk + np.abs(g_w) * Ur  # NaN (no wall) and grazing rays fail
-    u_w = np.where(gw, u_w, 0.0)
-    g_w = np.where(gw, g_w, 0.0)
 
-    dr = delta * (math.pi / 180.0)
-    dr2 = dr * dr
-    # Returns are sorted by (candidate, xi): at shift delta a target's core holds the returns
-    # with xi in [c_lo - delta, c_hi - delta], a contiguous run found by binary search.
-    bounds = Pm[:, _CLO : _BHI + 1] + (np.arange(nc) * 1000.0)[:, None]  # (nc, 4)
-    run_at = key.searchsorted(bounds[:, :, None] - delta[:, None, :])  # (nc, 4, G) run ends
-    T2 = cfg.truncation_sigmas**2
-    mu_t = Pm[:, _CURV, None] * dr2  # pole: the offset's prior mean a delta^2 (0 for plates)
-    nowall = np.isnan(Pm[:, _PW])
-    any_nowall = bool(nowall.any())
+class _Search(NamedTuple):
+    """Stage 3's results (see :func:`_template_search`) and the residuals they came from."""
 
-    # The kernel's inputs, contiguous (delta may be a broadcast view of one grid).
-    run_jc = run_at + jc[:, None, None]
-    tot_lo, tot_hi = begins + jc, ends + jc
-    block_lo = np.array([lo for lo, _ in blocks], dtype=np.intp)
-    block_hi = np.array([hi for _, hi in blocks], dtype=np.intp)
-    dr_c, dr2_c, mu_c = _f64c(dr), _f64c(dr2), _f64c(mu_t)
-    lam_t, lam_w = _f64c(Pm[:, _LAMT]), _f64c(Pm[:, _LAMW])
-    figures = np.array([T2, cfg.band_penalty, cfg.background_cost, float(any_nowall)])
-    search_figures = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
+    u_t: F64  # (K,) mm, residual to the target
+    g_t: F64  # (K,) mm / rad, its slope in the shift
+    u_w: F64  # (K,) mm, residual to the wall behind (0 out of its gate)
+    g_w: F64
+    gw: BOOL  # (K,) the wall's gate after the outliers left
+    on_j: F64  # (nc, 15) the core sums at the best shift
+    off_j: F64  # (nc, 15) the background sums at the best shift
+    dr_j: F64  # (nc,) rad, the best shift
+    ev: F64  # (nc,) evidence
+    lbest: F64  # (nc,) best log posterior
+    post: F64  # (nc, G) posterior over the grid
+    d_hat: F64  # (nc,) deg, posterior mean of the shift
+    s_hat: F64  # (nc,) deg, its std
+    d_star: F64  # (nc,) deg, the best shift
+    second: F64  # (nc,) the best log posterior farther than the target's width
 
-    w_c, u_t_c, g_t_c = _f64c(w), _f64c(u_t), _f64c(g_t)
-    u_w_c, g_w_c = _f64c(u_w), _f64c(g_w)
-    row_k_c, run_c = _intc(row_k), _intc(run_jc)
-    tot_lo, tot_hi = _intc(tot_lo), _intc(tot_hi)
 
-    rows_i = np.arange(nc)
-    beyond = np.abs(delta) > Pm[:, _U, None] + 1e-9
-    if cells is not None:
-        beyond |= ~cells
-    prior_pen = ((delta + d_off_c[:, None]) / Pm[:, _SIGA, None]) ** 2
+def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
+    """Stage 3: the template posterior over the heading correction delta (deg), by prefix
+    sums (kernels :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`)."""
+    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(b.xi, b.d, b.gid, b.Pm)
+    key = b.gid * 1000.0 + b.xi  # sorted: each job's returns are sorted by (gid, xi)
+    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, b.Pm, b.delta, b.cells)
+    nowall = np.isnan(b.Pm[:, _PW])
+    fig = _figures(cfg)
+    figures = fig.template_nowall if nowall.any() else fig.template
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass); then the posterior over the grid.
-    gt, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
+    _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
         _template_search(
-            w_c, _boolc(gt), _boolc(gw), u_t_c, g_t_c, u_w_c, g_w_c, row_k_c, block_lo,
-            block_hi, run_c, tot_lo, tot_hi, dr_c, dr2_c, lam_t, lam_w, mu_c, _boolc(nowall),
-            figures, _f64c(xi), _intc(gid), _f64c(Pm), _f64c(delta), _boolc(beyond),
-            _f64c(prior_pen), search_figures,
+            w, gt, gw, u_t, g_t, u_w, g_w, b.row_k, b.block_lo, b.block_hi, run_at, b.tot_lo,
+            b.tot_hi, dr, dr2, _f64c(b.Pm[:, _LAMT]), _f64c(b.Pm[:, _LAMW]), mu_t, nowall,
+            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, fig.search,
         )
     )  # fmt: skip
-    # Does the background match the map? The share of background returns (at the best shift)
-    # that fit the wall behind the target; a wrong prior rotates the whole scene away.
-    # A wrong prior rotates the whole scene away: the wall is then far from where the prior
-    # puts it (its offset beyond k sigma) or fits few of the background returns.
-    wall_fit = off_j[:, 8] / (Pm[:, _WT] * np.maximum(off_j[:, 7], 1.0))
-    drj = dr[rows_i, jstar]
-    c_wall = (off_j[:, 9] - drj * off_j[:, 12]) / (off_j[:, 8] + Pm[:, _LAMW])
-    # The wall's residual trend across the window measures the rotation itself:
-    # v = u - g delta_w - c by least squares over the background returns (2 x 2 normal
-    # equations from the same sums). A rotation well outside the search means a wrong prior.
-    a11 = off_j[:, 8] + Pm[:, _LAMW]
-    det_w = a11 * off_j[:, 13] - off_j[:, 12] ** 2
-    ok_w = det_w > 1e-12 * a11 * np.maximum(off_j[:, 13], 1e-300)
-    det_w = np.where(ok_w, det_w, 1.0)
-    d_wall = np.where(ok_w, (a11 * off_j[:, 14] - off_j[:, 12] * off_j[:, 9]) / det_w, 0.0)
-    sd_wall = np.where(ok_w, np.sqrt(np.maximum(a11 / det_w, 0.0)), np.inf)
-    rotated = np.abs(d_wall) > Pm[:, _U] * (math.pi / 180.0) + k_sig * sd_wall
-    mismatch = ~nowall & (off_j[:, 7] >= 3)
-    mismatch &= (
-        (wall_fit < cfg.min_wall_fit) | (np.abs(c_wall) * np.sqrt(Pm[:, _LAMW]) > k_sig) | rotated
+    dr_j = dr[np.arange(dr.shape[0]), jstar]
+    return _Search(
+        u_t, g_t, u_w, g_w, gw, on_j, off_j, dr_j, ev, lbest, post, d_hat, s_hat, d_star, second
     )
-    # Occlusion: returns where the target must be (its core whatever the shift) that are
-    # nearer than it beyond the gate, with no detection: something stands in front. Not a
-    # sign of a wrong prior, so it does not make the others suspect.
-    sure = (xi >= Pk[:, _CLO] + Pk[:, _U]) & (xi <= Pk[:, _CHI] - Pk[:, _U])
-    near_k = (xi >= Pk[:, _CLO] - Pk[:, _U]) & (xi <= Pk[:, _CHI] + Pk[:, _U]) & (u_t < -gk)
-    n_near = np.bincount(gid, weights=near_k, minlength=nc)
-    occluded = (ev < cfg.evidence_min) & (
-        n_near >= np.maximum(1.0, 0.5 * np.bincount(gid, weights=sure | near_k, minlength=nc))
-    )
-    mismatch &= ~occluded
-    ev_l, lbest_l, second_l = ev.tolist(), lbest.tolist(), second.tolist()
-    mismatch_l, wall_fit_l, c_wall_l = mismatch.tolist(), wall_fit.tolist(), c_wall.tolist()
-    occluded_l, n_near_l = occluded.tolist(), n_near.tolist()
 
-    # ---- 4. selection: returns in the core with posterior probability >= select_probability
-    # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
-    # the edges); without it, it is the prior, and returns are selected purely by where the
-    # target is predicted to be.
-    F = np.zeros((nc, G + 1))
-    post.cumsum(axis=1, out=F[:, 1:])
-    inv_step_k = (1.0 / step_c)[gid]
-    half_k = half_c[gid]
-    hi_x = (Pk[:, _CHI] - xi) * inv_step_k + (half_k + 1 + 1e-9)
-    lo_x = (Pk[:, _CLO] - xi) * inv_step_k + (half_k - 1e-9)
-    j_hi = np.minimum(np.maximum(hi_x, 0.0), G).astype(np.intp)
-    j_lo = np.minimum(np.maximum(np.ceil(lo_x), 0.0), G).astype(np.intp)
-    sel = (F[gid, j_hi] - F[gid, j_lo]) >= cfg.select_probability
-    detected = ev >= cfg.evidence_min
+
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
+    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
+    b = _batch(preps)
+    s = _search(b, cfg)
+    # ---- 5. checks: does the scene match the map; is the target occluded
+    fig = _figures(cfg)
+    wall_fit, c_wall, mismatch, occluded, n_near = _scene_checks(
+        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, fig.checks
+    )
+    mismatch_l = mismatch.tolist()
     # A heading error moves every target: when one target's scene does not match the map,
     # the prior is suspect for all, and none is selected by its predicted location alone.
     # Per-reference priors are judged one by one (as if searched separately): measured on
     # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
     suspect_l = [
-        p.coupled and bool(mismatch[f : f + n].any())
-        for p, f, n in zip(preps, first, n_of, strict=False)
+        p.coupled and any(mismatch_l[f : f + len(p.cand)])
+        for p, f in zip(preps, b.first, strict=False)
     ]
-    if any(suspect_l):
-        sel &= detected[gid] | ~np.repeat(suspect_l, n_of)[gid]
-    if detected.any():
-        # With evidence, the best shift's core and band returns that fit the target (within
-        # 3 sigma, and better than the wall) are on it too: the posterior may hesitate between
-        # equivalent shifts that move an edge return into the band.
-        ds = d_star[gid] * (math.pi / 180.0)
-        on_best = on_j  # (nc, 15) at the best shift
-        drs = d_star * (math.pi / 180.0)
-        lam = Pm[:, _LAMT]
-        c_best = (on_best[:, 1] - drs * on_best[:, 4] + lam * Pm[:, _CURV] * drs * drs) / (
-            on_best[:, 0] + lam
-        )
-        z_t = np.abs(u_t - g_t * ds - c_best[gid])
-        z_w = np.abs(u_w - g_w * ds - c_wall[gid])
-        ds_deg = d_star[gid]
-        sel |= (
-            detected[gid]
-            & (xi >= Pk[:, _BLO] - ds_deg)
-            & (xi <= Pk[:, _BHI] - ds_deg)
-            & (z_t <= 3.0 * Pk[:, _SIGT])
-            & (~gw | (z_t < z_w))
-        )
+    # ---- 4. selection: returns in the core with posterior probability >= select_probability
+    # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
+    # the edges); without it, it is the prior, and returns are selected purely by where the
+    # target is predicted to be.
+    suspect = np.repeat(suspect_l, [len(p.cand) for p in preps])
+    sel = _select(
+        s.post, s.on_j, c_wall, s.d_star, s.ev >= cfg.evidence_min, suspect, b.xi, b.gid,
+        s.u_t, s.g_t, s.u_w, s.g_w, s.gw, b.Pm, cfg.select_probability,
+    )  # fmt: skip
+    # ---- 6. per target: gate, seed and fit
+    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fig.fits)
+    checks = _Checks(
+        s.ev.tolist(), (s.lbest - s.second).tolist(), occluded.tolist(), n_near.tolist(),
+        mismatch_l, wall_fit.tolist(), c_wall.tolist(), suspect_l,
+    )  # fmt: skip
+    _decide(preps, b, checks, s.d_hat.tolist(), s.s_hat.tolist(), fits, fit_counts, cfg)
 
-    # ---- 5. per target, in plain Python (a handful of returns each): gate, seed, fit
-    si = np.flatnonzero(sel)
-    sg = gid[si].tolist()
-    Xs = xr[si] + d_hat[gid[si]] * (math.pi / 180.0)  # beam angle from the corrected centre
-    sd = d[si]
-    sd_m = sd * 1e-3
-    s_sig = np.sqrt(
-        (cfg.noise_k_mm_per_m2 * sd_m * sd_m) ** 2
-        + (cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2)
-    )
-    sd_l, sig_l = sd.tolist(), s_sig.tolist()
-    gk_l = (Pk[si, _GATE] + k_sig * s_sig).tolist()
-    X_l, xi_l, t_l = Xs.tolist(), xi[si].tolist(), t[si].tolist()
-    d_hat_l, s_hat_l = d_hat.tolist(), s_hat.tolist()
-    members: list[list[int]] = [[] for _ in range(nc)]
-    for j, g in enumerate(sg):
-        members[g].append(j)
-    sig_m2 = math.tan(math.radians(cfg.facing_sigma_deg)) ** 2
-    rej_k, hub_k, n_it = cfg.reject_sigmas, cfg.huber_k, cfg.irls_iterations
-    for jb, (p, f) in enumerate(zip(preps, first, strict=False)):
+
+class _Checks(NamedTuple):
+    """Per candidate, as lists: what stages 3-5 found (see :func:`_scene_checks`)."""
+
+    ev: list[float]
+    gap: list[float]  # best log posterior minus the best farther than the target's width
+    occluded: list[bool]
+    n_near: list[float]
+    mismatch: list[bool]
+    wall_fit: list[float]
+    c_wall: list[float]
+    suspect: list[bool]  # per job
+
+
+def _rejection(
+    ck: _Checks, c: int, jb: int, U: float, cfg: ExtractionConfig
+) -> tuple[RejectReason, str] | None:
+    """Why candidate ``c`` (of job ``jb``, search half-width ``U`` deg) is not fitted, from
+    its template and scene checks; None when it goes on to the fit."""
+    ev = ck.ev[c]
+    if ev >= cfg.evidence_min and ck.gap[c] < cfg.ambiguity_margin:
+        return RejectReason.AMBIGUOUS, (
+            f"two candidate locations within the +-{U:.2f} deg search "
+            f"(posterior gap {ck.gap[c]:.1f})"
+        )
+    if ev <= -cfg.evidence_min:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"the returns where the target is predicted fit its wall better "
+            f"(evidence {ev:.1f}): it is not there"
+        )
+    if ck.occluded[c]:
+        return RejectReason.OCCLUDED, (
+            f"{int(ck.n_near[c])} return(s) where the target must be are nearer than it"
+        )
+    if ck.suspect[jb] and not ck.mismatch[c] and ev < cfg.evidence_min:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
+            f"suspect (another target's scene does not match the map)"
+        )
+    if ck.mismatch[c]:
+        return RejectReason.TOO_FEW_SAMPLES, (
+            f"the scene around the target does not match the map ({ck.wall_fit[c]:.0%} of "
+            f"the background returns fit its wall, {ck.c_wall[c]:+.0f} mm off): the prior "
+            f"is off"
+        )
+    return None
+
+
+def _decide(  # noqa: PLR0917 - the stages' results, in order
+    preps: Sequence[_Prep],
+    b: _Batch,
+    ck: _Checks,
+    d_hat_l: list[float],
+    s_hat_l: list[float],
+    fits: F64,
+    fit_counts: npt.NDArray[np.intp],
+    cfg: ExtractionConfig,
+) -> None:
+    """Per target, the verdict of the checks and the fit, into its job's raw."""
+    k_sig = cfg.gate_sigmas
+    fits_l, fit_counts_l = fits.tolist(), fit_counts.tolist()
+    for jb, (p, f) in enumerate(zip(preps, b.first, strict=False)):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
          out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
-        h, rate, d_off, suspect = p.h, p.rate, p.d_off, suspect_l[jb]
+        h, rate, d_off = p.h, p.rate, p.d_off
         beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
         for c in range(f, f + len(p.cand)):
-            if counts_l[c] == 0:
+            if b.counts[c] == 0:
                 continue
             pos = p.cand[c - f]
-            row = rows[c]
-            evidence[pos] = ev_l[c]
+            row = b.rows[c]
+            evidence[pos] = ck.ev[c]
             U = row[_U]
-            if ev_l[c] >= cfg.evidence_min and lbest_l[c] - second_l[c] < cfg.ambiguity_margin:
-                reason[pos] = RejectReason.AMBIGUOUS
-                detail[pos] = (
-                    f"two candidate locations within the +-{U:.2f} deg search "
-                    f"(posterior gap {lbest_l[c] - second_l[c]:.1f})"
-                )
-                continue
-            if ev_l[c] <= -cfg.evidence_min:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"the returns where the target is predicted fit its wall better "
-                    f"(evidence {ev_l[c]:.1f}): it is not there"
-                )
-                continue
-            if occluded_l[c]:
-                reason[pos] = RejectReason.OCCLUDED
-                detail[pos] = (
-                    f"{int(n_near_l[c])} return(s) where the target must be are nearer than it"
-                )
-                continue
-            if suspect and not mismatch_l[c] and ev_l[c] < cfg.evidence_min:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"not distinguishable from its wall (evidence {ev_l[c]:.1f}) and the prior is "
-                    f"suspect (another target's scene does not match the map)"
-                )
-                continue
-            if mismatch_l[c]:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = (
-                    f"the scene around the target does not match the map ({wall_fit_l[c]:.0%} of "
-                    f"the background returns fit its wall, {c_wall_l[c]:+.0f} mm off): the prior "
-                    f"is off"
-                )
+            why = _rejection(ck, c, jb, U, cfg)
+            if why is not None:
+                reason[pos], detail[pos] = why
                 continue
             is_pole = row[_POLE] > 0
-            D, R = row[_D], row[_R]
-            nu = row[_NUR]
-            cnu, snu = math.cos(nu), math.sin(nu)
-            # Residual to the target at the corrected bearing; split by the gate.
-            good: list[tuple[float, float, float, float, float]] = []  # e, sigma, d, X, t_c
-            n_near_c = 0
-            for j in members[c]:
-                X = X_l[j]
-                if is_pole:
-                    sX = D * math.sin(X)
-                    rho = D * math.cos(X) - math.sqrt(max(R * R - sX * sX, 0.0))
-                else:
-                    rho = row[_DCOSNU] / math.cos(X - nu)
-                e = sd_l[j] - rho
-                if e < -gk_l[j]:
-                    n_near_c += 1
-                elif e <= gk_l[j]:
-                    good.append((e, sig_l[j], sd_l[j], X, t_l[j] + (xi_l[j] + d_hat_l[c]) / rate))
+            D = row[_D]
+            n_sel, n_good, n_near_c, n_used, n_rej = fit_counts_l[c]
             need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-            if len(good) < need:
+            if n_good < need:
                 if n_near_c:
                     reason[pos] = RejectReason.OCCLUDED
                     detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-                elif not members[c]:
+                elif not n_sel:
                     reason[pos] = RejectReason.AMBIGUOUS
                     detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ev_l[c]:.1f}, "
+                        f"location too uncertain to select returns (evidence {ck.ev[c]:.1f}, "
                         f"search +-{U:.2f} deg)"
                     )
                 else:
                     reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                    detail[pos] = f"{len(good)} return(s) on the target, {need} needed"
+                    detail[pos] = f"{n_good} return(s) on the target, {need} needed"
                 continue
-            # Seed: the return with most others within 3 sigma (ties: nearest the centre), so a
-            # second surface inside the gate cannot drag the start. Usually all agree.
-            es = [g[0] for g in good]
-            s_min = min(g[1] for g in good)
-            if max(es) - min(es) <= 3.0 * s_min:
-                wts = [1.0] * len(good)
-            else:
-                best_j, best_s = 0, -1.0
-                for j, (e, s_, _, X, _) in enumerate(good):
-                    score = sum(1.0 for e2 in es if abs(e - e2) <= 3.0 * s_) - abs(X) * 1e-3
-                    if score > best_s:
-                        best_j, best_s = j, score
-                e0, s0_ = good[best_j][0], good[best_j][1]
-                wts = [1.0 if abs(e - e0) <= 3.0 * max(s_, s0_) else 0.0 for e, s_, *_ in good]
-            if is_pole:
-                e0 = sum(e * w for e, w in zip(es, wts, strict=True)) / sum(wts)
-                # The template saw the same returns: a looser prior on the bearing, so the arc
-                # decides where it can (double counting would pull the fit off the returns).
-                sig_psi = math.radians(max(2.0 * s_hat_l[c], 4.0 * beam_floor))
-                fit = _fit_pole(
-                    good, wts, D0=D + e0, R=R, sig_psi=sig_psi, rej=rej_k, hub=hub_k, iters=n_it
-                )
-            else:
-                fit = _fit_plate(
-                    good, wts, D=D, cnu=cnu, snu=snu, cos_a=row[_COSA], sig_m2=sig_m2,
-                    rej=rej_k, hub=hub_k, iters=n_it,
-                )  # fmt: skip
-            rng_mm, var_rng, sig_ang, psi, rms, n_used, n_rej, tc, turn, var_turn = fit
+            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = fits_l[c]
             if n_used <= 1:
                 var_rng *= cfg.single_return_inflation**2
             if is_pole:
@@ -1498,186 +2332,13 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
                 out_sig_a[pos] = sig_ang
                 dtot = d_off + d_hat_l[c]
                 out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ev_l[c] - 0.5 * (dtot / row[_SIGA]) ** 2
+                out_score[pos] = 0.5 * ck.ev[c] - 0.5 * (dtot / row[_SIGA]) ** 2
                 out_n[pos] = n_used
                 out_rms[pos] = rms
                 if not is_pole and var_turn > 0.0:
                     # The face's normal, predicted at beta + nu, turned by the fit.
-                    out_facing[pos] = (row[_BETA] + math.degrees(nu + turn)) % 360.0
+                    out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
                     out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
-
-
-_Fit = tuple[float, float, float, float, float, int, int, float, float, float]
-"""Range, range variance, sigma_angle (deg; poles), psi (rad), rms, n used, n rejected, t; the
-face's turn from its returns alone (rad, CCW; plates) and its variance (-1: not measured)."""
-
-
-def _irls_weights(z: list[float], wts: list[float], rej: float, hub: float) -> list[float]:
-    return [
-        0.0 if w == 0.0 or abs(zz) > rej else min(1.0, hub / max(abs(zz), 1e-12))
-        for zz, w in zip(z, wts, strict=True)
-    ]
-
-
-def _fit_plate(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    *,
-    D: float,
-    cnu: float,
-    snu: float,
-    cos_a: float,
-    sig_m2: float,
-    rej: float,
-    hub: float,
-    iters: int,
-) -> _Fit:
-    """Face line ``o = c + m tau`` in the plate frame, slope prior ``m ~ N(0, sig_m2)``.
-
-    Plate frame: origin at the predicted face centre (D, 0) of the corrected sensor frame,
-    ``o`` along the face normal (cos nu, sin nu), ``tau`` along the face. Weighted LS
-    (IRLS: Huber weights, hard rejection), then the line of sight (1, 0) meets the line at
-    ``D + c / (cos nu + m sin nu)``.
-    """
-    o_l: list[float] = []
-    tau_l: list[float] = []
-    so_l: list[float] = []
-    for _, s, dd, X, _ in good:
-        px = dd * math.cos(X) - D
-        py = dd * math.sin(X)
-        o_l.append(px * cnu + py * snu)
-        tau_l.append(py * cnu - px * snu)
-        so_l.append(s * cos_a if s * cos_a > 1e-3 else 1e-3)
-    c = m = 0.0
-    h11 = h12 = h22 = 0.0
-    det = math.inf
-    z: list[float] = []
-    for it in range(iters):
-        h11 = h12 = h22 = b1 = b2 = 0.0
-        for o, tau, so, w in zip(o_l, tau_l, so_l, wts, strict=True):
-            if w:
-                ww = w / (so * so)
-                h11 += ww
-                h12 += ww * tau
-                h22 += ww * tau * tau
-                b1 += ww * o
-                b2 += ww * tau * o
-        h22 += 1.0 / sig_m2
-        det = h11 * h22 - h12 * h12
-        if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
-        c = (h22 * b1 - h12 * b2) / det
-        m = (h11 * b2 - h12 * b1) / det
-        z = [(o - c - m * tau) / so for o, tau, so in zip(o_l, tau_l, so_l, strict=True)]
-        if it == iters - 1 or not any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
-            break
-        wts = _irls_weights(z, wts, rej, hub)
-    den = cnu + m * snu
-    rng = D + c / den
-    # The slope from the returns alone (the prior's information removed): the face turned by
-    # -atan(m) from the predicted one (tau runs along the normal turned +90 deg), its
-    # variance the slope's (h11 / det of the data-only normal matrix) through d atan.
-    h22d = h22 - 1.0 / sig_m2
-    det_d = h11 * h22d - h12 * h12
-    turn, var_turn = 0.0, -1.0
-    if det_d > 1e-12 * h11 * h22d:
-        m_d = (h11 * b2 - h12 * b1) / det_d
-        g = 1.0 / (1.0 + m_d * m_d)
-        turn, var_turn = -math.atan(m_d), h11 / det_d * g * g
-    return _fit_stats(
-        good, wts, z, so_l, rng=rng, var=h22 / det / (den * den), sig_ang=math.nan, psi=0.0,
-        to_range=1.0 / cos_a, turn=turn, var_turn=var_turn,
-    )  # fmt: skip
-
-
-def _fit_pole(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    *,
-    D0: float,
-    R: float,
-    sig_psi: float,
-    rej: float,
-    hub: float,
-    iters: int,
-) -> _Fit:
-    """Circle of radius R, centre (Dc, psi) in polar form of the corrected sensor frame.
-
-    Gauss-Newton on ``rho = Dc cos th - sqrt(R^2 - Dc^2 sin^2 th)``, ``th = X - psi``, with
-    the template's posterior ``psi ~ N(0, sig_psi^2)`` as prior; IRLS weights as for plates.
-    """
-    Dc, psi = D0, 0.0
-    sig_psi = max(sig_psi, 1e-6)
-    lam = 1.0 / (sig_psi * sig_psi)
-    h11 = h12 = h22 = 0.0
-    det = math.inf
-    r_l: list[float] = []
-    s_l = [s for _, s, *_ in good]
-    for it in range(iters + 1):
-        h11 = h12 = h22 = g1 = g2 = 0.0
-        r_l = []
-        for (_, s, dd, X, _), w in zip(good, wts, strict=True):
-            th = X - psi
-            sth, cth = math.sin(th), math.cos(th)
-            q = math.sqrt(max(R * R - (Dc * sth) ** 2, (0.1 * R) ** 2))
-            r = dd - (Dc * cth - q)
-            r_l.append(r)
-            if w:
-                jd = cth + Dc * sth * sth / q  # d rho / d Dc
-                jp = Dc * sth - Dc * Dc * sth * cth / q  # d rho / d psi
-                ww = w / (s * s)
-                h11 += ww * jd * jd
-                h12 += ww * jd * jp
-                h22 += ww * jp * jp
-                g1 += ww * jd * r
-                g2 += ww * jp * r
-        h22 += lam
-        g2 -= lam * psi
-        det = h11 * h22 - h12 * h12
-        if det <= 0:
-            return (math.nan, math.inf, math.nan, 0.0, math.nan, 0, len(good), math.nan, 0.0, -1.0)
-        d1 = (h22 * g1 - h12 * g2) / det
-        d2 = (h11 * g2 - h12 * g1) / det
-        Dc += d1
-        psi += d2
-        z = [r / s for r, s in zip(r_l, s_l, strict=True)]
-        if it < iters and any(w and abs(zz) > rej for zz, w in zip(z, wts, strict=True)):
-            wts = _irls_weights(z, wts, rej, hub)
-        elif abs(d1) < 0.05:
-            break
-    return _fit_stats(
-        good, wts, z, s_l, rng=Dc, var=h22 / det, sig_ang=math.degrees(math.sqrt(h11 / det)),
-        psi=psi, to_range=1.0,
-    )  # fmt: skip
-
-
-def _fit_stats(
-    good: list[tuple[float, float, float, float, float]],
-    wts: list[float],
-    z: list[float],
-    scale: list[float],
-    *,
-    rng: float,
-    var: float,
-    sig_ang: float,
-    psi: float,
-    to_range: float,
-    turn: float = 0.0,
-    var_turn: float = -1.0,
-) -> _Fit:
-    """Inflate the variances by chi2/dof when the residuals exceed the noise law."""
-    neff = sum(wts)
-    n_used = sum(1 for w in wts if w > 0)
-    chi2 = sum(w * zz * zz for w, zz in zip(wts, z, strict=True))
-    dof = neff - 2.0
-    if dof > 0.5:
-        var *= max(1.0, chi2 / dof)
-        var_turn *= max(1.0, chi2 / dof)
-    rms = to_range * math.sqrt(
-        sum(w * (zz * s) ** 2 for w, zz, s in zip(wts, z, scale, strict=True)) / max(neff, 1e-12)
-    )
-    tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
-    return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
@@ -1934,7 +2595,7 @@ def extract_many(
 ) -> list[tuple[list[RangeObservation], list[ReferenceStatus]]]:
     """:func:`extract` of every request (the revolutions of many nodes, say), in order.
 
-    The template's numpy work runs once over the candidates of all requests that share a
+    The template's kernels run once over the candidates of all requests that share a
     config: its per-call cost, not the number of returns, dominates a revolution, so a
     gateway serving many nodes pays it once per batch. Each result is exactly the one
     :func:`extract` gives for that request alone (every job's sums are kept apart).
