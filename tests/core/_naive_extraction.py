@@ -289,7 +289,13 @@ def naive_scene_checks(  # noqa: PLR0917 - the kernel's positional arguments
         n_near >= np.maximum(1.0, 0.5 * np.bincount(gid, weights=sure | near_k, minlength=nc))
     )
     mismatch &= ~occluded
-    return wall_fit, c_wall, mismatch, occluded, n_near
+    return (
+        wall_fit,
+        c_wall,
+        mismatch,
+        np.asarray(occluded, np.bool_),
+        np.asarray(n_near, np.float64),
+    )
 
 
 def naive_select(  # noqa: PLR0917 - the kernel's positional arguments
@@ -390,7 +396,7 @@ def naive_window(  # noqa: PLR0917 - the kernel's positional arguments
     t = t_all[idx]
     keep = np.ones(idx.shape[0], dtype=np.bool_)
     tc0 = t + xi / rate
-    for c in np.flatnonzero(split):
+    for c in np.flatnonzero(split).tolist():
         mine_k = np.flatnonzero(gid == c)
         if mine_k.size:
             ref_t = tc0[mine_k[np.argmin(np.abs(xi[mine_k]))]]

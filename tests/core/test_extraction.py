@@ -775,6 +775,8 @@ def test_the_stage_kernels_are_the_numpy_oracles(
             assert _same(np.asarray(g), np.asarray(w)), (name, k)
         flips += sum(int(np.asarray(g).dtype == np.bool_ and np.asarray(g).any()) for g in got)
     if name == "_window":
-        assert any(bool(c[6].any()) and bool(c[5][:, 3].any()) for c in cases), "no wrap, split"
+        assert any(
+            bool(np.asarray(c[6]).any()) and bool(np.asarray(c[5])[:, 3].any()) for c in cases
+        ), "no wrap, split"
     elif name not in ("_grid_runs", "_layout"):
         assert flips > 0, "no flag ever set: the branches are not exercised"
