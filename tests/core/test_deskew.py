@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from lidar_ips.core.deskew import deskewed
+from lidar_ips.core.deskew import beam_pass_times, deskewed
 from lidar_ips.core.x2 import Revolution
 
 
@@ -41,3 +42,19 @@ def test_deskewing_by_velocity_keeps_every_return_where_it_was(
     again = out.distance_mm[ok, None] * np.column_stack([np.cos(phi2), np.sin(phi2)])
     np.testing.assert_allclose(again, seen, atol=1e-6)
     np.testing.assert_array_equal(out.t_s, t)  # the beams' times stay
+
+
+@pytest.mark.kernel
+@given(st.integers(0, 2**32 - 1), st.integers(1, 600), st.booleans())
+def test_beam_pass_times_are_the_nearest_return_s(seed: int, n: int, none_valid: bool) -> None:
+    """The kernel against the numpy it replaced (the engine's prediction of when the beam
+    passes each reference): returns only, or every sample when there is none."""
+    rng = np.random.default_rng(seed)
+    a = np.sort(rng.uniform(0.0, 360.0, n))
+    t = np.linspace(0.0, 0.166, n)
+    d = np.where(rng.random(n) < 0.2, 0.0, 1000.0) * (0.0 if none_valid else 1.0)
+    pred = rng.uniform(-10.0, 370.0, 4)
+    ret = d > 0
+    ang, ts = (a[ret], t[ret]) if np.any(ret) else (a, t)
+    want = ts[np.argmin(np.abs((ang[None, :] - pred[:, None] + 180.0) % 360.0 - 180.0), axis=1)]
+    np.testing.assert_array_equal(beam_pass_times(a, t, d, pred), want)

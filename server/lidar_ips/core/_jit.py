@@ -46,6 +46,7 @@ CACHE_ENV = "LIDAR_IPS_CACHE_DIR"
 
 KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.consistency",
+    "lidar_ips.core.deskew",
     "lidar_ips.core.extraction",
     "lidar_ips.core.localisation",
     "lidar_ips.core.site",

@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.core.geometry import mod360_deg, room_to_sensor, sensor_to_room
 from lidar_ips.core.x2 import Revolution
 
@@ -47,3 +48,38 @@ def deskewed(
     )
     a_new, d_new = room_to_sensor(seen, 0.0, 0.0, heading_deg)
     return replace(rev, angle_deg=np.where(ok, a_new, a), distance_mm=np.where(ok, d_new, 0.0))
+
+
+@kernel
+def beam_pass_times(angle_deg: F64, t_s: F64, distance_mm: F64, predicted_deg: F64) -> F64:
+    """For each X2 angle ``predicted_deg`` (k,), the time (s) of the return whose angle is
+    nearest to it on the circle (``|((a - p + 180) mod 360) - 180|``, the first of equal
+    ones): the instant the beam passes a reference. Returns only (``distance_mm`` > 0: a
+    ring-start packet's zero sample is no measurement, its angle must not steer the
+    prediction); every sample when the revolution has none. ``angle_deg``, ``t_s``,
+    ``distance_mm``: the revolution's samples (n,)."""
+    n = angle_deg.size
+    any_return = False
+    for i in range(n):
+        if distance_mm[i] > 0:
+            any_return = True
+            break
+    out = np.empty(predicted_deg.size)
+    for k in range(predicted_deg.size):
+        best = np.inf
+        t_best = t_s[0] if n else np.nan
+        for i in range(n):
+            if any_return and not distance_mm[i] > 0:
+                continue
+            d = abs((angle_deg[i] - predicted_deg[k] + 180.0) % 360.0 - 180.0)
+            if d < best:
+                best = d
+                t_best = t_s[i]
+        out[k] = t_best
+    return out
+
+
+@warmup_case
+def _warm() -> None:
+    a = np.linspace(0.0, 359.0, 8)
+    beam_pass_times(a, np.linspace(0.0, 0.16, 8), np.array([0.0, *([1000.0] * 7)]), a[:3])

@@ -44,7 +44,7 @@ import numpy.typing as npt
 
 from lidar_ips.core.calibration import Calibration
 from lidar_ips.core.consistency import bearing_scores, range_scores
-from lidar_ips.core.deskew import deskewed
+from lidar_ips.core.deskew import beam_pass_times, deskewed
 from lidar_ips.core.extraction import (
     DEFAULT_CONFIG as DEFAULT_EXTRACTION,
 )
@@ -448,6 +448,12 @@ class PositioningEngine:
         requests (a tracking revolution's search and wider retries, the revolution check's
         and acquisition's verified fixes) and is sent their results, so that
         :func:`process_revolutions` can batch them across engines."""
+        if not rev.t_s.shape == rev.angle_deg.shape == rev.distance_mm.shape == (rev.t_s.size,):
+            # Before any kernel reads them (a kernel does not check its bounds).
+            raise EstimationError(
+                f"revolution {rev.index}: t_s, angle_deg and distance_mm must be 1-d of equal "
+                f"length, got {rev.t_s.shape}, {rev.angle_deg.shape}, {rev.distance_mm.shape}"
+            )
         if rev.t_s.size == 0:
             return None
         self.revolutions += 1
@@ -866,12 +872,8 @@ class PositioningEngine:
         d = ref - est0.xy[None, :]
         bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
         a_pred = np.mod(heading0 - bearing, 360.0)
-        # The instant the beam passes each reference, from the returns only (a ring-start
-        # packet's zero sample is no measurement: its angle must not steer the prediction).
-        ret = rev.distance_mm > 0
-        ang, ts = (rev.angle_deg[ret], rev.t_s[ret]) if np.any(ret) else (rev.angle_deg, rev.t_s)
-        diff = np.abs((ang[None, :] - a_pred[:, None] + 180.0) % 360.0 - 180.0)
-        t_pass = ts[np.argmin(diff, axis=1)]
+        # The instant the beam passes each reference, from the returns only.
+        t_pass = beam_pass_times(rev.angle_deg, rev.t_s, rev.distance_mm, a_pred)
         priors: list[PosePrior] = []
         for i in range(len(self._ids)):
             e = tr.predict(max(float(t_pass[i]), tr.time_s))
