@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from lidar_ips.core._jit import KERNEL_MODULES
+
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden" / "captures"
 
@@ -79,7 +81,8 @@ def main() -> None:
         subprocess.run([str(exe), "warmup"], env=env, capture_output=True, check=True)
         t_warm = time.perf_counter() - t0
         row("after lidar-ips warmup", _child(Path(tmp) / "warmed"))
-        print(f"lidar-ips warmup itself (empty cache): {t_warm:.2f} s")
+        workers = min(os.cpu_count() or 1, len(KERNEL_MODULES))
+        print(f"lidar-ips warmup itself (empty cache, {workers} worker processes): {t_warm:.2f} s")
     print("target: empty cache < 30 s, warm < 1 s (issue 18)")
 
 

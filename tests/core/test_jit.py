@@ -60,7 +60,12 @@ def test_warmup_compiles_into_the_cache_folder_and_the_next_process_loads_it(
     assert first.returncode == 0, first.stderr
     assert f"cache folder {cache}" in first.stdout
     lines = {line.split()[0]: line.split()[1] for line in first.stdout.splitlines()[1:-1]}
-    assert lines["lidar_ips.core.wall_motion._wall_fit"] == "compiled", first.stdout
+    # An empty cache on a machine of several cores: worker processes compile into the cache
+    # first, then this process loads what they wrote; on one core it compiles itself.
+    parallel = (os.cpu_count() or 1) > 1
+    assert ("worker processes first" in first.stdout) == parallel, first.stdout
+    want = "cached" if parallel else "compiled"
+    assert lines["lidar_ips.core.wall_motion._wall_fit"] == want, first.stdout
     index = sorted(p.name for p in cache.rglob("*.nbi"))
     assert any(name.startswith("wall_motion._wall_fit-") for name in index), index
     # Nothing is written beside the package's sources (a read-only install stays clean).
@@ -70,6 +75,15 @@ def test_warmup_compiles_into_the_cache_folder_and_the_next_process_loads_it(
     lines = {line.split()[0]: line.split()[1] for line in second.stdout.splitlines()[1:-1]}
     assert lines["lidar_ips.core.wall_motion._wall_fit"] == "cached", second.stdout
     assert "compiled" not in lines.values(), second.stdout
+    assert "worker processes" not in second.stdout  # a warm cache loads in-process
+
+
+def test_warmup_jobs_must_be_positive(tmp_path: Path) -> None:
+    exe = Path(sys.executable).with_name("lidar-ips")
+    got = subprocess.run(
+        [str(exe), "warmup", "--jobs", "0"], capture_output=True, text=True, check=False
+    )
+    assert got.returncode == 2 and "--jobs must be >= 1" in got.stderr, got.stderr
 
 
 def test_an_unwritable_cache_folder_falls_back_to_the_temporary_folder(tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ import argparse
 from typing import Any
 
 from lidar_ips.cli.args import EXIT_OK, add_parser
+from lidar_ips.errors import UsageError
 
 
 def register(sub: Any) -> None:
@@ -22,13 +23,23 @@ def register(sub: Any) -> None:
         "folder, LIDAR_IPS_CACHE_DIR, default ~/.cache/lidar-ips/numba) by running each "
         "once on tiny inputs, and print what was compiled and the time taken.",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="compile in N worker processes first (default: one per core when the cache "
+        "folder is empty, else none)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from lidar_ips.core._jit import warm_up
 
-    done = warm_up()
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    done = warm_up(args.jobs)
     print(f"lidar-ips warmup: cache folder {done.cache_dir}")
     width = max((len(k.name) for k in done.kernels), default=0)
     for k in done.kernels:
@@ -37,8 +48,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  warm-up {name}: {seconds:.2f} s")
     compiled = sum(k.how == "compiled" for k in done.kernels)
     cached = sum(k.how == "cached" for k in done.kernels)
+    by = f", compiled by {done.workers} worker processes first" if done.workers > 1 else ""
     print(
         f"lidar-ips warmup: {len(done.kernels)} kernels ready in {done.total_s:.2f} s "
-        f"({compiled} compiled, {cached} from the cache)"
+        f"({compiled} compiled, {cached} from the cache{by})"
     )
     return EXIT_OK

@@ -55,6 +55,17 @@ KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.x2",
 )
 """Every core module that declares kernels (a test checks the list against the sources)."""
+_BY_COST = (
+    "lidar_ips.core.extraction",
+    "lidar_ips.core.tracking",
+    "lidar_ips.core.wall_motion",
+    *(
+        m
+        for m in KERNEL_MODULES
+        if m.rsplit(".", 1)[1] not in ("extraction", "tracking", "wall_motion")
+    ),
+)
+"""The modules, the slowest to compile first (a parallel warm-up's workers finish together)."""
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -147,15 +158,46 @@ class WarmUp:
     kernels: tuple[WarmedKernel, ...]
     case_seconds: tuple[tuple[str, float], ...]
     total_s: float
+    workers: int = 1
+    """Worker processes that compiled the kernels into the cache first (1: none)."""
 
 
-def warm_up() -> WarmUp:
+def _warm_module(module: str) -> None:
+    """Run one kernel module's warm-up cases (in a worker process of :func:`warm_up`)."""
+    importlib.import_module(module)
+    for name, case in list(_WARMUPS.items()):
+        if name.rsplit(".", 1)[0] == module:
+            case()
+
+
+def _cache_is_empty(path: Path) -> bool:
+    """No kernel of any version was ever cached in ``path`` (numba's ``*.nbi`` indexes)."""
+    return next(path.rglob("*.nbi"), None) is None
+
+
+def warm_up(jobs: int | None = None) -> WarmUp:
     """Import every kernel module and run its warm-up cases: afterwards every kernel is
-    compiled (or loaded from the cache) for the engine's argument types."""
+    compiled (or loaded from the cache) for the engine's argument types.
+
+    ``jobs`` > 1: the modules are first compiled into the cache by that many worker
+    processes (numba compiles one function at a time per process), then loaded here. The
+    default: as many workers as cores (at most one per module) when the cache folder is
+    empty, else none (loading a warm cache is faster in-process)."""
     t_start = time.perf_counter()
+    path = configure()
+    if jobs is None:
+        jobs = min(os.cpu_count() or 1, len(KERNEL_MODULES)) if _cache_is_empty(path) else 1
+    if jobs > 1 and os.environ.get("NUMBA_DISABLE_JIT") != "1":
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        t0 = time.perf_counter()
+        ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no inherited state
+        with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            list(pool.map(_warm_module, _BY_COST))
+        logger.info("kernels compiled by %d processes in %.1f s", jobs, time.perf_counter() - t0)
     for module in KERNEL_MODULES:
         importlib.import_module(module)
-    path = configure()
     times = []
     for name, case in _WARMUPS.items():
         t0 = time.perf_counter()
@@ -170,4 +212,4 @@ def warm_up() -> WarmUp:
         n = len(dispatcher.signatures)
         how = "compiled" if stats.cache_misses else "cached" if stats.cache_hits else "in caller"
         kernels.append(WarmedKernel(name, how, n))
-    return WarmUp(path, tuple(kernels), tuple(times), time.perf_counter() - t_start)
+    return WarmUp(path, tuple(kernels), tuple(times), time.perf_counter() - t_start, max(jobs, 1))

@@ -1098,3 +1098,4 @@ def _warm_refine() -> None:
     cfg = LocalisationConfig()
     _refine(q, walls, 2030.0, 1980.0, 1.0, cfg=cfg)
     _refine(q, walls, 2000.0, 2000.0, 1.0, cfg=cfg, fixed_xy=True)
+    _wall_index(walls).nearest(q + 2000.0)  # the coarse search's margin query, from Python
