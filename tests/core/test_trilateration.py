@@ -14,6 +14,7 @@ from lidar_ips.core.trilateration import (
     gdop,
     linear_trilateration,
     linear_trilateration_batch,
+    range_information_inverse,
     range_sigma_mm,
     solve_position,
     two_circle_intersection,
@@ -350,3 +351,22 @@ def test_fix_sigma_is_semi_major_axis() -> None:
     assert fix.sigma_mm == pytest.approx(math.sqrt(np.linalg.eigvalsh(fix.cov)[-1]))
     # Upper row of the test area: the ellipse is elongated in x (accuracy.md section 2).
     assert fix.cov[0, 0] > 2.0 * fix.cov[1, 1]
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize("seed", range(8))
+def test_range_information_inverse_is_numpy_s_inverse(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    refs = rng.uniform(0.0, 6000.0, (int(rng.integers(2, 6)), 2))
+    x, y = rng.uniform(0.0, 6000.0, 2)
+    var = np.asarray(rng.uniform(1.0, 900.0, refs.shape[0]), np.float64)
+    d = np.array([x, y]) - refs
+    u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)[:, None]
+    j = (u / var[:, None]).T @ u
+    ok, cov = range_information_inverse(refs, float(x), float(y), var)
+    assert ok
+    np.testing.assert_allclose(cov, np.linalg.inv(j), rtol=1e-9, atol=1e-12)
+    # Parallel lines of sight: singular, reported, zeros.
+    line = np.array([[0.0, 0.0], [1000.0, 0.0], [2000.0, 0.0]])
+    ok, cov = range_information_inverse(line, 3000.0, 0.0, np.ones(3))
+    assert not ok and not cov.any()

@@ -51,6 +51,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "lidar_ips.core.localisation",
     "lidar_ips.core.site",
     "lidar_ips.core.tracking",
+    "lidar_ips.core.trilateration",
     "lidar_ips.core.wall_motion",
     "lidar_ips.core.x2",
 )

@@ -68,7 +68,7 @@ from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site, distance_outside_polygon
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
 from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
-from lidar_ips.core.trilateration import Fix, solve_position
+from lidar_ips.core.trilateration import Fix, range_information_inverse, solve_position
 from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
 from lidar_ips.core.x2 import (
     RATED_MAX_MM,
@@ -1272,22 +1272,13 @@ class PositioningEngine:
         (joint), or the survey's 30 mm without calibration.
         """
         ref = self._ref_xy()
-        d = xy[None, :] - ref
-        dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)
-        u = d / dist[:, None]
         if not self.config.use_ec:
             s2 = np.full(len(ref), self.config.survey_sigma_mm**2)
         elif self.calibration.covariance is not None:
             s2 = np.asarray(self.calibration.range_sigma_at(xy)[0], np.float64) ** 2
         else:
             return np.zeros((2, 2))
-        info = (u.T / np.maximum(s2, 1e-6)) @ u
-        a, b, c = float(info[0, 0]), float(info[0, 1]), float(info[1, 1])
-        det = a * c - b * b
-        if abs(det) < 1e-12:
-            return np.zeros((2, 2))
-        # The 2 x 2 inverse in closed form (numpy's inv costs ~10 us a call).
-        return np.array([[c / det, -b / det], [-b / det, a / det]])
+        return range_information_inverse(ref, float(xy[0]), float(xy[1]), s2)[1]
 
     # ------------------------------------------------------------------ state
 

@@ -31,6 +31,7 @@ from statistics import NormalDist
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core._jit import kernel, warmup_case
 from lidar_ips.core.geometry import sym2_eigenvalues
 from lidar_ips.errors import EstimationError
 
@@ -203,18 +204,56 @@ def crlb_cov(ref_xy: npt.ArrayLike, xy: npt.ArrayLike, sigmas_mm: npt.ArrayLike)
     """Cramer-Rao bound of a range-only position fix (Kay 1993; Patwari et al. 2005).
 
     Fisher information ``J = sum_i u_i u_i^T / sigma_i^2`` with ``u_i`` the unit vector from
-    reference i to ``xy``; the bound is ``J^-1``. ``ref_xy`` (n, 2), ``xy`` (2,), ``sigmas_mm``
-    (n,) or a scalar; returns (2, 2) mm^2. Raises for a singular J (fewer than two
-    non-parallel lines of sight).
+    reference i to ``xy``; the bound is ``J^-1`` (:func:`range_information_inverse`).
+    ``ref_xy`` (n, 2), ``xy`` (2,), ``sigmas_mm`` (n,) or a scalar; returns (2, 2) mm^2.
+    Raises for a singular J (fewer than two non-parallel lines of sight).
     """
     p = _as_refs(ref_xy, 1)
     x = _as_point("xy", xy)
     s = _as_vector("sigmas_mm", sigmas_mm, p.shape[0])
-    u = _unit_vectors(p, x)
-    j = (u / (s * s)[:, None]).T @ u
-    if abs(float(np.linalg.det(j))) <= 1e-12 * float(np.trace(j)) ** 2:
+    _unit_vectors(p, x)  # raises when the position coincides with a reference
+    ok, cov = range_information_inverse(p, float(x[0]), float(x[1]), s * s)
+    if not ok:
         raise EstimationError("singular Fisher information: the lines of sight are parallel")
-    return np.asarray(np.linalg.inv(j), dtype=np.float64)
+    return cov
+
+
+@kernel
+def range_information_inverse(ref_xy: F64, x: float, y: float, variance: F64) -> tuple[bool, F64]:
+    """``(ok, J^-1)``: the inverse (2, 2) mm^2 of the Fisher information of ranges to the
+    references ``ref_xy`` (n, 2) from ``(x, y)`` (room frame, mm) with variances ``variance``
+    (n,) mm^2 (floored at 1e-6): ``J = sum_i u_i u_i' / var_i``, ``u_i`` the unit vector from
+    reference i (its distance floored at 1 mm), inverted in closed form. ``ok`` False (and
+    zeros) when J is singular: ``det J <= 1e-12 tr(J)^2`` (parallel lines of sight)."""
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    for i in range(ref_xy.shape[0]):
+        dx = x - ref_xy[i, 0]
+        dy = y - ref_xy[i, 1]
+        d = max(math.hypot(dx, dy), 1.0)
+        ux = dx / d
+        uy = dy / d
+        w = 1.0 / max(variance[i], 1e-6)
+        a += ux * ux * w
+        b += ux * uy * w
+        c += uy * uy * w
+    out = np.zeros((2, 2))
+    det = a * c - b * b
+    tr = a + c
+    if not det > 1e-12 * tr * tr:
+        return False, out
+    out[0, 0] = c / det
+    out[0, 1] = -b / det
+    out[1, 0] = -b / det
+    out[1, 1] = a / det
+    return True, out
+
+
+@warmup_case
+def _warm() -> None:
+    refs = np.array([[0.0, 0.0], [4000.0, 0.0], [2000.0, 3000.0]])
+    range_information_inverse(refs, 1000.0, 1000.0, np.full(3, 4.0))
 
 
 def gdop(ref_xy: npt.ArrayLike, xy: npt.ArrayLike) -> float:
