@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 from functools import cache
+
+import pytest
 
 from lidar_ips.core.engine import PositioningEngine
 from lidar_ips.core.poses import PoseRecord
@@ -320,3 +323,17 @@ def test_a_hold_timer_does_not_start_a_later_hold_early() -> None:
         await pool.close()
 
     asyncio.run(main())
+
+
+def test_a_job_s_engine_events_go_to_the_log_not_into_the_engine(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A live engine never drains its own events: the processor logs them per job (a day of
+    a node's acquisition attempts would otherwise stay in memory)."""
+    recs: list[Chunk] = [(payload, t) for t, payload in _capture("static:M", 2.0, 1).records]
+    proc = NodeProcessor(_engine())
+    with caplog.at_level(logging.INFO, logger="lidar_ips.ingest.engine_pool"):
+        proc.process(recs)
+    assert not proc.engine.events
+    assert any("node cart-1: revolution" in r.getMessage() and "localised" in r.getMessage()
+               for r in caplog.records), caplog.text  # fmt: skip

@@ -35,6 +35,7 @@ continue on another process (JSON-safe), including the packets of the revolution
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, NamedTuple
@@ -89,6 +90,11 @@ SITE_MARGIN_MM = 500.0
 from the walls to a few centimetres and the X2's centre can sit close to a wall, so 0.5 m is
 well clear of any real pose and far inside any solution gone wrong (a flipped bit gave one
 890 km away). Beyond it the fix is rejected (:meth:`PositioningEngine._published`)."""
+EVENTS_KEPT = 1000
+"""The newest engine events kept (``PositioningEngine.events``: what it decided and why, for a
+log); a consumer drains them (the gateway logs them per job), an offline run reads them at
+the end; the cap bounds a live engine's memory when nothing drains it."""
+
 MAX_TRACK_GAP_S = 2.0
 """Longest pause of the data (s, node clock) the track is predicted across: at walking
 speed 2 s is 3 m, far beyond what the extraction windows absorb; after a longer pause the
@@ -339,7 +345,7 @@ class PositioningEngine:
         self._next_localise_t = -math.inf
         self._next_turn_localise_t = -math.inf  # the turning path's own interval
         self._last_statuses: tuple[ReferenceStatus, ...] = ()
-        self.events: list[str] = []
+        self.events: deque[str] = deque(maxlen=EVENTS_KEPT)
         self.revolutions = 0
         self.rejected_poses = 0
         """Fixes the publication gate turned into failed fixes (:meth:`_published`)."""

@@ -101,13 +101,22 @@ class NodeProcessor:
                 poses += self.engine.feed(self.decoder.finish()) + self.engine.break_stream()
                 self.decoder = _continued(self.decoder)
             start = i + 1
+        self._log_events()
         return poses, _stats_delta(self.decoder.stats, before)
 
     def finish(self) -> tuple[list[PoseRecord], DecodeStats]:
         """End of the node's stream: flush the decoder's tail and the revolution in flight."""
         before = _copy_stats(self.decoder.stats)
         poses = self.engine.feed(self.decoder.finish()) + self.engine.finish()
+        self._log_events()
         return poses, _stats_delta(self.decoder.stats, before)
+
+    def _log_events(self) -> None:
+        """The engine's events of this job into the gateway's log (and out of the engine: a
+        live engine would otherwise keep a day's events)."""
+        events = self.engine.events
+        while events:
+            log.info("node %s: %s", self.engine.node_id, events.popleft())
 
     def checkpoint(self) -> dict[str, Any]:
         """The engine's state (JSON-able) for the database, so a restart resumes the track."""
