@@ -57,6 +57,13 @@ from lidar_ips.errors import EstimationError
 
 F64 = npt.NDArray[np.float64]
 
+_ANCHOR = 16
+"""The beam directions are rotated from the previous return's at most this many returns in
+a row (:func:`_wall_fit`), then computed afresh."""
+_MAX_STEP_RAD = 0.05
+"""Beams further apart than this (2.9 degrees: a gap of returns) are computed afresh; below
+it the rotation's Taylor series (to step^8 and step^9) err by less than 1e-19."""
+
 _WEAK_PRIOR = 1e-12
 """Information (1 / mm^2) of the prior on each wall's offset and range bias (sigma 1 km): a
 guard against a singular system, not information."""
@@ -360,6 +367,10 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
         reach = target_half_mm[r] + params[_P_CLEAR]
         clear_sq[r] = reach * reach if reach >= 0.0 else -1.0
     i = 0
+    phi_prev = 0.0
+    cp = 1.0
+    sp = 0.0
+    since = _ANCHOR  # the first return's cos and sin are called
     for src in range(n_all):
         if not distance_mm[src] > 0:
             continue
@@ -367,8 +378,29 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
         d[i] = distance_mm[src]
         dt[i] = t[i] - t0
         phi = math.radians(heading_deg + omega_deg_s * dt[i] - angle_deg[src])
-        ux[i] = math.cos(phi)
-        uy[i] = math.sin(phi)
+        # u(phi) = R(phi - phi_prev) u(phi_prev): the beams are a fraction of a degree apart,
+        # so the step's cos and sin are short Taylor series (error < 1e-19 below
+        # _MAX_STEP_RAD), and cos and sin are called afresh every _ANCHOR returns (the
+        # rotations' rounding, a few 1e-16 each, does not accumulate beyond that) and
+        # across a larger step (a gap, the wrap at 360 degrees).
+        step = phi - phi_prev
+        if since < _ANCHOR and abs(step) < _MAX_STEP_RAD:
+            s2 = step * step
+            cs = 1.0 - s2 * (0.5 - s2 * (1.0 / 24.0 - s2 * (1.0 / 720.0 - s2 / 40320.0)))
+            sn = step * (
+                1.0 - s2 * (1.0 / 6.0 - s2 * (1.0 / 120.0 - s2 * (1.0 / 5040.0 - s2 / 362880.0)))
+            )
+            cx = cp * cs - sp * sn
+            sp = sp * cs + cp * sn
+            cp = cx
+            since += 1
+        else:
+            cp = math.cos(phi)
+            sp = math.sin(phi)
+            since = 0
+        phi_prev = phi
+        ux[i] = cp
+        uy[i] = sp
         px = x0 + vx0 * dt[i] + d[i] * ux[i]
         py = y0 + vy0 * dt[i] + d[i] * uy[i]
         best = np.inf
@@ -394,20 +426,27 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     # Each wall's returns are gated around their median distance from its line, not around
     # the line: a prediction off by decimetres (a track left behind by a start) moves a
     # wall's returns by its error along the normal, which the wall's free offset absorbs.
+    # The returns are bucketed by wall once: order[start[j] : start[j + 1]] are wall j's.
     count = np.zeros(ne, np.int64)
     for i in range(m):
         if keep[i]:
             count[k_of[i]] += 1
+    start = np.zeros(ne + 1, np.int64)
+    for j in range(ne):
+        start[j + 1] = start[j] + count[j]
+    order = np.empty(start[ne], np.int64)
+    fill = start[:ne].copy()
+    for i in range(m):
+        if keep[i]:
+            order[fill[k_of[i]]] = i
+            fill[k_of[i]] += 1
     centre = np.zeros(ne)
+    vals = np.empty(start[ne])
     for j in range(ne):
         if count[j] >= min_ret:
-            vals = np.empty(count[j])
-            n = 0
-            for i in range(m):
-                if keep[i] and k_of[i] == j:
-                    vals[n] = e_k[i]
-                    n += 1
-            centre[j] = _upper_median(vals)
+            for q in range(start[j], start[j + 1]):
+                vals[q] = e_k[order[q]]
+            centre[j] = _upper_median(vals[start[j] : start[j + 1]])
     gate = params[_P_GATE] + 3.0 * max(position_sigma_mm, 0.0)
     count[:] = 0
     for i in range(m):
@@ -431,100 +470,92 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
                 cross = max(cross, abs(nx[a] * ny[b] - ny[a] * nx[b]))
     if cross < params[_P_SIN_ANGLE]:
         return False, out
-    n = 0
-    for i in range(m):
-        if keep[i] and wall_col[k_of[i]] >= 0:
-            n += 1
-    # The selected returns: wall column, observation y = e, the motion columns X, the range
-    # bias's lever n . u, and the weight 1 / sigma(d)^2 of the extraction's noise law.
-    col = np.empty(n, np.int64)
+    # The selected returns, wall by wall (rows row0[c] : row0[c + 1] are wall column c's,
+    # whose normal is (wnx[c], wny[c])): observation y = e, time from t0, the heading's lever
+    # g, the range bias's lever n . u, and the weight 1 / sigma(d)^2 of the extraction's
+    # noise law. Their motion columns are X = (dt nx, dt ny, g, g dt).
+    row0 = np.zeros(nw + 1, np.int64)
+    wnx = np.empty(nw)
+    wny = np.empty(nw)
+    for j in range(ne):
+        c = wall_col[j]
+        if c >= 0:
+            row0[c + 1] = row0[c] + count[j]
+            wnx[c] = nx[j]
+            wny[c] = ny[j]
+    n = row0[nw]
     y = np.empty(n)
-    X = np.empty((n, 4))
+    dtr = np.empty(n)
+    g = np.empty(n)
     cinc = np.empty(n)
     sig = np.empty(n)
     w0 = np.empty(n)
     ts = np.empty(n)
-    r = 0
-    for i in range(m):
-        k = k_of[i]
-        if not (keep[i] and wall_col[k] >= 0):
+    for j in range(ne):
+        c = wall_col[j]
+        if c < 0:
             continue
-        col[r] = wall_col[k]
-        y[r] = e_k[i]
-        g = d[i] * (ny[k] * ux[i] - nx[k] * uy[i])  # n . (-sin, cos) * d
-        X[r, 0] = dt[i] * nx[k]
-        X[r, 1] = dt[i] * ny[k]
-        X[r, 2] = g
-        X[r, 3] = g * dt[i]
-        cinc[r] = nx[k] * ux[i] + ny[k] * uy[i]
-        dm = d[i] * 1e-3
-        kd = params[_P_NOISE_K] * dm * dm
-        sig[r] = math.sqrt(params[_P_SIGMA0_SQ] + kd * kd)
-        w0[r] = 1.0 / (sig[r] * sig[r])
-        ts[r] = t[i]
-        r += 1
+        r = row0[c]
+        for q in range(start[j], start[j + 1]):
+            i = order[q]
+            if not keep[i]:
+                continue
+            y[r] = e_k[i]
+            dtr[r] = dt[i]
+            g[r] = d[i] * (ny[j] * ux[i] - nx[j] * uy[i])  # n . (-sin, cos) * d
+            cinc[r] = nx[j] * ux[i] + ny[j] * uy[i]
+            dm = d[i] * 1e-3
+            kd = params[_P_NOISE_K] * dm * dm
+            sig[r] = math.sqrt(params[_P_SIGMA0_SQ] + kd * kd)
+            w0[r] = 1.0 / (sig[r] * sig[r])
+            ts[r] = t[i]
+            r += 1
     # A wall seen at one incidence only (n . u constant under the weights) cannot separate
     # its range bias from its offset: it gets no bias column (its bias is taken as 0).
-    s0 = np.zeros(nw)
-    s1 = np.zeros(nw)
-    s2 = np.zeros(nw)
-    for r in range(n):
-        wc = w0[r] * cinc[r]
-        s0[col[r]] += w0[r]
-        s1[col[r]] += wc
-        s2[col[r]] += wc * cinc[r]
-    bias_col = np.full(nw, -1, np.int64)
+    has_bias = np.zeros(nw, np.bool_)
     nb = 0
-    for j in range(nw):
-        if s0[j] * s2[j] - s1[j] * s1[j] > 1e-9 * s0[j] * s2[j]:
-            bias_col[j] = nw + nb
+    for c in range(nw):
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for r in range(row0[c], row0[c + 1]):
+            wc = w0[r] * cinc[r]
+            s0 += w0[r]
+            s1 += wc
+            s2 += wc * cinc[r]
+        if s0 * s2 - s1 * s1 > 1e-9 * s0 * s2:
+            has_bias[c] = True
             nb += 1
     npar = nw + nb + 4
-    i_rate = npar - 1
-    # Priors (information, 1 / unit^2): a vanishing one on each wall's offset and bias (it
-    # keeps a wall whose returns all lost their weight from making N singular), none on the
-    # velocity and heading errors, the rate's loose at first.
-    prior = np.full(npar, _WEAK_PRIOR)
-    prior[npar - 4 :] = 0.0
-    prior[i_rate] = params[_P_PRIOR_LOOSE]
     # Starting weights: each return against its own wall's median distance (clutter in
     # front of a wall sits off it by its depth), so a cabinet does not pull the first fit.
-    med = np.zeros(nw)
-    for j in range(nw):
-        cnt = 0
-        for r in range(n):
-            if col[r] == j:
-                cnt += 1
-        wv = np.empty(cnt)
-        cnt = 0
-        for r in range(n):
-            if col[r] == j:
-                wv[cnt] = y[r]
-                cnt += 1
-        med[j] = _upper_median(wv)
     z = np.empty(n)
-    for r in range(n):
-        z[r] = (y[r] - med[col[r]]) / sig[r]
+    for c in range(nw):
+        med = _upper_median(y[row0[c] : row0[c + 1]])
+        for r in range(row0[c], row0[c + 1]):
+            z[r] = (y[r] - med) / sig[r]
     w = np.empty(n)
     _huber_weights(z, w0, w)
     iters = int(params[_P_IRLS])
-    # (a variable, not the constant True: one compiled _gauss_jordan for every call)
-    with_inverse = iters >= 1
-    N = np.zeros((npar, npar))
-    bvec = np.zeros(npar)
-    sol = np.zeros(npar)
-    cov = np.zeros((npar, npar))
+    # Priors (information, 1 / unit^2): a vanishing one on each wall's offset and bias
+    # (_WEAK_PRIOR, in _normal_equations), none on the velocity and heading errors, the
+    # rate's loose at first.
+    rate_prior = params[_P_PRIOR_LOOSE]
+    S = np.empty((4, 4))
+    rhs = np.empty(4)
+    blocks = np.empty((nw, _B_SIZE))
+    theta = np.empty((nw, 2))
+    sol = np.zeros(4)
+    cov = np.zeros((4, 4))
     res = np.empty(n)
     for it in range(iters):
-        _normal_equations(col, bias_col, cinc, X, y, w, prior, N, bvec)
-        last = it == iters - 1
-        ok, sol, inv = _gauss_jordan(N, bvec, last)
+        if not _normal_equations(row0, has_bias, wnx, wny, dtr, g, cinc, y, w, S, rhs, blocks):
+            return False, out
+        ok, sol, cov = _motion_solve(S, rhs, rate_prior, blocks, has_bias, theta)
         if not ok:
             return False, out
-        if last:
-            cov = inv
-        else:
-            _residuals(col, bias_col, cinc, X, y, sol, w, 1.0, res)
+        if it < iters - 1:
+            _residuals(row0, has_bias, wnx, wny, dtr, g, cinc, y, theta, sol, w, 1.0, res)
             for r in range(n):
                 z[r] = res[r] / sig[r]
             _huber_weights(z, w0, w)
@@ -534,23 +565,23 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
             n_used += 1
     if n_used <= npar:
         return False, out
-    vf = _residuals(col, bias_col, cinc, X, y, sol, w, float(n_used - npar), res)
-    sd_rate = math.sqrt(max(cov[i_rate, i_rate] * vf, 0.0))
-    if abs(math.degrees(sol[npar - 2])) > params[_P_MAX_HEADING_DEG]:
+    dof = float(n_used - npar)
+    vf = _residuals(row0, has_bias, wnx, wny, dtr, g, cinc, y, theta, sol, w, dof, res)
+    sd_rate = math.sqrt(max(cov[3, 3] * vf, 0.0))
+    if abs(math.degrees(sol[2])) > params[_P_MAX_HEADING_DEG]:
         return False, out  # too far for the linearised heading (and the walls' assignment)
-    if abs(sol[i_rate]) <= params[_P_RATE_SIGMAS] * sd_rate:
+    if abs(sol[3]) <= params[_P_RATE_SIGMAS] * sd_rate:
         # The prediction's rate is right within the walls' resolution: its tight prior
         # (otherwise, a turn starting or stopping, the rate from the walls is kept).
-        N[i_rate, i_rate] += params[_P_PRIOR_TIGHT] - prior[i_rate]
-        ok, sol, cov = _gauss_jordan(N, bvec, with_inverse)
+        ok, sol, cov = _motion_solve(S, rhs, params[_P_PRIOR_TIGHT], blocks, has_bias, theta)
         if not ok:
             return False, out
-        vf = _residuals(col, bias_col, cinc, X, y, sol, w, float(n_used - npar), res)
+        vf = _residuals(row0, has_bias, wnx, wny, dtr, g, cinc, y, theta, sol, w, dof, res)
     s = vf * params[_P_COV_SCALE]
-    cxx = cov[npar - 4, npar - 4] * s
-    cxy = cov[npar - 4, npar - 3] * s
-    cyy = cov[npar - 3, npar - 3] * s
-    var_psi = cov[npar - 2, npar - 2] * s
+    cxx = cov[0, 0] * s
+    cxy = cov[0, 1] * s
+    cyy = cov[1, 1] * s
+    var_psi = cov[2, 2] * s
     if not (math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy)):
         return False, out
     if cxx * cyy - cxy * cxy <= 0.0:
@@ -558,20 +589,23 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     sw = 0.0
     swt = 0.0
     ss = 0.0
-    seen = np.zeros(nw, np.bool_)
-    for r in range(n):
-        sw += w[r]
-        swt += w[r] * ts[r]
-        if w[r] > 0:
-            ss += res[r] * res[r]
-            seen[col[r]] = True
+    n_seen = 0
+    for c in range(nw):
+        seen = False
+        for r in range(row0[c], row0[c + 1]):
+            sw += w[r]
+            swt += w[r] * ts[r]
+            if w[r] > 0:
+                ss += res[r] * res[r]
+                seen = True
+        n_seen += 1 if seen else 0
     t_c = swt / sw
     dt_c = t_c - t0
-    dpsi = sol[npar - 2]
-    domega = sol[npar - 1]
+    dpsi = sol[2]
+    domega = sol[3]
     out[_O_T] = t_c
-    out[_O_VX] = vx0 - sol[npar - 4]
-    out[_O_VY] = vy0 - sol[npar - 3]
+    out[_O_VX] = vx0 - sol[0]
+    out[_O_VY] = vy0 - sol[1]
     out[_O_CXX] = cxx
     out[_O_CXY] = cxy
     out[_O_CYY] = cyy
@@ -579,87 +613,218 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     out[_O_HEAD] = heading_deg + omega_deg_s * dt_c - math.degrees(dpsi + domega * dt_c)
     out[_O_HEAD_SD] = math.degrees(math.sqrt(max(var_psi, 0.0)))
     out[_O_N_RETURNS] = n_used
-    out[_O_N_WALLS] = np.count_nonzero(seen)
+    out[_O_N_WALLS] = n_seen
     out[_O_RMS] = math.sqrt(ss / n_used)
     return True, out
 
 
+# A wall's block of the normal equations, reduced (_normal_equations): the inverse of its
+# 2x2 (offset, bias) block D^-1 (upper triangle), its coupling C (2, 4) to the motion errors,
+# and its right-hand side (2,). A wall without a bias column has D^-1 = (1 / D00, 0, 0).
+_B_D00, _B_D01, _B_D11, _B_C, _B_RHS = 0, 1, 2, 3, 11
+_B_SIZE = 13
+
+
 @kernel
 def _normal_equations(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
-    col: npt.NDArray[np.int64],
-    bias_col: npt.NDArray[np.int64],
+    row0: npt.NDArray[np.int64],
+    has_bias: npt.NDArray[np.bool_],
+    wnx: F64,
+    wny: F64,
+    dt: F64,
+    g: F64,
     cinc: F64,
-    X: F64,
     y: F64,
     w: F64,
-    prior: F64,
-    N: F64,
-    b: F64,
-) -> None:
-    """``N = A' W A + diag(prior)`` and ``b = A' W y`` into ``N`` (p, p) and ``b`` (p,) for
-    the design ``A = [onehot(col) | onehot(bias_col) * cinc | X]`` of the wall fit: each
-    return ``r`` (weight ``w[r]``, 1 / mm^2) has a 1 in its wall's offset column ``col[r]``,
-    ``cinc[r]`` (n . u) in its wall's bias column ``bias_col[col[r]]`` (-1: none) and
-    ``X[r]`` (4,) (mm/s, mm/rad, mm s/rad per unit) in the last four, the motion errors.
-    Only these entries are visited (and the upper triangle, mirrored at the end)."""
-    p = N.shape[0]
-    o = p - 4
-    N[:, :] = 0.0
-    b[:] = 0.0
-    for r in range(y.shape[0]):
-        wr = w[r]
-        if wr == 0.0:
-            continue
-        j = col[r]
-        bj = bias_col[j]
-        yr = y[r]
-        N[j, j] += wr
-        b[j] += wr * yr
-        if bj >= 0:  # j < bj < o: all in the upper triangle
-            wc = wr * cinc[r]
-            N[j, bj] += wc
-            N[bj, bj] += wc * cinc[r]
-            b[bj] += wc * yr
+    S: F64,
+    rhs: F64,
+    blocks: F64,
+) -> bool:
+    """The wall fit's normal equations ``N = A' W A + diag(prior)``, ``b = A' W y``, reduced
+    to the four motion errors by the Schur complement of the walls' blocks (Golub and Van
+    Loan, Matrix Computations, 4th ed., 3.2.11): ``S = M - sum_k C_k' D_k^-1 C_k`` into
+    ``S`` (4, 4) and ``rhs = b_m - sum_k C_k' D_k^-1 b_k`` (4,), each wall's ``D_k^-1``,
+    ``C_k`` and ``b_k`` into ``blocks[k]`` (the ``_B_*`` slots), for :func:`_motion_solve`.
+
+    The design ``A``: each return ``r`` (weight ``w[r]``, 1 / mm^2) of wall column ``c``
+    (rows ``row0[c] : row0[c + 1]``, normal ``(wnx[c], wny[c])``) has a 1 in its wall's
+    offset column, ``cinc[r]`` (n . u) in its wall's bias column when ``has_bias[c]``, and
+    ``X = (dt nx, dt ny, g, g dt)`` (s, mm/rad, mm s/rad) in the motion columns (velocity,
+    heading and rate errors); the prior is ``_WEAK_PRIOR`` on each offset and bias (none on
+    the motion: :func:`_motion_solve` adds the rate's). The motion block ``M`` sums every
+    return; a wall's block only its own, so nothing else is visited. False when a wall's
+    ``D`` is singular."""
+    m00 = m01 = m02 = m03 = m11 = m12 = m13 = m22 = m23 = m33 = 0.0
+    b0 = b1 = b2 = b3 = 0.0
+    for c in range(row0.shape[0] - 1):
+        nxc = wnx[c]
+        nyc = wny[c]
+        sw = swc = swcc = sy = scy = 0.0
+        a0 = a1 = a2 = a3 = 0.0  # sum w X: the offset's coupling
+        e0 = e1 = e2 = e3 = 0.0  # sum w (n . u) X: the bias's coupling
+        for r in range(row0[c], row0[c + 1]):
+            wr = w[r]
+            if wr == 0.0:
+                continue
+            yr = y[r]
+            x0 = dt[r] * nxc
+            x1 = dt[r] * nyc
+            x2 = g[r]
+            x3 = g[r] * dt[r]
+            wx0 = wr * x0
+            wx1 = wr * x1
+            wx2 = wr * x2
+            wx3 = wr * x3
+            m00 += wx0 * x0
+            m01 += wx0 * x1
+            m02 += wx0 * x2
+            m03 += wx0 * x3
+            m11 += wx1 * x1
+            m12 += wx1 * x2
+            m13 += wx1 * x3
+            m22 += wx2 * x2
+            m23 += wx2 * x3
+            m33 += wx3 * x3
+            b0 += wx0 * yr
+            b1 += wx1 * yr
+            b2 += wx2 * yr
+            b3 += wx3 * yr
+            sw += wr
+            sy += wr * yr
+            a0 += wx0
+            a1 += wx1
+            a2 += wx2
+            a3 += wx3
+            cr = cinc[r]
+            wc = wr * cr
+            swc += wc
+            swcc += wc * cr
+            scy += wc * yr
+            e0 += wc * x0
+            e1 += wc * x1
+            e2 += wc * x2
+            e3 += wc * x3
+        blk = blocks[c]
+        blk[_B_C + 0] = a0
+        blk[_B_C + 1] = a1
+        blk[_B_C + 2] = a2
+        blk[_B_C + 3] = a3
+        blk[_B_RHS] = sy
+        d00 = sw + _WEAK_PRIOR
+        if has_bias[c]:
+            d11 = swcc + _WEAK_PRIOR
+            det = d00 * d11 - swc * swc
+            if det == 0.0:
+                return False
+            blk[_B_D00] = d11 / det
+            blk[_B_D01] = -swc / det
+            blk[_B_D11] = d00 / det
+            blk[_B_C + 4] = e0
+            blk[_B_C + 5] = e1
+            blk[_B_C + 6] = e2
+            blk[_B_C + 7] = e3
+            blk[_B_RHS + 1] = scy
+        else:
+            blk[_B_D00] = 1.0 / d00
+            blk[_B_D01] = 0.0
+            blk[_B_D11] = 0.0
             for a in range(4):
-                N[bj, o + a] += wc * X[r, a]
+                blk[_B_C + 4 + a] = 0.0
+            blk[_B_RHS + 1] = 0.0
+    S[0, 0] = m00
+    S[0, 1] = m01
+    S[0, 2] = m02
+    S[0, 3] = m03
+    S[1, 1] = m11
+    S[1, 2] = m12
+    S[1, 3] = m13
+    S[2, 2] = m22
+    S[2, 3] = m23
+    S[3, 3] = m33
+    rhs[0] = b0
+    rhs[1] = b1
+    rhs[2] = b2
+    rhs[3] = b3
+    for c in range(row0.shape[0] - 1):
+        blk = blocks[c]
+        q00 = blk[_B_D00]
+        q01 = blk[_B_D01]
+        q11 = blk[_B_D11]
+        # (D^-1 C)[:, a] for each motion column a: S -= C' (D^-1 C), rhs -= (D^-1 C)' b_k
         for a in range(4):
-            wx = wr * X[r, a]
-            N[j, o + a] += wx
-            b[o + a] += wx * yr
-            for c in range(a, 4):
-                N[o + a, o + c] += wx * X[r, c]
-    for i in range(p):
-        N[i, i] += prior[i]
-        for k in range(i + 1, p):
-            N[k, i] = N[i, k]
+            ca = blk[_B_C + a]
+            ea = blk[_B_C + 4 + a]
+            fa = q00 * ca + q01 * ea
+            ha = q01 * ca + q11 * ea
+            rhs[a] -= fa * blk[_B_RHS] + ha * blk[_B_RHS + 1]
+            for k in range(a, 4):
+                S[a, k] -= fa * blk[_B_C + k] + ha * blk[_B_C + 4 + k]
+    for a in range(4):
+        for k in range(a + 1, 4):
+            S[k, a] = S[a, k]
+    return True
+
+
+@kernel
+def _motion_solve(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    S: F64,
+    rhs: F64,
+    rate_prior: float,
+    blocks: F64,
+    has_bias: npt.NDArray[np.bool_],
+    theta: F64,
+) -> tuple[bool, F64, F64]:
+    """Solve the reduced normal equations of :func:`_normal_equations` with the prior
+    ``rate_prior`` (1 / (rad/s)^2) on the rate error: the motion errors ``x`` (4,) (velocity
+    mm/s, heading rad, rate rad/s; prediction - truth) and their block of ``N^-1`` (4, 4)
+    (the inverse of the Schur complement is that block), and each wall's offset and bias
+    ``theta[c] = D_c^-1 (b_c - C_c x)`` (mm, mm; the bias 0 without a bias column).
+    ``(ok, x, cov)``, ``ok`` False when the system is singular."""
+    Sp = S.copy()
+    Sp[3, 3] += rate_prior
+    ok, x, inv = _gauss_jordan(Sp, rhs, True)
+    if not ok:
+        return False, x, inv
+    for c in range(theta.shape[0]):
+        blk = blocks[c]
+        r0 = blk[_B_RHS]
+        r1 = blk[_B_RHS + 1]
+        for a in range(4):
+            r0 -= blk[_B_C + a] * x[a]
+            r1 -= blk[_B_C + 4 + a] * x[a]
+        theta[c, 0] = blk[_B_D00] * r0 + blk[_B_D01] * r1
+        theta[c, 1] = blk[_B_D01] * r0 + blk[_B_D11] * r1 if has_bias[c] else 0.0
+    return True, x, inv
 
 
 @kernel
 def _residuals(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
-    col: npt.NDArray[np.int64],
-    bias_col: npt.NDArray[np.int64],
+    row0: npt.NDArray[np.int64],
+    has_bias: npt.NDArray[np.bool_],
+    wnx: F64,
+    wny: F64,
+    dt: F64,
+    g: F64,
     cinc: F64,
-    X: F64,
     y: F64,
+    theta: F64,
     sol: F64,
     w: F64,
     dof: float,
     res: F64,
 ) -> float:
-    """Residuals ``res = y - A sol`` (n,) mm of the wall fit's design (see
+    """Residuals ``res = y - A (theta, sol)`` (n,) mm of the wall fit's design (see
     :func:`_normal_equations`), and the variance factor ``max(sum w res^2 / dof, 1)`` (a
     fit better than the noise law does not shrink the covariance)."""
-    o = sol.shape[0] - 4
     chi2 = 0.0
-    for r in range(y.shape[0]):
-        j = col[r]
-        fit = sol[j]
-        if bias_col[j] >= 0:
-            fit += sol[bias_col[j]] * cinc[r]
-        for a in range(4):
-            fit += X[r, a] * sol[o + a]
-        res[r] = y[r] - fit
-        chi2 += w[r] * res[r] * res[r]
+    for c in range(row0.shape[0] - 1):
+        off = theta[c, 0]
+        beta = theta[c, 1] if has_bias[c] else 0.0
+        vn = wnx[c] * sol[0] + wny[c] * sol[1]  # n . dv
+        for r in range(row0[c], row0[c + 1]):
+            fit = off + beta * cinc[r] + dt[r] * vn + g[r] * (sol[2] + dt[r] * sol[3])
+            res[r] = y[r] - fit
+            chi2 += w[r] * res[r] * res[r]
     return max(chi2 / dof, 1.0)
 
 
