@@ -352,7 +352,7 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
             m += 1
     if m < 2 * min_ret:
         return False, out
-    # Each return at the prediction: time from t0, beam direction, point, nearest wall.
+    # Each return at the prediction: time from t0, beam direction, point q.
     t = np.empty(m)
     d = np.empty(m)
     dt = np.empty(m)
@@ -361,6 +361,8 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     k_of = np.zeros(m, np.int64)
     e_k = np.empty(m)
     keep = np.zeros(m, np.bool_)
+    qx = np.empty(m)
+    qy = np.empty(m)
     ntg = target_xy.shape[0]
     clear_sq = np.empty(ntg)
     for r in range(ntg):
@@ -401,28 +403,42 @@ def _wall_fit(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
         phi_prev = phi
         ux[i] = cp
         uy[i] = sp
-        px = x0 + vx0 * dt[i] + d[i] * ux[i]
-        py = y0 + vy0 * dt[i] + d[i] * uy[i]
-        best = np.inf
-        kb = 0
-        for j in range(ne):
-            s = (px - walls[j, 0, 0]) * tx[j] + (py - walls[j, 0, 1]) * ty[j]
-            if params[_P_END] < s < length[j] - params[_P_END]:
-                ae = abs(px * nx[j] + py * ny[j] - cw[j])
-                if ae < best:
-                    best = ae
-                    kb = j
-        k_of[i] = kb
-        e_k[i] = px * nx[kb] + py * ny[kb] - cw[kb]
-        ok = best < params[_P_SEARCH]
-        for r in range(ntg):
-            # |q - target| > half-width + clearance, squared (clear_sq: -1 when negative)
-            gx = px - target_xy[r, 0]
-            gy = py - target_xy[r, 1]
-            if not gx * gx + gy * gy > clear_sq[r]:
-                ok = False
-        keep[i] = ok
+        qx[i] = x0 + vx0 * dt[i] + d[i] * ux[i]
+        qy[i] = y0 + vy0 * dt[i] + d[i] * uy[i]
         i += 1
+    # The nearest wall of each point, wall by wall (loops over the returns, which the
+    # compiler vectorises): a wall counts only within its extent less the end margins.
+    best = np.full(m, np.inf)
+    for j in range(ne):
+        ax = walls[j, 0, 0]
+        ay = walls[j, 0, 1]
+        lo = params[_P_END]
+        hi = length[j] - params[_P_END]
+        txj = tx[j]
+        tyj = ty[j]
+        nxj = nx[j]
+        nyj = ny[j]
+        cj = cw[j]
+        for i in range(m):
+            s = (qx[i] - ax) * txj + (qy[i] - ay) * tyj
+            ae = abs(qx[i] * nxj + qy[i] * nyj - cj)
+            take = (s > lo) & (s < hi) & (ae < best[i])
+            best[i] = ae if take else best[i]
+            k_of[i] = j if take else k_of[i]
+    search = params[_P_SEARCH]
+    for i in range(m):
+        kb = k_of[i]
+        e_k[i] = qx[i] * nx[kb] + qy[i] * ny[kb] - cw[kb]
+        keep[i] = best[i] < search
+    for r in range(ntg):
+        gx0 = target_xy[r, 0]
+        gy0 = target_xy[r, 1]
+        cr = clear_sq[r]
+        for i in range(m):
+            # |q - target| > half-width + clearance, squared (clear_sq: -1 when negative)
+            gx = qx[i] - gx0
+            gy = qy[i] - gy0
+            keep[i] = keep[i] & (gx * gx + gy * gy > cr)
     # Each wall's returns are gated around their median distance from its line, not around
     # the line: a prediction off by decimetres (a track left behind by a start) moves a
     # wall's returns by its error along the normal, which the wall's free offset absorbs.
@@ -867,17 +883,18 @@ def wall_velocity(
     )  # fmt: skip
     if not ok:
         return None
-    cxx, cxy, cyy = float(out[_O_CXX]), float(out[_O_CXY]), float(out[_O_CYY])
+    o = out.tolist()  # Python floats, one call
+    cxx, cxy, cyy = o[_O_CXX], o[_O_CXY], o[_O_CYY]
     return WallVelocity(
-        t_s=float(out[_O_T]),
+        t_s=o[_O_T],
         velocity_mm_s=out[_O_VX : _O_VY + 1].copy(),
         cov=np.array([[cxx, cxy], [cxy, cyy]]),
-        heading_error_deg=float(out[_O_HEAD_ERR]),
-        heading_deg=float(out[_O_HEAD]) % 360.0,
-        heading_sigma_deg=float(out[_O_HEAD_SD]),
-        n_returns=int(out[_O_N_RETURNS]),
-        n_walls=int(out[_O_N_WALLS]),
-        rms_mm=float(out[_O_RMS]),
+        heading_error_deg=o[_O_HEAD_ERR],
+        heading_deg=o[_O_HEAD] % 360.0,
+        heading_sigma_deg=o[_O_HEAD_SD],
+        n_returns=int(o[_O_N_RETURNS]),
+        n_walls=int(o[_O_N_WALLS]),
+        rms_mm=o[_O_RMS],
     )
 
 
