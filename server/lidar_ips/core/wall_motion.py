@@ -36,11 +36,16 @@ inverse, times the residuals' variance factor and ``cov_scale``). Returns near a
 (within its half-width plus ``target_clearance_mm``) and near the walls' ends are not used;
 two walls at least ``min_wall_angle_deg`` apart must be seen, or nothing is reported.
 
-The fit is one compiled kernel (:func:`_wall_fit`, plain loops over the returns: the
-normal equations are accumulated from each return's six non-zero design entries, and the
-systems of a dozen unknowns solved by Gauss-Jordan elimination with partial pivoting), behind
-:func:`wall_velocity`, which checks the inputs and packages the result. The numpy version it
-replaced is the test suite's oracle (``tests/core/_naive_wall_motion.py``).
+The fit is one compiled kernel (:func:`_wall_fit`, plain loops over the returns, behind
+:func:`wall_velocity`, which checks the inputs and packages the result). Its returns are
+taken wall by wall, so each wall's rows of the design are contiguous: the normal equations
+are each wall's moments of its returns' times and heading levers, and the dozen unknowns are
+reduced to the four motion errors by the Schur complement of the walls' 2x2 blocks (solved,
+with the inverse that is their covariance, by Gauss-Jordan elimination with partial
+pivoting): the same solution as the full system, to rounding. The beam directions are
+rotated from one return's to the next (a short Taylor series of the step), and the nearest
+walls found in loops over the returns, wall by wall. The numpy version it replaced is the
+test suite's oracle (``tests/core/_naive_wall_motion.py``).
 """
 
 from __future__ import annotations
@@ -675,56 +680,67 @@ def _normal_equations(  # noqa: PLR0917 - a kernel's arguments are positional (n
     for c in range(row0.shape[0] - 1):
         nxc = wnx[c]
         nyc = wny[c]
+        # Each wall's moments of (dt, g) (s, mm/rad): its returns' motion columns are
+        # X = (dt nx, dt ny, g, g dt) with the wall's normal constant.
         sw = swc = swcc = sy = scy = 0.0
-        a0 = a1 = a2 = a3 = 0.0  # sum w X: the offset's coupling
-        e0 = e1 = e2 = e3 = 0.0  # sum w (n . u) X: the bias's coupling
+        s_t = s_g = s_gt = 0.0  # sum w (dt, g, g dt): the offset's coupling
+        c_t = c_g = c_gt = 0.0  # the same times n . u: the bias's coupling
+        s_tt = s_tg = s_ttg = s_gg = s_ggt = s_ggtt = s_ty = s_gy = s_gty = 0.0
         for r in range(row0[c], row0[c + 1]):
             wr = w[r]
             if wr == 0.0:
                 continue
             yr = y[r]
-            x0 = dt[r] * nxc
-            x1 = dt[r] * nyc
-            x2 = g[r]
-            x3 = g[r] * dt[r]
-            wx0 = wr * x0
-            wx1 = wr * x1
-            wx2 = wr * x2
-            wx3 = wr * x3
-            m00 += wx0 * x0
-            m01 += wx0 * x1
-            m02 += wx0 * x2
-            m03 += wx0 * x3
-            m11 += wx1 * x1
-            m12 += wx1 * x2
-            m13 += wx1 * x3
-            m22 += wx2 * x2
-            m23 += wx2 * x3
-            m33 += wx3 * x3
-            b0 += wx0 * yr
-            b1 += wx1 * yr
-            b2 += wx2 * yr
-            b3 += wx3 * yr
+            tr = dt[r]
+            gr = g[r]
+            wt = wr * tr
+            wg = wr * gr
+            wgt = wg * tr
             sw += wr
             sy += wr * yr
-            a0 += wx0
-            a1 += wx1
-            a2 += wx2
-            a3 += wx3
+            s_t += wt
+            s_g += wg
+            s_gt += wgt
+            s_tt += wt * tr
+            s_tg += wt * gr
+            s_ttg += wgt * tr
+            s_gg += wg * gr
+            s_ggt += wgt * gr
+            s_ggtt += wgt * gr * tr
+            s_ty += wt * yr
+            s_gy += wg * yr
+            s_gty += wgt * yr
             cr = cinc[r]
             wc = wr * cr
             swc += wc
             swcc += wc * cr
             scy += wc * yr
-            e0 += wc * x0
-            e1 += wc * x1
-            e2 += wc * x2
-            e3 += wc * x3
+            c_t += wc * tr
+            c_g += wc * gr
+            c_gt += wc * gr * tr
+        m00 += nxc * nxc * s_tt
+        m01 += nxc * nyc * s_tt
+        m02 += nxc * s_tg
+        m03 += nxc * s_ttg
+        m11 += nyc * nyc * s_tt
+        m12 += nyc * s_tg
+        m13 += nyc * s_ttg
+        m22 += s_gg
+        m23 += s_ggt
+        m33 += s_ggtt
+        b0 += nxc * s_ty
+        b1 += nyc * s_ty
+        b2 += s_gy
+        b3 += s_gty
+        e0 = nxc * c_t
+        e1 = nyc * c_t
+        e2 = c_g
+        e3 = c_gt
         blk = blocks[c]
-        blk[_B_C + 0] = a0
-        blk[_B_C + 1] = a1
-        blk[_B_C + 2] = a2
-        blk[_B_C + 3] = a3
+        blk[_B_C + 0] = nxc * s_t
+        blk[_B_C + 1] = nyc * s_t
+        blk[_B_C + 2] = s_g
+        blk[_B_C + 3] = s_gt
         blk[_B_RHS] = sy
         d00 = sw + _WEAK_PRIOR
         if has_bias[c]:
