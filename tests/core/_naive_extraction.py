@@ -14,6 +14,8 @@ kernels' docstrings have the equations."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -689,3 +691,76 @@ def _fit_stats(
     )
     tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
     return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)
+
+
+Stage = Callable[..., Any]
+NAIVE_STAGES: dict[str, Stage] = {}  # filled below: the oracles by kernel name
+
+
+def naive_score_batch(  # noqa: PLR0917 - the kernel's positional arguments
+    gid: INT,
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    k_of: INT,
+    coupled: BOOL,
+    figures: F64,
+    *,
+    stages: dict[str, Stage] | None = None,
+    calls: dict[str, list[tuple[Any, ...]]] | None = None,
+) -> F64:
+    """``_score_batch``: the stage kernels in turn, as 0.4.2's ``_score`` ran them, each
+    from ``stages`` (by kernel name; default the oracles above, :data:`NAIVE_STAGES`); the
+    arguments of each stage's call are appended to ``calls[name]`` when given."""
+    use = NAIVE_STAGES if stages is None else stages
+
+    def run(name: str, *args: Any) -> Any:
+        if calls is not None:
+            calls.setdefault(name, []).append(
+                tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+            )
+        return use[name](*args)
+
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = run("_layout", gid, Pm, k_of)
+    u_t, g_t, u_w, g_w, w, gt, gw = run("_residuals", xi, d, gid, Pm)
+    key = gid * 1000.0 + xi
+    run_at, dr, dr2, mu_t, beyond, prior_pen = run("_grid_runs", key, Pm, delta, cells)
+    nowall = np.isnan(Pm[:, _PW])
+    tfig = figures[0:4].copy()
+    tfig[3] = 1.0 if nowall.any() else 0.0
+    _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = run(
+        "_template_search", w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at,
+        tot_lo, tot_hi, dr, dr2, np.ascontiguousarray(Pm[:, _LAMT]),
+        np.ascontiguousarray(Pm[:, _LAMW]), mu_t, nowall, tfig, xi, gid, Pm, delta, beyond,
+        prior_pen, figures[4:6].copy(),
+    )  # fmt: skip
+    dr_j = dr[np.arange(dr.shape[0]), jstar]
+    wall_fit, c_wall, mismatch, occluded, n_near = run(
+        "_scene_checks", off_j, dr_j, ev, xi, u_t, gid, Pm, figures[6:9].copy()
+    )
+    job = Pm[:, _JOB].astype(np.intp)
+    suspect_job = np.array([bool(mismatch[job == j].any()) for j in range(k_of.shape[0])])
+    suspect = (coupled & suspect_job)[job]
+    sel = run(
+        "_select", post, on_j, c_wall, d_star, ev >= figures[8], suspect, xi, gid, u_t, g_t,
+        u_w, g_w, gw, Pm, float(figures[19]),
+    )  # fmt: skip
+    fits, fit_counts = run(
+        "_fit_targets", sel, gid, xi, t, d, Pm, d_hat, s_hat, figures[9:19].copy()
+    )
+    flags = np.column_stack([occluded, n_near, mismatch, wall_fit, c_wall, suspect])
+    return np.column_stack(
+        [counts, ev, lbest - second, flags.astype(np.float64), d_hat, s_hat, fits, fit_counts]
+    ).astype(np.float64)
+
+
+NAIVE_STAGES.update(
+    _layout=naive_layout,
+    _residuals=naive_residuals,
+    _grid_runs=naive_grid_runs,
+    _template_search=naive_template_search,
+    _scene_checks=naive_scene_checks,
+    _select=naive_select,
+    _fit_targets=naive_fit_targets,
+)

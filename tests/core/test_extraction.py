@@ -8,11 +8,13 @@ from typing import Any
 import numpy as np
 import pytest
 from _naive_extraction import (
+    NAIVE_STAGES,
     naive_fit_targets,
     naive_grid_runs,
     naive_layout,
     naive_residuals,
     naive_scene_checks,
+    naive_score_batch,
     naive_select,
     naive_template_pass,
     naive_template_search,
@@ -572,6 +574,12 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
     and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
+    if name in NAIVE_STAGES:  # a stage of the fused kernel: its calls inside it
+        staged: dict[str, list[tuple[Any, ...]]] = {}
+        kernels = {k: getattr(extraction, k) for k in NAIVE_STAGES}
+        for args in _template_inputs(monkeypatch, "_score_batch"):
+            naive_score_batch(*args, stages=kernels, calls=staged)  # type: ignore[arg-type]
+        return list(staged[name])
     calls: list[tuple[object, ...]] = []
     kernel = getattr(extraction, name)
 
@@ -780,3 +788,27 @@ def test_the_stage_kernels_are_the_numpy_oracles(
         ), "no wrap, split"
     elif name not in ("_grid_runs", "_layout"):
         assert flips > 0, "no flag ever set: the branches are not exercised"
+
+
+@pytest.mark.kernel
+def test_the_fused_score_kernel_runs_the_stage_kernels_in_turn(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``_score_batch`` is exactly its stage kernels called in turn as 0.4.2's ``_score``
+    called their numpy versions (``naive_score_batch`` with the kernels as its stages), and
+    the same as the numpy oracles themselves up to the posterior's rounding (numba's exp
+    and numpy's differ in the last bit), on the arguments of real searches."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_score_batch")
+    monkeypatch.undo()
+    assert len(calls) >= 8
+    assert any(int(np.asarray(c[5]).shape[0]) > 1 for c in calls), "no multi-job batch"
+    kernels = {k: getattr(extraction, k) for k in NAIVE_STAGES}
+    cols = extraction._N_TABLE
+    for args in calls:
+        got = extraction._score_batch(*args)  # type: ignore[arg-type]
+        assert got.shape == (np.asarray(args[4]).shape[0], cols)
+        assert _same(got, naive_score_batch(*args, stages=kernels))  # type: ignore[arg-type]
+        want = naive_score_batch(*args)  # type: ignore[arg-type]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)

@@ -61,9 +61,11 @@ Per reference, per revolution (:func:`extract`):
 
 **The code.** :func:`_prepare` runs stages 1-2 per job (:func:`_predict` per reference in
 plain Python, then the kernel :func:`_window`); :func:`_score` runs stages 3-6 over a batch
-of jobs as a handful of kernels (:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`,
-:func:`_template_search`, :func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`),
-then :func:`_decide` turns their figures into observations and reasons. Every kernel's
+of jobs in one kernel call, :func:`_score_batch`, which runs the stage kernels in turn
+(:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`,
+:func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`) and returns one table (a
+kernel call's cost grows with the arrays it takes and returns), then :func:`_decide` turns
+its rows into observations and reasons. Every kernel's
 docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
 the numpy and plain-Python code they replaced as the oracles of their unit tests.
 
@@ -1985,32 +1987,23 @@ def _warm_stages() -> None:
         raise AssertionError("stage warm-up: unexpected result")
 
 
-class _Figures(NamedTuple):
-    """A config's figures as the kernels take them (built once per config)."""
-
-    template: F64  # _template_pass: T^2, band_penalty, background_cost, any_nowall = 0
-    template_nowall: F64  # the same with any_nowall = 1
-    search: F64  # _template_search: T, the X2's sample rate (Hz)
-    checks: F64  # _scene_checks
-    fits: F64  # _fit_targets
-
-
 @functools.lru_cache(maxsize=16)
-def _figures(cfg: ExtractionConfig) -> _Figures:
-    """The kernels' figures of ``cfg`` (see each kernel's docstring)."""
+def _figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_score_batch` takes them (built once per config):
+    :func:`_template_pass`'s T^2, band_penalty, background_cost, any_nowall (set by the
+    kernel); :func:`_template_search`'s; :func:`_scene_checks`'; :func:`_fit_targets`';
+    select_probability."""
     t2 = cfg.truncation_sigmas**2
-    return _Figures(
-        np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0]),
-        np.array([t2, cfg.band_penalty, cfg.background_cost, 1.0]),
-        np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ]),
-        np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min]),
-        np.array(
-            [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
-             cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
-             float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
-             cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
-        ),
+    template = np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0])
+    search = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
+    checks = np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min])
+    fits = np.array(
+        [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
+         cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
+         float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
+         cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
     )  # fmt: skip
+    return _f64c(np.concatenate([template, search, checks, fits, [cfg.select_probability]]))
 
 
 class _Batch(NamedTuple):
@@ -2023,24 +2016,14 @@ class _Batch(NamedTuple):
     xi: F64  # (K,) deg from the candidate's predicted centre bearing
     t: F64  # (K,) s
     d: F64  # (K,) mm
-    counts: list[int]  # (nc,) returns per candidate
-    delta: F64  # (nc, G) deg the heading shifts of each candidate's job (padded)
-    cells: BOOL  # (nc, G) the cells on the job's own grid
-    row_k: npt.NDArray[np.intp]  # (K,) each return's row in the prefix sums
-    block_lo: npt.NDArray[np.intp]  # (jobs,) each job's block of prefix sums
-    block_hi: npt.NDArray[np.intp]
-    tot_lo: npt.NDArray[np.intp]  # (nc,) each candidate's run of prefix sums
-    tot_hi: npt.NDArray[np.intp]
+    k_of: npt.NDArray[np.intp]  # (jobs,) returns per job
+    coupled: BOOL  # (jobs,) the job's references share one prior
 
 
 def _batch(preps: Sequence[_Prep]) -> _Batch:
-    """Candidates of all jobs in one table, with the job's own figures in extra columns;
-    each job keeps its own grid, padded to the longest one with cells outside the search,
-    and its own block of prefix sums (a zero row, then its returns: see
-    :func:`_template_pass`)."""
-    n_jobs = len(preps)
+    """Candidates of all jobs in one table, with the job's own figures in extra columns
+    (:func:`_layout` then gives each job its own grid and block of prefix sums)."""
     n_of = [len(p.cand) for p in preps]
-    k_of = [p.gid.shape[0] for p in preps]
     first = list(accumulate(n_of, initial=0))
     rows = [r for p in preps for r in p.rows]
     Pm = np.array(
@@ -2051,7 +2034,7 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
         ],
         dtype=np.float64,
     )
-    if n_jobs == 1:
+    if len(preps) == 1:
         p0 = preps[0]
         gid, xi, t, d = p0.gid, p0.xi, p0.t, p0.d
     else:
@@ -2059,12 +2042,9 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
         xi = np.concatenate([p.xi for p in preps])
         t = np.concatenate([p.t for p in preps])
         d = np.concatenate([p.d for p in preps])
-    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(
-        _intc(gid), Pm, _intc(k_of)
-    )
     return _Batch(
-        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d), counts.tolist(), delta,
-        cells, row_k, block_lo, block_hi, tot_lo, tot_hi,
+        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d),
+        _intc([p.gid.shape[0] for p in preps]), _boolc([p.coupled for p in preps]),
     )  # fmt: skip
 
 
@@ -2125,166 +2105,209 @@ def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> t
     return counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi
 
 
-class _Search(NamedTuple):
-    """Stage 3's results (see :func:`_template_search`) and the residuals they came from."""
-
-    u_t: F64  # (K,) mm, residual to the target
-    g_t: F64  # (K,) mm / rad, its slope in the shift
-    u_w: F64  # (K,) mm, residual to the wall behind (0 out of its gate)
-    g_w: F64
-    gw: BOOL  # (K,) the wall's gate after the outliers left
-    on_j: F64  # (nc, 15) the core sums at the best shift
-    off_j: F64  # (nc, 15) the background sums at the best shift
-    dr_j: F64  # (nc,) rad, the best shift
-    ev: F64  # (nc,) evidence
-    lbest: F64  # (nc,) best log posterior
-    post: F64  # (nc, G) posterior over the grid
-    d_hat: F64  # (nc,) deg, posterior mean of the shift
-    s_hat: F64  # (nc,) deg, its std
-    d_star: F64  # (nc,) deg, the best shift
-    second: F64  # (nc,) the best log posterior farther than the target's width
+# Columns of :func:`_score_batch`'s table (one row per candidate).
+_N_RET, _EV, _GAP, _OCCL, _N_NEAR, _MISM, _WALL_FIT, _C_WALL, _SUSPECT, _D_HAT, _S_HAT = range(11)
+_FIT = 11  # _fit_targets' fits (8 columns), then its counts (5)
+_FIT_N = _FIT + 8
+_N_TABLE = _FIT_N + 5
 
 
-def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
-    """Stage 3: the template posterior over the heading correction delta (deg), by prefix
-    sums (kernels :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`)."""
-    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(b.xi, b.d, b.gid, b.Pm)
-    key = b.gid * 1000.0 + b.xi  # sorted: each job's returns are sorted by (gid, xi)
-    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, b.Pm, b.delta, b.cells)
-    nowall = np.isnan(b.Pm[:, _PW])
-    fig = _figures(cfg)
-    figures = fig.template_nowall if nowall.any() else fig.template
+@kernel
+def _score_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    gid: npt.NDArray[np.intp],
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    k_of: npt.NDArray[np.intp],
+    coupled: BOOL,
+    figures: F64,
+) -> F64:
+    """Stages 3-6 of a batch of jobs, one kernel call: :func:`_layout`,
+    :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`, :func:`_scene_checks`,
+    :func:`_select` and :func:`_fit_targets` in turn (see each one's docstring).
+
+    ``gid`` (K,) each return's candidate (sorted), ``xi`` (K,) deg its bearing from the
+    candidate's predicted centre, ``t`` (K,) s, ``d`` (K,) mm; ``Pm`` (nc, _NPAR) the
+    candidates' rows, ``k_of`` (jobs,) the returns of each job, ``coupled`` (jobs,) the job's
+    references share one prior: a heading error moves every target, so when one target's
+    scene does not match the map the prior is suspect for all (per-reference priors are
+    judged one by one). ``figures`` (20,): :func:`_template_pass`'s 4 (any_nowall set here),
+    :func:`_template_search`'s 2, :func:`_scene_checks`' 3, :func:`_fit_targets`' 10,
+    select_probability.
+
+    Returns the table (nc, _N_TABLE): the returns per candidate, the evidence, the posterior
+    gap (best log posterior minus the best farther than the target's width), occluded, the
+    nearer returns, mismatch, wall_fit, c_wall (mm), suspect, ``d_hat``, ``s_hat`` (deg), the
+    fits (8, from ``_FIT``) and the fit counts (5, from ``_FIT_N``); flags as 0 / 1.
+    """
+    nc = Pm.shape[0]
+    K = gid.shape[0]
+    n_jobs = k_of.shape[0]
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(gid, Pm, k_of)
+    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(xi, d, gid, Pm)
+    key = np.empty(K)  # sorted: each job's returns are sorted by (gid, xi)
+    for i in range(K):
+        key[i] = gid[i] * 1000.0 + xi[i]
+    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, Pm, delta, cells)
+    nowall = np.empty(nc, np.bool_)
+    lam_t = np.empty(nc)
+    lam_w = np.empty(nc)
+    tfig = figures[0:4].copy()
+    tfig[3] = 0.0
+    for c in range(nc):
+        nowall[c] = math.isnan(Pm[c, _PW])
+        if nowall[c]:
+            tfig[3] = 1.0
+        lam_t[c] = Pm[c, _LAMT]
+        lam_w[c] = Pm[c, _LAMW]
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass); then the posterior over the grid.
     _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
         _template_search(
-            w, gt, gw, u_t, g_t, u_w, g_w, b.row_k, b.block_lo, b.block_hi, run_at, b.tot_lo,
-            b.tot_hi, dr, dr2, _f64c(b.Pm[:, _LAMT]), _f64c(b.Pm[:, _LAMW]), mu_t, nowall,
-            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, fig.search,
+            w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
+            tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, tfig, xi, gid, Pm, delta, beyond,
+            prior_pen, figures[4:6].copy(),
         )
     )  # fmt: skip
-    dr_j = dr[np.arange(dr.shape[0]), jstar]
-    return _Search(
-        u_t, g_t, u_w, g_w, gw, on_j, off_j, dr_j, ev, lbest, post, d_hat, s_hat, d_star, second
-    )
-
-
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
-    b = _batch(preps)
-    s = _search(b, cfg)
+    dr_j = np.empty(nc)
+    for c in range(nc):
+        dr_j[c] = dr[c, jstar[c]]
     # ---- 5. checks: does the scene match the map; is the target occluded
-    fig = _figures(cfg)
+    check_figures = figures[6:9].copy()
     wall_fit, c_wall, mismatch, occluded, n_near = _scene_checks(
-        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, fig.checks
+        off_j, dr_j, ev, xi, u_t, gid, Pm, check_figures
     )
-    mismatch_l = mismatch.tolist()
-    # A heading error moves every target: when one target's scene does not match the map,
-    # the prior is suspect for all, and none is selected by its predicted location alone.
-    # Per-reference priors are judged one by one (as if searched separately): measured on
-    # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
-    suspect_l = [
-        p.coupled and any(mismatch_l[f : f + len(p.cand)])
-        for p, f in zip(preps, b.first, strict=False)
-    ]
+    suspect_job = np.zeros(n_jobs, np.bool_)
+    for c in range(nc):
+        if mismatch[c]:
+            suspect_job[int(Pm[c, _JOB])] = True
+    suspect = np.empty(nc, np.bool_)
+    detected = np.empty(nc, np.bool_)
+    for c in range(nc):
+        jb = int(Pm[c, _JOB])
+        suspect[c] = coupled[jb] and suspect_job[jb]
+        detected[c] = ev[c] >= check_figures[2]
     # ---- 4. selection: returns in the core with posterior probability >= select_probability
     # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
     # the edges); without it, it is the prior, and returns are selected purely by where the
     # target is predicted to be.
-    suspect = np.repeat(suspect_l, [len(p.cand) for p in preps])
     sel = _select(
-        s.post, s.on_j, c_wall, s.d_star, s.ev >= cfg.evidence_min, suspect, b.xi, b.gid,
-        s.u_t, s.g_t, s.u_w, s.g_w, s.gw, b.Pm, cfg.select_probability,
+        post, on_j, c_wall, d_star, detected, suspect, xi, gid, u_t, g_t, u_w, g_w, gw, Pm,
+        figures[19],
     )  # fmt: skip
     # ---- 6. per target: gate, seed and fit
-    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fig.fits)
-    checks = _Checks(
-        s.ev.tolist(), (s.lbest - s.second).tolist(), occluded.tolist(), n_near.tolist(),
-        mismatch_l, wall_fit.tolist(), c_wall.tolist(), suspect_l,
+    fits, fit_counts = _fit_targets(sel, gid, xi, t, d, Pm, d_hat, s_hat, figures[9:19].copy())
+    table = np.empty((nc, _N_TABLE))
+    for c in range(nc):
+        table[c, _N_RET] = counts[c]
+        table[c, _EV] = ev[c]
+        table[c, _GAP] = lbest[c] - second[c]
+        table[c, _OCCL] = 1.0 if occluded[c] else 0.0
+        table[c, _N_NEAR] = n_near[c]
+        table[c, _MISM] = 1.0 if mismatch[c] else 0.0
+        table[c, _WALL_FIT] = wall_fit[c]
+        table[c, _C_WALL] = c_wall[c]
+        table[c, _SUSPECT] = 1.0 if suspect[c] else 0.0
+        table[c, _D_HAT] = d_hat[c]
+        table[c, _S_HAT] = s_hat[c]
+        for q in range(8):
+            table[c, _FIT + q] = fits[c, q]
+        for q in range(5):
+            table[c, _FIT_N + q] = fit_counts[c, q]
+    return table
+
+
+@warmup_case
+def _warm_score_batch() -> None:
+    """Two jobs (a plate with a wall behind; a pole without) of two returns each through
+    the fused stages 3-6 (the types :func:`_score` passes)."""
+    Pm = np.zeros((2, _JOB + 1))
+    Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _SIGT, _GATE, _GATEK, _WT, _LAMT, _LAMW]] = (
+        1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 2.0, 100.0, 100.0, 0.25, 1e-3, 1e-3,
     )  # fmt: skip
-    _decide(preps, b, checks, s.d_hat.tolist(), s.s_hat.tolist(), fits, fit_counts, cfg)
+    Pm[:, [_STEP, _HALF, _RATE, _COSA, _WIDTH]] = (0.05, 1.0, NOMINAL_RATE_DEG_S, 1.0, 1.0)
+    Pm[0, [_NUR, _DCOSNU, _PW, _NUWR]] = (math.pi, -1000.0, 1100.0, 0.0)
+    Pm[1, [_POLE, _R, _DMR, _CURV, _PW, _JOB]] = (1.0, 30.0, 970.0, 1e4, math.nan, 1.0)
+    table = _score_batch(
+        _intc([0, 0, 1, 1]), _f64c([-0.2, 0.2, -0.2, 0.2]), _f64c(np.arange(4) / 3000.0),
+        _f64c([1000.0, 1001.0, 970.0, 971.0]), _f64c(Pm), _intc([2, 2]),
+        _boolc([True, False]), _figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if table.shape != (2, _N_TABLE) or table[:, _N_RET].tolist() != [2.0, 2.0]:
+        raise AssertionError("score warm-up: unexpected result")
 
 
-class _Checks(NamedTuple):
-    """Per candidate, as lists: what stages 3-5 found (see :func:`_scene_checks`)."""
-
-    ev: list[float]
-    gap: list[float]  # best log posterior minus the best farther than the target's width
-    occluded: list[bool]
-    n_near: list[float]
-    mismatch: list[bool]
-    wall_fit: list[float]
-    c_wall: list[float]
-    suspect: list[bool]  # per job
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
+    """Stages 3-6 over the candidates of all ``preps`` at once (one kernel call,
+    :func:`_score_batch`); fills their raws."""
+    b = _batch(preps)
+    table = _score_batch(b.gid, b.xi, b.t, b.d, b.Pm, b.k_of, b.coupled, _figures(cfg)).tolist()
+    _decide(preps, b, table, cfg)
 
 
 def _rejection(
-    ck: _Checks, c: int, jb: int, U: float, cfg: ExtractionConfig
+    row: list[float], U: float, cfg: ExtractionConfig
 ) -> tuple[RejectReason, str] | None:
-    """Why candidate ``c`` (of job ``jb``, search half-width ``U`` deg) is not fitted, from
-    its template and scene checks; None when it goes on to the fit."""
-    ev = ck.ev[c]
-    if ev >= cfg.evidence_min and ck.gap[c] < cfg.ambiguity_margin:
+    """Why a candidate (its :func:`_score_batch` table ``row``, search half-width ``U``
+    deg) is not fitted, from its template and scene checks; None when it goes on to the
+    fit."""
+    ev = row[_EV]
+    gap = row[_GAP]
+    if ev >= cfg.evidence_min and gap < cfg.ambiguity_margin:
         return RejectReason.AMBIGUOUS, (
-            f"two candidate locations within the +-{U:.2f} deg search "
-            f"(posterior gap {ck.gap[c]:.1f})"
+            f"two candidate locations within the +-{U:.2f} deg search (posterior gap {gap:.1f})"
         )
     if ev <= -cfg.evidence_min:
         return RejectReason.TOO_FEW_SAMPLES, (
             f"the returns where the target is predicted fit its wall better "
             f"(evidence {ev:.1f}): it is not there"
         )
-    if ck.occluded[c]:
+    if row[_OCCL]:
         return RejectReason.OCCLUDED, (
-            f"{int(ck.n_near[c])} return(s) where the target must be are nearer than it"
+            f"{int(row[_N_NEAR])} return(s) where the target must be are nearer than it"
         )
-    if ck.suspect[jb] and not ck.mismatch[c] and ev < cfg.evidence_min:
+    if row[_SUSPECT] and not row[_MISM] and ev < cfg.evidence_min:
         return RejectReason.TOO_FEW_SAMPLES, (
             f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
             f"suspect (another target's scene does not match the map)"
         )
-    if ck.mismatch[c]:
+    if row[_MISM]:
         return RejectReason.TOO_FEW_SAMPLES, (
-            f"the scene around the target does not match the map ({ck.wall_fit[c]:.0%} of "
-            f"the background returns fit its wall, {ck.c_wall[c]:+.0f} mm off): the prior "
+            f"the scene around the target does not match the map ({row[_WALL_FIT]:.0%} of "
+            f"the background returns fit its wall, {row[_C_WALL]:+.0f} mm off): the prior "
             f"is off"
         )
     return None
 
 
-def _decide(  # noqa: PLR0917 - the stages' results, in order
-    preps: Sequence[_Prep],
-    b: _Batch,
-    ck: _Checks,
-    d_hat_l: list[float],
-    s_hat_l: list[float],
-    fits: F64,
-    fit_counts: npt.NDArray[np.intp],
-    cfg: ExtractionConfig,
+def _decide(
+    preps: Sequence[_Prep], b: _Batch, table: list[list[float]], cfg: ExtractionConfig
 ) -> None:
-    """Per target, the verdict of the checks and the fit, into its job's raw."""
+    """Per target, the verdict of the checks and the fit (its row of
+    :func:`_score_batch`'s ``table``), into its job's raw."""
     k_sig = cfg.gate_sigmas
-    fits_l, fit_counts_l = fits.tolist(), fit_counts.tolist()
-    for jb, (p, f) in enumerate(zip(preps, b.first, strict=False)):
+    for p, f in zip(preps, b.first, strict=False):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
          out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
         h, rate, d_off = p.h, p.rate, p.d_off
         beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
         for c in range(f, f + len(p.cand)):
-            if b.counts[c] == 0:
+            tab = table[c]
+            if tab[_N_RET] == 0:
                 continue
             pos = p.cand[c - f]
             row = b.rows[c]
-            evidence[pos] = ck.ev[c]
+            evidence[pos] = ev = tab[_EV]
             U = row[_U]
-            why = _rejection(ck, c, jb, U, cfg)
+            why = _rejection(tab, U, cfg)
             if why is not None:
                 reason[pos], detail[pos] = why
                 continue
             is_pole = row[_POLE] > 0
             D = row[_D]
-            n_sel, n_good, n_near_c, n_used, n_rej = fit_counts_l[c]
+            n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
             need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
             if n_good < need:
                 if n_near_c:
@@ -2293,21 +2316,21 @@ def _decide(  # noqa: PLR0917 - the stages' results, in order
                 elif not n_sel:
                     reason[pos] = RejectReason.AMBIGUOUS
                     detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ck.ev[c]:.1f}, "
+                        f"location too uncertain to select returns (evidence {ev:.1f}, "
                         f"search +-{U:.2f} deg)"
                     )
                 else:
                     reason[pos] = RejectReason.TOO_FEW_SAMPLES
                     detail[pos] = f"{n_good} return(s) on the target, {need} needed"
                 continue
-            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = fits_l[c]
+            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
             if n_used <= 1:
                 var_rng *= cfg.single_return_inflation**2
             if is_pole:
                 sigma_mm = math.sqrt(var_rng)
                 sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
             else:
-                sig_ang = s_hat_l[c]
+                sig_ang = tab[_S_HAT]
                 # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
                 # and the range by D e tan(alpha).
                 cos_a = row[_COSA]
@@ -2326,13 +2349,13 @@ def _decide(  # noqa: PLR0917 - the stages' results, in order
             else:
                 used[pos] = True
                 out_range[pos] = rng_mm
-                out_angle[pos] = (h + d_hat_l[c] - row[_BETA] - math.degrees(psi)) % 360.0
+                out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
                 out_t[pos] = tc - math.degrees(psi) / rate
                 out_sigma[pos] = sigma_mm
                 out_sig_a[pos] = sig_ang
-                dtot = d_off + d_hat_l[c]
+                dtot = d_off + tab[_D_HAT]
                 out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ck.ev[c] - 0.5 * (dtot / row[_SIGA]) ** 2
+                out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
                 out_n[pos] = n_used
                 out_rms[pos] = rms
                 if not is_pole and var_turn > 0.0:
