@@ -764,3 +764,111 @@ NAIVE_STAGES.update(
     _select=naive_select,
     _fit_targets=naive_fit_targets,
 )
+
+
+def _wrap180f(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
+
+
+def _pole_extent(D: float, R: float, margin_mm: float) -> tuple[float, ...]:
+    half = math.degrees(math.asin(min(R / D, 1.0)))
+    return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
+
+
+def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
+    dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
+) -> tuple[float, ...]:
+    if math.isnan(facing):
+        facing = beta + 180.0
+    nu = _wrap180f(facing - beta)
+    cos_nu = math.cos(math.radians(nu))
+    cos_a = -cos_nu
+    fr = math.radians(facing)
+    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
+    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    m = math.degrees(margin_mm * cos_a / D)
+    return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
+
+
+def _blocked(walls: F64, rx: float, ry: float, sx: float, sy: float, tol: float) -> bool:  # noqa: PLR0917
+    P = walls[:, 0, :]
+    E = walls[:, 1, :] - P
+    dx, dy = rx - sx, ry - sy
+    D = math.hypot(dx, dy)
+    ux, uy = dx / D, dy / D
+    wx, wy = P[:, 0] - sx, P[:, 1] - sy
+    den = ux * E[:, 1] - uy * E[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (wx * E[:, 1] - wy * E[:, 0]) / den
+        mu = (wx * uy - wy * ux) / den
+    hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0) & (lam < D - tol)
+    return bool(np.any(hit))
+
+
+def naive_predict(  # noqa: PLR0917 - the kernel's positional arguments
+    ref_tab: F64,
+    idx: INT,
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    a_first: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> F64:
+    """``_predict_refs``: 0.4.2's ``_predict`` per reference in plain Python (``math.hypot``
+    and ``**``), its rows and verdicts packed as the kernel packs them."""
+    k_sig, cos_max, margin, max_range, min_range, tol, s0, nk, surf, bias, _, _, ctx_deg = (
+        float(v) for v in figures[:13]
+    )
+    out = np.zeros((idx.shape[0], 29))
+    for pos, i in enumerate(idx.tolist()):
+        sx, sy, hp, sxy0, sh0 = (float(v) for v in pri_tab[pos])
+        sig_xy = sxy0 * search_scale
+        sig_h = sh0 * search_scale
+        gate = k_sig * math.hypot(sig_xy, bias)
+        lam_t = 1.0 / (sig_xy**2 + float(figures[10]))  # bias_sigma^2, outline_sigma^2
+        lam_w = 1.0 / (sig_xy**2 + float(figures[11]))
+        h_shift = hp - h
+        rx, ry, is_pole, R, hw, f, wnx, wny, wc = (float(v) for v in ref_tab[i])
+        dx, dy = rx - sx, ry - sy
+        D = max(math.hypot(dx, dy), 1e-6)
+        beta = math.degrees(math.atan2(dy, dx))
+        if is_pole:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, margin)
+        else:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(dx, dy, D, beta, f, hw, margin)
+            if cos_a < cos_max:
+                out[pos, 26:28] = (1.0, cos_a)
+                continue
+        surface = D - R
+        if surface > max_range or surface < min_range:
+            out[pos, 26:28] = (2.0, surface)
+            continue
+        if not convex and _blocked(walls, rx, ry, sx, sy, tol):
+            out[pos, 26] = 3.0
+            continue
+        c_lo, c_hi = e_lo + m, e_hi - m
+        if c_lo > c_hi:
+            c_lo = c_hi = (e_lo + e_hi) / 2.0
+        sig_a = max(math.hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
+        U = k_sig * sig_a if math.isnan(chunk_u) else chunk_u
+        p_w, nu_w = math.nan, 0.0
+        if not math.isnan(wnx):
+            pw = wc - wnx * sx - wny * sy
+            if pw > 0:
+                p_w = pw
+                nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
+        s_t = math.hypot(s0, nk * (D * 1e-3) ** 2)
+        s_t = math.hypot(s_t, surf)
+        beta -= h_shift
+        out[pos, :26] = [
+            D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate, math.radians(nu),
+            D * cos_nu, float(is_pole), D - R, curv, p_w, math.radians(nu_w), cos_a, R, e_lo,
+            e_hi, e_hi - e_lo, s_t, 1.0 / (s_t * s_t), gate + k_sig * s_t, lam_t, lam_w,
+        ]  # fmt: skip
+        ctx = U + ctx_deg
+        out[pos, 28] = float(e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx)
+    return out

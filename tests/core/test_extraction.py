@@ -12,6 +12,7 @@ from _naive_extraction import (
     naive_fit_targets,
     naive_grid_runs,
     naive_layout,
+    naive_predict,
     naive_residuals,
     naive_scene_checks,
     naive_score_batch,
@@ -35,6 +36,7 @@ from _scan_synth import (
 from lidar_ips.core.extraction import (
     _HALF,
     _JOB,
+    _NPRED,
     _POLE,
     _STEP,
     ExtractionConfig,
@@ -737,6 +739,13 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
         ).astype(np.intp)
         a[4] = (b0 + width / 2) / 2.0 + rng.normal(0.0, 1.0, size=b0.shape)
         a[6] = rng.random(b0.shape) < 0.5
+    elif name == "_predict_refs":  # priors anywhere near, chunks, walls looked for
+        a[2] = np.abs(a[2] + rng.normal(0.0, 1.0, size=a[2].shape) * [3000, 3000, 30, 20, 1])
+        a[9] = a[9].copy()
+        a[9][3:5] = (rng.uniform(1500.0, 8000.0), rng.uniform(100.0, 1500.0))  # sensor range
+        a[4] = bool(rng.random() < 0.5)
+        a[7] = float(rng.uniform(0.5, 9.0))
+        a[8] = float(rng.uniform(0.5, 2.0)) if rng.random() < 0.5 else math.nan
     else:  # _select: any posterior, best shift, detection and suspicion
         post = rng.random(a[0].shape) ** 8
         a[0] = post / post.sum(axis=1, keepdims=True)
@@ -750,6 +759,7 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
 @pytest.mark.parametrize(
     ("name", "oracle"),
     [
+        ("_predict_refs", naive_predict),
         ("_window", naive_window),
         ("_layout", naive_layout),
         ("_residuals", naive_residuals),
@@ -786,6 +796,9 @@ def test_the_stage_kernels_are_the_numpy_oracles(
         assert any(
             bool(np.asarray(c[6]).any()) and bool(np.asarray(c[5])[:, 3].any()) for c in cases
         ), "no wrap, split"
+    elif name == "_predict_refs":
+        verdicts = {float(v) for c in cases for v in kernel(*c)[:, _NPRED]}
+        assert {0.0, 1.0, 2.0} <= verdicts, "not every verdict reached"
     elif name not in ("_grid_runs", "_layout"):
         assert flips > 0, "no flag ever set: the branches are not exercised"
 

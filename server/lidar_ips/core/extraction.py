@@ -325,6 +325,15 @@ class ReferenceMap:
         return cached
 
     @property
+    def table(self) -> F64:
+        """:attr:`rows` as one (n, 9) array (is_pole 1 / 0), the prediction kernel's."""
+        cached: F64 | None = self.__dict__.get("_table")
+        if cached is None:
+            cached = np.array(self.rows, dtype=np.float64).reshape(-1, 9)
+            object.__setattr__(self, "_table", cached)
+        return cached
+
+    @property
     def n_refs(self) -> int:
         return int(self.ref_xy.shape[0])
 
@@ -427,14 +436,6 @@ def _wall_lines(xy: F64, walls: F64) -> F64:
 # --------------------------------------------------------------------------- helpers
 
 
-def _wrap180(x: F64) -> F64:
-    return np.asarray((x + 180.0) % 360.0 - 180.0, dtype=np.float64)
-
-
-def _wrap180f(x: float) -> float:
-    return (x + 180.0) % 360.0 - 180.0
-
-
 class _Raw(NamedTuple):
     """Per considered reference (aligned with ``refs``): what :func:`_run` found."""
 
@@ -473,20 +474,94 @@ _BIN_PER_DEG = 2
 _N_BINS = 360 * _BIN_PER_DEG
 
 
-def _blocked(rmap: ReferenceMap, sx: float, sy: float, i: int, tol: float) -> bool:
-    """An outline wall crosses the line of sight to reference ``i`` (non-convex rooms)."""
-    P = rmap.walls[:, 0, :]
-    E = rmap.walls[:, 1, :] - P
-    dx, dy = rmap.ref_xy[i, 0] - sx, rmap.ref_xy[i, 1] - sy
-    D = math.hypot(dx, dy)
-    ux, uy = dx / D, dy / D
-    wx, wy = P[:, 0] - sx, P[:, 1] - sy
-    den = ux * E[:, 1] - uy * E[:, 0]  # u x e
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = (wx * E[:, 1] - wy * E[:, 0]) / den  # (w x e) / (u x e)
-        mu = (wx * uy - wy * ux) / den  # (w x u) / (u x e)
-    hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0) & (lam < D - tol)
-    return bool(np.any(hit))
+@kernel
+def _blocked(walls: F64, rx: float, ry: float, sx: float, sy: float, tol: float) -> bool:  # noqa: PLR0917
+    """An outline wall (``walls`` (e, 2, 2) mm) crosses the line of sight from the node
+    ``(sx, sy)`` to the reference ``(rx, ry)`` (mm) nearer than ``tol`` mm before it: with
+    ``u`` the unit sight line, ``w`` from the node to the wall's start and ``e`` along it,
+    ``lambda = (w x e) / (u x e)`` along the sight, ``mu = (w x u) / (u x e)`` along the
+    wall (non-convex rooms)."""
+    dx = rx - sx
+    dy = ry - sy
+    D = _py_hypot(dx, dy)
+    ux = dx / D
+    uy = dy / D
+    for k in range(walls.shape[0]):
+        ex = walls[k, 1, 0] - walls[k, 0, 0]
+        ey = walls[k, 1, 1] - walls[k, 0, 1]
+        wx = walls[k, 0, 0] - sx
+        wy = walls[k, 0, 1] - sy
+        den = ux * ey - uy * ex  # u x e
+        if abs(den) > 1e-12:
+            lam = (wx * ey - wy * ex) / den
+            mu = (wx * uy - wy * ux) / den
+            if mu >= 0 and mu <= 1 and lam > 0 and lam < D - tol:
+                return True
+    return False
+
+
+@kernel
+def _py_hypot(x: float, y: float) -> float:
+    """``math.hypot(x, y)`` of CPython 3.10-3.11 bit for bit (``Modules/mathmodule.c``,
+    ``vector_norm``: the sum of squares in double-double with a final Newton correction),
+    which numba's (the C library's) differs from in the last bit in ~0.5% of cases: the
+    prediction's ranges and gates stay what the Python code gave."""
+    x = abs(x)
+    y = abs(y)
+    if math.isinf(x) or math.isinf(y):
+        return math.inf
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    mx = x if x > y else y
+    if mx == 0.0:
+        return mx
+    max_e = math.frexp(mx)[1]
+    t27 = 134217729.0  # 2^27 + 1: Veltkamp's split into halves of 26 bits
+    csum = 1.0
+    frac1 = 0.0
+    frac2 = 0.0
+    frac3 = 0.0
+    if max_e < -1023:  # subnormal: divide by the largest instead of scaling
+        for c in (x, y):
+            v = c / mx
+            v = v * v
+            old = csum
+            csum += v
+            frac1 += (old - csum) + v
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -max_e)
+    for c in (x, y):
+        v = c * scale
+        t = v * t27
+        hi = t - (t - v)
+        lo = v - hi
+        v = hi * hi
+        old = csum
+        csum += v
+        frac1 += (old - csum) + v
+        v = 2.0 * hi * lo
+        old = csum
+        csum += v
+        frac2 += (old - csum) + v
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    t = h * t27
+    hi = t - (t - h)
+    lo = h - hi
+    v = -hi * hi
+    old = csum
+    csum += v
+    frac1 += (old - csum) + v
+    v = -2.0 * hi * lo
+    old = csum
+    csum += v
+    frac2 += (old - csum) + v
+    v = -lo * lo
+    old = csum
+    csum += v
+    frac3 += (old - csum) + v
+    v = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + v / (2.0 * h)) / scale
 
 
 # --------------------------------------------------------------------------- core
@@ -651,86 +726,56 @@ def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
     search_scale: float,
     chunk: tuple[float, float] | None,
 ) -> tuple[list[list[float]], list[int], list[int]]:
-    """Stage 1, per reference (scalar maths: faster than numpy for 3-4 targets): the
-    candidates' parameter rows (columns ``_D`` ...  ``_LAMW``), the position in ``refs`` of
-    each, and the candidates whose window holds the revolution boundary (X2 angle
-    ``a_first``, deg). References not visible get their reason in ``raw``. Bearings are
-    moved to the heading ``h`` the returns are binned at (see :func:`_run`)."""
-    k_sig = cfg.gate_sigmas
-    cos_max = math.cos(math.radians(cfg.max_incidence_deg))
-    nan = math.nan
+    """Stage 1 (kernel :func:`_predict_refs`): the candidates' parameter rows (columns
+    ``_D`` ...  ``_LAMW``), the position in ``refs`` of each, and the candidates whose window
+    holds the revolution boundary (X2 angle ``a_first``, deg). References not visible get
+    their reason in ``raw``. Bearings are moved to the heading ``h`` the returns are binned
+    at (see :func:`_run`)."""
+    pri_tab = _f64c(
+        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
+    )
+    out = _predict_refs(
+        rmap.table, _intc(raw.refs), pri_tab, rmap.walls, rmap.convex, h, a_first,
+        search_scale, math.nan if chunk is None else chunk[1], _predict_figures(cfg),
+    ).tolist()  # fmt: skip
     reason, detail = raw.reason, raw.detail
-    last: PosePrior | None = None
-    ref_rows = rmap.rows
     rows: list[list[float]] = []
     cand: list[int] = []  # position in ``refs`` of each candidate row
     split: list[int] = []  # candidate rows whose window holds the revolution boundary
-    for pos, i in enumerate(raw.refs):
-        p = pri[pos]
-        if p is not last:
-            last = p
-            sx, sy = p.x_mm, p.y_mm
-            sig_xy = p.sigma_xy_mm * search_scale
-            sig_h = p.sigma_heading_deg * search_scale
-            # Range gate about the predicted range: k sigma of (position along the line of
-            # sight, surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy =
-            # 30 mm).
-            gate = k_sig * math.hypot(sig_xy, cfg.bias_sigma_mm)
-            # Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 /
-            # sigma^2): position error along the line of sight plus the target's surface bias
-            # / the outline's survey error.
-            lam_t = 1.0 / (sig_xy**2 + cfg.bias_sigma_mm**2)
-            lam_w = 1.0 / (sig_xy**2 + cfg.outline_sigma_mm**2)
-            h_shift = p.heading_deg - h
-        rx, ry, is_pole, R, hw, f, wnx, wny, wc = ref_rows[i]
-        dx, dy = rx - sx, ry - sy
-        D = max(math.hypot(dx, dy), 1e-6)
-        beta = math.degrees(math.atan2(dy, dx))
-        if is_pole:
-            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, cfg.edge_margin_mm)
+    for pos, row in enumerate(out):
+        code = row[_NPRED]
+        if code == 0.0:
+            if row[_NPRED + 2]:
+                split.append(len(cand))
+            cand.append(pos)
+            rows.append(row[:_NPRED])
+            continue
+        reason[pos] = RejectReason.NOT_VISIBLE
+        if code == 1.0:
+            inc = math.degrees(math.acos(max(-1.0, min(1.0, row[_NPRED + 1]))))
+            detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
+        elif code == 2.0:
+            detail[pos] = f"predicted range {row[_NPRED + 1]:.0f} mm outside the sensor's range"
         else:
-            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
-                dx, dy, D, beta, f, hw, cfg.edge_margin_mm
-            )
-            if cos_a < cos_max:
-                reason[pos] = RejectReason.NOT_VISIBLE
-                inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
-                detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
-                continue
-        surface = D - R
-        if surface > cfg.max_range_mm or surface < cfg.min_range_mm:
-            reason[pos] = RejectReason.NOT_VISIBLE
-            detail[pos] = f"predicted range {surface:.0f} mm outside the sensor's range"
-            continue
-        if not rmap.convex and _blocked(rmap, sx, sy, i, cfg.wall_tolerance_mm):
-            reason[pos] = RejectReason.NOT_VISIBLE
             detail[pos] = "an outline wall lies between the node and the target"
-            continue
-        c_lo, c_hi = e_lo + m, e_hi - m
-        if c_lo > c_hi:
-            c_lo = c_hi = (e_lo + e_hi) / 2.0
-        sig_a = max(math.hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
-        U = k_sig * sig_a if chunk is None else chunk[1]
-        p_w, nu_w = nan, 0.0
-        if not math.isnan(wnx):  # the target stands on an outline wall
-            pw = wc - wnx * sx - wny * sy  # sensor-to-wall distance along the outward normal
-            if pw > 0:
-                p_w = pw
-                nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
-        s_t = math.hypot(cfg.noise_sigma0_mm, cfg.noise_k_mm_per_m2 * (D * 1e-3) ** 2)
-        s_t = math.hypot(s_t, cfg.surface_sigma_mm)
-        beta -= h_shift  # the bins are at heading h (see the docstring)
-        rows.append(
-            [D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate,
-             math.radians(nu), D * cos_nu, float(is_pole), D - R, curv, p_w,
-             math.radians(nu_w), cos_a, R, e_lo, e_hi, e_hi - e_lo, s_t, 1.0 / (s_t * s_t),
-             gate + k_sig * s_t, lam_t, lam_w]
-        )  # fmt: skip
-        ctx = U + cfg.context_deg
-        if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
-            split.append(len(cand))
-        cand.append(pos)
     return rows, cand, split
+
+
+_NPRED = _LAMW + 1
+"""Columns of a candidate's row from the prediction; :func:`_predict_refs` adds its
+verdict (0 candidate, 1 plate faces away, 2 out of the sensor's range, 3 behind an outline
+wall), the figure that says why (cos incidence, predicted range mm) and the split flag."""
+
+
+@functools.lru_cache(maxsize=16)
+def _predict_figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_predict_refs` takes them (built once per config)."""
+    return _f64c(
+        [cfg.gate_sigmas, math.cos(math.radians(cfg.max_incidence_deg)), cfg.edge_margin_mm,
+         cfg.max_range_mm, cfg.min_range_mm, cfg.wall_tolerance_mm, cfg.noise_sigma0_mm,
+         cfg.noise_k_mm_per_m2, cfg.surface_sigma_mm, cfg.bias_sigma_mm, cfg.bias_sigma_mm**2,
+         cfg.outline_sigma_mm**2, cfg.context_deg, 2.0]
+    )  # fmt: skip
 
 
 _Extent = tuple[float, float, float, float, float, float, float]
@@ -739,6 +784,13 @@ sight (deg), its face normal relative to the line of sight ``nu`` (deg), ``cos n
 cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / rad^2)."""
 
 
+@kernel
+def _wrap180k(x: float) -> float:
+    """``x`` (deg) wrapped to [-180, 180) (Python's float modulo, as numba's)."""
+    return (x + 180.0) % 360.0 - 180.0
+
+
+@kernel
 def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
     """A pole of radius ``R`` at range ``D`` (mm): edges at ``+-asin(R / D)``; near the
     centre ``rho(X) ~ D - R + a X^2`` with ``a = (D^2 / R - D) / 2``."""
@@ -746,6 +798,7 @@ def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
     return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
 
 
+@kernel
 def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
     dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
 ) -> _Extent:
@@ -754,15 +807,164 @@ def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
     node): its edges' bearings, and the margin shrunk by the incidence."""
     if math.isnan(facing):
         facing = beta + 180.0
-    nu = _wrap180f(facing - beta)
+    nu = _wrap180k(facing - beta)
     cos_nu = math.cos(math.radians(nu))
     cos_a = -cos_nu  # cos(incidence)
     fr = math.radians(facing)
-    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
-    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
-    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    tx = -math.sin(fr) * hw
+    ty = math.cos(fr) * hw
+    x1 = _wrap180k(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180k(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
     m = math.degrees(margin_mm * cos_a / D)
     return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
+
+
+@kernel
+def _predict_refs(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    ref_tab: F64,
+    idx: npt.NDArray[np.intp],
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    a_first: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> F64:
+    """Stage 1, per reference: where it is predicted, its extent, gates and offset priors.
+
+    ``ref_tab`` (n_refs, 9) :attr:`ReferenceMap.table`; ``idx`` (nr,) the references
+    considered; ``pri_tab`` (nr, 5) each one's prior: x, y (mm, room frame), heading (deg),
+    sigma_xy (mm), sigma_heading (deg), both multiplied by ``search_scale``; ``walls`` (e,
+    2, 2) the outline's edges, searched for a wall hiding the target unless ``convex``;
+    ``h`` deg the heading the returns are binned at; ``a_first`` deg the revolution's first
+    X2 angle; ``chunk_u`` deg the search half-width of a chunk (NaN: ``k sigma_a``);
+    ``figures``: see :func:`_predict_figures` (the last, 2.0, is the exponent of the squares
+    the Python code took with ``**``: a run-time exponent keeps the C library's ``pow``).
+
+    From the prior ``s`` and the reference ``r``: ``D = |r - s|``, bearing ``beta``, the
+    extent (:func:`_pole_extent`, :func:`_plate_extent`), the range gate ``k sqrt(sigma_xy^2
+    + bias^2)``, the offsets' priors ``1 / (sigma_xy^2 + bias^2)`` (target) and ``1 /
+    (sigma_xy^2 + outline^2)`` (wall), the angular uncertainty ``sigma_a = sqrt(sigma_h^2 +
+    (sigma_xy / D)^2)`` (deg), the wall behind (distance ``p_w`` along its outward normal,
+    its normal's bearing from the line of sight ``nu_w``), the target's noise ``sigma(D)``;
+    ``beta`` is moved by ``h - heading`` (the bins are at ``h``). Returns (nr, _NPRED + 3):
+    the candidate's row (columns ``_D`` ... ``_LAMW``), then its verdict, the figure that says
+    why, and whether its window holds the revolution boundary.
+    """
+    k_sig = figures[0]
+    cos_max = figures[1]
+    margin = figures[2]
+    two = figures[13]
+    nr = idx.shape[0]
+    out = np.zeros((nr, _NPRED + 3))
+    for pos in range(nr):
+        i = idx[pos]
+        sx = pri_tab[pos, 0]
+        sy = pri_tab[pos, 1]
+        sig_xy = pri_tab[pos, 3] * search_scale
+        sig_h = pri_tab[pos, 4] * search_scale
+        # Range gate about the predicted range: k sigma of (position along the line of
+        # sight, surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy =
+        # 30 mm). Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 /
+        # sigma^2): position error along the line of sight plus the target's surface bias
+        # / the outline's survey error.
+        gate = k_sig * _py_hypot(sig_xy, figures[9])
+        sig_xy2 = math.pow(sig_xy, two)
+        lam_t = 1.0 / (sig_xy2 + figures[10])
+        lam_w = 1.0 / (sig_xy2 + figures[11])
+        h_shift = pri_tab[pos, 2] - h
+        is_pole = ref_tab[i, 2] > 0
+        R = ref_tab[i, 3]
+        wnx = ref_tab[i, 6]
+        wny = ref_tab[i, 7]
+        dx = ref_tab[i, 0] - sx
+        dy = ref_tab[i, 1] - sy
+        D = max(_py_hypot(dx, dy), 1e-6)
+        beta = math.degrees(math.atan2(dy, dx))
+        if is_pole:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, margin)
+        else:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
+                dx, dy, D, beta, ref_tab[i, 5], ref_tab[i, 4], margin
+            )
+            if cos_a < cos_max:
+                out[pos, _NPRED] = 1.0
+                out[pos, _NPRED + 1] = cos_a
+                continue
+        surface = D - R
+        if surface > figures[3] or surface < figures[4]:
+            out[pos, _NPRED] = 2.0
+            out[pos, _NPRED + 1] = surface
+            continue
+        if not convex and _blocked(walls, ref_tab[i, 0], ref_tab[i, 1], sx, sy, figures[5]):
+            out[pos, _NPRED] = 3.0
+            continue
+        c_lo = e_lo + m
+        c_hi = e_hi - m
+        if c_lo > c_hi:
+            c_lo = c_hi = (e_lo + e_hi) / 2.0
+        sig_a = max(_py_hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
+        U = k_sig * sig_a if math.isnan(chunk_u) else chunk_u
+        p_w = math.nan
+        nu_w = 0.0
+        if not math.isnan(wnx):  # the target stands on an outline wall
+            pw = ref_tab[i, 8] - wnx * sx - wny * sy  # to the wall along its outward normal
+            if pw > 0:
+                p_w = pw
+                nu_w = _wrap180k(math.degrees(math.atan2(wny, wnx)) - beta)
+        s_t = _py_hypot(figures[6], figures[7] * math.pow(D * 1e-3, two))
+        s_t = _py_hypot(s_t, figures[8])
+        beta -= h_shift  # the bins are at heading h (see _run)
+        row = out[pos]
+        row[_D] = D
+        row[_BETA] = beta
+        row[_CLO] = c_lo
+        row[_CHI] = c_hi
+        row[_BLO] = e_lo - m
+        row[_BHI] = e_hi + m
+        row[_U] = U
+        row[_SIGA] = sig_a
+        row[_GATE] = gate
+        row[_NUR] = math.radians(nu)
+        row[_DCOSNU] = D * cos_nu
+        row[_POLE] = 1.0 if is_pole else 0.0
+        row[_DMR] = D - R
+        row[_CURV] = curv
+        row[_PW] = p_w
+        row[_NUWR] = math.radians(nu_w)
+        row[_COSA] = cos_a
+        row[_R] = R
+        row[_ELO] = e_lo
+        row[_EHI] = e_hi
+        row[_WIDTH] = e_hi - e_lo
+        row[_SIGT] = s_t
+        row[_WT] = 1.0 / (s_t * s_t)
+        row[_GATEK] = gate + k_sig * s_t
+        row[_LAMT] = lam_t
+        row[_LAMW] = lam_w
+        ctx = U + figures[12]
+        x0 = _wrap180k(h - a_first - beta)
+        row[_NPRED + 2] = 1.0 if e_lo - ctx < x0 < e_hi + ctx else 0.0
+    return out
+
+
+@warmup_case
+def _warm_predict() -> None:
+    """A plate and a pole, one of them behind a wall of a non-convex outline, through the
+    prediction (the types :func:`_predict` passes)."""
+    tab = _f64c(
+        [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
+         [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
+    )  # fmt: skip
+    walls = _f64c([[[500.0, -100.0], [500.0, 100.0]]])
+    out = _predict_refs(
+        tab, _intc([0, 1]), _f64c([[0.0, 0.0, 0.0, 10.0, 0.2]] * 2), walls, False, 0.0, 0.0,
+        1.0, math.nan, _predict_figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if out[:, _NPRED].tolist() != [3.0, 0.0] or out[1, _D] != 1000.0:
+        raise AssertionError("prediction warm-up: unexpected result")
 
 
 def _rotation_rate(t_all: F64, a_all: F64) -> float:
