@@ -1175,8 +1175,6 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     L = np.empty((nc, G))
     chi_null = np.empty(nc)
     tot = np.empty(15)
-    on = np.empty(15)
-    off = np.empty(15)
     for c in range(nc):
         for q in range(15):
             tot[q] = M[tot_hi[c], q] - M[tot_lo[c], q]
@@ -1195,30 +1193,45 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
         chi_null[c] = tot[10] - quad + T2 * tot[11]
         if any_nowall and nowall[c]:
             chi_null[c] = background_cost * tot[7]
+        lt = lam_t[c]
+        lw = lam_w[c]
+        bare = any_nowall and nowall[c]
         for g in range(G):
             r0 = run_at[c, 0, g]
             r1 = run_at[c, 1, g]
             r2 = run_at[c, 2, g]
             r3 = run_at[c, 3, g]
-            # The core's target sums (columns 0-7) and the background's wall sums (7-14).
-            for q in range(8):
-                on[q] = M[r1, q] - M[r0, q]
-            for q in range(7, 15):
-                off[q] = tot[q] - (M[r3, q] - M[r2, q])
+            # The core's target sums (columns 0-7) and the background's wall sums (7-14),
+            # as scalars (the same differences, kept in registers).
+            on0 = M[r1, 0] - M[r0, 0]
+            on1 = M[r1, 1] - M[r0, 1]
+            on2 = M[r1, 2] - M[r0, 2]
+            on3 = M[r1, 3] - M[r0, 3]
+            on4 = M[r1, 4] - M[r0, 4]
+            on5 = M[r1, 5] - M[r0, 5]
+            on6 = M[r1, 6] - M[r0, 6]
+            on7 = M[r1, 7] - M[r0, 7]
+            in7 = M[r3, 7] - M[r2, 7]
             d1 = dr[c, g]
             d2 = dr2[c, g]
             mu = mu_t[c, g]
-            lt = lam_t[c]
-            sv = on[1] - d1 * on[4] + lt * mu
-            svv = on[2] - 2.0 * d1 * on[6] + d2 * on[5] + lt * mu * mu
-            chi_on = svv - sv * sv / (on[0] + lt) + T2 * on[3]
-            if any_nowall and nowall[c]:
-                chi_off = background_cost * off[7]
+            sv = on1 - d1 * on4 + lt * mu
+            svv = on2 - 2.0 * d1 * on6 + d2 * on5 + lt * mu * mu
+            chi_on = svv - sv * sv / (on0 + lt) + T2 * on3
+            if bare:
+                chi_off = background_cost * (tot[7] - in7)
             else:
-                sv = off[9] - d1 * off[12]
-                svv = off[10] - 2.0 * d1 * off[14] + d2 * off[13]
-                chi_off = svv - sv * sv / (off[8] + lam_w[c]) + T2 * off[11]
-            band = (M[r3, 7] - M[r2, 7]) - on[7]
+                off8 = tot[8] - (M[r3, 8] - M[r2, 8])
+                off9 = tot[9] - (M[r3, 9] - M[r2, 9])
+                off10 = tot[10] - (M[r3, 10] - M[r2, 10])
+                off11 = tot[11] - (M[r3, 11] - M[r2, 11])
+                off12 = tot[12] - (M[r3, 12] - M[r2, 12])
+                off13 = tot[13] - (M[r3, 13] - M[r2, 13])
+                off14 = tot[14] - (M[r3, 14] - M[r2, 14])
+                sv = off9 - d1 * off12
+                svv = off10 - 2.0 * d1 * off14 + d2 * off13
+                chi_off = svv - sv * sv / (off8 + lw) + T2 * off11
+            band = in7 - on7
             L[c, g] = chi_on + chi_off + band_penalty * band
     return L, chi_null, M
 
