@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.extraction import (  # the candidates' parameter columns
+    _BETA,
     _BHI,
     _BLO,
     _CHI,
@@ -31,12 +32,15 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _DCOSNU,
     _DMR,
     _DOFF,
+    _EHI,
+    _ELO,
     _GATE,
     _GATEK,
     _HALF,
     _JOB,
     _LAMT,
     _LAMW,
+    _NPRED,
     _NUR,
     _NUWR,
     _POLE,
@@ -823,7 +827,7 @@ def naive_predict(  # noqa: PLR0917 - the kernel's positional arguments
     k_sig, cos_max, margin, max_range, min_range, tol, s0, nk, surf, bias, _, _, ctx_deg = (
         float(v) for v in figures[:13]
     )
-    out = np.zeros((idx.shape[0], 29))
+    out = np.zeros((idx.shape[0], _NPRED + 3))
     for pos, i in enumerate(idx.tolist()):
         sx, sy, hp, sxy0, sh0 = (float(v) for v in pri_tab[pos])
         sig_xy = sxy0 * search_scale
@@ -872,3 +876,86 @@ def naive_predict(  # noqa: PLR0917 - the kernel's positional arguments
         ctx = U + ctx_deg
         out[pos, 28] = float(e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx)
     return out
+
+
+NOMINAL_RATE_DEG_S = 6.0 * 360.0
+_BIN_PER_DEG = 2
+_N_BINS = 360 * _BIN_PER_DEG
+
+
+def _rotation_rate(t_all: F64, a_all: F64) -> float:
+    span_t = float(t_all[-1] - t_all[0])
+    if t_all.size > 100 and span_t > 0:
+        r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
+        if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
+            return r_meas
+    return NOMINAL_RATE_DEG_S
+
+
+def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
+    ctx = row[_U] + context_deg
+    b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
+    b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    if b1 - b0 >= _N_BINS:
+        return 0, _N_BINS, 0, 0
+    b0 %= _N_BINS
+    b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
+    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+
+
+def _grid(u_max: float, step: float, max_grid: int) -> tuple[float, int]:
+    n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
+    if 2 * n_half + 1 > max_grid:
+        n_half = (max_grid - 1) // 2
+        step = u_max / n_half
+    return step, n_half
+
+
+def naive_predict_window(  # noqa: PLR0917 - the kernel's positional arguments
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    ref_tab: F64,
+    idx: INT,
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+    *,
+    stages: dict[str, Stage] | None = None,
+    calls: dict[str, list[tuple[Any, ...]]] | None = None,
+) -> tuple[F64, INT, F64, F64, F64, INT, F64]:
+    """``_predict_window``: 0.4.2's ``_prepare`` after its checks, the prediction and the
+    windows from ``stages`` (``_predict_refs``, ``_window``; default :func:`naive_predict`,
+    :func:`naive_window`), their arguments appended to ``calls[name]`` when given."""
+    use: dict[str, Stage] = {"_predict_refs": naive_predict, "_window": naive_window}
+    use.update(stages or {})
+
+    def run(name: str, *args: Any) -> Any:
+        if calls is not None:
+            calls.setdefault(name, []).append(
+                tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+            )
+        return use[name](*args)
+
+    out = run(
+        "_predict_refs", ref_tab, idx, pri_tab, walls, convex, h, float(a_all[0]),
+        search_scale, chunk_u, figures,
+    )  # fmt: skip
+    rows = out[out[:, _NPRED] == 0.0]
+    rate = _rotation_rate(t_all, a_all)
+    if rows.shape[0] == 0:
+        empty = np.empty(0)
+        return out, np.empty(0, np.intp), empty, empty, empty, np.zeros(0, np.intp), (
+            np.array([rate, figures[14], 0.0])
+        )  # fmt: skip
+    pieces = np.array([_bin_pieces(r, float(figures[12])) for r in rows.tolist()], np.intp)
+    gid, xi, t, d, counts = run(
+        "_window", t_all, a_all, d_all, h, np.ascontiguousarray(rows[:, _BETA]), pieces,
+        rows[:, _NPRED + 2] > 0.0, rate,
+    )  # fmt: skip
+    step, n_half = _grid(float(rows[:, _U].max()), float(figures[14]), int(figures[15]))
+    return out, gid, xi, t, d, counts, np.array([rate, step, float(n_half)])

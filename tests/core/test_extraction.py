@@ -13,6 +13,7 @@ from _naive_extraction import (
     naive_grid_runs,
     naive_layout,
     naive_predict,
+    naive_predict_window,
     naive_residuals,
     naive_scene_checks,
     naive_score_batch,
@@ -576,6 +577,12 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
     and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
+    if name in ("_predict_refs", "_window"):  # stages of the fused preparation kernel
+        prepared: dict[str, list[tuple[Any, ...]]] = {}
+        stages = {k: getattr(extraction, k) for k in ("_predict_refs", "_window")}
+        for args in _template_inputs(monkeypatch, "_predict_window"):
+            naive_predict_window(*args, stages=stages, calls=prepared)  # type: ignore[arg-type]
+        return list(prepared[name])
     if name in NAIVE_STAGES:  # a stage of the fused kernel: its calls inside it
         staged: dict[str, list[tuple[Any, ...]]] = {}
         kernels = {k: getattr(extraction, k) for k in NAIVE_STAGES}
@@ -825,3 +832,28 @@ def test_the_fused_score_kernel_runs_the_stage_kernels_in_turn(
         assert _same(got, naive_score_batch(*args, stages=kernels))  # type: ignore[arg-type]
         want = naive_score_batch(*args)  # type: ignore[arg-type]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.kernel
+def test_the_fused_preparation_kernel_is_its_stages_in_turn(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``_predict_window`` is exactly the prediction and the windows called in turn as
+    0.4.2's ``_prepare`` called them (``naive_predict_window``), with the kernels as its
+    stages and with the oracles, on the arguments of real searches."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_predict_window")
+    monkeypatch.undo()
+    assert len(calls) >= 8
+    stages = {k: getattr(extraction, k) for k in ("_predict_refs", "_window")}
+    for args in calls:
+        got = extraction._predict_window(*args)  # type: ignore[arg-type]
+        for want in (
+            naive_predict_window(*args, stages=stages),  # type: ignore[arg-type]
+            naive_predict_window(*args),  # type: ignore[arg-type]
+        ):
+            for k, (g, w) in enumerate(zip(got, want, strict=True)):
+                assert g.shape == w.shape, k
+                assert g.dtype == w.dtype, k
+                assert _same(np.asarray(g), np.asarray(w)), k

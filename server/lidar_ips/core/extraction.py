@@ -9,7 +9,7 @@ from a node with heading ``h`` lies at room bearing ``h - a``. Times are node-cl
 
 Per reference, per revolution (:func:`extract`):
 
-1. **Prediction** (plain Python per reference). From the prior pose ``s`` and the
+1. **Prediction** (per reference). From the prior pose ``s`` and the
    reference point ``r``: range ``D = |r - s|``, room bearing ``beta``, the target's angular
    extent seen from ``s`` (plate: the bearings of its two edges; pole: ``+-asin(R / D)``),
    and the outline wall it stands on. A plate whose face looks away (incidence above
@@ -59,8 +59,9 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
-**The code.** :func:`_prepare` runs stages 1-2 per job (:func:`_predict` per reference in
-plain Python, then the kernel :func:`_window`); :func:`_score` runs stages 3-6 over a batch
+**The code.** :func:`_prepare` runs stages 1-2 per job in one kernel call,
+:func:`_predict_window` (:func:`_predict_refs` per reference, then :func:`_window`);
+:func:`_score` runs stages 3-6 over a batch
 of jobs in one kernel call, :func:`_score_batch`, which runs the stage kernels in turn
 (:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`,
 :func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`) and returns one table (a
@@ -679,30 +680,30 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
             raw.detail[i] = "no returns in the search window"
         return raw, None
     h = pri[0].heading_deg
-    rows, cand, split = _predict(raw, rmap, pri, h, float(a_all[0]), cfg, search_scale, chunk)
-    nc = len(cand)
-    if nc == 0:
-        return raw, None
-    # ---- 2. windows: the returns whose room bearing (at heading h) lies in a candidate's
-    # bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and bearing
-    rate = _rotation_rate(t_all, a_all)
-    pieces = _intc([_bin_pieces(r, cfg.context_deg) for r in rows])
-    is_split = np.zeros(nc, dtype=np.bool_)
-    is_split[split] = True
-    beta = _f64c([r[_BETA] for r in rows])
-    gid, xi, t, d, counts = _window(
-        _f64c(t_all), _f64c(a_all), _f64c(d_all), h, beta, pieces, is_split, rate
+    # ---- 1-2. prediction, then the windows: the returns whose room bearing (at heading h)
+    # lies in a candidate's bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and
+    # bearing
+    pri_tab = _f64c(
+        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
     )
+    out, gid, xi, t, d, counts, grid = _predict_window(
+        _f64c(t_all), _f64c(a_all), _f64c(d_all), rmap.table, _intc(refs), pri_tab,
+        rmap.walls, rmap.convex, h, search_scale, math.nan if chunk is None else chunk[1],
+        _predict_figures(cfg),
+    )  # fmt: skip
+    rows, cand = _verdicts(raw, out.tolist())
+    if not cand:
+        return raw, None
     for c, n_c in enumerate(counts.tolist()):
         if n_c == 0:
             raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
             raw.detail[cand[c]] = "no returns in the search window"
     if gid.shape[0] == 0:
         return raw, None
-    step, n_half = _grid(max(r[_U] for r in rows), cfg)
+    rate, step, n_half = grid.tolist()
     d_off = chunk[0] if chunk is not None else 0.0
     coupled = isinstance(prior, PosePrior)
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, int(n_half), gid, xi, t, d)
 
 
 def _blank_raw(refs: list[int]) -> _Raw:
@@ -716,37 +717,16 @@ def _blank_raw(refs: list[int]) -> _Raw:
     )  # fmt: skip
 
 
-def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
-    raw: _Raw,
-    rmap: ReferenceMap,
-    pri: list[PosePrior],
-    h: float,
-    a_first: float,
-    cfg: ExtractionConfig,
-    search_scale: float,
-    chunk: tuple[float, float] | None,
-) -> tuple[list[list[float]], list[int], list[int]]:
-    """Stage 1 (kernel :func:`_predict_refs`): the candidates' parameter rows (columns
-    ``_D`` ...  ``_LAMW``), the position in ``refs`` of each, and the candidates whose window
-    holds the revolution boundary (X2 angle ``a_first``, deg). References not visible get
-    their reason in ``raw``. Bearings are moved to the heading ``h`` the returns are binned
-    at (see :func:`_run`)."""
-    pri_tab = _f64c(
-        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
-    )
-    out = _predict_refs(
-        rmap.table, _intc(raw.refs), pri_tab, rmap.walls, rmap.convex, h, a_first,
-        search_scale, math.nan if chunk is None else chunk[1], _predict_figures(cfg),
-    ).tolist()  # fmt: skip
+def _verdicts(raw: _Raw, out: list[list[float]]) -> tuple[list[list[float]], list[int]]:
+    """The candidates of :func:`_predict_refs`' table ``out`` (as lists): their parameter
+    rows (columns ``_D`` ... ``_LAMW``) and their positions in ``raw.refs``; the references
+    not visible get their reason in ``raw``."""
     reason, detail = raw.reason, raw.detail
     rows: list[list[float]] = []
-    cand: list[int] = []  # position in ``refs`` of each candidate row
-    split: list[int] = []  # candidate rows whose window holds the revolution boundary
+    cand: list[int] = []
     for pos, row in enumerate(out):
         code = row[_NPRED]
         if code == 0.0:
-            if row[_NPRED + 2]:
-                split.append(len(cand))
             cand.append(pos)
             rows.append(row[:_NPRED])
             continue
@@ -758,7 +738,7 @@ def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
             detail[pos] = f"predicted range {row[_NPRED + 1]:.0f} mm outside the sensor's range"
         else:
             detail[pos] = "an outline wall lies between the node and the target"
-    return rows, cand, split
+    return rows, cand
 
 
 _NPRED = _LAMW + 1
@@ -774,7 +754,8 @@ def _predict_figures(cfg: ExtractionConfig) -> F64:
         [cfg.gate_sigmas, math.cos(math.radians(cfg.max_incidence_deg)), cfg.edge_margin_mm,
          cfg.max_range_mm, cfg.min_range_mm, cfg.wall_tolerance_mm, cfg.noise_sigma0_mm,
          cfg.noise_k_mm_per_m2, cfg.surface_sigma_mm, cfg.bias_sigma_mm, cfg.bias_sigma_mm**2,
-         cfg.outline_sigma_mm**2, cfg.context_deg, 2.0]
+         cfg.outline_sigma_mm**2, cfg.context_deg, 2.0, cfg.grid_step_deg,
+         float(cfg.max_grid)]
     )  # fmt: skip
 
 
@@ -967,40 +948,136 @@ def _warm_predict() -> None:
         raise AssertionError("prediction warm-up: unexpected result")
 
 
+@kernel
 def _rotation_rate(t_all: F64, a_all: F64) -> float:
     """The X2's rotation rate (deg/s) over a revolution: X2 angles grow with time (500
     samples per revolution at 6 Hz); the nominal rate when it is too short to tell."""
     span_t = float(t_all[-1] - t_all[0])
-    if t_all.size > 100 and span_t > 0:
+    if t_all.shape[0] > 100 and span_t > 0:
         r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
         if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
             return r_meas
     return NOMINAL_RATE_DEG_S
 
 
-def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
-    """The 0.5-degree bins of room bearing a candidate's window covers: its extent widened
-    by the search ``U`` and ``context_deg`` each side, as one or two ranges ``[b0, b1)`` of
-    bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the second empty otherwise)."""
+@kernel
+def _bin_pieces(row: F64, context_deg: float, out: npt.NDArray[np.intp]) -> None:
+    """The 0.5-degree bins of room bearing a candidate's window covers (its row ``row``):
+    its extent widened by the search ``U`` and ``context_deg`` each side, as one or two
+    ranges ``[b0, b1)`` of bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the
+    second empty otherwise), into ``out`` (4,)."""
     ctx = row[_U] + context_deg
     b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
     b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    out[2] = 0
+    out[3] = 0
     if b1 - b0 >= _N_BINS:
-        return 0, _N_BINS, 0, 0
+        out[0] = 0
+        out[1] = _N_BINS
+        return
     b0 %= _N_BINS
     b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
-    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+    out[0] = b0
+    if b1 <= _N_BINS:
+        out[1] = b1
+    else:
+        out[1] = _N_BINS
+        out[3] = b1 - _N_BINS
 
 
-def _grid(u_max: float, cfg: ExtractionConfig) -> tuple[float, int]:
-    """The job's grid of heading corrections over its widest window ``u_max`` (deg): the
-    step (deg) and the cells each side of 0 (at most ``max_grid`` cells in all)."""
-    step = cfg.grid_step_deg
+@kernel
+def _grid(u_max: float, step: float, max_grid: int) -> tuple[float, int]:
+    """The job's grid of heading corrections over its widest window ``u_max`` (deg), from
+    the configured ``step`` (deg): the step (deg) and the cells each side of 0 (at most
+    ``max_grid`` cells in all)."""
     n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
-    if 2 * n_half + 1 > cfg.max_grid:
-        n_half = (cfg.max_grid - 1) // 2
+    if 2 * n_half + 1 > max_grid:
+        n_half = (max_grid - 1) // 2
         step = u_max / n_half
     return step, n_half
+
+
+@kernel
+def _predict_window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    ref_tab: F64,
+    idx: npt.NDArray[np.intp],
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> tuple[F64, npt.NDArray[np.intp], F64, F64, F64, npt.NDArray[np.intp], F64]:
+    """Stages 1-2 of one job, one kernel call: :func:`_predict_refs` (the revolution's
+    first X2 angle ``a_all[0]``), then the candidates' (verdict 0, in order) windows
+    (:func:`_bin_pieces`, :func:`_rotation_rate`, :func:`_window`) and the job's grid
+    (:func:`_grid`). Arguments as theirs (``t_all``, ``a_all``, ``d_all`` (m,) the
+    revolution, m > 0).
+
+    Returns :func:`_predict_refs`' table (nr, _NPRED + 3), :func:`_window`'s ``gid``, ``xi``,
+    ``t``, ``d`` (K,) and returns per candidate (nc,), and ``[rate (deg/s), grid step (deg),
+    cells each side of 0]``.
+    """
+    out = _predict_refs(
+        ref_tab, idx, pri_tab, walls, convex, h, a_all[0], search_scale, chunk_u, figures
+    )
+    nr = out.shape[0]
+    nc = 0
+    for pos in range(nr):
+        if out[pos, _NPRED] == 0.0:
+            nc += 1
+    beta = np.empty(nc)
+    pieces = np.empty((nc, 4), np.intp)
+    split = np.empty(nc, np.bool_)
+    c = 0
+    u_max = -math.inf
+    for pos in range(nr):
+        if out[pos, _NPRED] == 0.0:
+            beta[c] = out[pos, _BETA]
+            _bin_pieces(out[pos], figures[12], pieces[c])
+            split[c] = out[pos, _NPRED + 2] > 0.0
+            u_max = max(u_max, out[pos, _U])
+            c += 1
+    rate = _rotation_rate(t_all, a_all)
+    grid = np.zeros(3)
+    grid[0] = rate
+    grid[1] = figures[14]
+    if nc == 0:
+        return (
+            out, np.empty(0, np.intp), np.empty(0), np.empty(0), np.empty(0),
+            np.zeros(0, np.intp), grid,
+        )  # fmt: skip
+    gid, xi, t, d, counts = _window(t_all, a_all, d_all, h, beta, pieces, split, rate)
+    step, n_half = _grid(u_max, figures[14], int(figures[15]))
+    grid[1] = step
+    grid[2] = n_half
+    return out, gid, xi, t, d, counts, grid
+
+
+@warmup_case
+def _warm_predict_window() -> None:
+    """A plate (no returns in its window) and a pole (its returns) through the prediction
+    and the windows (the types :func:`_prepare` passes)."""
+    tab = _f64c(
+        [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
+         [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
+    )  # fmt: skip
+    a = _f64c(np.arange(0.0, 360.0, 0.72))
+    d = np.zeros(a.shape)
+    d[(a > 265.0) & (a < 275.0)] = 970.0  # X2 angle 270 = room bearing 90 at heading 0
+    out, _, _, _, _, counts, grid = _predict_window(
+        _f64c(np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ), a, _f64c(d), tab, _intc([0, 1]),
+        _f64c([[0.0, 0.0, 0.0, 10.0, 0.2]] * 2), _f64c(np.zeros((0, 2, 2))), True, 0.0, 1.0,
+        math.nan, _predict_figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if out[:, _NPRED].tolist() != [0.0, 0.0] or counts[0] != 0 or counts[1] == 0:
+        raise AssertionError("prediction and window warm-up: unexpected result")
+    if not grid[2] > 0:
+        raise AssertionError("prediction and window warm-up: no grid")
 
 
 @kernel
