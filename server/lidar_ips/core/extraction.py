@@ -747,7 +747,23 @@ verdict (0 candidate, 1 plate faces away, 2 out of the sensor's range, 3 behind 
 wall), the figure that says why (cos incidence, predicted range mm) and the split flag."""
 
 
-@functools.lru_cache(maxsize=16)
+def _per_config(build: Callable[[ExtractionConfig], F64]) -> Callable[[ExtractionConfig], F64]:
+    """``build(cfg)`` kept on the config itself, built once per config (a cache keyed by
+    the config would hash its 29 fields at every look-up)."""
+    key = f"_{build.__name__}"
+
+    @functools.wraps(build)
+    def get(cfg: ExtractionConfig) -> F64:
+        got: F64 | None = cfg.__dict__.get(key)
+        if got is None:
+            got = build(cfg)
+            object.__setattr__(cfg, key, got)
+        return got
+
+    return get
+
+
+@_per_config
 def _predict_figures(cfg: ExtractionConfig) -> F64:
     """The figures of ``cfg`` as :func:`_predict_refs` takes them (built once per config)."""
     return _f64c(
@@ -2279,7 +2295,7 @@ def _warm_stages() -> None:
         raise AssertionError("stage warm-up: unexpected result")
 
 
-@functools.lru_cache(maxsize=16)
+@_per_config
 def _figures(cfg: ExtractionConfig) -> F64:
     """The figures of ``cfg`` as :func:`_score_batch` takes them (built once per config):
     :func:`_template_pass`'s T^2, band_penalty, background_cost, any_nowall (set by the
@@ -2916,10 +2932,15 @@ def extract_many(
     :func:`extract` gives for that request alone (every job's sums are kept apart).
     """
     out: list[tuple[list[RangeObservation], list[ReferenceStatus]] | None] = [None] * len(requests)
-    groups: dict[ExtractionConfig, list[int]] = {}
+    groups: list[tuple[ExtractionConfig, list[int]]] = []  # equal configs, in order
     for k, r in enumerate(requests):
-        groups.setdefault(r.config, []).append(k)
-    for cfg, ks in groups.items():
+        for cfg, ks in groups:
+            if cfg is r.config or cfg == r.config:
+                ks.append(k)
+                break
+        else:
+            groups.append((r.config, [k]))
+    for cfg, ks in groups:
         jobs = [
             _job(
                 r.t_s,
