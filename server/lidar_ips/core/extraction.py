@@ -2706,6 +2706,8 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
             for i, p in zip(refs, pri, strict=True)
             if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
         ]
+        if len(narrow) == len(refs):  # one pass for all (a tracking revolution)
+            return [req], _first
         jobs: list[_Job] = []
         parts: list[tuple[int, int, _Combine]] = []
         if narrow:
