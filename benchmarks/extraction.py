@@ -7,12 +7,15 @@ the paper's room, 3 references (plates, or poles), one 500-sample revolution at 
 * ``extract`` with a tracking prior (sigma 10 mm, 0.2 deg), plates and poles;
 * the same with a loose prior (sigma 100 mm, 3 deg: the chunked wide search);
 * ``extract_widening`` after a prior 6 degrees off that claims 0.3 degrees;
-* ``localise`` from 12 revolutions (2 s) without a heading, and ``estimate_heading``.
+* ``localise`` from 12 revolutions (2 s) without a heading, and ``estimate_heading``;
+* ``--steps``: the engine's own requests of the walking capture's tracking revolutions
+  (``benchmarks/pipeline.py``'s), replayed through ``extract_many``, with each step's time
+  (the steps' wrappers add about 0.3 us a call).
 
 The budget is 150 us per revolution per node for the whole engine, of which extraction
 should take <= 60 us with 3-4 references (tracking prior).
 
-Usage: ``.venv/bin/python benchmarks/extraction.py [--repeat 7] [--batches 20]``
+Usage: ``.venv/bin/python benchmarks/extraction.py [--repeat 7] [--batches 20] [--steps]``
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +33,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "core"))
 
 from _scan_synth import TEST_POINTS, paper_scene, synth_revolution, synth_revolutions
 
-from lidar_ips.core.extraction import PosePrior, ReferenceMap, extract, extract_widening
+from lidar_ips.core import extraction
+from lidar_ips.core.extraction import (
+    Extracted,
+    ExtractionRequest,
+    PosePrior,
+    ReferenceMap,
+    extract,
+    extract_widening,
+)
 from lidar_ips.core.localisation import estimate_heading, localise
 from lidar_ips.core.x2 import Revolution
 
@@ -43,11 +55,82 @@ def _best_us(fn: Callable[[], object], calls: int, repeat: int) -> float:
     return best * 1e6
 
 
+STEPS = (
+    "_plan", "_prepare", "_predict_window", "_score", "_batch", "_score_batch", "_decide",
+    "_package",
+)  # fmt: skip
+
+
+def _walking_requests() -> list[list[ExtractionRequest]]:
+    """The extraction requests of the engine's tracking revolutions on the walking capture."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import pipeline  # its capture and engine, only for this section
+    from lidar_ips.sim.scenes import build_scene
+
+    scene = build_scene("paper-room", seed=0)
+    revs = pipeline._revolutions(pipeline._capture(scene, pipeline.WALKING, 10.0, seed=1))
+    eng = pipeline._engine(scene.site)
+    seen: list[list[ExtractionRequest]] = []
+    real = extraction.extract_many
+    tracking = False
+
+    def spy(requests: Sequence[ExtractionRequest]) -> list[Extracted]:
+        if tracking:
+            seen.append(list(requests))
+        return real(requests)
+
+    extraction.extract_many = spy  # serve calls the module's
+    try:
+        for r in revs:
+            tracking = eng.tracking
+            eng.process_revolution(r)
+    finally:
+        extraction.extract_many = real
+    return seen
+
+
+def steps(repeat: int) -> None:
+    """Per tracking revolution: ``extract_many`` of the engine's requests, then each step."""
+    reqs = _walking_requests()
+    us = _best_us(lambda: [extraction.extract_many(q) for q in reqs], len(reqs), repeat)
+    print(f"walking capture, {len(reqs)} tracking revolutions: extract_many {us:.1f} us")
+    spent: dict[str, float] = dict.fromkeys(STEPS, 0.0)
+    real = {n: getattr(extraction, n) for n in STEPS}
+
+    def timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def run(*args: Any) -> Any:
+            t0 = time.perf_counter()
+            out = fn(*args)
+            spent[name] += time.perf_counter() - t0
+            return out
+
+        return run
+
+    best = dict.fromkeys(STEPS, float("inf"))
+    try:
+        for n, fn in real.items():
+            setattr(extraction, n, timed(n, fn))
+        for _ in range(repeat):
+            spent.update(dict.fromkeys(STEPS, 0.0))
+            for q in reqs:
+                extraction.extract_many(q)
+            best = {n: min(best[n], spent[n]) for n in STEPS}
+    finally:
+        for n, fn in real.items():
+            setattr(extraction, n, fn)
+    for n in STEPS:
+        print(f"  {n:16s} {best[n] / len(reqs) * 1e6:7.1f} us (inclusive)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--batches", type=int, default=20)
+    ap.add_argument("--steps", action="store_true", help="only the walking replay, per step")
     args = ap.parse_args(argv)
+    if args.steps:
+        steps(args.repeat)
+        return 0
     rng = np.random.default_rng(1)
     print("extraction, us per revolution (3 references, 500 samples), best of", args.repeat)
     for kind in ("plate", "pole"):
