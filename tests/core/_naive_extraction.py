@@ -14,11 +14,14 @@ kernels' docstrings have the equations."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core.extraction import (  # the candidates' parameter columns
+    _BETA,
     _BHI,
     _BLO,
     _CHI,
@@ -29,12 +32,15 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _DCOSNU,
     _DMR,
     _DOFF,
+    _EHI,
+    _ELO,
     _GATE,
     _GATEK,
     _HALF,
     _JOB,
     _LAMT,
     _LAMW,
+    _NPRED,
     _NUR,
     _NUWR,
     _POLE,
@@ -689,3 +695,267 @@ def _fit_stats(
     )
     tc = sum(g[4] for g, w in zip(good, wts, strict=True) if w > 0) / max(n_used, 1)
     return (rng, var, sig_ang, psi, rms, n_used, len(good) - n_used, tc, turn, var_turn)
+
+
+Stage = Callable[..., Any]
+NAIVE_STAGES: dict[str, Stage] = {}  # filled below: the oracles by kernel name
+
+
+def naive_score_batch(  # noqa: PLR0917 - the kernel's positional arguments
+    gid: INT,
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    k_of: INT,
+    coupled: BOOL,
+    figures: F64,
+    *,
+    stages: dict[str, Stage] | None = None,
+    calls: dict[str, list[tuple[Any, ...]]] | None = None,
+) -> F64:
+    """``_score_batch``: the stage kernels in turn, as 0.4.2's ``_score`` ran them, each
+    from ``stages`` (by kernel name; default the oracles above, :data:`NAIVE_STAGES`); the
+    arguments of each stage's call are appended to ``calls[name]`` when given."""
+    use = NAIVE_STAGES if stages is None else stages
+
+    def run(name: str, *args: Any) -> Any:
+        if calls is not None:
+            calls.setdefault(name, []).append(
+                tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+            )
+        return use[name](*args)
+
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = run("_layout", gid, Pm, k_of)
+    u_t, g_t, u_w, g_w, w, gt, gw = run("_residuals", xi, d, gid, Pm)
+    key = gid * 1000.0 + xi
+    run_at, dr, dr2, mu_t, beyond, prior_pen = run("_grid_runs", key, Pm, delta, cells)
+    nowall = np.isnan(Pm[:, _PW])
+    tfig = figures[0:4].copy()
+    tfig[3] = 1.0 if nowall.any() else 0.0
+    _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = run(
+        "_template_search", w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at,
+        tot_lo, tot_hi, dr, dr2, np.ascontiguousarray(Pm[:, _LAMT]),
+        np.ascontiguousarray(Pm[:, _LAMW]), mu_t, nowall, tfig, xi, gid, Pm, delta, beyond,
+        prior_pen, figures[4:6].copy(),
+    )  # fmt: skip
+    dr_j = dr[np.arange(dr.shape[0]), jstar]
+    wall_fit, c_wall, mismatch, occluded, n_near = run(
+        "_scene_checks", off_j, dr_j, ev, xi, u_t, gid, Pm, figures[6:9].copy()
+    )
+    job = Pm[:, _JOB].astype(np.intp)
+    suspect_job = np.array([bool(mismatch[job == j].any()) for j in range(k_of.shape[0])])
+    suspect = (coupled & suspect_job)[job]
+    sel = run(
+        "_select", post, on_j, c_wall, d_star, ev >= figures[8], suspect, xi, gid, u_t, g_t,
+        u_w, g_w, gw, Pm, float(figures[19]),
+    )  # fmt: skip
+    fits, fit_counts = run(
+        "_fit_targets", sel, gid, xi, t, d, Pm, d_hat, s_hat, figures[9:19].copy()
+    )
+    flags = np.column_stack([occluded, n_near, mismatch, wall_fit, c_wall, suspect])
+    return np.column_stack(
+        [counts, ev, lbest - second, flags.astype(np.float64), d_hat, s_hat, fits, fit_counts]
+    ).astype(np.float64)
+
+
+NAIVE_STAGES.update(
+    _layout=naive_layout,
+    _residuals=naive_residuals,
+    _grid_runs=naive_grid_runs,
+    _template_search=naive_template_search,
+    _scene_checks=naive_scene_checks,
+    _select=naive_select,
+    _fit_targets=naive_fit_targets,
+)
+
+
+def _wrap180f(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
+
+
+def _pole_extent(D: float, R: float, margin_mm: float) -> tuple[float, ...]:
+    half = math.degrees(math.asin(min(R / D, 1.0)))
+    return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
+
+
+def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
+    dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
+) -> tuple[float, ...]:
+    if math.isnan(facing):
+        facing = beta + 180.0
+    nu = _wrap180f(facing - beta)
+    cos_nu = math.cos(math.radians(nu))
+    cos_a = -cos_nu
+    fr = math.radians(facing)
+    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
+    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    m = math.degrees(margin_mm * cos_a / D)
+    return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
+
+
+def _blocked(walls: F64, rx: float, ry: float, sx: float, sy: float, tol: float) -> bool:  # noqa: PLR0917
+    P = walls[:, 0, :]
+    E = walls[:, 1, :] - P
+    dx, dy = rx - sx, ry - sy
+    D = math.hypot(dx, dy)
+    ux, uy = dx / D, dy / D
+    wx, wy = P[:, 0] - sx, P[:, 1] - sy
+    den = ux * E[:, 1] - uy * E[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (wx * E[:, 1] - wy * E[:, 0]) / den
+        mu = (wx * uy - wy * ux) / den
+    hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0) & (lam < D - tol)
+    return bool(np.any(hit))
+
+
+def naive_predict(  # noqa: PLR0917 - the kernel's positional arguments
+    ref_tab: F64,
+    idx: INT,
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    a_first: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> F64:
+    """``_predict_refs``: 0.4.2's ``_predict`` per reference in plain Python (``math.hypot``
+    and ``**``), its rows and verdicts packed as the kernel packs them."""
+    k_sig, cos_max, margin, max_range, min_range, tol, s0, nk, surf, bias, _, _, ctx_deg = (
+        float(v) for v in figures[:13]
+    )
+    out = np.zeros((idx.shape[0], _NPRED + 3))
+    for pos, i in enumerate(idx.tolist()):
+        sx, sy, hp, sxy0, sh0 = (float(v) for v in pri_tab[pos])
+        sig_xy = sxy0 * search_scale
+        sig_h = sh0 * search_scale
+        gate = k_sig * math.hypot(sig_xy, bias)
+        lam_t = 1.0 / (sig_xy**2 + float(figures[10]))  # bias_sigma^2, outline_sigma^2
+        lam_w = 1.0 / (sig_xy**2 + float(figures[11]))
+        h_shift = hp - h
+        rx, ry, is_pole, R, hw, f, wnx, wny, wc = (float(v) for v in ref_tab[i])
+        dx, dy = rx - sx, ry - sy
+        D = max(math.hypot(dx, dy), 1e-6)
+        beta = math.degrees(math.atan2(dy, dx))
+        if is_pole:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, margin)
+        else:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(dx, dy, D, beta, f, hw, margin)
+            if cos_a < cos_max:
+                out[pos, 26:28] = (1.0, cos_a)
+                continue
+        surface = D - R
+        if surface > max_range or surface < min_range:
+            out[pos, 26:28] = (2.0, surface)
+            continue
+        if not convex and _blocked(walls, rx, ry, sx, sy, tol):
+            out[pos, 26] = 3.0
+            continue
+        c_lo, c_hi = e_lo + m, e_hi - m
+        if c_lo > c_hi:
+            c_lo = c_hi = (e_lo + e_hi) / 2.0
+        sig_a = max(math.hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
+        U = k_sig * sig_a if math.isnan(chunk_u) else chunk_u
+        p_w, nu_w = math.nan, 0.0
+        if not math.isnan(wnx):
+            pw = wc - wnx * sx - wny * sy
+            if pw > 0:
+                p_w = pw
+                nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
+        s_t = math.hypot(s0, nk * (D * 1e-3) ** 2)
+        s_t = math.hypot(s_t, surf)
+        beta -= h_shift
+        out[pos, :26] = [
+            D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate, math.radians(nu),
+            D * cos_nu, float(is_pole), D - R, curv, p_w, math.radians(nu_w), cos_a, R, e_lo,
+            e_hi, e_hi - e_lo, s_t, 1.0 / (s_t * s_t), gate + k_sig * s_t, lam_t, lam_w,
+        ]  # fmt: skip
+        ctx = U + ctx_deg
+        out[pos, 28] = float(e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx)
+    return out
+
+
+NOMINAL_RATE_DEG_S = 6.0 * 360.0
+_BIN_PER_DEG = 2
+_N_BINS = 360 * _BIN_PER_DEG
+
+
+def _rotation_rate(t_all: F64, a_all: F64) -> float:
+    span_t = float(t_all[-1] - t_all[0])
+    if t_all.size > 100 and span_t > 0:
+        r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
+        if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
+            return r_meas
+    return NOMINAL_RATE_DEG_S
+
+
+def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
+    ctx = row[_U] + context_deg
+    b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
+    b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    if b1 - b0 >= _N_BINS:
+        return 0, _N_BINS, 0, 0
+    b0 %= _N_BINS
+    b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
+    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+
+
+def _grid(u_max: float, step: float, max_grid: int) -> tuple[float, int]:
+    n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
+    if 2 * n_half + 1 > max_grid:
+        n_half = (max_grid - 1) // 2
+        step = u_max / n_half
+    return step, n_half
+
+
+def naive_predict_window(  # noqa: PLR0917 - the kernel's positional arguments
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    ref_tab: F64,
+    idx: INT,
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+    *,
+    stages: dict[str, Stage] | None = None,
+    calls: dict[str, list[tuple[Any, ...]]] | None = None,
+) -> tuple[F64, INT, F64, F64, F64, INT, F64]:
+    """``_predict_window``: 0.4.2's ``_prepare`` after its checks, the prediction and the
+    windows from ``stages`` (``_predict_refs``, ``_window``; default :func:`naive_predict`,
+    :func:`naive_window`), their arguments appended to ``calls[name]`` when given."""
+    use: dict[str, Stage] = {"_predict_refs": naive_predict, "_window": naive_window}
+    use.update(stages or {})
+
+    def run(name: str, *args: Any) -> Any:
+        if calls is not None:
+            calls.setdefault(name, []).append(
+                tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+            )
+        return use[name](*args)
+
+    out = run(
+        "_predict_refs", ref_tab, idx, pri_tab, walls, convex, h, float(a_all[0]),
+        search_scale, chunk_u, figures,
+    )  # fmt: skip
+    rows = out[out[:, _NPRED] == 0.0]
+    rate = _rotation_rate(t_all, a_all)
+    if rows.shape[0] == 0:
+        empty = np.empty(0)
+        return out, np.empty(0, np.intp), empty, empty, empty, np.zeros(0, np.intp), (
+            np.array([rate, figures[14], 0.0])
+        )  # fmt: skip
+    pieces = np.array([_bin_pieces(r, float(figures[12])) for r in rows.tolist()], np.intp)
+    gid, xi, t, d, counts = run(
+        "_window", t_all, a_all, d_all, h, np.ascontiguousarray(rows[:, _BETA]), pieces,
+        rows[:, _NPRED + 2] > 0.0, rate,
+    )  # fmt: skip
+    step, n_half = _grid(float(rows[:, _U].max()), float(figures[14]), int(figures[15]))
+    return out, gid, xi, t, d, counts, np.array([rate, step, float(n_half)])

@@ -8,11 +8,15 @@ from typing import Any
 import numpy as np
 import pytest
 from _naive_extraction import (
+    NAIVE_STAGES,
     naive_fit_targets,
     naive_grid_runs,
     naive_layout,
+    naive_predict,
+    naive_predict_window,
     naive_residuals,
     naive_scene_checks,
+    naive_score_batch,
     naive_select,
     naive_template_pass,
     naive_template_search,
@@ -33,6 +37,7 @@ from _scan_synth import (
 from lidar_ips.core.extraction import (
     _HALF,
     _JOB,
+    _NPRED,
     _POLE,
     _STEP,
     ExtractionConfig,
@@ -572,6 +577,18 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
     and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
+    if name in ("_predict_refs", "_window"):  # stages of the fused preparation kernel
+        prepared: dict[str, list[tuple[Any, ...]]] = {}
+        stages = {k: getattr(extraction, k) for k in ("_predict_refs", "_window")}
+        for args in _template_inputs(monkeypatch, "_predict_window"):
+            naive_predict_window(*args, stages=stages, calls=prepared)  # type: ignore[arg-type]
+        return list(prepared[name])
+    if name in NAIVE_STAGES:  # a stage of the fused kernel: its calls inside it
+        staged: dict[str, list[tuple[Any, ...]]] = {}
+        kernels = {k: getattr(extraction, k) for k in NAIVE_STAGES}
+        for args in _template_inputs(monkeypatch, "_score_batch"):
+            naive_score_batch(*args, stages=kernels, calls=staged)  # type: ignore[arg-type]
+        return list(staged[name])
     calls: list[tuple[object, ...]] = []
     kernel = getattr(extraction, name)
 
@@ -729,6 +746,13 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
         ).astype(np.intp)
         a[4] = (b0 + width / 2) / 2.0 + rng.normal(0.0, 1.0, size=b0.shape)
         a[6] = rng.random(b0.shape) < 0.5
+    elif name == "_predict_refs":  # priors anywhere near, chunks, walls looked for
+        a[2] = np.abs(a[2] + rng.normal(0.0, 1.0, size=a[2].shape) * [3000, 3000, 30, 20, 1])
+        a[9] = a[9].copy()
+        a[9][3:5] = (rng.uniform(1500.0, 8000.0), rng.uniform(100.0, 1500.0))  # sensor range
+        a[4] = bool(rng.random() < 0.5)
+        a[7] = float(rng.uniform(0.5, 9.0))
+        a[8] = float(rng.uniform(0.5, 2.0)) if rng.random() < 0.5 else math.nan
     else:  # _select: any posterior, best shift, detection and suspicion
         post = rng.random(a[0].shape) ** 8
         a[0] = post / post.sum(axis=1, keepdims=True)
@@ -742,6 +766,7 @@ def _perturbed(name: str, args: tuple[Any, ...], rng: np.random.Generator) -> tu
 @pytest.mark.parametrize(
     ("name", "oracle"),
     [
+        ("_predict_refs", naive_predict),
         ("_window", naive_window),
         ("_layout", naive_layout),
         ("_residuals", naive_residuals),
@@ -778,5 +803,57 @@ def test_the_stage_kernels_are_the_numpy_oracles(
         assert any(
             bool(np.asarray(c[6]).any()) and bool(np.asarray(c[5])[:, 3].any()) for c in cases
         ), "no wrap, split"
+    elif name == "_predict_refs":
+        verdicts = {float(v) for c in cases for v in kernel(*c)[:, _NPRED]}
+        assert {0.0, 1.0, 2.0} <= verdicts, "not every verdict reached"
     elif name not in ("_grid_runs", "_layout"):
         assert flips > 0, "no flag ever set: the branches are not exercised"
+
+
+@pytest.mark.kernel
+def test_the_fused_score_kernel_runs_the_stage_kernels_in_turn(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``_score_batch`` is exactly its stage kernels called in turn as 0.4.2's ``_score``
+    called their numpy versions (``naive_score_batch`` with the kernels as its stages), and
+    the same as the numpy oracles themselves up to the posterior's rounding (numba's exp
+    and numpy's differ in the last bit), on the arguments of real searches."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_score_batch")
+    monkeypatch.undo()
+    assert len(calls) >= 8
+    assert any(int(np.asarray(c[5]).shape[0]) > 1 for c in calls), "no multi-job batch"
+    kernels = {k: getattr(extraction, k) for k in NAIVE_STAGES}
+    cols = extraction._N_TABLE
+    for args in calls:
+        got = extraction._score_batch(*args)  # type: ignore[arg-type]
+        assert got.shape == (np.asarray(args[4]).shape[0], cols)
+        assert _same(got, naive_score_batch(*args, stages=kernels))  # type: ignore[arg-type]
+        want = naive_score_batch(*args)  # type: ignore[arg-type]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.kernel
+def test_the_fused_preparation_kernel_is_its_stages_in_turn(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``_predict_window`` is exactly the prediction and the windows called in turn as
+    0.4.2's ``_prepare`` called them (``naive_predict_window``), with the kernels as its
+    stages and with the oracles, on the arguments of real searches."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_predict_window")
+    monkeypatch.undo()
+    assert len(calls) >= 8
+    stages = {k: getattr(extraction, k) for k in ("_predict_refs", "_window")}
+    for args in calls:
+        got = extraction._predict_window(*args)  # type: ignore[arg-type]
+        for want in (
+            naive_predict_window(*args, stages=stages),  # type: ignore[arg-type]
+            naive_predict_window(*args),  # type: ignore[arg-type]
+        ):
+            for k, (g, w) in enumerate(zip(got, want, strict=True)):
+                assert g.shape == w.shape, k
+                assert g.dtype == w.dtype, k
+                assert _same(np.asarray(g), np.asarray(w)), k

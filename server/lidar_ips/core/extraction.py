@@ -9,7 +9,7 @@ from a node with heading ``h`` lies at room bearing ``h - a``. Times are node-cl
 
 Per reference, per revolution (:func:`extract`):
 
-1. **Prediction** (plain Python per reference). From the prior pose ``s`` and the
+1. **Prediction** (per reference). From the prior pose ``s`` and the
    reference point ``r``: range ``D = |r - s|``, room bearing ``beta``, the target's angular
    extent seen from ``s`` (plate: the bearings of its two edges; pole: ``+-asin(R / D)``),
    and the outline wall it stands on. A plate whose face looks away (incidence above
@@ -59,11 +59,14 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
-**The code.** :func:`_prepare` runs stages 1-2 per job (:func:`_predict` per reference in
-plain Python, then the kernel :func:`_window`); :func:`_score` runs stages 3-6 over a batch
-of jobs as a handful of kernels (:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`,
-:func:`_template_search`, :func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`),
-then :func:`_decide` turns their figures into observations and reasons. Every kernel's
+**The code.** :func:`_prepare` runs stages 1-2 per job in one kernel call,
+:func:`_predict_window` (:func:`_predict_refs` per reference, then :func:`_window`);
+:func:`_score` runs stages 3-6 over a batch
+of jobs in one kernel call, :func:`_score_batch`, which runs the stage kernels in turn
+(:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`,
+:func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`) and returns one table (a
+kernel call's cost grows with the arrays it takes and returns), then :func:`_decide` turns
+its rows into observations and reasons. Every kernel's
 docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
 the numpy and plain-Python code they replaced as the oracles of their unit tests.
 
@@ -323,6 +326,15 @@ class ReferenceMap:
         return cached
 
     @property
+    def table(self) -> F64:
+        """:attr:`rows` as one (n, 9) array (is_pole 1 / 0), the prediction kernel's."""
+        cached: F64 | None = self.__dict__.get("_table")
+        if cached is None:
+            cached = np.array(self.rows, dtype=np.float64).reshape(-1, 9)
+            object.__setattr__(self, "_table", cached)
+        return cached
+
+    @property
     def n_refs(self) -> int:
         return int(self.ref_xy.shape[0])
 
@@ -425,14 +437,6 @@ def _wall_lines(xy: F64, walls: F64) -> F64:
 # --------------------------------------------------------------------------- helpers
 
 
-def _wrap180(x: F64) -> F64:
-    return np.asarray((x + 180.0) % 360.0 - 180.0, dtype=np.float64)
-
-
-def _wrap180f(x: float) -> float:
-    return (x + 180.0) % 360.0 - 180.0
-
-
 class _Raw(NamedTuple):
     """Per considered reference (aligned with ``refs``): what :func:`_run` found."""
 
@@ -471,20 +475,94 @@ _BIN_PER_DEG = 2
 _N_BINS = 360 * _BIN_PER_DEG
 
 
-def _blocked(rmap: ReferenceMap, sx: float, sy: float, i: int, tol: float) -> bool:
-    """An outline wall crosses the line of sight to reference ``i`` (non-convex rooms)."""
-    P = rmap.walls[:, 0, :]
-    E = rmap.walls[:, 1, :] - P
-    dx, dy = rmap.ref_xy[i, 0] - sx, rmap.ref_xy[i, 1] - sy
-    D = math.hypot(dx, dy)
-    ux, uy = dx / D, dy / D
-    wx, wy = P[:, 0] - sx, P[:, 1] - sy
-    den = ux * E[:, 1] - uy * E[:, 0]  # u x e
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = (wx * E[:, 1] - wy * E[:, 0]) / den  # (w x e) / (u x e)
-        mu = (wx * uy - wy * ux) / den  # (w x u) / (u x e)
-    hit = (np.abs(den) > 1e-12) & (mu >= 0) & (mu <= 1) & (lam > 0) & (lam < D - tol)
-    return bool(np.any(hit))
+@kernel
+def _blocked(walls: F64, rx: float, ry: float, sx: float, sy: float, tol: float) -> bool:  # noqa: PLR0917
+    """An outline wall (``walls`` (e, 2, 2) mm) crosses the line of sight from the node
+    ``(sx, sy)`` to the reference ``(rx, ry)`` (mm) nearer than ``tol`` mm before it: with
+    ``u`` the unit sight line, ``w`` from the node to the wall's start and ``e`` along it,
+    ``lambda = (w x e) / (u x e)`` along the sight, ``mu = (w x u) / (u x e)`` along the
+    wall (non-convex rooms)."""
+    dx = rx - sx
+    dy = ry - sy
+    D = _py_hypot(dx, dy)
+    ux = dx / D
+    uy = dy / D
+    for k in range(walls.shape[0]):
+        ex = walls[k, 1, 0] - walls[k, 0, 0]
+        ey = walls[k, 1, 1] - walls[k, 0, 1]
+        wx = walls[k, 0, 0] - sx
+        wy = walls[k, 0, 1] - sy
+        den = ux * ey - uy * ex  # u x e
+        if abs(den) > 1e-12:
+            lam = (wx * ey - wy * ex) / den
+            mu = (wx * uy - wy * ux) / den
+            if mu >= 0 and mu <= 1 and lam > 0 and lam < D - tol:
+                return True
+    return False
+
+
+@kernel
+def _py_hypot(x: float, y: float) -> float:
+    """``math.hypot(x, y)`` of CPython 3.10-3.11 bit for bit (``Modules/mathmodule.c``,
+    ``vector_norm``: the sum of squares in double-double with a final Newton correction),
+    which numba's (the C library's) differs from in the last bit in ~0.5% of cases: the
+    prediction's ranges and gates stay what the Python code gave."""
+    x = abs(x)
+    y = abs(y)
+    if math.isinf(x) or math.isinf(y):
+        return math.inf
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    mx = x if x > y else y
+    if mx == 0.0:
+        return mx
+    max_e = math.frexp(mx)[1]
+    t27 = 134217729.0  # 2^27 + 1: Veltkamp's split into halves of 26 bits
+    csum = 1.0
+    frac1 = 0.0
+    frac2 = 0.0
+    frac3 = 0.0
+    if max_e < -1023:  # subnormal: divide by the largest instead of scaling
+        for c in (x, y):
+            v = c / mx
+            v = v * v
+            old = csum
+            csum += v
+            frac1 += (old - csum) + v
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -max_e)
+    for c in (x, y):
+        v = c * scale
+        t = v * t27
+        hi = t - (t - v)
+        lo = v - hi
+        v = hi * hi
+        old = csum
+        csum += v
+        frac1 += (old - csum) + v
+        v = 2.0 * hi * lo
+        old = csum
+        csum += v
+        frac2 += (old - csum) + v
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    t = h * t27
+    hi = t - (t - h)
+    lo = h - hi
+    v = -hi * hi
+    old = csum
+    csum += v
+    frac1 += (old - csum) + v
+    v = -2.0 * hi * lo
+    old = csum
+    csum += v
+    frac2 += (old - csum) + v
+    v = -lo * lo
+    old = csum
+    csum += v
+    frac3 += (old - csum) + v
+    v = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + v / (2.0 * h)) / scale
 
 
 # --------------------------------------------------------------------------- core
@@ -602,30 +680,30 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
             raw.detail[i] = "no returns in the search window"
         return raw, None
     h = pri[0].heading_deg
-    rows, cand, split = _predict(raw, rmap, pri, h, float(a_all[0]), cfg, search_scale, chunk)
-    nc = len(cand)
-    if nc == 0:
-        return raw, None
-    # ---- 2. windows: the returns whose room bearing (at heading h) lies in a candidate's
-    # bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and bearing
-    rate = _rotation_rate(t_all, a_all)
-    pieces = _intc([_bin_pieces(r, cfg.context_deg) for r in rows])
-    is_split = np.zeros(nc, dtype=np.bool_)
-    is_split[split] = True
-    beta = _f64c([r[_BETA] for r in rows])
-    gid, xi, t, d, counts = _window(
-        _f64c(t_all), _f64c(a_all), _f64c(d_all), h, beta, pieces, is_split, rate
+    # ---- 1-2. prediction, then the windows: the returns whose room bearing (at heading h)
+    # lies in a candidate's bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and
+    # bearing
+    pri_tab = _f64c(
+        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
     )
+    out, gid, xi, t, d, counts, grid = _predict_window(
+        _f64c(t_all), _f64c(a_all), _f64c(d_all), rmap.table, _intc(refs), pri_tab,
+        rmap.walls, rmap.convex, h, search_scale, math.nan if chunk is None else chunk[1],
+        _predict_figures(cfg),
+    )  # fmt: skip
+    rows, cand = _verdicts(raw, out.tolist())
+    if not cand:
+        return raw, None
     for c, n_c in enumerate(counts.tolist()):
         if n_c == 0:
             raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
             raw.detail[cand[c]] = "no returns in the search window"
     if gid.shape[0] == 0:
         return raw, None
-    step, n_half = _grid(max(r[_U] for r in rows), cfg)
+    rate, step, n_half = grid.tolist()
     d_off = chunk[0] if chunk is not None else 0.0
     coupled = isinstance(prior, PosePrior)
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, n_half, gid, xi, t, d)
+    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, int(n_half), gid, xi, t, d)
 
 
 def _blank_raw(refs: list[int]) -> _Raw:
@@ -639,96 +717,62 @@ def _blank_raw(refs: list[int]) -> _Raw:
     )  # fmt: skip
 
 
-def _predict(  # noqa: PLR0917 - the job's pieces, unpacked once by _prepare
-    raw: _Raw,
-    rmap: ReferenceMap,
-    pri: list[PosePrior],
-    h: float,
-    a_first: float,
-    cfg: ExtractionConfig,
-    search_scale: float,
-    chunk: tuple[float, float] | None,
-) -> tuple[list[list[float]], list[int], list[int]]:
-    """Stage 1, per reference (scalar maths: faster than numpy for 3-4 targets): the
-    candidates' parameter rows (columns ``_D`` ...  ``_LAMW``), the position in ``refs`` of
-    each, and the candidates whose window holds the revolution boundary (X2 angle
-    ``a_first``, deg). References not visible get their reason in ``raw``. Bearings are
-    moved to the heading ``h`` the returns are binned at (see :func:`_run`)."""
-    k_sig = cfg.gate_sigmas
-    cos_max = math.cos(math.radians(cfg.max_incidence_deg))
-    nan = math.nan
+def _verdicts(raw: _Raw, out: list[list[float]]) -> tuple[list[list[float]], list[int]]:
+    """The candidates of :func:`_predict_refs`' table ``out`` (as lists): their parameter
+    rows (columns ``_D`` ... ``_LAMW``) and their positions in ``raw.refs``; the references
+    not visible get their reason in ``raw``."""
     reason, detail = raw.reason, raw.detail
-    last: PosePrior | None = None
-    ref_rows = rmap.rows
     rows: list[list[float]] = []
-    cand: list[int] = []  # position in ``refs`` of each candidate row
-    split: list[int] = []  # candidate rows whose window holds the revolution boundary
-    for pos, i in enumerate(raw.refs):
-        p = pri[pos]
-        if p is not last:
-            last = p
-            sx, sy = p.x_mm, p.y_mm
-            sig_xy = p.sigma_xy_mm * search_scale
-            sig_h = p.sigma_heading_deg * search_scale
-            # Range gate about the predicted range: k sigma of (position along the line of
-            # sight, surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy =
-            # 30 mm).
-            gate = k_sig * math.hypot(sig_xy, cfg.bias_sigma_mm)
-            # Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 /
-            # sigma^2): position error along the line of sight plus the target's surface bias
-            # / the outline's survey error.
-            lam_t = 1.0 / (sig_xy**2 + cfg.bias_sigma_mm**2)
-            lam_w = 1.0 / (sig_xy**2 + cfg.outline_sigma_mm**2)
-            h_shift = p.heading_deg - h
-        rx, ry, is_pole, R, hw, f, wnx, wny, wc = ref_rows[i]
-        dx, dy = rx - sx, ry - sy
-        D = max(math.hypot(dx, dy), 1e-6)
-        beta = math.degrees(math.atan2(dy, dx))
-        if is_pole:
-            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, cfg.edge_margin_mm)
+    cand: list[int] = []
+    for pos, row in enumerate(out):
+        code = row[_NPRED]
+        if code == 0.0:
+            cand.append(pos)
+            rows.append(row[:_NPRED])
+            continue
+        reason[pos] = RejectReason.NOT_VISIBLE
+        if code == 1.0:
+            inc = math.degrees(math.acos(max(-1.0, min(1.0, row[_NPRED + 1]))))
+            detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
+        elif code == 2.0:
+            detail[pos] = f"predicted range {row[_NPRED + 1]:.0f} mm outside the sensor's range"
         else:
-            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
-                dx, dy, D, beta, f, hw, cfg.edge_margin_mm
-            )
-            if cos_a < cos_max:
-                reason[pos] = RejectReason.NOT_VISIBLE
-                inc = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
-                detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
-                continue
-        surface = D - R
-        if surface > cfg.max_range_mm or surface < cfg.min_range_mm:
-            reason[pos] = RejectReason.NOT_VISIBLE
-            detail[pos] = f"predicted range {surface:.0f} mm outside the sensor's range"
-            continue
-        if not rmap.convex and _blocked(rmap, sx, sy, i, cfg.wall_tolerance_mm):
-            reason[pos] = RejectReason.NOT_VISIBLE
             detail[pos] = "an outline wall lies between the node and the target"
-            continue
-        c_lo, c_hi = e_lo + m, e_hi - m
-        if c_lo > c_hi:
-            c_lo = c_hi = (e_lo + e_hi) / 2.0
-        sig_a = max(math.hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
-        U = k_sig * sig_a if chunk is None else chunk[1]
-        p_w, nu_w = nan, 0.0
-        if not math.isnan(wnx):  # the target stands on an outline wall
-            pw = wc - wnx * sx - wny * sy  # sensor-to-wall distance along the outward normal
-            if pw > 0:
-                p_w = pw
-                nu_w = _wrap180f(math.degrees(math.atan2(wny, wnx)) - beta)
-        s_t = math.hypot(cfg.noise_sigma0_mm, cfg.noise_k_mm_per_m2 * (D * 1e-3) ** 2)
-        s_t = math.hypot(s_t, cfg.surface_sigma_mm)
-        beta -= h_shift  # the bins are at heading h (see the docstring)
-        rows.append(
-            [D, beta, c_lo, c_hi, e_lo - m, e_hi + m, U, sig_a, gate,
-             math.radians(nu), D * cos_nu, float(is_pole), D - R, curv, p_w,
-             math.radians(nu_w), cos_a, R, e_lo, e_hi, e_hi - e_lo, s_t, 1.0 / (s_t * s_t),
-             gate + k_sig * s_t, lam_t, lam_w]
-        )  # fmt: skip
-        ctx = U + cfg.context_deg
-        if e_lo - ctx < _wrap180f(h - a_first - beta) < e_hi + ctx:
-            split.append(len(cand))
-        cand.append(pos)
-    return rows, cand, split
+    return rows, cand
+
+
+_NPRED = _LAMW + 1
+"""Columns of a candidate's row from the prediction; :func:`_predict_refs` adds its
+verdict (0 candidate, 1 plate faces away, 2 out of the sensor's range, 3 behind an outline
+wall), the figure that says why (cos incidence, predicted range mm) and the split flag."""
+
+
+def _per_config(build: Callable[[ExtractionConfig], F64]) -> Callable[[ExtractionConfig], F64]:
+    """``build(cfg)`` kept on the config itself, built once per config (a cache keyed by
+    the config would hash its 29 fields at every look-up)."""
+    key = f"_{build.__name__}"
+
+    @functools.wraps(build)
+    def get(cfg: ExtractionConfig) -> F64:
+        got: F64 | None = cfg.__dict__.get(key)
+        if got is None:
+            got = build(cfg)
+            object.__setattr__(cfg, key, got)
+        return got
+
+    return get
+
+
+@_per_config
+def _predict_figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_predict_refs` takes them (built once per config)."""
+    return _f64c(
+        [cfg.gate_sigmas, math.cos(math.radians(cfg.max_incidence_deg)), cfg.edge_margin_mm,
+         cfg.max_range_mm, cfg.min_range_mm, cfg.wall_tolerance_mm, cfg.noise_sigma0_mm,
+         cfg.noise_k_mm_per_m2, cfg.surface_sigma_mm, cfg.bias_sigma_mm, cfg.bias_sigma_mm**2,
+         cfg.outline_sigma_mm**2, cfg.context_deg, 2.0, cfg.grid_step_deg,
+         float(cfg.max_grid)]
+    )  # fmt: skip
 
 
 _Extent = tuple[float, float, float, float, float, float, float]
@@ -737,6 +781,13 @@ sight (deg), its face normal relative to the line of sight ``nu`` (deg), ``cos n
 cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / rad^2)."""
 
 
+@kernel
+def _wrap180k(x: float) -> float:
+    """``x`` (deg) wrapped to [-180, 180) (Python's float modulo, as numba's)."""
+    return (x + 180.0) % 360.0 - 180.0
+
+
+@kernel
 def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
     """A pole of radius ``R`` at range ``D`` (mm): edges at ``+-asin(R / D)``; near the
     centre ``rho(X) ~ D - R + a X^2`` with ``a = (D^2 / R - D) / 2``."""
@@ -744,6 +795,7 @@ def _pole_extent(D: float, R: float, margin_mm: float) -> _Extent:
     return -half, half, 180.0, -1.0, 1.0, math.degrees(margin_mm / D), (D * D / R - D) / 2.0
 
 
+@kernel
 def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
     dx: float, dy: float, D: float, beta: float, facing: float, hw: float, margin_mm: float
 ) -> _Extent:
@@ -752,51 +804,296 @@ def _plate_extent(  # noqa: PLR0917 - the prediction's scalars
     node): its edges' bearings, and the margin shrunk by the incidence."""
     if math.isnan(facing):
         facing = beta + 180.0
-    nu = _wrap180f(facing - beta)
+    nu = _wrap180k(facing - beta)
     cos_nu = math.cos(math.radians(nu))
     cos_a = -cos_nu  # cos(incidence)
     fr = math.radians(facing)
-    tx, ty = -math.sin(fr) * hw, math.cos(fr) * hw
-    x1 = _wrap180f(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
-    x2 = _wrap180f(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
+    tx = -math.sin(fr) * hw
+    ty = math.cos(fr) * hw
+    x1 = _wrap180k(math.degrees(math.atan2(dy + ty, dx + tx)) - beta)
+    x2 = _wrap180k(math.degrees(math.atan2(dy - ty, dx - tx)) - beta)
     m = math.degrees(margin_mm * cos_a / D)
     return min(x1, x2), max(x1, x2), nu, cos_nu, cos_a, m, 0.0
 
 
+@kernel
+def _predict_refs(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    ref_tab: F64,
+    idx: npt.NDArray[np.intp],
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    a_first: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> F64:
+    """Stage 1, per reference: where it is predicted, its extent, gates and offset priors.
+
+    ``ref_tab`` (n_refs, 9) :attr:`ReferenceMap.table`; ``idx`` (nr,) the references
+    considered; ``pri_tab`` (nr, 5) each one's prior: x, y (mm, room frame), heading (deg),
+    sigma_xy (mm), sigma_heading (deg), both multiplied by ``search_scale``; ``walls`` (e,
+    2, 2) the outline's edges, searched for a wall hiding the target unless ``convex``;
+    ``h`` deg the heading the returns are binned at; ``a_first`` deg the revolution's first
+    X2 angle; ``chunk_u`` deg the search half-width of a chunk (NaN: ``k sigma_a``);
+    ``figures``: see :func:`_predict_figures` (the last, 2.0, is the exponent of the squares
+    the Python code took with ``**``: a run-time exponent keeps the C library's ``pow``).
+
+    From the prior ``s`` and the reference ``r``: ``D = |r - s|``, bearing ``beta``, the
+    extent (:func:`_pole_extent`, :func:`_plate_extent`), the range gate ``k sqrt(sigma_xy^2
+    + bias^2)``, the offsets' priors ``1 / (sigma_xy^2 + bias^2)`` (target) and ``1 /
+    (sigma_xy^2 + outline^2)`` (wall), the angular uncertainty ``sigma_a = sqrt(sigma_h^2 +
+    (sigma_xy / D)^2)`` (deg), the wall behind (distance ``p_w`` along its outward normal,
+    its normal's bearing from the line of sight ``nu_w``), the target's noise ``sigma(D)``;
+    ``beta`` is moved by ``h - heading`` (the bins are at ``h``). Returns (nr, _NPRED + 3):
+    the candidate's row (columns ``_D`` ... ``_LAMW``), then its verdict, the figure that says
+    why, and whether its window holds the revolution boundary.
+    """
+    k_sig = figures[0]
+    cos_max = figures[1]
+    margin = figures[2]
+    two = figures[13]
+    nr = idx.shape[0]
+    out = np.zeros((nr, _NPRED + 3))
+    for pos in range(nr):
+        i = idx[pos]
+        sx = pri_tab[pos, 0]
+        sy = pri_tab[pos, 1]
+        sig_xy = pri_tab[pos, 3] * search_scale
+        sig_h = pri_tab[pos, 4] * search_scale
+        # Range gate about the predicted range: k sigma of (position along the line of
+        # sight, surface bias), plus k sigma(d) per return (about +-150 mm at sigma_xy =
+        # 30 mm). Priors of the template's free range offsets (in 1 / (chi2 unit) of w = 1 /
+        # sigma^2): position error along the line of sight plus the target's surface bias
+        # / the outline's survey error.
+        gate = k_sig * _py_hypot(sig_xy, figures[9])
+        sig_xy2 = math.pow(sig_xy, two)
+        lam_t = 1.0 / (sig_xy2 + figures[10])
+        lam_w = 1.0 / (sig_xy2 + figures[11])
+        h_shift = pri_tab[pos, 2] - h
+        is_pole = ref_tab[i, 2] > 0
+        R = ref_tab[i, 3]
+        wnx = ref_tab[i, 6]
+        wny = ref_tab[i, 7]
+        dx = ref_tab[i, 0] - sx
+        dy = ref_tab[i, 1] - sy
+        D = max(_py_hypot(dx, dy), 1e-6)
+        beta = math.degrees(math.atan2(dy, dx))
+        if is_pole:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _pole_extent(D, R, margin)
+        else:
+            e_lo, e_hi, nu, cos_nu, cos_a, m, curv = _plate_extent(
+                dx, dy, D, beta, ref_tab[i, 5], ref_tab[i, 4], margin
+            )
+            if cos_a < cos_max:
+                out[pos, _NPRED] = 1.0
+                out[pos, _NPRED + 1] = cos_a
+                continue
+        surface = D - R
+        if surface > figures[3] or surface < figures[4]:
+            out[pos, _NPRED] = 2.0
+            out[pos, _NPRED + 1] = surface
+            continue
+        if not convex and _blocked(walls, ref_tab[i, 0], ref_tab[i, 1], sx, sy, figures[5]):
+            out[pos, _NPRED] = 3.0
+            continue
+        c_lo = e_lo + m
+        c_hi = e_hi - m
+        if c_lo > c_hi:
+            c_lo = c_hi = (e_lo + e_hi) / 2.0
+        sig_a = max(_py_hypot(sig_h, math.degrees(sig_xy / D)), 1e-6)
+        U = k_sig * sig_a if math.isnan(chunk_u) else chunk_u
+        p_w = math.nan
+        nu_w = 0.0
+        if not math.isnan(wnx):  # the target stands on an outline wall
+            pw = ref_tab[i, 8] - wnx * sx - wny * sy  # to the wall along its outward normal
+            if pw > 0:
+                p_w = pw
+                nu_w = _wrap180k(math.degrees(math.atan2(wny, wnx)) - beta)
+        s_t = _py_hypot(figures[6], figures[7] * math.pow(D * 1e-3, two))
+        s_t = _py_hypot(s_t, figures[8])
+        beta -= h_shift  # the bins are at heading h (see _run)
+        row = out[pos]
+        row[_D] = D
+        row[_BETA] = beta
+        row[_CLO] = c_lo
+        row[_CHI] = c_hi
+        row[_BLO] = e_lo - m
+        row[_BHI] = e_hi + m
+        row[_U] = U
+        row[_SIGA] = sig_a
+        row[_GATE] = gate
+        row[_NUR] = math.radians(nu)
+        row[_DCOSNU] = D * cos_nu
+        row[_POLE] = 1.0 if is_pole else 0.0
+        row[_DMR] = D - R
+        row[_CURV] = curv
+        row[_PW] = p_w
+        row[_NUWR] = math.radians(nu_w)
+        row[_COSA] = cos_a
+        row[_R] = R
+        row[_ELO] = e_lo
+        row[_EHI] = e_hi
+        row[_WIDTH] = e_hi - e_lo
+        row[_SIGT] = s_t
+        row[_WT] = 1.0 / (s_t * s_t)
+        row[_GATEK] = gate + k_sig * s_t
+        row[_LAMT] = lam_t
+        row[_LAMW] = lam_w
+        ctx = U + figures[12]
+        x0 = _wrap180k(h - a_first - beta)
+        row[_NPRED + 2] = 1.0 if e_lo - ctx < x0 < e_hi + ctx else 0.0
+    return out
+
+
+@warmup_case
+def _warm_predict() -> None:
+    """A plate and a pole, one of them behind a wall of a non-convex outline, through the
+    prediction (the types :func:`_predict` passes)."""
+    tab = _f64c(
+        [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
+         [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
+    )  # fmt: skip
+    walls = _f64c([[[500.0, -100.0], [500.0, 100.0]]])
+    out = _predict_refs(
+        tab, _intc([0, 1]), _f64c([[0.0, 0.0, 0.0, 10.0, 0.2]] * 2), walls, False, 0.0, 0.0,
+        1.0, math.nan, _predict_figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if out[:, _NPRED].tolist() != [3.0, 0.0] or out[1, _D] != 1000.0:
+        raise AssertionError("prediction warm-up: unexpected result")
+
+
+@kernel
 def _rotation_rate(t_all: F64, a_all: F64) -> float:
     """The X2's rotation rate (deg/s) over a revolution: X2 angles grow with time (500
     samples per revolution at 6 Hz); the nominal rate when it is too short to tell."""
     span_t = float(t_all[-1] - t_all[0])
-    if t_all.size > 100 and span_t > 0:
+    if t_all.shape[0] > 100 and span_t > 0:
         r_meas = ((float(a_all[-1]) - float(a_all[0])) % 360.0) / span_t
         if 0.3 * NOMINAL_RATE_DEG_S < r_meas < 3.0 * NOMINAL_RATE_DEG_S:
             return r_meas
     return NOMINAL_RATE_DEG_S
 
 
-def _bin_pieces(row: list[float], context_deg: float) -> tuple[int, int, int, int]:
-    """The 0.5-degree bins of room bearing a candidate's window covers: its extent widened
-    by the search ``U`` and ``context_deg`` each side, as one or two ranges ``[b0, b1)`` of
-    bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the second empty otherwise)."""
+@kernel
+def _bin_pieces(row: F64, context_deg: float, out: npt.NDArray[np.intp]) -> None:
+    """The 0.5-degree bins of room bearing a candidate's window covers (its row ``row``):
+    its extent widened by the search ``U`` and ``context_deg`` each side, as one or two
+    ranges ``[b0, b1)`` of bins in ``[0, _N_BINS)`` (two when it holds bearing 0; the
+    second empty otherwise), into ``out`` (4,)."""
     ctx = row[_U] + context_deg
     b0 = math.floor((row[_BETA] + row[_ELO] - ctx) * _BIN_PER_DEG)
     b1 = math.floor((row[_BETA] + row[_EHI] + ctx) * _BIN_PER_DEG) + 1
+    out[2] = 0
+    out[3] = 0
     if b1 - b0 >= _N_BINS:
-        return 0, _N_BINS, 0, 0
+        out[0] = 0
+        out[1] = _N_BINS
+        return
     b0 %= _N_BINS
     b1 = b0 + (b1 - b0 if b1 > b0 else b1 - b0 + _N_BINS)
-    return (b0, b1, 0, 0) if b1 <= _N_BINS else (b0, _N_BINS, 0, b1 - _N_BINS)
+    out[0] = b0
+    if b1 <= _N_BINS:
+        out[1] = b1
+    else:
+        out[1] = _N_BINS
+        out[3] = b1 - _N_BINS
 
 
-def _grid(u_max: float, cfg: ExtractionConfig) -> tuple[float, int]:
-    """The job's grid of heading corrections over its widest window ``u_max`` (deg): the
-    step (deg) and the cells each side of 0 (at most ``max_grid`` cells in all)."""
-    step = cfg.grid_step_deg
+@kernel
+def _grid(u_max: float, step: float, max_grid: int) -> tuple[float, int]:
+    """The job's grid of heading corrections over its widest window ``u_max`` (deg), from
+    the configured ``step`` (deg): the step (deg) and the cells each side of 0 (at most
+    ``max_grid`` cells in all)."""
     n_half = 0 if u_max < step / 2 else math.ceil(u_max / step)
-    if 2 * n_half + 1 > cfg.max_grid:
-        n_half = (cfg.max_grid - 1) // 2
+    if 2 * n_half + 1 > max_grid:
+        n_half = (max_grid - 1) // 2
         step = u_max / n_half
     return step, n_half
+
+
+@kernel
+def _predict_window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_all: F64,
+    a_all: F64,
+    d_all: F64,
+    ref_tab: F64,
+    idx: npt.NDArray[np.intp],
+    pri_tab: F64,
+    walls: F64,
+    convex: bool,
+    h: float,
+    search_scale: float,
+    chunk_u: float,
+    figures: F64,
+) -> tuple[F64, npt.NDArray[np.intp], F64, F64, F64, npt.NDArray[np.intp], F64]:
+    """Stages 1-2 of one job, one kernel call: :func:`_predict_refs` (the revolution's
+    first X2 angle ``a_all[0]``), then the candidates' (verdict 0, in order) windows
+    (:func:`_bin_pieces`, :func:`_rotation_rate`, :func:`_window`) and the job's grid
+    (:func:`_grid`). Arguments as theirs (``t_all``, ``a_all``, ``d_all`` (m,) the
+    revolution, m > 0).
+
+    Returns :func:`_predict_refs`' table (nr, _NPRED + 3), :func:`_window`'s ``gid``, ``xi``,
+    ``t``, ``d`` (K,) and returns per candidate (nc,), and ``[rate (deg/s), grid step (deg),
+    cells each side of 0]``.
+    """
+    out = _predict_refs(
+        ref_tab, idx, pri_tab, walls, convex, h, a_all[0], search_scale, chunk_u, figures
+    )
+    nr = out.shape[0]
+    nc = 0
+    for pos in range(nr):
+        if out[pos, _NPRED] == 0.0:
+            nc += 1
+    beta = np.empty(nc)
+    pieces = np.empty((nc, 4), np.intp)
+    split = np.empty(nc, np.bool_)
+    c = 0
+    u_max = -math.inf
+    for pos in range(nr):
+        if out[pos, _NPRED] == 0.0:
+            beta[c] = out[pos, _BETA]
+            _bin_pieces(out[pos], figures[12], pieces[c])
+            split[c] = out[pos, _NPRED + 2] > 0.0
+            u_max = max(u_max, out[pos, _U])
+            c += 1
+    rate = _rotation_rate(t_all, a_all)
+    grid = np.zeros(3)
+    grid[0] = rate
+    grid[1] = figures[14]
+    if nc == 0:
+        return (
+            out, np.empty(0, np.intp), np.empty(0), np.empty(0), np.empty(0),
+            np.zeros(0, np.intp), grid,
+        )  # fmt: skip
+    gid, xi, t, d, counts = _window(t_all, a_all, d_all, h, beta, pieces, split, rate)
+    step, n_half = _grid(u_max, figures[14], int(figures[15]))
+    grid[1] = step
+    grid[2] = n_half
+    return out, gid, xi, t, d, counts, grid
+
+
+@warmup_case
+def _warm_predict_window() -> None:
+    """A plate (no returns in its window) and a pole (its returns) through the prediction
+    and the windows (the types :func:`_prepare` passes)."""
+    tab = _f64c(
+        [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
+         [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
+    )  # fmt: skip
+    a = _f64c(np.arange(0.0, 360.0, 0.72))
+    d = np.zeros(a.shape)
+    d[(a > 265.0) & (a < 275.0)] = 970.0  # X2 angle 270 = room bearing 90 at heading 0
+    out, _, _, _, _, counts, grid = _predict_window(
+        _f64c(np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ), a, _f64c(d), tab, _intc([0, 1]),
+        _f64c([[0.0, 0.0, 0.0, 10.0, 0.2]] * 2), _f64c(np.zeros((0, 2, 2))), True, 0.0, 1.0,
+        math.nan, _predict_figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if out[:, _NPRED].tolist() != [0.0, 0.0] or counts[0] != 0 or counts[1] == 0:
+        raise AssertionError("prediction and window warm-up: unexpected result")
+    if not grid[2] > 0:
+        raise AssertionError("prediction and window warm-up: no grid")
 
 
 @kernel
@@ -971,8 +1268,6 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     L = np.empty((nc, G))
     chi_null = np.empty(nc)
     tot = np.empty(15)
-    on = np.empty(15)
-    off = np.empty(15)
     for c in range(nc):
         for q in range(15):
             tot[q] = M[tot_hi[c], q] - M[tot_lo[c], q]
@@ -991,30 +1286,45 @@ def _template_pass(  # noqa: PLR0917 - a kernel's arguments are positional (numb
         chi_null[c] = tot[10] - quad + T2 * tot[11]
         if any_nowall and nowall[c]:
             chi_null[c] = background_cost * tot[7]
+        lt = lam_t[c]
+        lw = lam_w[c]
+        bare = any_nowall and nowall[c]
         for g in range(G):
             r0 = run_at[c, 0, g]
             r1 = run_at[c, 1, g]
             r2 = run_at[c, 2, g]
             r3 = run_at[c, 3, g]
-            # The core's target sums (columns 0-7) and the background's wall sums (7-14).
-            for q in range(8):
-                on[q] = M[r1, q] - M[r0, q]
-            for q in range(7, 15):
-                off[q] = tot[q] - (M[r3, q] - M[r2, q])
+            # The core's target sums (columns 0-7) and the background's wall sums (7-14),
+            # as scalars (the same differences, kept in registers).
+            on0 = M[r1, 0] - M[r0, 0]
+            on1 = M[r1, 1] - M[r0, 1]
+            on2 = M[r1, 2] - M[r0, 2]
+            on3 = M[r1, 3] - M[r0, 3]
+            on4 = M[r1, 4] - M[r0, 4]
+            on5 = M[r1, 5] - M[r0, 5]
+            on6 = M[r1, 6] - M[r0, 6]
+            on7 = M[r1, 7] - M[r0, 7]
+            in7 = M[r3, 7] - M[r2, 7]
             d1 = dr[c, g]
             d2 = dr2[c, g]
             mu = mu_t[c, g]
-            lt = lam_t[c]
-            sv = on[1] - d1 * on[4] + lt * mu
-            svv = on[2] - 2.0 * d1 * on[6] + d2 * on[5] + lt * mu * mu
-            chi_on = svv - sv * sv / (on[0] + lt) + T2 * on[3]
-            if any_nowall and nowall[c]:
-                chi_off = background_cost * off[7]
+            sv = on1 - d1 * on4 + lt * mu
+            svv = on2 - 2.0 * d1 * on6 + d2 * on5 + lt * mu * mu
+            chi_on = svv - sv * sv / (on0 + lt) + T2 * on3
+            if bare:
+                chi_off = background_cost * (tot[7] - in7)
             else:
-                sv = off[9] - d1 * off[12]
-                svv = off[10] - 2.0 * d1 * off[14] + d2 * off[13]
-                chi_off = svv - sv * sv / (off[8] + lam_w[c]) + T2 * off[11]
-            band = (M[r3, 7] - M[r2, 7]) - on[7]
+                off8 = tot[8] - (M[r3, 8] - M[r2, 8])
+                off9 = tot[9] - (M[r3, 9] - M[r2, 9])
+                off10 = tot[10] - (M[r3, 10] - M[r2, 10])
+                off11 = tot[11] - (M[r3, 11] - M[r2, 11])
+                off12 = tot[12] - (M[r3, 12] - M[r2, 12])
+                off13 = tot[13] - (M[r3, 13] - M[r2, 13])
+                off14 = tot[14] - (M[r3, 14] - M[r2, 14])
+                sv = off9 - d1 * off12
+                svv = off10 - 2.0 * d1 * off14 + d2 * off13
+                chi_off = svv - sv * sv / (off8 + lw) + T2 * off11
+            band = in7 - on7
             L[c, g] = chi_on + chi_off + band_penalty * band
     return L, chi_null, M
 
@@ -1985,32 +2295,23 @@ def _warm_stages() -> None:
         raise AssertionError("stage warm-up: unexpected result")
 
 
-class _Figures(NamedTuple):
-    """A config's figures as the kernels take them (built once per config)."""
-
-    template: F64  # _template_pass: T^2, band_penalty, background_cost, any_nowall = 0
-    template_nowall: F64  # the same with any_nowall = 1
-    search: F64  # _template_search: T, the X2's sample rate (Hz)
-    checks: F64  # _scene_checks
-    fits: F64  # _fit_targets
-
-
-@functools.lru_cache(maxsize=16)
-def _figures(cfg: ExtractionConfig) -> _Figures:
-    """The kernels' figures of ``cfg`` (see each kernel's docstring)."""
+@_per_config
+def _figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_score_batch` takes them (built once per config):
+    :func:`_template_pass`'s T^2, band_penalty, background_cost, any_nowall (set by the
+    kernel); :func:`_template_search`'s; :func:`_scene_checks`'; :func:`_fit_targets`';
+    select_probability."""
     t2 = cfg.truncation_sigmas**2
-    return _Figures(
-        np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0]),
-        np.array([t2, cfg.band_penalty, cfg.background_cost, 1.0]),
-        np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ]),
-        np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min]),
-        np.array(
-            [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
-             cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
-             float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
-             cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
-        ),
+    template = np.array([t2, cfg.band_penalty, cfg.background_cost, 0.0])
+    search = np.array([cfg.truncation_sigmas, X2_SAMPLE_RATE_HZ])
+    checks = np.array([cfg.gate_sigmas, cfg.min_wall_fit, cfg.evidence_min])
+    fits = np.array(
+        [cfg.gate_sigmas, cfg.noise_k_mm_per_m2,
+         cfg.noise_sigma0_mm**2 + cfg.surface_sigma_mm**2, float(cfg.min_samples_plate),
+         float(cfg.min_samples_pole), math.tan(math.radians(cfg.facing_sigma_deg)) ** 2,
+         cfg.reject_sigmas, cfg.huber_k, float(cfg.irls_iterations), X2_SAMPLE_RATE_HZ]
     )  # fmt: skip
+    return _f64c(np.concatenate([template, search, checks, fits, [cfg.select_probability]]))
 
 
 class _Batch(NamedTuple):
@@ -2023,24 +2324,14 @@ class _Batch(NamedTuple):
     xi: F64  # (K,) deg from the candidate's predicted centre bearing
     t: F64  # (K,) s
     d: F64  # (K,) mm
-    counts: list[int]  # (nc,) returns per candidate
-    delta: F64  # (nc, G) deg the heading shifts of each candidate's job (padded)
-    cells: BOOL  # (nc, G) the cells on the job's own grid
-    row_k: npt.NDArray[np.intp]  # (K,) each return's row in the prefix sums
-    block_lo: npt.NDArray[np.intp]  # (jobs,) each job's block of prefix sums
-    block_hi: npt.NDArray[np.intp]
-    tot_lo: npt.NDArray[np.intp]  # (nc,) each candidate's run of prefix sums
-    tot_hi: npt.NDArray[np.intp]
+    k_of: npt.NDArray[np.intp]  # (jobs,) returns per job
+    coupled: BOOL  # (jobs,) the job's references share one prior
 
 
 def _batch(preps: Sequence[_Prep]) -> _Batch:
-    """Candidates of all jobs in one table, with the job's own figures in extra columns;
-    each job keeps its own grid, padded to the longest one with cells outside the search,
-    and its own block of prefix sums (a zero row, then its returns: see
-    :func:`_template_pass`)."""
-    n_jobs = len(preps)
+    """Candidates of all jobs in one table, with the job's own figures in extra columns
+    (:func:`_layout` then gives each job its own grid and block of prefix sums)."""
     n_of = [len(p.cand) for p in preps]
-    k_of = [p.gid.shape[0] for p in preps]
     first = list(accumulate(n_of, initial=0))
     rows = [r for p in preps for r in p.rows]
     Pm = np.array(
@@ -2051,7 +2342,7 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
         ],
         dtype=np.float64,
     )
-    if n_jobs == 1:
+    if len(preps) == 1:
         p0 = preps[0]
         gid, xi, t, d = p0.gid, p0.xi, p0.t, p0.d
     else:
@@ -2059,12 +2350,9 @@ def _batch(preps: Sequence[_Prep]) -> _Batch:
         xi = np.concatenate([p.xi for p in preps])
         t = np.concatenate([p.t for p in preps])
         d = np.concatenate([p.d for p in preps])
-    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(
-        _intc(gid), Pm, _intc(k_of)
-    )
     return _Batch(
-        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d), counts.tolist(), delta,
-        cells, row_k, block_lo, block_hi, tot_lo, tot_hi,
+        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d),
+        _intc([p.gid.shape[0] for p in preps]), _boolc([p.coupled for p in preps]),
     )  # fmt: skip
 
 
@@ -2125,166 +2413,209 @@ def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> t
     return counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi
 
 
-class _Search(NamedTuple):
-    """Stage 3's results (see :func:`_template_search`) and the residuals they came from."""
-
-    u_t: F64  # (K,) mm, residual to the target
-    g_t: F64  # (K,) mm / rad, its slope in the shift
-    u_w: F64  # (K,) mm, residual to the wall behind (0 out of its gate)
-    g_w: F64
-    gw: BOOL  # (K,) the wall's gate after the outliers left
-    on_j: F64  # (nc, 15) the core sums at the best shift
-    off_j: F64  # (nc, 15) the background sums at the best shift
-    dr_j: F64  # (nc,) rad, the best shift
-    ev: F64  # (nc,) evidence
-    lbest: F64  # (nc,) best log posterior
-    post: F64  # (nc, G) posterior over the grid
-    d_hat: F64  # (nc,) deg, posterior mean of the shift
-    s_hat: F64  # (nc,) deg, its std
-    d_star: F64  # (nc,) deg, the best shift
-    second: F64  # (nc,) the best log posterior farther than the target's width
+# Columns of :func:`_score_batch`'s table (one row per candidate).
+_N_RET, _EV, _GAP, _OCCL, _N_NEAR, _MISM, _WALL_FIT, _C_WALL, _SUSPECT, _D_HAT, _S_HAT = range(11)
+_FIT = 11  # _fit_targets' fits (8 columns), then its counts (5)
+_FIT_N = _FIT + 8
+_N_TABLE = _FIT_N + 5
 
 
-def _search(b: _Batch, cfg: ExtractionConfig) -> _Search:
-    """Stage 3: the template posterior over the heading correction delta (deg), by prefix
-    sums (kernels :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`)."""
-    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(b.xi, b.d, b.gid, b.Pm)
-    key = b.gid * 1000.0 + b.xi  # sorted: each job's returns are sorted by (gid, xi)
-    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, b.Pm, b.delta, b.cells)
-    nowall = np.isnan(b.Pm[:, _PW])
-    fig = _figures(cfg)
-    figures = fig.template_nowall if nowall.any() else fig.template
+@kernel
+def _score_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    gid: npt.NDArray[np.intp],
+    xi: F64,
+    t: F64,
+    d: F64,
+    Pm: F64,
+    k_of: npt.NDArray[np.intp],
+    coupled: BOOL,
+    figures: F64,
+) -> F64:
+    """Stages 3-6 of a batch of jobs, one kernel call: :func:`_layout`,
+    :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`, :func:`_scene_checks`,
+    :func:`_select` and :func:`_fit_targets` in turn (see each one's docstring).
+
+    ``gid`` (K,) each return's candidate (sorted), ``xi`` (K,) deg its bearing from the
+    candidate's predicted centre, ``t`` (K,) s, ``d`` (K,) mm; ``Pm`` (nc, _NPAR) the
+    candidates' rows, ``k_of`` (jobs,) the returns of each job, ``coupled`` (jobs,) the job's
+    references share one prior: a heading error moves every target, so when one target's
+    scene does not match the map the prior is suspect for all (per-reference priors are
+    judged one by one). ``figures`` (20,): :func:`_template_pass`'s 4 (any_nowall set here),
+    :func:`_template_search`'s 2, :func:`_scene_checks`' 3, :func:`_fit_targets`' 10,
+    select_probability.
+
+    Returns the table (nc, _N_TABLE): the returns per candidate, the evidence, the posterior
+    gap (best log posterior minus the best farther than the target's width), occluded, the
+    nearer returns, mismatch, wall_fit, c_wall (mm), suspect, ``d_hat``, ``s_hat`` (deg), the
+    fits (8, from ``_FIT``) and the fit counts (5, from ``_FIT_N``); flags as 0 / 1.
+    """
+    nc = Pm.shape[0]
+    K = gid.shape[0]
+    n_jobs = k_of.shape[0]
+    counts, delta, cells, row_k, block_lo, block_hi, tot_lo, tot_hi = _layout(gid, Pm, k_of)
+    u_t, g_t, u_w, g_w, w, gt, gw = _residuals(xi, d, gid, Pm)
+    key = np.empty(K)  # sorted: each job's returns are sorted by (gid, xi)
+    for i in range(K):
+        key[i] = gid[i] * 1000.0 + xi[i]
+    run_at, dr, dr2, mu_t, beyond, prior_pen = _grid_runs(key, Pm, delta, cells)
+    nowall = np.empty(nc, np.bool_)
+    lam_t = np.empty(nc)
+    lam_w = np.empty(nc)
+    tfig = figures[0:4].copy()
+    tfig[3] = 0.0
+    for c in range(nc):
+        nowall[c] = math.isnan(Pm[c, _PW])
+        if nowall[c]:
+            tfig[3] = 1.0
+        lam_t[c] = Pm[c, _LAMT]
+        lam_w[c] = Pm[c, _LAMW]
     # Robustness: returns more than T sigma off the best hypothesis are outliers (a mixed
     # pixel, a person): re-scored with them at the constant cost T^2 (a truncated quadratic,
     # which plain prefix sums cannot express in one pass); then the posterior over the grid.
     _, gw, on_j, off_j, jstar, ev, lbest, post, d_hat, s_hat, d_star, second = (
         _template_search(
-            w, gt, gw, u_t, g_t, u_w, g_w, b.row_k, b.block_lo, b.block_hi, run_at, b.tot_lo,
-            b.tot_hi, dr, dr2, _f64c(b.Pm[:, _LAMT]), _f64c(b.Pm[:, _LAMW]), mu_t, nowall,
-            figures, b.xi, b.gid, b.Pm, b.delta, beyond, prior_pen, fig.search,
+            w, gt, gw, u_t, g_t, u_w, g_w, row_k, block_lo, block_hi, run_at, tot_lo,
+            tot_hi, dr, dr2, lam_t, lam_w, mu_t, nowall, tfig, xi, gid, Pm, delta, beyond,
+            prior_pen, figures[4:6].copy(),
         )
     )  # fmt: skip
-    dr_j = dr[np.arange(dr.shape[0]), jstar]
-    return _Search(
-        u_t, g_t, u_w, g_w, gw, on_j, off_j, dr_j, ev, lbest, post, d_hat, s_hat, d_star, second
-    )
-
-
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once; fills their raws."""
-    b = _batch(preps)
-    s = _search(b, cfg)
+    dr_j = np.empty(nc)
+    for c in range(nc):
+        dr_j[c] = dr[c, jstar[c]]
     # ---- 5. checks: does the scene match the map; is the target occluded
-    fig = _figures(cfg)
+    check_figures = figures[6:9].copy()
     wall_fit, c_wall, mismatch, occluded, n_near = _scene_checks(
-        s.off_j, s.dr_j, s.ev, b.xi, s.u_t, b.gid, b.Pm, fig.checks
+        off_j, dr_j, ev, xi, u_t, gid, Pm, check_figures
     )
-    mismatch_l = mismatch.tolist()
-    # A heading error moves every target: when one target's scene does not match the map,
-    # the prior is suspect for all, and none is selected by its predicted location alone.
-    # Per-reference priors are judged one by one (as if searched separately): measured on
-    # the walking benchmark, coupling them cost more targets than the wrong picks it saved.
-    suspect_l = [
-        p.coupled and any(mismatch_l[f : f + len(p.cand)])
-        for p, f in zip(preps, b.first, strict=False)
-    ]
+    suspect_job = np.zeros(n_jobs, np.bool_)
+    for c in range(nc):
+        if mismatch[c]:
+            suspect_job[int(Pm[c, _JOB])] = True
+    suspect = np.empty(nc, np.bool_)
+    detected = np.empty(nc, np.bool_)
+    for c in range(nc):
+        jb = int(Pm[c, _JOB])
+        suspect[c] = coupled[jb] and suspect_job[jb]
+        detected[c] = ev[c] >= check_figures[2]
     # ---- 4. selection: returns in the core with posterior probability >= select_probability
     # (posterior CDF over the grid). With evidence the posterior is sharp (the template found
     # the edges); without it, it is the prior, and returns are selected purely by where the
     # target is predicted to be.
-    suspect = np.repeat(suspect_l, [len(p.cand) for p in preps])
     sel = _select(
-        s.post, s.on_j, c_wall, s.d_star, s.ev >= cfg.evidence_min, suspect, b.xi, b.gid,
-        s.u_t, s.g_t, s.u_w, s.g_w, s.gw, b.Pm, cfg.select_probability,
+        post, on_j, c_wall, d_star, detected, suspect, xi, gid, u_t, g_t, u_w, g_w, gw, Pm,
+        figures[19],
     )  # fmt: skip
     # ---- 6. per target: gate, seed and fit
-    fits, fit_counts = _fit_targets(sel, b.gid, b.xi, b.t, b.d, b.Pm, s.d_hat, s.s_hat, fig.fits)
-    checks = _Checks(
-        s.ev.tolist(), (s.lbest - s.second).tolist(), occluded.tolist(), n_near.tolist(),
-        mismatch_l, wall_fit.tolist(), c_wall.tolist(), suspect_l,
+    fits, fit_counts = _fit_targets(sel, gid, xi, t, d, Pm, d_hat, s_hat, figures[9:19].copy())
+    table = np.empty((nc, _N_TABLE))
+    for c in range(nc):
+        table[c, _N_RET] = counts[c]
+        table[c, _EV] = ev[c]
+        table[c, _GAP] = lbest[c] - second[c]
+        table[c, _OCCL] = 1.0 if occluded[c] else 0.0
+        table[c, _N_NEAR] = n_near[c]
+        table[c, _MISM] = 1.0 if mismatch[c] else 0.0
+        table[c, _WALL_FIT] = wall_fit[c]
+        table[c, _C_WALL] = c_wall[c]
+        table[c, _SUSPECT] = 1.0 if suspect[c] else 0.0
+        table[c, _D_HAT] = d_hat[c]
+        table[c, _S_HAT] = s_hat[c]
+        for q in range(8):
+            table[c, _FIT + q] = fits[c, q]
+        for q in range(5):
+            table[c, _FIT_N + q] = fit_counts[c, q]
+    return table
+
+
+@warmup_case
+def _warm_score_batch() -> None:
+    """Two jobs (a plate with a wall behind; a pole without) of two returns each through
+    the fused stages 3-6 (the types :func:`_score` passes)."""
+    Pm = np.zeros((2, _JOB + 1))
+    Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _SIGT, _GATE, _GATEK, _WT, _LAMT, _LAMW]] = (
+        1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 2.0, 100.0, 100.0, 0.25, 1e-3, 1e-3,
     )  # fmt: skip
-    _decide(preps, b, checks, s.d_hat.tolist(), s.s_hat.tolist(), fits, fit_counts, cfg)
+    Pm[:, [_STEP, _HALF, _RATE, _COSA, _WIDTH]] = (0.05, 1.0, NOMINAL_RATE_DEG_S, 1.0, 1.0)
+    Pm[0, [_NUR, _DCOSNU, _PW, _NUWR]] = (math.pi, -1000.0, 1100.0, 0.0)
+    Pm[1, [_POLE, _R, _DMR, _CURV, _PW, _JOB]] = (1.0, 30.0, 970.0, 1e4, math.nan, 1.0)
+    table = _score_batch(
+        _intc([0, 0, 1, 1]), _f64c([-0.2, 0.2, -0.2, 0.2]), _f64c(np.arange(4) / 3000.0),
+        _f64c([1000.0, 1001.0, 970.0, 971.0]), _f64c(Pm), _intc([2, 2]),
+        _boolc([True, False]), _figures(DEFAULT_CONFIG),
+    )  # fmt: skip
+    if table.shape != (2, _N_TABLE) or table[:, _N_RET].tolist() != [2.0, 2.0]:
+        raise AssertionError("score warm-up: unexpected result")
 
 
-class _Checks(NamedTuple):
-    """Per candidate, as lists: what stages 3-5 found (see :func:`_scene_checks`)."""
-
-    ev: list[float]
-    gap: list[float]  # best log posterior minus the best farther than the target's width
-    occluded: list[bool]
-    n_near: list[float]
-    mismatch: list[bool]
-    wall_fit: list[float]
-    c_wall: list[float]
-    suspect: list[bool]  # per job
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
+    """Stages 3-6 over the candidates of all ``preps`` at once (one kernel call,
+    :func:`_score_batch`); fills their raws."""
+    b = _batch(preps)
+    table = _score_batch(b.gid, b.xi, b.t, b.d, b.Pm, b.k_of, b.coupled, _figures(cfg)).tolist()
+    _decide(preps, b, table, cfg)
 
 
 def _rejection(
-    ck: _Checks, c: int, jb: int, U: float, cfg: ExtractionConfig
+    row: list[float], U: float, cfg: ExtractionConfig
 ) -> tuple[RejectReason, str] | None:
-    """Why candidate ``c`` (of job ``jb``, search half-width ``U`` deg) is not fitted, from
-    its template and scene checks; None when it goes on to the fit."""
-    ev = ck.ev[c]
-    if ev >= cfg.evidence_min and ck.gap[c] < cfg.ambiguity_margin:
+    """Why a candidate (its :func:`_score_batch` table ``row``, search half-width ``U``
+    deg) is not fitted, from its template and scene checks; None when it goes on to the
+    fit."""
+    ev = row[_EV]
+    gap = row[_GAP]
+    if ev >= cfg.evidence_min and gap < cfg.ambiguity_margin:
         return RejectReason.AMBIGUOUS, (
-            f"two candidate locations within the +-{U:.2f} deg search "
-            f"(posterior gap {ck.gap[c]:.1f})"
+            f"two candidate locations within the +-{U:.2f} deg search (posterior gap {gap:.1f})"
         )
     if ev <= -cfg.evidence_min:
         return RejectReason.TOO_FEW_SAMPLES, (
             f"the returns where the target is predicted fit its wall better "
             f"(evidence {ev:.1f}): it is not there"
         )
-    if ck.occluded[c]:
+    if row[_OCCL]:
         return RejectReason.OCCLUDED, (
-            f"{int(ck.n_near[c])} return(s) where the target must be are nearer than it"
+            f"{int(row[_N_NEAR])} return(s) where the target must be are nearer than it"
         )
-    if ck.suspect[jb] and not ck.mismatch[c] and ev < cfg.evidence_min:
+    if row[_SUSPECT] and not row[_MISM] and ev < cfg.evidence_min:
         return RejectReason.TOO_FEW_SAMPLES, (
             f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
             f"suspect (another target's scene does not match the map)"
         )
-    if ck.mismatch[c]:
+    if row[_MISM]:
         return RejectReason.TOO_FEW_SAMPLES, (
-            f"the scene around the target does not match the map ({ck.wall_fit[c]:.0%} of "
-            f"the background returns fit its wall, {ck.c_wall[c]:+.0f} mm off): the prior "
+            f"the scene around the target does not match the map ({row[_WALL_FIT]:.0%} of "
+            f"the background returns fit its wall, {row[_C_WALL]:+.0f} mm off): the prior "
             f"is off"
         )
     return None
 
 
-def _decide(  # noqa: PLR0917 - the stages' results, in order
-    preps: Sequence[_Prep],
-    b: _Batch,
-    ck: _Checks,
-    d_hat_l: list[float],
-    s_hat_l: list[float],
-    fits: F64,
-    fit_counts: npt.NDArray[np.intp],
-    cfg: ExtractionConfig,
+def _decide(
+    preps: Sequence[_Prep], b: _Batch, table: list[list[float]], cfg: ExtractionConfig
 ) -> None:
-    """Per target, the verdict of the checks and the fit, into its job's raw."""
+    """Per target, the verdict of the checks and the fit (its row of
+    :func:`_score_batch`'s ``table``), into its job's raw."""
     k_sig = cfg.gate_sigmas
-    fits_l, fit_counts_l = fits.tolist(), fit_counts.tolist()
-    for jb, (p, f) in enumerate(zip(preps, b.first, strict=False)):
+    for p, f in zip(preps, b.first, strict=False):
         (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
          out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
         h, rate, d_off = p.h, p.rate, p.d_off
         beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
         for c in range(f, f + len(p.cand)):
-            if b.counts[c] == 0:
+            tab = table[c]
+            if tab[_N_RET] == 0:
                 continue
             pos = p.cand[c - f]
             row = b.rows[c]
-            evidence[pos] = ck.ev[c]
+            evidence[pos] = ev = tab[_EV]
             U = row[_U]
-            why = _rejection(ck, c, jb, U, cfg)
+            why = _rejection(tab, U, cfg)
             if why is not None:
                 reason[pos], detail[pos] = why
                 continue
             is_pole = row[_POLE] > 0
             D = row[_D]
-            n_sel, n_good, n_near_c, n_used, n_rej = fit_counts_l[c]
+            n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
             need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
             if n_good < need:
                 if n_near_c:
@@ -2293,21 +2624,21 @@ def _decide(  # noqa: PLR0917 - the stages' results, in order
                 elif not n_sel:
                     reason[pos] = RejectReason.AMBIGUOUS
                     detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ck.ev[c]:.1f}, "
+                        f"location too uncertain to select returns (evidence {ev:.1f}, "
                         f"search +-{U:.2f} deg)"
                     )
                 else:
                     reason[pos] = RejectReason.TOO_FEW_SAMPLES
                     detail[pos] = f"{n_good} return(s) on the target, {need} needed"
                 continue
-            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = fits_l[c]
+            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
             if n_used <= 1:
                 var_rng *= cfg.single_return_inflation**2
             if is_pole:
                 sigma_mm = math.sqrt(var_rng)
                 sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
             else:
-                sig_ang = s_hat_l[c]
+                sig_ang = tab[_S_HAT]
                 # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
                 # and the range by D e tan(alpha).
                 cos_a = row[_COSA]
@@ -2326,13 +2657,13 @@ def _decide(  # noqa: PLR0917 - the stages' results, in order
             else:
                 used[pos] = True
                 out_range[pos] = rng_mm
-                out_angle[pos] = (h + d_hat_l[c] - row[_BETA] - math.degrees(psi)) % 360.0
+                out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
                 out_t[pos] = tc - math.degrees(psi) / rate
                 out_sigma[pos] = sigma_mm
                 out_sig_a[pos] = sig_ang
-                dtot = d_off + d_hat_l[c]
+                dtot = d_off + tab[_D_HAT]
                 out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ck.ev[c] - 0.5 * (dtot / row[_SIGA]) ** 2
+                out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
                 out_n[pos] = n_used
                 out_rms[pos] = rms
                 if not is_pole and var_turn > 0.0:
@@ -2375,6 +2706,8 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
             for i, p in zip(refs, pri, strict=True)
             if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
         ]
+        if len(narrow) == len(refs):  # one pass for all (a tracking revolution)
+            return [req], _first
         jobs: list[_Job] = []
         parts: list[tuple[int, int, _Combine]] = []
         if narrow:
@@ -2601,10 +2934,15 @@ def extract_many(
     :func:`extract` gives for that request alone (every job's sums are kept apart).
     """
     out: list[tuple[list[RangeObservation], list[ReferenceStatus]] | None] = [None] * len(requests)
-    groups: dict[ExtractionConfig, list[int]] = {}
+    groups: list[tuple[ExtractionConfig, list[int]]] = []  # equal configs, in order
     for k, r in enumerate(requests):
-        groups.setdefault(r.config, []).append(k)
-    for cfg, ks in groups.items():
+        for cfg, ks in groups:
+            if cfg is r.config or cfg == r.config:
+                ks.append(k)
+                break
+        else:
+            groups.append((r.config, [k]))
+    for cfg, ks in groups:
         jobs = [
             _job(
                 r.t_s,
