@@ -7,7 +7,8 @@ machine inflates it less than wall time; each case renders a capture with the si
 decodes it once (untimed) unless the line is about decoding.
 
 1. **Per revolution** (one core, one node): ours standing and walking, the paper's pipeline,
-   each tracking revolution timed on its own (median, p99 over 3 runs), and the revolutions
+   and a loop through the marks (the load benchmark's walk), each tracking revolution timed on
+   its own (median, p99 and mean over 3 runs: a fleet pays the mean), and the revolutions
    while acquiring (localisation from the scan alone: median and the worst).
 2. **Decode** of one revolution (``StreamDecoder.feed_many`` over the capture's records).
 3. **Memory** of one node's engine after a 10 s walk (state and buffers, ``tracemalloc``: the
@@ -50,7 +51,14 @@ from lidar_ips.sim.x2_emulator import Capture, render
 
 STANDING = "static:M"
 WALKING = "line:1300,3720,3840,3720,1300,3720;wait=1;accel=1500;gait"
-CASES = (("standing at M", STANDING, 20.0), ("walking 1.4 m/s", WALKING, 10.0))
+LOOP = "loop:N,L,G,H"
+CASES = (
+    ("standing at M", STANDING, 20.0),
+    ("walking 1.4 m/s", WALKING, 10.0),
+    # A loop through the marks, as the gateway's load benchmark walks: its revolutions with
+    # fewer than three references fused are checked by a verified fix (the mean's share).
+    ("loop N,L,G,H", LOOP, 20.0),
+)
 CLI = Path(sys.executable).parent / "lidar-ips"
 WALKS_AND_STOPS = "line:1300,3720,3840,3720,3840,4300,1300,4300,1300,3720;dwell=3;accel=1500;gait"
 
@@ -77,7 +85,7 @@ def _us(a: list[float], q: float) -> float:
 
 def per_revolution(scene: Scene, runs: int) -> None:
     print("1. per revolution, one node on one core (us; thread CPU time)")
-    print(f"{'case':<18}{'method':<8}{'revs':>6}{'track median':>14}{'p99':>8}"
+    print(f"{'case':<18}{'method':<8}{'revs':>6}{'track median':>14}{'p99':>8}{'mean':>7}"
           f"{'acquiring median':>18}{'worst':>9}")  # fmt: skip
     for label, path, seconds in CASES:
         revs = _revolutions(_capture(scene, path, seconds, seed=1))
@@ -93,8 +101,9 @@ def per_revolution(scene: Scene, runs: int) -> None:
                     rec = eng.process_revolution(r)
                     (track if tracking else acquire).append(time.thread_time() - t0)
                     fixed = fixed or (rec is not None and rec.has_fix)
+            mean = float(np.mean(track)) * 1e6 if track else float("nan")
             print(f"{label:<18}{method:<8}{len(revs):>6}{_us(track, 50):>14.0f}"
-                  f"{_us(track, 99):>8.0f}{_us(acquire, 50):>18.0f}"
+                  f"{_us(track, 99):>8.0f}{mean:>7.0f}{_us(acquire, 50):>18.0f}"
                   f"{max(acquire, default=float('nan')) * 1e6:>9.0f}")  # fmt: skip
     print("targets: tracking median <= 150 us, p99 <= 400 us (ours); paper median <= 150 us;")
     print("         a revolution while acquiring <= 20000 us")
