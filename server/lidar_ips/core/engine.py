@@ -59,10 +59,15 @@ from lidar_ips.core.extraction import (
     serve,
     widening_steps,
 )
-from lidar_ips.core.geometry import heading_from_bearings, semi_major_mm
+from lidar_ips.core.geometry import semi_major_mm
 from lidar_ips.core.limits import MIN_REFERENCE_POINTS
 from lidar_ips.core.localisation import localise, rotation_rate
-from lidar_ips.core.observations import RangeObservation, ReferenceStatus, RejectReason
+from lidar_ips.core.observations import (
+    RangeObservation,
+    ReferenceStatus,
+    RejectReason,
+    heading_from_observations,
+)
 from lidar_ips.core.paper import PaperPipeline
 from lidar_ips.core.poses import PoseRecord, Quality
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
@@ -860,12 +865,10 @@ class PositioningEngine:
         self, xy: F64, obs: Sequence[RangeObservation], fallback: float
     ) -> float:
         """Heading (deg) from the X2 angles of the observations precise enough
-        (``bearing_sigma_max_deg``): :func:`geometry.heading_from_bearings`."""
-        good = [o for o in obs if o.sigma_angle_deg <= self.config.bearing_sigma_max_deg]
-        return heading_from_bearings(
-            self._ref_xy(), xy, [o.ref_index for o in good], [o.x2_angle_deg for o in good],
-            fallback,
-        )  # fmt: skip
+        (``bearing_sigma_max_deg``): :func:`observations.heading_from_observations`."""
+        return heading_from_observations(
+            self._ref_xy(), xy, obs, self.config.bearing_sigma_max_deg, fallback
+        )
 
     def _track(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
         cfg = self.config

@@ -6,11 +6,14 @@ Room frame, mm, seconds on the node clock. Pure data; no behaviour beyond conver
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
+
+from lidar_ips.core.geometry import heading_from_bearings
 
 F64 = npt.NDArray[np.float64]
 
@@ -60,3 +63,19 @@ class ReferenceStatus:
     used: bool
     reason: RejectReason | None = None
     detail: str = ""
+
+
+def heading_from_observations(
+    ref_xy: npt.NDArray[np.float64],
+    xy: npt.NDArray[np.float64],
+    obs: Sequence[RangeObservation],
+    max_sigma_deg: float,
+    fallback: float,
+) -> float:
+    """Heading (deg) from the X2 angles of the observations whose bearing is precise enough
+    (``sigma_angle_deg <= max_sigma_deg``), seen from ``xy``:
+    :func:`lidar_ips.core.geometry.heading_from_bearings` (``fallback`` when none is)."""
+    good = [o for o in obs if o.sigma_angle_deg <= max_sigma_deg]
+    return heading_from_bearings(
+        ref_xy, xy, [o.ref_index for o in good], [o.x2_angle_deg for o in good], fallback
+    )

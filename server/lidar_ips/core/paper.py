@@ -24,8 +24,8 @@ from lidar_ips.core.extraction import (
     ReferenceMap,
     widening_steps,
 )
-from lidar_ips.core.geometry import heading_from_bearings, semi_major_mm
-from lidar_ips.core.observations import ReferenceStatus
+from lidar_ips.core.geometry import semi_major_mm
+from lidar_ips.core.observations import ReferenceStatus, heading_from_observations
 from lidar_ips.core.poses import PoseRecord
 from lidar_ips.core.rpum import PaperRPUM
 from lidar_ips.core.trilateration import crlb_cov, range_sigma_mm
@@ -104,11 +104,9 @@ class PaperPipeline:
         idx = [o.ref_index for o in used]
         sig = range_sigma_mm(np.hypot(*(ref[idx] - xy[None, :]).T))
         cov = crlb_cov(ref[idx], xy, sig)
-        good = [o for o in used if o.sigma_angle_deg <= self.bearing_sigma_max_deg]
-        heading = heading_from_bearings(
-            ref, xy, [o.ref_index for o in good], [o.x2_angle_deg for o in good],
-            prior.heading_deg,
-        )  # fmt: skip
+        heading = heading_from_observations(
+            ref, xy, used, self.bearing_sigma_max_deg, prior.heading_deg
+        )
         res = info.residuals_mm[np.isfinite(info.residuals_mm)]
         rms = float(np.sqrt(np.mean(res**2))) if res.size else math.nan
         record = PoseRecord(
