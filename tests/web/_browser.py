@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import threading
+import time
 from collections.abc import Coroutine, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,6 +41,10 @@ CHROMIUM_ARGS = [
 ]
 SEED = 3
 SITE = build_scene("paper-room", seed=SEED, variant="nominal").site
+
+
+async def _subscribers(gw: Running) -> int:
+    return gw.gateway.hub.subscribers
 
 
 class Gateway:
@@ -112,10 +117,30 @@ class Gateway:
         if not self._serving.wait(30):
             raise TimeoutError("the gateway did not start again")
 
-    def publish(self, message: dict[str, Any]) -> None:
-        """Offer ``message`` to the push hub's subscribers (the page's socket), on its loop."""
+    def wait_subscribed(self, timeout: float = 15) -> None:
+        """Return once the push hub has a subscriber (the page's socket, as the server sees it).
+
+        The page says "live" when its socket opens; the server subscribes it only after
+        checking the ticket, so a message published in between reaches no one. A test that
+        publishes right after a (re)connection waits for this first."""
         assert self.loop is not None and self.running is not None
-        self.loop.call_soon_threadsafe(self.running.gateway.hub.publish, message)
+        deadline = time.monotonic() + timeout
+        while self.call(_subscribers(self.running)) == 0:
+            if time.monotonic() > deadline:
+                raise TimeoutError("no push subscriber")
+            time.sleep(0.02)
+
+    def publish(self, *messages: dict[str, Any]) -> None:
+        """Offer ``messages`` to the push hub's subscribers (the page's socket), on its loop,
+        in one callback: they go out in one batch, never split by the sender's pacing."""
+        assert self.loop is not None and self.running is not None
+        hub = self.running.gateway.hub
+
+        def offer() -> None:
+            for m in messages:
+                hub.publish(m)
+
+        self.loop.call_soon_threadsafe(offer)
 
     @property
     def base(self) -> str:

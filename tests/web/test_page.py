@@ -629,11 +629,16 @@ def test_the_page_reconnects_after_a_gateway_restart_and_says_when_data_is_stale
             "sigma_mm": 20.0, "cov_mm2": [400.0, 0.0, 400.0], "refs_used": ["A", "B", "C"],
             "residual_rms_mm": 6.0, "quality": "ok",
         }  # fmt: skip
-        gw.publish({"type": "node_status", "node": "re-1", "site": "paper-room", "state": "online"})
-        gw.publish(pose)
-        pg.wait_for_function("() => window.lips.live.drawn()['re-1']?.stale === false")
-        got = drawn(pg)["re-1"]
-        assert got["badge"] == "ok · 3 refs · 6 mm rms"
+        online = {"type": "node_status", "node": "re-1", "site": "paper-room", "state": "online"}
+        # The page says "live" when its socket opens, the server subscribes it once the ticket
+        # is checked: publish only to a subscriber, and the status and the pose in one batch
+        # (two batches would let a frame show the status with the node's stored last pose).
+        gw.wait_subscribed()
+        gw.publish(online, pose)
+        pg.wait_for_function(
+            "() => { const d = window.lips.live.drawn()['re-1'];"
+            " return d?.stale === false && d.badge === 'ok · 3 refs · 6 mm rms'; }"
+        )
         # ... and when it falls silent while online, the page says the data is stale: the
         # node greyed (after 2.5 s) and the connection badge (after 3 s without a message).
         pg.wait_for_function("() => window.lips.live.drawn()['re-1'].badge === 'stale'")
