@@ -7,9 +7,11 @@ leave-one-out least squares over a 2-parameter correction with a Gaussian prior 
 ch. 8): for each observation, the fix from the prior and the others predicts it, and ``z_i``
 is its normalised residual. The engine drops the worst when ``z`` exceeds its threshold.
 
-The maths is in two kernels (:func:`range_scores`, :func:`bearing_scores`) over plain arrays:
-a revolution has 3-6 observations, where numpy's per-call cost dominated (the two checks took
-about 230 us a revolution as numpy; the kernels a few us).
+The engine calls :func:`range_outlier` and :func:`bearing_outlier` once per tracking
+revolution; they linearise at the tracker's prediction and hand plain arrays to two kernels
+(:func:`range_scores`, :func:`bearing_scores`): a revolution has 3-6 observations, where
+numpy's per-call cost dominated (the two checks took about 230 us a revolution as numpy; the
+kernels a few us).
 
 Frames and units: room frame, mm, s; X2 angles and headings in radians inside the kernels.
 """
@@ -17,13 +19,114 @@ Frames and units: room frame, mm, s; X2 angles and headings in radians inside th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
 
 from lidar_ips.core._jit import kernel, warmup_case
+from lidar_ips.core.observations import RangeObservation
+from lidar_ips.core.tracking import MODEL_NAMES, Tracker
 
 F64 = npt.NDArray[np.float64]
+
+WALKING = MODEL_NAMES.index("walking")
+"""The tracker model whose prediction is the range check's prior (measured best: the
+mixture and the manoeuvring model were worse, docs/accuracy.md)."""
+
+
+def range_outlier(
+    tracker: Tracker,
+    obs: Sequence[RangeObservation],
+    ref_xy: F64,
+    correct: Callable[[RangeObservation, F64], float] | None,
+    *,
+    map_var: float,
+    prior_scale: float,
+    z_max: float,
+) -> int | None:
+    """Index in ``obs`` of the one range to drop, or None (all consistent).
+
+    Linearised at the walking model's prediction (its covariance scaled by ``prior_scale``^2)
+    at the mean observation time, each range de-skewed by the predicted velocity; leave-one-out
+    scores :func:`range_scores`, the worst dropped above ``z_max``. With three ranges and the
+    prior there are three redundant equations, so one wrong surface is singled out even when
+    the prior is loose. ``ref_xy`` (n_refs, 2) mm; ``correct`` the calibrated range model
+    (observation, de-skewed position -> range to the reference point, mm), None: the measured
+    range; ``map_var`` the map's variance (mm^2).
+    """
+    n = len(obs)
+    if n < 3:
+        return None
+    t0 = max(sum(o.t_s for o in obs) / n, tracker.time_s)
+    # The walking model: the stationary one dominates the mixture until a start is seen.
+    m4, p4 = tracker.predict_model(t0, WALKING)
+    x0, y0, vx, vy = m4.tolist()
+    dt = np.array([o.t_s for o in obs]) - t0
+    px = x0 + dt * vx  # the same IEEE operations, element by element, as scalars
+    py = y0 + dt * vy
+    idx = [o.ref_index for o in obs]
+    if correct is None:
+        rng = np.array([o.range_mm for o in obs])
+    else:
+        rng = np.array([correct(o, np.array([px[k], py[k]])) for k, o in enumerate(obs)])
+    z = range_scores(
+        dt, px - ref_xy[idx, 0], py - ref_xy[idx, 1], rng, np.array([o.sigma_mm for o in obs]),
+        map_var, float(p4[2, 2]), float(p4[2, 3]), float(p4[3, 3]),
+        float(p4[0, 0]) * prior_scale**2, float(p4[0, 1]) * prior_scale**2,
+        float(p4[1, 1]) * prior_scale**2,
+    )  # fmt: skip
+    if z.size == 0:
+        return None
+    worst = int(np.argmax(z))
+    return worst if z[worst] > z_max else None
+
+
+def bearing_outlier(
+    tracker: Tracker,
+    obs: Sequence[RangeObservation],
+    ref_xy: F64,
+    *,
+    sigma_max_deg: float,
+    sigma_scale: float,
+    z_max: float,
+) -> int | None:
+    """Index in ``obs`` of the one bearing not to fuse, or None (all consistent).
+
+    Each bearing precise enough (``sigma_angle_deg <= sigma_max_deg``) measures the heading
+    at its time; the revolution's bearings share one error of the heading and of its rate,
+    with the tracker's covariance of them as the prior; leave-one-out scores
+    :func:`bearing_scores` (each bearing's sigma times ``sigma_scale``), the worst not fused
+    above ``z_max``. A single bearing off by a degree (a plate of two returns picked beside
+    its edge under a prior lagging in a start) otherwise went into the heading filter's
+    turning model as a turn: traced on harness seed 144, the heading then swung by 2 deg and
+    the track lost a reference for two revolutions, 124 mm off. A real turn moves every
+    bearing alike."""
+    cand = [k for k, o in enumerate(obs) if o.sigma_angle_deg <= sigma_max_deg]
+    if len(cand) < 2:
+        return None
+    t0 = max(sum(obs[k].t_s for k in cand) / len(cand), tracker.time_s)
+    hm = tracker.heading_moments(t0)
+    if hm is None:
+        return None
+    psi0, omega, ppp, ppw, pww = hm
+    e = tracker.predict(t0)
+    ex, ey = e.xy.tolist()
+    evx, evy = e.velocity_mm_s.tolist()
+    sel = [obs[k] for k in cand]
+    dt = np.array([o.t_s for o in sel]) - t0
+    idx = [o.ref_index for o in sel]
+    z = bearing_scores(
+        dt, ref_xy[idx, 0] - ex - evx * dt, ref_xy[idx, 1] - ey - evy * dt,
+        np.radians([o.x2_angle_deg for o in sel]),
+        np.radians([o.sigma_angle_deg * sigma_scale for o in sel]),
+        float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1]),
+        psi0, omega, ppp, ppw, pww,
+    )  # fmt: skip
+    if z.size == 0:
+        return None
+    worst = int(np.argmax(z))
+    return cand[worst] if z[worst] > z_max else None
 
 
 @kernel

@@ -22,11 +22,12 @@ Pipelines (``EngineConfig.method``):
     revolution. Extraction is ours for both (the paper does not say how it picked its
     beams), with the pose prior taken from the previous fix.
 
-Acquisition: with a node ``initial`` pose in the site (or a pose given to the constructor),
-the first revolutions are searched around it with wide windows and the tracker starts from a
-weighted Gauss-Newton fix; without one, the pose is found from the scan alone by
-``lidar_ips.core.localisation`` over about two seconds of revolutions. The divergence guard
-of the tracker sends the engine back to acquisition around its last estimate.
+States: **acquiring** (no track: :mod:`lidar_ips.core.acquisition` looks for a verified fix,
+turning in place, around the last estimate, from the scan matched against the map over about
+two seconds of revolutions, or around the node's ``initial`` pose), **tracking** (the
+pipeline above, one revolution at a time) and back to acquiring when the track diverges,
+stays weak, is contradicted by verified fixes of its degraded revolutions, or the data
+pauses (re-acquiring, around the last estimate).
 
 State: :meth:`PositioningEngine.to_state` / :meth:`from_state` carry everything needed to
 continue on another process (JSON-safe), including the packets of the revolution in flight.
@@ -38,14 +39,15 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from lidar_ips.core.acquisition import Acquisition, Found, MapView
 from lidar_ips.core.calibration import Calibration
-from lidar_ips.core.consistency import bearing_scores, range_scores
-from lidar_ips.core.deskew import beam_pass_times, deskewed
+from lidar_ips.core.consistency import bearing_outlier, range_outlier
+from lidar_ips.core.deskew import beam_pass_times
 from lidar_ips.core.extraction import (
     DEFAULT_CONFIG as DEFAULT_EXTRACTION,
 )
@@ -57,24 +59,21 @@ from lidar_ips.core.extraction import (
     PosePrior,
     ReferenceMap,
     serve,
-    widening_steps,
 )
 from lidar_ips.core.geometry import semi_major_mm
 from lidar_ips.core.limits import MIN_REFERENCE_POINTS
-from lidar_ips.core.localisation import localise, rotation_rate
 from lidar_ips.core.observations import (
     RangeObservation,
     ReferenceStatus,
     RejectReason,
-    heading_from_observations,
 )
 from lidar_ips.core.paper import PaperPipeline
 from lidar_ips.core.poses import PoseRecord, Quality
 from lidar_ips.core.rpum import OnlineReferenceUpdater, PaperRPUM
 from lidar_ips.core.site import Site, distance_outside_polygon
 from lidar_ips.core.smoothing import RangeModel, smoothed_records
-from lidar_ips.core.tracking import MODEL_NAMES, Tracker, TrackerConfig
-from lidar_ips.core.trilateration import Fix, range_information_inverse, solve_position
+from lidar_ips.core.tracking import Tracker, TrackerConfig
+from lidar_ips.core.trilateration import range_information_inverse
 from lidar_ips.core.wall_motion import WallMotionConfig, WallVelocity, wall_velocity
 from lidar_ips.core.x2 import (
     RATED_MAX_MM,
@@ -106,25 +105,6 @@ speed 2 s is 3 m, far beyond what the extraction windows absorb; after a longer 
 engine re-acquires around its last pose."""
 
 ENGINE_EXTRACTION = replace(DEFAULT_EXTRACTION, search_chunk_deg=3.0)
-
-
-class _Found(NamedTuple):
-    """A verified fix: the fix, its observations and statuses, the heading (deg) and the
-    time ``t_s`` the fix holds at (its observations' mean time). ``motion``: the walls'
-    velocity when the node was found moving; its revolution was then de-skewed to
-    ``t_s`` (the revolution's middle) and the fix holds there."""
-
-    fix: Fix
-    obs: list[RangeObservation]
-    statuses: list[ReferenceStatus]
-    heading_deg: float
-    t_s: float
-    motion: WallVelocity | None = None
-
-
-_WALKING = MODEL_NAMES.index("walking")
-"""The tracker model whose prediction is the consistency test's prior (measured best: the
-mixture and the manoeuvring model were worse, docs/accuracy.md)."""
 """The engine's extraction settings: template passes 3 degrees wide instead of 2. Tracking
 windows are capped well inside one pass, so only the rarer wide searches (acquisition,
 re-search after misses) run several passes; 3 degrees halves them (measured: engine cost
@@ -300,8 +280,6 @@ class PositioningEngine:
             initial_xy = (node.initial.x, node.initial.y)
         if heading_deg is None and node is not None:
             heading_deg = node.heading_deg
-        self._initial_xy = initial_xy
-        self._initial_heading = heading_deg
         cal = calibration if calibration is not None else Calibration.uncalibrated(site)
         if cal.n_refs != len(site.reference_points):
             raise EstimationError(
@@ -340,17 +318,13 @@ class PositioningEngine:
         self._tracking = False
         self._last_fix: F64 | None = None
         self._last_heading: float | None = heading_deg
-        self._pending_revs: list[Revolution] = []
-        self._reacquire: PosePrior | None = None
         self._misses = [0] * len(site.reference_points)
         self._weak_revs = 0
         self._check_strikes = 0
-        self._scan_prior: PosePrior | None = None
-        self._turn_prior: tuple[PosePrior, float] | None = None  # (pose, the time it holds at)
-        self._next_localise_t = -math.inf
-        self._next_turn_localise_t = -math.inf  # the turning path's own interval
-        self._last_statuses: tuple[ReferenceStatus, ...] = ()
         self.events: deque[str] = deque(maxlen=EVENTS_KEPT)
+        self._acq = Acquisition(
+            site, cfg, self.events, initial_xy=initial_xy, initial_heading=heading_deg
+        )
         self.revolutions = 0
         self.rejected_poses = 0
         """Fixes the publication gate turned into failed fixes (:meth:`_published`)."""
@@ -499,7 +473,7 @@ class PositioningEngine:
     def _drop_track(self, prior: PosePrior | None) -> None:
         self._tracking = False
         self._weak_revs = 0
-        self._reacquire = prior
+        self._acq.reacquire = prior
 
     def _published(self, rev: Revolution, rec: PoseRecord) -> PoseRecord:
         """The gate every pose passes before it is published (:meth:`rejection`): a failed
@@ -555,68 +529,18 @@ class PositioningEngine:
     # ------------------------------------------------------------------ ours
 
     def _acquire(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
-        t_end = float(rev.t_s[-1])
-        cfg = self.config
-        prev = self._pending_revs[-1] if self._pending_revs else None
-        omega = None
-        # Two whole consecutive revolutions (the stream's first is cut at its start).
-        if prev is not None and prev.index == rev.index - 1 and prev.complete and rev.complete:
-            omega = rotation_rate(prev, rev)
-        if omega is not None and abs(omega) >= cfg.acquire_turn_deg_s:
-            turning = yield from self._acquisition_turning(rev, omega)
-            if turning is not None:
-                return self._start_track(rev, turning, omega_deg_s=omega)
-            # Not found turning (or the rate was wrong): the still node's way, as before.
-        found = yield from self._acquisition(rev)
-        if found is None:
-            return self._no_fix(rev, t_end, self._last_statuses)
-        return self._start_track(rev, found)
+        got = yield from self._acq.revolution(rev, self._view(), self._last_heading)
+        if got is None:
+            return self._no_fix(rev, float(rev.t_s[-1]), self._acq.last_statuses)
+        found, omega = got
+        return self._start_track(rev, found, omega_deg_s=omega)
 
-    def _acquisition_turning(self, rev: Revolution, omega: float) -> ExtractionSteps[_Found | None]:
-        """A verified fix of a node turning at ``omega`` deg/s: the revolutions gathered are
-        de-skewed to the heading at this revolution's middle ``t0`` (X2 angle ``a - omega (t
-        - t0)``, constant rate assumed over the last few revolutions), matched against the map
-        without a heading, and the fix verified on this revolution de-skewed the same way.
-        Its observations' angles are de-skewed; its heading is turned on to their mean time."""
-        cfg = self.config
-        if self.site.outline is None:
-            return None
-        t0 = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        cur = deskewed(rev, t0, omega_deg_s=omega)
-        t_now = float(rev.t_s[-1])
-        if t_now >= self._next_turn_localise_t:
-            self._next_turn_localise_t = t_now + cfg.localisation_interval_s
-            older = self._pending_revs[-(_TURN_REVOLUTIONS - 1) :]
-            recent = [*(deskewed(r, t0, omega_deg_s=omega) for r in older), cur]
-            try:
-                loc = localise(recent, self.site, heading_deg=None)
-            except EstimationError as exc:
-                self.events.append(
-                    f"revolution {rev.index}: localisation while turning at {omega:.0f} deg/s "
-                    f"failed: {exc}"
-                )
-                self._turn_prior = None
-                return None
-            # The match's heading is the heading at t0; the next revolutions turn it on.
-            self._turn_prior = (loc.prior(), t0)
-        if self._turn_prior is None:
-            return None
-        prior, t_prior = self._turn_prior
-        if t0 != t_prior:
-            prior = replace(prior, heading_deg=(prior.heading_deg + omega * (t0 - t_prior)) % 360.0)
-        got = yield from self._verified_fix(cur, prior, deskew=False)
-        if got is None:
-            got = yield from self._verified_fix(cur, prior.scaled(2.0), deskew=False)
-        if got is None:
-            return None
-        self.events.append(
-            f"revolution {rev.index}: localised while turning at {omega:.0f} deg/s at "
-            f"({got.fix.xy[0]:.0f}, {got.fix.xy[1]:.0f}) mm, heading {got.heading_deg:.1f} deg"
-        )
-        return got._replace(heading_deg=(got.heading_deg + omega * (got.t_s - t0)) % 360.0)
+    def _view(self) -> MapView:
+        """The map as the acquisition stage searches it now (RPUM moves it)."""
+        return MapView(self._rmap, self._ref_xy(), self._correct, self._walls_fit)
 
     def _start_track(
-        self, rev: Revolution, found: _Found, *, omega_deg_s: float = 0.0
+        self, rev: Revolution, found: Found, *, omega_deg_s: float = 0.0
     ) -> PoseRecord:
         """(Re)start the tracker at a verified one-revolution fix; its ``reinit`` pose.
         ``omega_deg_s`` the heading rate (a node acquired while turning)."""
@@ -647,227 +571,14 @@ class PositioningEngine:
             velocity_mm_s=v, velocity_cov=vcov, omega_deg_s=omega_deg_s, mode_probabilities=modes,
         )  # fmt: skip
         self._tracking = True
-        self._pending_revs = []
-        self._reacquire = None
+        self._acq.reset()
         self._weak_revs = 0
         self._check_strikes = 0
-        self._scan_prior = None
-        self._turn_prior = None
         self._last_fix = fix.xy.copy()
         self._last_heading = found.heading_deg
         est = self._tracker.predict(max(float(rev.t_s[-1]), t_fix))
         return self._record(
             rev, est, obs, found.statuses, quality="reinit", residuals=fix.residuals_mm
-        )
-
-    def _acquisition(self, rev: Revolution) -> ExtractionSteps[_Found | None]:
-        """A verified first fix, or None (keep acquiring).
-
-        Order: a re-acquisition around the last estimate (after divergence); then the scan
-        matched against the map (``localisation.localise``: walls and targets, heading known
-        or not), which does not depend on how good a node's ``initial`` pose is; then, when
-        the map cannot localise (no outline, ambiguity), the ``initial`` pose itself. Every
-        candidate goes through :meth:`_verified_fix`.
-        """
-        cfg = self.config
-        self._pending_revs.append(rev)
-        del self._pending_revs[: -cfg.localisation_revolutions]
-        self._last_statuses = ()
-        if self._reacquire is not None:
-            got = yield from self._verified_fix(rev, self._reacquire)
-            if got is not None:
-                return got
-        span = float(rev.t_s[-1] - self._pending_revs[0].t_s[0])
-        heading_hint = self._initial_heading if self._reacquire is None else self._last_heading
-        # ``span`` runs from the first to the last sample: 12 revolutions are ~1/6 s short of
-        # 12/6 s, so compare with one revolution of slack.
-        span += 1.0 / 6.0
-        ready = span >= cfg.localisation_seconds or (
-            heading_hint is not None and len(self._pending_revs) >= 2
-        )
-        t_now = float(rev.t_s[-1])
-        if ready and self.site.outline is not None and t_now >= self._next_localise_t:
-            # One scan match per localisation interval at most: it costs ~0.2 s.
-            self._next_localise_t = t_now + cfg.localisation_interval_s
-            try:
-                loc = localise(self._pending_revs, self.site, heading_deg=heading_hint)
-            except EstimationError as exc:
-                self.events.append(f"revolution {rev.index}: localisation failed: {exc}")
-                self._scan_prior = None
-            else:
-                self._scan_prior = loc.prior()
-                got = yield from self._from_scan_prior(rev, "")
-                if got is not None:
-                    return got
-        elif self._scan_prior is not None:
-            # Between scan matches, the last one's pose is tried again on every revolution:
-            # its verification failed on one revolution (a plate of two or three returns
-            # missed, a wrong surface refit away), not the match; a verified fix costs a
-            # few milliseconds, the match ~0.2 s. Before, acquisition then idled for the
-            # rest of the interval (a second at 6 Hz).
-            got = yield from self._from_scan_prior(rev, " (last scan match)")
-            if got is not None:
-                return got
-        if (
-            self._initial_xy is not None
-            and self._initial_heading is not None
-            and (self.site.outline is None or span >= cfg.localisation_seconds)
-        ):
-            prior = PosePrior(
-                self._initial_xy[0],
-                self._initial_xy[1],
-                self._initial_heading,
-                cfg.acquire_sigma_xy_mm,
-                cfg.acquire_sigma_heading_deg,
-            )
-            return (yield from self._verified_fix(rev, prior))
-        return None
-
-    def _from_scan_prior(self, rev: Revolution, note: str) -> ExtractionSteps[_Found | None]:
-        """A verified fix around the last scan match, logged as an event (``note`` appended)
-        when found. Its own prior first: a plate nearly flush with its wall (no evidence
-        against the wall) is taken by its predicted location only, which a doubled heading
-        sigma (1 degree: 87 mm at 5 m) makes ambiguous."""
-        prior = self._scan_prior
-        if prior is None:
-            return None
-        got = yield from self._verified_fix(rev, prior)
-        if got is None:
-            got = yield from self._verified_fix(rev, prior.scaled(2.0))
-        if got is not None:
-            moving = ""
-            if got.motion is not None:
-                vx, vy = got.motion.velocity_mm_s
-                moving = f", moving at ({vx:.0f}, {vy:.0f}) mm/s"
-            self.events.append(
-                f"revolution {rev.index}: localised at ({got.fix.xy[0]:.0f}, "
-                f"{got.fix.xy[1]:.0f}) mm, heading {got.heading_deg:.1f} deg{moving}{note}"
-            )
-        return got
-
-    def _solve(
-        self, rev: Revolution, prior: PosePrior, *, widen: bool
-    ) -> ExtractionSteps[tuple[Fix, list[RangeObservation], list[ReferenceStatus]] | None]:
-        cfg = self.config
-        if widen:
-            # Widen only up to widen_max_mm of position sigma: a 9x search of a 300 mm prior
-            # (2.7 m) spans the whole revolution in hundreds of chunks, for a prior that
-            # says nothing in a room a few metres across.
-            scales = tuple(
-                s
-                for s in (1.0, 3.0, 9.0)
-                if s == 1.0
-                or (
-                    s * prior.sigma_xy_mm <= cfg.widen_max_mm
-                    and s * prior.sigma_heading_deg <= cfg.widen_max_heading_deg
-                )
-            )
-            obs, statuses = yield from widening_steps(
-                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior,
-                config=cfg.extraction, scales=scales,
-            )  # fmt: skip
-        else:
-            obs, statuses = yield ExtractionRequest(
-                rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, prior, config=cfg.extraction
-            )
-        self._last_statuses = tuple(statuses)
-        if len(obs) < 3:
-            return None
-        xy0 = np.array([prior.x_mm, prior.y_mm])
-        ref = self._ref_xy()
-        idx = [o.ref_index for o in obs]
-        ranges = np.array([self._correct(o, xy0) for o in obs])
-        sig = np.array([o.sigma_mm for o in obs])
-        try:
-            fix = solve_position(ref[idx], ranges, sig, x0=xy0)
-        except EstimationError:
-            return None
-        if not fix.converged or not np.all(np.isfinite(fix.xy)):
-            return None
-        return fix, obs, statuses
-
-    def _verified_fix(
-        self, rev: Revolution, prior: PosePrior, *, deskew: bool = True
-    ) -> ExtractionSteps[_Found | None]:
-        """Fix from ``prior``, then again from a tight prior at that fix; accepted only when
-        the two agree and the ranges fit (a wrong surface picked under a loose prior moves the
-        second search away or leaves a residual).
-
-        ``deskew``: when the walls around the first fix say the node is moving
-        (:meth:`_moving`), the second search runs on the revolution de-skewed to its middle
-        by that velocity, and the fix holds there. A walker's revolution otherwise puts its
-        targets up to a revolution of travel apart (233 mm at 1.4 m/s): its one-revolution
-        fix came 100-190 mm off, and a track started still behind a walker lagged by 70-150
-        mm for a second (measured on the ideal scene, docs/positioning.md)."""
-        cfg = self.config
-        first = yield from self._solve(rev, prior, widen=True)
-        if first is None:
-            return None
-        fix1, obs1, _ = first
-        heading1 = self._heading_from_bearings(fix1.xy, obs1, prior.heading_deg)
-        xy1 = fix1.xy
-        motion = self._moving(rev, fix1, heading1) if deskew else None
-        t_mid = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        if motion is not None:
-            # fix1 holds near its observations' mean time: move it to the middle.
-            t1 = float(np.mean([o.t_s for o in obs1]))
-            xy1 = fix1.xy + motion.velocity_mm_s * (t_mid - t1)
-            rev = deskewed(rev, t_mid, heading_deg=heading1, velocity_mm_s=motion.velocity_mm_s)
-        tight = PosePrior(
-            float(xy1[0]),
-            float(xy1[1]),
-            heading1,
-            max(2.0 * fix1.sigma_mm, cfg.motion_margin_mm),
-            1.0,
-        )
-        second = yield from self._solve(rev, tight, widen=False)
-        if second is None:
-            return None
-        fix2, obs2, statuses2 = second
-        if motion is not None:
-            # xy1 came from the skewed revolution, and a search's prior pulls its ranges
-            # towards itself: search the de-skewed revolution again around its own fix.
-            again = replace(tight, x_mm=float(fix2.xy[0]), y_mm=float(fix2.xy[1]))
-            third = yield from self._solve(rev, again, widen=False)
-            if third is not None:
-                fix2, obs2, statuses2 = third
-        moved = float(np.hypot(*(fix2.xy - xy1)))
-        worst = float(np.max(np.abs(fix2.residuals_mm)))
-        if moved > cfg.acquire_agreement_mm or worst > cfg.acquire_residual_mm:
-            self.events.append(
-                f"revolution {rev.index}: candidate fix rejected (refits {moved:.0f} mm away, "
-                f"worst residual {worst:.0f} mm)"
-            )
-            return None
-        heading2 = self._heading_from_bearings(fix2.xy, obs2, heading1)
-        t_fix = t_mid if motion is not None else float(np.mean([o.t_s for o in obs2]))
-        return _Found(fix2, obs2, statuses2, heading2, t_fix, motion)
-
-    def _moving(self, rev: Revolution, fix: Fix, heading_deg: float) -> WallVelocity | None:
-        """The walls' velocity of ``rev`` around a one-revolution ``fix`` (a still
-        prediction at the revolution's middle) when it says the node moves: faster than
-        ``acquire_moving_mm_s`` and beyond 3 sigma; else None."""
-        t_mid = 0.5 * (float(rev.t_s[0]) + float(rev.t_s[-1]))
-        # The fix is off by up to half a revolution of travel: widen the walls' gate by it.
-        sigma = math.hypot(fix.sigma_mm, self.config.acquire_skew_mm)
-        wv = self._walls_fit(
-            rev, self._ref_xy(), t0=t_mid, xy0=fix.xy, v0=np.zeros(2), heading_deg=heading_deg,
-            omega_deg_s=0.0, sigma_mm=sigma,
-        )  # fmt: skip
-        if wv is None:
-            return None
-        speed = float(np.hypot(*wv.velocity_mm_s))
-        if speed < self.config.acquire_moving_mm_s or speed < 3.0 * semi_major_mm(wv.cov):
-            return None
-        return wv
-
-    def _heading_from_bearings(
-        self, xy: F64, obs: Sequence[RangeObservation], fallback: float
-    ) -> float:
-        """Heading (deg) from the X2 angles of the observations precise enough
-        (``bearing_sigma_max_deg``): :func:`observations.heading_from_observations`."""
-        return heading_from_observations(
-            self._ref_xy(), xy, obs, self.config.bearing_sigma_max_deg, fallback
         )
 
     def _track(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
@@ -937,7 +648,13 @@ class PositioningEngine:
                 ]
             retry = [s.ref_index for s in s_r if not s.used and s.reason in RETRY_REASONS]
         obs.sort(key=lambda o: o.t_s)
-        bad = self._inconsistent(obs, ref)
+        # Without the calibration the surveyed points are off by ~30 mm: ranges disagree by
+        # that much with every revolution, which is the map, not a wrong surface.
+        bad = range_outlier(
+            tr, obs, ref, self._correct if cfg.use_ec else None,
+            map_var=0.0 if cfg.use_ec else cfg.survey_sigma_mm**2,
+            prior_scale=cfg.consistency_prior_scale, z_max=cfg.consistency_z,
+        )  # fmt: skip
         if bad is not None:
             statuses = [
                 s
@@ -946,7 +663,10 @@ class PositioningEngine:
                 for s in statuses
             ]
             del obs[bad]
-        skip_bearing = self._inconsistent_bearing(obs, ref)
+        skip_bearing = bearing_outlier(
+            tr, obs, ref, sigma_max_deg=cfg.bearing_sigma_max_deg,
+            sigma_scale=cfg.bearing_sigma_scale, z_max=cfg.bearing_consistency_z,
+        )  # fmt: skip
         innovations: list[float] = []
         used: list[RangeObservation] = []
         wv = self._wall_velocity(rev, ref)
@@ -1097,7 +817,7 @@ class PositioningEngine:
             max(est.sigma_mm, cfg.check_sigma_xy_mm),
             cfg.acquire_sigma_heading_deg,
         )
-        got = yield from self._verified_fix(rev, prior, deskew=False)
+        got = yield from self._acq.verified_fix(rev, prior, self._view(), deskew=False)
         if got is None:
             self._check_strikes = 0
             return None
@@ -1117,88 +837,6 @@ class PositioningEngine:
         )
         return self._start_track(rev, got)
 
-    def _inconsistent(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
-        """Index in ``obs`` of the one range to drop, or None (all consistent).
-
-        Linearised at the walking model's prediction (its covariance scaled by
-        ``consistency_prior_scale``^2) at the mean observation time, each range de-skewed by
-        the predicted velocity; leave-one-out scores :func:`consistency.range_scores`. With
-        three ranges and the prior there are three redundant equations, so one wrong
-        surface is singled out even when the prior is loose.
-        """
-        n = len(obs)
-        if n < 3:
-            return None
-        tr = self._tracker
-        t0 = max(sum(o.t_s for o in obs) / n, tr.time_s)
-        # The walking model: the stationary one dominates the mixture until a start is seen.
-        m4, p4 = tr.predict_model(t0, _WALKING)
-        x0, y0, vx, vy = (float(v) for v in m4)
-        dt, dx, dy, rng = [], [], [], []
-        for o in obs:
-            t = o.t_s - t0
-            pos = np.array([x0 + t * vx, y0 + t * vy])
-            dt.append(t)
-            dx.append(pos[0] - ref[o.ref_index, 0])
-            dy.append(pos[1] - ref[o.ref_index, 1])
-            rng.append(self._correct(o, pos))
-        # Without the calibration the surveyed points are off by ~30 mm: ranges disagree by
-        # that much with every revolution, which is the map, not a wrong surface.
-        map_var = 0.0 if self.config.use_ec else self.config.survey_sigma_mm**2
-        k2 = self.config.consistency_prior_scale**2
-        z = range_scores(
-            np.array(dt), np.array(dx), np.array(dy), np.array(rng),
-            np.array([o.sigma_mm for o in obs]), map_var,
-            float(p4[2, 2]), float(p4[2, 3]), float(p4[3, 3]),
-            float(p4[0, 0]) * k2, float(p4[0, 1]) * k2, float(p4[1, 1]) * k2,
-        )  # fmt: skip
-        if z.size == 0:
-            return None
-        worst = int(np.argmax(z))
-        return worst if z[worst] > self.config.consistency_z else None
-
-    def _inconsistent_bearing(self, obs: Sequence[RangeObservation], ref: F64) -> int | None:
-        """Index in ``obs`` of the one bearing not to fuse, or None (all consistent).
-
-        Each bearing measures the heading at its time; the revolution's bearings share one
-        error of the heading and of its rate, with the tracker's covariance of them as the
-        prior; leave-one-out scores :func:`consistency.bearing_scores`. A single bearing off
-        by a degree (a plate of two returns picked beside its edge under a prior lagging in
-        a start) otherwise went into the heading filter's turning model as a turn: traced on
-        harness seed 144, the heading then swung by 2 deg and the track lost a reference for
-        two revolutions, 124 mm off. A real turn moves every bearing alike."""
-        cfg = self.config
-        cand = [k for k, o in enumerate(obs) if o.sigma_angle_deg <= cfg.bearing_sigma_max_deg]
-        if len(cand) < 2:
-            return None
-        tr = self._tracker
-        t0 = max(sum(obs[k].t_s for k in cand) / len(cand), tr.time_s)
-        hm = tr.heading_moments(t0)
-        if hm is None:
-            return None
-        psi0, omega, ppp, ppw, pww = hm
-        e = tr.predict(t0)
-        ex, ey = float(e.xy[0]), float(e.xy[1])
-        evx, evy = float(e.velocity_mm_s[0]), float(e.velocity_mm_s[1])
-        dt, dx, dy, angle, sigma = [], [], [], [], []
-        for k in cand:
-            o = obs[k]
-            t = o.t_s - t0
-            dt.append(t)
-            dx.append(float(ref[o.ref_index, 0]) - ex - evx * t)
-            dy.append(float(ref[o.ref_index, 1]) - ey - evy * t)
-            angle.append(math.radians(o.x2_angle_deg))
-            sigma.append(math.radians(o.sigma_angle_deg * cfg.bearing_sigma_scale))
-        z = bearing_scores(
-            np.array(dt), np.array(dx), np.array(dy), np.array(angle), np.array(sigma),
-            float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1]),
-            psi0, omega, ppp, ppw, pww,
-        )  # fmt: skip
-        if z.size == 0:
-            return None
-        worst = int(np.argmax(z))
-        return cand[worst] if z[worst] > cfg.bearing_consistency_z else None
-
     # ------------------------------------------------------------------ paper
 
     def _paper_revolution(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
@@ -1207,9 +845,9 @@ class PositioningEngine:
         assert self._paper is not None
         t_end = float(rev.t_s[-1])
         if self._last_fix is None:
-            found = yield from self._acquisition(rev)
+            found = yield from self._acq.first_fix(rev, self._view(), self._last_heading)
             if found is None:
-                return self._no_fix(rev, t_end, self._last_statuses)
+                return self._no_fix(rev, t_end, self._acq.last_statuses)
             self._last_fix = found[0].xy.copy()
             self._last_heading = found[3]
         heading = self._last_heading if self._last_heading is not None else 0.0
@@ -1308,20 +946,8 @@ class PositioningEngine:
             "check_strikes": self._check_strikes,
             "assembler": self._assembler.to_state(),
             "updater": None if self._updater is None else self._updater.to_state(),
-            # Acquisition: the revolutions gathered for the scan match, the priors it
-            # searches with, and when it may match again (a state taken mid-acquisition or
-            # mid-turn continues exactly).
-            "pending_revolutions": [r.to_state() for r in self._pending_revs],
-            "reacquire_prior": _prior_state(self._reacquire),
-            "scan_prior": _prior_state(self._scan_prior),
-            "turn_prior": None
-            if self._turn_prior is None
-            else [_prior_state(self._turn_prior[0]), self._turn_prior[1]],
-            "next_localise_t": _finite_or_none(self._next_localise_t),
-            "next_turn_localise_t": _finite_or_none(self._next_turn_localise_t),
-            "last_statuses": [
-                [st.ref_index, st.used, st.reason, st.detail] for st in self._last_statuses
-            ],
+            # A state taken mid-acquisition or mid-turn continues exactly.
+            **self._acq.to_state(),
             "rejected_poses": self.rejected_poses,
         }
 
@@ -1373,46 +999,9 @@ class PositioningEngine:
         if state.get("updater") is not None:
             eng._updater = OnlineReferenceUpdater.from_state(state["updater"])
             eng._rmap = eng._rmap.with_ref_xy(eng._updater.current_ref_xy())
-        # Absent in states before 0.5 (an acquisition then starts its gathering afresh).
-        eng._pending_revs = [Revolution.from_state(r) for r in state.get("pending_revolutions", [])]
-        eng._reacquire = _prior_from_state(state.get("reacquire_prior"))
-        eng._scan_prior = _prior_from_state(state.get("scan_prior"))
-        turn = state.get("turn_prior")
-        if turn is not None:
-            prior = _prior_from_state(turn[0])
-            if prior is None:
-                raise EstimationError("engine state: a turn prior without its pose")
-            eng._turn_prior = (prior, float(turn[1]))
-        eng._next_localise_t = _float_or(state.get("next_localise_t"), -math.inf)
-        eng._next_turn_localise_t = _float_or(state.get("next_turn_localise_t"), -math.inf)
-        eng._last_statuses = tuple(
-            ReferenceStatus(int(i), bool(used), None if why is None else RejectReason(why), str(d))
-            for i, used, why, d in state.get("last_statuses", [])
-        )
+        eng._acq.load_state(state)
         eng.rejected_poses = int(state.get("rejected_poses", 0))
         return eng
-
-
-def _prior_state(p: PosePrior | None) -> list[float] | None:
-    if p is None:
-        return None
-    return [p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg]
-
-
-def _prior_from_state(v: Sequence[float] | None) -> PosePrior | None:
-    return None if v is None else PosePrior(*(float(x) for x in v))
-
-
-def _finite_or_none(v: float) -> float | None:
-    return v if math.isfinite(v) else None
-
-
-def _float_or(v: float | None, default: float) -> float:
-    return default if v is None else float(v)
-
-
-_TURN_REVOLUTIONS = 4
-"""Revolutions a turning node is localised from (its rate is assumed constant over them)."""
 
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:
