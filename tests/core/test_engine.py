@@ -109,6 +109,21 @@ def test_uncalibrated_static_error_is_the_survey_error() -> None:
     assert 1.0 < float(np.median(err)) < 120.0
 
 
+def test_no_calibration_runs_uncalibrated_whatever_the_config_says() -> None:
+    # `locate` without --calibration and a gateway node without a calibration in force pass
+    # no calibration with the default config (use_ec=True): the engine must run as
+    # uncalibrated (the survey's error weighs the ranges), not apply the identity model.
+    scene = _scene()
+    cap = _capture(scene, "line:1300,3720,3840,3720;wait=1;accel=1500;gait", 6.0)
+    default = PositioningEngine(scene.site, "cart-1")
+    assert default.config.use_ec is False
+    plain = PositioningEngine(scene.site, "cart-1", config=EngineConfig(use_ec=False))
+    got, want = _run(default, cap), _run(plain, cap)
+    assert [_exact(r) for r in got] == [_exact(r) for r in want]
+    settled = [r for r in got if r.t_s > 1.0]
+    assert sum(r.quality == "ok" for r in settled) >= 0.75 * len(settled)
+
+
 def test_pose_is_found_from_the_scan_alone_without_initial_pose_or_heading() -> None:
     scene, site = _ideal_truth_site()
     cap = _capture(scene, "static:K", 5.0)
