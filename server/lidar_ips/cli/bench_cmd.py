@@ -73,6 +73,12 @@ def register(sub: Any) -> None:
         action="store_true",
         help="only the walks (the same ones the full run scores): a quick harness",
     )
+    acc.add_argument(
+        "--crowd",
+        action="store_true",
+        help="only the crowd case family: people walking through the beams (issue 19's "
+        "availability, error and recovery; --installations of them, 2 crowds per size)",
+    )
     acc.set_defaults(func=_accuracy)
 
 
@@ -81,6 +87,8 @@ def _accuracy(args: argparse.Namespace) -> int:
     from lidar_ips.sim.error_model import ErrorModel
     from lidar_ips.sim.scenes import build_scene
 
+    if args.crowd:
+        return _crowd(args)
     if args.plots is not None:
         check_output_folder("--plots", args.plots)
     methods = list(accuracy.METHODS)
@@ -135,6 +143,34 @@ def _accuracy(args: argparse.Namespace) -> int:
                 f"after {done} of {n * len(variants)} installations; the reports above are "
                 f"complete, no plot of the unfinished variant written"
             ) from None
+    return EXIT_OK
+
+
+def _crowd(args: argparse.Namespace) -> int:
+    from lidar_ips.bench import crowd
+
+    for flag, given in (("--plots", args.plots), ("--methods", args.methods),
+                        ("--variant", args.variant), ("--walks-only", args.walks_only),
+                        ("--no-outliers", args.no_outliers)):  # fmt: skip
+        if given:
+            raise UsageError(f"--crowd runs its own scenes and method: drop {flag}")
+    n = 1 if args.quick else args.installations
+    with progress("bench accuracy --crowd", unit="installation", total=n) as bar:
+
+        def tick(_: str) -> None:
+            bar.update(1)
+
+        t0 = time.perf_counter()
+        try:
+            scores = crowd.run_crowd(
+                n, seed0=args.seed, crowds_per_installation=1 if args.quick else 2,
+                progress=tick,
+            )  # fmt: skip
+        except KeyboardInterrupt:
+            raise Interrupted("the crowd family stopped before its report") from None
+        bar.clear()
+    print(crowd.report_markdown(scores, n))
+    print(f"\n({time.perf_counter() - t0:.0f} s)\n", flush=True)
     return EXIT_OK
 
 

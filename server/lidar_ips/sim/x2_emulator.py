@@ -58,6 +58,7 @@ from lidar_ips.core.x2 import (
     angle_correction_deg,
 )
 from lidar_ips.errors import SceneError
+from lidar_ips.sim.crowd import Crowd
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
 from lidar_ips.sim.trajectories import Pose, Trajectory
@@ -81,6 +82,8 @@ _CONVERGE_DEG: Final = 1e-7
 _MAX_ITERATIONS: Final = 12
 _FAR_MM: Final = 1e9  # distance used for the angle correction of a ray that hits nothing
 GARBAGE_MAX_BYTES = 16
+PERSON_SURFACE: Final = -2
+"""``SampleTruth.surface`` of a return from a person of the crowd (:mod:`lidar_ips.sim.crowd`)."""
 
 # Child random streams of a render seed.
 _STREAM_MOTOR: Final = 11
@@ -186,8 +189,9 @@ class SampleTruth:
     (clockwise, [0, 360)); ``first_level_deg`` the decoder's interpolated angle ``A_i``;
     ``range_true_mm`` geometric distance to the surface hit (inf: none); ``range_mm`` the
     range reported before quantisation (0: no return); ``si`` the raw word sent;
-    ``surface`` index into ``scene.geometry.surface_ids`` (-1: none); ``incidence_rad``;
-    ``outlier`` whether an outlier replaced the range.
+    ``surface`` index into ``scene.geometry.surface_ids`` (-1: none, :data:`PERSON_SURFACE`:
+    a person of the crowd); ``incidence_rad``; ``outlier`` whether an outlier replaced the
+    range; ``hidden_surface`` the scene surface a person hid from the beam (-1: none hidden).
     """
 
     k: I64
@@ -203,6 +207,7 @@ class SampleTruth:
     surface: I64
     incidence_rad: F64
     outlier: BOOL
+    hidden_surface: I64
 
     @property
     def n(self) -> int:
@@ -319,6 +324,8 @@ class X2Emulator:
     seed: int = 0
     config: X2Config = field(default_factory=X2Config)
     counts: StreamCounts = field(default_factory=StreamCounts)
+    crowd: Crowd | None = None
+    """People walking through the room (moving occluders); None: an empty room."""
 
     def __post_init__(self) -> None:
         self.config.validate()
@@ -448,23 +455,29 @@ class X2Emulator:
         index = np.full(m, -1, np.int64)
         incidence = np.full(m, np.nan)
         used = corr.copy()
+        person = np.full(m, -1, np.int64)  # the person the beam hit, -1: a scene surface
         active = np.arange(m)
         for _ in range(_MAX_ITERATIONS):
             if active.size == 0:
                 break
             beam = a_first[active] + corr[active]
-            hits = cast_rays(
-                origins[active],
-                np.radians(heading[active] - beam),
-                geo.segments,
-                geo.circles,
-            )
-            dist[active] = hits.distance
+            bearing = np.radians(heading[active] - beam)
+            hits = cast_rays(origins[active], bearing, geo.segments, geo.circles)
+            d_hit = hits.distance
+            if self.crowd is not None:
+                # Each beam meets the bodies where they are at its own sample time.
+                d_body, who = self.crowd.hit_distance(
+                    t[active], x[active], y[active], np.cos(bearing), np.sin(bearing)
+                )
+                body = d_body < d_hit
+                person[active] = np.where(body, who, -1)
+                d_hit = np.where(body, d_body, d_hit)
+            dist[active] = d_hit
             kind[active] = hits.kind
             index[active] = hits.index
             incidence[active] = hits.incidence_rad
             used[active] = corr[active]
-            new = angle_correction_deg(np.where(np.isfinite(hits.distance), hits.distance, _FAR_MM))
+            new = angle_correction_deg(np.where(np.isfinite(d_hit), d_hit, _FAR_MM))
             settled = np.abs(new - corr[active]) < _CONVERGE_DEG
             corr[active] = new
             active = active[~settled]
@@ -477,6 +490,11 @@ class X2Emulator:
         surface[seg] = geo.segment_surface[index[seg]]
         cir = kind == HIT_CIRCLE
         surface[cir] = geo.circle_surface[index[cir]]
+        body = person >= 0
+        hidden = np.full(m, -1, np.int64)
+        hidden[body] = surface[body]  # the surface the body stands in front of
+        surface[body] = PERSON_SURFACE
+        incidence[body] = np.nan
 
         # Error model (lidar_ips.sim.error_model): all draws made for every sample.
         rng = np.random.default_rng([self.seed, _STREAM_NOISE, b])
@@ -486,10 +504,11 @@ class X2Emulator:
         u_occ = rng.uniform(*em.occlusion_factor, m)
         u_mix = rng.uniform(*em.mixed_pixel_mm, m)
         u_drop = rng.random(m)
-        hit = surface >= 0
+        hit = (surface >= 0) | body
         d_true = np.where(hit, dist, 0.0)
-        bias = np.where(hit, geo.surface_bias_mm[np.maximum(surface, 0)], 0.0)
-        rough = hit & geo.surface_rough[np.maximum(surface, 0)]
+        on_scene = surface >= 0
+        bias = np.where(on_scene, geo.surface_bias_mm[np.maximum(surface, 0)], 0.0)
+        rough = on_scene & geo.surface_rough[np.maximum(surface, 0)]
         inc_bias = np.where(rough, em.incidence_bias(np.where(rough, incidence, 0.0)), 0.0)
         d = d_true * (1.0 + self.range_scale) + bias + inc_bias + noise * em.sigma_mm(d_true)
         outlier = hit & (u_out < em.outlier_rate)
@@ -520,6 +539,7 @@ class X2Emulator:
             surface=surface,
             incidence_rad=incidence,
             outlier=outlier & valid,
+            hidden_surface=hidden,
         )
 
         # Ring starts: exact crossing times give the previous revolution's rate.
@@ -699,9 +719,13 @@ def render(
     seed: int = 0,
     *,
     config: X2Config | None = None,
+    crowd: Crowd | None = None,
 ) -> Capture:
-    """Render ``seconds`` of the node's X2 stream with its truth (see the module docstring)."""
-    emu = X2Emulator(scene, node_id, trajectory, seed, config if config is not None else X2Config())
+    """Render ``seconds`` of the node's X2 stream with its truth (see the module docstring);
+    ``crowd`` people walking through the room (:mod:`lidar_ips.sim.crowd`)."""
+    emu = X2Emulator(
+        scene, node_id, trajectory, seed, config if config is not None else X2Config(), crowd=crowd
+    )
     records: list[tuple[int, bytes]] = []
     truths: list[SampleTruth] = []
     rings: list[RingStarts] = []
