@@ -42,13 +42,13 @@ def test_an_empty_room_has_every_reference_in_view_and_a_body_hides_one() -> Non
 
 
 def test_the_crowd_family_runs_and_reports() -> None:
-    scores = run_crowd(1, sizes=(2,), crowds_per_installation=1)
-    s = scores[2]
+    scores = run_crowd(1, rooms=("workshop",), sizes=(2,), crowds_per_installation=1)
+    s = scores["workshop", 2]
     assert s.revolutions > 50
     assert 0 < s.two_in_view <= s.revolutions and 0 < s.fixed_two_in_view <= s.two_in_view
     assert s.errors and max(s.errors) < 200.0
     text = report_markdown(scores, 1)
-    assert "| passers-by |" in text and "\n| 2 | " in text
+    assert "| room | passers-by |" in text and "\n| workshop | 2 | " in text
 
 
 def test_the_crowd_family_refuses_options_it_does_not_use(

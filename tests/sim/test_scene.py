@@ -194,3 +194,26 @@ def test_true_site_carries_the_truth() -> None:
     assert [(r.x, r.y) for r in t.reference_points] == [(r.x, r.y) for r in s.references]
     assert t.calibration_points == s.calibration_points
     assert t.nodes == s.site.nodes
+
+
+def test_the_workshop_is_a_second_three_reference_room_with_the_same_marks() -> None:
+    from lidar_ips.sim.scenes import scene_names
+
+    assert "workshop" in scene_names()
+    scene = build_scene("workshop", seed=2)
+    site = scene.site
+    assert [r.id for r in site.reference_points] == ["A", "B", "C"]
+    assert {p.id for p in site.calibration_points} >= {"N", "L", "G", "H", "M"}
+    # every reference is inside the room, off its wall, and its plate faces the work area
+    for r in site.reference_points:
+        assert 0.0 < r.x < 8000.0 or 0.0 < r.y < 5200.0
+        m = site.calibration_point("M")
+        to_m = math.degrees(math.atan2(m.y - r.y, m.x - r.x))
+        assert r.facing_deg is not None
+        assert abs((r.facing_deg - to_m + 180.0) % 360.0 - 180.0) < 1.0
+    assert (
+        build_scene("workshop", seed=2).survey_error_mm().tolist()
+        == scene.survey_error_mm().tolist()
+    )
+    with pytest.raises(SceneError, match="workshop variant"):
+        build_scene("workshop", variant="poles")

@@ -1,9 +1,10 @@
 """The accuracy benchmark's ``crowd`` case family: people walking through the beams.
 
 What it does (``lidar-ips bench accuracy --crowd`` or ``python benchmarks/accuracy.py
---crowd``): per simulated installation of the paper's room (calibrated as the accuracy
-benchmark calibrates it: four marks and a walk), a node walks two laps of the loop N, L, G,
-H at 1.2 m/s while 1, 2 or 5 passers-by (:mod:`lidar_ips.sim.crowd`: 400 mm wide, 1-1.5
+--crowd``): per simulated installation of each three-reference room (the paper's room and
+the workshop, :mod:`lidar_ips.sim.scenes.workshop`; calibrated as the accuracy benchmark
+calibrates: four marks and a walk), a node walks two laps of the loop N, L, G, H at 1.2 m/s
+while 1, 2 or 5 passers-by (:mod:`lidar_ips.sim.crowd`: 400 mm wide, 1-1.5
 m/s, random legs across the room) hide one reference or another. The engine (ours, EC and
 RPUM) runs in real time from the node's rough initial pose; every revolution is scored:
 
@@ -41,10 +42,12 @@ from lidar_ips.sim.x2_emulator import Capture, render
 
 F64 = npt.NDArray[np.float64]
 
+ROOMS = ("paper-room", "workshop")
 CROWD_SIZES = (1, 2, 5)
 LOOP = "loop:N,L,G,H;speed=1200;dwell=0;accel=1500"
-SECONDS = 12.0
-"""Two laps of the loop (5.95 m a lap at 1.2 m/s) and the start."""
+SECONDS = 15.0
+"""Two laps of the loop (5.95 m a lap at 1.2 m/s in the paper's room, 10.4 m in the
+workshop: one lap and a half there) and the start."""
 SCORED_FROM_S = 1.0
 TARGETS = {"availability": 0.95, "mean": 20.0, "p95": 50.0, "worst": 100.0, "recovery": 0.4}
 
@@ -130,16 +133,17 @@ def run_crowd(
     installations: int = 3,
     *,
     seed0: int = 0,
+    rooms: Sequence[str] = ROOMS,
     sizes: Sequence[int] = CROWD_SIZES,
     crowds_per_installation: int = 2,
     progress: Callable[[str], None] | None = None,
-) -> dict[int, CrowdScore]:
-    """The crowd family on ``installations`` calibrated paper rooms, ``crowds_per_installation``
-    crowds of each size (their own seeds) per installation."""
-    scores = {n: CrowdScore() for n in sizes}
-    for inst in range(installations):
+) -> dict[tuple[str, int], CrowdScore]:
+    """The crowd family on ``installations`` calibrated installations of each room,
+    ``crowds_per_installation`` crowds of each size (their own seeds) per installation."""
+    scores = {(room, n): CrowdScore() for room in rooms for n in sizes}
+    for room, inst in ((room, inst) for room in rooms for inst in range(installations)):
         seed = seed0 + inst
-        scene = build_scene("paper-room", seed=seed)
+        scene = build_scene(room, seed=seed)
         site = scene.site
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
@@ -162,9 +166,9 @@ def run_crowd(
                 for b in _batches(cap):
                     recs += engine.feed(b)
                 recs += engine.finish()
-                score_run(scores[n], scene, cap, recs)
+                score_run(scores[room, n], scene, cap, recs)
         if progress is not None:
-            progress(f"installation {seed}")
+            progress(f"{room} installation {seed}")
     return scores
 
 
@@ -180,18 +184,18 @@ def _box(scene: Scene) -> tuple[float, float, float, float]:
     )
 
 
-def report_markdown(scores: dict[int, CrowdScore], installations: int) -> str:
-    """The crowd table: one row per crowd size, targets in the header."""
+def report_markdown(scores: dict[tuple[str, int], CrowdScore], installations: int) -> str:
+    """The crowd table: one row per room and crowd size, targets in the header."""
     lines = [
-        f"### Crowd: people walking through the beams (paper room, {installations} "
-        f"installations, ours EC+RPUM)",
+        f"### Crowd: people walking through the beams ({installations} installations of each "
+        f"room, ours EC+RPUM)",
         "",
-        "| passers-by | revolutions | >= 2 refs in view | availability (target >= 95 %) "
+        "| room | passers-by | revolutions | >= 2 refs in view | availability (target >= 95 %) "
         "| mean mm (<= 20) | p95 mm (<= 50) | worst mm | worst tracking mm (<= 100) "
         "| 95 % ellipse coverage | recovery s (<= 0.4), losses |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for n, s in scores.items():
+    for (room, n), s in scores.items():
         e = np.array(s.errors)
         share = s.two_in_view / s.revolutions if s.revolutions else float("nan")
         avail = s.fixed_two_in_view / s.two_in_view if s.two_in_view else float("nan")
@@ -205,7 +209,8 @@ def report_markdown(scores: dict[int, CrowdScore], installations: int) -> str:
             else "no total loss"
         )
         lines.append(
-            f"| {n} | {s.revolutions} | {100 * share:.1f} % | {100 * avail:.1f} % | {mean:.1f} "
-            f"| {p95:.1f} | {worst:.1f} | {s.worst_tracking:.1f} | {100 * cover:.1f} % | {rec} |"
+            f"| {room} | {n} | {s.revolutions} | {100 * share:.1f} % | {100 * avail:.1f} % "
+            f"| {mean:.1f} | {p95:.1f} | {worst:.1f} | {s.worst_tracking:.1f} "
+            f"| {100 * cover:.1f} % | {rec} |"
         )
     return "\n".join(lines)

@@ -155,7 +155,7 @@ def _crowd(args: argparse.Namespace) -> int:
         if given:
             raise UsageError(f"--crowd runs its own scenes and method: drop {flag}")
     n = 1 if args.quick else args.installations
-    with progress("bench accuracy --crowd", unit="installation", total=n) as bar:
+    with progress("bench accuracy --crowd", unit="installation", total=n * len(crowd.ROOMS)) as bar:
 
         def tick(_: str) -> None:
             bar.update(1)

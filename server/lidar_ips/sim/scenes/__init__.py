@@ -12,11 +12,13 @@ from lidar_ips.errors import SceneError
 from lidar_ips.sim.error_model import ErrorModel
 from lidar_ips.sim.scene import Scene
 from lidar_ips.sim.scenes.paper_room import paper_room
+from lidar_ips.sim.scenes.workshop import workshop
 
 SceneBuilder = Callable[[int, str, ErrorModel | None], Scene]
 
 SCENES: dict[str, SceneBuilder] = {
     "paper-room": lambda seed, variant, em: paper_room(seed=seed, variant=variant, error_model=em),
+    "workshop": lambda seed, variant, em: workshop(seed=seed, variant=variant, error_model=em),
 }
 
 
@@ -39,4 +41,4 @@ def build_scene(
     return builder(seed, chosen, error_model)
 
 
-__all__ = ["SCENES", "build_scene", "paper_room", "scene_names"]
+__all__ = ["SCENES", "build_scene", "paper_room", "scene_names", "workshop"]
