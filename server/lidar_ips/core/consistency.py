@@ -62,19 +62,29 @@ def range_outlier(
     # The walking model: the stationary one dominates the mixture until a start is seen.
     m4, p4 = tracker.predict_model(t0, WALKING)
     x0, y0, vx, vy = m4.tolist()
-    dt = np.array([o.t_s for o in obs]) - t0
+    (v11, v12), (_, v22) = p4[2:, 2:].tolist()
+    (p11, p12), (_, p22) = p4[:2, :2].tolist()
+    refs = ref_xy.tolist()
+    # One array of the observations' columns (each row contiguous, as the kernel takes it).
+    cols = np.array(
+        [
+            [o.t_s for o in obs],
+            [refs[o.ref_index][0] for o in obs],
+            [refs[o.ref_index][1] for o in obs],
+            [o.sigma_mm for o in obs],
+        ]
+    )
+    dt = cols[0] - t0
     px = x0 + dt * vx  # the same IEEE operations, element by element, as scalars
     py = y0 + dt * vy
-    idx = [o.ref_index for o in obs]
     if correct is None:
         rng = np.array([o.range_mm for o in obs])
     else:
         rng = np.array([correct(o, np.array([px[k], py[k]])) for k, o in enumerate(obs)])
+    k2 = prior_scale**2
     z = range_scores(
-        dt, px - ref_xy[idx, 0], py - ref_xy[idx, 1], rng, np.array([o.sigma_mm for o in obs]),
-        map_var, float(p4[2, 2]), float(p4[2, 3]), float(p4[3, 3]),
-        float(p4[0, 0]) * prior_scale**2, float(p4[0, 1]) * prior_scale**2,
-        float(p4[1, 1]) * prior_scale**2,
+        dt, px - cols[1], py - cols[2], rng, cols[3], map_var, v11, v12, v22,
+        p11 * k2, p12 * k2, p22 * k2,
     )  # fmt: skip
     if z.size == 0:
         return None
@@ -113,15 +123,22 @@ def bearing_outlier(
     e = tracker.predict(t0)
     ex, ey = e.xy.tolist()
     evx, evy = e.velocity_mm_s.tolist()
+    (c11, c12), (_, c22) = e.cov.tolist()
+    refs = ref_xy.tolist()
     sel = [obs[k] for k in cand]
-    dt = np.array([o.t_s for o in sel]) - t0
-    idx = [o.ref_index for o in sel]
+    cols = np.array(
+        [
+            [o.t_s for o in sel],
+            [refs[o.ref_index][0] for o in sel],
+            [refs[o.ref_index][1] for o in sel],
+            [o.x2_angle_deg for o in sel],
+            [o.sigma_angle_deg * sigma_scale for o in sel],
+        ]
+    )
+    dt = cols[0] - t0
     z = bearing_scores(
-        dt, ref_xy[idx, 0] - ex - evx * dt, ref_xy[idx, 1] - ey - evy * dt,
-        np.radians([o.x2_angle_deg for o in sel]),
-        np.radians([o.sigma_angle_deg * sigma_scale for o in sel]),
-        float(e.cov[0, 0]), float(e.cov[0, 1]), float(e.cov[1, 1]),
-        psi0, omega, ppp, ppw, pww,
+        dt, cols[1] - ex - evx * dt, cols[2] - ey - evy * dt, np.radians(cols[3]),
+        np.radians(cols[4]), c11, c12, c22, psi0, omega, ppp, ppw, pww,
     )  # fmt: skip
     if z.size == 0:
         return None
