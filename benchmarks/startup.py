@@ -8,6 +8,13 @@ capture (``tests/golden/captures/walk.x2t``: acquisition, then tracking, so ever
 engine calls has been called), the import and the first revolution alone, and the same
 after ``lidar-ips warmup``. Issue 18's targets:
 cold (empty cache) under 30 s, warm under 1 s.
+
+Python's own bytecode matters too: an installed package (pip, the Docker image) has its
+modules compiled (``__pycache__``), while a source checkout run with
+``PYTHONDONTWRITEBYTECODE=1`` (as this machine's shell sets it) compiles every module of the
+package again in each process, about 0.15 s of the import. The warm rows are measured both
+ways: as the shell runs them, and with bytecode (the variable removed, so the first run
+writes the package's ``__pycache__``, which git ignores, and the next ones read it).
 """
 
 from __future__ import annotations
@@ -47,8 +54,10 @@ print(f"{{t_import:.3f}} {{time.perf_counter() - t0:.3f}} {{n}} {{t_first:.3f}}"
 """
 
 
-def _child(cache: Path) -> tuple[float, float, int, float]:
+def _child(cache: Path, bytecode: bool = False) -> tuple[float, float, int, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    if bytecode:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
     env["LIDAR_IPS_CACHE_DIR"] = str(cache)
     code = CHILD.format(site=str(GOLDEN / "site.json"), capture=str(GOLDEN / "walk.x2t"))
     t0 = time.perf_counter()
@@ -75,6 +84,9 @@ def main() -> None:
         row("empty", _child(cache))
         for i in range(2):
             row(f"warm (run {i + 1})", _child(cache))
+        _child(cache, bytecode=True)  # writes the package's bytecode
+        for i in range(2):
+            row(f"warm, bytecode ({i + 1})", _child(cache, bytecode=True))
         env = {**os.environ, "LIDAR_IPS_CACHE_DIR": str(Path(tmp) / "warmed")}
         t0 = time.perf_counter()
         exe = Path(sys.executable).with_name("lidar-ips")
