@@ -342,8 +342,11 @@ class UpdateStatus(StrEnum):
 _ACCEPTED = UpdateStatus.ACCEPTED.value
 _INFLATED = UpdateStatus.INFLATED.value
 _REJECTED_GATE = UpdateStatus.REJECTED_GATE.value
+_GATED = UpdateStatus.REJECTED_GATE
 _DID_STATUS = (UpdateStatus.ACCEPTED, UpdateStatus.INFLATED)
 """The status of an update kernel's ``did`` (accepted or inflated; a gate is handled apart)."""
+_DID_VALUE = (_ACCEPTED, _INFLATED)
+"""Its counter's key (an enum's ``.value`` is a property lookup on the hot path)."""
 
 
 class UpdateResult(NamedTuple):
@@ -365,6 +368,12 @@ class UpdateResult(NamedTuple):
     @property
     def accepted(self) -> bool:
         return self.status is UpdateStatus.ACCEPTED or self.status is UpdateStatus.INFLATED
+
+
+def _result(status: UpdateStatus, innovation: float, nis: float, weight: float) -> UpdateResult:
+    """``UpdateResult(status, innovation, nis, weight)`` without the generated ``__new__``'s
+    defaults handling (a third of an update's wrapper cost at ~40 updates/s per node)."""
+    return tuple.__new__(UpdateResult, (status, innovation, nis, weight))
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,6 +403,68 @@ class PoseEstimate:
     @property
     def speed_mm_s(self) -> float:
         return float(math.hypot(float(self.velocity_mm_s[0]), float(self.velocity_mm_s[1])))
+
+
+class PosePredictions:
+    """:meth:`Tracker.predict_many`: the fields of :class:`PoseEstimate` at ``n`` instants
+    as read-only arrays, row ``i`` for instant ``i`` (room frame, mm, s): ``t_s`` (n,),
+    ``xy`` (n, 2), ``cov`` (n, 2, 2), ``sigma_mm`` (n,), ``velocity_mm_s`` (n, 2),
+    ``velocity_cov`` (n, 2, 2); ``heading_deg``, ``heading_sigma_deg``, ``omega_deg_s``
+    (n,), NaN while ``heading_known`` is False; ``mode_probabilities`` (the filter's, as in
+    every :meth:`Tracker.predict`). The fields are views of one (n, 21) array
+    (:data:`_N_POSE` layout), made when read: the engine reads four of ten."""
+
+    __slots__ = ("_rows", "heading_known", "mode_probabilities")
+
+    def __init__(
+        self, rows: F64, heading_known: bool, mode_probabilities: tuple[float, ...]
+    ) -> None:
+        self._rows = rows
+        self.heading_known = heading_known
+        self.mode_probabilities = mode_probabilities
+
+    def __len__(self) -> int:
+        return int(self._rows.shape[0])
+
+    @property
+    def t_s(self) -> F64:
+        return self._rows[:, 16]
+
+    @property
+    def xy(self) -> F64:
+        return self._rows[:, 0:2]
+
+    @property
+    def cov(self) -> F64:
+        return self._rows[:, 2:6].reshape(-1, 2, 2)
+
+    @property
+    def sigma_mm(self) -> F64:
+        return self._rows[:, 15]
+
+    @property
+    def velocity_mm_s(self) -> F64:
+        return self._rows[:, 6:8]
+
+    @property
+    def velocity_cov(self) -> F64:
+        return self._rows[:, 8:12].reshape(-1, 2, 2)
+
+    @property
+    def heading_deg(self) -> F64:
+        return self._rows[:, 12]
+
+    @property
+    def heading_sigma_deg(self) -> F64:
+        return self._rows[:, 13]
+
+    @property
+    def omega_deg_s(self) -> F64:
+        return self._rows[:, 14]
+
+
+_new_object = object.__new__
+_set_attribute = object.__setattr__
 
 
 @dataclass(frozen=True)
@@ -1095,6 +1166,187 @@ def _pose(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     return out, math.sqrt(max(float(lmax), 0.0))
 
 
+# The state as one flat buffer ``s`` (72,): the model means ``m`` (4, 4), their
+# covariances ``p`` (4, 10), the mode probabilities ``mu`` (4,), the heading models ``h``
+# (2, 5) and their probabilities ``hmu`` (2,), in this order. One 1-D argument instead of
+# five arrays, three of them 2-D: numba's dispatcher unboxes a 2-D array argument in
+# ~0.6 us, a 1-D one in ~0.05 us, which was most of a kernel call's cost from the Tracker.
+_S_M, _S_P, _S_MU, _S_H, _S_HMU, _N_STATE = 0, 16, 56, 60, 70, 72
+_N_POSE = 21
+"""Per pose of :func:`_pose_into`: ``[x, y, Pxx, Pxy, Pxy, Pyy, vx, vy, Puu, Puv, Puv, Pvv,
+heading_deg, heading_sigma_deg, omega_deg_s, sigma_mm, t_s, mu_0..3]`` (a PoseEstimate's
+fields in one ``tolist``)."""
+
+# What a heading step did beyond _DID_*: the bearing's direction undefined (within 1 mm of
+# the reference; nothing fused), or the heading unknown until now (the caller sets it).
+_DID_UNDEFINED, _DID_SET = 3, 4
+
+
+@kernel
+def _state_views(s: F64) -> tuple[F64, F64, F64, F64, F64]:
+    """The views ``(m (4, 4), p (4, 10), mu (4,), h (2, 5), hmu (2,))`` of the flat state
+    ``s`` (72,) (layout above)."""
+    return (
+        s[_S_M:_S_P].reshape((_N_MODELS, 4)),
+        s[_S_P:_S_MU].reshape((_N_MODELS, 10)),
+        s[_S_MU:_S_H],
+        s[_S_H:_S_HMU].reshape((2, 5)),
+        s[_S_HMU:_N_STATE],
+    )
+
+
+@kernel
+def _advance_state(s: F64, pi: F64, mode: int, dt: float, par: F64) -> None:
+    """The translation IMM of the flat state ``s`` (72,) advanced in place: ``mode`` 0
+    nothing, 1 every model predicted by ``dt`` (s, >= 0), 2 mixed with the transition
+    matrix ``pi`` (16,) (the (4, 4) row by row) and then predicted (:func:`_advance_models`)."""
+    if mode == 0:
+        return
+    m, p, mu, _, _ = _state_views(s)
+    _advance_models(m, p, mu, pi.reshape((_N_MODELS, _N_MODELS)), mode == 2, dt, par)
+
+
+@kernel
+def _pose_into(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64, t: float, t_f: float, heading: bool, t_head: float, par: F64, out: F64
+) -> None:
+    """:func:`_pose` of the flat state ``s`` (72,) at filter time ``t_f`` and heading time
+    ``t_head`` (s) predicted to ``t`` (s; not before either: the state's own time then),
+    into ``out`` (21,) (the :data:`_N_POSE` layout; the state is unchanged).
+
+    The position and velocity blocks are :func:`_pose`'s; the heading in degrees,
+    ``psi * 180 / pi mod 360`` in [0, 360), its sigma ``sqrt(max(Ppp, 0)) * 180 / pi`` and
+    rate ``omega * 180 / pi`` (deg/s, CCW), NaN without ``heading``; then ``sigma_mm``,
+    ``t_s = max(t, t_f)`` and the mode probabilities (4,)."""
+    m, p, mu, h, hmu = _state_views(s)
+    o, sigma = _pose(
+        m, p, mu, t - t_f if t > t_f else 0.0, heading, h, hmu,
+        t - t_head if t > t_head else 0.0, par,
+    )  # fmt: skip
+    for i in range(12):
+        out[i] = o[i]
+    if heading:
+        pp = o[14]
+        out[12] = math.degrees(o[12]) % 360.0
+        out[13] = math.degrees(math.sqrt(0.0 if pp < 0.0 else pp))  # max(pp, 0), NaN kept
+        out[14] = math.degrees(o[13])
+    else:
+        out[12] = out[13] = out[14] = math.nan
+    out[15] = sigma
+    out[16] = t if t > t_f else t_f
+    for j in range(_N_MODELS):
+        out[17 + j] = mu[j]
+
+
+@kernel
+def _poses_into(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64, ts: F64, t_f: float, heading: bool, t_head: float, par: F64, out: F64
+) -> None:
+    """:func:`_pose_into` at each of the ``n`` instants ``ts`` (n,) (s) in one call, into
+    ``out`` (21 n,), row ``i`` at ``out[21 i : 21 i + 21]``."""
+    for k in range(ts.shape[0]):
+        _pose_into(s, ts[k], t_f, heading, t_head, par, out[k * _N_POSE : (k + 1) * _N_POSE])
+
+
+@kernel
+def _range_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64, pi: F64, mode: int, dt: float, rx: float, ry: float, r: float, rr: float, par: F64
+) -> tuple[int, float, float, float, float]:
+    """:func:`_advance_state` then :func:`_range_update` of the flat state ``s`` (72,) in
+    place, in one call: the range ``r`` (mm, variance ``rr`` mm^2) to the reference at
+    ``(rx, ry)`` (mm, room frame). Returns :func:`_range_update`'s ``(did, innovation, nis,
+    weight, zmin)``."""
+    _advance_state(s, pi, mode, dt, par)
+    m, p, mu, _, _ = _state_views(s)
+    return _range_update(m, p, mu, rx, ry, r, rr, par)
+
+
+@kernel
+def _velocity_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64,
+    pi: F64,
+    mode: int,
+    dt: float,
+    zx: float,
+    zy: float,
+    r11: float,
+    r12: float,
+    r22: float,
+    par: F64,
+) -> tuple[int, float, float, float]:
+    """:func:`_advance_state` then :func:`_velocity_update` of the flat state ``s`` (72,) in
+    place, in one call: the velocity ``(zx, zy)`` (mm/s, room frame) of covariance
+    ``[[r11, r12], [r12, r22]]`` (mm^2/s^2). Returns ``(did, d_min, d2_min, weight)``."""
+    _advance_state(s, pi, mode, dt, par)
+    m, p, mu, _, _ = _state_views(s)
+    return _velocity_update(m, p, mu, zx, zy, r11, r12, r22, par)
+
+
+@kernel
+def _fuse_heading_state(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64, known: bool, dt_head: float, psi_meas: float, rr: float, par: F64
+) -> tuple[int, float, float, float, float]:
+    """The heading IMM of the flat state ``s`` (72,) updated in place with the heading
+    ``psi_meas`` (rad, room frame) of variance ``rr`` (rad^2) taken ``dt_head`` (s, >= 0)
+    after the heading's clock (:func:`_heading_update`'s result); ``(_DID_SET, nan, ...)``
+    and nothing changed while the heading is not ``known`` (the caller sets it)."""
+    if not known:
+        return _DID_SET, math.nan, math.nan, math.nan, math.nan
+    _, _, _, h, hmu = _state_views(s)
+    return _heading_update(h, hmu, dt_head, psi_meas, rr, par)
+
+
+@kernel
+def _heading_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64,
+    pi: F64,
+    mode: int,
+    dt: float,
+    known: bool,
+    dt_head: float,
+    psi_meas: float,
+    rr: float,
+    par: F64,
+) -> tuple[int, float, float, float, float]:
+    """:func:`_advance_state` then :func:`_fuse_heading_state` of the flat state ``s``
+    (72,) in place, in one call: a measured heading ``psi_meas`` (rad, room frame, in
+    (-pi, pi]) of variance ``rr`` (rad^2)."""
+    _advance_state(s, pi, mode, dt, par)
+    return _fuse_heading_state(s, known, dt_head, psi_meas, rr, par)
+
+
+@kernel
+def _bearing_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64,
+    pi: F64,
+    mode: int,
+    dt: float,
+    rx: float,
+    ry: float,
+    a_rad: float,
+    var_a: float,
+    known: bool,
+    dt_head: float,
+    par: F64,
+) -> tuple[int, float, float, float, float, float, float]:
+    """:func:`_advance_state`, then the X2 angle ``a_rad`` (rad, clockwise, sensor frame;
+    variance ``var_a`` rad^2) of the reference at ``(rx, ry)`` (mm, room frame) as the
+    heading ``psi = wrap(a + beta)`` of variance ``R`` (:func:`_bearing_geometry`: the
+    reference's room bearing ``beta`` from the mixture's position, whose uncertainty ``R``
+    includes) fused by :func:`_fuse_heading_state`; the flat state ``s`` (72,) in place.
+
+    Returns ``(did, innovation, nis, weight, az_min, psi, R)``; ``did`` is
+    ``_DID_UNDEFINED`` (nothing fused) within 1 mm of the reference."""
+    _advance_state(s, pi, mode, dt, par)
+    m, p, mu, _, _ = _state_views(s)
+    d2, beta, rr = _bearing_geometry(m, p, mu, rx, ry, var_a)
+    if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
+        return _DID_UNDEFINED, math.nan, math.nan, 0.0, math.nan, math.nan, math.nan
+    psi = _wrap(a_rad + beta)
+    did, nu, nis, weight, az_min = _fuse_heading_state(s, known, dt_head, psi, rr, par)
+    return did, nu, nis, weight, az_min, psi, rr
+
+
 @kernel
 def _expm(a: F64) -> F64:
     """Matrix exponential of the square ``a`` (n, n) by scaling and squaring with a
@@ -1176,18 +1428,25 @@ def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
     return mat
 
 
-_NO_MIX = np.eye(_N_MODELS)
+@functools.lru_cache(maxsize=4096)
+def _transition_flat(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
+    """:func:`_transition_matrix` as the (16,) view :func:`_advance_state` takes."""
+    return _transition_matrix(rates, dt_ms).reshape(_N_MODELS * _N_MODELS)
+
+
+_NO_MIX_FLAT = np.eye(_N_MODELS).reshape(_N_MODELS * _N_MODELS)
 """The transition matrix argument of an advance without mixing (not read)."""
-_NO_MIX.flags.writeable = False
+_NO_MIX_FLAT.flags.writeable = False
+
+
+_COV4_INDEX = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
+"""Where each entry of a symmetric 4x4 is among its 10 unique ones (xx xy xu xv yy ...)."""
 
 
 def _cov4_to_array(c: F64) -> F64:
-    """The (4, 4) covariance of its 10 unique entries (10,)."""
-    xx, xy, xu, xv, yy, yu, yv, uu, uv, vv = c.tolist()
-    return np.array(
-        [[xx, xy, xu, xv], [xy, yy, yu, yv], [xu, yu, uu, uv], [xv, yv, uv, vv]],
-        dtype=np.float64,
-    )
+    """The (4, 4) covariance of its 10 unique entries (10,) (a new array)."""
+    out: F64 = c[_COV4_INDEX]
+    return out
 
 
 # --------------------------------------------------------------------------- the tracker
@@ -1217,15 +1476,14 @@ class Tracker:
         self._initialised = False
         self._t = 0.0
         self._t_mix = 0.0
-        # The kernels' state arrays (see "model maths"): means, covariances and probabilities
-        # of the translation models, the heading models and theirs.
-        self._m = np.zeros((_N_MODELS, 4))
-        self._p = np.zeros((_N_MODELS, 10))
-        self._mu = np.array(cfg.initial_mode_probabilities, dtype=np.float64)
+        # The kernels' state (see "model maths"): means, covariances and probabilities of the
+        # translation models, the heading models and theirs, in one flat buffer (the
+        # ``_S_*`` layout; the properties ``_m`` ... ``_hmu`` are its views).
+        self._s = np.zeros(_N_STATE)
+        self._mu[:] = cfg.initial_mode_probabilities
         self._heading_known = False
         self._t_head = 0.0
-        self._h = np.zeros((2, 5))
-        self._hmu = np.array([0.5, 0.5])
+        self._hmu[:] = 0.5
         self._range_counts = {s.value: 0 for s in UpdateStatus}
         self._bearing_counts = {s.value: 0 for s in UpdateStatus}
         self._velocity_counts = {s.value: 0 for s in UpdateStatus}
@@ -1239,6 +1497,34 @@ class Tracker:
         self._bad_ranges = 0
         self._bad_bearings = 0
         self._initialisations = 0
+
+    # The views of the flat state ``_s`` (made on each access: a copy or a pickle of the
+    # tracker then holds one buffer, not views that no longer share it).
+
+    @property
+    def _m(self) -> F64:
+        """The model means (4, 4), rows ``[x, y, vx, vy]`` (mm, mm/s), a view of ``_s``."""
+        return self._s[_S_M:_S_P].reshape(_N_MODELS, 4)
+
+    @property
+    def _p(self) -> F64:
+        """The model covariances (4, 10) (10 unique entries each), a view of ``_s``."""
+        return self._s[_S_P:_S_MU].reshape(_N_MODELS, 10)
+
+    @property
+    def _mu(self) -> F64:
+        """The mode probabilities (4,), a view of ``_s``."""
+        return self._s[_S_MU:_S_H]
+
+    @property
+    def _h(self) -> F64:
+        """The heading models (2, 5), rows ``[psi, omega, Ppp, Ppw, Pww]``, a view of ``_s``."""
+        return self._s[_S_H:_S_HMU].reshape(2, 5)
+
+    @property
+    def _hmu(self) -> F64:
+        """The heading models' probabilities (2,), a view of ``_s``."""
+        return self._s[_S_HMU:_N_STATE]
 
     # ------------------------------------------------------------------ set-up
 
@@ -1299,15 +1585,16 @@ class Tracker:
         t = float(t_s)
         if not math.isfinite(t):
             raise EstimationError("initialise: t_s must be finite")
+        models, covs = self._m, self._p
         for j in range(_N_MODELS):
             if j == 0:
-                self._m[j] = [float(x[0]), float(x[1]), 0.0, 0.0]
+                models[j] = [float(x[0]), float(x[1]), 0.0, 0.0]
                 uu, uv, vv = self._v_var, 0.0, self._v_var
             else:
-                self._m[j] = [float(x[0]), float(x[1]), float(v[0]), float(v[1])]
+                models[j] = [float(x[0]), float(x[1]), float(v[0]), float(v[1])]
                 uu, uv, vv = float(vc[0, 0]), float(vc[0, 1]), float(vc[1, 1])
-            self._p[j] = [pos[0], pos[1], 0.0, 0.0, pos[2], 0.0, 0.0, uu, uv, vv]
-        self._mu = np.array([float(p) for p in mu], dtype=np.float64)
+            covs[j] = [pos[0], pos[1], 0.0, 0.0, pos[2], 0.0, 0.0, uu, uv, vv]
+        self._mu[:] = [float(p) for p in mu]
         self._t = t
         self._t_mix = t
         self._t_head = t
@@ -1385,21 +1672,23 @@ class Tracker:
         """
         return _transition_matrix(self._rates, round(dt * 1000.0))
 
-    def _advance(self, t: float) -> None:
-        """Mix if a cycle has elapsed (:func:`_advance_models`), then predict every model to
-        ``t`` (>= filter time)."""
+    def _advance(self, t: float) -> tuple[int, F64, float]:
+        """The clocks moved to a measurement at ``t`` (>= filter time - tolerance) and the
+        arguments ``(mode, pi, dt)`` of :func:`_advance_state` that bring the models there,
+        which the update's step kernel runs first: mix if a cycle has elapsed (``pi`` the
+        transition matrix over it, flat), predict every model to ``t``."""
         dt = t - self._t
         if t - self._t_mix >= self._mix_interval:
-            _advance_models(
-                self._m, self._p, self._mu, self._transition(t - self._t_mix), True,
-                max(dt, 0.0), self._par,
-            )  # fmt: skip
+            pi = _transition_flat(self._rates, round((t - self._t_mix) * 1000.0))
             self._t_mix = t
-        elif dt > 0.0:
-            _advance_models(self._m, self._p, self._mu, _NO_MIX, False, dt, self._par)
-        else:
-            return
-        self._t = max(self._t, t)
+            if dt > 0.0:
+                self._t = t
+                return 2, pi, dt
+            return 2, pi, 0.0
+        if dt > 0.0:
+            self._t = t
+            return 1, _NO_MIX_FLAT, dt
+        return 0, _NO_MIX_FLAT, 0.0
 
     def _admit(
         self, t: float, value: float, sigma: float, ref_xy: Any, counts: dict[str, int]
@@ -1445,16 +1734,15 @@ class Tracker:
         reason, rx, ry = self._admit(t, r, sig, ref_xy, counts)
         if reason is not None:
             return UpdateResult(reason)
-        self._advance(t)
-        did, innov, nis, weight, zmin = _range_update(
-            self._m, self._p, self._mu, rx, ry, r, sig * sig, self._par
+        mode, pi, dt = self._advance(t)
+        did, innov, nis, weight, zmin = _range_step(
+            self._s, pi, mode, dt, rx, ry, r, sig * sig, self._par
         )
         if did == _DID_GATE:
             counts[_REJECTED_GATE] += 1
             self._bad_ranges += 1
-            return UpdateResult(UpdateStatus.REJECTED_GATE, innov, nis, 0.0)
-        status = _DID_STATUS[did]
-        counts[status.value] += 1
+            return _result(_GATED, innov, nis, 0.0)
+        counts[_DID_VALUE[did]] += 1
         self._range_nis_sum += nis
         self._range_nis_n += 1
         self._range_nis_ema += self._nis_alpha * (nis - self._range_nis_ema)
@@ -1462,7 +1750,7 @@ class Tracker:
             self._bad_ranges += 1
         else:
             self._bad_ranges = 0
-        return UpdateResult(status, innov, nis, weight)
+        return _result(_DID_STATUS[did], innov, nis, weight)
 
     def update_velocity(
         self, t_s: float, velocity_mm_s: npt.ArrayLike, cov: npt.ArrayLike
@@ -1480,25 +1768,25 @@ class Tracker:
         t = float(t_s)
         counts = self._velocity_counts
         try:
-            z = np.asarray(velocity_mm_s, dtype=np.float64).reshape(2)
-            r = np.asarray(cov, dtype=np.float64).reshape(2, 2)
+            # As Python floats at once (an element read of an array costs a tenth of a us).
+            zx, zy = np.asarray(velocity_mm_s, dtype=np.float64).reshape(2).tolist()
+            r11, r_xy, r_yx, r22 = np.asarray(cov, dtype=np.float64).reshape(4).tolist()
         except ValueError:
             counts[UpdateStatus.REJECTED_INVALID.value] += 1
             return UpdateResult(UpdateStatus.REJECTED_INVALID)
-        zx, zy = float(z[0]), float(z[1])
-        r11, r12, r22 = float(r[0, 0]), 0.5 * float(r[0, 1] + r[1, 0]), float(r[1, 1])
+        r12 = 0.5 * (r_xy + r_yx)
         # A valid covariance is finite and positive definite (sigma < 0 marks it invalid).
         valid = r11 > 0.0 and r11 * r22 - r12 * r12 > 0.0 and math.isfinite(r11 + r12 + r22)
         reason, _, _ = self._admit(t, zx + zy, 1.0 if valid else -1.0, (0.0, 0.0), counts)
         if reason is not None:
             return UpdateResult(reason)
-        self._advance(t)
-        did, d_min, d2_min, weight = _velocity_update(
-            self._m, self._p, self._mu, zx, zy, r11, r12, r22, self._par
+        mode, pi, dt = self._advance(t)
+        did, d_min, d2_min, weight = _velocity_step(
+            self._s, pi, mode, dt, zx, zy, r11, r12, r22, self._par
         )
-        status = UpdateStatus.REJECTED_GATE if did == _DID_GATE else _DID_STATUS[did]
+        status = _GATED if did == _DID_GATE else _DID_STATUS[did]
         counts[status.value] += 1
-        return UpdateResult(status, d_min, d2_min, weight)
+        return _result(status, d_min, d2_min, weight)
 
     # ------------------------------------------------------------------ heading
 
@@ -1507,8 +1795,8 @@ class Tracker:
         +- the configured initial rate sigma; equal model probabilities (a new heading says
         nothing about turning)."""
         ww = math.radians(self.config.initial_omega_sigma_deg_s) ** 2
-        self._h = np.array([[psi, omega, var, 0.0, ww], [psi, omega, var, 0.0, ww]])
-        self._hmu = np.array([0.5, 0.5])
+        self._h[:] = [[psi, omega, var, 0.0, ww], [psi, omega, var, 0.0, ww]]
+        self._hmu[:] = 0.5
 
     def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
         """The heading mixture predicted to ``t`` (>= the heading's clock): (psi, omega, Ppp,
@@ -1543,12 +1831,16 @@ class Tracker:
         reason, rx, ry = self._admit(t, a_meas, sig, ref_xy, counts)
         if reason is not None:
             return UpdateResult(reason)
-        self._advance(t)
-        d2, beta, rr = _bearing_geometry(self._m, self._p, self._mu, rx, ry, math.radians(sig) ** 2)
-        if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
+        mode, pi, dt = self._advance(t)
+        t_eff = t if t > self._t_head else self._t_head
+        did, nu, nis, weight, az_min, psi, rr = _bearing_step(
+            self._s, pi, mode, dt, rx, ry, math.radians(a_meas), math.radians(sig) ** 2,
+            self._heading_known, t_eff - self._t_head, self._par,
+        )  # fmt: skip
+        if did == _DID_UNDEFINED:  # within 1 mm of the reference: its bearing is undefined
             counts[UpdateStatus.REJECTED_INVALID.value] += 1
             return UpdateResult(UpdateStatus.REJECTED_INVALID)
-        return self._fuse_heading(t, _wrap(math.radians(a_meas) + beta), rr, counts)
+        return self._fused_heading(t_eff, did, nu, nis, weight, az_min, psi, rr, counts)
 
     def update_heading(self, t_s: float, heading_deg: float, sigma_deg: float) -> UpdateResult:
         """Fuse a measured heading ``heading_deg`` (deg, room frame, CCW) with 1-sigma
@@ -1563,33 +1855,45 @@ class Tracker:
         reason, _, _ = self._admit(t, psi, sig, (0.0, 0.0), counts)
         if reason is not None:
             return UpdateResult(reason)
-        self._advance(t)
-        return self._fuse_heading(t, _wrap(math.radians(psi)), math.radians(sig) ** 2, counts)
+        mode, pi, dt = self._advance(t)
+        t_eff = t if t > self._t_head else self._t_head
+        psi_meas = _wrap(math.radians(psi))
+        rr = math.radians(sig) ** 2
+        did, nu, nis, weight, az_min = _heading_step(
+            self._s, pi, mode, dt, self._heading_known, t_eff - self._t_head, psi_meas, rr,
+            self._par,
+        )  # fmt: skip
+        return self._fused_heading(t_eff, did, nu, nis, weight, az_min, psi_meas, rr, counts)
 
-    def _fuse_heading(
-        self, t: float, psi_meas: float, rr: float, counts: dict[str, int]
+    def _fused_heading(  # noqa: PLR0917 - a step kernel's result, passed on
+        self,
+        t_eff: float,
+        did: int,
+        nu: float,
+        nis: float,
+        weight: float,
+        az_min: float,
+        psi_meas: float,
+        rr: float,
+        counts: dict[str, int],
     ) -> UpdateResult:
-        """The heading IMM's update with a heading measurement ``psi_meas`` (rad) of
-        variance ``rr`` (rad^2) at ``t``: a reference's bearing plus its direction, or the
-        walls' heading."""
-        t_eff = max(t, self._t_head)
-        if not self._heading_known:
+        """The bookkeeping after the heading IMM's update (:func:`_fuse_heading_state`'s
+        result) with a heading measurement ``psi_meas`` (rad) of variance ``rr`` (rad^2):
+        a reference's bearing plus its direction, or the walls' heading; ``t_eff`` the
+        heading clock's new time. The first heading (``_DID_SET``) sets it."""
+        if did == _DID_SET:
             self._set_heading(psi_meas, rr)
             self._t_head = t_eff
             self._heading_known = True
-            counts[UpdateStatus.ACCEPTED.value] += 1
-            return UpdateResult(UpdateStatus.ACCEPTED, 0.0, 0.0, 1.0)
-        did, nu, nis, weight, az_min = _heading_update(
-            self._h, self._hmu, t_eff - self._t_head, psi_meas, rr, self._par
-        )
+            counts[_ACCEPTED] += 1
+            return _result(UpdateStatus.ACCEPTED, 0.0, 0.0, 1.0)
         self._t_head = t_eff
         innov_deg = math.degrees(nu)
         if did == _DID_GATE:
             counts[_REJECTED_GATE] += 1
             self._bad_bearings += 1
-            return UpdateResult(UpdateStatus.REJECTED_GATE, innov_deg, nis, 0.0)
-        status = _DID_STATUS[did]
-        counts[status.value] += 1
+            return _result(_GATED, innov_deg, nis, 0.0)
+        counts[_DID_VALUE[did]] += 1
         self._bearing_nis_sum += nis
         self._bearing_nis_n += 1
         self._bearing_nis_ema += self._nis_alpha * (nis - self._bearing_nis_ema)
@@ -1597,9 +1901,19 @@ class Tracker:
             self._bad_bearings += 1
         else:
             self._bad_bearings = 0
-        return UpdateResult(status, innov_deg, nis, weight)
+        return _result(_DID_STATUS[did], innov_deg, nis, weight)
 
     # ------------------------------------------------------------------ output
+
+    def _check_predict(self, t: float, what: str) -> None:
+        """Raise unless the tracker is initialised and ``t`` (s) finite and not before the
+        filter time (beyond the tolerance)."""
+        if not self._initialised:
+            raise EstimationError(f"{what}: the tracker is not initialised")
+        if not math.isfinite(t):
+            raise EstimationError(f"{what}: t_s must be finite")
+        if t < self._t - self._ooo_tol:
+            raise EstimationError(f"{what}: t_s {t:.6f} is before the filter time {self._t:.6f}")
 
     def predict(self, t_s: float) -> PoseEstimate:
         """The combined estimate predicted to ``t_s`` (s); does not change the filter.
@@ -1610,36 +1924,51 @@ class Tracker:
         if not self._initialised:
             raise EstimationError("predict: the tracker is not initialised")
         t = float(t_s)
-        if not math.isfinite(t):
-            raise EstimationError("predict: t_s must be finite")
-        if t < self._t - self._ooo_tol:
-            raise EstimationError(f"predict: t_s {t:.6f} is before the filter time {self._t:.6f}")
+        t_f = self._t
+        if not (t >= t_f - self._ooo_tol and t - t_f < math.inf):  # NaN and inf fail too
+            self._check_predict(t, "predict")  # raises
+        out = np.empty(_N_POSE)
+        _pose_into(self._s, t, t_f, self._heading_known, self._t_head, self._par, out)
+        v = out.tolist()
         known = self._heading_known
-        out, sigma = _pose(
-            self._m, self._p, self._mu, max(t - self._t, 0.0),
-            known, self._h, self._hmu, max(t - self._t_head, 0.0), self._par,
-        )  # fmt: skip
-        heading_deg: float | None = None
-        heading_sigma: float | None = None
-        omega: float | None = None
-        if known:
-            psi, om, pp = out[12:15].tolist()
-            heading_deg = math.degrees(psi) % 360.0
-            heading_sigma = math.degrees(math.sqrt(max(pp, 0.0)))
-            omega = math.degrees(om)
-        out.flags.writeable = False  # the views below share it; a PoseEstimate is a value
-        return PoseEstimate(
-            t_s=max(t, self._t),
-            xy=out[0:2],
-            cov=out[2:6].reshape(2, 2),
-            sigma_mm=sigma,
-            velocity_mm_s=out[6:8],
-            velocity_cov=out[8:12].reshape(2, 2),
-            heading_deg=heading_deg,
-            heading_sigma_deg=heading_sigma,
-            omega_deg_s=omega,
-            mode_probabilities=tuple(self._mu.tolist()),
-        )
+        out.setflags(write=False)  # the views below share it; a PoseEstimate is a value
+        blocks = out[:12].reshape(6, 2)  # xy, the cov's rows, velocity, its cov's rows
+        est = _new_object(PoseEstimate)
+        # The frozen dataclass's fields set at once (its generated __init__ sets them one by
+        # one through object.__setattr__: 1.5 us of a ~3 us predict).
+        _set_attribute(est, "__dict__", {
+            "t_s": v[16],
+            "xy": blocks[0],
+            "cov": blocks[1:3],
+            "sigma_mm": v[15],
+            "velocity_mm_s": blocks[3],
+            "velocity_cov": blocks[4:6],
+            "heading_deg": v[12] if known else None,
+            "heading_sigma_deg": v[13] if known else None,
+            "omega_deg_s": v[14] if known else None,
+            "mode_probabilities": tuple(v[17:21]),
+        })  # fmt: skip
+        return est
+
+    def predict_many(self, times_s: npt.ArrayLike) -> PosePredictions:
+        """:meth:`predict` at each of ``times_s`` (n,) (s, each within :meth:`predict`'s
+        bounds), in one kernel call and as arrays: row ``i`` of every field is what
+        ``predict(times_s[i])`` gives (``heading_*`` and ``omega_deg_s`` NaN while
+        ``heading_known`` is False). Does not change the filter. For the engine's search
+        priors: one per reference, at the instant the beam passes it."""
+        if not self._initialised:
+            raise EstimationError("predict_many: the tracker is not initialised")
+        ts = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        t_f = self._t
+        for t in ts.tolist():
+            if not (t >= t_f - self._ooo_tol and t - t_f < math.inf):  # NaN and inf fail too
+                self._check_predict(t, "predict_many")  # raises
+        n = ts.shape[0]
+        known = self._heading_known
+        out = np.empty(n * _N_POSE)
+        _poses_into(self._s, ts, t_f, known, self._t_head, self._par, out)
+        out.setflags(write=False)  # the fields' views share it
+        return PosePredictions(out.reshape(n, _N_POSE), known, tuple(self._s[_S_MU:_S_H].tolist()))
 
     def predict_model(self, t_s: float, model: int) -> tuple[F64, F64]:
         """One model's (``MODEL_NAMES`` index) mean (4,) ``[x, y, vx, vy]`` and covariance
@@ -1650,7 +1979,9 @@ class Tracker:
             raise EstimationError("predict_model: the tracker is not initialised")
         if not 0 <= model < _N_MODELS:
             raise EstimationError(f"predict_model: model must be 0..{_N_MODELS - 1}, got {model}")
-        m, p = self._m[model].copy(), self._p[model].copy()
+        s = self._s
+        m = s[_S_M + 4 * model : _S_M + 4 * model + 4].copy()
+        p = s[_S_P + 10 * model : _S_P + 10 * model + 10].copy()
         dt = float(t_s) - self._t
         if dt > 0.0:
             _predict_model(m, p, model, dt, self._par)
@@ -1721,7 +2052,7 @@ class Tracker:
                 raise EstimationError(f"tracker state: covariances must be {_N_MODELS} x 10")
             if len(mu) != _N_MODELS:
                 raise EstimationError(f"tracker state: {_N_MODELS} mode probabilities expected")
-            tr._m, tr._p, tr._mu = np.array(models), np.array(covs), np.array(mu)
+            tr._m[:], tr._p[:], tr._mu[:] = models, covs, mu
             hd = d["heading"]
             tr._heading_known = bool(hd["known"])
             tr._t_head = float(hd["t"])
@@ -1729,7 +2060,7 @@ class Tracker:
             hmu = [float(v) for v in hd["mode_probabilities"]]
             if len(hms) != 2 or any(len(h) != 5 for h in hms) or len(hmu) != 2:
                 raise EstimationError("tracker state: heading needs 2 models of 5 and 2 weights")
-            tr._h, tr._hmu = np.array(hms), np.array(hmu)
+            tr._h[:], tr._hmu[:] = hms, hmu
             st = d["stats"]
             for src, dst in (
                 (st["range_counts"], tr._range_counts),
