@@ -7,11 +7,13 @@ in the paper's room (references A, B, C plus a 4th on the left wall), with range
 bearings at the times the beam of a 6 Hz X2 crosses each reference, then times
 
 * ``update_range`` alone, ``update_bearing`` alone, ``update_velocity`` alone, ``predict``
-  alone (us per call),
+  alone (us per call), ``predict_many`` at n instants (us per call),
 * one revolution = n range + n bearing updates + 1 predict (us per revolution),
 * an engine's revolution: n range + n bearing updates, the walls' velocity and heading,
-  one ``predict_model`` and 7 ``predict`` (what ``PositioningEngine`` calls while
-  tracking a walker; us per revolution),
+  one ``predict_model``, one ``predict_many`` at the n beam-pass instants and 3
+  ``predict`` (what ``PositioningEngine._track`` calls while tracking a walker; us per
+  revolution), and the same with a ``predict`` per instant instead of ``predict_many``
+  (7 ``predict``: the engine before ``predict_many``),
 * ``solve_position`` (weighted Gauss-Newton, n references) and ``linear_trilateration_batch``
   per fix, for comparison.
 
@@ -127,6 +129,13 @@ def main() -> None:
         for k in range(n_rev):
             tr_pred.predict(t_end + 0.001 * (k % 100))
 
+    spread = np.arange(len(REFS)) * 0.04  # the references' beam-pass instants, s apart
+    instants = [tr_pred.time_s + 0.001 * (k % 100) + spread for k in range(n_rev)]
+
+    def predict_manys() -> None:
+        for ts in instants:
+            tr_pred.predict_many(ts)
+
     def full() -> None:
         tr = fresh()
         for k, rev in enumerate(revs):
@@ -135,7 +144,26 @@ def main() -> None:
                 tr.update_bearing(t, refs[i], a, 0.25)
             tr.predict((k + 1) / REV_HZ)
 
+    # The beam-pass instants of each revolution's references (the engine's beam_pass_times).
+    t_pass = [np.array([o[0] for o in rev]) for rev in revs]
+
     def engine() -> None:
+        tr = fresh()
+        r = np.eye(2) * 900.0
+        for k, rev in enumerate(revs):
+            t_end = (k + 1) / REV_HZ
+            tr.predict(max(rev[0][0], tr.time_s))
+            tr.predict_many(np.maximum(t_pass[k], tr.time_s))
+            for t, i, rg, s, a in rev:
+                tr.update_range(t, refs[i], rg, s)
+                tr.update_bearing(t, refs[i], a, 0.25)
+            tr.predict(t_end)
+            tr.update_velocity(t_end, velocity(k), r)
+            tr.update_heading(t_end, HEADING_DEG, 0.5)
+            tr.predict_model(t_end, 2)
+            tr.predict(t_end)
+
+    def engine_predicts() -> None:
         tr = fresh()
         r = np.eye(2) * 900.0
         for k, rev in enumerate(revs):
@@ -168,8 +196,10 @@ def main() -> None:
     t_b = best_of(rep, bearings_only) / n_obs * 1e6
     t_v = best_of(rep, velocities) / n_rev * 1e6
     t_p = best_of(rep, predicts) / n_rev * 1e6
+    t_pm = best_of(rep, predict_manys) / n_rev * 1e6
     t_f = best_of(rep, full) / n_rev * 1e6
     t_e = best_of(rep, engine) / n_rev * 1e6
+    t_e7 = best_of(rep, engine_predicts) / n_rev * 1e6
     t_gn = best_of(rep, gn) / n_gn * 1e6
     t_lin = best_of(rep, batch) / n_rev * 1e6
     per = len(REFS)
@@ -178,8 +208,13 @@ def main() -> None:
     print(f"  update_bearing        {t_b:8.2f} us/update")
     print(f"  update_velocity       {t_v:8.2f} us/update")
     print(f"  predict               {t_p:8.2f} us/call")
+    print(f"  predict_many ({per} instants) {t_pm:8.2f} us/call")
     print(f"  revolution ({per} range + {per} bearing + predict) {t_f:8.2f} us/revolution")
-    print(f"  engine's revolution (+ velocity, heading, 7 predict) {t_e:8.2f} us/revolution")
+    print(
+        f"  engine's revolution (+ velocity, heading, predict_many, 3 predict) {t_e:8.2f} "
+        "us/revolution"
+    )
+    print(f"  engine's revolution (+ velocity, heading, 7 predict) {t_e7:8.2f} us/revolution")
     print(f"solve_position (weighted GN, {per} refs)   {t_gn:8.2f} us/fix")
     print(f"linear_trilateration_batch              {t_lin:8.3f} us/fix")
 

@@ -884,18 +884,21 @@ class PositioningEngine:
         # The instant the beam passes each reference, from the returns only.
         t_pass = beam_pass_times(rev.angle_deg, rev.t_s, rev.distance_mm, a_pred)
         priors: list[PosePrior] = []
+        # The predictions at every reference's instant in one call (a predict each cost more).
+        pred = tr.predict_many(np.maximum(t_pass, tr.time_s))
+        xy_p, sigma_p = pred.xy.tolist(), pred.sigma_mm.tolist()
+        heading_p, heading_sigma_p = pred.heading_deg.tolist(), pred.heading_sigma_deg.tolist()
         for i in range(len(self._ids)):
-            e = tr.predict(max(float(t_pass[i]), tr.time_s))
-            h = e.heading_deg if e.heading_deg is not None else heading0
-            sig_h = e.heading_sigma_deg if e.heading_sigma_deg is not None else 5.0
+            h = heading_p[i] if pred.heading_known else heading0
+            sig_h = heading_sigma_p[i] if pred.heading_known else 5.0
             # The windows follow the tracker, capped: the template absorbs a heading error
             # inside the window, and a target missed after a fast turn or an abrupt start is
             # searched again wider (below) instead of every search being wide.
             prior = PosePrior(
-                float(e.xy[0]),
-                float(e.xy[1]),
+                xy_p[i][0],
+                xy_p[i][1],
                 h,
-                min(e.sigma_mm, cfg.window_sigma_xy_cap_mm) + cfg.motion_margin_mm,
+                min(sigma_p[i], cfg.window_sigma_xy_cap_mm) + cfg.motion_margin_mm,
                 min(sig_h, cfg.window_sigma_heading_cap_deg),
             )
             priors.append(prior)

@@ -1430,13 +1430,15 @@ def _transition_matrix(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
 
 @functools.lru_cache(maxsize=4096)
 def _transition_flat(rates: tuple[tuple[float, ...], ...], dt_ms: int) -> F64:
-    """:func:`_transition_matrix` as the (16,) view :func:`_advance_state` takes."""
-    return _transition_matrix(rates, dt_ms).reshape(_N_MODELS * _N_MODELS)
+    """:func:`_transition_matrix` as the (16,) array :func:`_advance_state` takes. Writable
+    (numba's dispatcher types a read-only argument ~0.4 us slower) but never written: shared
+    like the matrix."""
+    return _transition_matrix(rates, dt_ms).reshape(_N_MODELS * _N_MODELS).copy()
 
 
 _NO_MIX_FLAT = np.eye(_N_MODELS).reshape(_N_MODELS * _N_MODELS)
-"""The transition matrix argument of an advance without mixing (not read)."""
-_NO_MIX_FLAT.flags.writeable = False
+"""The transition matrix argument of an advance without mixing (not read; writable for the
+same reason)."""
 
 
 _COV4_INDEX = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
@@ -1465,7 +1467,9 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config if config is not None else TrackerConfig()
         cfg = self.config
-        self._par = _params(cfg)
+        # A writable copy: numba's dispatcher types a read-only array argument ~0.4 us slower
+        # than a writable one (off its fast path), on every kernel call.
+        self._par = _params(cfg).copy()
         self._v_var = cfg.stationary_velocity_sigma_mm_s**2
         self._rates = tuple(tuple(float(v) for v in row) for row in cfg.mode_switch_rates_hz)
         # Hot-path copies of the configuration (attribute chains cost at 40 updates/s/node).
