@@ -9,8 +9,10 @@ time: the estimate predicted to the end of each revolution against the truth at 
 
 from __future__ import annotations
 
+import copy
 import json
 import math
+import pickle
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -20,17 +22,38 @@ from _naive_tracking import NaiveTracker
 from _naive_tracking import wrap as _wrap_naive
 
 from lidar_ips.core.tracking import (
+    _DID_SET,
+    _DID_UNDEFINED,
+    _N_POSE,
+    _N_STATE,
+    _S_H,
+    _S_HMU,
+    _S_M,
+    _S_MU,
+    _S_P,
     MODEL_NAMES,
     PoseEstimate,
     Tracker,
     TrackerConfig,
     UpdateStatus,
+    _advance_models,
+    _bearing_geometry,
+    _bearing_step,
+    _heading_step,
+    _heading_update,
     _moment_match,
+    _pose,
+    _pose_into,
     _predict_cv,
     _range_innovation,
+    _range_step,
+    _range_update,
     _scalar_apply,
     _velocity_apply,
     _velocity_innovation,
+    _velocity_step,
+    _velocity_update,
+    _wrap,
 )
 from lidar_ips.core.trilateration import (
     crlb_cov,
@@ -1021,3 +1044,176 @@ def test_kernels_equal_the_naive_filter_step_by_step() -> None:
     assert seen["range"] == {"accepted", "inflated", "rejected_gate"}
     assert seen["bearing"] >= {"accepted", "inflated", "rejected_gate"}
     assert seen["velocity"] >= {"accepted", "rejected_gate"}
+
+
+# --------------------------------------------------------------------------- fused calls
+
+
+def _walked(heading: bool) -> Tracker:
+    """A tracker two seconds into a start and turn with 5 % corrupted ranges: bearings (and
+    a heading) only when ``heading``, a velocity at the end."""
+    rng = np.random.default_rng(7)
+    obs = corrupt(observe(_start_walk_turn, 2.0, rng), rng, 0.05)
+    tr = Tracker()
+    xy0, cov0 = first_fix(obs)
+    t0 = 1.0 / REV_HZ
+    tr.initialise(t0, xy0, cov0 + np.eye(2) * 100.0, 40.0 if heading else None, 3.0)
+    for o in obs:
+        if o.t > t0:
+            tr.update_range(o.t, REFS[o.ref], o.range_mm, o.sigma_mm)
+            if heading:
+                tr.update_bearing(o.t, REFS[o.ref], o.x2_angle_deg, SIGMA_DEG)
+    tr.update_velocity(tr.time_s, [1000.0, 200.0], np.eye(2) * 900.0)
+    return tr
+
+
+def _views(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(m, p, mu, h, hmu)`` of a flat state (tracking's ``_S_*`` layout), as numpy views."""
+    return (
+        s[_S_M:_S_P].reshape(4, 4),
+        s[_S_P:_S_MU].reshape(4, 10),
+        s[_S_MU:_S_H],
+        s[_S_H:_S_HMU].reshape(2, 5),
+        s[_S_HMU:_N_STATE],
+    )
+
+
+@pytest.mark.kernel
+@pytest.mark.parametrize("heading", [True, False])
+def test_predict_many_rows_are_predict(heading: bool) -> None:
+    """Row i of predict_many(times) is predict(times[i]), exactly, and the filter is left
+    unchanged (an instant within the tolerance before the filter time included)."""
+    tr = _walked(heading)
+    state = json.dumps(tr.to_state())
+    t = tr.time_s
+    times = np.array([t - 0.0005, t, t + 0.01, t + 0.05, t + 0.3])
+    many = tr.predict_many(times)
+    assert len(many) == times.size
+    assert many.heading_known is heading
+    assert not many.xy.flags.writeable
+    for i, ti in enumerate(times.tolist()):
+        e = tr.predict(ti)
+        assert float(many.t_s[i]) == e.t_s
+        np.testing.assert_array_equal(many.xy[i], e.xy)
+        np.testing.assert_array_equal(many.cov[i], e.cov)
+        assert float(many.sigma_mm[i]) == e.sigma_mm
+        np.testing.assert_array_equal(many.velocity_mm_s[i], e.velocity_mm_s)
+        np.testing.assert_array_equal(many.velocity_cov[i], e.velocity_cov)
+        assert many.mode_probabilities == e.mode_probabilities
+        if heading:
+            assert (e.heading_deg, e.heading_sigma_deg, e.omega_deg_s) == (
+                float(many.heading_deg[i]),
+                float(many.heading_sigma_deg[i]),
+                float(many.omega_deg_s[i]),
+            )
+        else:
+            assert e.heading_deg is None and e.heading_sigma_deg is None and e.omega_deg_s is None
+            assert np.isnan(many.heading_deg[i]) and np.isnan(many.omega_deg_s[i])
+    assert json.dumps(tr.to_state()) == state
+    assert len(tr.predict_many([])) == 0
+    with pytest.raises(EstimationError, match="before the filter time"):
+        tr.predict_many([t + 0.1, t - 0.01])
+    with pytest.raises(EstimationError, match="finite"):
+        tr.predict_many([t, math.nan])
+    with pytest.raises(EstimationError, match="not initialised"):
+        Tracker().predict_many([0.0])
+
+
+@pytest.mark.kernel
+def test_pose_into_is_pose_with_predicts_conversions() -> None:
+    """The compiled row of _pose_into: _pose's blocks, and the heading converted exactly as
+    Python's math.degrees, % 360 and sqrt(max(., 0)) convert it."""
+    tr = _walked(True)
+    rng = np.random.default_rng(3)
+    m, p, mu, h, hmu = _views(tr._s)
+    for _ in range(20):
+        dt, dt_h = float(rng.uniform(0.0, 0.5)), float(rng.uniform(0.0, 0.5))
+        t_f = 10.0
+        t, t_h = t_f + dt, t_f + dt - dt_h
+        out = np.empty(_N_POSE)
+        _pose_into(tr._s, t, t_f, True, t_h, tr._par, out)
+        o, sigma = _pose(m, p, mu, t - t_f, True, h, hmu, t - t_h, tr._par)
+        psi, om, pp = (float(v) for v in o[12:15])
+        np.testing.assert_array_equal(out[:12], o[:12])
+        assert out[12:].tolist() == [
+            math.degrees(psi) % 360.0,
+            math.degrees(math.sqrt(max(pp, 0.0))),
+            math.degrees(om),
+            sigma,
+            t,
+            *mu.tolist(),
+        ]
+
+
+@pytest.mark.kernel
+def test_step_kernels_are_advance_then_update() -> None:
+    """Each fused step kernel leaves the state and returns exactly what the kernels it
+    fuses do one after the other: no advance, a prediction, a mixing and prediction."""
+    tr = _walked(True)
+    par = tr._par
+    pi = np.array(tr._transition(0.17))
+    rng = np.random.default_rng(11)
+    for mode in (0, 1, 2):
+        for _ in range(4):
+            dt = 0.0 if mode == 0 else float(rng.uniform(0.001, 0.1))
+            dt_h = float(rng.uniform(0.0, 0.1))
+            adv = tr._s.copy()  # the state advanced by the separate kernel
+            m, p, mu, _, _ = _views(adv)
+            if mode:
+                _advance_models(m, p, mu, pi, mode == 2, dt, par)
+            pi_flat = pi.reshape(16)
+            # A range (with an outlier now and then), a velocity, a heading, a bearing.
+            rx, ry = (float(v) for v in REFS[int(rng.integers(3))])
+            r = math.hypot(m[1, 0] - rx, m[1, 1] - ry) + float(rng.choice([0.0, 5.0, 300.0]))
+            args = (rx, ry, r, 64.0, par)
+            ref, s = adv.copy(), tr._s.copy()
+            m_r, p_r, mu_r, h_r, hmu_r = _views(ref)
+            want_r = _range_update(m_r, p_r, mu_r, *args)
+            assert _range_step(s, pi_flat, mode, dt, *args) == want_r
+            np.testing.assert_array_equal(s, ref)
+            vel = (float(rng.normal(0.0, 800.0)), float(rng.normal(0.0, 800.0)), 900.0, 50.0, 400.0)
+            ref, s = adv.copy(), tr._s.copy()
+            m_r, p_r, mu_r, h_r, hmu_r = _views(ref)
+            want_v = _velocity_update(m_r, p_r, mu_r, *vel, par)
+            assert _velocity_step(s, pi_flat, mode, dt, *vel, par) == want_v
+            np.testing.assert_array_equal(s, ref)
+            psi, rr = _wrap(float(rng.uniform(-4.0, 4.0))), 1e-4
+            ref, s = adv.copy(), tr._s.copy()
+            m_r, p_r, mu_r, h_r, hmu_r = _views(ref)
+            want_h = _heading_update(h_r, hmu_r, dt_h, psi, rr, par)
+            assert _heading_step(s, pi_flat, mode, dt, True, dt_h, psi, rr, par) == want_h
+            np.testing.assert_array_equal(s, ref)
+            s = tr._s.copy()  # the heading unknown: only advanced, the caller sets it
+            assert _heading_step(s, pi_flat, mode, dt, False, dt_h, psi, rr, par)[0] == _DID_SET
+            np.testing.assert_array_equal(s, adv)
+            a, var_a = float(rng.uniform(0.0, 6.0)), math.radians(0.3) ** 2
+            ref, s = adv.copy(), tr._s.copy()
+            m_r, p_r, mu_r, h_r, hmu_r = _views(ref)
+            _, beta, rr_b = _bearing_geometry(m_r, p_r, mu_r, rx, ry, var_a)
+            psi_b = _wrap(a + beta)
+            want_b = (*_heading_update(h_r, hmu_r, dt_h, psi_b, rr_b, par), psi_b, rr_b)
+            assert _bearing_step(s, pi_flat, mode, dt, rx, ry, a, var_a, True, dt_h, par) == want_b
+            np.testing.assert_array_equal(s, ref)
+            # On top of the reference: undefined, nothing fused (the advance stays).
+            x, y = float(mu @ m[:, 0]), float(mu @ m[:, 1])
+            s = tr._s.copy()
+            got = _bearing_step(s, pi_flat, mode, dt, x, y, a, var_a, True, dt_h, par)
+            assert got[0] == _DID_UNDEFINED
+            np.testing.assert_array_equal(s, adv)
+
+
+def test_a_copied_or_pickled_tracker_is_independent_and_equal() -> None:
+    """The state is one buffer (its views are made on access): a deep copy or a pickle
+    carries it whole, shares nothing with the original, and goes on exactly alike; the JSON
+    state round trip is byte-identical."""
+    tr = _walked(True)
+    state = json.dumps(tr.to_state())
+    assert json.dumps(Tracker.from_state(json.loads(state)).to_state()) == state
+    for twin in (copy.deepcopy(tr), pickle.loads(pickle.dumps(tr))):
+        assert json.dumps(twin.to_state()) == state
+        t = tr.time_s + 0.05
+        a = twin.update_range(t, REFS[0], 2500.0, 8.0)
+        assert json.dumps(tr.to_state()) == state  # the original untouched
+        assert tr.update_range(t, REFS[0], 2500.0, 8.0) == a
+        assert json.dumps(twin.to_state()) == json.dumps(tr.to_state())
+        tr = Tracker.from_state(json.loads(state))
