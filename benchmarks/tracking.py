@@ -11,9 +11,10 @@ bearings at the times the beam of a 6 Hz X2 crosses each reference, then times
 * one revolution = n range + n bearing updates + 1 predict (us per revolution),
 * an engine's revolution: n range + n bearing updates, the walls' velocity and heading,
   one ``predict_model``, one ``predict_many`` at the n beam-pass instants and 3
-  ``predict`` (what ``PositioningEngine._track`` calls while tracking a walker; us per
-  revolution), and the same with a ``predict`` per instant instead of ``predict_many``
-  (7 ``predict``: the engine before ``predict_many``),
+  ``predict``, each range and bearing in one ``update_range_bearing`` (what
+  ``PositioningEngine._track`` calls while tracking a walker; us per revolution), and the
+  same with separate range and bearing updates and a ``predict`` per instant instead of
+  ``predict_many`` (7 ``predict``: the engine before either),
 * ``solve_position`` (weighted Gauss-Newton, n references) and ``linear_trilateration_batch``
   per fix, for comparison.
 
@@ -113,6 +114,12 @@ def main() -> None:
             for t, i, _, _, a in rev:
                 tr.update_bearing(t, refs[i], a, 0.25)
 
+    def range_bearings() -> None:
+        tr = fresh()
+        for rev in revs:
+            for t, i, r, s, a in rev:
+                tr.update_range_bearing(t, refs[i], r, s, a, 0.25)
+
     def velocities() -> None:
         tr = fresh()
         r = np.eye(2) * 900.0
@@ -155,8 +162,7 @@ def main() -> None:
             tr.predict(max(rev[0][0], tr.time_s))
             tr.predict_many(np.maximum(t_pass[k], tr.time_s))
             for t, i, rg, s, a in rev:
-                tr.update_range(t, refs[i], rg, s)
-                tr.update_bearing(t, refs[i], a, 0.25)
+                tr.update_range_bearing(t, refs[i], rg, s, a, 0.25)
             tr.predict(t_end)
             tr.update_velocity(t_end, velocity(k), r)
             tr.update_heading(t_end, HEADING_DEG, 0.5)
@@ -194,6 +200,7 @@ def main() -> None:
     rep = args.repeat
     t_r = best_of(rep, ranges_only) / n_obs * 1e6
     t_b = best_of(rep, bearings_only) / n_obs * 1e6
+    t_rb = best_of(rep, range_bearings) / n_obs * 1e6
     t_v = best_of(rep, velocities) / n_rev * 1e6
     t_p = best_of(rep, predicts) / n_rev * 1e6
     t_pm = best_of(rep, predict_manys) / n_rev * 1e6
@@ -206,13 +213,14 @@ def main() -> None:
     print(f"tracker, {n_rev} revolutions x {per} references, best of {rep}")
     print(f"  update_range          {t_r:8.2f} us/update")
     print(f"  update_bearing        {t_b:8.2f} us/update")
+    print(f"  update_range_bearing  {t_rb:8.2f} us/update (a range and its bearing)")
     print(f"  update_velocity       {t_v:8.2f} us/update")
     print(f"  predict               {t_p:8.2f} us/call")
     print(f"  predict_many ({per} instants) {t_pm:8.2f} us/call")
     print(f"  revolution ({per} range + {per} bearing + predict) {t_f:8.2f} us/revolution")
     print(
-        f"  engine's revolution (+ velocity, heading, predict_many, 3 predict) {t_e:8.2f} "
-        "us/revolution"
+        f"  engine's revolution (update_range_bearing + velocity, heading, predict_many, "
+        f"3 predict) {t_e:8.2f} us/revolution"
     )
     print(f"  engine's revolution (+ velocity, heading, 7 predict) {t_e7:8.2f} us/revolution")
     print(f"solve_position (weighted GN, {per} refs)   {t_gn:8.2f} us/fix")

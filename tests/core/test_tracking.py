@@ -1217,3 +1217,49 @@ def test_a_copied_or_pickled_tracker_is_independent_and_equal() -> None:
         assert tr.update_range(t, REFS[0], 2500.0, 8.0) == a
         assert json.dumps(twin.to_state()) == json.dumps(tr.to_state())
         tr = Tracker.from_state(json.loads(state))
+
+
+@pytest.mark.kernel
+def test_update_range_bearing_is_update_range_then_update_bearing() -> None:
+    """update_range_bearing against the two calls the engine made before it, on twin
+    trackers: the same results, the same state (JSON byte for byte) after every step,
+    through gated and inflated ranges, a NIS cap, invalid and missing bearings, an
+    unknown heading set by the first bearing, and a bearing on top of its reference."""
+    rng = np.random.default_rng(17)
+    obs = corrupt(observe(_start_walk_turn, 3.0, rng), rng, 0.1)
+    t0 = 1.0 / REV_HZ
+    xy0, cov0 = first_fix(obs)
+    fused, twin = Tracker(), Tracker()
+    for tr in (fused, twin):
+        tr.initialise(t0, xy0, cov0 + np.eye(2) * 100.0, None, 3.0)
+    seen: set[tuple[str, str]] = set()
+    for j, o in enumerate(obs):
+        if o.t <= t0:
+            continue
+        # A gross bearing now and then, and a few degrees off (inflated) now and then.
+        off = (25.0 if j % 13 == 4 else 0.0) + (1.5 if j % 7 == 3 else 0.0)
+        angle: float | None = o.x2_angle_deg + off
+        sig_a = SIGMA_DEG if j % 11 != 7 else -1.0  # now and then an invalid bearing
+        if j % 9 == 2:
+            angle = None
+        max_nis = 4.0 if j % 2 else math.inf
+        ref_xy = REFS[o.ref]
+        if j == 40:  # on top of the reference: the bearing is undefined
+            ref_xy = fused.predict(o.t).xy.copy()
+        got = fused.update_range_bearing(o.t, ref_xy, o.range_mm, o.sigma_mm, angle, sig_a, max_nis)
+        want_r = twin.update_range(o.t, ref_xy, o.range_mm, o.sigma_mm)
+        want_b = None
+        if angle is not None and want_r.accepted and not want_r.nis > max_nis:
+            want_b = twin.update_bearing(o.t, ref_xy, angle, sig_a)
+        assert got == (want_r, want_b)
+        assert json.dumps(fused.to_state()) == json.dumps(twin.to_state())
+        seen.add((want_r.status.value, "-" if want_b is None else want_b.status.value))
+    assert fused.update_range_bearing(t0, REFS[0], 2000.0, 8.0, 10.0, 0.3)[1] is None  # too old
+    assert {r for r, _ in seen} == {"accepted", "inflated", "rejected_gate"}
+    assert {b for _, b in seen} >= {
+        "-",
+        "accepted",
+        "inflated",
+        "rejected_gate",
+        "rejected_invalid",
+    }

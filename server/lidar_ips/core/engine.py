@@ -962,21 +962,17 @@ class PositioningEngine:
             # (the prior of this reference's search; the residual field varies over metres).
             p_o = priors[o.ref_index]
             rng = self._correct(o, np.array([p_o.x_mm, p_o.y_mm]))
-            res = tr.update_range(o.t_s, ref[o.ref_index], rng, self._fusion_sigma(o))
+            # The range, then its bearing when the range was accepted and consistent with it.
+            with_bearing = o.sigma_angle_deg <= cfg.bearing_sigma_max_deg and k != skip_bearing
+            res, _ = tr.update_range_bearing(
+                o.t_s, ref[o.ref_index], rng, self._fusion_sigma(o),
+                o.x2_angle_deg if with_bearing else None,
+                o.sigma_angle_deg * cfg.bearing_sigma_scale,
+                max_range_nis=cfg.bearing_range_nis_max,
+            )  # fmt: skip
             if res.accepted:
                 used.append(o)
                 innovations.append(res.innovation)
-                if (
-                    o.sigma_angle_deg <= cfg.bearing_sigma_max_deg
-                    and not res.nis > cfg.bearing_range_nis_max
-                    and k != skip_bearing
-                ):
-                    tr.update_bearing(
-                        o.t_s,
-                        ref[o.ref_index],
-                        o.x2_angle_deg,
-                        o.sigma_angle_deg * cfg.bearing_sigma_scale,
-                    )
             else:
                 statuses = [
                     s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)

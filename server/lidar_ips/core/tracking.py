@@ -1316,6 +1316,34 @@ def _heading_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba
 
 
 @kernel
+def _bearing_fuse(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64,
+    rx: float,
+    ry: float,
+    a_rad: float,
+    var_a: float,
+    known: bool,
+    dt_head: float,
+    par: F64,
+) -> tuple[int, float, float, float, float, float, float]:
+    """The X2 angle ``a_rad`` (rad, clockwise, sensor frame; variance ``var_a`` rad^2) of
+    the reference at ``(rx, ry)`` (mm, room frame) as the heading ``psi = wrap(a + beta)``
+    of variance ``R`` (:func:`_bearing_geometry`: the reference's room bearing ``beta``
+    from the mixture's position, whose uncertainty ``R`` includes), fused by
+    :func:`_fuse_heading_state`; the flat state ``s`` (72,) in place.
+
+    Returns ``(did, innovation, nis, weight, az_min, psi, R)``; ``did`` is
+    ``_DID_UNDEFINED`` (nothing fused) within 1 mm of the reference."""
+    m, p, mu, _, _ = _state_views(s)
+    d2, beta, rr = _bearing_geometry(m, p, mu, rx, ry, var_a)
+    if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
+        return _DID_UNDEFINED, math.nan, math.nan, 0.0, math.nan, math.nan, math.nan
+    psi = _wrap(a_rad + beta)
+    did, nu, nis, weight, az_min = _fuse_heading_state(s, known, dt_head, psi, rr, par)
+    return did, nu, nis, weight, az_min, psi, rr
+
+
+@kernel
 def _bearing_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     s: F64,
     pi: F64,
@@ -1329,22 +1357,44 @@ def _bearing_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba
     dt_head: float,
     par: F64,
 ) -> tuple[int, float, float, float, float, float, float]:
-    """:func:`_advance_state`, then the X2 angle ``a_rad`` (rad, clockwise, sensor frame;
-    variance ``var_a`` rad^2) of the reference at ``(rx, ry)`` (mm, room frame) as the
-    heading ``psi = wrap(a + beta)`` of variance ``R`` (:func:`_bearing_geometry`: the
-    reference's room bearing ``beta`` from the mixture's position, whose uncertainty ``R``
-    includes) fused by :func:`_fuse_heading_state`; the flat state ``s`` (72,) in place.
-
-    Returns ``(did, innovation, nis, weight, az_min, psi, R)``; ``did`` is
-    ``_DID_UNDEFINED`` (nothing fused) within 1 mm of the reference."""
+    """:func:`_advance_state` then :func:`_bearing_fuse` of the flat state ``s`` (72,) in
+    place, in one call (its result)."""
     _advance_state(s, pi, mode, dt, par)
-    m, p, mu, _, _ = _state_views(s)
-    d2, beta, rr = _bearing_geometry(m, p, mu, rx, ry, var_a)
-    if d2 < 1.0:  # within 1 mm of the reference: its bearing is undefined
-        return _DID_UNDEFINED, math.nan, math.nan, 0.0, math.nan, math.nan, math.nan
-    psi = _wrap(a_rad + beta)
-    did, nu, nis, weight, az_min = _fuse_heading_state(s, known, dt_head, psi, rr, par)
-    return did, nu, nis, weight, az_min, psi, rr
+    return _bearing_fuse(s, rx, ry, a_rad, var_a, known, dt_head, par)
+
+
+@kernel
+def _range_bearing_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    s: F64,
+    pi: F64,
+    mode: int,
+    dt: float,
+    rx: float,
+    ry: float,
+    r: float,
+    rr: float,
+    bearing: bool,
+    a_rad: float,
+    var_a: float,
+    known: bool,
+    dt_head: float,
+    max_nis: float,
+    par: F64,
+) -> tuple[int, float, float, float, float, int, float, float, float, float, float, float]:
+    """:func:`_range_step`, then, when ``bearing`` and the range was fused with a NIS not
+    above ``max_nis``, :func:`_bearing_fuse` of the same reference's X2 angle at the same
+    instant (no advance: the range's brought the models there): the flat state ``s``
+    (72,) in place, in one call. Returns the range's ``(did, innovation, nis, weight,
+    zmin)``, then the bearing's ``(did, innovation, nis, weight, az_min, psi, R)`` with
+    ``did = -1`` when it was not fused."""
+    did, innov, nis, weight, zmin = _range_step(s, pi, mode, dt, rx, ry, r, rr, par)
+    if bearing and did != _DID_GATE and not nis > max_nis:
+        b_did, nu, b_nis, b_weight, az_min, psi, rr_b = _bearing_fuse(
+            s, rx, ry, a_rad, var_a, known, dt_head, par
+        )
+        return did, innov, nis, weight, zmin, b_did, nu, b_nis, b_weight, az_min, psi, rr_b
+    nan = math.nan
+    return did, innov, nis, weight, zmin, -1, nan, nan, 0.0, nan, nan, nan
 
 
 @kernel
@@ -1742,6 +1792,13 @@ class Tracker:
         did, innov, nis, weight, zmin = _range_step(
             self._s, pi, mode, dt, rx, ry, r, sig * sig, self._par
         )
+        return self._ranged(did, innov, nis, weight, zmin)
+
+    def _ranged(
+        self, did: int, innov: float, nis: float, weight: float, zmin: float
+    ) -> UpdateResult:
+        """The bookkeeping after a range's update kernel (:func:`_range_update`'s result)."""
+        counts = self._range_counts
         if did == _DID_GATE:
             counts[_REJECTED_GATE] += 1
             self._bad_ranges += 1
@@ -1755,6 +1812,51 @@ class Tracker:
         else:
             self._bad_ranges = 0
         return _result(_DID_STATUS[did], innov, nis, weight)
+
+    def update_range_bearing(  # noqa: PLR0917 - update_range's and update_bearing's
+        self,
+        t_s: float,
+        ref_xy: npt.ArrayLike | tuple[float, float],
+        range_mm: float,
+        sigma_mm: float,
+        x2_angle_deg: float | None,
+        sigma_deg: float,
+        max_range_nis: float = math.inf,
+    ) -> tuple[UpdateResult, UpdateResult | None]:
+        """:meth:`update_range`, then, when the range was accepted with a NIS not above
+        ``max_range_nis`` and ``x2_angle_deg`` is not None, :meth:`update_bearing` of the same
+        reference at the same instant (``x2_angle_deg``, ``sigma_deg``): both results (the
+        bearing's None when it was not fused). The state and results are those of the two
+        calls; one kernel call instead of two (the engine fuses a reference's bearing right
+        after its range)."""
+        t = float(t_s)
+        r = float(range_mm)
+        sig = float(sigma_mm)
+        reason, rx, ry = self._admit(t, r, sig, ref_xy, self._range_counts)
+        if reason is not None:
+            return UpdateResult(reason), None
+        bearing = x2_angle_deg is not None
+        a_meas = float(x2_angle_deg) if x2_angle_deg is not None else math.nan
+        sig_a = float(sigma_deg)
+        # The bearing's admission as update_bearing's after an admitted range: the range leaves
+        # the filter time at t (or later within the tolerance), so only its values can fail.
+        valid = math.isfinite(t + a_meas + sig_a + rx + ry) and sig_a > 0.0
+        mode, pi, dt = self._advance(t)
+        t_eff = t if t > self._t_head else self._t_head
+        out = _range_bearing_step(
+            self._s, pi, mode, dt, rx, ry, r, sig * sig, bearing and valid,
+            math.radians(a_meas), math.radians(sig_a) ** 2, self._heading_known,
+            t_eff - self._t_head, max_range_nis, self._par,
+        )  # fmt: skip
+        did, innov, nis, weight, zmin, b_did, nu, b_nis, b_weight, az_min, psi, rr = out
+        res = self._ranged(did, innov, nis, weight, zmin)
+        if not (bearing and res.accepted and not nis > max_range_nis):
+            return res, None
+        counts = self._bearing_counts
+        if not valid or b_did == _DID_UNDEFINED:  # within 1 mm of the reference: undefined
+            counts[UpdateStatus.REJECTED_INVALID.value] += 1
+            return res, UpdateResult(UpdateStatus.REJECTED_INVALID)
+        return res, self._fused_heading(t_eff, b_did, nu, b_nis, b_weight, az_min, psi, rr, counts)
 
     def update_velocity(
         self, t_s: float, velocity_mm_s: npt.ArrayLike, cov: npt.ArrayLike
