@@ -84,11 +84,17 @@ keeps the position estimate honest and the update cheap. The price is a covarian
 ignores the (weak) position-heading correlation.
 
 Performance: the maths are compiled kernels (:mod:`lidar_ips.core._jit`; "model maths"
-below) over the state's plain float64 arrays, one kernel call per update, per IMM step
-(mixing and prediction) and per published pose: numpy's per-call overhead on 4x4 arrays
+below) over the state's plain float64 arrays: numpy's per-call overhead on 4x4 arrays
 exceeds the arithmetic, and so does the interpreter's on the same maths in Python floats
 (0.4.2; a revolution of 4 ranges, 4 bearings and a pose: 260-400 -> 50-65 us,
-``benchmarks/tracking.py``). The gate,
+``benchmarks/tracking.py``). What is left is the cost of calling them, so each update is
+one call of a step kernel (the IMM step to its time, then the update; a range and its
+bearing together in :meth:`Tracker.update_range_bearing`), each pose one call filling a
+row from which one ``tolist`` gives every field (:meth:`Tracker.predict_many`: several
+instants in one call), and the state one flat array: numba's dispatcher unboxes a 2-D
+array argument in ~0.6 us, a 1-D one in ~0.05 us, a read-only one ~0.4 us slower than a
+writable one. The engine's revolution of ``benchmarks/tracking.py`` (4 references, the
+walls' velocity and heading, its predictions): 123 -> 68 us. The gate,
 Huber inflation and mode reweighting of the range and velocity updates are one kernel
 (:func:`_robust_reweight`). ``tests/core/_naive_tracking.py`` keeps the plain-Python filter
 as the kernels' oracle.
@@ -1846,7 +1852,7 @@ class Tracker:
         out = _range_bearing_step(
             self._s, pi, mode, dt, rx, ry, r, sig * sig, bearing and valid,
             math.radians(a_meas), math.radians(sig_a) ** 2, self._heading_known,
-            t_eff - self._t_head, max_range_nis, self._par,
+            t_eff - self._t_head, float(max_range_nis), self._par,
         )  # fmt: skip
         did, innov, nis, weight, zmin, b_did, nu, b_nis, b_weight, az_min, psi, rr = out
         res = self._ranged(did, innov, nis, weight, zmin)
@@ -2207,6 +2213,8 @@ def _warm_tracker() -> None:
         tr.update_bearing(t, (0.0, 1406.0), 46.0, 0.3)
     tr.update_velocity(0.4, np.array([200.0, 0.0]), np.eye(2) * 400.0)
     tr.update_heading(0.4, 30.0, 0.5)
+    tr.update_range_bearing(0.42, (0.0, 1406.0), 2165.0, 8.0, 46.0, 0.3, 25.0)
     tr.predict(0.45)
+    tr.predict_many(np.array([0.45, 0.5]))
     tr.predict_model(0.45, 2)
     tr.heading_moments(0.45)
