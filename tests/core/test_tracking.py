@@ -39,6 +39,8 @@ from lidar_ips.core.tracking import (
     _advance_models,
     _bearing_geometry,
     _bearing_step,
+    _heading_moments_state,
+    _heading_predict,
     _heading_step,
     _heading_update,
     _moment_match,
@@ -1122,7 +1124,8 @@ def test_predict_many_rows_are_predict(heading: bool) -> None:
 @pytest.mark.kernel
 def test_pose_into_is_pose_with_predicts_conversions() -> None:
     """The compiled row of _pose_into: _pose's blocks, and the heading converted exactly as
-    Python's math.degrees, % 360 and sqrt(max(., 0)) convert it."""
+    Python's math.degrees, % 360 and sqrt(max(., 0)) convert it; the heading's moments of
+    the flat state are _heading_predict's."""
     tr = _walked(True)
     rng = np.random.default_rng(3)
     m, p, mu, h, hmu = _views(tr._s)
@@ -1143,6 +1146,8 @@ def test_pose_into_is_pose_with_predicts_conversions() -> None:
             t,
             *mu.tolist(),
         ]
+        want = tuple(_heading_predict(h, hmu, dt_h, tr._par).tolist())
+        assert _heading_moments_state(tr._s, dt_h, tr._par) == want
 
 
 @pytest.mark.kernel

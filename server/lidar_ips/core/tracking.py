@@ -1255,6 +1255,15 @@ def _poses_into(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 
 
 @kernel
+def _heading_moments_state(s: F64, dt: float, par: F64) -> tuple[float, float, float, float, float]:
+    """:func:`_heading_predict` of the flat state ``s`` (72,) by ``dt`` (s, >= 0) as floats:
+    ``(psi, omega, Ppp, Ppw, Pww)`` (rad, rad/s). The state is unchanged."""
+    _, _, _, h, hmu = _state_views(s)
+    hm = _heading_predict(h, hmu, dt, par)
+    return hm[0], hm[1], hm[2], hm[3], hm[4]
+
+
+@kernel
 def _range_step(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     s: F64, pi: F64, mode: int, dt: float, rx: float, ry: float, r: float, rr: float, par: F64
 ) -> tuple[int, float, float, float, float]:
@@ -1913,8 +1922,7 @@ class Tracker:
     def _predict_heading(self, t: float) -> tuple[float, float, float, float, float]:
         """The heading mixture predicted to ``t`` (>= the heading's clock): (psi, omega, Ppp,
         Ppw, Pww) (rad, rad/s)."""
-        h = _heading_predict(self._h, self._hmu, t - self._t_head, self._par).tolist()
-        return h[0], h[1], h[2], h[3], h[4]
+        return _heading_moments_state(self._s, t - self._t_head, self._par)
 
     def heading_moments(self, t_s: float) -> tuple[float, float, float, float, float] | None:
         """The heading mixture predicted to ``t_s`` (not before the heading's own clock), in
