@@ -39,7 +39,7 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -591,39 +591,73 @@ class PositioningEngine:
         )
 
     def _track(self, rev: Revolution) -> ExtractionSteps[PoseRecord]:
+        """One tracking revolution, stage by stage: search every reference at the pose
+        predicted for its beam's instant, drop what the revolution's other observations
+        contradict, fuse the rest in time order with the walls' velocity, then judge the
+        track (diverged, weak, contradicted by a verified fix), update the references
+        (RPUM) and publish the prediction at the revolution's end."""
+        ref = self._ref_xy()
+        priors = self._search_priors(rev, ref)
+        obs, statuses = yield from self._search(rev, priors)
+        obs, statuses, skip_bearing = self._consistent(obs, statuses, ref)
+        fused = self._fuse(rev, obs, statuses, priors, ref=ref, skip_bearing=skip_bearing)
+        verdict = yield from self._verdict(rev, fused.used)
+        if verdict is not None:
+            return verdict
+        self._update_references(fused.used)
+        tr = self._tracker
+        est = tr.predict(max(float(rev.t_s[-1]), tr.time_s))
+        self._last_fix = est.xy.copy()
+        self._last_heading = est.heading_deg
+        n = len(fused.used)
+        quality: Quality = "ok" if n >= 3 else ("degraded" if n else "coasting")
+        return self._record(
+            rev, est, fused.used, fused.statuses, quality=quality,
+            residuals=np.array(fused.innovations), velocity=fused.walls,
+        )  # fmt: skip
+
+    def _search_priors(self, rev: Revolution, ref: F64) -> list[PosePrior]:
+        """Each reference's search prior: the track's pose predicted for the instant the
+        beam passes it (at 1.4 m/s the node moves 233 mm in a revolution), its windows
+        capped."""
         cfg = self.config
         tr = self._tracker
-        t_end = float(rev.t_s[-1])
-        ref = self._ref_xy()
         est0 = tr.predict(max(float(rev.t_s[0]), tr.time_s))
         heading0 = est0.heading_deg if est0.heading_deg is not None else (self._last_heading or 0.0)
-        # Extract each reference at the pose predicted for the instant the beam passes it.
         d = ref - est0.xy[None, :]
         bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
         a_pred = np.mod(heading0 - bearing, 360.0)
         # The instant the beam passes each reference, from the returns only.
         t_pass = beam_pass_times(rev.angle_deg, rev.t_s, rev.distance_mm, a_pred)
-        priors: list[PosePrior] = []
         # The predictions at every reference's instant in one call (a predict each cost more).
         pred = tr.predict_many(np.maximum(t_pass, tr.time_s))
         xy_p, sigma_p = pred.xy.tolist(), pred.sigma_mm.tolist()
         heading_p, heading_sigma_p = pred.heading_deg.tolist(), pred.heading_sigma_deg.tolist()
+        priors: list[PosePrior] = []
         for i in range(len(self._ids)):
             h = heading_p[i] if pred.heading_known else heading0
             sig_h = heading_sigma_p[i] if pred.heading_known else 5.0
             # The windows follow the tracker, capped: the template absorbs a heading error
             # inside the window, and a target missed after a fast turn or an abrupt start is
-            # searched again wider (below) instead of every search being wide.
-            prior = PosePrior(
-                xy_p[i][0],
-                xy_p[i][1],
-                h,
-                min(sigma_p[i], cfg.window_sigma_xy_cap_mm) + cfg.motion_margin_mm,
-                min(sig_h, cfg.window_sigma_heading_cap_deg),
+            # searched again wider (_search) instead of every search being wide.
+            priors.append(
+                PosePrior(
+                    xy_p[i][0],
+                    xy_p[i][1],
+                    h,
+                    min(sigma_p[i], cfg.window_sigma_xy_cap_mm) + cfg.motion_margin_mm,
+                    min(sig_h, cfg.window_sigma_heading_cap_deg),
+                )
             )
-            priors.append(prior)
-        # One search for all references (each at its own prior): the per-call cost of the
-        # template dominates a tracking revolution.
+        return priors
+
+    def _search(
+        self, rev: Revolution, priors: list[PosePrior]
+    ) -> ExtractionSteps[tuple[list[RangeObservation], list[ReferenceStatus]]]:
+        """The extraction stage: one search for all references (each at its own prior: the
+        per-call cost of the template dominates a tracking revolution), then wider searches
+        where they pay; the observations in time order and every reference's status."""
+        cfg = self.config
         obs, statuses = yield ExtractionRequest(
             rev.t_s, rev.angle_deg, rev.distance_mm, self._rmap, dict(enumerate(priors)),
             config=cfg.extraction,
@@ -652,14 +686,21 @@ class PositioningEngine:
             for o in o_r:
                 obs.append(o)
                 self._misses[o.ref_index] = 0
-                statuses = [
-                    ReferenceStatus(o.ref_index, True, None, f"search x{scale:g}")
-                    if s.ref_index == o.ref_index
-                    else s
-                    for s in statuses
-                ]
+                statuses = _with_status(
+                    statuses, ReferenceStatus(o.ref_index, True, None, f"search x{scale:g}")
+                )
             retry = [s.ref_index for s in s_r if not s.used and s.reason in RETRY_REASONS]
         obs.sort(key=lambda o: o.t_s)
+        return obs, statuses
+
+    def _consistent(
+        self, obs: list[RangeObservation], statuses: list[ReferenceStatus], ref: F64
+    ) -> tuple[list[RangeObservation], list[ReferenceStatus], int | None]:
+        """The consistency stage: the observations without the one range the others and
+        the track contradict (its status says so), and the index in them of the one
+        bearing not to fuse (None: all consistent)."""
+        cfg = self.config
+        tr = self._tracker
         # Without the calibration the surveyed points are off by ~30 mm: ranges disagree by
         # that much with every revolution, which is the map, not a wrong surface.
         bad = range_outlier(
@@ -668,17 +709,29 @@ class PositioningEngine:
             prior_scale=cfg.consistency_prior_scale, z_max=cfg.consistency_z,
         )  # fmt: skip
         if bad is not None:
-            statuses = [
-                s
-                if s.ref_index != obs[bad].ref_index
-                else _outlier(obs[bad].ref_index, "inconsistent with the revolution's others")
-                for s in statuses
-            ]
-            del obs[bad]
+            why = "inconsistent with the revolution's others"
+            statuses = _with_status(statuses, _outlier(obs[bad].ref_index, why))
+            obs = obs[:bad] + obs[bad + 1 :]
         skip_bearing = bearing_outlier(
             tr, obs, ref, sigma_max_deg=cfg.bearing_sigma_max_deg,
             sigma_scale=cfg.bearing_sigma_scale, z_max=cfg.bearing_consistency_z,
         )  # fmt: skip
+        return obs, statuses, skip_bearing
+
+    def _fuse(
+        self,
+        rev: Revolution,
+        obs: list[RangeObservation],
+        statuses: list[ReferenceStatus],
+        priors: list[PosePrior],
+        *,
+        ref: F64,
+        skip_bearing: int | None,
+    ) -> _Fused:
+        """The tracking stage: each range (and its bearing) at its own sample time, and the
+        walls' velocity of the revolution at its time among them."""
+        cfg = self.config
+        tr = self._tracker
         innovations: list[float] = []
         used: list[RangeObservation] = []
         wv = self._wall_velocity(rev, ref)
@@ -703,12 +756,19 @@ class PositioningEngine:
                 used.append(o)
                 innovations.append(res.innovation)
             else:
-                statuses = [
-                    s if s.ref_index != o.ref_index else _outlier(o.ref_index, res.status.value)
-                    for s in statuses
-                ]
+                statuses = _with_status(statuses, _outlier(o.ref_index, res.status.value))
         if wv is not None:
             wv_fused = self._fuse_walls(wv)
+        return _Fused(used, innovations, statuses, wv_fused)
+
+    def _verdict(
+        self, rev: Revolution, used: list[RangeObservation]
+    ) -> ExtractionSteps[PoseRecord | None]:
+        """The track's judgement after a revolution: None to go on; else the pose of the
+        revolution that re-acquired (the track diverged or stayed weak) or restarted at a
+        verified fix that contradicts it (:meth:`_check_track`)."""
+        cfg = self.config
+        tr = self._tracker
         # Divergence: the tracker's own guard (consecutive gated ranges), or too many
         # revolutions in a row without three references fused, which is how a track that has
         # latched onto wrong surfaces looks from outside (it still "finds" one or two).
@@ -717,41 +777,37 @@ class PositioningEngine:
         if tr.needs_reinit or lost:
             why = "track diverged" if tr.needs_reinit else f"{self._weak_revs} weak revolutions"
             self.events.append(f"revolution {rev.index}: {why}, re-acquiring")
-            est = tr.predict(max(t_end, tr.time_s))
+            est = tr.predict(max(float(rev.t_s[-1]), tr.time_s))
             self._last_fix = est.xy.copy()
             self._last_heading = est.heading_deg
             self._drop_track(self._reacquire_prior())
             return (yield from self._acquire(rev))
         if len(used) < 3 and cfg.check_weak_revolutions:
-            jumped = yield from self._check_track(rev)
-            if jumped is not None:
-                return jumped
-        else:
-            self._check_strikes = 0
-        if self._updater is not None and len(used) >= 3:
-            # Linearise at the filter time (the last fused range), de-skewed by the velocity.
-            e_mid = tr.predict(tr.time_s)
-            self._updater.observe(
-                e_mid.xy,
-                None,
-                [o.ref_index for o in used],
-                np.array([o.range_mm for o in used]),
-                np.array([o.sigma_mm for o in used]),
-                np.array([o.t_s for o in used]),
-                epoch_t_s=e_mid.t_s,
-                velocity_mm_s=e_mid.velocity_mm_s,
-            )
-            new_ref = self._updater.current_ref_xy()
-            if float(np.max(np.abs(new_ref - self._rmap.ref_xy))) > 0.5:
-                self._rmap = self._rmap.with_ref_xy(new_ref)
-        est = tr.predict(max(t_end, tr.time_s))
-        self._last_fix = est.xy.copy()
-        self._last_heading = est.heading_deg
-        quality: Quality = "ok" if len(used) >= 3 else ("degraded" if used else "coasting")
-        return self._record(
-            rev, est, used, statuses, quality=quality, residuals=np.array(innovations),
-            velocity=wv_fused,
-        )  # fmt: skip
+            return (yield from self._check_track(rev))
+        self._check_strikes = 0
+        return None
+
+    def _update_references(self, used: list[RangeObservation]) -> None:
+        """RPUM (ours): a revolution of three or more fused ranges updates the references'
+        coordinates and biases where their redundancy observes them."""
+        if self._updater is None or len(used) < 3:
+            return
+        tr = self._tracker
+        # Linearise at the filter time (the last fused range), de-skewed by the velocity.
+        e_mid = tr.predict(tr.time_s)
+        self._updater.observe(
+            e_mid.xy,
+            None,
+            [o.ref_index for o in used],
+            np.array([o.range_mm for o in used]),
+            np.array([o.sigma_mm for o in used]),
+            np.array([o.t_s for o in used]),
+            epoch_t_s=e_mid.t_s,
+            velocity_mm_s=e_mid.velocity_mm_s,
+        )
+        new_ref = self._updater.current_ref_xy()
+        if float(np.max(np.abs(new_ref - self._rmap.ref_xy))) > 0.5:
+            self._rmap = self._rmap.with_ref_xy(new_ref)
 
     def _fuse_walls(self, wv: WallVelocity) -> WallVelocity | None:
         """Fuse the walls' velocity (and heading); the measurement when its velocity was
@@ -1010,6 +1066,21 @@ class PositioningEngine:
         eng._acq.load_state(state)
         eng.rejected_poses = int(state.get("rejected_poses", 0))
         return eng
+
+
+class _Fused(NamedTuple):
+    """What a tracking revolution fused: the observations whose range was accepted, their
+    innovations (mm), every reference's status, and the walls' velocity when accepted."""
+
+    used: list[RangeObservation]
+    innovations: list[float]
+    statuses: list[ReferenceStatus]
+    walls: WallVelocity | None
+
+
+def _with_status(statuses: list[ReferenceStatus], new: ReferenceStatus) -> list[ReferenceStatus]:
+    """``statuses`` with its reference's entry replaced by ``new`` (order kept)."""
+    return [new if s.ref_index == new.ref_index else s for s in statuses]
 
 
 def _outlier(ref_index: int, why: str) -> ReferenceStatus:
