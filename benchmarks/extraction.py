@@ -55,10 +55,7 @@ def _best_us(fn: Callable[[], object], calls: int, repeat: int) -> float:
     return best * 1e6
 
 
-STEPS = (
-    "_plan", "_prepare", "_predict_window", "_score", "_batch", "_score_batch", "_decide",
-    "_package",
-)  # fmt: skip
+STEPS = ("_plan", "_prepare", "_score", "_stack", "_extract_batch", "_decide", "_package")
 
 
 def _walking_requests() -> list[list[ExtractionRequest]]:

@@ -40,6 +40,7 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _JOB,
     _LAMT,
     _LAMW,
+    _N_TABLE,
     _NPRED,
     _NUR,
     _NUWR,
@@ -959,3 +960,77 @@ def naive_predict_window(  # noqa: PLR0917 - the kernel's positional arguments
     )  # fmt: skip
     step, n_half = _grid(float(rows[:, _U].max()), float(figures[14]), int(figures[15]))
     return out, gid, xi, t, d, counts, np.array([rate, step, float(n_half)])
+
+
+def naive_extract_batch(  # noqa: PLR0917 - the kernel's positional arguments
+    t_cat: F64,
+    a_cat: F64,
+    d_cat: F64,
+    ref_cat: F64,
+    walls_cat: F64,
+    idx_cat: INT,
+    pri_cat: F64,
+    job_at: INT,
+    job_fig: F64,
+    predict_figures: F64,
+    score_figures: F64,
+    *,
+    stages: dict[str, Stage] | None = None,
+    calls: dict[str, list[tuple[Any, ...]]] | None = None,
+) -> tuple[F64, INT, F64, INT, F64]:
+    """``_extract_batch``: the jobs prepared one by one, then the ones with returns in
+    their windows stacked with numpy and scored together, as the Python of ``_prepare``,
+    ``_batch`` and ``_score`` did it before the kernel; ``_predict_window`` and
+    ``_score_batch`` from ``stages`` (default :func:`naive_predict_window`,
+    :func:`naive_score_batch`), their arguments appended to ``calls[name]`` when given."""
+    use: dict[str, Stage] = {
+        "_predict_window": naive_predict_window,
+        "_score_batch": naive_score_batch,
+    }
+    use.update(stages or {})
+
+    def run(name: str, *args: Any) -> Any:
+        if calls is not None:
+            calls.setdefault(name, []).append(
+                tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+            )
+        return use[name](*args)
+
+    n_jobs = job_at.shape[0]
+    pred = np.zeros((idx_cat.shape[0], _NPRED + 3))
+    n_ret = np.zeros(idx_cat.shape[0], np.intp)
+    grids = np.zeros((n_jobs, 3))
+    first = np.full(n_jobs, -1, np.intp)
+    rows: list[list[float]] = []
+    parts: list[tuple[INT, F64, F64, F64]] = []
+    coupled: list[bool] = []
+    for j, (r0, r1, f0, f1, w0, w1, i0, i1) in enumerate(job_at.tolist()):
+        h, scale, chunk_u, d_off, convex, coupled_j = job_fig[j].tolist()
+        out, gid, xi, t, d, counts, grid = run(
+            "_predict_window", t_cat[r0:r1], a_cat[r0:r1], d_cat[r0:r1], ref_cat[f0:f1],
+            idx_cat[i0:i1], pri_cat[i0:i1], walls_cat[w0:w1], convex > 0.0, h, scale,
+            chunk_u, predict_figures,
+        )  # fmt: skip
+        pred[i0:i1] = out
+        grids[j] = grid
+        cand = np.flatnonzero(out[:, _NPRED] == 0.0)
+        n_ret[i0 + cand] = counts
+        if cand.shape[0] == 0 or gid.shape[0] == 0:
+            continue
+        rate, step, n_half = grid.tolist()
+        first[j] = len(rows)
+        rows += [
+            [*r, step, float(int(n_half)), d_off, rate, float(len(parts))]
+            for r in out[cand, :_NPRED].tolist()
+        ]
+        parts.append((gid + first[j], xi, t, d))
+        coupled.append(coupled_j > 0.0)
+    if not parts:
+        return pred, n_ret, grids, first, np.empty((0, _N_TABLE))
+    table = run(
+        "_score_batch", np.concatenate([p[0] for p in parts]),
+        *(np.concatenate([p[q] for p in parts]) for q in (1, 2, 3)),
+        np.array(rows, dtype=np.float64), np.array([p[0].shape[0] for p in parts], np.intp),
+        np.array(coupled, dtype=np.bool_), score_figures,
+    )  # fmt: skip
+    return pred, n_ret, grids, first, table

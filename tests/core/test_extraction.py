@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from _naive_extraction import (
     NAIVE_STAGES,
+    naive_extract_batch,
     naive_fit_targets,
     naive_grid_runs,
     naive_layout,
@@ -577,6 +578,12 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
     and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
+    if name in ("_predict_window", "_score_batch"):  # stages of the fused batch kernel
+        batched: dict[str, list[tuple[Any, ...]]] = {}
+        halves = {k: getattr(extraction, k) for k in ("_predict_window", "_score_batch")}
+        for args in _template_inputs(monkeypatch, "_extract_batch"):
+            naive_extract_batch(*args, stages=halves, calls=batched)  # type: ignore[arg-type]
+        return list(batched[name])
     if name in ("_predict_refs", "_window"):  # stages of the fused preparation kernel
         prepared: dict[str, list[tuple[Any, ...]]] = {}
         stages = {k: getattr(extraction, k) for k in ("_predict_refs", "_window")}
@@ -599,14 +606,18 @@ def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[o
 
     monkeypatch.setattr(extraction, name, record)
     rng = np.random.default_rng(21)
+    batch: list[ExtractionRequest] = []
     for kind, outline in (("plate", True), ("pole", True), ("plate", False), ("pole", False)):
         site, scene = paper_scene(kind, outline=outline)
         x, y = TEST_POINTS["J"]
         rev = synth_revolution(scene, (x, y, 120.0), rng)
-        extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 120.0, 10, 0.2))
+        prior = PosePrior(x, y, 120.0, 10, 0.2)
+        extract(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior)
         extract_widening(
             rev.t_s, rev.angle_deg, rev.distance_mm, site, PosePrior(x, y, 90.0, 10, 0.2)
         )
+        batch.append(ExtractionRequest(rev.t_s, rev.angle_deg, rev.distance_mm, site, prior))
+    extract_many(batch)  # several revolutions and maps in one batch
     return calls
 
 
@@ -832,6 +843,36 @@ def test_the_fused_score_kernel_runs_the_stage_kernels_in_turn(
         assert _same(got, naive_score_batch(*args, stages=kernels))  # type: ignore[arg-type]
         want = naive_score_batch(*args)  # type: ignore[arg-type]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.kernel
+def test_the_batch_kernel_prepares_then_scores_its_jobs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``_extract_batch`` is exactly ``_predict_window`` per job, then ``_score_batch``
+    over the jobs with returns stacked as the Python of 0.4.2's ``_batch`` stacked them
+    (``naive_extract_batch`` with the kernels as its halves), and the numpy oracles up to the
+    posterior's rounding, on the batches of real searches: one job, a wide search's chunks
+    (one revolution), several revolutions and maps."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_extract_batch")
+    monkeypatch.undo()
+    assert len(calls) >= 8
+    assert any(np.asarray(c[7]).shape[0] > 1 for c in calls), "no multi-job batch"
+    assert any(np.unique(np.asarray(c[7])[:, 0]).shape[0] > 1 for c in calls), "one revolution"
+    assert any(np.unique(np.asarray(c[7])[:, 2]).shape[0] > 1 for c in calls), "one map"
+    halves = {k: getattr(extraction, k) for k in ("_predict_window", "_score_batch")}
+    for args in calls:
+        got = extraction._extract_batch(*args)  # type: ignore[arg-type]
+        exact = naive_extract_batch(*args, stages=halves)  # type: ignore[arg-type]
+        oracle = naive_extract_batch(*args)  # type: ignore[arg-type]
+        for k, (g, w, o) in enumerate(zip(got, exact, oracle, strict=True)):
+            assert g.shape == w.shape, k
+            assert g.dtype == w.dtype, k
+            assert _same(np.asarray(g), np.asarray(w)), k
+            if k < 4:
+                assert _same(np.asarray(g), np.asarray(o)), k
+            else:
+                np.testing.assert_allclose(g, o, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.kernel

@@ -59,14 +59,15 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
-**The code.** :func:`_prepare` runs stages 1-2 per job in one kernel call,
-:func:`_predict_window` (:func:`_predict_refs` per reference, then :func:`_window`);
-:func:`_score` runs stages 3-6 over a batch
-of jobs in one kernel call, :func:`_score_batch`, which runs the stage kernels in turn
-(:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`,
-:func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`) and returns one table (a
-kernel call's cost grows with the arrays it takes and returns), then :func:`_decide` turns
-its rows into observations and reasons. Every kernel's
+**The code.** Every stage runs in one kernel call per batch of jobs, :func:`_extract_batch`:
+stages 1-2 per job (:func:`_predict_window`: :func:`_predict_refs` per reference, then
+:func:`_window`), then stages 3-6 over the candidates of all jobs at once
+(:func:`_score_batch`, which runs the stage kernels in turn: :func:`_layout`,
+:func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`, :func:`_scene_checks`,
+:func:`_select`, :func:`_fit_targets`), returning a few tables (a kernel call's cost grows
+with the arrays it takes and returns, and Python between two kernels cost more than both).
+Around it, :func:`_prepare` checks a job, :func:`_stack` stacks the jobs' arrays and
+:func:`_decide` turns the table's rows into observations and reasons. Every kernel's
 docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
 the numpy and plain-Python code they replaced as the oracles of their unit tests.
 
@@ -123,7 +124,6 @@ import functools
 import math
 from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from itertools import accumulate
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -634,27 +634,21 @@ def _run(
 
 
 class _Prep(NamedTuple):
-    """A job after prediction and windowing (stages 1-2), ready to be scored with others."""
+    """A job past its checks, ready to be stacked with others for :func:`_extract_batch`."""
 
     raw: _Raw
-    rows: list[list[float]]
-    cand: list[int]
-    coupled: bool
+    job: _Job
+    pri_rows: list[tuple[float, float, float, float, float]]  # x, y, h, sigma_xy, sigma_h
     h: float  # heading the returns are binned at (deg)
+    chunk_u: float  # the chunk's half-width (deg; NaN: no chunk)
     d_off: float  # the chunk's offset (deg)
-    rate: float  # rotation rate (deg/s)
-    step: float  # grid step of the heading correction (deg)
-    half: int  # grid cells each side of 0
-    gid: npt.NDArray[np.intp]  # (K,) candidate of each windowed return, sorted by (gid, xi)
-    xi: F64
-    t: F64
-    d: F64
+    coupled: bool  # the job's references share one prior
 
 
 def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
     """:func:`_run` for several jobs at once (chunks of a wide search, references with their
-    own priors, other nodes' revolutions): the template's kernels run once over all their
-    candidates, since their per-call cost, not the returns, dominates a revolution.
+    own priors, other nodes' revolutions): all their stages run in one kernel call, since
+    its per-call cost, not the returns, dominates a revolution.
     Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
     raws: list[_Raw] = []
     preps: list[_Prep] = []
@@ -669,8 +663,9 @@ def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
 
 
 def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
-    """Stages 1-2 of one job; ``None`` when nothing is left to score (the raw says why)."""
-    t_all, a_all, d_all, rmap, prior, search_scale, only, chunk = job
+    """A job's references and priors; ``None`` when nothing is left to search (the raw
+    says why)."""
+    t_all, _, _, rmap, prior, _, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
     raw = _blank_raw(refs)
@@ -679,31 +674,11 @@ def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
             raw.reason[i] = RejectReason.TOO_FEW_SAMPLES
             raw.detail[i] = "no returns in the search window"
         return raw, None
+    rows = [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
+    chunk_u, d_off = (math.nan, 0.0) if chunk is None else (chunk[1], chunk[0])
+    # Returns are binned at the first reference's heading (see _run).
     h = pri[0].heading_deg
-    # ---- 1-2. prediction, then the windows: the returns whose room bearing (at heading h)
-    # lies in a candidate's bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and
-    # bearing
-    pri_tab = _f64c(
-        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
-    )
-    out, gid, xi, t, d, counts, grid = _predict_window(
-        _f64c(t_all), _f64c(a_all), _f64c(d_all), rmap.table, _intc(refs), pri_tab,
-        rmap.walls, rmap.convex, h, search_scale, math.nan if chunk is None else chunk[1],
-        _predict_figures(cfg),
-    )  # fmt: skip
-    rows, cand = _verdicts(raw, out.tolist())
-    if not cand:
-        return raw, None
-    for c, n_c in enumerate(counts.tolist()):
-        if n_c == 0:
-            raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
-            raw.detail[cand[c]] = "no returns in the search window"
-    if gid.shape[0] == 0:
-        return raw, None
-    rate, step, n_half = grid.tolist()
-    d_off = chunk[0] if chunk is not None else 0.0
-    coupled = isinstance(prior, PosePrior)
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, int(n_half), gid, xi, t, d)
+    return raw, _Prep(raw, job, rows, h, chunk_u, d_off, isinstance(prior, PosePrior))
 
 
 def _blank_raw(refs: list[int]) -> _Raw:
@@ -2314,48 +2289,6 @@ def _figures(cfg: ExtractionConfig) -> F64:
     return _f64c(np.concatenate([template, search, checks, fits, [cfg.select_probability]]))
 
 
-class _Batch(NamedTuple):
-    """The candidates and returns of several jobs stacked for one template pass."""
-
-    rows: list[list[float]]  # per candidate, its parameter row (stage 1)
-    first: list[int]  # job j's candidate c is row first[j] + c
-    Pm: F64  # (nc, _NPAR) the rows, with the job's grid, offset, rate and index
-    gid: npt.NDArray[np.intp]  # (K,) each return's candidate, sorted by (gid, xi)
-    xi: F64  # (K,) deg from the candidate's predicted centre bearing
-    t: F64  # (K,) s
-    d: F64  # (K,) mm
-    k_of: npt.NDArray[np.intp]  # (jobs,) returns per job
-    coupled: BOOL  # (jobs,) the job's references share one prior
-
-
-def _batch(preps: Sequence[_Prep]) -> _Batch:
-    """Candidates of all jobs in one table, with the job's own figures in extra columns
-    (:func:`_layout` then gives each job its own grid and block of prefix sums)."""
-    n_of = [len(p.cand) for p in preps]
-    first = list(accumulate(n_of, initial=0))
-    rows = [r for p in preps for r in p.rows]
-    Pm = np.array(
-        [
-            [*r, p.step, float(p.half), p.d_off, p.rate, float(j)]
-            for j, p in enumerate(preps)
-            for r in p.rows
-        ],
-        dtype=np.float64,
-    )
-    if len(preps) == 1:
-        p0 = preps[0]
-        gid, xi, t, d = p0.gid, p0.xi, p0.t, p0.d
-    else:
-        gid = np.concatenate([p.gid + f for p, f in zip(preps, first, strict=False)])
-        xi = np.concatenate([p.xi for p in preps])
-        t = np.concatenate([p.t for p in preps])
-        d = np.concatenate([p.d for p in preps])
-    return _Batch(
-        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d),
-        _intc([p.gid.shape[0] for p in preps]), _boolc([p.coupled for p in preps]),
-    )  # fmt: skip
-
-
 @kernel
 def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> tuple[
     npt.NDArray[np.intp], F64, BOOL, npt.NDArray[np.intp], npt.NDArray[np.intp],
@@ -2547,12 +2480,237 @@ def _warm_score_batch() -> None:
         raise AssertionError("score warm-up: unexpected result")
 
 
+# Columns of :func:`_extract_batch`'s job tables: where each job's revolution, map and
+# references lie in the stacked arrays (``job_at``, intp), then its scalars (``job_fig``).
+_AT_REV0, _AT_REV1, _AT_REF0, _AT_REF1, _AT_WALL0, _AT_WALL1, _AT_IDX0, _AT_IDX1 = range(8)
+_JF_H, _JF_SCALE, _JF_CHUNK_U, _JF_DOFF, _JF_CONVEX, _JF_COUPLED = range(6)
+
+
+@kernel
+def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_cat: F64,
+    a_cat: F64,
+    d_cat: F64,
+    ref_cat: F64,
+    walls_cat: F64,
+    idx_cat: npt.NDArray[np.intp],
+    pri_cat: F64,
+    job_at: npt.NDArray[np.intp],
+    job_fig: F64,
+    predict_figures: F64,
+    score_figures: F64,
+) -> tuple[F64, npt.NDArray[np.intp], F64, npt.NDArray[np.intp], F64]:
+    """Stages 1-6 of a batch of jobs, one kernel call: :func:`_predict_window` per job,
+    then :func:`_score_batch` over the candidates of every job that has returns in its
+    windows (a Python step stacking them between two kernel calls cost more than both).
+
+    The jobs' revolutions, maps and references are stacked: ``t_cat``, ``a_cat``,
+    ``d_cat`` (M,) the revolutions (s, X2 angle deg clockwise, mm; 0 = no return), each once
+    however many jobs share it; ``ref_cat`` (R, 9) their maps' :attr:`ReferenceMap.table`
+    rows and ``walls_cat`` (E, 2, 2) mm their outline edges (room frame); ``idx_cat`` (N,)
+    each job's references (indices into its own map) and ``pri_cat`` (N, 5) their priors
+    (as :func:`_predict_refs` takes them). Job j's revolution is ``[job_at[j, _AT_REV0],
+    job_at[j, _AT_REV1])``, likewise its map's rows (``_AT_REF*``), walls (``_AT_WALL*``)
+    and references (``_AT_IDX*``); ``job_fig`` (J, 6) its binning heading ``h`` deg, search
+    scale, chunk half-width deg (NaN: none), chunk offset deg, outline convex (1 / 0), its
+    references share one prior (1 / 0). ``predict_figures``: :func:`_predict_figures`;
+    ``score_figures``: :func:`_figures`.
+
+    A scored job's candidates are the rows of the score table from ``first[j]`` on, in
+    their order in the prediction, with the parameter row ``[prediction row, grid step
+    deg, cells each side, chunk offset deg, rate deg/s, scored-job index]`` (``_NPAR``
+    columns), its returns' ``gid`` moved by ``first[j]``: exactly the batch the jobs scored
+    alone in turn would give (every job keeps its own sums, see :func:`_layout`).
+
+    Returns the prediction table (N, _NPRED + 3) (:func:`_predict_refs`), the returns in
+    each candidate's window (N,) (0 for the others), each job's ``[rate deg/s, grid step
+    deg, cells each side]`` (J, 3), ``first`` (J,) (-1: not scored) and the score table
+    (candidates scored, _N_TABLE) (:func:`_score_batch`).
+    """
+    n_jobs = job_at.shape[0]
+    N = idx_cat.shape[0]
+    pred = np.zeros((N, _NPRED + 3))
+    n_ret = np.zeros(N, np.intp)
+    grids = np.zeros((n_jobs, 3))
+    first = np.full(n_jobs, -1, np.intp)
+    # The windowed returns of every job, at most (returns x references) each, kept until
+    # the scored ones are stacked.
+    bound = 0
+    for j in range(n_jobs):
+        bound += (job_at[j, _AT_REV1] - job_at[j, _AT_REV0]) * (
+            job_at[j, _AT_IDX1] - job_at[j, _AT_IDX0]
+        )
+    gid_all = np.empty(bound, np.intp)
+    xi_all = np.empty(bound)
+    t_all = np.empty(bound)
+    d_all = np.empty(bound)
+    k_at = np.zeros(n_jobs + 1, np.intp)
+    n_c = 0
+    n_s = 0
+    for j in range(n_jobs):
+        r0 = job_at[j, _AT_REV0]
+        r1 = job_at[j, _AT_REV1]
+        i0 = job_at[j, _AT_IDX0]
+        i1 = job_at[j, _AT_IDX1]
+        out, gid, xi, t, d, counts, grid = _predict_window(
+            t_cat[r0:r1], a_cat[r0:r1], d_cat[r0:r1],
+            ref_cat[job_at[j, _AT_REF0] : job_at[j, _AT_REF1]], idx_cat[i0:i1],
+            pri_cat[i0:i1], walls_cat[job_at[j, _AT_WALL0] : job_at[j, _AT_WALL1]],
+            job_fig[j, _JF_CONVEX] > 0.0, job_fig[j, _JF_H], job_fig[j, _JF_SCALE],
+            job_fig[j, _JF_CHUNK_U], predict_figures,
+        )  # fmt: skip
+        nc = 0
+        for pos in range(i1 - i0):
+            pred[i0 + pos, :] = out[pos, :]
+            if out[pos, _NPRED] == 0.0:
+                n_ret[i0 + pos] = counts[nc]
+                nc += 1
+        grids[j, :] = grid
+        k0 = k_at[j]
+        K = gid.shape[0]
+        k_at[j + 1] = k0
+        if nc > 0 and K > 0:  # else nothing to score (the counts say why)
+            for q in range(K):
+                gid_all[k0 + q] = gid[q] + n_c
+                xi_all[k0 + q] = xi[q]
+                t_all[k0 + q] = t[q]
+                d_all[k0 + q] = d[q]
+            k_at[j + 1] = k0 + K
+            first[j] = n_c
+            n_c += nc
+            n_s += 1
+    if n_s == 0:
+        return pred, n_ret, grids, first, np.empty((0, _N_TABLE))
+    Pm = np.empty((n_c, _JOB + 1))
+    k_of = np.empty(n_s, np.intp)
+    coupled = np.empty(n_s, np.bool_)
+    s = 0
+    for j in range(n_jobs):
+        if first[j] < 0:
+            continue
+        c = first[j]
+        for pos in range(job_at[j, _AT_IDX0], job_at[j, _AT_IDX1]):
+            if pred[pos, _NPRED] == 0.0:
+                Pm[c, :_NPRED] = pred[pos, :_NPRED]
+                Pm[c, _STEP] = grids[j, 1]
+                Pm[c, _HALF] = grids[j, 2]
+                Pm[c, _DOFF] = job_fig[j, _JF_DOFF]
+                Pm[c, _RATE] = grids[j, 0]
+                Pm[c, _JOB] = float(s)
+                c += 1
+        k_of[s] = k_at[j + 1] - k_at[j]
+        coupled[s] = job_fig[j, _JF_COUPLED] > 0.0
+        s += 1
+    K = k_at[n_jobs]
+    table = _score_batch(
+        gid_all[:K].copy(), xi_all[:K].copy(), t_all[:K].copy(), d_all[:K].copy(), Pm, k_of,
+        coupled, score_figures,
+    )  # fmt: skip
+    return pred, n_ret, grids, first, table
+
+
+@warmup_case
+def _warm_extract_batch() -> None:
+    """A plate (no returns in its window) and a pole (its returns) through the whole
+    search, alone and as two jobs sharing a revolution (the types :func:`_score` passes)."""
+    a = np.arange(0.0, 360.0, 0.72)
+    d = np.where((a > 265.0) & (a < 275.0), 970.0, 0.0)  # X2 angle 270 = bearing 90
+    rmap = ReferenceMap(
+        _f64c([[1000.0, 0.0], [0.0, 1000.0]]), _boolc([False, True]), _f64c([0.0, 30.0]),
+        _f64c([160.0, 0.0]), _f64c([math.nan, math.nan]), _f64c(np.zeros((0, 2, 2))),
+        _f64c(np.full((2, 3), math.nan)), True,
+    )  # fmt: skip
+    t = np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ
+    job = _job(t, a, d, rmap, PosePrior(0.0, 0.0, 0.0, 10.0, 0.2))
+    raws = _run_many([job, job._replace(only=[1])], DEFAULT_CONFIG)
+    if raws[0].reason[0] is not RejectReason.TOO_FEW_SAMPLES or raws[1].used != raws[0].used[1:]:
+        raise AssertionError("extraction warm-up: unexpected result")
+
+
+class _Stacked(NamedTuple):
+    """The arguments of :func:`_extract_batch` for a batch of jobs (see its docstring)."""
+
+    t: F64
+    a: F64
+    d: F64
+    ref_tab: F64
+    walls: F64
+    idx: npt.NDArray[np.intp]
+    pri: F64
+    job_at: npt.NDArray[np.intp]
+    job_fig: F64
+
+
+def _stack(preps: Sequence[_Prep]) -> _Stacked:
+    """The jobs' revolutions, maps and references stacked, each revolution and map once
+    however many jobs share it (a wide search's chunks share both)."""
+    revs: dict[tuple[int, int, int], tuple[int, int]] = {}
+    maps: dict[int, tuple[int, int, int, int]] = {}
+    rev_parts: list[_Job] = []
+    map_parts: list[ReferenceMap] = []
+    n_rev = n_ref = n_wall = n_idx = 0
+    at: list[tuple[int, ...]] = []
+    fig: list[tuple[float, ...]] = []
+    idx: list[int] = []
+    pri: list[tuple[float, float, float, float, float]] = []
+    for p in preps:
+        job = p.job
+        key = (id(job.t), id(job.a), id(job.d))
+        rv = revs.get(key)
+        if rv is None:
+            rv = revs[key] = (n_rev, n_rev + job.t.shape[0])
+            n_rev = rv[1]
+            rev_parts.append(job)
+        rm = job.rmap
+        mp = maps.get(id(rm))
+        if mp is None:
+            mp = maps[id(rm)] = (n_ref, n_ref + rm.n_refs, n_wall, n_wall + rm.walls.shape[0])
+            n_ref, n_wall = mp[1], mp[3]
+            map_parts.append(rm)
+        refs = p.raw.refs
+        at.append((*rv, *mp, n_idx, n_idx + len(refs)))
+        n_idx += len(refs)
+        idx += refs
+        pri += p.pri_rows
+        fig.append((p.h, job.search_scale, p.chunk_u, p.d_off, float(rm.convex), float(p.coupled)))
+    if len(rev_parts) == 1:
+        j0 = rev_parts[0]
+        t, a, d = _f64c(j0.t), _f64c(j0.a), _f64c(j0.d)
+    else:
+        t, a, d = (np.concatenate([getattr(j, f) for j in rev_parts]) for f in "tad")
+    if len(map_parts) == 1:
+        ref_tab, walls = map_parts[0].table, _f64c(map_parts[0].walls)
+    else:
+        ref_tab = np.concatenate([m.table for m in map_parts])
+        walls = _f64c(np.concatenate([m.walls for m in map_parts]))
+    return _Stacked(
+        t, a, d, ref_tab, walls, np.array(idx, dtype=np.intp), np.array(pri, dtype=np.float64),
+        np.array(at, dtype=np.intp), np.array(fig, dtype=np.float64),
+    )  # fmt: skip
+
+
 def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once (one kernel call,
-    :func:`_score_batch`); fills their raws."""
-    b = _batch(preps)
-    table = _score_batch(b.gid, b.xi, b.t, b.d, b.Pm, b.k_of, b.coupled, _figures(cfg)).tolist()
-    _decide(preps, b, table, cfg)
+    """Stages 1-6 over all ``preps`` at once (one kernel call, :func:`_extract_batch`);
+    fills their raws."""
+    s = _stack(preps)
+    pred, n_ret, grids, first, table = (
+        x.tolist()
+        for x in _extract_batch(
+            s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
+            _predict_figures(cfg), _figures(cfg),
+        )
+    )  # fmt: skip
+    i0 = 0
+    for p, grid, f in zip(preps, grids, first, strict=True):
+        i1 = i0 + len(p.raw.refs)
+        rows, cand = _verdicts(p.raw, pred[i0:i1])
+        for pos in cand:
+            if n_ret[i0 + pos] == 0:
+                p.raw.reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                p.raw.detail[pos] = "no returns in the search window"
+        if f >= 0:
+            _decide(p, rows, cand, table[f : f + len(cand)], grid[0], cfg)
+        i0 = i1
 
 
 def _rejection(
@@ -2590,86 +2748,88 @@ def _rejection(
     return None
 
 
-def _decide(
-    preps: Sequence[_Prep], b: _Batch, table: list[list[float]], cfg: ExtractionConfig
+def _decide(  # noqa: PLR0917 - one job's pieces
+    p: _Prep,
+    rows: list[list[float]],
+    cand: list[int],
+    table: list[list[float]],
+    rate: float,
+    cfg: ExtractionConfig,
 ) -> None:
-    """Per target, the verdict of the checks and the fit (its row of
-    :func:`_score_batch`'s ``table``), into its job's raw."""
+    """Per target of one job, the verdict of the checks and the fit (its candidates'
+    parameter ``rows``, positions ``cand`` in its raw and rows of :func:`_score_batch`'s
+    ``table``; ``rate`` deg/s the revolution's), into the job's raw."""
     k_sig = cfg.gate_sigmas
-    for p, f in zip(preps, b.first, strict=False):
-        (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
-         out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
-        h, rate, d_off = p.h, p.rate, p.d_off
-        beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
-        for c in range(f, f + len(p.cand)):
-            tab = table[c]
-            if tab[_N_RET] == 0:
-                continue
-            pos = p.cand[c - f]
-            row = b.rows[c]
-            evidence[pos] = ev = tab[_EV]
-            U = row[_U]
-            why = _rejection(tab, U, cfg)
-            if why is not None:
-                reason[pos], detail[pos] = why
-                continue
-            is_pole = row[_POLE] > 0
-            D = row[_D]
-            n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
-            need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-            if n_good < need:
-                if n_near_c:
-                    reason[pos] = RejectReason.OCCLUDED
-                    detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-                elif not n_sel:
-                    reason[pos] = RejectReason.AMBIGUOUS
-                    detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ev:.1f}, "
-                        f"search +-{U:.2f} deg)"
-                    )
-                else:
-                    reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                    detail[pos] = f"{n_good} return(s) on the target, {need} needed"
-                continue
-            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
-            if n_used <= 1:
-                var_rng *= cfg.single_return_inflation**2
-            if is_pole:
-                sigma_mm = math.sqrt(var_rng)
-                sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
-            else:
-                sig_ang = tab[_S_HAT]
-                # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
-                # and the range by D e tan(alpha).
-                cos_a = row[_COSA]
-                tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
-                s_lat = D * math.radians(sig_ang) * tan_a
-                sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
-            if n_used < need or not math.isfinite(rng_mm):
-                reason[pos] = RejectReason.OUTLIER
-                detail[pos] = "returns on the target are inconsistent with its surface"
-            elif n_rej >= 2 and n_rej >= n_used:
+    (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
+     out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
+    h, d_off = p.h, p.d_off
+    beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+    for pos, row, tab in zip(cand, rows, table, strict=True):
+        if tab[_N_RET] == 0:
+            continue
+        evidence[pos] = ev = tab[_EV]
+        U = row[_U]
+        why = _rejection(tab, U, cfg)
+        if why is not None:
+            reason[pos], detail[pos] = why
+            continue
+        is_pole = row[_POLE] > 0
+        D = row[_D]
+        n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
+        need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
+        if n_good < need:
+            if n_near_c:
+                reason[pos] = RejectReason.OCCLUDED
+                detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
+            elif not n_sel:
                 reason[pos] = RejectReason.AMBIGUOUS
-                detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
-            elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
-                reason[pos] = RejectReason.OUTLIER
-                detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
+                detail[pos] = (
+                    f"location too uncertain to select returns (evidence {ev:.1f}, "
+                    f"search +-{U:.2f} deg)"
+                )
             else:
-                used[pos] = True
-                out_range[pos] = rng_mm
-                out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
-                out_t[pos] = tc - math.degrees(psi) / rate
-                out_sigma[pos] = sigma_mm
-                out_sig_a[pos] = sig_ang
-                dtot = d_off + tab[_D_HAT]
-                out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
-                out_n[pos] = n_used
-                out_rms[pos] = rms
-                if not is_pole and var_turn > 0.0:
-                    # The face's normal, predicted at beta + nu, turned by the fit.
-                    out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
-                    out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
+                reason[pos] = RejectReason.TOO_FEW_SAMPLES
+                detail[pos] = f"{n_good} return(s) on the target, {need} needed"
+            continue
+        rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
+        if n_used <= 1:
+            var_rng *= cfg.single_return_inflation**2
+        if is_pole:
+            sigma_mm = math.sqrt(var_rng)
+            sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
+        else:
+            sig_ang = tab[_S_HAT]
+            # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
+            # and the range by D e tan(alpha).
+            cos_a = row[_COSA]
+            tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
+            s_lat = D * math.radians(sig_ang) * tan_a
+            sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+        if n_used < need or not math.isfinite(rng_mm):
+            reason[pos] = RejectReason.OUTLIER
+            detail[pos] = "returns on the target are inconsistent with its surface"
+        elif n_rej >= 2 and n_rej >= n_used:
+            reason[pos] = RejectReason.AMBIGUOUS
+            detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
+        elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+            reason[pos] = RejectReason.OUTLIER
+            detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
+        else:
+            used[pos] = True
+            out_range[pos] = rng_mm
+            out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
+            out_t[pos] = tc - math.degrees(psi) / rate
+            out_sigma[pos] = sigma_mm
+            out_sig_a[pos] = sig_ang
+            dtot = d_off + tab[_D_HAT]
+            out_delta[pos] = dtot
+            out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
+            out_n[pos] = n_used
+            out_rms[pos] = rms
+            if not is_pole and var_turn > 0.0:
+                # The face's normal, predicted at beta + nu, turned by the fit.
+                out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
+                out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
