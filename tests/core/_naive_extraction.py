@@ -24,34 +24,62 @@ from lidar_ips.core.extraction import (  # the candidates' parameter columns
     _BETA,
     _BHI,
     _BLO,
+    _C_WALL,
     _CHI,
     _CLO,
     _COSA,
     _CURV,
     _D,
+    _D_HAT,
     _DCOSNU,
     _DMR,
     _DOFF,
     _EHI,
     _ELO,
+    _EV,
+    _FIT,
+    _FIT_N,
+    _GAP,
     _GATE,
     _GATEK,
     _HALF,
     _JOB,
     _LAMT,
     _LAMW,
+    _MISM,
+    _N_NEAR,
+    _N_OUT,
     _N_TABLE,
     _NPRED,
     _NUR,
     _NUWR,
+    _O_ANGLE,
+    _O_DELTA,
+    _O_EV,
+    _O_F1,
+    _O_F2,
+    _O_FACING,
+    _O_N,
+    _O_RANGE,
+    _O_RMS,
+    _O_SCORE,
+    _O_SIGA,
+    _O_SIGF,
+    _O_SIGMA,
+    _O_T,
+    _O_WHY,
+    _OCCL,
     _POLE,
     _PW,
     _R,
     _RATE,
+    _S_HAT,
     _SIGA,
     _SIGT,
     _STEP,
+    _SUSPECT,
     _U,
+    _WALL_FIT,
     _WIDTH,
     _WT,
 )
@@ -974,18 +1002,21 @@ def naive_extract_batch(  # noqa: PLR0917 - the kernel's positional arguments
     job_fig: F64,
     predict_figures: F64,
     score_figures: F64,
+    decide_figures: F64,
     *,
     stages: dict[str, Stage] | None = None,
     calls: dict[str, list[tuple[Any, ...]]] | None = None,
-) -> tuple[F64, INT, F64, INT, F64]:
+) -> F64:
     """``_extract_batch``: the jobs prepared one by one, then the ones with returns in
     their windows stacked with numpy and scored together, as the Python of ``_prepare``,
-    ``_batch`` and ``_score`` did it before the kernel; ``_predict_window`` and
-    ``_score_batch`` from ``stages`` (default :func:`naive_predict_window`,
-    :func:`naive_score_batch`), their arguments appended to ``calls[name]`` when given."""
+    ``_batch`` and ``_score`` did it before the kernel, then the verdicts; ``_predict_window``,
+    ``_score_batch`` and ``_decide_targets`` from ``stages`` (default
+    :func:`naive_predict_window`, :func:`naive_score_batch`, :func:`naive_decide_targets`),
+    their arguments appended to ``calls[name]`` when given."""
     use: dict[str, Stage] = {
         "_predict_window": naive_predict_window,
         "_score_batch": naive_score_batch,
+        "_decide_targets": naive_decide_targets,
     }
     use.update(stages or {})
 
@@ -1026,11 +1057,112 @@ def naive_extract_batch(  # noqa: PLR0917 - the kernel's positional arguments
         parts.append((gid + first[j], xi, t, d))
         coupled.append(coupled_j > 0.0)
     if not parts:
-        return pred, n_ret, grids, first, np.empty((0, _N_TABLE))
+        table = np.empty((0, _N_TABLE))
+        return run(  # type: ignore[no-any-return]
+            "_decide_targets", pred, n_ret, grids, first, table, job_at, job_fig, decide_figures
+        )
     table = run(
         "_score_batch", np.concatenate([p[0] for p in parts]),
         *(np.concatenate([p[q] for p in parts]) for q in (1, 2, 3)),
         np.array(rows, dtype=np.float64), np.array([p[0].shape[0] for p in parts], np.intp),
         np.array(coupled, dtype=np.bool_), score_figures,
     )  # fmt: skip
-    return pred, n_ret, grids, first, table
+    return run(  # type: ignore[no-any-return]
+        "_decide_targets", pred, n_ret, grids, first, table, job_at, job_fig, decide_figures
+    )
+
+
+def naive_decide_targets(  # noqa: PLR0917 - the kernel's positional arguments
+    pred: F64,
+    n_ret: INT,
+    grids: F64,
+    first: INT,
+    table: F64,
+    job_at: INT,
+    job_fig: F64,
+    figures: F64,
+) -> F64:
+    """``_decide_targets``: 0.4.2's ``_verdicts``, ``_rejection`` and ``_decide`` in plain
+    Python over the tables as lists, their reasons as the kernel's codes and figures."""
+    ev_min, ambiguity, need_plate, need_pole, inflation2, k_sig = figures.tolist()[:6]
+    out = np.full((pred.shape[0], _N_OUT), math.nan)
+    out[:, _O_WHY] = 0.0
+    out[:, _O_N] = 0.0
+    out[:, _O_SCORE] = -math.inf
+    P, T = pred.tolist(), table.tolist()
+    for j, (*_, i0, i1) in enumerate(job_at.tolist()):
+        h, _, _, d_off, _, _ = job_fig[j].tolist()
+        rate = float(grids[j, 0])
+        beam_floor = rate / 3000.0 / math.sqrt(24.0)
+        cand = [i for i in range(i0, i1) if P[i][_NPRED] == 0.0]
+        for i in range(i0, i1):
+            if P[i][_NPRED] != 0.0:
+                out[i, _O_WHY], out[i, _O_F1] = P[i][_NPRED], P[i][_NPRED + 1]
+        for c, i in enumerate(cand):
+            if n_ret[i] == 0:
+                out[i, _O_WHY] = 4.0
+                continue
+            tab, row, o = T[int(first[j]) + c], P[i], out[i]
+            o[_O_EV] = ev = tab[_EV]
+            U = row[_U]
+            if ev >= ev_min and tab[_GAP] < ambiguity:
+                o[[_O_WHY, _O_F1, _O_F2]] = 5.0, U, tab[_GAP]
+                continue
+            if ev <= -ev_min:
+                o[[_O_WHY, _O_F1]] = 6.0, ev
+                continue
+            if tab[_OCCL]:
+                o[[_O_WHY, _O_F1]] = 7.0, tab[_N_NEAR]
+                continue
+            if tab[_SUSPECT] and not tab[_MISM] and ev < ev_min:
+                o[[_O_WHY, _O_F1]] = 8.0, ev
+                continue
+            if tab[_MISM]:
+                o[[_O_WHY, _O_F1, _O_F2]] = 9.0, tab[_WALL_FIT], tab[_C_WALL]
+                continue
+            is_pole = row[_POLE] > 0
+            D = row[_D]
+            n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
+            need = int(need_pole if is_pole else need_plate)
+            o[_O_F1] = ev
+            if n_good < need:
+                if n_near_c:
+                    o[[_O_WHY, _O_F1]] = 10.0, n_near_c
+                elif not n_sel:
+                    o[[_O_WHY, _O_F1, _O_F2]] = 11.0, ev, U
+                else:
+                    o[[_O_WHY, _O_F1, _O_F2]] = 12.0, n_good, need
+                continue
+            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT : _FIT + 8]
+            if n_used <= 1:
+                var_rng *= inflation2
+            if is_pole:
+                sigma_mm = math.sqrt(var_rng)
+                sig_ang = max(sig_ang, beam_floor)
+            else:
+                sig_ang = tab[_S_HAT]
+                cos_a = row[_COSA]
+                tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
+                s_lat = D * math.radians(sig_ang) * tan_a
+                sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+            if n_used < need or not math.isfinite(rng_mm):
+                o[_O_WHY] = 13.0
+            elif n_rej >= 2 and n_rej >= n_used:
+                o[[_O_WHY, _O_F1, _O_F2]] = 14.0, n_used, n_rej
+            elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+                o[[_O_WHY, _O_F1, _O_F2]] = 15.0, rng_mm, D
+            else:
+                o[_O_RANGE] = rng_mm
+                o[_O_ANGLE] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
+                o[_O_T] = tc - math.degrees(psi) / rate
+                o[_O_SIGMA] = sigma_mm
+                o[_O_SIGA] = sig_ang
+                dtot = d_off + tab[_D_HAT]
+                o[_O_DELTA] = dtot
+                o[_O_SCORE] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
+                o[_O_N] = n_used
+                o[_O_RMS] = rms
+                if not is_pole and var_turn > 0.0:
+                    o[_O_FACING] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
+                    o[_O_SIGF] = math.degrees(math.sqrt(var_turn))
+    return out

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from _naive_extraction import (
     NAIVE_STAGES,
+    naive_decide_targets,
     naive_extract_batch,
     naive_fit_targets,
     naive_grid_runs,
@@ -36,11 +37,18 @@ from _scan_synth import (
 )
 
 from lidar_ips.core.extraction import (
+    _EV,
+    _FIT,
+    _FIT_N,
+    _GAP,
     _HALF,
     _JOB,
+    _MISM,
     _NPRED,
+    _OCCL,
     _POLE,
     _STEP,
+    _SUSPECT,
     ExtractionConfig,
     ExtractionRequest,
     PosePrior,
@@ -572,15 +580,18 @@ def test_a_batch_gives_each_request_exactly_its_own_result(kind: str) -> None:
 # --------------------------------------------------------------------------- the kernels
 
 
+_BATCH_STAGES = ("_predict_window", "_score_batch", "_decide_targets")
+
+
 def _template_inputs(monkeypatch: pytest.MonkeyPatch, name: str) -> list[tuple[object, ...]]:
     """The arguments of every call of the kernel ``name`` in real searches: plates and
     poles, with and without the outline (no wall behind: the background cost), one prior
     and a wide search (several jobs in one pass)."""
     from lidar_ips.core import extraction
 
-    if name in ("_predict_window", "_score_batch"):  # stages of the fused batch kernel
+    if name in _BATCH_STAGES:  # stages of the fused batch kernel
         batched: dict[str, list[tuple[Any, ...]]] = {}
-        halves = {k: getattr(extraction, k) for k in ("_predict_window", "_score_batch")}
+        halves = {k: getattr(extraction, k) for k in _BATCH_STAGES}
         for args in _template_inputs(monkeypatch, "_extract_batch"):
             naive_extract_batch(*args, stages=halves, calls=batched)  # type: ignore[arg-type]
         return list(batched[name])
@@ -860,19 +871,56 @@ def test_the_batch_kernel_prepares_then_scores_its_jobs(monkeypatch: pytest.Monk
     assert any(np.asarray(c[7]).shape[0] > 1 for c in calls), "no multi-job batch"
     assert any(np.unique(np.asarray(c[7])[:, 0]).shape[0] > 1 for c in calls), "one revolution"
     assert any(np.unique(np.asarray(c[7])[:, 2]).shape[0] > 1 for c in calls), "one map"
-    halves = {k: getattr(extraction, k) for k in ("_predict_window", "_score_batch")}
+    stages = {k: getattr(extraction, k) for k in _BATCH_STAGES}
     for args in calls:
         got = extraction._extract_batch(*args)  # type: ignore[arg-type]
-        exact = naive_extract_batch(*args, stages=halves)  # type: ignore[arg-type]
+        exact = naive_extract_batch(*args, stages=stages)  # type: ignore[arg-type]
+        assert got.shape == exact.shape
+        assert _same(got, exact)
         oracle = naive_extract_batch(*args)  # type: ignore[arg-type]
-        for k, (g, w, o) in enumerate(zip(got, exact, oracle, strict=True)):
-            assert g.shape == w.shape, k
-            assert g.dtype == w.dtype, k
-            assert _same(np.asarray(g), np.asarray(w)), k
-            if k < 4:
-                assert _same(np.asarray(g), np.asarray(o)), k
-            else:
-                np.testing.assert_allclose(g, o, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got, oracle, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.kernel
+def test_the_decision_kernel_is_the_python_oracle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``_decide_targets`` gives exactly 0.4.2's plain-Python verdicts and observations
+    (``naive_decide_targets``) on the tables of real searches, and on the same with the
+    score tables' figures moved at random (seeded): every verdict is reached."""
+    from lidar_ips.core import extraction
+
+    calls = _template_inputs(monkeypatch, "_decide_targets")
+    monkeypatch.undo()
+    rng = np.random.default_rng(13)
+    cases = list(calls)
+    for args in calls:
+        for _ in range(6):
+            a = list(args)
+            tab = np.asarray(a[4]).copy()
+            if tab.shape[0]:
+                tab[:, _EV] = rng.normal(0.0, 15.0, size=tab.shape[0])
+                tab[:, _GAP] = rng.uniform(0.0, 4.0, size=tab.shape[0])
+                for col in (_OCCL, _MISM, _SUSPECT):
+                    tab[:, col] = np.less(rng.random(tab.shape[0]), 0.2)
+                counts = tab[:, _FIT_N:]
+                counts[:] = rng.integers(0, 4, size=counts.shape)
+                tab[:, _FIT] += rng.choice([0.0, 2000.0], size=tab.shape[0])  # off the gate
+            a[4] = tab
+            # References not visible (faces away, out of range), windows with no returns.
+            pred = np.asarray(a[0]).copy()
+            hide = np.less(rng.random(pred.shape[0]), 0.2)
+            pred[hide, _NPRED] = rng.choice([1.0, 2.0], size=int(hide.sum()))
+            pred[hide, _NPRED + 1] = rng.uniform(-1.0, 9000.0, size=int(hide.sum()))
+            a[0] = pred
+            a[1] = np.where(rng.random(pred.shape[0]) < 0.2, 0, np.asarray(a[1]))
+            cases.append(tuple(a))
+    seen: set[float] = set()
+    for args in cases:
+        got = extraction._decide_targets(*args)  # type: ignore[arg-type]
+        want = naive_decide_targets(*args)  # type: ignore[arg-type]
+        assert got.shape == want.shape
+        assert _same(got, want)
+        seen |= set(got[:, 0].tolist())
+    assert set(range(16)) - {3.0} <= seen, sorted(seen)
 
 
 @pytest.mark.kernel

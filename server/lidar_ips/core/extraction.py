@@ -692,30 +692,6 @@ def _blank_raw(refs: list[int]) -> _Raw:
     )  # fmt: skip
 
 
-def _verdicts(raw: _Raw, out: list[list[float]]) -> tuple[list[list[float]], list[int]]:
-    """The candidates of :func:`_predict_refs`' table ``out`` (as lists): their parameter
-    rows (columns ``_D`` ... ``_LAMW``) and their positions in ``raw.refs``; the references
-    not visible get their reason in ``raw``."""
-    reason, detail = raw.reason, raw.detail
-    rows: list[list[float]] = []
-    cand: list[int] = []
-    for pos, row in enumerate(out):
-        code = row[_NPRED]
-        if code == 0.0:
-            cand.append(pos)
-            rows.append(row[:_NPRED])
-            continue
-        reason[pos] = RejectReason.NOT_VISIBLE
-        if code == 1.0:
-            inc = math.degrees(math.acos(max(-1.0, min(1.0, row[_NPRED + 1]))))
-            detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
-        elif code == 2.0:
-            detail[pos] = f"predicted range {row[_NPRED + 1]:.0f} mm outside the sensor's range"
-        else:
-            detail[pos] = "an outline wall lies between the node and the target"
-    return rows, cand
-
-
 _NPRED = _LAMW + 1
 """Columns of a candidate's row from the prediction; :func:`_predict_refs` adds its
 verdict (0 candidate, 1 plate faces away, 2 out of the sensor's range, 3 behind an outline
@@ -2486,6 +2462,194 @@ _AT_REV0, _AT_REV1, _AT_REF0, _AT_REF1, _AT_WALL0, _AT_WALL1, _AT_IDX0, _AT_IDX1
 _JF_H, _JF_SCALE, _JF_CHUNK_U, _JF_DOFF, _JF_CONVEX, _JF_COUPLED = range(6)
 
 
+# Columns of :func:`_decide_targets`' table (one row per reference considered): the verdict
+# (0: used, else a code of :data:`_WHY`), the raw's fields from ``evidence`` to
+# ``sigma_facing_deg`` in their order, then up to two figures the verdict's detail names.
+_O_WHY, _O_EV, _O_RANGE, _O_ANGLE, _O_T, _O_SIGMA, _O_SIGA, _O_N, _O_RMS, _O_SCORE = range(10)
+_O_DELTA, _O_FACING, _O_SIGF, _O_F1, _O_F2 = range(10, 15)
+_N_OUT = 15
+
+
+@_per_config
+def _decide_figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_decide_targets` takes them (built once per config):
+    evidence_min, ambiguity_margin, min_samples_plate, min_samples_pole,
+    single_return_inflation^2, gate_sigmas, and 2.0 (the exponent of the square the Python
+    code took with ``**``: a run-time exponent keeps the C library's ``pow``)."""
+    return _f64c(
+        [cfg.evidence_min, cfg.ambiguity_margin, float(cfg.min_samples_plate),
+         float(cfg.min_samples_pole), cfg.single_return_inflation**2, cfg.gate_sigmas, 2.0]
+    )  # fmt: skip
+
+
+@kernel
+def _rejection_code(tab: F64, ev_min: float, ambiguity: float) -> int:
+    """Why a scored candidate (its row ``tab`` of :func:`_score_batch`'s table) is not
+    fitted, from its template and scene checks (a code of :data:`_WHY`); 0 when it goes on
+    to the fit."""
+    ev = tab[_EV]
+    if ev >= ev_min and tab[_GAP] < ambiguity:
+        return 5
+    if ev <= -ev_min:
+        return 6
+    if tab[_OCCL] != 0.0:
+        return 7
+    if tab[_SUSPECT] != 0.0 and tab[_MISM] == 0.0 and ev < ev_min:
+        return 8
+    if tab[_MISM] != 0.0:
+        return 9
+    return 0
+
+
+@kernel
+def _decide_one(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    row: F64, tab: F64, h: float, d_off: float, rate: float, figures: F64, o: F64
+) -> None:
+    """One scored candidate's verdict and observation into ``o`` (its :data:`_N_OUT`
+    columns): ``row`` its parameter row (``_D`` ... ``_LAMW``), ``tab`` its row of
+    :func:`_score_batch`'s table, ``h`` deg the heading its returns were binned at,
+    ``d_off`` deg its chunk's offset, ``rate`` deg/s the revolution's, ``figures``
+    :func:`_decide_figures`.
+
+    Range sigma ``sqrt(var_fit (x inflation^2 for one return) + s_lat^2)`` mm, with
+    ``s_lat = D sigma_angle tan(incidence)`` for plates (an error ``e`` in the centre
+    bearing moves the point on the face by ``D e / cos(alpha)`` and the range by ``D e
+    tan(alpha)``); a pole's bearing sigma floored at the beam spacing over ``sqrt(24)``.
+    X2 angle of the centre ``(h + delta - beta - psi) mod 360`` deg, its time ``t_c - psi /
+    rate`` s, the score ``0.5 evidence - 0.5 ((d_off + delta) / sigma_a)^2``, a plate's
+    fitted facing ``(beta + nu + turn) mod 360`` deg (room frame).
+    """
+    ev_min = figures[0]
+    k_sig = figures[5]
+    two = figures[6]
+    ev = tab[_EV]
+    o[_O_EV] = ev
+    why = _rejection_code(tab, ev_min, figures[1])
+    if why == 5:
+        o[_O_F1] = row[_U]
+        o[_O_F2] = tab[_GAP]
+    elif why == 7:
+        o[_O_F1] = tab[_N_NEAR]
+    elif why == 9:
+        o[_O_F1] = tab[_WALL_FIT]
+        o[_O_F2] = tab[_C_WALL]
+    else:
+        o[_O_F1] = ev
+    if why != 0:
+        o[_O_WHY] = float(why)
+        return
+    is_pole = row[_POLE] > 0
+    D = row[_D]
+    n_sel = tab[_FIT_N]
+    n_good = tab[_FIT_N + 1]
+    n_near = tab[_FIT_N + 2]
+    n_used = tab[_FIT_N + 3]
+    n_rej = tab[_FIT_N + 4]
+    need = figures[3] if is_pole else figures[2]
+    if n_good < need:
+        if n_near != 0.0:
+            o[_O_WHY] = 10.0
+            o[_O_F1] = n_near
+        elif n_sel == 0.0:
+            o[_O_WHY] = 11.0
+            o[_O_F1] = ev
+            o[_O_F2] = row[_U]
+        else:
+            o[_O_WHY] = 12.0
+            o[_O_F1] = n_good
+            o[_O_F2] = need
+        return
+    rng_mm = tab[_FIT]
+    var_rng = tab[_FIT + 1]
+    sig_ang = tab[_FIT + 2]
+    psi = tab[_FIT + 3]
+    if n_used <= 1:
+        var_rng *= figures[4]
+    if is_pole:
+        sigma_mm = math.sqrt(var_rng)
+        # The arc's curvature over 2-3 returns is weak.
+        floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+        sig_ang = floor if floor > sig_ang else sig_ang  # Python's max(sig_ang, floor)
+    else:
+        sig_ang = tab[_S_HAT]
+        cos_a = row[_COSA]
+        sin2 = 1.0 - cos_a * cos_a
+        tan_a = math.sqrt(0.0 if sin2 < 0.0 else sin2) / cos_a
+        s_lat = D * math.radians(sig_ang) * tan_a
+        sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+    if n_used < need or not math.isfinite(rng_mm):
+        o[_O_WHY] = 13.0
+    elif n_rej >= 2 and n_rej >= n_used:
+        o[_O_WHY] = 14.0
+        o[_O_F1] = n_used
+        o[_O_F2] = n_rej
+    elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+        o[_O_WHY] = 15.0
+        o[_O_F1] = rng_mm
+        o[_O_F2] = D
+    else:
+        o[_O_RANGE] = rng_mm
+        o[_O_ANGLE] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
+        o[_O_T] = tab[_FIT + 5] - math.degrees(psi) / rate
+        o[_O_SIGMA] = sigma_mm
+        o[_O_SIGA] = sig_ang
+        dtot = d_off + tab[_D_HAT]
+        o[_O_DELTA] = dtot
+        o[_O_SCORE] = 0.5 * ev - 0.5 * math.pow(dtot / row[_SIGA], two)
+        o[_O_N] = n_used
+        o[_O_RMS] = tab[_FIT + 4]
+        var_turn = tab[_FIT + 7]
+        if not is_pole and var_turn > 0.0:
+            # The face's normal, predicted at beta + nu, turned by the fit.
+            o[_O_FACING] = (row[_BETA] + math.degrees(row[_NUR] + tab[_FIT + 6])) % 360.0
+            o[_O_SIGF] = math.degrees(math.sqrt(var_turn))
+
+
+@kernel
+def _decide_targets(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    pred: F64,
+    n_ret: npt.NDArray[np.intp],
+    grids: F64,
+    first: npt.NDArray[np.intp],
+    table: F64,
+    job_at: npt.NDArray[np.intp],
+    job_fig: F64,
+    figures: F64,
+) -> F64:
+    """Per reference considered, its verdict and observation: what the prediction says
+    (not visible: codes 1-3, with the cosine of incidence or the range (mm) that says why),
+    no returns in its window (4), else :func:`_decide_one` on its candidate's row of the
+    score table. Arguments as :func:`_extract_batch` has them (``pred`` (N, _NPRED + 3),
+    ``n_ret`` (N,), ``grids`` (J, 3), ``first`` (J,), ``table`` (scored, _N_TABLE),
+    ``job_at`` (J, 8), ``job_fig`` (J, 6)); ``figures`` :func:`_decide_figures`. Returns
+    (N, :data:`_N_OUT`): NaN where nothing was found, ``score`` -inf, ``n_samples`` 0."""
+    N = pred.shape[0]
+    out = np.full((N, _N_OUT), math.nan)
+    for i in range(N):
+        out[i, _O_WHY] = 0.0
+        out[i, _O_N] = 0.0
+        out[i, _O_SCORE] = -math.inf
+    for j in range(job_at.shape[0]):
+        c = first[j]
+        for i in range(job_at[j, _AT_IDX0], job_at[j, _AT_IDX1]):
+            verdict = pred[i, _NPRED]
+            if verdict != 0.0:
+                out[i, _O_WHY] = verdict
+                out[i, _O_F1] = pred[i, _NPRED + 1]
+                continue
+            tab_row = c
+            if c >= 0:
+                c += 1
+            if n_ret[i] == 0:
+                out[i, _O_WHY] = 4.0
+                continue
+            _decide_one(
+                pred[i, :_NPRED], table[tab_row], job_fig[j, _JF_H], job_fig[j, _JF_DOFF],
+                grids[j, 0], figures, out[i],
+            )  # fmt: skip
+    return out
+
+
 @kernel
 def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     t_cat: F64,
@@ -2499,10 +2663,12 @@ def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     job_fig: F64,
     predict_figures: F64,
     score_figures: F64,
-) -> tuple[F64, npt.NDArray[np.intp], F64, npt.NDArray[np.intp], F64]:
+    decide_figures: F64,
+) -> F64:
     """Stages 1-6 of a batch of jobs, one kernel call: :func:`_predict_window` per job,
     then :func:`_score_batch` over the candidates of every job that has returns in its
-    windows (a Python step stacking them between two kernel calls cost more than both).
+    windows, then :func:`_decide_targets` (Python stacking the jobs between kernel calls
+    and deciding per target after them cost more than the kernels).
 
     The jobs' revolutions, maps and references are stacked: ``t_cat``, ``a_cat``,
     ``d_cat`` (M,) the revolutions (s, X2 angle deg clockwise, mm; 0 = no return), each once
@@ -2514,7 +2680,7 @@ def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     and references (``_AT_IDX*``); ``job_fig`` (J, 6) its binning heading ``h`` deg, search
     scale, chunk half-width deg (NaN: none), chunk offset deg, outline convex (1 / 0), its
     references share one prior (1 / 0). ``predict_figures``: :func:`_predict_figures`;
-    ``score_figures``: :func:`_figures`.
+    ``score_figures``: :func:`_figures`; ``decide_figures``: :func:`_decide_figures`.
 
     A scored job's candidates are the rows of the score table from ``first[j]`` on, in
     their order in the prediction, with the parameter row ``[prediction row, grid step
@@ -2522,10 +2688,10 @@ def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numb
     columns), its returns' ``gid`` moved by ``first[j]``: exactly the batch the jobs scored
     alone in turn would give (every job keeps its own sums, see :func:`_layout`).
 
-    Returns the prediction table (N, _NPRED + 3) (:func:`_predict_refs`), the returns in
-    each candidate's window (N,) (0 for the others), each job's ``[rate deg/s, grid step
-    deg, cells each side]`` (J, 3), ``first`` (J,) (-1: not scored) and the score table
-    (candidates scored, _N_TABLE) (:func:`_score_batch`).
+    Returns :func:`_decide_targets`' table (N, :data:`_N_OUT`), from the prediction table
+    (N, _NPRED + 3) (:func:`_predict_refs`), the returns in each candidate's window (N,),
+    each job's ``[rate deg/s, grid step deg, cells each side]`` (J, 3), ``first`` (J,)
+    (-1: not scored) and the score table (candidates scored, _N_TABLE).
     """
     n_jobs = job_at.shape[0]
     N = idx_cat.shape[0]
@@ -2580,7 +2746,8 @@ def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numb
             n_c += nc
             n_s += 1
     if n_s == 0:
-        return pred, n_ret, grids, first, np.empty((0, _N_TABLE))
+        table = np.empty((0, _N_TABLE))
+        return _decide_targets(pred, n_ret, grids, first, table, job_at, job_fig, decide_figures)
     Pm = np.empty((n_c, _JOB + 1))
     k_of = np.empty(n_s, np.intp)
     coupled = np.empty(n_s, np.bool_)
@@ -2606,7 +2773,7 @@ def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numb
         gid_all[:K].copy(), xi_all[:K].copy(), t_all[:K].copy(), d_all[:K].copy(), Pm, k_of,
         coupled, score_figures,
     )  # fmt: skip
-    return pred, n_ret, grids, first, table
+    return _decide_targets(pred, n_ret, grids, first, table, job_at, job_fig, decide_figures)
 
 
 @warmup_case
@@ -2693,143 +2860,99 @@ def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
     """Stages 1-6 over all ``preps`` at once (one kernel call, :func:`_extract_batch`);
     fills their raws."""
     s = _stack(preps)
-    pred, n_ret, grids, first, table = (
-        x.tolist()
-        for x in _extract_batch(
-            s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
-            _predict_figures(cfg), _figures(cfg),
-        )
-    )  # fmt: skip
+    out = _extract_batch(
+        s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
+        _predict_figures(cfg), _figures(cfg), _decide_figures(cfg),
+    ).tolist()  # fmt: skip
     i0 = 0
-    for p, grid, f in zip(preps, grids, first, strict=True):
+    for p in preps:
         i1 = i0 + len(p.raw.refs)
-        rows, cand = _verdicts(p.raw, pred[i0:i1])
-        for pos in cand:
-            if n_ret[i0 + pos] == 0:
-                p.raw.reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                p.raw.detail[pos] = "no returns in the search window"
-        if f >= 0:
-            _decide(p, rows, cand, table[f : f + len(cand)], grid[0], cfg)
+        _fill(p.raw, out[i0:i1])
         i0 = i1
 
 
-def _rejection(
-    row: list[float], U: float, cfg: ExtractionConfig
-) -> tuple[RejectReason, str] | None:
-    """Why a candidate (its :func:`_score_batch` table ``row``, search half-width ``U``
-    deg) is not fitted, from its template and scene checks; None when it goes on to the
-    fit."""
-    ev = row[_EV]
-    gap = row[_GAP]
-    if ev >= cfg.evidence_min and gap < cfg.ambiguity_margin:
-        return RejectReason.AMBIGUOUS, (
-            f"two candidate locations within the +-{U:.2f} deg search (posterior gap {gap:.1f})"
-        )
-    if ev <= -cfg.evidence_min:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"the returns where the target is predicted fit its wall better "
-            f"(evidence {ev:.1f}): it is not there"
-        )
-    if row[_OCCL]:
-        return RejectReason.OCCLUDED, (
-            f"{int(row[_N_NEAR])} return(s) where the target must be are nearer than it"
-        )
-    if row[_SUSPECT] and not row[_MISM] and ev < cfg.evidence_min:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
-            f"suspect (another target's scene does not match the map)"
-        )
-    if row[_MISM]:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"the scene around the target does not match the map ({row[_WALL_FIT]:.0%} of "
-            f"the background returns fit its wall, {row[_C_WALL]:+.0f} mm off): the prior "
-            f"is off"
-        )
-    return None
+_RAW_FIGURES = _Raw._fields[4:]
+"""The raw's fields that :func:`_decide_targets`' columns ``_O_EV`` ... ``_O_SIGF`` hold."""
 
 
-def _decide(  # noqa: PLR0917 - one job's pieces
-    p: _Prep,
-    rows: list[list[float]],
-    cand: list[int],
-    table: list[list[float]],
-    rate: float,
-    cfg: ExtractionConfig,
-) -> None:
-    """Per target of one job, the verdict of the checks and the fit (its candidates'
-    parameter ``rows``, positions ``cand`` in its raw and rows of :func:`_score_batch`'s
-    ``table``; ``rate`` deg/s the revolution's), into the job's raw."""
-    k_sig = cfg.gate_sigmas
-    (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
-     out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
-    h, d_off = p.h, p.d_off
-    beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
-    for pos, row, tab in zip(cand, rows, table, strict=True):
-        if tab[_N_RET] == 0:
-            continue
-        evidence[pos] = ev = tab[_EV]
-        U = row[_U]
-        why = _rejection(tab, U, cfg)
-        if why is not None:
-            reason[pos], detail[pos] = why
-            continue
-        is_pole = row[_POLE] > 0
-        D = row[_D]
-        n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
-        need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-        if n_good < need:
-            if n_near_c:
-                reason[pos] = RejectReason.OCCLUDED
-                detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-            elif not n_sel:
-                reason[pos] = RejectReason.AMBIGUOUS
-                detail[pos] = (
-                    f"location too uncertain to select returns (evidence {ev:.1f}, "
-                    f"search +-{U:.2f} deg)"
-                )
-            else:
-                reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                detail[pos] = f"{n_good} return(s) on the target, {need} needed"
-            continue
-        rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
-        if n_used <= 1:
-            var_rng *= cfg.single_return_inflation**2
-        if is_pole:
-            sigma_mm = math.sqrt(var_rng)
-            sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
-        else:
-            sig_ang = tab[_S_HAT]
-            # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
-            # and the range by D e tan(alpha).
-            cos_a = row[_COSA]
-            tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
-            s_lat = D * math.radians(sig_ang) * tan_a
-            sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
-        if n_used < need or not math.isfinite(rng_mm):
-            reason[pos] = RejectReason.OUTLIER
-            detail[pos] = "returns on the target are inconsistent with its surface"
-        elif n_rej >= 2 and n_rej >= n_used:
-            reason[pos] = RejectReason.AMBIGUOUS
-            detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
-        elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
-            reason[pos] = RejectReason.OUTLIER
-            detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
+def _fill(raw: _Raw, rows: list[list[float]]) -> None:
+    """A job's rows of :func:`_decide_targets`' table into its raw (the reasons' words
+    are written only for the references not used)."""
+    used, reason, detail = raw.used, raw.reason, raw.detail
+    for pos, row in enumerate(rows):
+        code = int(row[_O_WHY])
+        if code:
+            reason[pos], detail[pos] = _why(code, row[_O_F1], row[_O_F2])
         else:
             used[pos] = True
-            out_range[pos] = rng_mm
-            out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
-            out_t[pos] = tc - math.degrees(psi) / rate
-            out_sigma[pos] = sigma_mm
-            out_sig_a[pos] = sig_ang
-            dtot = d_off + tab[_D_HAT]
-            out_delta[pos] = dtot
-            out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
-            out_n[pos] = n_used
-            out_rms[pos] = rms
-            if not is_pole and var_turn > 0.0:
-                # The face's normal, predicted at beta + nu, turned by the fit.
-                out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
-                out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
+    cols = list(zip(*rows, strict=True))
+    for name, col in zip(_RAW_FIGURES, cols[_O_EV : _O_SIGF + 1], strict=True):
+        getattr(raw, name)[:] = col
+    raw.n_samples[:] = [int(n) for n in cols[_O_N]]
+    # A pole's facing is "none" as the one math.nan object: observations compare equal
+    # only so (a tuple's == takes identical objects as equal, NaN != NaN otherwise).
+    raw.facing_deg[:] = [math.nan if math.isnan(f) else f for f in cols[_O_FACING]]
+    raw.sigma_facing_deg[:] = [math.nan if math.isnan(f) else f for f in cols[_O_SIGF]]
+
+
+def _why(code: int, f1: float, f2: float) -> tuple[RejectReason, str]:
+    """A verdict code of :func:`_decide_targets` and its figures as a reason and its words."""
+    match code:
+        case 1:
+            inc = math.degrees(math.acos(max(-1.0, min(1.0, f1))))
+            return RejectReason.NOT_VISIBLE, f"plate faces away (incidence {inc:.0f} deg)"
+        case 2:
+            return RejectReason.NOT_VISIBLE, (
+                f"predicted range {f1:.0f} mm outside the sensor's range"
+            )
+        case 3:
+            return RejectReason.NOT_VISIBLE, "an outline wall lies between the node and the target"
+        case 4:
+            return RejectReason.TOO_FEW_SAMPLES, "no returns in the search window"
+        case 5:
+            return RejectReason.AMBIGUOUS, (
+                f"two candidate locations within the +-{f1:.2f} deg search (posterior gap {f2:.1f})"
+            )
+        case 6:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"the returns where the target is predicted fit its wall better "
+                f"(evidence {f1:.1f}): it is not there"
+            )
+        case 7:
+            return RejectReason.OCCLUDED, (
+                f"{int(f1)} return(s) where the target must be are nearer than it"
+            )
+        case 8:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"not distinguishable from its wall (evidence {f1:.1f}) and the prior is "
+                f"suspect (another target's scene does not match the map)"
+            )
+        case 9:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"the scene around the target does not match the map ({f1:.0%} of the "
+                f"background returns fit its wall, {f2:+.0f} mm off): the prior is off"
+            )
+        case 10:
+            return RejectReason.OCCLUDED, (
+                f"{int(f1)} return(s) on the target's bearing are nearer than it"
+            )
+        case 11:
+            return RejectReason.AMBIGUOUS, (
+                f"location too uncertain to select returns (evidence {f1:.1f}, search "
+                f"+-{f2:.2f} deg)"
+            )
+        case 12:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"{int(f1)} return(s) on the target, {int(f2)} needed"
+            )
+        case 13:
+            return RejectReason.OUTLIER, "returns on the target are inconsistent with its surface"
+        case 14:
+            return RejectReason.AMBIGUOUS, (
+                f"two surfaces inside the gate ({int(f1)} vs {int(f2)} returns)"
+            )
+        case _:
+            return RejectReason.OUTLIER, f"range {f1:.0f} mm is outside the gate around {f2:.0f}"
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
