@@ -55,7 +55,7 @@ def _best_us(fn: Callable[[], object], calls: int, repeat: int) -> float:
     return best * 1e6
 
 
-STEPS = ("_plan", "_prepare", "_score", "_stack", "_extract_batch", "_decide", "_package")
+STEPS = ("_plan", "_prepare", "_score", "_stack", "_extract_batch", "_raw_of", "_package")
 
 
 def _walking_requests() -> list[list[ExtractionRequest]]:

@@ -636,7 +636,7 @@ def _run(
 class _Prep(NamedTuple):
     """A job past its checks, ready to be stacked with others for :func:`_extract_batch`."""
 
-    raw: _Raw
+    refs: list[int]
     job: _Job
     pri_rows: list[tuple[float, float, float, float, float]]  # x, y, h, sigma_xy, sigma_h
     h: float  # heading the returns are binned at (deg)
@@ -650,35 +650,40 @@ def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
     own priors, other nodes' revolutions): all their stages run in one kernel call, since
     its per-call cost, not the returns, dominates a revolution.
     Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
-    raws: list[_Raw] = []
+    raws: list[_Raw | None] = []
     preps: list[_Prep] = []
-    for job in jobs:
-        raw, prep = _prepare(job, cfg)
-        raws.append(raw)
-        if prep is not None:
-            preps.append(prep)
+    at: list[int] = []
+    for k, job in enumerate(jobs):
+        got = _prepare(job, cfg)
+        if isinstance(got, _Prep):
+            preps.append(got)
+            at.append(k)
+            raws.append(None)
+        else:
+            raws.append(got)
     if preps:
-        _score(preps, cfg)
-    return raws
+        for k, raw in zip(at, _score(preps, cfg), strict=True):
+            raws[k] = raw
+    return [r for r in raws if r is not None]
 
 
-def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
-    """A job's references and priors; ``None`` when nothing is left to search (the raw
+def _prepare(job: _Job, cfg: ExtractionConfig) -> _Prep | _Raw:
+    """A job's references and priors, or its raw when nothing is left to search (the raw
     says why)."""
     t_all, _, _, rmap, prior, _, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
-    raw = _blank_raw(refs)
     if not refs or t_all.size == 0:
+        raw = _blank_raw(refs)
         for i in range(len(refs)):
             raw.reason[i] = RejectReason.TOO_FEW_SAMPLES
             raw.detail[i] = "no returns in the search window"
-        return raw, None
+        return raw
     rows = [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
     chunk_u, d_off = (math.nan, 0.0) if chunk is None else (chunk[1], chunk[0])
     # Returns are binned at the first reference's heading (see _run).
     h = pri[0].heading_deg
-    return raw, _Prep(raw, job, rows, h, chunk_u, d_off, isinstance(prior, PosePrior))
+    return _Prep(refs, job, rows, h, chunk_u, d_off, isinstance(prior, PosePrior))
 
 
 def _blank_raw(refs: list[int]) -> _Raw:
@@ -736,6 +741,18 @@ cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / 
 def _wrap180k(x: float) -> float:
     """``x`` (deg) wrapped to [-180, 180) (Python's float modulo, as numba's)."""
     return (x + 180.0) % 360.0 - 180.0
+
+
+@kernel
+def _mod360(x: float) -> float:
+    """``x % 360.0`` (deg) exactly as Python's float modulo (``fmod``, then + 360 when the
+    signs differ), with ``fmod`` skipped for ``0 < |x| < 360``, where it is the identity:
+    the C library's ``fmod`` (~20 ns) was most of the windowing's time, once per return."""
+    if 0.0 < x < 360.0:
+        return x
+    if -360.0 < x < 0.0:
+        return x + 360.0
+    return x % 360.0
 
 
 @kernel
@@ -1079,7 +1096,7 @@ def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     phi = np.empty(m)
     bins = np.empty(m, np.intp)
     for i in range(m):
-        phi[i] = (h - a_all[i]) % 360.0
+        phi[i] = _mod360(h - a_all[i])
         b = int(phi[i] * 2.0)
         bins[i] = 0 if b == 720 else b
     idx = np.empty(m * nc, np.intp)
@@ -1094,7 +1111,7 @@ def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
                 (pieces[c, 0] <= b < pieces[c, 1]) or (pieces[c, 2] <= b < pieces[c, 3])
             ):
                 x = phi[i] - beta[c]
-                x = (x + 180.0) % 360.0 - 180.0
+                x = _mod360(x + 180.0) - 180.0
                 idx[n] = i
                 gid[n] = c
                 xi[n] = x
@@ -2811,6 +2828,16 @@ class _Stacked(NamedTuple):
 def _stack(preps: Sequence[_Prep]) -> _Stacked:
     """The jobs' revolutions, maps and references stacked, each revolution and map once
     however many jobs share it (a wide search's chunks share both)."""
+    if len(preps) == 1:  # a tracking revolution: nothing shared to look up
+        p = preps[0]
+        job, rm, n = p.job, p.job.rmap, len(p.refs)
+        at1 = (0, job.t.shape[0], 0, rm.n_refs, 0, rm.walls.shape[0], 0, n)
+        fig1 = (p.h, job.search_scale, p.chunk_u, p.d_off, float(rm.convex), float(p.coupled))
+        return _Stacked(
+            _f64c(job.t), _f64c(job.a), _f64c(job.d), rm.table, _f64c(rm.walls),
+            np.array(p.refs, dtype=np.intp), np.array(p.pri_rows, dtype=np.float64),
+            np.array([at1], dtype=np.intp), np.array([fig1], dtype=np.float64),
+        )  # fmt: skip
     revs: dict[tuple[int, int, int], tuple[int, int]] = {}
     maps: dict[int, tuple[int, int, int, int]] = {}
     rev_parts: list[_Job] = []
@@ -2834,7 +2861,7 @@ def _stack(preps: Sequence[_Prep]) -> _Stacked:
             mp = maps[id(rm)] = (n_ref, n_ref + rm.n_refs, n_wall, n_wall + rm.walls.shape[0])
             n_ref, n_wall = mp[1], mp[3]
             map_parts.append(rm)
-        refs = p.raw.refs
+        refs = p.refs
         at.append((*rv, *mp, n_idx, n_idx + len(refs)))
         n_idx += len(refs)
         idx += refs
@@ -2856,43 +2883,47 @@ def _stack(preps: Sequence[_Prep]) -> _Stacked:
     )  # fmt: skip
 
 
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 1-6 over all ``preps`` at once (one kernel call, :func:`_extract_batch`);
-    fills their raws."""
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> list[_Raw]:
+    """Stages 1-6 over all ``preps`` at once (one kernel call, :func:`_extract_batch`):
+    their raws."""
     s = _stack(preps)
-    out = _extract_batch(
-        s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
-        _predict_figures(cfg), _figures(cfg), _decide_figures(cfg),
-    ).tolist()  # fmt: skip
+    cols = (
+        _extract_batch(
+            s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
+            _predict_figures(cfg), _figures(cfg), _decide_figures(cfg),
+        )
+        .T.tolist()
+    )  # fmt: skip
+    if len(preps) == 1:
+        return [_raw_of(preps[0].refs, cols)]
+    raws: list[_Raw] = []
     i0 = 0
     for p in preps:
-        i1 = i0 + len(p.raw.refs)
-        _fill(p.raw, out[i0:i1])
+        i1 = i0 + len(p.refs)
+        raws.append(_raw_of(p.refs, [c[i0:i1] for c in cols]))
         i0 = i1
+    return raws
 
 
-_RAW_FIGURES = _Raw._fields[4:]
-"""The raw's fields that :func:`_decide_targets`' columns ``_O_EV`` ... ``_O_SIGF`` hold."""
-
-
-def _fill(raw: _Raw, rows: list[list[float]]) -> None:
-    """A job's rows of :func:`_decide_targets`' table into its raw (the reasons' words
+def _raw_of(refs: list[int], cols: list[list[float]]) -> _Raw:
+    """A job's raw from its columns of :func:`_decide_targets`' table (the reasons' words
     are written only for the references not used)."""
-    used, reason, detail = raw.used, raw.reason, raw.detail
-    for pos, row in enumerate(rows):
-        code = int(row[_O_WHY])
-        if code:
-            reason[pos], detail[pos] = _why(code, row[_O_F1], row[_O_F2])
-        else:
-            used[pos] = True
-    cols = list(zip(*rows, strict=True))
-    for name, col in zip(_RAW_FIGURES, cols[_O_EV : _O_SIGF + 1], strict=True):
-        getattr(raw, name)[:] = col
-    raw.n_samples[:] = [int(n) for n in cols[_O_N]]
+    why, f1, f2 = cols[_O_WHY], cols[_O_F1], cols[_O_F2]
+    reason: list[RejectReason | None] = [None] * len(refs)
+    detail = [""] * len(refs)
+    for pos, code in enumerate(why):
+        if code != 0.0:
+            reason[pos], detail[pos] = _why(int(code), f1[pos], f2[pos])
     # A pole's facing is "none" as the one math.nan object: observations compare equal
     # only so (a tuple's == takes identical objects as equal, NaN != NaN otherwise).
-    raw.facing_deg[:] = [math.nan if math.isnan(f) else f for f in cols[_O_FACING]]
-    raw.sigma_facing_deg[:] = [math.nan if math.isnan(f) else f for f in cols[_O_SIGF]]
+    nan = math.nan
+    return _Raw(
+        refs, [code == 0.0 for code in why], reason, detail, cols[_O_EV], cols[_O_RANGE],
+        cols[_O_ANGLE], cols[_O_T], cols[_O_SIGMA], cols[_O_SIGA],
+        [int(n) for n in cols[_O_N]], cols[_O_RMS], cols[_O_SCORE], cols[_O_DELTA],
+        [nan if math.isnan(f) else f for f in cols[_O_FACING]],
+        [nan if math.isnan(f) else f for f in cols[_O_SIGF]],
+    )  # fmt: skip
 
 
 def _why(code: int, f1: float, f2: float) -> tuple[RejectReason, str]:
@@ -3134,25 +3165,27 @@ def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> Referenc
 def _package(raw: _Raw) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
     obs: list[RangeObservation] = []
     status: list[ReferenceStatus] = []
-    for i, ref in enumerate(raw.refs):
-        if raw.used[i]:
+    for ref, used, reason, detail, _, rng, ang, t, sig, sig_a, n, rms, _, _, fac, sig_f in zip(
+        *raw, strict=True
+    ):
+        if used:
             obs.append(
                 RangeObservation(
                     ref_index=ref,
-                    t_s=raw.t_s[i],
-                    range_mm=raw.range_mm[i],
-                    x2_angle_deg=raw.x2_angle_deg[i],
-                    sigma_mm=raw.sigma_mm[i],
-                    sigma_angle_deg=raw.sigma_angle_deg[i],
-                    n_samples=raw.n_samples[i],
-                    fit_rms_mm=raw.fit_rms_mm[i],
-                    facing_deg=raw.facing_deg[i],
-                    sigma_facing_deg=raw.sigma_facing_deg[i],
+                    t_s=t,
+                    range_mm=rng,
+                    x2_angle_deg=ang,
+                    sigma_mm=sig,
+                    sigma_angle_deg=sig_a,
+                    n_samples=n,
+                    fit_rms_mm=rms,
+                    facing_deg=fac,
+                    sigma_facing_deg=sig_f,
                 )
             )
             status.append(ReferenceStatus(ref, True))
         else:
-            status.append(ReferenceStatus(ref, False, raw.reason[i], raw.detail[i]))
+            status.append(ReferenceStatus(ref, False, reason, detail))
     return obs, status
 
 
