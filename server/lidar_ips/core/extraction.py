@@ -64,12 +64,15 @@ stages 1-2 per job (:func:`_predict_window`: :func:`_predict_refs` per reference
 :func:`_window`), then stages 3-6 over the candidates of all jobs at once
 (:func:`_score_batch`, which runs the stage kernels in turn: :func:`_layout`,
 :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`, :func:`_scene_checks`,
-:func:`_select`, :func:`_fit_targets`), returning a few tables (a kernel call's cost grows
-with the arrays it takes and returns, and Python between two kernels cost more than both).
-Around it, :func:`_prepare` checks a job, :func:`_stack` stacks the jobs' arrays and
-:func:`_decide` turns the table's rows into observations and reasons. Every kernel's
-docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
-the numpy and plain-Python code they replaced as the oracles of their unit tests.
+:func:`_select`, :func:`_fit_targets`), then each reference's verdict and observation
+(:func:`_decide_targets`), returned as one table (a kernel call's cost grows with the arrays
+it takes and returns, and the Python that stacked the jobs between two kernels and decided
+per target after them cost more than the kernels). Around it, :func:`_prepare` checks a
+job, :func:`_stack` stacks the jobs' arrays, :func:`_raw_of` turns the table's columns into
+a job's result and :func:`_why` words the reasons of the references not used. Every
+kernel's docstring states its equations, frames and units;
+``tests/core/_naive_extraction.py`` keeps the numpy and plain-Python code they replaced as
+the oracles of their unit tests.
 
 **Wide searches.** The first-order shift model holds for a couple of degrees. When ``U``
 exceeds ``search_chunk_deg`` (a loose prior, ``search_scale``) the template runs around
@@ -1045,7 +1048,7 @@ def _predict_window(  # noqa: PLR0917 - a kernel's arguments are positional (num
 @warmup_case
 def _warm_predict_window() -> None:
     """A plate (no returns in its window) and a pole (its returns) through the prediction
-    and the windows (the types :func:`_prepare` passes)."""
+    and the windows (the types :func:`_extract_batch` passes)."""
     tab = _f64c(
         [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
          [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
@@ -2456,7 +2459,7 @@ def _score_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 @warmup_case
 def _warm_score_batch() -> None:
     """Two jobs (a plate with a wall behind; a pole without) of two returns each through
-    the fused stages 3-6 (the types :func:`_score` passes)."""
+    the fused stages 3-6 (the types :func:`_extract_batch` passes)."""
     Pm = np.zeros((2, _JOB + 1))
     Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _SIGT, _GATE, _GATEK, _WT, _LAMT, _LAMW]] = (
         1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 2.0, 100.0, 100.0, 0.25, 1e-3, 1e-3,
@@ -3015,11 +3018,7 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
     if not isinstance(prior, PosePrior):
         refs = _refs(rmap, only)
         pri = _priors(prior, refs)
-        narrow = [
-            i
-            for i, p in zip(refs, pri, strict=True)
-            if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
-        ]
+        narrow = _narrow(rmap, refs, pri, cfg, search_scale)
         if len(narrow) == len(refs):  # one pass for all (a tracking revolution)
             return [req], _first
         jobs: list[_Job] = []
@@ -3134,16 +3133,27 @@ def _priors(prior: PosePrior | Mapping[int, PosePrior], refs: Sequence[int]) -> 
     return [prior[i] for i in refs]
 
 
-def _window_deg(
-    rmap: ReferenceMap, p: PosePrior, i: int, cfg: ExtractionConfig, search_scale: float
-) -> float:
-    """Half-width (deg) of reference ``i``'s template search under prior ``p``."""
-    r = rmap.rows[i]
-    d = max(math.hypot(r[0] - p.x_mm, r[1] - p.y_mm), 1.0)
-    sig_xy = p.sigma_xy_mm * search_scale
-    return cfg.gate_sigmas * math.hypot(
-        p.sigma_heading_deg * search_scale, math.degrees(sig_xy / d)
-    )
+def _narrow(
+    rmap: ReferenceMap,
+    refs: Sequence[int],
+    pri: Sequence[PosePrior],
+    cfg: ExtractionConfig,
+    search_scale: float,
+) -> list[int]:
+    """The references of ``refs`` (priors ``pri``) whose template search fits one pass: its
+    half-width ``k sqrt(sigma_h^2 + (sigma_xy / D)^2)`` deg (``D`` mm the prior's range to
+    the reference, at least 1) at most ``search_chunk_deg``."""
+    rows = rmap.rows
+    k = cfg.gate_sigmas
+    half = cfg.search_chunk_deg
+    out: list[int] = []
+    for i, p in zip(refs, pri, strict=True):
+        r = rows[i]
+        d = max(math.hypot(r[0] - p.x_mm, r[1] - p.y_mm), 1.0)
+        sig_xy = p.sigma_xy_mm * search_scale
+        if k * math.hypot(p.sigma_heading_deg * search_scale, math.degrees(sig_xy / d)) <= half:
+            out.append(i)
+    return out
 
 
 def _merge(parts: Sequence[_Raw]) -> _Raw:
