@@ -59,16 +59,20 @@ Per reference, per revolution (:func:`extract`):
    second surface in the gate cannot drag the fit; one as large as the first is
    ``ambiguous``.
 
-**The code.** :func:`_prepare` runs stages 1-2 per job in one kernel call,
-:func:`_predict_window` (:func:`_predict_refs` per reference, then :func:`_window`);
-:func:`_score` runs stages 3-6 over a batch
-of jobs in one kernel call, :func:`_score_batch`, which runs the stage kernels in turn
-(:func:`_layout`, :func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`,
-:func:`_scene_checks`, :func:`_select`, :func:`_fit_targets`) and returns one table (a
-kernel call's cost grows with the arrays it takes and returns), then :func:`_decide` turns
-its rows into observations and reasons. Every kernel's
-docstring states its equations, frames and units; ``tests/core/_naive_extraction.py`` keeps
-the numpy and plain-Python code they replaced as the oracles of their unit tests.
+**The code.** Every stage runs in one kernel call per batch of jobs, :func:`_extract_batch`:
+stages 1-2 per job (:func:`_predict_window`: :func:`_predict_refs` per reference, then
+:func:`_window`), then stages 3-6 over the candidates of all jobs at once
+(:func:`_score_batch`, which runs the stage kernels in turn: :func:`_layout`,
+:func:`_residuals`, :func:`_grid_runs`, :func:`_template_search`, :func:`_scene_checks`,
+:func:`_select`, :func:`_fit_targets`), then each reference's verdict and observation
+(:func:`_decide_targets`), returned as one table (a kernel call's cost grows with the arrays
+it takes and returns, and the Python that stacked the jobs between two kernels and decided
+per target after them cost more than the kernels). Around it, :func:`_prepare` checks a
+job, :func:`_stack` stacks the jobs' arrays, :func:`_raw_of` turns the table's columns into
+a job's result and :func:`_why` words the reasons of the references not used. Every
+kernel's docstring states its equations, frames and units;
+``tests/core/_naive_extraction.py`` keeps the numpy and plain-Python code they replaced as
+the oracles of their unit tests.
 
 **Wide searches.** The first-order shift model holds for a couple of degrees. When ``U``
 exceeds ``search_chunk_deg`` (a loose prior, ``search_scale``) the template runs around
@@ -123,7 +127,6 @@ import functools
 import math
 from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from itertools import accumulate
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -634,76 +637,56 @@ def _run(
 
 
 class _Prep(NamedTuple):
-    """A job after prediction and windowing (stages 1-2), ready to be scored with others."""
+    """A job past its checks, ready to be stacked with others for :func:`_extract_batch`."""
 
-    raw: _Raw
-    rows: list[list[float]]
-    cand: list[int]
-    coupled: bool
+    refs: list[int]
+    job: _Job
+    pri_rows: list[tuple[float, float, float, float, float]]  # x, y, h, sigma_xy, sigma_h
     h: float  # heading the returns are binned at (deg)
+    chunk_u: float  # the chunk's half-width (deg; NaN: no chunk)
     d_off: float  # the chunk's offset (deg)
-    rate: float  # rotation rate (deg/s)
-    step: float  # grid step of the heading correction (deg)
-    half: int  # grid cells each side of 0
-    gid: npt.NDArray[np.intp]  # (K,) candidate of each windowed return, sorted by (gid, xi)
-    xi: F64
-    t: F64
-    d: F64
+    coupled: bool  # the job's references share one prior
 
 
 def _run_many(jobs: Sequence[_Job], cfg: ExtractionConfig) -> list[_Raw]:
     """:func:`_run` for several jobs at once (chunks of a wide search, references with their
-    own priors, other nodes' revolutions): the template's kernels run once over all their
-    candidates, since their per-call cost, not the returns, dominates a revolution.
+    own priors, other nodes' revolutions): all their stages run in one kernel call, since
+    its per-call cost, not the returns, dominates a revolution.
     Each job's result is the one it gets alone (up to rounding in the shared prefix sums)."""
-    raws: list[_Raw] = []
+    raws: list[_Raw | None] = []
     preps: list[_Prep] = []
-    for job in jobs:
-        raw, prep = _prepare(job, cfg)
-        raws.append(raw)
-        if prep is not None:
-            preps.append(prep)
+    at: list[int] = []
+    for k, job in enumerate(jobs):
+        got = _prepare(job, cfg)
+        if isinstance(got, _Prep):
+            preps.append(got)
+            at.append(k)
+            raws.append(None)
+        else:
+            raws.append(got)
     if preps:
-        _score(preps, cfg)
-    return raws
+        for k, raw in zip(at, _score(preps, cfg), strict=True):
+            raws[k] = raw
+    return [r for r in raws if r is not None]
 
 
-def _prepare(job: _Job, cfg: ExtractionConfig) -> tuple[_Raw, _Prep | None]:
-    """Stages 1-2 of one job; ``None`` when nothing is left to score (the raw says why)."""
-    t_all, a_all, d_all, rmap, prior, search_scale, only, chunk = job
+def _prepare(job: _Job, cfg: ExtractionConfig) -> _Prep | _Raw:
+    """A job's references and priors, or its raw when nothing is left to search (the raw
+    says why)."""
+    t_all, _, _, rmap, prior, _, only, chunk = job
     refs = _refs(rmap, only)
     pri = _priors(prior, refs)
-    raw = _blank_raw(refs)
     if not refs or t_all.size == 0:
+        raw = _blank_raw(refs)
         for i in range(len(refs)):
             raw.reason[i] = RejectReason.TOO_FEW_SAMPLES
             raw.detail[i] = "no returns in the search window"
-        return raw, None
+        return raw
+    rows = [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
+    chunk_u, d_off = (math.nan, 0.0) if chunk is None else (chunk[1], chunk[0])
+    # Returns are binned at the first reference's heading (see _run).
     h = pri[0].heading_deg
-    # ---- 1-2. prediction, then the windows: the returns whose room bearing (at heading h)
-    # lies in a candidate's bins (0.5 deg, wrap-safe at 0/360), sorted by candidate and
-    # bearing
-    pri_tab = _f64c(
-        [(p.x_mm, p.y_mm, p.heading_deg, p.sigma_xy_mm, p.sigma_heading_deg) for p in pri]
-    )
-    out, gid, xi, t, d, counts, grid = _predict_window(
-        _f64c(t_all), _f64c(a_all), _f64c(d_all), rmap.table, _intc(refs), pri_tab,
-        rmap.walls, rmap.convex, h, search_scale, math.nan if chunk is None else chunk[1],
-        _predict_figures(cfg),
-    )  # fmt: skip
-    rows, cand = _verdicts(raw, out.tolist())
-    if not cand:
-        return raw, None
-    for c, n_c in enumerate(counts.tolist()):
-        if n_c == 0:
-            raw.reason[cand[c]] = RejectReason.TOO_FEW_SAMPLES
-            raw.detail[cand[c]] = "no returns in the search window"
-    if gid.shape[0] == 0:
-        return raw, None
-    rate, step, n_half = grid.tolist()
-    d_off = chunk[0] if chunk is not None else 0.0
-    coupled = isinstance(prior, PosePrior)
-    return raw, _Prep(raw, rows, cand, coupled, h, d_off, rate, step, int(n_half), gid, xi, t, d)
+    return _Prep(refs, job, rows, h, chunk_u, d_off, isinstance(prior, PosePrior))
 
 
 def _blank_raw(refs: list[int]) -> _Raw:
@@ -715,30 +698,6 @@ def _blank_raw(refs: list[int]) -> _Raw:
         [nan] * n, [nan] * n, [0] * n, [nan] * n, [-math.inf] * n, [nan] * n, [nan] * n,
         [nan] * n,
     )  # fmt: skip
-
-
-def _verdicts(raw: _Raw, out: list[list[float]]) -> tuple[list[list[float]], list[int]]:
-    """The candidates of :func:`_predict_refs`' table ``out`` (as lists): their parameter
-    rows (columns ``_D`` ... ``_LAMW``) and their positions in ``raw.refs``; the references
-    not visible get their reason in ``raw``."""
-    reason, detail = raw.reason, raw.detail
-    rows: list[list[float]] = []
-    cand: list[int] = []
-    for pos, row in enumerate(out):
-        code = row[_NPRED]
-        if code == 0.0:
-            cand.append(pos)
-            rows.append(row[:_NPRED])
-            continue
-        reason[pos] = RejectReason.NOT_VISIBLE
-        if code == 1.0:
-            inc = math.degrees(math.acos(max(-1.0, min(1.0, row[_NPRED + 1]))))
-            detail[pos] = f"plate faces away (incidence {inc:.0f} deg)"
-        elif code == 2.0:
-            detail[pos] = f"predicted range {row[_NPRED + 1]:.0f} mm outside the sensor's range"
-        else:
-            detail[pos] = "an outline wall lies between the node and the target"
-    return rows, cand
 
 
 _NPRED = _LAMW + 1
@@ -785,6 +744,18 @@ cosine of incidence, the edge margin (deg) and the pole's curvature ``a`` (mm / 
 def _wrap180k(x: float) -> float:
     """``x`` (deg) wrapped to [-180, 180) (Python's float modulo, as numba's)."""
     return (x + 180.0) % 360.0 - 180.0
+
+
+@kernel
+def _mod360(x: float) -> float:
+    """``x % 360.0`` (deg) exactly as Python's float modulo (``fmod``, then + 360 when the
+    signs differ), with ``fmod`` skipped for ``0 < |x| < 360``, where it is the identity:
+    the C library's ``fmod`` (~20 ns) was most of the windowing's time, once per return."""
+    if 0.0 < x < 360.0:
+        return x
+    if -360.0 < x < 0.0:
+        return x + 360.0
+    return x % 360.0
 
 
 @kernel
@@ -1077,7 +1048,7 @@ def _predict_window(  # noqa: PLR0917 - a kernel's arguments are positional (num
 @warmup_case
 def _warm_predict_window() -> None:
     """A plate (no returns in its window) and a pole (its returns) through the prediction
-    and the windows (the types :func:`_prepare` passes)."""
+    and the windows (the types :func:`_extract_batch` passes)."""
     tab = _f64c(
         [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
          [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
@@ -1128,7 +1099,7 @@ def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
     phi = np.empty(m)
     bins = np.empty(m, np.intp)
     for i in range(m):
-        phi[i] = (h - a_all[i]) % 360.0
+        phi[i] = _mod360(h - a_all[i])
         b = int(phi[i] * 2.0)
         bins[i] = 0 if b == 720 else b
     idx = np.empty(m * nc, np.intp)
@@ -1143,7 +1114,7 @@ def _window(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
                 (pieces[c, 0] <= b < pieces[c, 1]) or (pieces[c, 2] <= b < pieces[c, 3])
             ):
                 x = phi[i] - beta[c]
-                x = (x + 180.0) % 360.0 - 180.0
+                x = _mod360(x + 180.0) - 180.0
                 idx[n] = i
                 gid[n] = c
                 xi[n] = x
@@ -2314,48 +2285,6 @@ def _figures(cfg: ExtractionConfig) -> F64:
     return _f64c(np.concatenate([template, search, checks, fits, [cfg.select_probability]]))
 
 
-class _Batch(NamedTuple):
-    """The candidates and returns of several jobs stacked for one template pass."""
-
-    rows: list[list[float]]  # per candidate, its parameter row (stage 1)
-    first: list[int]  # job j's candidate c is row first[j] + c
-    Pm: F64  # (nc, _NPAR) the rows, with the job's grid, offset, rate and index
-    gid: npt.NDArray[np.intp]  # (K,) each return's candidate, sorted by (gid, xi)
-    xi: F64  # (K,) deg from the candidate's predicted centre bearing
-    t: F64  # (K,) s
-    d: F64  # (K,) mm
-    k_of: npt.NDArray[np.intp]  # (jobs,) returns per job
-    coupled: BOOL  # (jobs,) the job's references share one prior
-
-
-def _batch(preps: Sequence[_Prep]) -> _Batch:
-    """Candidates of all jobs in one table, with the job's own figures in extra columns
-    (:func:`_layout` then gives each job its own grid and block of prefix sums)."""
-    n_of = [len(p.cand) for p in preps]
-    first = list(accumulate(n_of, initial=0))
-    rows = [r for p in preps for r in p.rows]
-    Pm = np.array(
-        [
-            [*r, p.step, float(p.half), p.d_off, p.rate, float(j)]
-            for j, p in enumerate(preps)
-            for r in p.rows
-        ],
-        dtype=np.float64,
-    )
-    if len(preps) == 1:
-        p0 = preps[0]
-        gid, xi, t, d = p0.gid, p0.xi, p0.t, p0.d
-    else:
-        gid = np.concatenate([p.gid + f for p, f in zip(preps, first, strict=False)])
-        xi = np.concatenate([p.xi for p in preps])
-        t = np.concatenate([p.t for p in preps])
-        d = np.concatenate([p.d for p in preps])
-    return _Batch(
-        rows, first, Pm, _intc(gid), _f64c(xi), _f64c(t), _f64c(d),
-        _intc([p.gid.shape[0] for p in preps]), _boolc([p.coupled for p in preps]),
-    )  # fmt: skip
-
-
 @kernel
 def _layout(gid: npt.NDArray[np.intp], Pm: F64, k_of: npt.NDArray[np.intp]) -> tuple[
     npt.NDArray[np.intp], F64, BOOL, npt.NDArray[np.intp], npt.NDArray[np.intp],
@@ -2530,7 +2459,7 @@ def _score_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 @warmup_case
 def _warm_score_batch() -> None:
     """Two jobs (a plate with a wall behind; a pole without) of two returns each through
-    the fused stages 3-6 (the types :func:`_score` passes)."""
+    the fused stages 3-6 (the types :func:`_extract_batch` passes)."""
     Pm = np.zeros((2, _JOB + 1))
     Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _SIGT, _GATE, _GATEK, _WT, _LAMT, _LAMW]] = (
         1000.0, -0.5, 0.5, -1.0, 1.0, 1.0, 1.0, 2.0, 100.0, 100.0, 0.25, 1e-3, 1e-3,
@@ -2547,129 +2476,517 @@ def _warm_score_batch() -> None:
         raise AssertionError("score warm-up: unexpected result")
 
 
-def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> None:
-    """Stages 3-6 over the candidates of all ``preps`` at once (one kernel call,
-    :func:`_score_batch`); fills their raws."""
-    b = _batch(preps)
-    table = _score_batch(b.gid, b.xi, b.t, b.d, b.Pm, b.k_of, b.coupled, _figures(cfg)).tolist()
-    _decide(preps, b, table, cfg)
+# Columns of :func:`_extract_batch`'s job tables: where each job's revolution, map and
+# references lie in the stacked arrays (``job_at``, intp), then its scalars (``job_fig``).
+_AT_REV0, _AT_REV1, _AT_REF0, _AT_REF1, _AT_WALL0, _AT_WALL1, _AT_IDX0, _AT_IDX1 = range(8)
+_JF_H, _JF_SCALE, _JF_CHUNK_U, _JF_DOFF, _JF_CONVEX, _JF_COUPLED = range(6)
 
 
-def _rejection(
-    row: list[float], U: float, cfg: ExtractionConfig
-) -> tuple[RejectReason, str] | None:
-    """Why a candidate (its :func:`_score_batch` table ``row``, search half-width ``U``
-    deg) is not fitted, from its template and scene checks; None when it goes on to the
-    fit."""
-    ev = row[_EV]
-    gap = row[_GAP]
-    if ev >= cfg.evidence_min and gap < cfg.ambiguity_margin:
-        return RejectReason.AMBIGUOUS, (
-            f"two candidate locations within the +-{U:.2f} deg search (posterior gap {gap:.1f})"
-        )
-    if ev <= -cfg.evidence_min:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"the returns where the target is predicted fit its wall better "
-            f"(evidence {ev:.1f}): it is not there"
-        )
-    if row[_OCCL]:
-        return RejectReason.OCCLUDED, (
-            f"{int(row[_N_NEAR])} return(s) where the target must be are nearer than it"
-        )
-    if row[_SUSPECT] and not row[_MISM] and ev < cfg.evidence_min:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"not distinguishable from its wall (evidence {ev:.1f}) and the prior is "
-            f"suspect (another target's scene does not match the map)"
-        )
-    if row[_MISM]:
-        return RejectReason.TOO_FEW_SAMPLES, (
-            f"the scene around the target does not match the map ({row[_WALL_FIT]:.0%} of "
-            f"the background returns fit its wall, {row[_C_WALL]:+.0f} mm off): the prior "
-            f"is off"
-        )
-    return None
+# Columns of :func:`_decide_targets`' table (one row per reference considered): the verdict
+# (0: used, else a code of :data:`_WHY`), the raw's fields from ``evidence`` to
+# ``sigma_facing_deg`` in their order, then up to two figures the verdict's detail names.
+_O_WHY, _O_EV, _O_RANGE, _O_ANGLE, _O_T, _O_SIGMA, _O_SIGA, _O_N, _O_RMS, _O_SCORE = range(10)
+_O_DELTA, _O_FACING, _O_SIGF, _O_F1, _O_F2 = range(10, 15)
+_N_OUT = 15
 
 
-def _decide(
-    preps: Sequence[_Prep], b: _Batch, table: list[list[float]], cfg: ExtractionConfig
+@_per_config
+def _decide_figures(cfg: ExtractionConfig) -> F64:
+    """The figures of ``cfg`` as :func:`_decide_targets` takes them (built once per config):
+    evidence_min, ambiguity_margin, min_samples_plate, min_samples_pole,
+    single_return_inflation^2, gate_sigmas, and 2.0 (the exponent of the square the Python
+    code took with ``**``: a run-time exponent keeps the C library's ``pow``)."""
+    return _f64c(
+        [cfg.evidence_min, cfg.ambiguity_margin, float(cfg.min_samples_plate),
+         float(cfg.min_samples_pole), cfg.single_return_inflation**2, cfg.gate_sigmas, 2.0]
+    )  # fmt: skip
+
+
+@kernel
+def _rejection_code(tab: F64, ev_min: float, ambiguity: float) -> int:
+    """Why a scored candidate (its row ``tab`` of :func:`_score_batch`'s table) is not
+    fitted, from its template and scene checks (a code of :data:`_WHY`); 0 when it goes on
+    to the fit."""
+    ev = tab[_EV]
+    if ev >= ev_min and tab[_GAP] < ambiguity:
+        return 5
+    if ev <= -ev_min:
+        return 6
+    if tab[_OCCL] != 0.0:
+        return 7
+    if tab[_SUSPECT] != 0.0 and tab[_MISM] == 0.0 and ev < ev_min:
+        return 8
+    if tab[_MISM] != 0.0:
+        return 9
+    return 0
+
+
+@kernel
+def _decide_one(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    row: F64, tab: F64, h: float, d_off: float, rate: float, figures: F64, o: F64
 ) -> None:
-    """Per target, the verdict of the checks and the fit (its row of
-    :func:`_score_batch`'s ``table``), into its job's raw."""
-    k_sig = cfg.gate_sigmas
-    for p, f in zip(preps, b.first, strict=False):
-        (_, used, reason, detail, evidence, out_range, out_angle, out_t, out_sigma, out_sig_a,
-         out_n, out_rms, out_score, out_delta, out_facing, out_sig_f) = p.raw  # fmt: skip
-        h, rate, d_off = p.h, p.rate, p.d_off
-        beam_floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
-        for c in range(f, f + len(p.cand)):
-            tab = table[c]
-            if tab[_N_RET] == 0:
+    """One scored candidate's verdict and observation into ``o`` (its :data:`_N_OUT`
+    columns): ``row`` its parameter row (``_D`` ... ``_LAMW``), ``tab`` its row of
+    :func:`_score_batch`'s table, ``h`` deg the heading its returns were binned at,
+    ``d_off`` deg its chunk's offset, ``rate`` deg/s the revolution's, ``figures``
+    :func:`_decide_figures`.
+
+    Range sigma ``sqrt(var_fit (x inflation^2 for one return) + s_lat^2)`` mm, with
+    ``s_lat = D sigma_angle tan(incidence)`` for plates (an error ``e`` in the centre
+    bearing moves the point on the face by ``D e / cos(alpha)`` and the range by ``D e
+    tan(alpha)``); a pole's bearing sigma floored at the beam spacing over ``sqrt(24)``.
+    X2 angle of the centre ``(h + delta - beta - psi) mod 360`` deg, its time ``t_c - psi /
+    rate`` s, the score ``0.5 evidence - 0.5 ((d_off + delta) / sigma_a)^2``, a plate's
+    fitted facing ``(beta + nu + turn) mod 360`` deg (room frame).
+    """
+    ev_min = figures[0]
+    k_sig = figures[5]
+    two = figures[6]
+    ev = tab[_EV]
+    o[_O_EV] = ev
+    why = _rejection_code(tab, ev_min, figures[1])
+    if why == 5:
+        o[_O_F1] = row[_U]
+        o[_O_F2] = tab[_GAP]
+    elif why == 7:
+        o[_O_F1] = tab[_N_NEAR]
+    elif why == 9:
+        o[_O_F1] = tab[_WALL_FIT]
+        o[_O_F2] = tab[_C_WALL]
+    else:
+        o[_O_F1] = ev
+    if why != 0:
+        o[_O_WHY] = float(why)
+        return
+    is_pole = row[_POLE] > 0
+    D = row[_D]
+    n_sel = tab[_FIT_N]
+    n_good = tab[_FIT_N + 1]
+    n_near = tab[_FIT_N + 2]
+    n_used = tab[_FIT_N + 3]
+    n_rej = tab[_FIT_N + 4]
+    need = figures[3] if is_pole else figures[2]
+    if n_good < need:
+        if n_near != 0.0:
+            o[_O_WHY] = 10.0
+            o[_O_F1] = n_near
+        elif n_sel == 0.0:
+            o[_O_WHY] = 11.0
+            o[_O_F1] = ev
+            o[_O_F2] = row[_U]
+        else:
+            o[_O_WHY] = 12.0
+            o[_O_F1] = n_good
+            o[_O_F2] = need
+        return
+    rng_mm = tab[_FIT]
+    var_rng = tab[_FIT + 1]
+    sig_ang = tab[_FIT + 2]
+    psi = tab[_FIT + 3]
+    if n_used <= 1:
+        var_rng *= figures[4]
+    if is_pole:
+        sigma_mm = math.sqrt(var_rng)
+        # The arc's curvature over 2-3 returns is weak.
+        floor = rate / X2_SAMPLE_RATE_HZ / math.sqrt(24.0)
+        sig_ang = floor if floor > sig_ang else sig_ang  # Python's max(sig_ang, floor)
+    else:
+        sig_ang = tab[_S_HAT]
+        cos_a = row[_COSA]
+        sin2 = 1.0 - cos_a * cos_a
+        tan_a = math.sqrt(0.0 if sin2 < 0.0 else sin2) / cos_a
+        s_lat = D * math.radians(sig_ang) * tan_a
+        sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
+    if n_used < need or not math.isfinite(rng_mm):
+        o[_O_WHY] = 13.0
+    elif n_rej >= 2 and n_rej >= n_used:
+        o[_O_WHY] = 14.0
+        o[_O_F1] = n_used
+        o[_O_F2] = n_rej
+    elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
+        o[_O_WHY] = 15.0
+        o[_O_F1] = rng_mm
+        o[_O_F2] = D
+    else:
+        o[_O_RANGE] = rng_mm
+        o[_O_ANGLE] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
+        o[_O_T] = tab[_FIT + 5] - math.degrees(psi) / rate
+        o[_O_SIGMA] = sigma_mm
+        o[_O_SIGA] = sig_ang
+        dtot = d_off + tab[_D_HAT]
+        o[_O_DELTA] = dtot
+        o[_O_SCORE] = 0.5 * ev - 0.5 * math.pow(dtot / row[_SIGA], two)
+        o[_O_N] = n_used
+        o[_O_RMS] = tab[_FIT + 4]
+        var_turn = tab[_FIT + 7]
+        if not is_pole and var_turn > 0.0:
+            # The face's normal, predicted at beta + nu, turned by the fit.
+            o[_O_FACING] = (row[_BETA] + math.degrees(row[_NUR] + tab[_FIT + 6])) % 360.0
+            o[_O_SIGF] = math.degrees(math.sqrt(var_turn))
+
+
+@kernel
+def _decide_targets(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    pred: F64,
+    n_ret: npt.NDArray[np.intp],
+    grids: F64,
+    first: npt.NDArray[np.intp],
+    table: F64,
+    job_at: npt.NDArray[np.intp],
+    job_fig: F64,
+    figures: F64,
+) -> F64:
+    """Per reference considered, its verdict and observation: what the prediction says
+    (not visible: codes 1-3, with the cosine of incidence or the range (mm) that says why),
+    no returns in its window (4), else :func:`_decide_one` on its candidate's row of the
+    score table. Arguments as :func:`_extract_batch` has them (``pred`` (N, _NPRED + 3),
+    ``n_ret`` (N,), ``grids`` (J, 3), ``first`` (J,), ``table`` (scored, _N_TABLE),
+    ``job_at`` (J, 8), ``job_fig`` (J, 6)); ``figures`` :func:`_decide_figures`. Returns
+    (N, :data:`_N_OUT`): NaN where nothing was found, ``score`` -inf, ``n_samples`` 0."""
+    N = pred.shape[0]
+    out = np.full((N, _N_OUT), math.nan)
+    for i in range(N):
+        out[i, _O_WHY] = 0.0
+        out[i, _O_N] = 0.0
+        out[i, _O_SCORE] = -math.inf
+    for j in range(job_at.shape[0]):
+        c = first[j]
+        for i in range(job_at[j, _AT_IDX0], job_at[j, _AT_IDX1]):
+            verdict = pred[i, _NPRED]
+            if verdict != 0.0:
+                out[i, _O_WHY] = verdict
+                out[i, _O_F1] = pred[i, _NPRED + 1]
                 continue
-            pos = p.cand[c - f]
-            row = b.rows[c]
-            evidence[pos] = ev = tab[_EV]
-            U = row[_U]
-            why = _rejection(tab, U, cfg)
-            if why is not None:
-                reason[pos], detail[pos] = why
+            tab_row = c
+            if c >= 0:
+                c += 1
+            if n_ret[i] == 0:
+                out[i, _O_WHY] = 4.0
                 continue
-            is_pole = row[_POLE] > 0
-            D = row[_D]
-            n_sel, n_good, n_near_c, n_used, n_rej = map(int, tab[_FIT_N : _FIT_N + 5])
-            need = cfg.min_samples_pole if is_pole else cfg.min_samples_plate
-            if n_good < need:
-                if n_near_c:
-                    reason[pos] = RejectReason.OCCLUDED
-                    detail[pos] = f"{n_near_c} return(s) on the target's bearing are nearer than it"
-                elif not n_sel:
-                    reason[pos] = RejectReason.AMBIGUOUS
-                    detail[pos] = (
-                        f"location too uncertain to select returns (evidence {ev:.1f}, "
-                        f"search +-{U:.2f} deg)"
-                    )
-                else:
-                    reason[pos] = RejectReason.TOO_FEW_SAMPLES
-                    detail[pos] = f"{n_good} return(s) on the target, {need} needed"
-                continue
-            rng_mm, var_rng, sig_ang, psi, rms, tc, turn, var_turn = tab[_FIT:_FIT_N]
-            if n_used <= 1:
-                var_rng *= cfg.single_return_inflation**2
-            if is_pole:
-                sigma_mm = math.sqrt(var_rng)
-                sig_ang = max(sig_ang, beam_floor)  # the arc's curvature over 2-3 returns is weak
-            else:
-                sig_ang = tab[_S_HAT]
-                # An error e in the centre bearing moves the point on the face by D e / cos(alpha)
-                # and the range by D e tan(alpha).
-                cos_a = row[_COSA]
-                tan_a = math.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a
-                s_lat = D * math.radians(sig_ang) * tan_a
-                sigma_mm = math.sqrt(var_rng + s_lat * s_lat)
-            if n_used < need or not math.isfinite(rng_mm):
-                reason[pos] = RejectReason.OUTLIER
-                detail[pos] = "returns on the target are inconsistent with its surface"
-            elif n_rej >= 2 and n_rej >= n_used:
-                reason[pos] = RejectReason.AMBIGUOUS
-                detail[pos] = f"two surfaces inside the gate ({n_used} vs {n_rej} returns)"
-            elif abs(rng_mm - D) > row[_GATE] + k_sig * math.sqrt(var_rng):
-                reason[pos] = RejectReason.OUTLIER
-                detail[pos] = f"range {rng_mm:.0f} mm is outside the gate around {D:.0f}"
-            else:
-                used[pos] = True
-                out_range[pos] = rng_mm
-                out_angle[pos] = (h + tab[_D_HAT] - row[_BETA] - math.degrees(psi)) % 360.0
-                out_t[pos] = tc - math.degrees(psi) / rate
-                out_sigma[pos] = sigma_mm
-                out_sig_a[pos] = sig_ang
-                dtot = d_off + tab[_D_HAT]
-                out_delta[pos] = dtot
-                out_score[pos] = 0.5 * ev - 0.5 * (dtot / row[_SIGA]) ** 2
-                out_n[pos] = n_used
-                out_rms[pos] = rms
-                if not is_pole and var_turn > 0.0:
-                    # The face's normal, predicted at beta + nu, turned by the fit.
-                    out_facing[pos] = (row[_BETA] + math.degrees(row[_NUR] + turn)) % 360.0
-                    out_sig_f[pos] = math.degrees(math.sqrt(var_turn))
+            _decide_one(
+                pred[i, :_NPRED], table[tab_row], job_fig[j, _JF_H], job_fig[j, _JF_DOFF],
+                grids[j, 0], figures, out[i],
+            )  # fmt: skip
+    return out
+
+
+@kernel
+def _extract_batch(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
+    t_cat: F64,
+    a_cat: F64,
+    d_cat: F64,
+    ref_cat: F64,
+    walls_cat: F64,
+    idx_cat: npt.NDArray[np.intp],
+    pri_cat: F64,
+    job_at: npt.NDArray[np.intp],
+    job_fig: F64,
+    predict_figures: F64,
+    score_figures: F64,
+    decide_figures: F64,
+) -> F64:
+    """Stages 1-6 of a batch of jobs, one kernel call: :func:`_predict_window` per job,
+    then :func:`_score_batch` over the candidates of every job that has returns in its
+    windows, then :func:`_decide_targets` (Python stacking the jobs between kernel calls
+    and deciding per target after them cost more than the kernels).
+
+    The jobs' revolutions, maps and references are stacked: ``t_cat``, ``a_cat``,
+    ``d_cat`` (M,) the revolutions (s, X2 angle deg clockwise, mm; 0 = no return), each once
+    however many jobs share it; ``ref_cat`` (R, 9) their maps' :attr:`ReferenceMap.table`
+    rows and ``walls_cat`` (E, 2, 2) mm their outline edges (room frame); ``idx_cat`` (N,)
+    each job's references (indices into its own map) and ``pri_cat`` (N, 5) their priors
+    (as :func:`_predict_refs` takes them). Job j's revolution is ``[job_at[j, _AT_REV0],
+    job_at[j, _AT_REV1])``, likewise its map's rows (``_AT_REF*``), walls (``_AT_WALL*``)
+    and references (``_AT_IDX*``); ``job_fig`` (J, 6) its binning heading ``h`` deg, search
+    scale, chunk half-width deg (NaN: none), chunk offset deg, outline convex (1 / 0), its
+    references share one prior (1 / 0). ``predict_figures``: :func:`_predict_figures`;
+    ``score_figures``: :func:`_figures`; ``decide_figures``: :func:`_decide_figures`.
+
+    A scored job's candidates are the rows of the score table from ``first[j]`` on, in
+    their order in the prediction, with the parameter row ``[prediction row, grid step
+    deg, cells each side, chunk offset deg, rate deg/s, scored-job index]`` (``_NPAR``
+    columns), its returns' ``gid`` moved by ``first[j]``: exactly the batch the jobs scored
+    alone in turn would give (every job keeps its own sums, see :func:`_layout`).
+
+    Returns :func:`_decide_targets`' table (N, :data:`_N_OUT`), from the prediction table
+    (N, _NPRED + 3) (:func:`_predict_refs`), the returns in each candidate's window (N,),
+    each job's ``[rate deg/s, grid step deg, cells each side]`` (J, 3), ``first`` (J,)
+    (-1: not scored) and the score table (candidates scored, _N_TABLE).
+    """
+    n_jobs = job_at.shape[0]
+    N = idx_cat.shape[0]
+    pred = np.zeros((N, _NPRED + 3))
+    n_ret = np.zeros(N, np.intp)
+    grids = np.zeros((n_jobs, 3))
+    first = np.full(n_jobs, -1, np.intp)
+    # The windowed returns of every job, at most (returns x references) each, kept until
+    # the scored ones are stacked.
+    bound = 0
+    for j in range(n_jobs):
+        bound += (job_at[j, _AT_REV1] - job_at[j, _AT_REV0]) * (
+            job_at[j, _AT_IDX1] - job_at[j, _AT_IDX0]
+        )
+    gid_all = np.empty(bound, np.intp)
+    xi_all = np.empty(bound)
+    t_all = np.empty(bound)
+    d_all = np.empty(bound)
+    k_at = np.zeros(n_jobs + 1, np.intp)
+    n_c = 0
+    n_s = 0
+    for j in range(n_jobs):
+        r0 = job_at[j, _AT_REV0]
+        r1 = job_at[j, _AT_REV1]
+        i0 = job_at[j, _AT_IDX0]
+        i1 = job_at[j, _AT_IDX1]
+        out, gid, xi, t, d, counts, grid = _predict_window(
+            t_cat[r0:r1], a_cat[r0:r1], d_cat[r0:r1],
+            ref_cat[job_at[j, _AT_REF0] : job_at[j, _AT_REF1]], idx_cat[i0:i1],
+            pri_cat[i0:i1], walls_cat[job_at[j, _AT_WALL0] : job_at[j, _AT_WALL1]],
+            job_fig[j, _JF_CONVEX] > 0.0, job_fig[j, _JF_H], job_fig[j, _JF_SCALE],
+            job_fig[j, _JF_CHUNK_U], predict_figures,
+        )  # fmt: skip
+        nc = 0
+        for pos in range(i1 - i0):
+            pred[i0 + pos, :] = out[pos, :]
+            if out[pos, _NPRED] == 0.0:
+                n_ret[i0 + pos] = counts[nc]
+                nc += 1
+        grids[j, :] = grid
+        k0 = k_at[j]
+        K = gid.shape[0]
+        k_at[j + 1] = k0
+        if nc > 0 and K > 0:  # else nothing to score (the counts say why)
+            for q in range(K):
+                gid_all[k0 + q] = gid[q] + n_c
+                xi_all[k0 + q] = xi[q]
+                t_all[k0 + q] = t[q]
+                d_all[k0 + q] = d[q]
+            k_at[j + 1] = k0 + K
+            first[j] = n_c
+            n_c += nc
+            n_s += 1
+    if n_s == 0:
+        table = np.empty((0, _N_TABLE))
+        return _decide_targets(pred, n_ret, grids, first, table, job_at, job_fig, decide_figures)
+    Pm = np.empty((n_c, _JOB + 1))
+    k_of = np.empty(n_s, np.intp)
+    coupled = np.empty(n_s, np.bool_)
+    s = 0
+    for j in range(n_jobs):
+        if first[j] < 0:
+            continue
+        c = first[j]
+        for pos in range(job_at[j, _AT_IDX0], job_at[j, _AT_IDX1]):
+            if pred[pos, _NPRED] == 0.0:
+                Pm[c, :_NPRED] = pred[pos, :_NPRED]
+                Pm[c, _STEP] = grids[j, 1]
+                Pm[c, _HALF] = grids[j, 2]
+                Pm[c, _DOFF] = job_fig[j, _JF_DOFF]
+                Pm[c, _RATE] = grids[j, 0]
+                Pm[c, _JOB] = float(s)
+                c += 1
+        k_of[s] = k_at[j + 1] - k_at[j]
+        coupled[s] = job_fig[j, _JF_COUPLED] > 0.0
+        s += 1
+    K = k_at[n_jobs]
+    table = _score_batch(
+        gid_all[:K].copy(), xi_all[:K].copy(), t_all[:K].copy(), d_all[:K].copy(), Pm, k_of,
+        coupled, score_figures,
+    )  # fmt: skip
+    return _decide_targets(pred, n_ret, grids, first, table, job_at, job_fig, decide_figures)
+
+
+@warmup_case
+def _warm_extract_batch() -> None:
+    """A plate (no returns in its window) and a pole (its returns) through the whole
+    search, alone and as two jobs sharing a revolution (the types :func:`_score` passes)."""
+    a = np.arange(0.0, 360.0, 0.72)
+    d = np.where((a > 265.0) & (a < 275.0), 970.0, 0.0)  # X2 angle 270 = bearing 90
+    rmap = ReferenceMap(
+        _f64c([[1000.0, 0.0], [0.0, 1000.0]]), _boolc([False, True]), _f64c([0.0, 30.0]),
+        _f64c([160.0, 0.0]), _f64c([math.nan, math.nan]), _f64c(np.zeros((0, 2, 2))),
+        _f64c(np.full((2, 3), math.nan)), True,
+    )  # fmt: skip
+    t = np.arange(a.shape[0]) / X2_SAMPLE_RATE_HZ
+    job = _job(t, a, d, rmap, PosePrior(0.0, 0.0, 0.0, 10.0, 0.2))
+    raws = _run_many([job, job._replace(only=[1])], DEFAULT_CONFIG)
+    if raws[0].reason[0] is not RejectReason.TOO_FEW_SAMPLES or raws[1].used != raws[0].used[1:]:
+        raise AssertionError("extraction warm-up: unexpected result")
+
+
+class _Stacked(NamedTuple):
+    """The arguments of :func:`_extract_batch` for a batch of jobs (see its docstring)."""
+
+    t: F64
+    a: F64
+    d: F64
+    ref_tab: F64
+    walls: F64
+    idx: npt.NDArray[np.intp]
+    pri: F64
+    job_at: npt.NDArray[np.intp]
+    job_fig: F64
+
+
+def _stack(preps: Sequence[_Prep]) -> _Stacked:
+    """The jobs' revolutions, maps and references stacked, each revolution and map once
+    however many jobs share it (a wide search's chunks share both)."""
+    if len(preps) == 1:  # a tracking revolution: nothing shared to look up
+        p = preps[0]
+        job, rm, n = p.job, p.job.rmap, len(p.refs)
+        at1 = (0, job.t.shape[0], 0, rm.n_refs, 0, rm.walls.shape[0], 0, n)
+        fig1 = (p.h, job.search_scale, p.chunk_u, p.d_off, float(rm.convex), float(p.coupled))
+        return _Stacked(
+            _f64c(job.t), _f64c(job.a), _f64c(job.d), rm.table, _f64c(rm.walls),
+            np.array(p.refs, dtype=np.intp), np.array(p.pri_rows, dtype=np.float64),
+            np.array([at1], dtype=np.intp), np.array([fig1], dtype=np.float64),
+        )  # fmt: skip
+    revs: dict[tuple[int, int, int], tuple[int, int]] = {}
+    maps: dict[int, tuple[int, int, int, int]] = {}
+    rev_parts: list[_Job] = []
+    map_parts: list[ReferenceMap] = []
+    n_rev = n_ref = n_wall = n_idx = 0
+    at: list[tuple[int, ...]] = []
+    fig: list[tuple[float, ...]] = []
+    idx: list[int] = []
+    pri: list[tuple[float, float, float, float, float]] = []
+    for p in preps:
+        job = p.job
+        key = (id(job.t), id(job.a), id(job.d))
+        rv = revs.get(key)
+        if rv is None:
+            rv = revs[key] = (n_rev, n_rev + job.t.shape[0])
+            n_rev = rv[1]
+            rev_parts.append(job)
+        rm = job.rmap
+        mp = maps.get(id(rm))
+        if mp is None:
+            mp = maps[id(rm)] = (n_ref, n_ref + rm.n_refs, n_wall, n_wall + rm.walls.shape[0])
+            n_ref, n_wall = mp[1], mp[3]
+            map_parts.append(rm)
+        refs = p.refs
+        at.append((*rv, *mp, n_idx, n_idx + len(refs)))
+        n_idx += len(refs)
+        idx += refs
+        pri += p.pri_rows
+        fig.append((p.h, job.search_scale, p.chunk_u, p.d_off, float(rm.convex), float(p.coupled)))
+    if len(rev_parts) == 1:
+        j0 = rev_parts[0]
+        t, a, d = _f64c(j0.t), _f64c(j0.a), _f64c(j0.d)
+    else:
+        t, a, d = (np.concatenate([getattr(j, f) for j in rev_parts]) for f in "tad")
+    if len(map_parts) == 1:
+        ref_tab, walls = map_parts[0].table, _f64c(map_parts[0].walls)
+    else:
+        ref_tab = np.concatenate([m.table for m in map_parts])
+        walls = _f64c(np.concatenate([m.walls for m in map_parts]))
+    return _Stacked(
+        t, a, d, ref_tab, walls, np.array(idx, dtype=np.intp), np.array(pri, dtype=np.float64),
+        np.array(at, dtype=np.intp), np.array(fig, dtype=np.float64),
+    )  # fmt: skip
+
+
+def _score(preps: Sequence[_Prep], cfg: ExtractionConfig) -> list[_Raw]:
+    """Stages 1-6 over all ``preps`` at once (one kernel call, :func:`_extract_batch`):
+    their raws."""
+    s = _stack(preps)
+    cols = (
+        _extract_batch(
+            s.t, s.a, s.d, s.ref_tab, s.walls, s.idx, s.pri, s.job_at, s.job_fig,
+            _predict_figures(cfg), _figures(cfg), _decide_figures(cfg),
+        )
+        .T.tolist()
+    )  # fmt: skip
+    if len(preps) == 1:
+        return [_raw_of(preps[0].refs, cols)]
+    raws: list[_Raw] = []
+    i0 = 0
+    for p in preps:
+        i1 = i0 + len(p.refs)
+        raws.append(_raw_of(p.refs, [c[i0:i1] for c in cols]))
+        i0 = i1
+    return raws
+
+
+def _raw_of(refs: list[int], cols: list[list[float]]) -> _Raw:
+    """A job's raw from its columns of :func:`_decide_targets`' table (the reasons' words
+    are written only for the references not used)."""
+    why, f1, f2 = cols[_O_WHY], cols[_O_F1], cols[_O_F2]
+    reason: list[RejectReason | None] = [None] * len(refs)
+    detail = [""] * len(refs)
+    for pos, code in enumerate(why):
+        if code != 0.0:
+            reason[pos], detail[pos] = _why(int(code), f1[pos], f2[pos])
+    # A pole's facing is "none" as the one math.nan object: observations compare equal
+    # only so (a tuple's == takes identical objects as equal, NaN != NaN otherwise).
+    nan = math.nan
+    return _Raw(
+        refs, [code == 0.0 for code in why], reason, detail, cols[_O_EV], cols[_O_RANGE],
+        cols[_O_ANGLE], cols[_O_T], cols[_O_SIGMA], cols[_O_SIGA],
+        [int(n) for n in cols[_O_N]], cols[_O_RMS], cols[_O_SCORE], cols[_O_DELTA],
+        [nan if math.isnan(f) else f for f in cols[_O_FACING]],
+        [nan if math.isnan(f) else f for f in cols[_O_SIGF]],
+    )  # fmt: skip
+
+
+def _why(code: int, f1: float, f2: float) -> tuple[RejectReason, str]:
+    """A verdict code of :func:`_decide_targets` and its figures as a reason and its words."""
+    match code:
+        case 1:
+            inc = math.degrees(math.acos(max(-1.0, min(1.0, f1))))
+            return RejectReason.NOT_VISIBLE, f"plate faces away (incidence {inc:.0f} deg)"
+        case 2:
+            return RejectReason.NOT_VISIBLE, (
+                f"predicted range {f1:.0f} mm outside the sensor's range"
+            )
+        case 3:
+            return RejectReason.NOT_VISIBLE, "an outline wall lies between the node and the target"
+        case 4:
+            return RejectReason.TOO_FEW_SAMPLES, "no returns in the search window"
+        case 5:
+            return RejectReason.AMBIGUOUS, (
+                f"two candidate locations within the +-{f1:.2f} deg search (posterior gap {f2:.1f})"
+            )
+        case 6:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"the returns where the target is predicted fit its wall better "
+                f"(evidence {f1:.1f}): it is not there"
+            )
+        case 7:
+            return RejectReason.OCCLUDED, (
+                f"{int(f1)} return(s) where the target must be are nearer than it"
+            )
+        case 8:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"not distinguishable from its wall (evidence {f1:.1f}) and the prior is "
+                f"suspect (another target's scene does not match the map)"
+            )
+        case 9:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"the scene around the target does not match the map ({f1:.0%} of the "
+                f"background returns fit its wall, {f2:+.0f} mm off): the prior is off"
+            )
+        case 10:
+            return RejectReason.OCCLUDED, (
+                f"{int(f1)} return(s) on the target's bearing are nearer than it"
+            )
+        case 11:
+            return RejectReason.AMBIGUOUS, (
+                f"location too uncertain to select returns (evidence {f1:.1f}, search "
+                f"+-{f2:.2f} deg)"
+            )
+        case 12:
+            return RejectReason.TOO_FEW_SAMPLES, (
+                f"{int(f1)} return(s) on the target, {int(f2)} needed"
+            )
+        case 13:
+            return RejectReason.OUTLIER, "returns on the target are inconsistent with its surface"
+        case 14:
+            return RejectReason.AMBIGUOUS, (
+                f"two surfaces inside the gate ({int(f1)} vs {int(f2)} returns)"
+            )
+        case _:
+            return RejectReason.OUTLIER, f"range {f1:.0f} mm is outside the gate around {f2:.0f}"
 
 
 _Combine = Callable[[Sequence[_Raw]], _Raw]
@@ -2701,11 +3018,7 @@ def _plan(req: _Job, cfg: ExtractionConfig) -> tuple[list[_Job], _Combine]:
     if not isinstance(prior, PosePrior):
         refs = _refs(rmap, only)
         pri = _priors(prior, refs)
-        narrow = [
-            i
-            for i, p in zip(refs, pri, strict=True)
-            if _window_deg(rmap, p, i, cfg, search_scale) <= cfg.search_chunk_deg
-        ]
+        narrow = _narrow(rmap, refs, pri, cfg, search_scale)
         if len(narrow) == len(refs):  # one pass for all (a tracking revolution)
             return [req], _first
         jobs: list[_Job] = []
@@ -2820,16 +3133,27 @@ def _priors(prior: PosePrior | Mapping[int, PosePrior], refs: Sequence[int]) -> 
     return [prior[i] for i in refs]
 
 
-def _window_deg(
-    rmap: ReferenceMap, p: PosePrior, i: int, cfg: ExtractionConfig, search_scale: float
-) -> float:
-    """Half-width (deg) of reference ``i``'s template search under prior ``p``."""
-    r = rmap.rows[i]
-    d = max(math.hypot(r[0] - p.x_mm, r[1] - p.y_mm), 1.0)
-    sig_xy = p.sigma_xy_mm * search_scale
-    return cfg.gate_sigmas * math.hypot(
-        p.sigma_heading_deg * search_scale, math.degrees(sig_xy / d)
-    )
+def _narrow(
+    rmap: ReferenceMap,
+    refs: Sequence[int],
+    pri: Sequence[PosePrior],
+    cfg: ExtractionConfig,
+    search_scale: float,
+) -> list[int]:
+    """The references of ``refs`` (priors ``pri``) whose template search fits one pass: its
+    half-width ``k sqrt(sigma_h^2 + (sigma_xy / D)^2)`` deg (``D`` mm the prior's range to
+    the reference, at least 1) at most ``search_chunk_deg``."""
+    rows = rmap.rows
+    k = cfg.gate_sigmas
+    half = cfg.search_chunk_deg
+    out: list[int] = []
+    for i, p in zip(refs, pri, strict=True):
+        r = rows[i]
+        d = max(math.hypot(r[0] - p.x_mm, r[1] - p.y_mm), 1.0)
+        sig_xy = p.sigma_xy_mm * search_scale
+        if k * math.hypot(p.sigma_heading_deg * search_scale, math.degrees(sig_xy / d)) <= half:
+            out.append(i)
+    return out
 
 
 def _merge(parts: Sequence[_Raw]) -> _Raw:
@@ -2851,25 +3175,27 @@ def _as_map(site: Site | ReferenceMap, ref_xy: npt.ArrayLike | None) -> Referenc
 def _package(raw: _Raw) -> tuple[list[RangeObservation], list[ReferenceStatus]]:
     obs: list[RangeObservation] = []
     status: list[ReferenceStatus] = []
-    for i, ref in enumerate(raw.refs):
-        if raw.used[i]:
+    for ref, used, reason, detail, _, rng, ang, t, sig, sig_a, n, rms, _, _, fac, sig_f in zip(
+        *raw, strict=True
+    ):
+        if used:
             obs.append(
                 RangeObservation(
                     ref_index=ref,
-                    t_s=raw.t_s[i],
-                    range_mm=raw.range_mm[i],
-                    x2_angle_deg=raw.x2_angle_deg[i],
-                    sigma_mm=raw.sigma_mm[i],
-                    sigma_angle_deg=raw.sigma_angle_deg[i],
-                    n_samples=raw.n_samples[i],
-                    fit_rms_mm=raw.fit_rms_mm[i],
-                    facing_deg=raw.facing_deg[i],
-                    sigma_facing_deg=raw.sigma_facing_deg[i],
+                    t_s=t,
+                    range_mm=rng,
+                    x2_angle_deg=ang,
+                    sigma_mm=sig,
+                    sigma_angle_deg=sig_a,
+                    n_samples=n,
+                    fit_rms_mm=rms,
+                    facing_deg=fac,
+                    sigma_facing_deg=sig_f,
                 )
             )
             status.append(ReferenceStatus(ref, True))
         else:
-            status.append(ReferenceStatus(ref, False, raw.reason[i], raw.detail[i]))
+            status.append(ReferenceStatus(ref, False, reason, detail))
     return obs, status
 
 
