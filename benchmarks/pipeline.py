@@ -9,7 +9,9 @@ decodes it once (untimed) unless the line is about decoding.
 1. **Per revolution** (one core, one node): ours standing and walking, the paper's pipeline,
    and a loop through the marks (the load benchmark's walk), each tracking revolution timed on
    its own (median, p99 and mean over 3 runs: a fleet pays the mean), and the revolutions
-   while acquiring (localisation from the scan alone: median and the worst).
+   while acquiring (localisation from the scan alone: median and the worst). These run
+   uncalibrated (no EC, no RPUM), the configuration 0.4.2 was measured in; **1b** runs ours
+   as a gateway's node does, with a joint calibration (EC), without and with RPUM.
 2. **Decode** of one revolution (``StreamDecoder.feed_many`` over the capture's records).
 3. **Memory** of one node's engine after a 10 s walk (state and buffers, ``tracemalloc``: the
    Python and numpy allocations it keeps), and its checkpoint (``to_state`` JSON) size.
@@ -257,6 +259,34 @@ def batched(scene: Scene, runs: int) -> None:
         print(f"{n_nodes:>6}{timed:>13}{best_one * per:>24.0f}{best_batch * per:>21.0f}")
 
 
+def calibrated(scene: Scene, runs: int) -> None:
+    """What a deployed node runs: ours with a joint calibration, without and with RPUM (the
+    gateway's default), on the walk and the loop; calibrated as the accuracy benchmark
+    calibrates (four marks and a walk)."""
+    from lidar_ips.bench.accuracy import Results, _calibrations
+
+    site = scene.site
+    heading = site.nodes[0].heading_deg or 90.0
+    cal = _calibrations(scene, heading, 0, Results("nominal", 1), paper_seconds=0.0,
+                        needed={"joint"})["joint"]  # fmt: skip
+    print("1b. calibrated, as deployed (ours; us per tracking revolution, thread CPU time)")
+    print(f"{'case':<18}{'config':<10}{'revs':>6}{'track median':>14}{'p99':>8}{'mean':>7}")
+    for label, path, seconds in CASES[1:]:
+        revs = _revolutions(_capture(scene, path, seconds, seed=1))
+        for name, rpum in (("EC", False), ("EC+RPUM", True)):
+            track: list[float] = []
+            for _ in range(runs):
+                eng = PositioningEngine(site, "cart-1", cal, EngineConfig(use_rpum=rpum))
+                for r in revs:
+                    tracking = eng.tracking
+                    t0 = time.thread_time()
+                    eng.process_revolution(r)
+                    if tracking:
+                        track.append(time.thread_time() - t0)
+            print(f"{label:<18}{name:<10}{len(revs):>6}{_us(track, 50):>14.0f}"
+                  f"{_us(track, 99):>8.0f}{float(np.mean(track)) * 1e6:>7.0f}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one run per figure, no locate")
@@ -266,6 +296,7 @@ def main() -> None:
     warm_up()  # kernels loaded (or compiled) before anything is timed
     scene = build_scene("paper-room", seed=0)
     per_revolution(scene, runs)
+    calibrated(scene, runs)
     decode(scene, runs)
     memory(scene)
     threads(scene, runs)
