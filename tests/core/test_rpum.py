@@ -387,3 +387,26 @@ def test_the_paper_linear_fix_is_the_engine_s_with_more_than_three_references() 
     assert float(np.hypot(*(other - fix))) > 0.01
     collinear = np.array([[0.0, 0.0], [1000.0, 0.0], [2000.0, 0.0]])
     assert np.isnan(linear_trilateration_or_nan(collinear, np.array([1.0, 2.0, 3.0]))).all()
+
+
+def test_the_detection_window_sums_its_epochs_as_numpy_sums_the_list() -> None:
+    from collections import deque
+
+    from lidar_ips.core.rpum import _DetectionWindow
+
+    rng = np.random.default_rng(8)
+    win = _DetectionWindow(7, 3)
+    ref: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=7)
+    for k in range(20):
+        epoch = (rng.normal(size=(3, 3, 3)), rng.normal(size=(3, 3)), rng.normal(size=(3, 3)))
+        win.append(epoch)
+        ref.append(epoch)
+        if k == 12:
+            win.clear()
+            ref.clear()
+            continue
+        got = win.sums()
+        for j in range(3):
+            want = np.sum([e[j] for e in ref], axis=0)
+            assert np.array_equal(got[j], want)  # bit for bit, not approximately
+        assert [e[0] is r[0] for e, r in zip(win, ref, strict=True)] == [True] * len(ref)

@@ -82,7 +82,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -336,6 +336,49 @@ class _Settling:
     t_detect: float
 
 
+class _DetectionWindow:
+    """The detection window's epochs ``(A (n, 3, 3), c (n, 3), craw (n, 3))``, oldest first,
+    at most ``size``: a deque of them, mirrored in three stacked arrays in the same order so
+    that their sums over the window are one reduction over contiguous memory. The same sums,
+    bit for bit, as ``np.sum`` over the list of epochs (which stacks them the same way
+    first), at a tenth of the cost: the list's conversion was most of it (23 us of an
+    epoch's 260 us test at 60 epochs)."""
+
+    def __init__(self, size: int, n_refs: int) -> None:
+        self._epochs: deque[tuple[F64, F64, F64]] = deque(maxlen=size)
+        self._a = np.empty((size, n_refs, 3, 3))
+        self._c = np.empty((size, n_refs, 3))
+        self._r = np.empty((size, n_refs, 3))
+
+    def __len__(self) -> int:
+        return len(self._epochs)
+
+    def __iter__(self) -> Iterator[tuple[F64, F64, F64]]:
+        return iter(self._epochs)
+
+    def append(self, epoch: tuple[F64, F64, F64]) -> None:
+        k = len(self._epochs)
+        if k == self._a.shape[0]:  # full: the oldest leaves, the others move up one
+            self._a[:-1] = self._a[1:]
+            self._c[:-1] = self._c[1:]
+            self._r[:-1] = self._r[1:]
+            k -= 1
+        self._epochs.append(epoch)
+        self._a[k], self._c[k], self._r[k] = epoch
+
+    def clear(self) -> None:
+        self._epochs.clear()
+
+    def sums(self) -> tuple[F64, F64, F64]:
+        """The window's sums of A, c and craw (the window must not be empty)."""
+        k = len(self._epochs)
+        return (
+            np.sum(self._a[:k], axis=0),
+            np.sum(self._c[:k], axis=0),
+            np.sum(self._r[:k], axis=0),
+        )
+
+
 class OnlineReferenceUpdater:
     """Observable online updates of reference coordinates and biases (module docstring).
 
@@ -377,7 +420,7 @@ class OnlineReferenceUpdater:
         self._theta = np.concatenate([p.reshape(-1), b])
         self._P = 0.5 * (P + P.T)
         self._t_last: float | None = None
-        self._win: deque[tuple[F64, F64, F64]] = deque(maxlen=options.window)
+        self._win = _DetectionWindow(options.window, n)
         self._settling: list[_Settling] = []
         self._ambiguous_hold = 0
         self._pending: deque[tuple[F64, F64, F64]] = deque()
@@ -603,15 +646,16 @@ class OnlineReferenceUpdater:
 
     def _glr(self) -> tuple[F64, F64, list[int]]:
         """Per reference over the window: T_i, the change estimate (3,) and rank of A_i."""
-        A = np.sum([w[0] for w in self._win], axis=0)
-        c = np.sum([w[1] for w in self._win], axis=0)
-        craw = np.sum([w[2] for w in self._win], axis=0)
+        A, c, craw = self._win.sums()
         n = self.n_refs
         T = np.zeros(n)
         delta = np.zeros((n, 3))
         ranks: list[int] = []
+        # One call for every reference's 3x3 block: the same LAPACK routine per matrix as one
+        # call each (bit for bit), without the per-call overhead.
+        lams, vecs = np.linalg.eigh(A)
         for i in range(n):
-            lam, V = np.linalg.eigh(A[i])
+            lam, V = lams[i], vecs[i]
             obs = lam > self.options.observable_eig_ratio * max(float(lam.max()), 1e-300)
             Ap = (V[:, obs] / lam[obs][None, :]) @ V[:, obs].T  # A_i^+ on the observed subspace
             T[i] = float(c[i] @ Ap @ c[i])
