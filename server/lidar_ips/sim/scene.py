@@ -30,6 +30,7 @@ Randomness: one seed is one installation. Each quantity is drawn from its own ch
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -192,6 +193,31 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- building
+
+
+def plate_facing_centre(
+    wall_xy: tuple[float, float],
+    normal: tuple[float, float],
+    centre: tuple[float, float],
+    thickness_mm: float,
+    width_mm: float,
+) -> tuple[float, float, float]:
+    """A plate on a wall at ``wall_xy`` (inward unit ``normal``) facing ``centre``: its face
+    centre ``(x, y)`` and facing (deg, CCW from +x, in [0, 360)), unrounded. The face centre
+    stands off the wall point along the normal by ``thickness + (width / 2) |sin tilt|``
+    (``tilt`` the facing's angle from the normal), so the tilted plate's rear corner clears the
+    wall by the thickness; the facing depends on the centre, which depends on the facing, so a
+    few fixed-point steps settle both far below the 0.01 deg they are written with."""
+    wx, wy = wall_xy
+    nx, ny = normal
+    normal_deg = math.degrees(math.atan2(ny, nx))
+    cx, cy = centre
+    off, facing = thickness_mm, normal_deg
+    for _ in range(5):
+        facing = math.degrees(math.atan2(cy - (wy + off * ny), cx - (wx + off * nx)))
+        tilt = math.radians(facing - normal_deg)
+        off = thickness_mm + 0.5 * width_mm * abs(math.sin(tilt))
+    return wx + off * nx, wy + off * ny, facing % 360.0
 
 
 def _uniform(rng: np.random.Generator, bounds: tuple[float, float], n: int) -> F64:

@@ -34,7 +34,12 @@ import math
 from lidar_ips.core.site import CalibrationPoint, InitialPose, NodeConfig, ReferencePoint, Site
 from lidar_ips.errors import SceneError
 from lidar_ips.sim.error_model import ErrorModel
-from lidar_ips.sim.scene import DEFAULT_PLATE_THICKNESS_MM, Scene, make_scene
+from lidar_ips.sim.scene import (
+    DEFAULT_PLATE_THICKNESS_MM,
+    Scene,
+    make_scene,
+    plate_facing_centre,
+)
 
 ROOM_WIDTH_MM = 5970.0
 ROOM_LENGTH_MM = 7647.0
@@ -122,20 +127,16 @@ def _reference(
         return ReferencePoint(
             id=ref_id, x=wx + off * nx, y=wy + off * ny, kind="pole", radius_mm=POLE_RADIUS_MM
         )
-    facing = normal_deg
-    off = plate_thickness_mm
-    if "flush" not in mods:
-        # Facing from the plate's own centre, which depends on the facing: a few fixed-point
-        # steps settle it far below the 0.01 deg it is written with.
-        cx, cy = TEST_AREA_CENTRE
-        for _ in range(5):
-            facing = math.degrees(math.atan2(cy - (wy + off * ny), cx - (wx + off * nx)))
-            tilt = math.radians(facing - normal_deg)
-            off = plate_thickness_mm + 0.5 * PLATE_WIDTH_MM * abs(math.sin(tilt))
+    if "flush" in mods:
+        x, y, facing = wx + plate_thickness_mm * nx, wy + plate_thickness_mm * ny, normal_deg
+    else:
+        x, y, facing = plate_facing_centre(
+            (wx, wy), (nx, ny), TEST_AREA_CENTRE, plate_thickness_mm, PLATE_WIDTH_MM
+        )
     return ReferencePoint(
         id=ref_id,
-        x=round(wx + off * nx, 1),
-        y=round(wy + off * ny, 1),
+        x=round(x, 1),
+        y=round(y, 1),
         kind="plate",
         facing_deg=round(facing % 360.0, 2),
         width_mm=PLATE_WIDTH_MM,

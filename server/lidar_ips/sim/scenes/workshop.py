@@ -18,12 +18,15 @@ Variants: ``nominal``, or ``pessimistic`` / ``ideal`` (the error model preset).
 
 from __future__ import annotations
 
-import math
-
 from lidar_ips.core.site import CalibrationPoint, InitialPose, NodeConfig, ReferencePoint, Site
 from lidar_ips.errors import SceneError
 from lidar_ips.sim.error_model import ErrorModel
-from lidar_ips.sim.scene import DEFAULT_PLATE_THICKNESS_MM, Scene, make_scene
+from lidar_ips.sim.scene import (
+    DEFAULT_PLATE_THICKNESS_MM,
+    Scene,
+    make_scene,
+    plate_facing_centre,
+)
 
 ROOM_WIDTH_MM = 8000.0
 ROOM_DEPTH_MM = 5200.0
@@ -55,21 +58,17 @@ ROUGH = ("C",)
 def _plate(
     ref_id: str, wall: tuple[float, float, tuple[float, float]], thickness: float
 ) -> ReferencePoint:
-    """A plate on its wall facing the work area's centre, its rear corner clear of the wall
-    by ``thickness`` (the paper room's rule, :mod:`lidar_ips.sim.scenes.paper_room`)."""
-    wx, wy, (nx, ny) = wall
-    normal_deg = math.degrees(math.atan2(ny, nx))
-    cx, cy = WORK_AREA_CENTRE
-    off, facing = thickness, normal_deg
-    for _ in range(5):  # the facing depends on the plate's centre, which depends on it
-        facing = math.degrees(math.atan2(cy - (wy + off * ny), cx - (wx + off * nx)))
-        off = thickness + 0.5 * PLATE_WIDTH_MM * abs(math.sin(math.radians(facing - normal_deg)))
+    """A plate on its wall facing the work area's centre (the paper room's rule)."""
+    wx, wy, normal = wall
+    x, y, facing = plate_facing_centre(
+        (wx, wy), normal, WORK_AREA_CENTRE, thickness, PLATE_WIDTH_MM
+    )
     return ReferencePoint(
         id=ref_id,
-        x=round(wx + off * nx, 1),
-        y=round(wy + off * ny, 1),
+        x=round(x, 1),
+        y=round(y, 1),
         kind="plate",
-        facing_deg=round(facing % 360.0, 2),
+        facing_deg=round(facing, 2),
         width_mm=PLATE_WIDTH_MM,
     )
 
