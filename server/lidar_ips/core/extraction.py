@@ -921,7 +921,7 @@ def _predict_refs(  # noqa: PLR0917 - a kernel's arguments are positional (numba
 @warmup_case
 def _warm_predict() -> None:
     """A plate and a pole, one of them behind a wall of a non-convex outline, through the
-    prediction (the types :func:`_predict` passes)."""
+    prediction (the types :func:`_predict_window` passes)."""
     tab = _f64c(
         [[1000.0, 0.0, 0.0, 0.0, 80.0, math.nan, 1.0, 0.0, 1000.0],
          [0.0, 1000.0, 1.0, 30.0, 0.0, math.nan, math.nan, math.nan, math.nan]]
@@ -1501,7 +1501,7 @@ def _boolc(x: npt.ArrayLike) -> BOOL:
 @warmup_case
 def _warm_template_pass() -> None:
     """One job of 4 returns, 2 candidates, 3 shifts, through the template pass and the
-    search (the types :func:`_score` passes)."""
+    search (the types :func:`_score_batch` passes)."""
     K, nc, G = 4, 2, 3
     ones = _f64c(np.ones(K))
     gates = _boolc(np.ones(K, dtype=np.bool_))
@@ -1931,8 +1931,8 @@ def _seed_weights(e: F64, sig: F64, X: F64, wts: F64) -> None:
 
 @warmup_case
 def _warm_fit_targets() -> None:
-    """A plate and a pole of three returns each through the fits (the types :func:`_score`
-    passes)."""
+    """A plate and a pole of three returns each through the fits (the types
+    :func:`_score_batch` passes)."""
     Pm = np.zeros((2, _JOB + 1))
     Pm[:, [_D, _GATE, _COSA, _RATE]] = (1000.0, 100.0, 1.0, 2160.0)
     Pm[0, [_NUR, _DCOSNU]] = (math.pi, -1000.0)
@@ -2227,7 +2227,7 @@ def _select(  # noqa: PLR0917 - a kernel's arguments are positional (numba)
 def _warm_stages() -> None:
     """A revolution through the windows; two candidates (a plate, a pole) of two returns
     each through the tables' layout, the template's inputs, the scene checks and the
-    selection (the types :func:`_prepare` and :func:`_score` pass)."""
+    selection (the types :func:`_score_batch` passes them)."""
     nc, G = 2, 3
     Pm = np.zeros((nc, _JOB + 1))
     Pm[:, [_D, _CLO, _CHI, _BLO, _BHI, _U, _SIGA, _GATEK, _WT, _LAMT, _LAMW, _STEP, _HALF]] = (
