@@ -263,12 +263,11 @@ def calibrated(scene: Scene, runs: int) -> None:
     """What a deployed node runs: ours with a joint calibration, without and with RPUM (the
     gateway's default), on the walk and the loop; calibrated as the accuracy benchmark
     calibrates (four marks and a walk)."""
-    from lidar_ips.bench.accuracy import Results, _calibrations
+    from lidar_ips.bench.accuracy import calibrate_installation
 
     site = scene.site
     heading = site.nodes[0].heading_deg or 90.0
-    cal = _calibrations(scene, heading, 0, Results("nominal", 1), paper_seconds=0.0,
-                        needed={"joint"})["joint"]  # fmt: skip
+    cal = calibrate_installation(scene, heading, 0, paper_seconds=0.0, needed={"joint"})["joint"]
     print("1b. calibrated, as deployed (ours; us per tracking revolution, thread CPU time)")
     print(f"{'case':<18}{'config':<10}{'revs':>6}{'track median':>14}{'p99':>8}{'mean':>7}")
     for label, path, seconds in CASES[1:]:

@@ -163,7 +163,8 @@ class Results:
 # --------------------------------------------------------------------------- simulation
 
 
-def _batches(capture: Capture) -> Iterator[PacketBatch]:
+def capture_batches(capture: Capture) -> Iterator[PacketBatch]:
+    """A rendered capture decoded as a node's stream: its packet batches (body and tail)."""
     dec = StreamDecoder()
     batch = dec.feed_many([(payload, t_us) for t_us, payload in capture.records])
     if batch.n_packets:
@@ -173,7 +174,7 @@ def _batches(capture: Capture) -> Iterator[PacketBatch]:
         yield tail
 
 
-def _run_engine(
+def run_engine(
     site: Site,
     *,
     calibration: Calibration | None,
@@ -188,7 +189,7 @@ def _run_engine(
     )
     t0 = time.perf_counter()
     out: list[PoseRecord] = []
-    for b in _batches(capture):
+    for b in capture_batches(capture):
         out += engine.feed(b)
     out += engine.finish()
     clock[0] += time.perf_counter() - t0
@@ -236,15 +237,19 @@ def _score(records: Sequence[PoseRecord], capture: Capture, keep: Keep) -> Score
     return t[mask], est[mask], true[mask], cov[mask], vel[mask]
 
 
-def _calibrations(
+def calibrate_installation(
     scene: Scene,
     heading: float,
     seed: int,
-    res: Results,
+    res: Results | None = None,
     *,
     paper_seconds: float,
     needed: set[str],
 ) -> dict[str, Calibration | None]:
+    """An installation calibrated as an installer would: ours ("joint") from four marks and a
+    walk, the paper's ("paper", when ``needed``) from its nine points; "none": None. The
+    captures' seconds go into ``res`` when given."""
+    res = res if res is not None else Results(scene.variant, 1)
     site = scene.site
     node = scene.site.nodes[0].id if scene.site.nodes else None
     # The node stands on the *true* floor marks; the calibration believes their survey.
@@ -257,7 +262,7 @@ def _calibrations(
     walk = render(scene, node or "cart-1", walk_traj, 15.0, seed=seed * 100 + 9)
     res.calibration_seconds_ours = 4 * 3.0 + 15.0
     points = [
-        point_capture(site, pid, [(pid, _batches(c))], node_id=None, heading_deg=heading)
+        point_capture(site, pid, [(pid, capture_batches(c))], node_id=None, heading_deg=heading)
         for pid, c in caps
     ]
     start = walk_traj.pose(np.array([0.0]))
@@ -265,7 +270,7 @@ def _calibrations(
         walk_capture(
             site,
             "walk",
-            _batches(walk),
+            capture_batches(walk),
             node_id=None,
             initial_xy=(float(start[0][0]), float(start[1][0])),
             heading_deg=heading,
@@ -280,7 +285,7 @@ def _calibrations(
         traj = parse_path(f"static:{marks[pid][0]},{marks[pid][1]}", site, node_id=node)
         c = render(scene, node or "cart-1", traj, paper_seconds, seed=seed * 100 + 20 + k)
         paper_points.append(
-            point_capture(site, pid, [(pid, _batches(c))], node_id=None, heading_deg=heading)
+            point_capture(site, pid, [(pid, capture_batches(c))], node_id=None, heading_deg=heading)
         )
     res.calibration_seconds_paper = len(MEASUREMENT_POINTS) * paper_seconds
     paper = calibrate(site, paper_points, method="paper")
@@ -361,7 +366,7 @@ def run(
         site = scene.site
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
-        cals = _calibrations(
+        cals = calibrate_installation(
             scene,
             heading,
             seed,
@@ -380,7 +385,7 @@ def run(
             heading: float = heading,
             cals: dict[str, Calibration | None] = cals,
         ) -> tuple[list[PoseRecord], PositioningEngine]:
-            return _run_engine(
+            return run_engine(
                 site,
                 calibration=cals[m.calibration],
                 config=m.config,

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from lidar_ips.bench.accuracy import Results, _batches, _calibrations
-from lidar_ips.core.engine import EngineConfig, PositioningEngine
+from lidar_ips.bench.accuracy import calibrate_installation, run_engine
+from lidar_ips.core.engine import EngineConfig
 from lidar_ips.core.metrics import ellipse_coverage, errors_mm
 from lidar_ips.core.poses import PoseRecord
 from lidar_ips.sim.crowd import Crowd
@@ -147,9 +147,7 @@ def run_crowd(
         site = scene.site
         node = site.nodes[0]
         heading = node.heading_deg if node.heading_deg is not None else 90.0
-        cal = _calibrations(
-            scene, heading, seed, Results("nominal", 1), paper_seconds=0.0, needed={"joint"}
-        )
+        cal = calibrate_installation(scene, heading, seed, paper_seconds=0.0, needed={"joint"})
         traj = parse_path(LOOP, site, node_id=node.id)
         start_x, start_y, _ = traj.pose_at(0.0)
         rng = np.random.default_rng(seed0 + 777 + inst)
@@ -159,13 +157,10 @@ def run_crowd(
                 crowd = Crowd.random(box, n, SECONDS, seed=seed * 1000 + 10 * n + c)
                 cap = render(scene, node.id, traj, SECONDS, seed=seed * 100 + 50 + c, crowd=crowd)
                 start = (start_x + rng.normal(0, 50), start_y + rng.normal(0, 50))
-                engine = PositioningEngine(
-                    site, None, cal["joint"], EngineConfig(), initial_xy=start, heading_deg=heading
-                )
-                recs: list[PoseRecord] = []
-                for b in _batches(cap):
-                    recs += engine.feed(b)
-                recs += engine.finish()
+                recs, _ = run_engine(
+                    site, calibration=cal["joint"], config=EngineConfig(), capture=cap,
+                    start_xy=start, heading=heading, clock=[0.0, 0.0],
+                )  # fmt: skip
                 score_run(scores[room, n], scene, cap, recs)
         if progress is not None:
             progress(f"{room} installation {seed}")
